@@ -1,0 +1,1 @@
+"""Geometry, vehicle parameters, state layouts, kinematic models, controllers and IDM."""

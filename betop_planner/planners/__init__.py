@@ -1,0 +1,1 @@
+"""Planners: the interface (mirroring nuPlan's), baselines, BeTop and PDM-Closed."""

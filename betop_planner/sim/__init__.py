@@ -1,0 +1,1 @@
+"""Closed-loop simulator with nuPlan's stepping, agent policies, parallel runner and results."""

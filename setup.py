@@ -1,0 +1,43 @@
+"""Packaging for betop-planner. The nuPlan devkit is not on PyPI: see README for the ``nuplan`` extra."""
+
+from pathlib import Path
+
+from setuptools import find_packages, setup
+
+ROOT = Path(__file__).parent
+version = {}
+exec((ROOT / "betop_planner" / "__init__.py").read_text(), version)
+
+setup(
+    name="betop-planner",
+    version=version["__version__"],
+    description="BeTopNet (behavioural topology, NeurIPS 2024) for nuPlan closed-loop planning",
+    long_description=(ROOT / "README.md").read_text(encoding="utf-8"),
+    long_description_content_type="text/markdown",
+    license="Apache-2.0",
+    python_requires=">=3.9",
+    packages=find_packages(include=["betop_planner", "betop_planner.*"]),
+    include_package_data=True,
+    package_data={"betop_planner": ["assets/*", "assets/**/*", "config/**/*.yaml"]},
+    install_requires=[
+        "numpy>=1.23",
+        "scipy>=1.9",
+        "shapely>=2.0",
+        "torch>=2.1",
+        "hydra-core>=1.3",
+        "matplotlib>=3.6",
+        "pillow>=9",
+        "tqdm>=4.60",
+    ],
+    extras_require={
+        "test": ["pytest>=7"],
+        # The devkit itself is installed from its repository (see README); this extra pins the
+        # versions it is known to run with on Python 3.11.
+        "nuplan": ["SQLAlchemy>=1.4,<2", "protobuf>=3.20,<4", "numpy<2"],
+    },
+    entry_points={"console_scripts": ["betop=betop_planner.cli:main"]},
+    classifiers=[
+        "Programming Language :: Python :: 3",
+        "Topic :: Scientific/Engineering :: Artificial Intelligence",
+    ],
+)

@@ -1,0 +1,1 @@
+"""Scene -> fixed-size arrays in the ego frame, and collation to torch."""

@@ -1,0 +1,2 @@
+name: log_replay
+params: {}

@@ -1,0 +1,478 @@
+"""IDM planner: follow the route centreline, control speed with IDM against what blocks the path.
+
+Behaves like nuPlan's ``IDMPlanner``: the path is the route lane sequence from the lane ego is on;
+the leader is the nearest of (agents whose box overlaps the ego-wide corridor ahead, the stop point
+of a route connector whose light is RED, the end of the route); agents are frozen at their present
+positions (their speed along the path enters the IDM interaction term); one IDM rollout gives
+(station, speed) over the horizon, turned into poses along the centreline.
+
+Where it differs from nuPlan, and why:
+
+- the target speed is the speed limit of the lane under ego at each rollout step (nuPlan's TODO),
+  falling back to ``target_velocity`` where a lane has none;
+- the rollout integrates at the output step (0.1 s) over ``samples x interval`` seconds, so the
+  controller gets states at the simulator's step instead of an interpolation of 0.5 s samples;
+  the IDM acceleration is still evaluated once per ``idm_update_interval`` (0.5 s, nuPlan's rate)
+  and held in between, which keeps a step at a few milliseconds;
+  stations advance by the trapezoid of the speeds (nuPlan: forward Euler), so the speeds the
+  controller reads off the poses equal the IDM speeds instead of lagging them by a step;
+- the rollout never lets the front bumper pass a leader's rear (nuPlan's Euler step can
+  overshoot a stopped leader when the gap closes faster than ``decel_max`` allows);
+- a red light the front bumper has already passed is ignored (ego is committed to the junction;
+  nuPlan would brake inside it);
+- a lateral offset of ego from the centreline decays smoothly over
+  ``lateral_convergence_distance`` instead of snapping to the centreline at the first step;
+- the path is recomputed from the present pose when ego is farther than ``reanchor_distance``
+  from it (nuPlan builds it once);
+- agents are found by interval tests on their corners projected to the path (exact for a straight
+  path, a close approximation on curves) instead of an STRtree of polygons, to stay fast.
+
+Failure handling: :meth:`IDMPlanner.initialize` raises :class:`~betop_planner.maps.map_model.MapError`
+when the route is empty, names unknown roadblocks or holds no lane. At a step, a failure (e.g. no
+route lane within ``max_route_distance`` of ego) never escapes unless ``strict``: the planner
+returns a straight braking trajectory at ``decel_max`` and records the iteration and reason in
+``generate_planner_report()["fallbacks"]``.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+
+from betop_planner.common.geometry import arc_length, box_corners, interpolate_polyline, project_points, wrap_angle
+from betop_planner.common.idm import idm_acceleration
+from betop_planner.common.kinematics import ego_states_from_poses
+from betop_planner.common.state import DT, AgentIndex, EgoIndex, TrafficLightStatus
+from betop_planner.common.vehicle import PACIFICA, VehicleParameters
+from betop_planner.maps.map_model import MapError, RoadMap
+from betop_planner.planners.baselines import (
+    PlannerConfigError,
+    StepTimer,
+    braking_speeds,
+    straight_line_trajectory,
+)
+from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
+from betop_planner.scene import Scene
+
+LEAD_NONE, LEAD_AGENT, LEAD_RED_LIGHT, LEAD_ROUTE_END = "none", "agent", "red_light", "route_end"
+MAX_RECORDED_FALLBACKS = 20  # the report keeps the first reasons; the count is always complete
+_JUNCTION_TOLERANCE = 1e-3  # [m] lane_path_centerline's rule for dropping a duplicated junction point
+_PATH_BEHIND_S = 10.0  # [m] path kept behind ego for agent projection (agents alongside / just behind)
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+@dataclass(frozen=True)
+class IDMPlannerConfig:
+    """Configuration of :class:`IDMPlanner`; the first eight fields are nuPlan's ``idm_planner.yaml``.
+
+    :param target_velocity: [m/s] desired speed where the lane has no speed limit (or always, without ``use_speed_limit``).
+    :param min_gap_to_lead_agent: [m] minimum gap to the leader.
+    :param headway_time: [s] desired time headway.
+    :param accel_max: [m/s^2] maximum acceleration.
+    :param decel_max: [m/s^2] maximum deceleration (positive); also the fallback braking.
+    :param planned_trajectory_samples: nuPlan's sample count; horizon = samples x interval.
+    :param planned_trajectory_sample_interval: [s] nuPlan's sample interval.
+    :param occupancy_map_radius: [m] agents farther than this from ego's box centre are ignored.
+    :param use_speed_limit: follow the lane speed limit instead of ``target_velocity``.
+    :param lateral_margin: [m] extra half-width of the corridor beyond ego's half width.
+    :param reanchor_distance: [m] recompute the path when ego is farther than this from it.
+    :param reanchor_heading: [rad] recompute the path when ego's heading differs more than this from it.
+    :param max_route_distance: [m] a route lane farther than this from ego does not count as "near".
+    :param lateral_convergence_distance: [m] path length over which a lateral offset of ego decays to 0.
+    :param idm_update_interval: [s] the IDM acceleration is re-evaluated at this interval and held in
+        between (nuPlan evaluates it once per 0.5 s sample); rounded to a multiple of ``dt``.
+    :param dt: [s] integration and output step.
+    :param strict: re-raise step failures instead of falling back to braking (for debugging / tests).
+    """
+
+    target_velocity: float = 10.0
+    min_gap_to_lead_agent: float = 1.0
+    headway_time: float = 1.5
+    accel_max: float = 1.0
+    decel_max: float = 3.0
+    planned_trajectory_samples: int = 16
+    planned_trajectory_sample_interval: float = 0.5
+    occupancy_map_radius: float = 40.0
+    use_speed_limit: bool = True
+    lateral_margin: float = 0.0
+    reanchor_distance: float = 3.0
+    reanchor_heading: float = math.pi / 3.0
+    max_route_distance: float = 10.0
+    lateral_convergence_distance: float = 10.0
+    idm_update_interval: float = 0.5
+    dt: float = DT
+    strict: bool = False
+
+    def __post_init__(self) -> None:
+        positive = (
+            "target_velocity",
+            "headway_time",
+            "accel_max",
+            "decel_max",
+            "planned_trajectory_sample_interval",
+            "occupancy_map_radius",
+            "reanchor_distance",
+            "reanchor_heading",
+            "max_route_distance",
+            "lateral_convergence_distance",
+            "idm_update_interval",
+            "dt",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not (_is_number(value) and np.isfinite(value) and value > 0):
+                raise PlannerConfigError(f"IDM planner config '{name}' must be a positive number, got {value!r}")
+        for name in ("min_gap_to_lead_agent", "lateral_margin"):
+            value = getattr(self, name)
+            if not (_is_number(value) and np.isfinite(value) and value >= 0):
+                raise PlannerConfigError(f"IDM planner config '{name}' must be a non-negative number, got {value!r}")
+        if int(self.planned_trajectory_samples) != self.planned_trajectory_samples or self.planned_trajectory_samples < 1:
+            raise PlannerConfigError(
+                f"IDM planner config 'planned_trajectory_samples' must be a positive integer, got {self.planned_trajectory_samples!r}"
+            )
+        if self.horizon_s < self.dt:
+            raise PlannerConfigError(f"IDM planner horizon {self.horizon_s} s is shorter than its step {self.dt} s")
+
+    @property
+    def horizon_s(self) -> float:
+        """:return: [s] planned horizon."""
+        return self.planned_trajectory_samples * self.planned_trajectory_sample_interval
+
+    @property
+    def num_steps(self) -> int:
+        """:return: rollout steps after the present."""
+        return int(round(self.horizon_s / self.dt))
+
+    @property
+    def idm_update_steps(self) -> int:
+        """:return: output steps between two IDM evaluations (>= 1)."""
+        return max(int(round(self.idm_update_interval / self.dt)), 1)
+
+
+@dataclass(frozen=True)
+class RoutePath:
+    """The centreline ego follows and where its lanes start, for station lookups.
+
+    :param lane_ids: lanes and connectors in driving order.
+    :param polyline: [P, 2] concatenated centrelines.
+    :param stations: [P] arc length of each polyline point.
+    :param lane_start: [L] station where each lane starts.
+    :param lane_target_speed: [L] desired speed on each lane [m/s].
+    :param stop_stations: connector id -> station of its stop point (stop line, else its start).
+    """
+
+    lane_ids: Tuple[str, ...]
+    polyline: np.ndarray
+    stations: np.ndarray
+    lane_start: np.ndarray
+    lane_target_speed: np.ndarray
+    stop_stations: Dict[str, float]
+
+    @property
+    def length(self) -> float:
+        """:return: [m] path length."""
+        return float(self.stations[-1])
+
+
+def build_route_path(road_map: RoadMap, route_roadblock_ids: Tuple[str, ...], pose: np.ndarray, config: IDMPlannerConfig) -> RoutePath:
+    """The route lane path from the route lane best matching a pose.
+
+    :param road_map: the map.
+    :param route_roadblock_ids: route, in driving order.
+    :param pose: [3] ego rear-axle pose.
+    :param config: planner config (target speed fallback, search distance).
+    :return: the path; MapError when no route lane lies within ``config.max_route_distance``.
+    """
+    route_lanes = [lid for rb in route_roadblock_ids for lid in road_map.roadblock(rb).lane_ids]
+    lane = road_map.nearest_lane(pose, candidates=route_lanes, max_distance=config.max_route_distance)
+    if lane is None:
+        raise MapError(
+            f"no route lane within {config.max_route_distance} m of ego pose {tuple(np.round(pose, 2))} on map '{road_map.name}'"
+        )
+    lane_ids = tuple(road_map.route_lane_path(route_roadblock_ids, lane.id))
+    polyline = road_map.lane_path_centerline(lane_ids)
+    lanes = [road_map.lane(i) for i in lane_ids]
+    starts = [0.0]
+    for prev, nxt in zip(lanes[:-1], lanes[1:]):
+        gap = float(np.linalg.norm(nxt.centerline[0] - prev.centerline[-1]))
+        starts.append(starts[-1] + prev.length + (gap if gap >= _JUNCTION_TOLERANCE else 0.0))
+    limits = np.array(
+        [ln.speed_limit if (config.use_speed_limit and ln.speed_limit is not None) else config.target_velocity for ln in lanes]
+    )
+    stop_lines: Dict[str, List[np.ndarray]] = {}
+    for line in road_map.stop_lines.values():
+        stop_lines.setdefault(line.lane_id, []).append(line.polygon)
+    stop_stations: Dict[str, float] = {}
+    for i, ln in enumerate(lanes):
+        if not ln.is_connector:
+            continue
+        stop = starts[i]
+        if ln.id in stop_lines:
+            pts = np.concatenate(stop_lines[ln.id])  # [Q, 2]
+            stop = float(project_points(polyline, pts)[0].min())
+        stop_stations[ln.id] = stop
+    return RoutePath(lane_ids, polyline, arc_length(polyline), np.asarray(starts), limits, stop_stations)
+
+
+@dataclass(frozen=True)
+class Leads:
+    """Everything the rollout may stop behind, as stations along the path.
+
+    :param rear_station: [L] station of each leader's rear (or stop point).
+    :param velocity: [L] speed along the path [m/s] (0 for stop points).
+    :param kind: [L] LEAD_* name of each leader.
+    """
+
+    rear_station: np.ndarray
+    velocity: np.ndarray
+    kind: Tuple[str, ...]
+
+
+class IDMPlanner(AbstractPlanner):
+    """Route-following IDM planner (see the module docstring for behaviour and deviations from nuPlan).
+
+    :param config: IDM and path parameters.
+    :param vehicle: ego geometry.
+    """
+
+    def __init__(self, config: Optional[IDMPlannerConfig] = None, vehicle: VehicleParameters = PACIFICA) -> None:
+        self._config = config or IDMPlannerConfig()
+        self._vehicle = vehicle
+        self._timer = StepTimer()
+        self._map: Optional[RoadMap] = None
+        self._route: Tuple[str, ...] = ()
+        self._path: Optional[RoutePath] = None
+        self._num_path_builds = 0
+        self._fallbacks: List[Dict[str, object]] = []
+        self._num_fallbacks = 0
+        self._lead_counts: Dict[str, int] = {}
+
+    @property
+    def config(self) -> IDMPlannerConfig:
+        """:return: the configuration."""
+        return self._config
+
+    @property
+    def path(self) -> Optional[RoutePath]:
+        """:return: the path currently followed (None before the first step)."""
+        return self._path
+
+    def name(self) -> str:
+        """:return: planner name."""
+        return "idm"
+
+    def initialize(self, initialization: PlannerInitialization) -> None:
+        """Validate the route against the map and reset state.
+
+        :param initialization: map, route, goal.
+        """
+        road_map, route = initialization.map, tuple(initialization.route_roadblock_ids)
+        if not route:
+            raise MapError(f"IDM planner got an empty route for scenario '{initialization.scenario_id}'")
+        lanes = [lid for rb in route for lid in road_map.roadblock(rb).lane_ids]  # MapError names unknown ids
+        if not lanes:
+            raise MapError(f"route {list(route)} holds no lanes on map '{road_map.name}'")
+        self._map, self._route, self._path = road_map, route, None
+        self._timer.reset()
+        self._num_path_builds, self._num_fallbacks = 0, 0
+        self._fallbacks = []
+        self._lead_counts = {k: 0 for k in (LEAD_NONE, LEAD_AGENT, LEAD_RED_LIGHT, LEAD_ROUTE_END)}
+
+    def compute_planner_trajectory(self, current_input: PlannerInput) -> Trajectory:
+        """:param current_input: the scene. :return: 8 s (by default) of states along the route."""
+        if self._map is None:
+            raise RuntimeError("IDMPlanner.initialize() must be called before compute_planner_trajectory()")
+        self._timer.start()
+        scene = current_input.scene
+        try:
+            trajectory = self._plan(scene)
+        except Exception as error:  # a planner must not stop the simulation; the report says why
+            if self._config.strict:
+                self._timer.stop()
+                raise
+            trajectory = self._braking(scene)
+            self._num_fallbacks += 1
+            if len(self._fallbacks) < MAX_RECORDED_FALLBACKS:
+                self._fallbacks.append({"iteration": int(current_input.iteration), "reason": f"{type(error).__name__}: {error}"})
+        self._timer.stop()
+        return trajectory
+
+    def generate_planner_report(self) -> Dict[str, object]:
+        """:return: step count, compute time statistics, path builds, fallbacks and first-step leader kinds."""
+        report = self._timer.report()
+        report.update(
+            {
+                "num_path_builds": self._num_path_builds,
+                "num_fallbacks": self._num_fallbacks,
+                "fallbacks": list(self._fallbacks),
+                "lead_counts": dict(self._lead_counts),
+            }
+        )
+        return report
+
+    # ------------------------------------------------------------------ one step
+    def _plan(self, scene: Scene) -> Trajectory:
+        cfg = self._config
+        ego = scene.ego_state
+        pose = ego[: EgoIndex.HEADING + 1]
+        station, lateral, heading = self._anchor(pose)
+        leads = self._find_leads(scene, station)
+        stations, _ = self._rollout(float(station), max(float(ego[EgoIndex.VX]), 0.0), leads)
+        poses = self._poses_along_path(stations, float(station), float(lateral))
+        states = ego_states_from_poses(poses, cfg.dt, self._vehicle)
+        states[0] = ego
+        return Trajectory(states, scene.time_s, cfg.dt)
+
+    def _anchor(self, pose: np.ndarray) -> Tuple[float, float, float]:
+        """Project ego onto the path, (re)building it when ego has left it. :return: station, lateral, heading."""
+        cfg = self._config
+        if self._path is not None:
+            s, d, h = project_points(self._path.polyline, pose[:2])
+            off_path = abs(float(d)) > cfg.reanchor_distance or abs(float(wrap_angle(pose[2] - h))) > cfg.reanchor_heading
+            if not off_path:
+                return float(s), float(d), float(h)
+        self._path = build_route_path(self._map, self._route, pose, cfg)
+        self._num_path_builds += 1
+        s, d, h = project_points(self._path.polyline, pose[:2])
+        return float(s), float(d), float(h)
+
+    def _find_leads(self, scene: Scene, ego_station: float) -> Leads:
+        """Agents occupying the corridor ahead, red-light stop points and the route end."""
+        cfg, path, veh = self._config, self._path, self._vehicle
+        max_speed = max(float(path.lane_target_speed.max()), float(scene.ego_state[EgoIndex.VX]))
+        lookahead_end = ego_station + veh.front_length + max_speed * cfg.horizon_s
+        rear, vel, kind = [], [], []
+
+        agents = scene.agents
+        if agents.num_agents:
+            present = agents.states[:, -1]  # [N, 5]
+            ego_center = scene.ego_state[:2] + veh.rear_axle_to_center * np.array(
+                [math.cos(scene.ego_state[EgoIndex.HEADING]), math.sin(scene.ego_state[EgoIndex.HEADING])]
+            )
+            near = agents.valid[:, -1] & (np.linalg.norm(present[:, :2] - ego_center, axis=-1) < cfg.occupancy_map_radius)
+            if near.any():
+                idx = np.nonzero(near)[0]
+                poses = present[idx, : AgentIndex.HEADING + 1]  # [A, 3]
+                corners = box_corners(poses, agents.sizes[idx, 0], agents.sizes[idx, 1])  # [A, 4, 2]
+                pts = np.concatenate([corners, poses[:, None, :2]], axis=1)  # [A, 5, 2], centre last
+                local = self._path_window(ego_station - _PATH_BEHIND_S, lookahead_end)
+                s, d, h = project_points(local[0], pts)  # [A, 5] each
+                s = s + local[1]
+                half = veh.half_width + cfg.lateral_margin
+                # a convex box meets the strip |d| <= half iff its lateral extent overlaps it
+                overlaps = (d[:, :4].min(-1) <= half) & (d[:, :4].max(-1) >= -half)
+                ahead = (s[:, 4] > ego_station) & (s[:, :4].min(-1) < lookahead_end)
+                hit = overlaps & ahead
+                if hit.any():
+                    vxy = present[idx[hit], AgentIndex.VX : AgentIndex.VY + 1]  # [H, 2]
+                    hc = h[hit, 4]
+                    rear.extend(s[hit, :4].min(-1).tolist())
+                    vel.extend((vxy[:, 0] * np.cos(hc) + vxy[:, 1] * np.sin(hc)).tolist())
+                    kind.extend([LEAD_AGENT] * int(hit.sum()))
+
+        ego_front = ego_station + veh.front_length
+        for lane_id, stop in path.stop_stations.items():
+            if scene.traffic_lights.get(lane_id) == TrafficLightStatus.RED and stop > ego_front:
+                rear.append(stop)
+                vel.append(0.0)
+                kind.append(LEAD_RED_LIGHT)
+        rear.append(path.length)
+        vel.append(0.0)
+        kind.append(LEAD_ROUTE_END)
+        return Leads(np.asarray(rear), np.asarray(vel), tuple(kind))
+
+    def _path_window(self, start: float, stop: float) -> Tuple[np.ndarray, float]:
+        """:return: the polyline points covering stations [start, stop] and the station of its first point."""
+        st = self._path.stations
+        i0 = max(int(np.searchsorted(st, start, side="right")) - 1, 0)
+        i1 = min(int(np.searchsorted(st, stop, side="left")) + 1, len(st))
+        if i1 - i0 < 2:  # keep at least one segment
+            i1 = min(i0 + 2, len(st))
+            i0 = i1 - 2
+        return self._path.polyline[i0:i1], float(st[i0])
+
+    def _rollout(self, station: float, speed: float, leads: Leads) -> Tuple[np.ndarray, np.ndarray]:
+        """IDM rollout behind the nearest leader, never passing the leader's rear.
+
+        Leaders are frozen at their present stations (nuPlan), so the nearest one at the first step
+        stays the nearest over the whole rollout.
+
+        :return: ([T+1] stations of the rear axle, [T+1] speeds).
+        """
+        cfg, front = self._config, self._vehicle.front_length
+        n, dt = cfg.num_steps, cfg.dt
+        j = int(np.argmin(leads.rear_station))
+        lead_rear, lead_speed = float(leads.rear_station[j]), float(leads.velocity[j])
+        kind = leads.kind[j] if lead_rear - (station + front) < _influence_gap(speed, cfg) else LEAD_NONE
+        self._lead_counts[kind] = self._lead_counts.get(kind, 0) + 1
+        lane_start = self._path.lane_start.tolist()
+        lane_speed = self._path.lane_target_speed.tolist()
+        stations, speeds = np.empty(n + 1), np.empty(n + 1)
+        stations[0], speeds[0] = station, speed
+        hold = cfg.idm_update_steps
+        acc = 0.0
+        for t in range(n):
+            if t % hold == 0:
+                target = lane_speed[max(bisect.bisect_right(lane_start, station) - 1, 0)]
+                acc = float(
+                    idm_acceleration(
+                        speed,
+                        max(lead_rear - (station + front), 0.0),
+                        lead_speed,
+                        target,
+                        cfg.min_gap_to_lead_agent,
+                        cfg.headway_time,
+                        cfg.accel_max,
+                        cfg.decel_max,
+                    )
+                )
+            new_speed = max(speed + dt * acc, 0.0)
+            # trapezoid positions (nuPlan: forward Euler, which moves the first step at the present
+            # speed): the speeds the controller reads off the poses then equal the IDM speeds
+            new_station = station + 0.5 * dt * (speed + new_speed)
+            limit = max(lead_rear - front, station)
+            if new_station > limit:
+                new_speed = min(new_speed, (limit - station) / dt)
+                new_station = limit
+            station, speed = new_station, new_speed
+            stations[t + 1], speeds[t + 1] = station, speed
+        return stations, speeds
+
+    def _poses_along_path(self, stations: np.ndarray, station0: float, lateral0: float) -> np.ndarray:
+        """Rear-axle poses at the stations, with ego's present lateral offset decaying smoothly.
+
+        :return: [T, 3] poses.
+        """
+        base = interpolate_polyline(self._path.polyline, stations)  # [T, 3]
+        length = self._config.lateral_convergence_distance
+        u = np.clip((stations - station0) / length, 0.0, 1.0)
+        offset = lateral0 * (1.0 - u * u * (3.0 - 2.0 * u))  # smoothstep from lateral0 to 0
+        slope = -lateral0 * 6.0 * u * (1.0 - u) / length  # d offset / d station
+        normal = np.stack([-np.sin(base[:, 2]), np.cos(base[:, 2])], -1)
+        poses = base.copy()
+        poses[:, :2] += offset[:, None] * normal
+        poses[:, 2] = wrap_angle(base[:, 2] + np.arctan(slope))
+        return poses
+
+    def _braking(self, scene: Scene) -> Trajectory:
+        ego = scene.ego_state
+        speeds = braking_speeds(float(ego[EgoIndex.VX]), self._config.decel_max, self._config.num_steps, self._config.dt)
+        return straight_line_trajectory(ego, speeds, scene.time_s, self._config.dt)
+
+
+def _influence_gap(speed: float, config: IDMPlannerConfig) -> float:
+    """Gap below which a leader counts as influencing ego in the report's lead statistics.
+
+    :param speed: [m/s] ego speed.
+    :param config: planner config.
+    :return: [m] the distance covered at the larger of ego speed and target speed over the horizon.
+    """
+    return max(speed, config.target_velocity) * config.horizon_s

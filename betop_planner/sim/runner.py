@@ -1,0 +1,338 @@
+"""Run a planner over many scenarios: process pool, per-scenario isolation, resumable results.
+
+Each worker process builds the planner (and controller) once in its initializer and reuses it for
+every scenario it is given; ``planner.initialize`` is what resets it between scenarios, as in
+nuPlan. Everything handed to the pool must be picklable under the ``spawn`` start method:
+module-level functions, classes, or ``functools.partial`` of them.
+
+Every scenario yields one row, also when something breaks: a log that cannot be built, a scoring
+function that raises, a planner that cannot be constructed all become a row with ``error`` set
+(and no metrics); a planner that fails *inside* the simulation is a row with ``failure`` set and
+metrics computed on the emergency-braked run. Each row is stored as its own JSON file in
+``out_dir`` the moment it is known (see :mod:`betop_planner.sim.results_store`); on a rerun with
+``resume=True`` a row whose ``config_hash`` matches is read back instead of recomputed (rows with ``status == "error"`` are
+always recomputed: an error says nothing about the planner, it may be transient).
+
+A row: ``scenario_id, scenario_type, seed, planner, challenge, status`` (``ok`` /
+``planner_failure`` / ``error``), ``metrics`` (name -> value, non-finite values stored as null),
+``failure``, ``error``, ``num_planner_calls``, ``latency_p50_ms``, ``latency_p95_ms``,
+``sim_overhead_s``, ``wall_s``, ``config_hash``. The last five are timings and are the only
+fields expected to change between two runs of the same configuration.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures as cf
+import dataclasses
+import multiprocessing
+import sys
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+from tqdm import tqdm
+
+from betop_planner.planners.interface import AbstractPlanner
+from betop_planner.scene import ScenarioLog
+from betop_planner.sim.engine import EgoController, Simulator, SimulatorConfig, planner_display_name
+from betop_planner.sim.history import Challenge, SimulationHistory
+from betop_planner.sim.results_store import ResultsStore, config_hash
+
+#: bump when a change to the simulator changes results, so stored rows are recomputed
+SIM_VERSION = "1"
+#: row fields that measure time and so differ between otherwise identical runs
+TIMING_FIELDS = ("latency_p50_ms", "latency_p95_ms", "sim_overhead_s", "wall_s")
+_MS_PER_S = 1000.0
+_ERROR_TAIL_CHARS = 2000
+
+ScoreFn = Callable[[SimulationHistory], Mapping[str, float]]
+
+
+class RunnerError(ValueError):
+    """The runner was given bad arguments (the message names the argument)."""
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """Which scenario to build: a scenario type and a seed.
+
+    :param scenario_type: scenario type name.
+    :param seed: generator seed.
+    """
+
+    scenario_type: str
+    seed: int
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.scenario_type, str) or not self.scenario_type:
+            raise RunnerError(f"ScenarioSpec.scenario_type must be a non-empty string, got {self.scenario_type!r}")
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise RunnerError(f"ScenarioSpec.seed must be a non-negative integer, got {self.seed!r}")
+        object.__setattr__(self, "seed", int(self.seed))
+
+    @property
+    def scenario_id(self) -> str:
+        """:return: ``"<type>/<seed:04d>"``, the id the generator gives the log."""
+        return f"{self.scenario_type}/{self.seed:04d}"
+
+    @staticmethod
+    def coerce(value: Union["ScenarioSpec", Tuple[str, int]]) -> "ScenarioSpec":
+        """:param value: a spec or a (type, seed) pair. :return: the spec."""
+        if isinstance(value, ScenarioSpec):
+            return value
+        try:
+            scenario_type, seed = value
+        except (TypeError, ValueError):
+            raise RunnerError(f"a scenario spec must be a ScenarioSpec or a (type, seed) pair, got {value!r}") from None
+        return ScenarioSpec(scenario_type, seed)
+
+
+def default_log_factory(spec: ScenarioSpec) -> ScenarioLog:
+    """Build a synthetic scenario with the package's generator.
+
+    :param spec: type and seed.
+    :return: the log.
+    """
+    from betop_planner.scenarios.generator import generate  # lazy: the runner does not need the generator
+
+    return generate(spec.scenario_type, spec.seed)
+
+
+def default_score_fn(history: SimulationHistory) -> Mapping[str, float]:
+    """Score a run with the package's metrics.
+
+    :param history: a simulation history.
+    :return: metric name -> value.
+    """
+    from betop_planner.metrics import score_history  # lazy: the runner does not need the metrics
+
+    return score_history(history)
+
+
+@dataclass(frozen=True)
+class _WorkerSetup:
+    """Everything a worker needs, pickled once per worker."""
+
+    planner_factory: Callable[[], AbstractPlanner]
+    log_factory: Callable[[ScenarioSpec], ScenarioLog]
+    score_fn: ScoreFn
+    simulator_config: SimulatorConfig
+    controller_factory: Optional[Callable[[], EgoController]]
+
+
+class _Worker:
+    """One process's planner and simulator, built once (the planner construction error is kept, not raised)."""
+
+    def __init__(self, setup: _WorkerSetup) -> None:
+        self.setup = setup
+        self.planner: Optional[AbstractPlanner] = None
+        self.planner_name: Optional[str] = None
+        self.build_error: Optional[str] = None
+        try:
+            self.planner = setup.planner_factory()
+            self.planner_name = planner_display_name(self.planner)
+            controller = setup.controller_factory() if setup.controller_factory is not None else None
+            self.simulator = Simulator(setup.simulator_config, controller=controller)
+        except Exception:  # noqa: BLE001 - reported on every row of this worker
+            self.build_error = "building the planner / controller failed:\n" + _tail(traceback.format_exc())
+
+    def run(self, spec: ScenarioSpec, chash: str) -> Dict[str, object]:
+        """Simulate and score one scenario; never raises.
+
+        :param spec: the scenario.
+        :param chash: configuration hash stored in the row.
+        :return: the row.
+        """
+        start = time.perf_counter()
+        row = _empty_row(spec, self.setup.simulator_config.challenge, chash)
+        row["planner"] = self.planner_name
+        if self.build_error is not None:
+            row.update(status="error", error=self.build_error)
+            return row
+        try:
+            log = self.setup.log_factory(spec)
+            if not isinstance(log, ScenarioLog):
+                raise RunnerError(f"log_factory returned {type(log).__name__} for '{spec.scenario_id}', not a ScenarioLog")
+            history = self.simulator.run(log, self.planner)
+            row["planner"] = history.planner_name
+            times = history.step_times_s[np.isfinite(history.step_times_s)]
+            if len(times):
+                row["latency_p50_ms"] = float(np.percentile(times, 50) * _MS_PER_S)
+                row["latency_p95_ms"] = float(np.percentile(times, 95) * _MS_PER_S)
+            row["num_planner_calls"] = int(history.report.get("num_planner_calls", len(times)))
+            row["sim_overhead_s"] = float(history.report.get("sim_overhead_s", float("nan")))
+            row["failure"] = history.failure
+            row["metrics"] = {str(k): float(v) for k, v in dict(self.setup.score_fn(history)).items()}
+            row["status"] = "planner_failure" if history.failure else "ok"
+        except Exception:  # noqa: BLE001 - one broken scenario must not stop the others
+            row.update(status="error", error=_tail(traceback.format_exc()), metrics={})
+        row["wall_s"] = time.perf_counter() - start
+        return row
+
+
+def _tail(text: str) -> str:
+    return text if len(text) <= _ERROR_TAIL_CHARS else "..." + text[-_ERROR_TAIL_CHARS:]
+
+
+def _empty_row(spec: ScenarioSpec, challenge: Challenge, chash: str) -> Dict[str, object]:
+    return {
+        "scenario_id": spec.scenario_id,
+        "scenario_type": spec.scenario_type,
+        "seed": spec.seed,
+        "planner": None,
+        "challenge": challenge.value,
+        "status": None,
+        "metrics": {},
+        "failure": None,
+        "error": None,
+        "num_planner_calls": 0,
+        "latency_p50_ms": None,
+        "latency_p95_ms": None,
+        "sim_overhead_s": None,
+        "wall_s": None,
+        "config_hash": chash,
+    }
+
+
+# per-process worker, set by the pool initializer; a process pool has no other way to keep state
+# between tasks without re-pickling the planner for every scenario
+_PROCESS_WORKER: Optional[_Worker] = None
+
+
+def _init_process(setup: _WorkerSetup, threads_per_worker: Optional[int]) -> None:
+    global _PROCESS_WORKER
+    _PROCESS_WORKER = _Worker(setup)
+    torch = sys.modules.get("torch")  # only when the planner brought it in: importing torch costs seconds
+    if threads_per_worker is not None and torch is not None:
+        torch.set_num_threads(int(threads_per_worker))
+
+
+def _run_in_process(spec: ScenarioSpec, chash: str) -> Dict[str, object]:
+    if _PROCESS_WORKER is None:  # pragma: no cover - the initializer always runs first
+        raise RuntimeError("worker process was not initialised")
+    return _PROCESS_WORKER.run(spec, chash)
+
+
+def _describe(fn: object) -> str:
+    """A stable description of a factory for the config hash (qualified name and partial arguments)."""
+    args = getattr(fn, "args", None)
+    keywords = getattr(fn, "keywords", None)
+    base = getattr(fn, "func", fn)
+    name = f"{getattr(base, '__module__', '?')}.{getattr(base, '__qualname__', type(base).__name__)}"
+    if args or keywords:
+        name += f"(args={args!r}, kwargs={keywords!r})"
+    return name
+
+
+def run_scenarios(
+    specs: Sequence[Union[ScenarioSpec, Tuple[str, int]]],
+    planner_factory: Callable[[], AbstractPlanner],
+    challenge: Union[Challenge, str],
+    out_dir: Union[str, Path],
+    workers: int = 1,
+    resume: bool = True,
+    log_factory: Optional[Callable[[ScenarioSpec], ScenarioLog]] = None,
+    score_fn: Optional[ScoreFn] = None,
+    controller_factory: Optional[Callable[[], EgoController]] = None,
+    simulator_config: Optional[SimulatorConfig] = None,
+    run_config: Optional[Mapping[str, object]] = None,
+    progress: bool = True,
+    threads_per_worker: Optional[int] = 1,
+) -> List[Dict[str, object]]:
+    """Simulate a planner over scenarios and return one result row per scenario, in ``specs`` order.
+
+    :param specs: scenarios as :class:`ScenarioSpec` or (type, seed) pairs; ids must be unique.
+    :param planner_factory: builds the planner (called once per worker process).
+    :param challenge: challenge (enum or name, e.g. ``"cls_nr"``).
+    :param out_dir: folder of per-scenario row files.
+    :param workers: processes; 1 runs in this process (no pool).
+    :param resume: reuse stored rows whose config hash matches.
+    :param log_factory: spec -> log; default the package's scenario generator.
+    :param score_fn: history -> metrics; default ``betop_planner.metrics.score_history``.
+    :param controller_factory: builds the ego controller per worker; default nuPlan's two-stage controller.
+    :param simulator_config: simulator knobs; its challenge is replaced by ``challenge``.
+    :param run_config: anything else that determines results (checkpoint, planner parameters); it is
+        part of the config hash, so changing it recomputes every row.
+    :param progress: show a tqdm progress bar.
+    :param threads_per_worker: torch threads in each pool worker (when its planner uses torch), so
+        N workers do not oversubscribe the cores; None leaves torch's default. Unused with workers=1.
+    :return: rows (see the module docstring).
+    """
+    specs = [ScenarioSpec.coerce(s) for s in specs]
+    ids = [s.scenario_id for s in specs]
+    dupes = sorted(i for i, n in collections.Counter(ids).items() if n > 1)
+    if dupes:
+        raise RunnerError(f"specs name the same scenario more than once: {dupes[:5]}")
+    if int(workers) != workers or workers < 1:
+        raise RunnerError(f"workers must be a positive integer, got {workers!r}")
+    challenge = Challenge.parse(challenge)
+    base = simulator_config or SimulatorConfig()
+    sim_config = dataclasses.replace(base, challenge=challenge)
+    setup = _WorkerSetup(
+        planner_factory=planner_factory,
+        log_factory=log_factory or default_log_factory,
+        score_fn=score_fn or default_score_fn,
+        simulator_config=sim_config,
+        controller_factory=controller_factory,
+    )
+    store = ResultsStore(out_dir)
+    shared = {
+        "sim_version": SIM_VERSION,
+        "simulator": repr(sim_config),
+        "planner": _describe(planner_factory),
+        "controller": _describe(controller_factory) if controller_factory is not None else "default",
+        "log_factory": _describe(setup.log_factory),
+        "score_fn": _describe(setup.score_fn),
+        "run_config": dict(run_config or {}),
+    }
+    hashes = {s.scenario_id: config_hash({**shared, "scenario_id": s.scenario_id}) for s in specs}
+
+    rows: Dict[str, Dict[str, object]] = {}
+    todo: List[ScenarioSpec] = []
+    for spec in specs:
+        stored = store.read(spec.scenario_id, hashes[spec.scenario_id]) if resume else None
+        if stored is not None and stored.get("status") != "error":  # errors are retried
+            rows[spec.scenario_id] = stored
+        else:
+            todo.append(spec)
+
+    with tqdm(total=len(specs), initial=len(specs) - len(todo), desc=f"simulate {challenge.value}", disable=not progress) as bar:
+        if todo and workers == 1:
+            worker = _Worker(setup)
+            for spec in todo:
+                rows[spec.scenario_id] = _finish(store, worker.run(spec, hashes[spec.scenario_id]), bar)
+        elif todo:
+            context = multiprocessing.get_context("spawn")
+            with cf.ProcessPoolExecutor(
+                max_workers=min(int(workers), len(todo)),
+                mp_context=context,
+                initializer=_init_process,
+                initargs=(setup, threads_per_worker),
+            ) as pool:
+                futures = {pool.submit(_run_in_process, spec, hashes[spec.scenario_id]): spec for spec in todo}
+                for future in cf.as_completed(futures):
+                    spec = futures[future]
+                    try:
+                        row = future.result()
+                    except Exception:  # noqa: BLE001 - a dead worker process is this scenario's error
+                        row = _empty_row(spec, challenge, hashes[spec.scenario_id])
+                        row.update(status="error", error=_tail(traceback.format_exc()))
+                    rows[spec.scenario_id] = _finish(store, row, bar)
+    return [rows[i] for i in ids]
+
+
+def _finish(store: ResultsStore, row: Dict[str, object], bar: object) -> Dict[str, object]:
+    """Store a row, advance the bar, return the row as stored (JSON round trip, so reruns compare equal)."""
+    store.write(row)
+    bar.update(1)
+    stored = store.read(str(row["scenario_id"]))
+    return stored if stored is not None else row
+
+
+def strip_timings(row: Mapping[str, object]) -> Dict[str, object]:
+    """:param row: a result row. :return: the row without its timing fields (for comparing runs)."""
+    return {k: v for k, v in row.items() if k not in TIMING_FIELDS}

@@ -1,0 +1,262 @@
+"""BeTop edge topology: agent-agent braid-crossing labels ``e_ij`` from future trajectories.
+
+Definition (the paper's "Topological formulation": each braid function maps a future into the
+present local frame of agent ``i`` and keeps the lateral coordinate against time; ``e_ij`` is the
+max over time of a segment-intersection indicator in that plane):
+
+- *Lateral offset in i's frame*: the y-coordinate (left positive) of a future sample expressed in
+  the frame whose origin is agent ``i``'s present position and whose x-axis is ``i``'s present
+  heading. Both ``i``'s own future and ``j``'s future are expressed in that same frame (the
+  authors do the same; the sign convention does not matter for a crossing). The frame's origin
+  cancels in the lateral *difference* ``d_ij(t) = y_j(t) - y_i(t)``, so only ``i``'s present
+  heading enters; this makes ``e_ij`` exactly invariant to translations and, up to rounding, to
+  rotations of the scene, and asymmetric (``e_ji`` uses ``j``'s heading).
+- *Crossing*: the strands of ``i`` and ``j`` in the (lateral, time) plane intersect. Two strands
+  sampled at the same times cross on a step interval exactly when ``d_ij`` changes sign. Exact
+  touches are handled with a dead band ``|d_ij| <= touch_tolerance``: a sample inside the band is
+  on neither side, so a touch that returns to the side it came from is *not* a crossing and a
+  passage through the band (``-, 0, +``) is one. Whether rounding puts a touching sample at
+  ``+1e-16`` or ``-1e-16`` therefore never changes the label.
+- *Where it counts*: a step is *active* for the pair when both samples are valid (and finite) and
+  the two agents are within ``proximity`` metres of each other at that step. ``e_ij = 1`` when
+  some maximal run of consecutive active steps holds a sample strictly on each side; an invalid or
+  far-apart step breaks the run, so a side change across an invalid step is never counted (the
+  authors' mask did not do this).
+- *Only movers*: row ``i`` is all zero unless ``i`` travels more than ``min_travel`` metres (the
+  largest distance of a valid future sample from ``i``'s present position), so a parked car's
+  heading does not define braids. The diagonal is zero.
+
+Only future samples enter (the present sample is the frame, not part of the strand), as in the
+authors' label code. The present position of ``i`` is used for the travel test only.
+
+Numerics: coordinates are shifted (in float64) to the scene's first valid future sample, after
+which the pairwise work runs in float32 (about 1e-5 m of error at 100 m, far inside the touch
+band), one scene at a time on the block (moving rows) x (observed columns) only, so the working
+set stays in cache and padded slots cost nothing. The torch twin performs the same operations in
+the same order and precision, so both return the same labels.
+"""
+
+from __future__ import annotations
+
+from typing import Tuple
+
+import numpy as np
+import torch
+
+DEFAULT_PROXIMITY = 20.0  # [m] the authors' pair-distance bound for counting an intertwine
+DEFAULT_MIN_TRAVEL = 3.0  # [m] an agent that moves less has no braid of its own
+DEFAULT_TOUCH_TOLERANCE = 1e-3  # [m] dead band around zero lateral difference (a "touch")
+
+
+def _check_shapes(futures_shape: Tuple[int, ...], valid_shape: Tuple[int, ...], poses_shape: Tuple[int, ...]) -> None:
+    if len(futures_shape) != 4 or futures_shape[-1] != 2:
+        raise ValueError(f"futures must be [B, A, T, 2], got {tuple(futures_shape)}")
+    if tuple(valid_shape) != tuple(futures_shape[:3]):
+        raise ValueError(f"valid must be {tuple(futures_shape[:3])}, got {tuple(valid_shape)}")
+    if tuple(poses_shape) != (futures_shape[0], futures_shape[1], 3):
+        raise ValueError(f"present_poses must be {(futures_shape[0], futures_shape[1], 3)}, got {tuple(poses_shape)}")
+
+
+def _check_params(proximity: float, min_travel: float, touch_tolerance: float) -> None:
+    if not proximity > 0:
+        raise ValueError(f"proximity must be positive, got {proximity}")
+    if not min_travel >= 0:
+        raise ValueError(f"min_travel must be non-negative, got {min_travel}")
+    if not touch_tolerance >= 0:
+        raise ValueError(f"touch_tolerance must be non-negative, got {touch_tolerance}")
+
+
+def _prepare_numpy(
+    futures: np.ndarray, valid: np.ndarray, poses: np.ndarray, min_travel: float
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Shared float64 preamble: masking, travel test, float32 coordinates near the scene.
+
+    :return: fx, fy [B, A, T] float32 (NaN where unobserved), valid [B, A, T], cos, sin [B, A]
+        float32, moving [B, A].
+    """
+    # components, not [..., 2] reductions: numpy reduces a length-2 axis slowly
+    fx, fy = futures[..., 0], futures[..., 1]  # [B, A, T]
+    valid = valid & np.isfinite(fx) & np.isfinite(fy)
+    heading = np.where(np.isfinite(poses[..., 2]), poses[..., 2], 0.0)  # [B, A]
+    ex = np.where(valid, fx - poses[:, :, None, 0], 0.0)
+    ey = np.where(valid, fy - poses[:, :, None, 1], 0.0)
+    disp2 = np.where(valid, ex * ex + ey * ey, -1.0)  # NaN present pose: comparison is False
+    moving = disp2.max(-1, initial=-1.0) > min_travel * min_travel  # [B, A]
+    # float32 is exact enough once coordinates are relative to a point of the scene: its first
+    # valid future sample (a plain copy, so numpy and torch subtract the very same numbers)
+    first = np.argmax(valid.reshape(len(valid), -1), axis=-1)  # [B] first True (0 if none)
+    batch = np.arange(len(fx))
+    ref_x = np.nan_to_num(fx.reshape(len(fx), -1)[batch, first], nan=0.0, posinf=0.0, neginf=0.0)  # [B]
+    ref_y = np.nan_to_num(fy.reshape(len(fy), -1)[batch, first], nan=0.0, posinf=0.0, neginf=0.0)
+    # unobserved samples become NaN: every comparison with them is False, so they can never be
+    # near, left or right, and no separate validity mask has to be applied to the pair arrays
+    rx = np.where(valid, fx - ref_x[:, None, None], np.nan).astype(np.float32)
+    ry = np.where(valid, fy - ref_y[:, None, None], np.nan).astype(np.float32)
+    cos = np.cos(heading).astype(np.float32)
+    sin = np.sin(heading).astype(np.float32)
+    return rx, ry, valid, cos, sin, moving
+
+
+def _runs_with_both_sides_numpy(left: np.ndarray, right: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """Exact run test for the few pairs the one-step flip test cannot decide.
+
+    :param left: [K, T] active samples strictly left. :param right: [K, T] strictly right.
+    :param active: [K, T] active samples.
+    :return: [K] True where one run of consecutive active steps holds samples on both sides.
+    """
+    steps = np.arange(left.shape[-1], dtype=np.int32)
+    last_break = np.maximum.accumulate(np.where(active, -1, steps), axis=-1)
+    last_left = np.maximum.accumulate(np.where(left, steps, -1), axis=-1)
+    last_right = np.maximum.accumulate(np.where(right, steps, -1), axis=-1)
+    return (np.minimum(last_left, last_right) > last_break).any(-1)
+
+
+def braid_labels(
+    futures: np.ndarray,
+    valid: np.ndarray,
+    present_poses: np.ndarray,
+    proximity: float = DEFAULT_PROXIMITY,
+    min_travel: float = DEFAULT_MIN_TRAVEL,
+    touch_tolerance: float = DEFAULT_TOUCH_TOLERANCE,
+) -> np.ndarray:
+    """Agent-agent edge topology ``e_ij`` (see the module docstring for the exact definition).
+
+    :param futures: [B, A, T, 2] future positions (any common frame).
+    :param valid: [B, A, T] bool, True where a future sample is observed; non-finite samples are
+        treated as invalid.
+    :param present_poses: [B, A, 3] present (x, y, heading) of each agent in the same frame.
+    :param proximity: [m] a step counts only while the pair is at most this far apart.
+    :param min_travel: [m] row i is zero unless i moves farther than this from its present position.
+    :param touch_tolerance: [m] lateral differences within this band are touches, on neither side.
+    :return: [B, A, A] bool, entry (b, i, j) = e_ij; the diagonal is False.
+    """
+    futures = np.asarray(futures, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+    poses = np.asarray(present_poses, dtype=np.float64)
+    _check_shapes(futures.shape, valid.shape, poses.shape)
+    _check_params(proximity, min_travel, touch_tolerance)
+    b, a, t, _ = futures.shape
+    out = np.zeros((b, a, a), dtype=bool)
+    if b == 0 or t < 2 or a < 2:
+        return out
+    fx, fy, valid, cos, sin, moving = _prepare_numpy(futures, valid, poses, min_travel)
+    prox2 = np.float32(proximity * proximity)
+    tol = np.float32(touch_tolerance)
+    observed = valid.any(-1)  # [B, A]
+    for k in range(b):
+        # only rows of movers and columns of observed agents can hold a 1: work on that block
+        rows = np.nonzero(moving[k] & observed[k])[0]  # [R]
+        cols = np.nonzero(observed[k])[0]  # [C]
+        if len(rows) == 0 or len(cols) < 2:
+            continue
+        xr, yr = fx[k, rows], fy[k, rows]  # [R, T]
+        xc, yc = fx[k, cols], fy[k, cols]  # [C, T]
+        # the diagonal needs no mask: an agent's lateral offset from itself is exactly 0, a touch
+        dx = np.subtract(xc[None, :, :], xr[:, None, :])  # [R(i), C(j), T]  x_j - x_i
+        dy = np.subtract(yc[None, :, :], yr[:, None, :])
+        lateral = np.multiply(dy, cos[k, rows][:, None, None])  # y_j - y_i in i's present frame
+        lateral -= np.multiply(dx, sin[k, rows][:, None, None])
+        np.multiply(dx, dx, out=dx)
+        np.multiply(dy, dy, out=dy)
+        np.add(dx, dy, out=dx)  # squared pair distance
+        # a step is active when both samples are observed (NaN compares False) and near; inactive
+        # steps get a NaN lateral offset, so they are on neither side
+        lateral = np.where(dx <= prox2, lateral, np.float32(np.nan))
+        left = lateral > tol
+        right = lateral < -tol
+        flip = left[:, :, :-1] & right[:, :, 1:]
+        flip |= right[:, :, :-1] & left[:, :, 1:]
+        crossed = flip.any(-1)  # [R, C]
+        # both sides seen but no one-step flip: a passage through the touch band, or sides in
+        # different runs; decide those few pairs exactly
+        undecided = ~crossed & left.any(-1) & right.any(-1)
+        if undecided.any():
+            active = ~np.isnan(lateral[undecided])
+            crossed[undecided] = _runs_with_both_sides_numpy(left[undecided], right[undecided], active)
+        out[k, rows[:, None], cols[None, :]] = crossed
+    return out
+
+
+def braid_labels_torch(
+    futures: torch.Tensor,
+    valid: torch.Tensor,
+    present_poses: torch.Tensor,
+    proximity: float = DEFAULT_PROXIMITY,
+    min_travel: float = DEFAULT_MIN_TRAVEL,
+    touch_tolerance: float = DEFAULT_TOUCH_TOLERANCE,
+) -> torch.Tensor:
+    """Torch twin of :func:`braid_labels`: the same operations in the same order and precision,
+    so both give the same labels; runs on the input's device, without gradients.
+
+    :param futures: [B, A, T, 2] future positions.
+    :param valid: [B, A, T] bool.
+    :param present_poses: [B, A, 3] present (x, y, heading).
+    :param proximity: [m] pair-distance bound.
+    :param min_travel: [m] minimum travel of agent i.
+    :param touch_tolerance: [m] dead band for touches.
+    :return: [B, A, A] bool tensor.
+    """
+    _check_shapes(tuple(futures.shape), tuple(valid.shape), tuple(present_poses.shape))
+    _check_params(proximity, min_travel, touch_tolerance)
+    device = futures.device
+    b, a, t, _ = futures.shape
+    out = torch.zeros((b, a, a), dtype=torch.bool, device=device)
+    if b == 0 or t < 2 or a < 2:
+        return out
+    with torch.no_grad():
+        futures = futures.detach().to(torch.float64)
+        poses = present_poses.detach().to(device=device, dtype=torch.float64)
+        valid = valid.detach().to(device=device, dtype=torch.bool)
+        zero = torch.zeros((), dtype=torch.float64, device=device)
+
+        fx, fy = futures[..., 0], futures[..., 1]
+        valid = valid & torch.isfinite(fx) & torch.isfinite(fy)
+        heading = torch.where(torch.isfinite(poses[..., 2]), poses[..., 2], zero)
+        ex = torch.where(valid, fx - poses[:, :, None, 0], zero)
+        ey = torch.where(valid, fy - poses[:, :, None, 1], zero)
+        disp2 = torch.where(valid, ex * ex + ey * ey, torch.full_like(ex, -1.0))
+        moving = disp2.max(-1).values > min_travel * min_travel
+        first = torch.argmax(valid.reshape(b, -1).to(torch.uint8), dim=-1)  # first True (0 if none)
+        batch = torch.arange(b, device=device)
+        ref_x = torch.nan_to_num(fx.reshape(b, -1)[batch, first], nan=0.0, posinf=0.0, neginf=0.0)
+        ref_y = torch.nan_to_num(fy.reshape(b, -1)[batch, first], nan=0.0, posinf=0.0, neginf=0.0)
+        nan = torch.full((), float("nan"), dtype=torch.float64, device=device)
+        fx = torch.where(valid, fx - ref_x[:, None, None], nan).to(torch.float32)
+        fy = torch.where(valid, fy - ref_y[:, None, None], nan).to(torch.float32)
+        cos = torch.cos(heading).to(torch.float32)
+        sin = torch.sin(heading).to(torch.float32)
+
+        prox2 = torch.tensor(proximity * proximity, dtype=torch.float32, device=device)
+        tol = torch.tensor(touch_tolerance, dtype=torch.float32, device=device)
+        steps = torch.arange(t, dtype=torch.int32, device=device)
+        observed = valid.any(-1)
+        for k in range(b):
+            rows = torch.nonzero(moving[k] & observed[k]).flatten()
+            cols = torch.nonzero(observed[k]).flatten()
+            if len(rows) == 0 or len(cols) < 2:
+                continue
+            xr, yr = fx[k, rows], fy[k, rows]
+            xc, yc = fx[k, cols], fy[k, cols]
+            dx = xc[None, :, :] - xr[:, None, :]
+            dy = yc[None, :, :] - yr[:, None, :]
+            lateral = dy * cos[k, rows][:, None, None]
+            lateral -= dx * sin[k, rows][:, None, None]
+            dist2 = dx * dx
+            dist2 += dy * dy
+            lateral = torch.where(dist2 <= prox2, lateral, torch.full((), float("nan"), device=device))
+            left = lateral > tol
+            right = lateral < -tol
+            flip = (left[:, :, :-1] & right[:, :, 1:]) | (right[:, :, :-1] & left[:, :, 1:])
+            # sum > 0 rather than any(): torch's CPU any() over a short last axis is several times slower
+            crossed = flip.sum(-1, dtype=torch.int32) > 0
+            undecided = ~crossed & (left.sum(-1, dtype=torch.int32) > 0) & (right.sum(-1, dtype=torch.int32) > 0)
+            if bool(undecided.any()):
+                act_u, left_u, right_u = ~torch.isnan(lateral[undecided]), left[undecided], right[undecided]
+                st = steps.expand_as(act_u)
+                minus_one = torch.full_like(st, -1)
+                last_break = torch.cummax(torch.where(act_u, minus_one, st), dim=-1).values
+                last_left = torch.cummax(torch.where(left_u, st, minus_one), dim=-1).values
+                last_right = torch.cummax(torch.where(right_u, st, minus_one), dim=-1).values
+                crossed[undecided] = (torch.minimum(last_left, last_right) > last_break).any(-1)
+            out[k, rows[:, None], cols[None, :]] = crossed
+    return out

@@ -24,6 +24,7 @@ setup(
         "scipy>=1.9",
         "shapely>=2.0",
         "torch>=2.1",
+        "lightning>=2.0,<3",
         "hydra-core>=1.3",
         "matplotlib>=3.6",
         "pillow>=9",

@@ -1,0 +1,118 @@
+"""Named sets of synthetic scenarios, as (scenario_type, seed) pairs, and a parser for explicit lists.
+
+Seed ranges are fixed per suite so that the test suite never overlaps what a model was trained
+or validated on: train uses seeds [0, 200), val [200, 220), test [10000, 10020); mini is the
+first two test seeds of every type (a quick held-out check for CI).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Sequence, Tuple
+
+from betop_planner.scenarios.catalog import SCENARIO_TYPES
+
+ScenarioRef = Tuple[str, int]
+
+
+class SuiteError(ValueError):
+    """Unknown suite, unknown scenario type or a malformed scenario list."""
+
+
+@dataclass(frozen=True)
+class SuiteSpec:
+    """Seeds ``first_seed .. first_seed + seeds_per_type - 1`` of every scenario type.
+
+    :param first_seed: first seed.
+    :param seeds_per_type: seeds per type.
+    """
+
+    first_seed: int
+    seeds_per_type: int
+
+    def seeds(self) -> range:
+        """:return: the seeds of the suite."""
+        return range(self.first_seed, self.first_seed + self.seeds_per_type)
+
+
+SUITES: Dict[str, SuiteSpec] = {
+    "train": SuiteSpec(0, 200),
+    "val": SuiteSpec(200, 20),
+    "test": SuiteSpec(10000, 20),
+    "mini": SuiteSpec(10000, 2),
+}
+
+
+def _check_types(types: Sequence[str]) -> None:
+    bad = [t for t in types if t not in SCENARIO_TYPES]
+    if bad:
+        raise SuiteError(f"unknown scenario types {bad}; valid choices: {list(SCENARIO_TYPES)}")
+
+
+def suite(name: str, types: Optional[Sequence[str]] = None) -> List[ScenarioRef]:
+    """Scenarios of a named suite, type-major and in seed order.
+
+    :param name: one of :data:`SUITES` ('train', 'val', 'test', 'mini').
+    :param types: restrict to these scenario types (default: all).
+    :return: (scenario_type, seed) pairs.
+    """
+    if name not in SUITES:
+        raise SuiteError(f"unknown suite '{name}'; valid choices: {sorted(SUITES)}")
+    types = list(SCENARIO_TYPES if types is None else types)
+    _check_types(types)
+    return [(t, s) for t in types for s in SUITES[name].seeds()]
+
+
+def _parse_seeds(text: str, item: str) -> List[int]:
+    seeds: List[int] = []
+    for part in text.split("+"):
+        part = part.strip()
+        try:
+            if "-" in part:
+                lo, hi = (int(x) for x in part.split("-", 1))
+                if hi < lo:
+                    raise ValueError
+                seeds.extend(range(lo, hi + 1))
+            else:
+                seeds.append(int(part))
+        except ValueError:
+            raise SuiteError(f"bad seeds '{part}' in '{item}': use N, N-M (inclusive) or N+M") from None
+    if any(s < 0 for s in seeds):
+        raise SuiteError(f"seeds must be non-negative in '{item}'")
+    return seeds
+
+
+def parse_scenarios(spec: str) -> List[ScenarioRef]:
+    """Parse an explicit scenario list.
+
+    Items are comma separated: ``type:seeds`` where seeds is ``N``, ``N-M`` (inclusive) or
+    several joined by ``+``; ``all:seeds`` expands to every type; a bare suite name expands to
+    that suite. Duplicates are dropped, first occurrence kept.
+    Example: ``"cut_in:0-9,stop_and_go:3,all:7+9,mini"``.
+
+    :param spec: the list.
+    :return: (scenario_type, seed) pairs.
+    """
+    if not spec or not spec.strip():
+        raise SuiteError("empty scenario list")
+    out: List[ScenarioRef] = []
+    for item in spec.split(","):
+        item = item.strip()
+        if not item:
+            continue
+        if ":" not in item:
+            out.extend(suite(item))
+            continue
+        name, seeds_text = item.split(":", 1)
+        name = name.strip()
+        types = list(SCENARIO_TYPES) if name == "all" else [name]
+        _check_types(types)
+        seeds = _parse_seeds(seeds_text, item)
+        out.extend((t, s) for t in types for s in seeds)
+    seen = set()
+    unique = []
+    for ref in out:
+        if ref not in seen:
+            seen.add(ref)
+            unique.append(ref)
+    return unique

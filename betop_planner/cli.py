@@ -44,11 +44,11 @@ def compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
 
 def scenario_specs(cfg: DictConfig) -> Tuple[str, List[Tuple[str, int]]]:
     """:param cfg: a config with `scenarios` or `suite`. :return: (label, [(type, seed), ...])."""
-    from betop_planner.scenarios.suites import get_suite, parse_scenarios
+    from betop_planner.scenarios.suites import parse_scenarios, suite
 
     if cfg.get("scenarios"):
         return "custom", parse_scenarios(str(cfg.scenarios))
-    return str(cfg.suite), get_suite(str(cfg.suite))
+    return str(cfg.suite), suite(str(cfg.suite))
 
 
 def planner_factory(cfg: DictConfig):
@@ -69,11 +69,11 @@ def controller_factory(name: str):
     return choices[name]
 
 
-def format_table(rows: List[Dict[str, object]], columns: Sequence[str]) -> str:
+def format_table(rows: List[Dict[str, object]], columns: Dict[str, str]) -> str:
     """Per-type means and an overall row of the given metric columns.
 
     :param rows: per-scenario result rows (need 'scenario_type').
-    :param columns: metric keys to show.
+    :param columns: metric key -> column header, in display order.
     :return: a plain-text table.
     """
     import numpy as np
@@ -81,7 +81,7 @@ def format_table(rows: List[Dict[str, object]], columns: Sequence[str]) -> str:
     by_type: Dict[str, List[Dict[str, object]]] = {}
     for r in rows:
         by_type.setdefault(str(r.get("scenario_type", "?")), []).append(r)
-    header = ["type", "n", "failed"] + [c for c in columns]
+    header = ["type", "n", "failed"] + list(columns.values())
     lines = []
 
     def summarise(name: str, group: List[Dict[str, object]]) -> List[str]:
@@ -89,7 +89,7 @@ def format_table(rows: List[Dict[str, object]], columns: Sequence[str]) -> str:
         for c in columns:
             xs = [float(r[c]) for r in group if r.get(c) is not None and r.get(c) == r.get(c)]
             vals.append(f"{np.mean(xs):.3f}" if xs else "-")
-        failed = sum(1 for r in group if r.get("failure") or r.get("error"))
+        failed = sum(1 for r in group if r.get("status") not in (None, "ok"))
         return [name, str(len(group)), str(failed)] + vals
 
     for t in sorted(by_type):
@@ -102,10 +102,35 @@ def format_table(rows: List[Dict[str, object]], columns: Sequence[str]) -> str:
     return "\n".join(out)
 
 
+#: runner row keys carried into the results files besides the metrics
+KEPT_RUN_FIELDS = ("seed", "status", "failure", "error", "latency_p50_ms", "latency_p95_ms")
+
+
+def flatten_rows(rows: List[Dict[str, object]]) -> List[Dict[str, object]]:
+    """Runner rows -> flat metric rows; a scenario that errored scores 0 (it is counted, not dropped).
+
+    :param rows: rows of :func:`betop_planner.sim.runner.run_scenarios` (metrics nested).
+    :return: rows keyed as :mod:`betop_planner.metrics.report` expects, metric keys at top level.
+    """
+    flat = []
+    for r in rows:
+        out: Dict[str, object] = {
+            "scenario": r["scenario_id"],
+            "scenario_type": r["scenario_type"],
+            "planner_name": r.get("planner"),
+            "challenge": r.get("challenge"),
+        }
+        out.update({k: r.get(k) for k in KEPT_RUN_FIELDS})
+        out.update(r.get("metrics") or {})
+        if r.get("status") == "error":
+            out["score"] = 0.0
+        flat.append(out)
+    return flat
+
+
 def cmd_simulate(overrides: Sequence[str]) -> int:
     """:param overrides: Hydra overrides for simulate.yaml. :return: exit code."""
     from betop_planner.metrics import aggregate, write_results
-    from betop_planner.scenarios.generator import generate
     from betop_planner.sim.history import Challenge
     from betop_planner.sim.runner import run_scenarios
 
@@ -113,7 +138,10 @@ def cmd_simulate(overrides: Sequence[str]) -> int:
     challenge = Challenge.parse(str(cfg.challenge))
     label, specs = scenario_specs(cfg)
     out_dir = Path(str(cfg.output_dir))
-    print(f"betop simulate: planner={cfg.planner.name} challenge={challenge.value} scenarios={label} ({len(specs)}) -> {out_dir}")
+    print(
+        f"betop simulate: planner={cfg.planner.name} challenge={challenge.value} "
+        f"scenarios={label} ({len(specs)}) workers={cfg.workers} -> {out_dir}"
+    )
     rows = run_scenarios(
         specs,
         planner_factory=planner_factory(cfg),
@@ -121,39 +149,46 @@ def cmd_simulate(overrides: Sequence[str]) -> int:
         out_dir=out_dir,
         workers=int(cfg.workers),
         resume=bool(cfg.resume),
-        log_factory=generate,
         controller_factory=controller_factory(str(cfg.controller)),
-        config=OmegaConf.to_container(cfg, resolve=True),
+        run_config=OmegaConf.to_container(cfg, resolve=True),
     )
-    csv_path, json_path = write_results(rows, out_dir)
-    summary = aggregate(rows)
+    flat = flatten_rows(rows)
+    csv_path, json_path = write_results(flat, out_dir)
+    summary = aggregate(flat)
     kind = "open_loop" if challenge == Challenge.OPEN_LOOP else "closed_loop"
-    columns = [c for c in TABLE_COLUMNS[kind] if any(c in r for r in rows)]
-    print(format_table(rows, columns + ["step_p50_ms"]))
-    print(f"overall score {summary.get('score', float('nan')):.4f}; results: {csv_path} , {json_path}")
+    columns = {k: v for k, v in TABLE_COLUMNS[kind].items() if any(k in r for r in flat)}
+    print(format_table(flat, columns))
+    print("  " + ", ".join(f"{v} = {k}" for k, v in columns.items() if k != v))
+    errors = [r for r in flat if r.get("status") == "error"]
+    for r in errors[:5]:
+        print(f"  error in {r['scenario']}: {str(r.get('error', '')).strip().splitlines()[-1]}")
+    print(f"overall score {summary['score']:.4f} over {len(flat)} scenarios; results: {csv_path} , {json_path}")
     return 0
 
 
+#: table columns per challenge kind, with the short header each gets (nuPlan's metric names in files)
 TABLE_COLUMNS = {
-    "closed_loop": [
-        "score",
-        "no_ego_at_fault_collisions",
-        "drivable_area_compliance",
-        "driving_direction_compliance",
-        "ego_is_making_progress",
-        "ego_progress_along_expert_route",
-        "time_to_collision_within_bound",
-        "speed_limit_compliance",
-        "ego_is_comfortable",
-    ],
-    "open_loop": [
-        "score",
-        "planner_expert_average_l2_error_within_bound",
-        "planner_expert_final_l2_error_within_bound",
-        "planner_miss_rate_within_bound",
-        "planner_expert_average_heading_error_within_bound",
-        "planner_expert_final_heading_error_within_bound",
-    ],
+    "closed_loop": {
+        "score": "score",
+        "no_ego_at_fault_collisions": "NC",
+        "drivable_area_compliance": "DAC",
+        "driving_direction_compliance": "DDC",
+        "ego_is_making_progress": "MP",
+        "ego_progress_along_expert_route": "EP",
+        "time_to_collision_within_bound": "TTC",
+        "speed_limit_compliance": "SLC",
+        "ego_is_comfortable": "C",
+        "latency_p50_ms": "p50_ms",
+    },
+    "open_loop": {
+        "score": "score",
+        "planner_expert_average_l2_error_within_bound": "ADE",
+        "planner_expert_final_l2_error_within_bound": "FDE",
+        "planner_miss_rate_within_bound": "MR",
+        "planner_expert_average_heading_error_within_bound": "AHE",
+        "planner_expert_final_heading_error_within_bound": "FHE",
+        "latency_p50_ms": "p50_ms",
+    },
 }
 
 
@@ -188,15 +223,15 @@ def cmd_render(overrides: Sequence[str]) -> int:
 
 def cmd_scenarios(overrides: Sequence[str]) -> int:
     """:param overrides: unused. :return: exit code."""
-    from betop_planner.scenarios.generator import SCENARIO_TYPES
-    from betop_planner.scenarios.suites import SUITES, get_suite
+    from betop_planner.scenarios.catalog import SCENARIO_TYPES
+    from betop_planner.scenarios.suites import SUITES, suite
 
     print("scenario types:")
     for name in SCENARIO_TYPES:
         print(f"  {name}")
     print("suites:")
     for name in SUITES:
-        print(f"  {name:<8} {len(get_suite(name))} scenarios")
+        print(f"  {name:<8} {len(suite(name))} scenarios")
     return 0
 
 

@@ -26,7 +26,9 @@ from betop_planner.metrics.closed_loop import closed_loop_metrics
 from betop_planner.metrics.open_loop import open_loop_metrics
 from betop_planner.sim.history import Challenge, SimulationHistory
 
-ID_COLUMNS: Tuple[str, ...] = ("scenario", "scenario_type", "planner_name", "challenge")
+ID_COLUMNS: Tuple[str, ...] = (
+    "scenario", "scenario_type", "seed", "planner_name", "challenge", "status", "failure", "error",
+)
 RESULTS_CSV = "scenario_metrics.csv"
 RESULTS_JSON = "metrics_summary.json"
 

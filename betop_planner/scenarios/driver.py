@@ -40,9 +40,10 @@ YELLOW_DECEL = 3.0  # [m/s^2] an actor stops at yellow when it can at this decel
 STOP_SIGN_WAIT = 10  # [steps] standing time required at a stop sign
 ORDER_LOCK_DISTANCE = 35.0  # [m] arrival order at a zone is fixed once both are this close
 LANE_CHANGE_TIME = 3.0  # [s] duration of a lane change blend at speed
-MIN_BLEND_DISTANCE = 12.0  # [m] keeps the heading change of a blend under ~30 deg
+MIN_BLEND_DISTANCE = 20.0  # [m] keeps the heading change of a lane-width blend under ~20 deg (trackable by nuPlan's LQR)
 PASS_WAIT_GAP = 12.0  # [m] where an actor waits behind a standing obstacle (or its lane end) to have room to swerve
 PASS_RETURN_GAP = 3.0  # [m] clearance past the obstacle before returning to the lane
+PASS_RETURN_HEADWAY = 1.5  # [s] extra return gap per m/s of a moving passed actor
 SIGNAL_DISTANCE = 40.0  # [m] polite followers react to a signalling actor this close behind it
 PREDICTION_STEP = 0.5  # [s] time grid of the gap checks
 IMPATIENCE_TIME = 12.0  # [s] waiting this long shrinks the accepted lane-change gap to its floor
@@ -614,7 +615,8 @@ class _Simulation:
             return
         if self.maneuver_phase[i] == 1:
             # back to the lane once the rear has cleared the obstacle's front
-            if self.s[i] - self.length[i] / 2.0 > self._front(o) + PASS_RETURN_GAP:
+            # (plus a time headway to a moving obstacle, so the cut back in front of it leaves it room)
+            if self.s[i] - self.length[i] / 2.0 > self._front(o) + PASS_RETURN_GAP + PASS_RETURN_HEADWAY * self.v[o]:
                 self._add_blend(i, -m.target_offset, max(v_blend * LANE_CHANGE_TIME, MIN_BLEND_DISTANCE))
                 self.maneuver_phase[i] = 2
             return
@@ -631,7 +633,7 @@ class _Simulation:
             # clear a standing obstacle laterally before reaching it
             dist_out = float(np.clip(gap, MIN_BLEND_DISTANCE * 0.8, dist_out))
         dist_back = max(v_d * LANE_CHANGE_TIME, MIN_BLEND_DISTANCE)
-        pass_distance = gap + self.length[o] + self.length[i] + PASS_RETURN_GAP + 0.7 * dist_back
+        pass_distance = gap + self.length[o] + self.length[i] + PASS_RETURN_GAP + PASS_RETURN_HEADWAY * self.v[o] + 0.7 * dist_back
         horizon = (_travel_time(pass_distance, self.v[i], self.accel_max[i], v_d)) * max(
             1.0, v_d / rel_speed
         ) if self.v[o] > 0.5 else (_travel_time(pass_distance, self.v[i], self.accel_max[i], v_d))

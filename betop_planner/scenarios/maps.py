@@ -24,9 +24,10 @@ LANE_WIDTH = 3.5  # [m]
 URBAN_SPEED_LIMIT = 13.4  # [m/s] 30 mph
 ARTERIAL_SPEED_LIMIT = 15.6  # [m/s] 35 mph
 POINT_SPACING = 1.0  # [m] centreline sampling
+SHOULDER_WIDTH = 1.0  # [m] drivable strip beside every kerb-side lane
 CROSSWALK_DEPTH = 4.0  # [m] extent of a crosswalk along the road
 STOP_LINE_DEPTH = 0.5  # [m]
-INTERSECTION_MARGIN = 5.0  # [m] room between the crossing road's edge and the stop line
+INTERSECTION_MARGIN = 8.0  # [m] room between the crossing road's edge and the stop line (sets turn radii: right ~9.75 m)
 MOVEMENTS = ("straight", "left", "right")
 
 
@@ -90,6 +91,7 @@ class _Builder:
         self.neighbours: Dict[str, Tuple[Optional[str], Optional[str]]] = {}
         self.crosswalks: List[Crosswalk] = []
         self.stop_lines: List[StopLine] = []
+        self.drivable_areas: List[np.ndarray] = []
 
     def add(self, lane: Lane) -> None:
         self.lanes[lane.id] = lane
@@ -146,7 +148,14 @@ class _Builder:
             Roadblock(rb, tuple(ids), self.rb_connector[rb], tuple(rb_pred[rb]), tuple(rb_succ[rb]))
             for rb, ids in self.rb_lanes.items()
         ]
-        return RoadMap(name, lanes, roadblocks, self.crosswalks, self.stop_lines)
+        # A shoulder beside the kerb-side lane: nuPlan's roadblock polygons reach the kerb, past the
+        # outer lane boundary, and a tracked car that widens a turn a little is still on the road.
+        shoulders = [
+            np.concatenate([ln.right_boundary, offset_polyline(ln.right_boundary, -SHOULDER_WIDTH)[::-1]])
+            for ln in lanes
+            if not ln.is_connector and ln.right_neighbor is None
+        ]
+        return RoadMap(name, lanes, roadblocks, self.crosswalks, self.stop_lines, self.drivable_areas + shoulders)
 
 
 def _rect(center: np.ndarray, heading: float, length: float, width: float) -> np.ndarray:
@@ -364,6 +373,13 @@ def intersection(config: IntersectionConfig, name: str = "intersection") -> Road
                 if kind is not None:
                     line_center = p0 - STOP_LINE_DEPTH / 2.0 * np.array([np.cos(h0), np.sin(h0)])
                     b.stop_lines.append(StopLine(f"stop_{cid}", _rect(line_center, h0, STOP_LINE_DEPTH, w), cid, kind))
+    # The junction box is drivable as a whole, as nuPlan's intersection / roadblock-connector
+    # polygons are: a turning car whose tracker cuts or widens the curve is still on the road.
+    # On the side of a missing arm the box stops at the through road's edge.
+    half = {a: (d if a in arms else n * w) for a in range(4)}
+    b.drivable_areas.append(
+        np.array([[-half[0], -half[1]], [half[2], -half[1]], [half[2], half[3]], [-half[0], half[3]]])
+    )
     if config.crosswalks:
         road = 2 * n * w
         for a in arms:

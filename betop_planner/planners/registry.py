@@ -15,7 +15,9 @@ from betop_planner.planners.baselines import (
     LogReplayPlanner,
     PlannerConfigError,
 )
+from betop_planner.planners.constant_acceleration import ConstantAccelerationConfig, ConstantAccelerationPlanner
 from betop_planner.planners.idm_planner import IDMPlanner, IDMPlannerConfig
+from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig, PDMClosedPlanner
 from betop_planner.planners.interface import AbstractPlanner
 
 PlannerFactory = Callable[..., AbstractPlanner]
@@ -38,6 +40,8 @@ _REGISTRY: Dict[str, PlannerFactory] = {
     "log_replay": _config_factory(LogReplayPlanner, LogReplayConfig, "log_replay"),
     "constant_velocity": _config_factory(ConstantVelocityPlanner, ConstantVelocityConfig, "constant_velocity"),
     "idm": _config_factory(IDMPlanner, IDMPlannerConfig, "idm"),
+    "constant_acceleration": _config_factory(ConstantAccelerationPlanner, ConstantAccelerationConfig, "constant_acceleration"),
+    "pdm_closed": _config_factory(PDMClosedPlanner, PDMClosedConfig, "pdm_closed"),
 }
 
 

@@ -1,0 +1,2 @@
+name: pdm_closed
+params: {}

@@ -1,0 +1,283 @@
+"""PDM-Closed (tuplan_garage's ``PDMClosedPlanner``) over the core's scene, with a pluggable motion model.
+
+Each step:
+
+1. forecast the other agents with the motion model (default: PDM's constant velocity) over the
+   trajectory horizon (8 s) and turn it into occupancy (:class:`PDMObservation`);
+2. (re)build the centreline when ego has left it, and unroll the 15 IDM proposals
+   (:mod:`~betop_planner.planners.pdm.proposals`) over the full 8 s at once;
+3. simulate the first 4 s (40 steps) of every proposal with the batched LQR tracker + kinematic
+   bicycle (:func:`~betop_planner.common.controller.rollout_lqr_bicycle`);
+4. score them (:class:`~betop_planner.planners.pdm.scorer.PDMScorer`);
+5. emergency brake (tuplan_garage's ``PDMEmergencyBrake``, mode "collision"): when the best
+   proposal has an at-fault collision within 2 s and ego is at most 5 m/s, brake; otherwise
+   output the best proposal's 8 s unroll (tuplan_garage extends the winner with the same IDM
+   policy; unrolling all proposals to 8 s up front gives the same states).
+
+Where it differs from tuplan_garage, and why: the centreline is rebuilt when ego is more than
+``reanchor_distance`` from it (tuplan_garage builds it once per scenario); the emergency brake
+outputs a straight trajectory decelerating at ``emergency_decel`` (tuplan_garage outputs poses at
+a P-controlled crawl speed, which the tracker turns into a hard brake); the leader search and
+TTC/collision checks use box arithmetic instead of shapely queries (see the proposal and scorer
+modules).
+
+Failure handling: :meth:`PDMClosedPlanner.initialize` raises
+:class:`~betop_planner.maps.map_model.MapError` for an empty route, unknown roadblocks or a route
+without lanes. At a step, any failure (ego off the map, no route lane near ego, a motion model
+error) returns a straight braking trajectory and is recorded in the report's ``fallbacks``
+unless ``strict``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Set
+
+import numpy as np
+
+from betop_planner.common.controller import rollout_lqr_bicycle
+from betop_planner.common.geometry import project_points, wrap_angle
+from betop_planner.common.kinematics import ego_states_from_poses
+from betop_planner.common.state import DT, EgoIndex
+from betop_planner.common.vehicle import PACIFICA, VehicleParameters
+from betop_planner.maps.map_model import MapError, RoadMap
+from betop_planner.planners.baselines import PlannerConfigError, StepTimer, braking_speeds, straight_line_trajectory
+from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
+from betop_planner.planners.pdm.motion_models import ConstantVelocityMotionModel, MotionModel
+from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
+from betop_planner.planners.pdm.proposals import (
+    ProposalConfig,
+    ProposalPaths,
+    Proposals,
+    _polyline_window,
+    build_proposal_paths,
+    generate_proposals,
+    red_light_stations,
+)
+from betop_planner.planners.pdm.scorer import PDMScorer, PDMScorerConfig, PDMScores
+from betop_planner.scene import Scene
+
+MAX_RECORDED_FALLBACKS = 20
+STAGES = ("forecast", "proposals", "simulation", "scoring")
+
+
+@dataclass(frozen=True)
+class PDMClosedConfig:
+    """Configuration of :class:`PDMClosedPlanner` (defaults: tuplan_garage's ``pdm_closed_planner.yaml``).
+
+    :param proposal: proposal set (paths x IDM policies).
+    :param scorer: scorer weights and thresholds.
+    :param proposal_steps: steps of the simulated and scored horizon (4 s).
+    :param trajectory_steps: steps of the output trajectory (8 s).
+    :param dt: [s] step of proposals, forecast and output.
+    :param emergency_time_to_collision_s: [s] brake when the best proposal collides at fault this soon.
+    :param emergency_max_speed: [m/s] ... and ego is not faster than this.
+    :param emergency_decel: [m/s^2] deceleration of the brake trajectory.
+    :param observation_modes: "most_likely" or "all" (how multi-modal forecasts become occupancy).
+    :param reanchor_distance: [m] rebuild the centreline when ego is farther than this from it.
+    :param reanchor_heading: [rad] ... or its heading differs more than this.
+    :param strict: re-raise step failures instead of braking (debugging / tests).
+    """
+
+    proposal: ProposalConfig = field(default_factory=ProposalConfig)
+    scorer: PDMScorerConfig = field(default_factory=PDMScorerConfig)
+    proposal_steps: int = 40
+    trajectory_steps: int = 80
+    dt: float = DT
+    emergency_time_to_collision_s: float = 2.0
+    emergency_max_speed: float = 5.0
+    emergency_decel: float = 4.05
+    observation_modes: str = MODES_MOST_LIKELY
+    reanchor_distance: float = 3.0
+    reanchor_heading: float = math.pi / 3.0
+    strict: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("proposal_steps", "trajectory_steps"):
+            value = getattr(self, name)
+            if int(value) != value or value < 2:
+                raise PlannerConfigError(f"PDM-Closed config '{name}' must be an integer >= 2, got {value!r}")
+        if self.trajectory_steps < self.proposal_steps:
+            raise PlannerConfigError("PDM-Closed trajectory_steps must be >= proposal_steps")
+        for name in ("dt", "emergency_decel", "reanchor_distance", "reanchor_heading"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise PlannerConfigError(f"PDM-Closed config '{name}' must be positive, got {value!r}")
+        if self.observation_modes not in (MODES_MOST_LIKELY, MODES_ALL):
+            raise PlannerConfigError(f"observation_modes must be '{MODES_MOST_LIKELY}' or '{MODES_ALL}', got {self.observation_modes!r}")
+
+
+@dataclass(frozen=True)
+class PDMStep:
+    """What one planning step decided (for tests, visualisation and reports).
+
+    :param proposals: the unrolled proposals.
+    :param simulated: [B, proposal_steps + 1, EgoIndex.SIZE] LQR + bicycle forecast of each.
+    :param scores: their scores.
+    :param observation: the forecast occupancy.
+    :param chosen: index of the output proposal (-1 when braking).
+    :param emergency_brake: the emergency brake fired.
+    """
+
+    proposals: Proposals
+    simulated: np.ndarray
+    scores: PDMScores
+    observation: PDMObservation
+    chosen: int
+    emergency_brake: bool
+
+
+class PDMClosedPlanner(AbstractPlanner):
+    """PDM-Closed with a pluggable motion model (see the module docstring).
+
+    :param config: planner configuration.
+    :param motion_model: forecasts the other agents; default PDM's constant velocity.
+    :param vehicle: ego geometry.
+    """
+
+    def __init__(
+        self,
+        config: Optional[PDMClosedConfig] = None,
+        motion_model: Optional[MotionModel] = None,
+        vehicle: VehicleParameters = PACIFICA,
+    ) -> None:
+        self._config = config or PDMClosedConfig()
+        self._motion_model: MotionModel = motion_model if motion_model is not None else ConstantVelocityMotionModel()
+        self._vehicle = vehicle
+        self._timer = StepTimer()
+        self._map: Optional[RoadMap] = None
+        self._route: tuple = ()
+        self._scorer: Optional[PDMScorer] = None
+        self._paths: Optional[ProposalPaths] = None
+        self._collided: Set[str] = set()
+        self._stage_s: Dict[str, List[float]] = {k: [] for k in STAGES}
+        self._fallbacks: List[Dict[str, object]] = []
+        self._num_fallbacks = 0
+        self._num_brakes = 0
+        self._num_path_builds = 0
+        self.last_step: Optional[PDMStep] = None
+
+    @property
+    def config(self) -> PDMClosedConfig:
+        """:return: the configuration."""
+        return self._config
+
+    @property
+    def motion_model(self) -> MotionModel:
+        """:return: the motion model."""
+        return self._motion_model
+
+    def name(self) -> str:
+        """:return: planner name."""
+        return "pdm_closed"
+
+    def initialize(self, initialization: PlannerInitialization) -> None:
+        """Validate the route against the map and reset per-scenario state.
+
+        :param initialization: map, route, goal.
+        """
+        road_map, route = initialization.map, tuple(initialization.route_roadblock_ids)
+        if not route:
+            raise MapError(f"PDM-Closed got an empty route for scenario '{initialization.scenario_id}'")
+        lanes = [lid for rb in route for lid in road_map.roadblock(rb).lane_ids]  # MapError names unknown ids
+        if not lanes:
+            raise MapError(f"route {list(route)} holds no lanes on map '{road_map.name}'")
+        self._map, self._route, self._paths = road_map, route, None
+        self._scorer = PDMScorer(road_map, route, self._config.scorer, self._vehicle)
+        self._collided = set()
+        self._timer.reset()
+        self._stage_s = {k: [] for k in STAGES}
+        self._fallbacks, self._num_fallbacks, self._num_brakes, self._num_path_builds = [], 0, 0, 0
+        self.last_step = None
+
+    def compute_planner_trajectory(self, current_input: PlannerInput) -> Trajectory:
+        """:param current_input: the scene. :return: 8 s of states (the best proposal, or a brake)."""
+        if self._map is None:
+            raise RuntimeError("PDMClosedPlanner.initialize() must be called before compute_planner_trajectory()")
+        self._timer.start()
+        scene = current_input.scene
+        try:
+            trajectory = self._plan(scene)
+        except Exception as error:  # a planner must not stop the simulation; the report says why
+            if self._config.strict:
+                self._timer.stop()
+                raise
+            trajectory = self._braking(scene)
+            self._num_fallbacks += 1
+            if len(self._fallbacks) < MAX_RECORDED_FALLBACKS:
+                self._fallbacks.append({"iteration": int(current_input.iteration), "reason": f"{type(error).__name__}: {error}"})
+        self._timer.stop()
+        return trajectory
+
+    def generate_planner_report(self) -> Dict[str, object]:
+        """:return: step timings (total and per stage, ms), brakes, path builds and fallbacks."""
+        report = self._timer.report()
+        for stage, values in self._stage_s.items():
+            report[f"{stage}_mean_ms"] = float(np.mean(values) * 1e3) if values else float("nan")
+        report.update(
+            {
+                "num_emergency_brakes": self._num_brakes,
+                "num_path_builds": self._num_path_builds,
+                "num_fallbacks": self._num_fallbacks,
+                "fallbacks": list(self._fallbacks),
+            }
+        )
+        return report
+
+    # ------------------------------------------------------------------ one step
+    def _plan(self, scene: Scene) -> Trajectory:
+        cfg, veh = self._config, self._vehicle
+        ego = scene.ego_state
+        if not np.isfinite(ego).all():
+            raise ValueError("ego state holds non-finite values")
+        t0 = time.perf_counter()
+        paths = self._anchor(ego[: EgoIndex.HEADING + 1])
+        forecast = self._motion_model.predict(scene, cfg.trajectory_steps, cfg.dt)
+        observation = PDMObservation.from_forecast(forecast, ego, tuple(self._collided), cfg.observation_modes, veh)
+        self._collided.update(observation.collided_track_ids)
+        t1 = time.perf_counter()
+        s_ego, _, _ = project_points(paths.route.polyline, ego[:2])
+        red = red_light_stations(paths, scene.traffic_lights, float(s_ego) + veh.front_length)
+        proposals = generate_proposals(paths, ego, observation, red, cfg.trajectory_steps, cfg.dt, cfg.proposal, veh)
+        t2 = time.perf_counter()
+        b = proposals.poses.shape[0]
+        simulated = rollout_lqr_bicycle(
+            np.repeat(ego[None], b, axis=0), proposals.poses[:, : cfg.proposal_steps + 1], cfg.dt, cfg.proposal_steps, cfg.dt
+        )
+        t3 = time.perf_counter()
+        # progress differences only need the stretch ego can reach; a short polyline projects faster
+        reach = float(s_ego) + float(np.abs(proposals.stations[:, cfg.proposal_steps] - proposals.stations[:, 0]).max())
+        centreline, _ = _polyline_window(paths.route, float(s_ego) - 10.0, reach + 10.0)
+        scores = self._scorer.score(simulated, observation, centreline, cfg.dt)
+        t4 = time.perf_counter()
+        for stage, dur in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+            self._stage_s[stage].append(dur)
+
+        best = scores.best
+        speed = float(np.hypot(ego[EgoIndex.VX], ego[EgoIndex.VY]))
+        brake = scores.collision_time_s[best] <= cfg.emergency_time_to_collision_s and speed <= cfg.emergency_max_speed
+        self.last_step = PDMStep(proposals, simulated, scores, observation, -1 if brake else best, bool(brake))
+        if brake:
+            self._num_brakes += 1
+            return self._braking(scene)
+        states = ego_states_from_poses(proposals.poses[best], cfg.dt, veh)
+        return Trajectory(states, scene.time_s, cfg.dt)
+
+    def _anchor(self, pose: np.ndarray) -> ProposalPaths:
+        """The proposal paths, rebuilt when ego has left the centreline."""
+        cfg = self._config
+        if self._paths is not None:
+            _, d, h = project_points(self._paths.route.polyline, pose[:2])
+            if abs(float(d)) <= cfg.reanchor_distance and abs(float(wrap_angle(pose[2] - h))) <= cfg.reanchor_heading:
+                return self._paths
+        self._paths = build_proposal_paths(self._map, self._route, pose, cfg.proposal)
+        self._num_path_builds += 1
+        return self._paths
+
+    def _braking(self, scene: Scene) -> Trajectory:
+        ego = scene.ego_state
+        cfg = self._config
+        speed = float(ego[EgoIndex.VX]) if np.isfinite(ego[EgoIndex.VX]) else 0.0
+        return straight_line_trajectory(ego, braking_speeds(speed, cfg.emergency_decel, cfg.trajectory_steps, cfg.dt), scene.time_s, cfg.dt)

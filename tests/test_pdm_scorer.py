@@ -1,0 +1,157 @@
+"""PDM scorer on hand-built proposals: multipliers, at-fault rule, progress normalisation, versions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from betop_planner.common.state import AgentType, EgoIndex
+from betop_planner.metrics.pdm_score import scorer_config
+from betop_planner.planners.pdm.motion_models import AgentForecast
+from betop_planner.planners.pdm.observation import PDMObservation
+from betop_planner.planners.pdm.scorer import PDMScorer, PDMScorerConfig, aggregate_progress, batched_comfort
+from metrics_fixtures import ego_from_xy, straight_map
+
+DT = 0.1
+T = 40
+ROUTE = ("rb0", "rb1", "rb2")
+CENTRELINE = np.array([[0.0, 0.0], [300.0, 0.0]])
+
+
+def straight(x0: float, speed: float, y: float = 0.0, steps: int = T) -> np.ndarray:
+    """[steps + 1, 9] eastbound constant-speed states."""
+    t = DT * np.arange(steps + 1)
+    states = ego_from_xy(np.stack([x0 + speed * t, np.full_like(t, y)], -1))
+    states[:, EgoIndex.VX] = speed
+    states[:, EgoIndex.AX] = 0.0
+    return states
+
+
+def observation(agents, ego_state: np.ndarray, steps: int = T + 10) -> PDMObservation:
+    """agents: list of (x, y, heading, speed, type); constant-velocity boxes 4.5 x 2."""
+    n = len(agents)
+    t = DT * np.arange(steps + 1)
+    poses = np.zeros((n, steps + 1, 3))
+    vel = np.zeros((n, steps + 1, 2))
+    for i, (x, y, h, v, _) in enumerate(agents):
+        poses[i, :, 0] = x + v * np.cos(h) * t
+        poses[i, :, 1] = y + v * np.sin(h) * t
+        poses[i, :, 2] = h
+        vel[i] = [v * np.cos(h), v * np.sin(h)]
+    fc = AgentForecast(
+        np.array([f"a{i}" for i in range(n)], dtype=object), [a[4] for a in agents], np.tile([4.5, 2.0], (n, 1)),
+        poses, np.ones((n, steps + 1), bool), DT, velocities=vel,
+    )
+    return PDMObservation.from_forecast(fc, ego_state)
+
+
+@pytest.fixture(scope="module")
+def road():
+    return straight_map()
+
+
+def test_multipliers_collision_offroad_and_safe(road):
+    safe = straight(50.0, 4.0)  # stops short of the car's rear (72.75) over 4 s: front at 70.05
+    collide = straight(50.0, 10.0)  # runs into the stopped car
+    offroad = straight(50.0, 4.0, y=9.0)  # north of the road (its edge is y = 6)
+    states = np.stack([safe, collide, offroad])
+    obs = observation([(75.0, 0.0, 0.0, 0.0, int(AgentType.VEHICLE))], safe[0])
+    s = PDMScorer(road, ROUTE).score(states, obs, CENTRELINE, DT)
+    assert s.no_collision.tolist() == [1.0, 0.0, 1.0]
+    assert s.drivable_area.tolist() == [1.0, 1.0, 0.0]
+    assert s.score[1] == 0.0 and s.score[2] == 0.0
+    assert s.score[0] > 0.0
+    # stopped track: at fault, and the collision time is when the bumper reaches 72.75
+    assert s.collision_time_s[1] == pytest.approx((72.75 - 4.049 - 50.0) / 10.0, abs=0.11)
+    assert s.best == 0
+
+
+def test_static_object_collision_halves(road):
+    ego = straight(50.0, 10.0)
+    obs = observation([(75.0, 0.0, 0.0, 0.0, int(AgentType.STATIC))], ego[0])
+    s = PDMScorer(road, ROUTE).score(ego[None], obs, CENTRELINE, DT)
+    assert s.no_collision[0] == 0.5
+
+
+def test_hit_from_behind_is_not_at_fault(road):
+    ego = straight(50.0, 4.0)
+    obs = observation([(38.0, 0.0, 0.0, 15.0, int(AgentType.VEHICLE))], ego[0])  # fast car closing from behind
+    s = PDMScorer(road, ROUTE).score(ego[None], obs, CENTRELINE, DT)
+    assert s.no_collision[0] == 1.0
+    assert np.isinf(s.collision_time_s[0])
+
+
+def test_ttc_violation_only_for_agents_ahead(road):
+    t = DT * np.arange(T + 1)
+    v = np.maximum(10.0 - 2.5 * t, 0.0)  # stops after 20 m, front bumper at 74.05
+    x = 50.0 + np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * DT)])
+    ego = ego_from_xy(np.stack([x, np.zeros_like(x)], -1))
+    ego[:, EgoIndex.VX] = v
+    ahead = observation([(76.8, 0.0, 0.0, 0.0, int(AgentType.VEHICLE))], ego[0])  # rear 0.5 m beyond the stop
+    s = PDMScorer(road, ROUTE).score(ego[None], ahead, CENTRELINE, DT)
+    assert s.no_collision[0] == 1.0 and s.ttc[0] == 0.0
+    ego = straight(50.0, 10.0)
+    beside = observation([(60.0, 4.0, 0.0, 10.0, int(AgentType.VEHICLE))], ego[0])  # in the next lane, same speed
+    assert PDMScorer(road, ROUTE).score(ego[None], beside, CENTRELINE, DT).ttc[0] == 1.0
+    free = observation([], ego[0])
+    s = PDMScorer(road, ROUTE).score(ego[None], free, CENTRELINE, DT)
+    assert s.ttc[0] == 1.0 and s.score[0] == pytest.approx(1.0)
+
+
+def test_progress_normalised_by_best_proposal(road):
+    states = np.stack([straight(50.0, 4.0), straight(50.0, 8.0)])
+    s = PDMScorer(road, ROUTE).score(states, observation([], states[0, 0]), CENTRELINE, DT)
+    assert s.progress_raw == pytest.approx([16.0, 32.0], abs=1e-6)
+    assert s.progress == pytest.approx([0.5, 1.0], abs=1e-6)
+    assert s.score[0] == pytest.approx((5 * 0.5 + 5 + 2) / 12)
+
+
+def test_progress_threshold_and_zero_multiplier():
+    assert aggregate_progress(np.array([0.05, 0.0]), np.array([1.0, 1.0]), 0.1).tolist() == [1.0, 1.0]
+    assert aggregate_progress(np.array([0.05, 0.0]), np.array([1.0, 0.0]), 0.1).tolist() == [1.0, 0.0]
+    assert aggregate_progress(np.array([2.0, 4.0]), np.array([1.0, 1.0]), 5.0).tolist() == [1.0, 1.0]
+    assert aggregate_progress(np.array([2.0, 4.0]), np.array([1.0, 1.0]), 0.1).tolist() == [0.5, 1.0]
+    # a colliding proposal's progress does not set the normalisation
+    assert aggregate_progress(np.array([2.0, 10.0]), np.array([1.0, 0.0]), 0.1).tolist() == [1.0, 0.0]
+
+
+def test_driving_direction_in_oncoming_lane(road):
+    # ego drives east in the westbound lane (centre y = -4) at 5 m/s: 20 m in oncoming traffic
+    wrong = straight(50.0, 5.0, y=-4.0)
+    obs = observation([], wrong[0])
+    tuplan = PDMScorer(road, ROUTE).score(wrong[None], obs, CENTRELINE, DT)
+    assert tuplan.driving_direction[0] == 0.0  # contiguous stretch: 20 m >= 6 m
+    v10 = PDMScorer(road, ROUTE, scorer_config("v1.0")).score(wrong[None], obs, CENTRELINE, DT)
+    v11 = PDMScorer(road, ROUTE, scorer_config("v1.1")).score(wrong[None], obs, CENTRELINE, DT)
+    assert v10.driving_direction[0] == 0.5 and v11.driving_direction[0] == 0.5  # 1 s window: 5 m
+    assert v10.score[0] == pytest.approx(0.5 * v11.score[0])
+    assert v11.score[0] == pytest.approx(1.0)
+
+
+def test_versions_progress_threshold(road):
+    # reference 3 m, planner 1.5 m of progress: normalised under v1.0, not under v1.1 (5 m threshold)
+    states = np.stack([straight(50.0, 0.75), straight(50.0, 0.375)])
+    obs = observation([], states[0, 0])
+    v10 = PDMScorer(road, ROUTE, scorer_config("v1.0")).score(states, obs, CENTRELINE, DT)
+    v11 = PDMScorer(road, ROUTE, scorer_config("v1.1")).score(states, obs, CENTRELINE, DT)
+    assert v10.progress[1] == pytest.approx(0.5, abs=1e-6)
+    assert v11.progress[1] == 1.0
+
+
+def test_comfort_flags_harsh_braking():
+    t = DT * np.arange(T + 1)
+    v = np.maximum(10.0 - 8.0 * t, 0.0)  # 8 m/s^2 braking: beyond nuPlan's -4.05
+    x = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * DT)])
+    harsh = ego_from_xy(np.stack([x, np.zeros_like(x)], -1))
+    assert batched_comfort(np.stack([straight(0.0, 10.0), harsh]), DT).tolist() == [True, False]
+
+
+def test_bad_inputs(road):
+    scorer = PDMScorer(road, ROUTE)
+    obs = observation([], straight(0.0, 1.0)[0])
+    with pytest.raises(ValueError, match="proposal states"):
+        scorer.score(np.zeros((2, 41, 5)), obs, CENTRELINE, DT)
+    with pytest.raises(ValueError, match="empty route"):
+        PDMScorer(road, ())
+    with pytest.raises(ValueError, match="non-negative"):
+        PDMScorerConfig(progress_weight=-1.0)

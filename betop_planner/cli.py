@@ -42,6 +42,22 @@ def compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
     return cfg
 
 
+#: overrides whose value is a comma-separated list, not a Hydra sweep
+LIST_VALUED_KEYS = ("scenarios", "scenario")
+
+
+def quote_list_override(override: str) -> str:
+    """Quote ``scenarios=a:1,b:2`` so Hydra reads one string rather than a multirun sweep.
+
+    :param override: one command-line override.
+    :return: the override, its value quoted when it is a list-valued key.
+    """
+    key, sep, value = override.partition("=")
+    if sep and key.lstrip("+~") in LIST_VALUED_KEYS and value and value[0] not in "'\"":
+        return f"{key}='{value}'"
+    return override
+
+
 def scenario_specs(cfg: DictConfig) -> Tuple[str, List[Tuple[str, int]]]:
     """:param cfg: a config with `scenarios` or `suite`. :return: (label, [(type, seed), ...])."""
     from betop_planner.scenarios.suites import parse_scenarios, suite
@@ -248,7 +264,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("command", nargs="?", default="simulate", choices=sorted(COMMANDS))
     parser.add_argument("overrides", nargs="*", help="Hydra-style overrides, e.g. planner=idm suite=mini")
     parser.add_argument("--cfg", action="store_true", help="print the composed config and exit")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)
+    args.overrides = [quote_list_override(o) for o in args.overrides]
     if args.cfg and args.command in ("simulate", "render"):
         print(OmegaConf.to_yaml(compose(args.command, args.overrides)))
         return 0

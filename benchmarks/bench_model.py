@@ -1,0 +1,184 @@
+"""BeTopNet cost on CPU: parameters per component, forward latency, time per component.
+
+Usage: python benchmarks/bench_model.py [--threads 2] [--runs 20] [--batch-sizes 1 32]
+       [--polylines 64 256] [--agents 33] [--train-step]
+
+Latency is the median of ``--runs`` timed eval-mode forwards (inference mode, after warm-up) on
+random batches that follow the feature spec, with the paper's planning sizes unless overridden.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Dict, List
+
+import torch
+from torch import nn
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # the spec-following random batches live with the tests
+
+from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
+from betop_planner.training.losses import betop_loss  # noqa: E402
+from model_fixtures import random_batch  # noqa: E402
+
+
+def parameter_counts(model: BeTopNet) -> Dict[str, int]:
+    """:param model: the network.
+    :return: parameters per component (decoder parts summed over layers)."""
+    def count(modules: List[nn.Module]) -> int:
+        return sum(p.numel() for m in modules for p in m.parameters())
+
+    enc = model.encoder
+    return {
+        "encoder.agent_history": count([enc.agent_encoder]),
+        "encoder.map_polylines": count([enc.map_encoder]),
+        "encoder.pose_encoding": count([enc.pose_encoding]),
+        "encoder.transformer": count(list(enc.layers) + [enc.norm]),
+        "decoder.queries+relation_init": count([model.query_proj, model.relation_init]) + model.mode_queries.numel(),
+        "decoder.topo_decoder": count([layer.topo_decoder for layer in model.layers]),
+        "decoder.topo_head": count([layer.topo_head for layer in model.layers] + list(model.map_topo_heads)),
+        "decoder.trans_decoder": count([layer.trans_decoder for layer in model.layers]),
+        "heads.prediction": count([h.prediction for h in model.heads]),
+        "heads.branched_planning": count([h.planning for h in model.heads]),
+        "total": count([model]),
+    }
+
+
+def median_ms(fn: Callable[[], object], runs: int, warmup: int = 3) -> float:
+    """:param fn: the call to time.
+    :param runs: timed repetitions.
+    :param warmup: untimed repetitions first.
+    :return: median wall time [ms]."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def component_times(model: BeTopNet, batch: Dict[str, torch.Tensor], runs: int) -> Dict[str, float]:
+    """Median time per component and forward, via forward hooks.
+
+    :param model: eval-mode network.
+    :param batch: one batch.
+    :param runs: forwards to time.
+    :return: component -> median ms summed over its calls in one forward.
+    """
+    parts = {
+        "encoder.agent_history": [model.encoder.agent_encoder],
+        "encoder.map_polylines": [model.encoder.map_encoder],
+        "encoder.transformer": list(model.encoder.layers),
+        "decoder.relation_init": [model.relation_init],
+        "decoder.topo_decoder": [layer.topo_decoder for layer in model.layers],
+        "decoder.topo_head": [layer.topo_head for layer in model.layers] + list(model.map_topo_heads),
+        "decoder.topo_attention": [layer.trans_decoder.topo_attn for layer in model.layers],
+        "decoder.map_attention": [layer.trans_decoder.map_attn for layer in model.layers],
+        "decoder.trans_decoder(all)": [layer.trans_decoder for layer in model.layers],
+        "heads": list(model.heads),
+    }
+    acc: Dict[str, float] = {}
+    handles = []
+    for name, modules in parts.items():
+        for module in modules:
+            def pre(_m, _i, name=name) -> None:
+                acc[name] = acc.get(name, 0.0) - time.perf_counter()
+
+            def post(_m, _i, _o, name=name) -> None:
+                acc[name] += time.perf_counter()
+
+            handles += [module.register_forward_pre_hook(pre), module.register_forward_hook(post)]
+    per_run: Dict[str, List[float]] = {name: [] for name in parts}
+    with torch.inference_mode():
+        model(batch)
+        for _ in range(runs):
+            acc.clear()
+            model(batch)
+            for name in parts:
+                per_run[name].append(1e3 * acc.get(name, 0.0))
+    for h in handles:
+        h.remove()
+    return {name: round(statistics.median(v), 2) for name, v in per_run.items()}
+
+
+def forward_gflop(model: BeTopNet, batch: Dict[str, torch.Tensor]) -> float:
+    """:param model: eval-mode network.
+    :param batch: one batch.
+    :return: GFLOP of one forward (matmul-type ops, as torch's flop counter counts them)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with torch.inference_mode(), counter:
+        model(batch)
+    return counter.get_total_flops() / 1e9
+
+
+def main() -> None:
+    """Run the benchmark and print a JSON report."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 32])
+    parser.add_argument("--polylines", type=int, nargs="+", default=[64, 256])
+    parser.add_argument("--agents", type=int, default=33)
+    parser.add_argument("--ffn-dim", type=int, default=None, help="override ModelConfig.ffn_dim")
+    parser.add_argument("--d-model", type=int, default=None, help="override ModelConfig.d_model")
+    parser.add_argument("--train-step", action="store_true", help="also time forward+loss+backward")
+    args = parser.parse_args()
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    overrides = {}
+    if args.ffn_dim is not None:
+        overrides["ffn_dim"] = args.ffn_dim
+    if args.d_model is not None:
+        overrides["d_model"] = args.d_model
+    config = ModelConfig(**overrides)
+    model = BeTopNet(config).eval()
+    report: Dict[str, object] = {
+        "threads": args.threads, "runs": args.runs, "agents": args.agents, "torch": torch.__version__,
+        "config": {k: getattr(config, k) for k in ("d_model", "ffn_dim", "num_encoder_layers", "num_decoder_layers",
+                                                   "num_modes", "num_branches", "topo_top_k")},
+        "parameters": parameter_counts(model),
+        "forward_ms": {}, "forward_gflop": {}, "components_ms_batch1": {}, "train_step_ms": {},
+    }
+    if hasattr(os, "getloadavg"):
+        report["load_average_1min_before"] = round(os.getloadavg()[0], 2)
+    for p in args.polylines:
+        for b in args.batch_sizes:
+            batch = random_batch(b, args.agents, p, seed=1, valid_agents=args.agents, valid_polylines=p)
+            with torch.inference_mode():
+                ms = median_ms(lambda: model(batch), args.runs)
+            report["forward_ms"][f"B={b},P={p}"] = round(ms, 2)
+            print(f"forward B={b} P={p}: {ms:.1f} ms", file=sys.stderr, flush=True)
+            report["forward_gflop"][f"B={b},P={p}"] = round(forward_gflop(model, batch), 3)
+            if args.train_step:
+                model.train()
+
+                def step() -> None:
+                    model.zero_grad(set_to_none=True)
+                    betop_loss(model(batch), batch)["total"].backward()
+
+                ms = median_ms(step, max(3, args.runs // 5), warmup=1)
+                report["train_step_ms"][f"B={b},P={p}"] = round(ms, 1)
+                print(f"train step B={b} P={p}: {ms:.0f} ms", file=sys.stderr, flush=True)
+                model.eval()
+        batch = random_batch(1, args.agents, p, seed=1, valid_agents=args.agents, valid_polylines=p)
+        report["components_ms_batch1"][f"P={p}"] = component_times(model, batch, args.runs)
+    if hasattr(os, "getloadavg"):
+        report["load_average_1min_after"] = round(os.getloadavg()[0], 2)
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Hydra config group of the training pipeline (``training/default.yaml``)."""

@@ -1,0 +1,150 @@
+"""BeTopNet, planning variant: scene encoder, synergistic decoder and IPP heads per layer."""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List, Optional
+
+import torch
+from torch import Tensor, nn
+
+from betop_planner.model.config import ModelConfig
+from betop_planner.model.decoder import MapTopoHead, RelationInit, SynergisticDecoderLayer
+from betop_planner.model.encoder import InputError, SceneEncoder
+from betop_planner.model.heads import IPPHeads
+
+# key -> (number of dims including the leading B, dtype kind) the model reads.
+INPUT_KEYS = {
+    "agent_history": (4, "float"),
+    "agent_history_mask": (3, "bool"),
+    "agent_type": (2, "int"),
+    "agent_mask": (2, "bool"),
+    "map_points": (4, "float"),
+    "map_points_mask": (3, "bool"),
+    "map_mask": (2, "bool"),
+    "map_type": (2, "int"),
+    "map_on_route": (2, "bool"),
+    "map_traffic_light": (2, "int"),
+    "map_speed_limit": (2, "float"),
+    "map_has_speed_limit": (2, "bool"),
+}
+
+
+def validate_batch(batch: Dict[str, Tensor], config: ModelConfig) -> None:
+    """Check the keys, ranks, dtypes and the shared B / A / P / H sizes of a feature batch.
+
+    :param batch: the feature batch.
+    :param config: model sizes (agent / point feature counts).
+    :raises InputError: naming the offending key.
+    """
+    for key, (ndim, kind) in INPUT_KEYS.items():
+        if key not in batch:
+            raise InputError(f"batch is missing '{key}'")
+        value = batch[key]
+        if not isinstance(value, Tensor) or value.dim() != ndim:
+            raise InputError(f"batch['{key}'] must be a {ndim}-d tensor, got {getattr(value, 'shape', type(value))}")
+        ok = {
+            "float": value.is_floating_point(),
+            "bool": value.dtype == torch.bool,
+            "int": value.dtype in (torch.int64, torch.int32),
+        }[kind]
+        if not ok:
+            raise InputError(f"batch['{key}'] has dtype {value.dtype}, expected {kind}")
+    b, a, h, f = batch["agent_history"].shape
+    if a < 1:
+        raise InputError("batch['agent_history'] needs at least the ego slot (A >= 1)")
+    if f != config.agent_features:
+        raise InputError(f"batch['agent_history'] has {f} features, expected {config.agent_features}")
+    _, p, q, g = batch["map_points"].shape
+    if g != config.map_point_features:
+        raise InputError(f"batch['map_points'] has {g} features, expected {config.map_point_features}")
+    expect = {
+        "agent_history_mask": (b, a, h), "agent_type": (b, a), "agent_mask": (b, a),
+        "map_points": (b, p, q, g), "map_points_mask": (b, p, q), "map_mask": (b, p), "map_type": (b, p),
+        "map_on_route": (b, p), "map_traffic_light": (b, p), "map_speed_limit": (b, p),
+        "map_has_speed_limit": (b, p),
+    }
+    for key, shape in expect.items():
+        if tuple(batch[key].shape) != shape:
+            raise InputError(f"batch['{key}'] has shape {tuple(batch[key].shape)}, expected {shape}")
+    ego_ok = batch["agent_mask"][:, 0] & batch["agent_history_mask"][:, 0, -1]
+    if not bool(ego_ok.all()):
+        bad = (~ego_ok).nonzero(as_tuple=True)[0].tolist()
+        raise InputError(f"batch samples {bad}: agent slot 0 (ego) must be valid at the present step")
+
+
+class BeTopNet(nn.Module):
+    """BeTopNet for integrated prediction and planning.
+
+    forward(batch) returns the final layer's outputs at the top level plus ``layers``, a list of
+    the same dict for every decoder layer (deep supervision). Per layer:
+    ``agent_traj`` [B, A, M, T, 6], ``agent_logits`` [B, A, M], ``topo_agent_logits``
+    [B, A, M, A], ``topo_map_logits`` [B, A, M, P], ``topo_index`` [B, A, M, K], ``trunk``
+    [B, M, t_b, 6], ``branch`` [B, M, M_J, T - t_b, 6], ``plan`` [B, M*M_J, T, 6],
+    ``trunk_logits`` [B, M], ``branch_logits`` [B, M, M_J], ``plan_log_probs`` [B, M*M_J].
+    Also ``agent_valid`` [B, A] and ``map_valid`` [B, P]. Trajectory channels are mu_x, mu_y,
+    log sigma_x, log sigma_y, rho, heading in the ego frame; plan k = m * M_J + j is trunk m
+    followed by its branch j. ``agent_traj`` slot 0 is the ego's own marginal (auxiliary): the
+    planning outputs are ``trunk`` / ``branch`` / ``plan``, the predictions are slots 1..A-1.
+
+    :param config: model sizes; paper defaults when omitted.
+    """
+
+    def __init__(self, config: Optional[ModelConfig] = None) -> None:
+        super().__init__()
+        self.config = config or ModelConfig()
+        cfg = self.config
+        d = cfg.d_model
+        self.encoder = SceneEncoder(cfg)
+        # Row 0: ego mode queries, row 1: other agents' mode queries.
+        self.mode_queries = nn.Parameter(torch.randn(2, cfg.num_modes, d) * 0.02)
+        self.query_proj = nn.Linear(d, d)
+        self.relation_init = RelationInit(cfg)
+        self.layers = nn.ModuleList(
+            [SynergisticDecoderLayer(cfg, first=(i == 0)) for i in range(cfg.num_decoder_layers)]
+        )
+        self.heads = nn.ModuleList([IPPHeads(cfg) for _ in range(cfg.num_decoder_layers)])
+        self.map_topo_heads = nn.ModuleList([MapTopoHead(cfg) for _ in range(cfg.num_decoder_layers)])
+
+    def forward(self, batch: Dict[str, Tensor], all_layers: Optional[bool] = None) -> Dict[str, Any]:
+        """:param batch: feature batch with a leading B (see ``features/spec.py``); A >= 1, P >= 0.
+        :param all_layers: give every layer the full set of outputs (deep supervision). Defaults
+            to ``self.training``; at inference the intermediate layers then carry only
+            ``agent_traj`` and the topology outputs, which is all the next layer reads.
+        :return: outputs (see class docstring)."""
+        if all_layers is None:
+            all_layers = self.training
+        validate_batch(batch, self.config)
+        scene = self.encoder(batch)
+        agent_tokens, map_tokens = scene["agent_tokens"], scene["map_tokens"]
+        agent_valid, map_valid = scene["agent_valid"], scene["map_valid"]
+        b, a, _ = agent_tokens.shape
+
+        is_other = torch.ones(b, a, dtype=torch.long, device=agent_tokens.device)
+        is_other[:, 0] = 0
+        queries = self.mode_queries[is_other] + self.query_proj(agent_tokens).unsqueeze(2)  # [B, A, M, D]
+        relation = self.relation_init(scene["agent_pose"])  # [B, A, A, D]
+
+        layers: List[Dict[str, Tensor]] = []
+        previous_xy: Optional[Tensor] = None
+        last = len(self.layers) - 1
+        for i, (layer, heads, map_head) in enumerate(zip(self.layers, self.heads, self.map_topo_heads)):
+            queries, relation, topo_logits, index = layer(
+                queries, relation, agent_tokens, map_tokens, agent_valid, map_valid, previous_xy
+            )
+            full = all_layers or i == last
+            out = heads(queries, scene["agent_pose"], trajectories_only=not full)
+            out["topo_agent_logits"] = topo_logits
+            out["topo_index"] = index
+            if full:
+                out["topo_map_logits"] = map_head(queries, map_tokens)
+            layers.append(out)
+            # Fed back as displacements from each agent's present position (frame-shift invariant).
+            previous_xy = out["agent_traj"][..., 0:2] - scene["agent_pose"][:, :, None, None, 0:2]
+        final: Dict[str, Any] = dict(layers[-1])
+        final["layers"] = layers
+        final["agent_valid"] = agent_valid
+        final["map_valid"] = map_valid
+        return final
+
+
+__all__ = ["BeTopNet", "validate_batch"]

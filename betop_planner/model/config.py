@@ -1,0 +1,104 @@
+"""Sizes of the BeTopNet planning variant (paper defaults: appendix "Implementation Details")."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from betop_planner.common.state import TrafficLightStatus
+from betop_planner.features.spec import (
+    AGENT_FEATURES,
+    MAP_POINT_FEATURES,
+    AgentCategory,
+    PolylineType,
+)
+
+
+class ModelConfigError(ValueError):
+    """A :class:`ModelConfig` field holds an impossible value."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every size of BeTopNet; defaults are the paper's planning variant.
+
+    :param d_model: D, hidden size shared by encoder, decoder and heads.
+    :param num_heads: attention heads in every multi-head attention.
+    :param ffn_dim: hidden size of the Transformer feed-forward blocks.
+    :param num_encoder_layers: Transformer encoder layers over agent + polyline tokens.
+    :param num_decoder_layers: L, synergistic decoder layers (each has its own heads).
+    :param num_modes: M, mode queries per agent; also the ego's number of trunks.
+    :param num_branches: M_J, branches per ego trunk; also the number of joint modes recombined.
+    :param branch_steps: t_b in steps (3 s at 10 Hz); the ego trunk covers steps [0, t_b).
+    :param num_future: future steps predicted (8 s at 10 Hz).
+    :param num_history: H, history steps the features carry.
+    :param topo_top_k: K, agents gathered by topology-guided local attention.
+    :param num_interactive: K_M, interactive agents recombined into joint modes.
+    :param map_hidden_dim: per-point hidden size of the PointNet polyline encoder (cost driver).
+    :param topo_hidden_dim: hidden size of the (mode x agent) topology logit head.
+    :param relation_features: size of the hand-made relative attributes S_R.
+    :param pos_frequencies: Fourier frequencies per coordinate of the pose encoding.
+    :param pos_scale: [m] length scale of the lowest Fourier frequency.
+    :param dropout: dropout probability (attention, feed-forward, fusion).
+    :param agent_features: per-step agent input features (feature spec).
+    :param map_point_features: per-point map input features (feature spec).
+    :param num_agent_types: agent categories (embedding rows).
+    :param num_polyline_types: polyline types (embedding rows).
+    :param num_traffic_light_states: traffic-light states (embedding rows).
+    :param speed_limit_scale: [m/s] divisor normalising speed limits.
+    """
+
+    d_model: int = 128
+    num_heads: int = 8
+    ffn_dim: int = 512
+    num_encoder_layers: int = 4
+    num_decoder_layers: int = 4
+    num_modes: int = 6
+    num_branches: int = 6
+    branch_steps: int = 30
+    num_future: int = 80
+    num_history: int = 21
+    topo_top_k: int = 32
+    num_interactive: int = 4
+    map_hidden_dim: int = 64
+    topo_hidden_dim: int = 64
+    relation_features: int = 7
+    pos_frequencies: int = 16
+    pos_scale: float = 200.0
+    dropout: float = 0.1
+    agent_features: int = AGENT_FEATURES
+    map_point_features: int = MAP_POINT_FEATURES
+    num_agent_types: int = len(AgentCategory)
+    num_polyline_types: int = len(PolylineType)
+    num_traffic_light_states: int = len(TrafficLightStatus)
+    speed_limit_scale: float = 30.0
+
+    def __post_init__(self) -> None:
+        positive = (
+            "d_model", "num_heads", "ffn_dim", "num_encoder_layers", "num_decoder_layers",
+            "num_modes", "num_branches", "branch_steps", "num_future", "num_history",
+            "topo_top_k", "num_interactive", "map_hidden_dim", "topo_hidden_dim",
+            "pos_frequencies",
+        )
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ModelConfigError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.d_model % self.num_heads != 0:
+            raise ModelConfigError(
+                f"ModelConfig.d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})"
+            )
+        if not 0 < self.branch_steps < self.num_future:
+            raise ModelConfigError(
+                f"ModelConfig.branch_steps must lie in (0, num_future={self.num_future}), got {self.branch_steps}"
+            )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ModelConfigError(f"ModelConfig.dropout must lie in [0, 1), got {self.dropout}")
+
+    @property
+    def num_plans(self) -> int:
+        """:return: number of full ego plans, M x M_J."""
+        return self.num_modes * self.num_branches
+
+    @property
+    def head_dim(self) -> int:
+        """:return: size of one attention head."""
+        return self.d_model // self.num_heads

@@ -1,0 +1,367 @@
+"""Synergistic decoder: per layer a TopoDecoder / TopoHead stream and a TransDecoder stream.
+
+For every agent n (ego included) and each of its M mode queries, layer l computes
+  Q_R^l   = TopoDecoder(Q_A^{l-1}, Q_R^{l-1}, S_A)          relation features [B, A, A, D]
+  e^l     = TopoHead(Q_R^l, Q_A^{l-1})                      topology logits   [B, A, M, A]
+  Q_A^l   = TransDecoder(Q_A^{l-1}, S_A, S_M, Y^{l-1}, e^l) mode queries      [B, A, M, D]
+TransDecoder's agent context comes from topology-guided local attention: each mode query attends
+only to the top-K agents ranked by its own row of e^l.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from betop_planner.model.config import ModelConfig
+from betop_planner.model.encoder import POSITION_NORMALISER
+
+# Points of the previous layer's trajectory fed back into the next layer's queries.
+FEEDBACK_POINTS = 8
+
+
+def feedback_stride(num_future: int) -> int:
+    """:param num_future: future steps.
+    :return: step stride between fed-back points (10 steps = 1 s for an 8 s horizon)."""
+    return max(1, num_future // FEEDBACK_POINTS)
+
+
+def relative_attributes(pose: Tensor) -> Tensor:
+    """Relative attributes S_R of agent j seen from agent i (GoRela-style, frame invariant).
+
+    :param pose: [B, A, 4] present x, y, cos h, sin h.
+    :return: [B, A, A, 7] (dx, dy in i's frame / scale, log(1 + distance), cos / sin relative
+        heading, cos / sin bearing of j from i).
+    """
+    xy, c, s = pose[..., :2], pose[..., 2], pose[..., 3]
+    d = xy.unsqueeze(1) - xy.unsqueeze(2)  # [B, i, j, 2] = x_j - x_i
+    ci, si = c.unsqueeze(2), s.unsqueeze(2)
+    dx = ci * d[..., 0] + si * d[..., 1]
+    dy = -si * d[..., 0] + ci * d[..., 1]
+    dist = torch.sqrt(dx * dx + dy * dy + 1e-12)
+    cj, sj = c.unsqueeze(1), s.unsqueeze(1)
+    cos_rel = ci * cj + si * sj  # cos(h_j - h_i)
+    sin_rel = ci * sj - si * cj
+    near = dist < 1e-3
+    cos_bear = torch.where(near, torch.ones_like(dx), dx / dist)
+    sin_bear = torch.where(near, torch.zeros_like(dy), dy / dist)
+    return torch.stack(
+        [dx / POSITION_NORMALISER, dy / POSITION_NORMALISER, torch.log1p(dist), cos_rel, sin_rel, cos_bear, sin_bear],
+        dim=-1,
+    )
+
+
+class RelationInit(nn.Module):
+    """MLP lifting relative attributes S_R to the initial relation features Q_R^0.
+
+    :param config: model sizes.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Linear(config.relation_features, config.d_model), nn.ReLU(inplace=True),
+            nn.Linear(config.d_model, config.d_model), nn.LayerNorm(config.d_model),
+        )
+
+    def forward(self, pose: Tensor) -> Tensor:
+        """:param pose: [B, A, 4] present poses.
+        :return: [B, A, A, D] Q_R^0."""
+        return self.mlp(relative_attributes(pose))
+
+
+class TopoDecoder(nn.Module):
+    """Updates relation features from (mode-pooled) queries of i and agent semantics of j, with a residual.
+
+    The paper's concat-then-MLP is written as a sum of per-agent projections of the two query
+    parts plus the relation itself, so the per-pair cost is a single D x D product.
+
+    :param config: model sizes.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        d = config.d_model
+        self.src = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
+        self.tgt = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
+        # One dropout only: on [B, A, A, D] pair tensors each mask draw is a visible cost.
+        self.out = nn.Sequential(nn.ReLU(inplace=True), nn.Linear(d, d), nn.Dropout(config.dropout))
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, queries: Tensor, relation: Tensor, agent_tokens: Tensor) -> Tensor:
+        """:param queries: [B, A, M, D] Q_A^{l-1}.
+        :param relation: [B, A, A, D] Q_R^{l-1}.
+        :param agent_tokens: [B, A, D] S_A.
+        :return: [B, A, A, D] Q_R^l."""
+        src = self.src(queries.amax(dim=2))  # [B, A, D]
+        tgt = self.tgt(agent_tokens)  # [B, A, D]
+        # The relation enters unprojected: one D x D product per pair (the output) is enough.
+        hidden = src.unsqueeze(2) + tgt.unsqueeze(1) + relation  # [B, i, j, D]
+        return self.norm(relation + self.out(hidden))
+
+
+class TopoHead(nn.Module):
+    """Per-mode agent topology logits e^l [B, A, M, A] by broadcasting mode queries over relations.
+
+    Relations and mode queries are lifted by small MLPs to a shared space and scored by a scaled
+    dot product plus a per-relation bias: a (B*A) batch of [M, h] x [h, A] products, instead of an
+    MLP over the broadcast [B, A, M, A, h] tensor (which costs ~20 % of a batch-32 forward).
+
+    :param config: model sizes.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        d, h = config.d_model, config.topo_hidden_dim
+        self.rel = nn.Sequential(nn.Linear(d, h), nn.ReLU(inplace=True), nn.Linear(h, h))
+        self.query = nn.Sequential(nn.Linear(d, h), nn.ReLU(inplace=True), nn.Linear(h, h))
+        self.bias = nn.Linear(h, 1)
+        self.scale = h ** -0.5
+
+    def forward(self, relation: Tensor, queries: Tensor) -> Tensor:
+        """:param relation: [B, A, A, D] Q_R^l.
+        :param queries: [B, A, M, D] mode queries.
+        :return: [B, A, M, A] logits (row: agent n, mode m; column: other agent j)."""
+        r = self.rel(relation)  # [B, A, A, h]
+        q = self.query(queries)  # [B, A, M, h]
+        return torch.einsum("bnmh,bnjh->bnmj", q, r) * self.scale + self.bias(r).squeeze(-1).unsqueeze(2)
+
+
+class MapTopoHead(nn.Module):
+    """Agent-map topology logits [B, A, M, P] as scaled dot products of queries and map tokens.
+
+    :param config: model sizes.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        h = config.topo_hidden_dim
+        self.query = nn.Linear(config.d_model, h)
+        self.key = nn.Linear(config.d_model, h)
+        self.scale = h ** -0.5
+
+    def forward(self, queries: Tensor, map_tokens: Tensor) -> Tensor:
+        """:param queries: [B, A, M, D].
+        :param map_tokens: [B, P, D].
+        :return: [B, A, M, P] logits."""
+        return torch.einsum("bamh,bph->bamp", self.query(queries), self.key(map_tokens)) * self.scale
+
+
+class MaskedAttention(nn.Module):
+    """Multi-head attention on ``scaled_dot_product_attention`` with an optional key-validity mask.
+
+    :param config: model sizes.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        d = config.d_model
+        self.num_heads = config.num_heads
+        self.q = nn.Linear(d, d)
+        self.kv = nn.Linear(d, 2 * d)
+        self.out = nn.Linear(d, d)
+        self.dropout = config.dropout
+
+    def forward(self, query: Tensor, key: Tensor, key_valid: Optional[Tensor] = None) -> Tensor:
+        """:param query: [N, Lq, D].
+        :param key: [N, Lk, D] (also the values).
+        :param key_valid: [N, Lk] bool or None; every row needs one valid key.
+        :return: [N, Lq, D]."""
+        n, lq, d = query.shape
+        lk = key.shape[1]
+        h, dh = self.num_heads, d // self.num_heads
+        q = self.q(query).reshape(n, lq, h, dh).transpose(1, 2)
+        k, v = self.kv(key).reshape(n, lk, 2, h, dh).permute(2, 0, 3, 1, 4)
+        mask = None if key_valid is None else key_valid[:, None, None, :]
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
+        )
+        return self.out(out.transpose(1, 2).reshape(n, lq, d))
+
+
+class TopoAttention(nn.Module):
+    """Topology-guided local attention: each mode query attends to its top-K agents by e^l.
+
+    Keys / values are the selected agents' encoder tokens S_A (the paper's TopoAttn); a per-head
+    bias projected from the relation feature Q_R^l[n, j] tells the attention where j is relative
+    to n. The top-K set (K clipped to the number of agent slots, invalid agents never selected)
+    becomes a mask over the A agents: with A ~ 33 and K = 32 this dense-masked form computes
+    exactly the gathered local attention without materialising [B, A, M, K, D] gathers.
+
+    :param config: model sizes.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        d = config.d_model
+        self.top_k = config.topo_top_k
+        self.num_heads = config.num_heads
+        self.q = nn.Linear(d, d)
+        self.kv = nn.Linear(d, 2 * d)
+        self.rel_bias = nn.Linear(d, config.num_heads)
+        self.out = nn.Linear(d, d)
+        self.dropout = nn.Dropout(config.dropout)
+
+    def forward(
+        self, queries: Tensor, agent_tokens: Tensor, relation: Tensor, topo_logits: Tensor, agent_valid: Tensor
+    ) -> Tuple[Tensor, Tensor]:
+        """:param queries: [B, A, M, D] mode queries.
+        :param agent_tokens: [B, A, D] S_A.
+        :param relation: [B, A, A, D] Q_R^l.
+        :param topo_logits: [B, A, M, A] e^l.
+        :param agent_valid: [B, A] bool.
+        :return: (context [B, A, M, D], attended agent indices [B, A, M, K])."""
+        b, a, m, d = queries.shape
+        h, dh = self.num_heads, d // self.num_heads
+        k = min(self.top_k, a)
+        neg = torch.finfo(topo_logits.dtype).min
+        ranked = topo_logits.detach().masked_fill(~agent_valid[:, None, None, :], neg)
+        index = ranked.topk(k, dim=-1).indices  # [B, A, M, K]
+        selected = torch.zeros_like(ranked, dtype=torch.bool).scatter_(-1, index, True)
+        selected = selected & agent_valid[:, None, None, :]  # [B, A(n), M, A(j)]
+
+        q = self.q(queries).reshape(b, a * m, h, dh).transpose(1, 2)  # [B, H, A*M, dh]
+        keys, values = self.kv(agent_tokens).reshape(b, a, 2, h, dh).permute(2, 0, 3, 1, 4)  # [B, H, A, dh]
+        bias = self.rel_bias(relation).permute(0, 3, 1, 2)  # [B, H, A(n), A(j)]
+        bias = bias.unsqueeze(3).expand(-1, -1, -1, m, -1).reshape(b, h, a * m, a)
+        bias = bias.masked_fill(~selected.reshape(b, 1, a * m, a), float("-inf"))
+        context = F.scaled_dot_product_attention(
+            q, keys, values, attn_mask=bias, dropout_p=self.dropout.p if self.training else 0.0
+        )  # [B, H, A*M, dh]
+        return self.out(context.transpose(1, 2).reshape(b, a, m, d)), index
+
+
+class MapAttention(nn.Module):
+    """Vanilla cross-attention from all mode queries to the map tokens, with a learned null token.
+
+    The null token keeps the softmax defined when a sample has no valid polyline (or P = 0).
+
+    :param config: model sizes.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.null = nn.Parameter(torch.zeros(1, 1, config.d_model))
+        self.attn = MaskedAttention(config)
+
+    def forward(self, queries: Tensor, map_tokens: Tensor, map_valid: Tensor) -> Tensor:
+        """:param queries: [B, A, M, D].
+        :param map_tokens: [B, P, D].
+        :param map_valid: [B, P] bool.
+        :return: [B, A, M, D] map context."""
+        b, a, m, d = queries.shape
+        keys = torch.cat([self.null.expand(b, -1, -1), map_tokens], dim=1)  # [B, 1+P, D]
+        valid = torch.cat([map_valid.new_ones(b, 1), map_valid], dim=1)
+        return self.attn(queries.reshape(b, a * m, d), keys, valid).reshape(b, a, m, d)
+
+
+class TransDecoder(nn.Module):
+    """Mode-query update: feedback of the last trajectory, mode self-attention, topology-guided
+    agent attention, map attention, fusion with the agent's own encoding, feed-forward.
+
+    :param config: model sizes.
+    :param use_feedback: whether the layer embeds the previous layer's trajectories.
+    """
+
+    def __init__(self, config: ModelConfig, use_feedback: bool = True) -> None:
+        super().__init__()
+        d = config.d_model
+        self.stride = feedback_stride(config.num_future)
+        num_feedback = len(range(self.stride - 1, config.num_future, self.stride))
+        # Layer 0 has no previous trajectory; giving it no feedback MLP leaves no unused parameter.
+        self.feedback: Optional[nn.Module] = None
+        if use_feedback:
+            self.feedback = nn.Sequential(nn.Linear(2 * num_feedback, d), nn.ReLU(inplace=True), nn.Linear(d, d))
+        self.self_attn = MaskedAttention(config)
+        self.norm_self = nn.LayerNorm(d)
+        self.topo_attn = TopoAttention(config)
+        self.map_attn = MapAttention(config)
+        self.fuse = nn.Sequential(
+            nn.Linear(3 * d, d), nn.ReLU(inplace=True), nn.Dropout(config.dropout), nn.Linear(d, d),
+            nn.Dropout(config.dropout),
+        )
+        self.norm_fuse = nn.LayerNorm(d)
+        self.ffn = nn.Sequential(
+            nn.Linear(d, config.ffn_dim), nn.ReLU(inplace=True), nn.Dropout(config.dropout),
+            nn.Linear(config.ffn_dim, d), nn.Dropout(config.dropout),
+        )
+        self.norm_ffn = nn.LayerNorm(d)
+        self.dropout = nn.Dropout(config.dropout)
+
+    def forward(
+        self,
+        queries: Tensor,
+        agent_tokens: Tensor,
+        map_tokens: Tensor,
+        relation: Tensor,
+        topo_logits: Tensor,
+        agent_valid: Tensor,
+        map_valid: Tensor,
+        previous_xy: Optional[Tensor],
+    ) -> Tuple[Tensor, Tensor]:
+        """:param queries: [B, A, M, D] Q_A^{l-1}.
+        :param agent_tokens: [B, A, D] S_A.
+        :param map_tokens: [B, P, D] S_M.
+        :param relation: [B, A, A, D] Q_R^l.
+        :param topo_logits: [B, A, M, A] e^l.
+        :param agent_valid: [B, A] bool.
+        :param map_valid: [B, P] bool.
+        :param previous_xy: [B, A, M, T, 2] previous layer's mean trajectories as displacements
+            from each agent's present position (None in layer 0).
+        :return: (Q_A^l [B, A, M, D], top-K indices [B, A, M, K])."""
+        b, a, m, d = queries.shape
+        if previous_xy is not None and self.feedback is not None:
+            points = previous_xy.detach()[:, :, :, self.stride - 1 :: self.stride] / POSITION_NORMALISER
+            queries = queries + self.feedback(points.flatten(-2))
+        flat = queries.reshape(b * a, m, d)
+        attended = self.self_attn(flat, flat)
+        queries = self.norm_self(flat + self.dropout(attended)).reshape(b, a, m, d)
+
+        agent_context, index = self.topo_attn(queries, agent_tokens, relation, topo_logits, agent_valid)
+        map_context = self.map_attn(queries, map_tokens, map_valid)
+        own = agent_tokens.unsqueeze(2).expand(-1, -1, m, -1)
+        queries = self.norm_fuse(queries + self.fuse(torch.cat([agent_context, map_context, own], dim=-1)))
+        queries = self.norm_ffn(queries + self.ffn(queries))
+        return queries, index
+
+
+class SynergisticDecoderLayer(nn.Module):
+    """One decoder level: TopoDecoder + TopoHead, then TransDecoder.
+
+    :param config: model sizes.
+    :param first: whether this is layer 0 (no trajectory feedback).
+    """
+
+    def __init__(self, config: ModelConfig, first: bool = False) -> None:
+        super().__init__()
+        self.topo_decoder = TopoDecoder(config)
+        self.topo_head = TopoHead(config)
+        self.trans_decoder = TransDecoder(config, use_feedback=not first)
+
+    def forward(
+        self,
+        queries: Tensor,
+        relation: Tensor,
+        agent_tokens: Tensor,
+        map_tokens: Tensor,
+        agent_valid: Tensor,
+        map_valid: Tensor,
+        previous_xy: Optional[Tensor],
+    ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+        """:param queries: [B, A, M, D] Q_A^{l-1}.
+        :param relation: [B, A, A, D] Q_R^{l-1}.
+        :param agent_tokens: [B, A, D].
+        :param map_tokens: [B, P, D].
+        :param agent_valid: [B, A] bool.
+        :param map_valid: [B, P] bool.
+        :param previous_xy: [B, A, M, T, 2] displacements or None.
+        :return: (Q_A^l, Q_R^l, e^l [B, A, M, A], top-K indices [B, A, M, K])."""
+        relation = self.topo_decoder(queries, relation, agent_tokens)
+        topo_logits = self.topo_head(relation, queries)
+        queries, index = self.trans_decoder(
+            queries, agent_tokens, map_tokens, relation, topo_logits, agent_valid, map_valid, previous_xy
+        )
+        return queries, relation, topo_logits, index

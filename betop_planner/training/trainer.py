@@ -1,0 +1,544 @@
+"""Training loop: a Lightning module around a model + loss, the fit / evaluate entry points.
+
+``fit(cfg)`` takes the composed ``config/training/default.yaml`` (Hydra overrides from the command
+line: ``python -m betop_planner.training.trainer trainer.max_epochs=5 optimizer.lr=3e-4``) and
+returns the exported best checkpoint (our format, :mod:`betop_planner.training.checkpoint`) with
+its model card. Lightning's own ``lightning/last.ckpt`` (optimizer, scheduler, loop state) is
+only the resume state. Everything model-specific comes in through :class:`TrainingComponents`
+(model factory, loss, collate, output -> metric adapter), so the loop is tested with stand-ins
+and wired to BeTopNet in :mod:`betop_planner.training.wiring`.
+
+Determinism: ``lightning.seed_everything(seed)``, ``Trainer(deterministic=True)`` and a data
+order drawn from ``(seed, epoch)`` (:class:`ShardGroupedSampler`, whose ``set_epoch`` Lightning
+calls). A resume from an epoch boundary replays the same order; a resume from a mid-epoch
+step checkpoint restarts that epoch's order from its beginning (Lightning does not fast-forward
+a map-style loader).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Union
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger
+from omegaconf import DictConfig, OmegaConf
+from torch import Tensor, nn
+from torch.utils.data import DataLoader
+
+from betop_planner.features.spec import FEATURE_SPEC_VERSION
+from betop_planner.training.cache import CacheReader
+from betop_planner.training.checkpoint import load_checkpoint, save_checkpoint, write_model_card
+from betop_planner.training.dataset import ShardedDataset, ShardGroupedSampler, StatePerturbation, split_shards
+from betop_planner.training.metrics import MetricAccumulator, PredictionBatch
+
+logger = logging.getLogger(__name__)
+
+LossFn = Callable[[Any, Dict[str, Tensor]], Dict[str, Tensor]]
+Extractor = Callable[[Any, Dict[str, Tensor]], PredictionBatch]
+Collate = Callable[[Sequence[Dict[str, np.ndarray]]], Dict[str, Tensor]]
+ModelFactory = Callable[[Dict[str, object]], nn.Module]
+
+TOTAL_KEY = "total"
+RESUME_DIR = "lightning"
+LAST_CKPT = "last.ckpt"
+
+
+class TrainingConfigError(ValueError):
+    """A training config value is impossible; the message names the key."""
+
+
+@dataclass(frozen=True)
+class TrainingComponents:
+    """The model-specific pieces the loop is given.
+
+    :param model_factory: model config dict -> a fresh model.
+    :param model_config: the config dict of the model to train (stored in checkpoints).
+    :param loss_fn: (outputs, batch) -> named scalar losses with a ``total`` entry.
+    :param extractor: (outputs, batch) -> what the metrics need (numpy).
+    :param collate: list of sample dicts -> batch of tensors.
+    """
+
+    model_factory: ModelFactory
+    model_config: Dict[str, object]
+    loss_fn: LossFn
+    extractor: Extractor
+    collate: Collate
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """AdamW and its learning-rate schedule.
+
+    :param lr: peak learning rate.
+    :param weight_decay: AdamW decoupled weight decay.
+    :param betas: AdamW betas.
+    :param scheduler: ``cosine``, ``step`` or ``constant`` after the warm-up.
+    :param warmup_steps: optimizer steps of linear warm-up from 0 to ``lr``.
+    :param min_lr_ratio: cosine floor as a fraction of ``lr``.
+    :param step_size: ``step``: steps between decays.
+    :param gamma: ``step``: decay factor.
+    """
+
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    betas: tuple = (0.9, 0.999)
+    scheduler: str = "cosine"
+    warmup_steps: int = 500
+    min_lr_ratio: float = 0.01
+    step_size: int = 10000
+    gamma: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not self.lr > 0:
+            raise TrainingConfigError(f"optimizer.lr must be > 0, got {self.lr}")
+        if self.scheduler not in ("cosine", "step", "constant"):
+            raise TrainingConfigError(f"scheduler.name must be cosine, step or constant, got '{self.scheduler}'")
+        if self.warmup_steps < 0:
+            raise TrainingConfigError(f"scheduler.warmup_steps must be >= 0, got {self.warmup_steps}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise TrainingConfigError(f"scheduler.min_lr_ratio must lie in [0, 1], got {self.min_lr_ratio}")
+        if self.step_size < 1:
+            raise TrainingConfigError(f"scheduler.step_size must be >= 1, got {self.step_size}")
+
+
+def lr_factor(step: int, total_steps: int, cfg: OptimConfig) -> float:
+    """Learning-rate multiplier at an optimizer step: linear warm-up, then the chosen decay.
+
+    :param step: optimizer steps taken so far.
+    :param total_steps: steps of the whole run (the cosine reaches its floor there).
+    :param cfg: schedule settings.
+    :return: factor applied to ``cfg.lr``.
+    """
+    if cfg.warmup_steps > 0 and step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    after = step - cfg.warmup_steps
+    if cfg.scheduler == "constant":
+        return 1.0
+    if cfg.scheduler == "step":
+        return cfg.gamma ** (after // cfg.step_size)
+    span = max(1, total_steps - cfg.warmup_steps)
+    progress = min(1.0, after / span)
+    return cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def _to_numpy(x: Any) -> Any:
+    return x.detach().cpu().numpy() if isinstance(x, Tensor) else x
+
+
+class PlanningModule(L.LightningModule):
+    """Lightning wrapper: forward, loss, AdamW + schedule, validation metrics.
+
+    :param model: the network.
+    :param loss_fn: (outputs, batch) -> losses with ``total``.
+    :param extractor: (outputs, batch) -> :class:`PredictionBatch`.
+    :param optim: optimizer / schedule settings.
+    :param fde_step: FDE / miss evaluation step.
+    :param miss_threshold: [m] miss distance.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        loss_fn: LossFn,
+        extractor: Extractor,
+        optim: OptimConfig = OptimConfig(),
+        fde_step: int = -1,
+        miss_threshold: float = 2.0,
+    ) -> None:
+        super().__init__()
+        self.model = model
+        self.loss_fn = loss_fn
+        self.extractor = extractor
+        self.optim = optim
+        self.val_metrics = MetricAccumulator(fde_step, miss_threshold)
+        self.last_val_metrics: Dict[str, float] = {}
+
+    def forward(self, batch: Dict[str, Tensor]) -> Any:
+        """:param batch: feature batch. :return: model outputs."""
+        return self.model(batch)
+
+    @staticmethod
+    def _batch_size(batch: Dict[str, Tensor]) -> int:
+        return int(next(iter(batch.values())).shape[0])
+
+    def _losses(self, batch: Dict[str, Tensor]):
+        outputs = self.model(batch)
+        losses = self.loss_fn(outputs, batch)
+        if TOTAL_KEY not in losses:
+            raise KeyError(f"loss function returned {sorted(losses)}; it must include '{TOTAL_KEY}'")
+        return outputs, losses
+
+    def training_step(self, batch: Dict[str, Tensor], batch_idx: int) -> Tensor:
+        """:param batch: feature batch. :param batch_idx: index. :return: total loss."""
+        _, losses = self._losses(batch)
+        n = self._batch_size(batch)
+        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=n, on_step=True, on_epoch=True)
+        self.log("train/lr", self.optimizers().param_groups[0]["lr"], batch_size=n, on_step=True, on_epoch=False)
+        return losses[TOTAL_KEY]
+
+    def on_validation_epoch_start(self) -> None:
+        """Reset the metric sums."""
+        self.val_metrics.reset()
+
+    def validation_step(self, batch: Dict[str, Tensor], batch_idx: int) -> None:
+        """:param batch: feature batch. :param batch_idx: index."""
+        outputs, losses = self._losses(batch)
+        n = self._batch_size(batch)
+        self.log_dict({f"val/loss_{k}": v.detach() for k, v in losses.items()}, batch_size=n, on_epoch=True)
+        self.val_metrics.update(self.extractor(outputs, batch))
+
+    def on_validation_epoch_end(self) -> None:
+        """Log exact epoch means of the validation metrics."""
+        metrics = self.val_metrics.compute()
+        self.last_val_metrics = {f"val/{k}": float(v) for k, v in metrics.items()}
+        finite = {k: v for k, v in self.last_val_metrics.items() if np.isfinite(v)}
+        if finite:
+            self.log_dict(finite)
+
+    def configure_optimizers(self) -> Dict[str, Any]:
+        """:return: AdamW and a per-step LambdaLR."""
+        cfg = self.optim
+        optimizer = torch.optim.AdamW(self.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas))
+        total = int(self.trainer.estimated_stepping_batches) if self.trainer is not None else 1
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, total, cfg))
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+
+def hardware_summary() -> str:
+    """:return: one line naming the machine the run used."""
+    cuda = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return (
+        f"{platform.machine()} {platform.processor() or platform.system()}, {os.cpu_count()} CPUs, "
+        f"torch {torch.__version__} ({torch.get_num_threads()} threads), {cuda}"
+    )
+
+
+class BestCheckpointExporter(Callback):
+    """Writes our checkpoint + model card whenever the monitored validation metric improves.
+
+    :param path: the exported checkpoint file.
+    :param model_config: stored in the checkpoint.
+    :param data_summary: stored in the checkpoint.
+    :param monitor: metric name (as logged, e.g. ``val/ego_minADE``).
+    :param mode: ``min`` or ``max``.
+    :param command: training command for the model card.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        model_config: Mapping[str, object],
+        data_summary: Mapping[str, object],
+        monitor: str = "val/ego_minADE",
+        mode: str = "min",
+        command: str = "",
+    ) -> None:
+        if mode not in ("min", "max"):
+            raise TrainingConfigError(f"checkpoint.mode must be min or max, got '{mode}'")
+        self.path = Path(path)
+        self.model_config = dict(model_config)
+        self.data_summary = dict(data_summary)
+        self.monitor = monitor
+        self.mode = mode
+        self.command = command
+        self.best: Optional[float] = None
+        self.elapsed_s = 0.0  # training time over all sessions of this run (restored on resume)
+        self._session_start = time.time()
+        self._session_base = 0.0
+
+    def state_dict(self) -> Dict[str, Any]:
+        """:return: the state Lightning stores in its checkpoint."""
+        return {"best": self.best, "elapsed_s": self._elapsed()}
+
+    def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
+        """:param state_dict: restored on resume."""
+        self.best = state_dict.get("best")
+        self._session_base = float(state_dict.get("elapsed_s", 0.0))
+        self._session_start = time.time()
+
+    def _elapsed(self) -> float:
+        return self._session_base + (time.time() - self._session_start)
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Start this session's clock."""
+        self._session_start = time.time()
+
+    def _improved(self, value: float) -> bool:
+        if not np.isfinite(value):
+            return False
+        if self.best is None:
+            return True
+        return value < self.best if self.mode == "min" else value > self.best
+
+    def export(self, trainer: L.Trainer, pl_module: PlanningModule, metrics: Mapping[str, float], epochs: int) -> Path:
+        """Write the checkpoint and its card now.
+
+        :param trainer: the trainer (step facts).
+        :param pl_module: the module whose model is saved.
+        :param metrics: validation metrics to record.
+        :param epochs: epochs trained into these weights.
+        :return: the checkpoint path.
+        """
+        training = {
+            "command": self.command,
+            "epochs": int(epochs),
+            "global_step": int(trainer.global_step),
+            "duration_s": round(self._elapsed(), 1),
+            "hardware": hardware_summary(),
+            "monitor": f"{self.monitor} ({self.mode})",
+            "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+        }
+        save_checkpoint(
+            self.path, pl_module.model, self.model_config, self.data_summary, dict(metrics), training, FEATURE_SPEC_VERSION
+        )
+        write_model_card(self.path)
+        return self.path
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: PlanningModule) -> None:
+        """Export when the monitored metric improved."""
+        if trainer.sanity_checking:
+            return
+        metrics = dict(pl_module.last_val_metrics)
+        value = metrics.get(self.monitor, float("nan"))
+        if self._improved(value):
+            self.best = float(value)
+            self.export(trainer, pl_module, metrics, trainer.current_epoch + 1)  # validation ends an epoch
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: PlanningModule) -> None:
+        """Without any validation result, export the final weights so ``fit`` always returns a checkpoint."""
+        if not self.path.exists():
+            self.export(trainer, pl_module, dict(pl_module.last_val_metrics), trainer.current_epoch)
+
+
+def _plain(cfg: Union[DictConfig, Mapping[str, Any]]) -> Dict[str, Any]:
+    return OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+
+
+def optim_config(cfg: Mapping[str, Any]) -> OptimConfig:
+    """:param cfg: the training config (``optimizer`` and ``scheduler`` nodes). :return: the settings."""
+    opt, sch = cfg["optimizer"], cfg["scheduler"]
+    return OptimConfig(
+        lr=float(opt["lr"]),
+        weight_decay=float(opt["weight_decay"]),
+        betas=tuple(float(b) for b in opt["betas"]),
+        scheduler=str(sch["name"]),
+        warmup_steps=int(sch["warmup_steps"]),
+        min_lr_ratio=float(sch["min_lr_ratio"]),
+        step_size=int(sch["step_size"]),
+        gamma=float(sch["gamma"]),
+    )
+
+
+def perturbation_from_config(aug: Mapping[str, Any]) -> Optional[StatePerturbation]:
+    """:param aug: the ``augmentation`` node. :return: the transform, or None when disabled."""
+    if not aug.get("enabled", False):
+        return None
+    fields = {k: v for k, v in aug.items() if k != "enabled"}
+    return StatePerturbation(**fields)
+
+
+def make_loaders(cfg: Mapping[str, Any], collate: Collate):
+    """Datasets and loaders for training and validation.
+
+    :param cfg: the training config (``data``, ``augmentation``, ``trainer``, ``seed``).
+    :param collate: batch collation.
+    :return: (train loader, val loader or None, data summary dict).
+    """
+    data, seed = cfg["data"], int(cfg["seed"])
+    reader = CacheReader(Path(data["cache_dir"]), FEATURE_SPEC_VERSION)
+    batch_size = int(cfg["trainer"]["batch_size"])
+    if batch_size < 1:
+        raise TrainingConfigError(f"trainer.batch_size must be >= 1, got {batch_size}")
+    summary: Dict[str, object] = {"train_" + k: v for k, v in reader.summary().items()}
+    if data.get("val_cache_dir"):
+        val_reader: Optional[CacheReader] = CacheReader(Path(data["val_cache_dir"]), FEATURE_SPEC_VERSION)
+        train_shards: Optional[List[int]] = None
+        val_shards: Optional[List[int]] = None
+        summary.update({"val_" + k: v for k, v in val_reader.summary().items()})
+    else:
+        train_shards, val_shards = split_shards(reader.num_shards, float(data["val_fraction"]), seed)
+        val_reader = reader if val_shards else None
+        summary["val_shards"] = val_shards
+    transform = perturbation_from_config(cfg.get("augmentation", {}))
+    in_memory = int(data.get("shards_in_memory", 8))
+    train_set = ShardedDataset(reader, train_shards, in_memory, transform, seed)
+    summary["train_samples_used"] = len(train_set)
+    sampler = ShardGroupedSampler(train_set.shard_sizes, seed, True, int(data.get("shuffle_window_shards", 4)), True)
+    workers = int(data.get("num_workers", 0))
+    train_loader = DataLoader(train_set, batch_size, sampler=sampler, collate_fn=collate, num_workers=workers)
+    val_loader = None
+    if val_reader is not None:
+        val_set = ShardedDataset(val_reader, val_shards, in_memory)
+        summary["val_samples_used"] = len(val_set)
+        val_sampler = ShardGroupedSampler(val_set.shard_sizes, seed, False, with_epoch=False)
+        val_loader = DataLoader(val_set, batch_size, sampler=val_sampler, collate_fn=collate, num_workers=workers)
+    summary["augmentation"] = str(transform) if transform is not None else "off"
+    return train_loader, val_loader, summary
+
+
+def _resume_path(cfg: Mapping[str, Any], out: Path) -> Optional[str]:
+    resume = cfg.get("resume")
+    if resume is None or resume is False or str(resume).lower() in ("null", "none", "false"):
+        return None
+    if str(resume) == "auto":
+        last = out / RESUME_DIR / LAST_CKPT
+        return str(last) if last.exists() else None
+    path = Path(str(resume))
+    if not path.is_file():
+        raise TrainingConfigError(f"resume: checkpoint {path} does not exist")
+    return str(path)
+
+
+def fit(
+    cfg: Union[DictConfig, Mapping[str, Any]],
+    components: Optional[TrainingComponents] = None,
+    callbacks: Sequence[Callback] = (),
+) -> Path:
+    """Train and export the best checkpoint.
+
+    :param cfg: the composed training config (see ``config/training/default.yaml``).
+    :param components: model-specific pieces; default BeTopNet's (:mod:`betop_planner.training.wiring`).
+    :param callbacks: extra Lightning callbacks (progress reporting, early stop, ...).
+    :return: path of the exported best checkpoint (its model card lies beside it).
+    """
+    cfg = _plain(cfg)
+    if components is None:
+        from betop_planner.training.wiring import betop_components
+
+        components = betop_components(cfg)
+    out = Path(cfg["output_dir"])
+    out.mkdir(parents=True, exist_ok=True)
+    tr = cfg["trainer"]
+    if tr.get("num_threads"):
+        torch.set_num_threads(int(tr["num_threads"]))
+    L.seed_everything(int(cfg["seed"]), workers=True, verbose=False)
+    train_loader, val_loader, summary = make_loaders(cfg, components.collate)
+    model = components.model_factory(dict(components.model_config))
+    module = PlanningModule(
+        model,
+        components.loss_fn,
+        components.extractor,
+        optim_config(cfg),
+        int(cfg["metrics"]["fde_step"]),
+        float(cfg["metrics"]["miss_threshold"]),
+    )
+    command = cfg.get("command") or " ".join([Path(sys.executable).name] + sys.argv)
+    exporter = BestCheckpointExporter(
+        out / str(cfg["checkpoint"]["name"]),
+        components.model_config,
+        summary,
+        str(cfg["checkpoint"]["monitor"]),
+        str(cfg["checkpoint"]["mode"]),
+        command,
+    )
+    resume_state = ModelCheckpoint(
+        dirpath=str(out / RESUME_DIR),
+        save_last=True,
+        save_top_k=0,
+        every_n_train_steps=int(tr["every_n_train_steps"]) if tr.get("every_n_train_steps") else None,
+    )
+    loggers: List[Any] = [CSVLogger(save_dir=str(out), name="logs")]
+    if cfg.get("logging", {}).get("tensorboard"):
+        try:
+            from lightning.pytorch.loggers import TensorBoardLogger
+
+            loggers.append(TensorBoardLogger(save_dir=str(out), name="tb"))
+        except ImportError as exc:  # optional dependency: keep training with the CSV log
+            logger.warning("TensorBoard logging requested but unavailable (%s); logging to CSV only", exc)
+    trainer = L.Trainer(
+        max_epochs=int(tr["max_epochs"]),
+        accelerator=str(tr["accelerator"]),
+        devices=tr["devices"],
+        precision=tr["precision"],
+        gradient_clip_val=float(tr["grad_clip"]) if tr.get("grad_clip") else None,
+        gradient_clip_algorithm="norm",
+        deterministic=bool(tr["deterministic"]),
+        log_every_n_steps=int(tr["log_every_n_steps"]),
+        limit_train_batches=tr.get("limit_train_batches"),
+        limit_val_batches=tr.get("limit_val_batches"),
+        callbacks=[exporter, resume_state, *callbacks],
+        logger=loggers,
+        default_root_dir=str(out),
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        use_distributed_sampler=False,
+    )
+    trainer.fit(module, train_loader, val_loader, ckpt_path=_resume_path(cfg, out))
+    return exporter.path
+
+
+def evaluate(
+    checkpoint: Path,
+    cache: Path,
+    components: Optional[TrainingComponents] = None,
+    batch_size: int = 32,
+    fde_step: int = -1,
+    miss_threshold: float = 2.0,
+    shards: Optional[Sequence[int]] = None,
+) -> Dict[str, float]:
+    """Open-loop metrics of a checkpoint over a cache.
+
+    :param checkpoint: our checkpoint file (loaded strictly).
+    :param cache: cache directory.
+    :param components: model factory / collate / extractor; default BeTopNet's.
+    :param batch_size: samples per forward pass.
+    :param fde_step: FDE / miss evaluation step.
+    :param miss_threshold: [m] miss distance.
+    :param shards: shard positions to evaluate (default all).
+    :return: metric name -> value (keys as in :class:`MetricAccumulator`, plus ``num_samples``).
+    """
+    if components is None:
+        from betop_planner.training.wiring import betop_components
+
+        components = betop_components({})
+    loaded = load_checkpoint(Path(checkpoint), components.model_factory, FEATURE_SPEC_VERSION)
+    reader = CacheReader(Path(cache), FEATURE_SPEC_VERSION)
+    dataset = ShardedDataset(reader, shards)
+    sampler = ShardGroupedSampler(dataset.shard_sizes, shuffle=False, with_epoch=False)
+    loader = DataLoader(dataset, batch_size, sampler=sampler, collate_fn=components.collate)
+    acc = MetricAccumulator(fde_step, miss_threshold)
+    model = loaded.model
+    with torch.no_grad():
+        for batch in loader:
+            acc.update(components.extractor(model(batch), batch))
+    metrics = acc.compute()
+    metrics["num_samples"] = float(len(dataset))
+    return metrics
+
+
+def main(argv: Optional[Sequence[str]] = None) -> Path:
+    """``python -m betop_planner.training.trainer [hydra overrides]``: build the cache if asked, then fit.
+
+    :param argv: overrides (default ``sys.argv[1:]``).
+    :return: the best checkpoint.
+    """
+    from betop_planner.cli import compose
+
+    overrides = list(sys.argv[1:] if argv is None else argv)
+    cfg = _plain(compose("training/default", overrides))
+    if not cfg.get("command"):
+        cfg["command"] = "python -m betop_planner.training.trainer " + " ".join(overrides)
+    build = cfg["data"]["build"]
+    if build.get("suite") or build.get("scenarios"):  # resumable: a finished cache is only re-checked
+        from betop_planner.training.wiring import build_cache_from_config
+
+        build_cache_from_config(cfg)
+    best = fit(cfg)
+    print(f"best checkpoint: {best}")
+    return best
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,69 @@
+"""End-to-end: the ``betop`` command over a few synthetic scenarios, and what its numbers mean."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from betop_planner.cli import main
+from betop_planner.metrics import closed_loop_metrics
+from betop_planner.planners.registry import build_planner
+from betop_planner.scenarios import generate
+from betop_planner.sim.engine import simulate
+
+
+def _read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.slow
+def test_simulate_writes_results_and_reruns_identically(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["simulate", "planner=constant_velocity", "scenarios=stop_and_go:10000,cut_in:10000", "workers=1", f"output_dir={out}"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "stop_and_go" in printed and "ALL" in printed
+    rows = _read_csv(out / "scenario_metrics.csv")
+    assert [r["scenario"] for r in rows] == ["stop_and_go/10000", "cut_in/10000"]
+    summary = json.loads((out / "metrics_summary.json").read_text())
+    assert summary["aggregate"]["num_scenarios"] == 2
+    assert 0.0 <= summary["aggregate"]["score"] <= 1.0
+    # a fresh run (no resume) gives the same numbers: the whole chain is deterministic
+    fresh = tmp_path / "fresh"
+    assert main(args[:-1] + [f"output_dir={fresh}", "resume=false"]) == 0
+    again = _read_csv(fresh / "scenario_metrics.csv")
+    strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("latency")} for r in rs]  # noqa: E731
+    assert strip(again) == strip(rows)
+
+
+def test_bad_scenario_spec_is_a_clear_error(tmp_path, capsys):
+    assert main(["simulate", "scenarios=no_such_type:1", f"output_dir={tmp_path}"]) == 2
+    err = capsys.readouterr().err
+    assert "no_such_type" in err and "cut_in" in err  # names the bad type and the valid ones
+    assert main(["simulate", "challenge=nope", "scenarios=cut_in:1", f"output_dir={tmp_path}"]) == 2
+    assert "unknown challenge" in capsys.readouterr().err
+
+
+def test_config_composes_with_overrides(capsys):
+    assert main(["simulate", "--cfg", "planner=log_replay", "suite=mini"]) == 0
+    printed = capsys.readouterr().out
+    assert "name: log_replay" in printed and "suite: mini" in printed
+
+
+@pytest.mark.slow
+def test_expert_beats_constant_velocity_which_collides_or_stalls():
+    """The scenarios are interactive enough that a blind constant-velocity plan fails some of them."""
+    specs = [("stop_and_go", 10000), ("cyclist_alongside", 10000), ("signalized_intersection", 10000), ("cut_in", 10000)]
+    expert, cv, failures = [], [], 0
+    for t, s in specs:
+        log = generate(t, s)
+        e = closed_loop_metrics(simulate(log, build_planner("log_replay"), "cls_nr"))
+        c = closed_loop_metrics(simulate(log, build_planner("constant_velocity"), "cls_nr"))
+        expert.append(e["score"])
+        cv.append(c["score"])
+        failed = min(c["no_ego_at_fault_collisions"], c["drivable_area_compliance"], c["ego_is_making_progress"]) < 1.0
+        failures += int(failed)
+    assert failures >= 2, f"constant velocity failed only {failures} of {len(specs)} interactive scenarios"
+    assert np.mean(expert) > np.mean(cv) + 0.3, (expert, cv)

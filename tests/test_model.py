@@ -1,0 +1,225 @@
+"""BeTopNet model: shapes, padding invariance, empty inputs, topology-guided attention, errors."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from betop_planner.model import BeTopNet, InputError, ModelConfig, ModelConfigError
+from betop_planner.model.decoder import TopoAttention, relative_attributes
+from betop_planner.model.encoder import PointNetEncoder, masked_max, pack_valid_tokens
+from model_fixtures import pad_batch, random_batch
+
+torch.set_num_threads(1)
+
+SMALL = ModelConfig(
+    d_model=32, num_heads=2, ffn_dim=64, num_encoder_layers=1, num_decoder_layers=2,
+    map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, dropout=0.0,
+)
+
+
+def _model(config: ModelConfig = SMALL, seed: int = 0) -> BeTopNet:
+    torch.manual_seed(seed)
+    return BeTopNet(config).eval()
+
+
+@pytest.mark.parametrize("batch_size", [1, 8])
+def test_output_shapes_paper_config(batch_size: int) -> None:
+    cfg = ModelConfig()
+    model = _model(cfg)
+    a, p = 7, 10
+    batch = random_batch(batch_size, a, p, seed=batch_size)
+    with torch.no_grad():
+        out = model(batch, all_layers=True)
+    b, m, mj, t, tb = batch_size, cfg.num_modes, cfg.num_branches, cfg.num_future, cfg.branch_steps
+    expected = {
+        "agent_traj": (b, a, m, t, 6), "agent_logits": (b, a, m), "topo_agent_logits": (b, a, m, a),
+        "topo_map_logits": (b, a, m, p), "topo_index": (b, a, m, min(cfg.topo_top_k, a)),
+        "trunk": (b, m, tb, 6), "branch": (b, m, mj, t - tb, 6), "plan": (b, m * mj, t, 6),
+        "trunk_logits": (b, m), "branch_logits": (b, m, mj), "plan_log_probs": (b, m * mj),
+    }
+    assert len(out["layers"]) == cfg.num_decoder_layers
+    for layer in out["layers"] + [out]:
+        for key, shape in expected.items():
+            assert tuple(layer[key].shape) == shape, key
+            assert torch.isfinite(layer[key]).all(), key
+    # Plan m*MJ + j = trunk m followed by branch (m, j); plan probabilities are normalised.
+    plan = out["plan"].reshape(b, m, mj, t, 6)
+    assert torch.equal(plan[:, :, :, :tb], out["trunk"].unsqueeze(2).expand(-1, -1, mj, -1, -1))
+    assert torch.equal(plan[:, :, :, tb:], out["branch"])
+    assert torch.allclose(out["plan_log_probs"].logsumexp(-1), torch.zeros(b), atol=1e-5)
+    # GMM bounds.
+    assert (out["plan"][..., 4].abs() < 1.0).all()
+
+
+def test_padding_changes_no_output() -> None:
+    model = _model(SMALL)
+    batch = random_batch(3, 6, 8, seed=1)
+    padded = pad_batch(batch, extra_agents=5, extra_polylines=7)
+    with torch.no_grad():
+        ref = model(batch, all_layers=True)
+        out = model(padded, all_layers=True)
+    a, p = 6, 8
+    av, mv = ref["agent_valid"], ref["map_valid"]
+    for r, o in zip(ref["layers"], out["layers"]):
+        for key in ("plan", "plan_log_probs", "trunk", "branch"):
+            torch.testing.assert_close(o[key], r[key], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(o["agent_traj"][:, :a][av], r["agent_traj"][av], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(o["agent_logits"][:, :a][av], r["agent_logits"][av], atol=1e-5, rtol=1e-5)
+        pair = av[:, :, None, None] & av[:, None, None, :]
+        torch.testing.assert_close(
+            o["topo_agent_logits"][:, :a, :, :a].masked_select(pair), r["topo_agent_logits"].masked_select(pair),
+            atol=1e-5, rtol=1e-5,
+        )
+        amap = av[:, :, None, None] & mv[:, None, None, :]
+        torch.testing.assert_close(
+            o["topo_map_logits"][:, :a, :, :p].masked_select(amap), r["topo_map_logits"].masked_select(amap),
+            atol=1e-5, rtol=1e-5,
+        )
+
+
+def test_padded_slots_carry_no_information() -> None:
+    """Garbage in padded slots (and in masked history steps) must not leak into valid outputs."""
+    model = _model(SMALL)
+    batch = random_batch(2, 6, 8, seed=2, valid_agents=4, valid_polylines=5)
+    noisy = {k: v.clone() for k, v in batch.items()}
+    noisy["agent_history"][~batch["agent_history_mask"]] = float("nan")
+    noisy["map_points"][~batch["map_points_mask"]] = float("nan")
+    with torch.no_grad():
+        ref, out = model(batch), model(noisy)
+    torch.testing.assert_close(out["plan"], ref["plan"], atol=1e-5, rtol=1e-5)
+
+
+def test_empty_map_and_ego_only() -> None:
+    model = _model(SMALL)
+    for a, p in ((1, 0), (1, 4), (5, 0)):
+        batch = random_batch(2, a, p, seed=3)
+        with torch.no_grad():
+            out = model(batch)
+        assert out["topo_map_logits"].shape[-1] == p
+        assert torch.isfinite(out["plan"]).all() and torch.isfinite(out["agent_traj"]).all()
+    # A sample with no valid polyline next to one with polylines.
+    batch = random_batch(2, 4, 6, seed=4)
+    batch["map_mask"][1] = False
+    with torch.no_grad():
+        out = model(batch)
+    assert torch.isfinite(out["plan"]).all()
+
+
+def test_inference_skips_only_unread_intermediate_outputs() -> None:
+    model = _model(SMALL)
+    batch = random_batch(2, 5, 6, seed=5)
+    with torch.no_grad():
+        lean, full = model(batch), model(batch, all_layers=True)
+    assert set(lean["layers"][0]) == {"agent_traj", "topo_agent_logits", "topo_index"}
+    for key in ("plan", "plan_log_probs", "agent_traj", "topo_map_logits"):
+        torch.testing.assert_close(lean[key], full[key])
+
+
+def test_topology_guided_attention_is_local() -> None:
+    """A query's context depends on the top-K agents of its own topology row and on nothing else."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(d_model=16, num_heads=2, topo_top_k=2, dropout=0.0)
+    attn = TopoAttention(cfg).eval()
+    b, a, m, d = 1, 5, 2, 16
+    queries = torch.randn(b, a, m, d)
+    tokens = torch.randn(b, a, d)
+    relation = torch.randn(b, a, a, d)
+    valid = torch.ones(b, a, dtype=torch.bool)
+    logits = torch.zeros(b, a, m, a)
+    logits[0, 0, 0] = torch.tensor([0.0, 5.0, 4.0, -3.0, -4.0])  # query (0, 0) attends to agents 1, 2
+    logits[0, 0, 1] = torch.tensor([0.0, -5.0, -4.0, 3.0, 4.0])  # query (0, 1) attends to agents 3, 4
+    with torch.no_grad():
+        ref, index = attn(queries, tokens, relation, logits, valid)
+        assert set(index[0, 0, 0].tolist()) == {1, 2} and set(index[0, 0, 1].tolist()) == {3, 4}
+        changed = tokens.clone()
+        changed[0, 3] += 10.0
+        out, _ = attn(queries, changed, relation, logits, valid)
+    torch.testing.assert_close(out[0, 0, 0], ref[0, 0, 0])
+    assert (out[0, 0, 1] - ref[0, 0, 1]).abs().max() > 1e-3
+    # An invalid agent is never attended, even with the highest logit; K clips to A.
+    valid[0, 1] = False
+    with torch.no_grad():
+        _, index = attn(queries, tokens, relation, logits, valid)
+    assert 1 not in index[0, 0, 0].tolist()
+    cfg_big_k = ModelConfig(d_model=16, num_heads=2, topo_top_k=32, dropout=0.0)
+    _, index = TopoAttention(cfg_big_k)(queries, tokens, relation, logits, valid)
+    assert index.shape[-1] == a
+
+
+def test_relative_attributes_known_case_and_invariance() -> None:
+    pose = torch.tensor([[[0.0, 0.0, 1.0, 0.0], [10.0, 0.0, 0.0, 1.0]]])  # j east of i, facing north
+    rel = relative_attributes(pose)
+    expected = torch.tensor([10.0 / 50.0, 0.0, math.log1p(10.0), 0.0, 1.0, 1.0, 0.0])
+    torch.testing.assert_close(rel[0, 0, 1], expected, atol=1e-5, rtol=1e-5)
+    # j faces north, so i (10 m west of j) lies 10 m to j's left (+y) and faces -90 deg relative.
+    torch.testing.assert_close(rel[0, 1, 0, :2], torch.tensor([0.0, 10.0 / 50.0]), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(rel[0, 1, 0, 3:5], torch.tensor([0.0, -1.0]), atol=1e-5, rtol=1e-5)
+    # Rigid motion of the whole scene changes nothing.
+    g = torch.Generator().manual_seed(0)
+    xy = torch.randn(1, 6, 2, generator=g) * 20
+    h = torch.rand(1, 6, generator=g) * 6.28
+    theta, shift = 0.7, torch.tensor([3.0, -8.0])
+    c, s = math.cos(theta), math.sin(theta)
+    xy2 = torch.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1) + shift
+    make = lambda p, hh: torch.cat([p, hh.cos().unsqueeze(-1), hh.sin().unsqueeze(-1)], -1)  # noqa: E731
+    torch.testing.assert_close(relative_attributes(make(xy2, h + theta)), relative_attributes(make(xy, h)),
+                               atol=1e-4, rtol=1e-4)
+
+
+def test_pointnet_masking_and_permutation() -> None:
+    torch.manual_seed(0)
+    net = PointNetEncoder(3, 8, 8).eval()
+    points = torch.randn(3, 5, 3)
+    mask = torch.tensor([[1, 1, 1, 0, 0], [0, 0, 0, 0, 0], [1, 1, 1, 1, 1]], dtype=torch.bool)
+    out = net(points, mask)
+    assert torch.equal(out[1], torch.zeros(8))
+    perm = torch.tensor([2, 0, 1, 4, 3])
+    out_perm = net(points[:, perm], mask[:, perm])
+    torch.testing.assert_close(out_perm, out)
+    changed = points.clone()
+    changed[0, 3:] = 100.0
+    torch.testing.assert_close(net(changed, mask)[0], out[0])
+    values = torch.tensor([[[1.0], [5.0], [3.0]]])
+    assert masked_max(values, torch.tensor([[True, False, True]]), dim=1).item() == 3.0
+
+
+def test_pack_valid_tokens() -> None:
+    mask = torch.tensor([[False, True, False, True], [True, False, False, False]])
+    index, valid = pack_valid_tokens(mask)
+    assert index.shape == (2, 2)
+    assert index[0].tolist() == [1, 3] and index[1, 0].item() == 0
+    assert valid.tolist() == [[True, True], [True, False]]
+
+
+def test_bad_inputs_raise_clear_errors() -> None:
+    model = _model(SMALL)
+    batch = random_batch(1, 3, 2)
+    missing = {k: v for k, v in batch.items() if k != "map_type"}
+    with pytest.raises(InputError, match="map_type"):
+        model(missing)
+    wrong = dict(batch, agent_history=batch["agent_history"][..., :5])
+    with pytest.raises(InputError, match="agent_history"):
+        model(wrong)
+    bad_mask = dict(batch, map_mask=batch["map_mask"].float())
+    with pytest.raises(InputError, match="map_mask"):
+        model(bad_mask)
+    shape = dict(batch, map_speed_limit=batch["map_speed_limit"][:, :1])
+    with pytest.raises(InputError, match="map_speed_limit"):
+        model(shape)
+    no_ego = {k: v.clone() for k, v in batch.items()}
+    no_ego["agent_history_mask"][0, 0, -1] = False
+    with pytest.raises(InputError, match="ego"):
+        model(no_ego)
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ModelConfigError, match="num_heads"):
+        ModelConfig(d_model=100, num_heads=8)
+    with pytest.raises(ModelConfigError, match="branch_steps"):
+        ModelConfig(branch_steps=80)
+    with pytest.raises(ModelConfigError, match="topo_top_k"):
+        ModelConfig(topo_top_k=0)
+    assert ModelConfig().num_plans == 36

@@ -1,0 +1,218 @@
+"""Trainer: schedule, fit -> checkpoint -> evaluate, determinism, resume (stand-in model); slow end-to-end with BeTopNet."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from lightning.pytorch.callbacks import Callback
+from training_fixtures import TINY_CONFIG, FakeBuilder, fake_log_factory, tiny_extractor, tiny_factory, tiny_loss
+
+from betop_planner.cli import compose
+from betop_planner.training.cache import CacheConfig, build_cache
+from betop_planner.training.checkpoint import load_checkpoint, model_card_path
+from betop_planner.training.dataset import stack_collate
+from betop_planner.training.trainer import (
+    OptimConfig,
+    TrainingComponents,
+    TrainingConfigError,
+    evaluate,
+    fit,
+    lr_factor,
+)
+
+COMPONENTS = TrainingComponents(tiny_factory, dict(TINY_CONFIG), tiny_loss, tiny_extractor, stack_collate)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("cache")
+    scenarios = [("cut_in", s) for s in range(10)]
+    build_cache(root, scenarios, fake_log_factory, FakeBuilder(), CacheConfig(sample_every=3, scenarios_per_shard=2))
+    return root  # 5 shards x 20 samples
+
+
+def _cfg(cache: Path, out: Path, *extra: str):
+    return compose(
+        "training/default",
+        [
+            f"data.cache_dir={cache}",
+            f"output_dir={out}",
+            "data.val_fraction=0.2",
+            "trainer.max_epochs=2",
+            "trainer.batch_size=8",
+            "trainer.every_n_train_steps=null",
+            "scheduler.warmup_steps=3",
+            "optimizer.lr=3e-3",
+            "command=pytest",
+            "trainer.num_threads=1",
+            *extra,
+        ],
+    )
+
+
+def _last_weights(out: Path):
+    return torch.load(out / "lightning" / "last.ckpt", map_location="cpu", weights_only=False)["state_dict"]
+
+
+def test_lr_schedule_warmup_then_decay():
+    cosine = OptimConfig(lr=1e-4, warmup_steps=10, min_lr_ratio=0.1)
+    assert lr_factor(0, 110, cosine) == pytest.approx(0.1)
+    assert lr_factor(9, 110, cosine) == pytest.approx(1.0)
+    assert lr_factor(10, 110, cosine) == pytest.approx(1.0)
+    assert lr_factor(60, 110, cosine) == pytest.approx(0.1 + 0.9 * 0.5)
+    assert lr_factor(110, 110, cosine) == pytest.approx(0.1)
+    assert lr_factor(500, 110, cosine) == pytest.approx(0.1)
+    step = OptimConfig(scheduler="step", warmup_steps=0, step_size=5, gamma=0.5)
+    assert [lr_factor(s, 100, step) for s in (0, 4, 5, 12)] == [1.0, 1.0, 0.5, 0.25]
+    assert lr_factor(50, 100, OptimConfig(scheduler="constant", warmup_steps=4)) == 1.0
+    with pytest.raises(TrainingConfigError, match="scheduler.name"):
+        OptimConfig(scheduler="linear")
+    defaults = compose("training/default", [])
+    assert defaults.optimizer.lr == pytest.approx(1e-4) and defaults.trainer.grad_clip == 5.0
+
+
+def test_without_validation_the_final_weights_are_exported(cache, tmp_path):
+    best = fit(_cfg(cache, tmp_path / "noval", "data.val_fraction=0.0", "trainer.max_epochs=1",
+                    "trainer.limit_train_batches=2"), COMPONENTS)
+    loaded = load_checkpoint(best, tiny_factory)
+    assert loaded.metrics == {} and loaded.training["epochs"] == 1 and loaded.training["global_step"] == 2
+    assert "val_samples_used" not in loaded.data_summary
+
+
+class _StopAfterFirstEpoch(Callback):
+    """Ends the run after epoch 0 like an interruption would (the schedule still spans 2 epochs)."""
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        trainer.should_stop = True
+
+
+@pytest.fixture(scope="module")
+def full_run(cache, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("full")
+    fit(_cfg(cache, out, "augmentation.enabled=true"), COMPONENTS)
+    return out
+
+
+def test_fit_exports_checkpoint_card_logs_and_evaluate_agrees(cache, full_run):
+    best = full_run / "best.pt"
+    assert model_card_path(best).exists()
+    loaded = load_checkpoint(best, tiny_factory)
+    assert loaded.data_summary["train_samples_used"] == 80 and loaded.data_summary["val_samples_used"] == 20
+    assert loaded.training["command"] == "pytest" and "CPUs" in loaded.training["hardware"]
+    assert loaded.training["epochs"] in (1, 2) and loaded.training["duration_s"] > 0
+    recorded = loaded.metrics
+    for key in ("val/ego_minADE", "val/ego_minFDE", "val/ego_miss_rate", "val/agent_minADE", "val/topo_accuracy", "val/topo_auc"):
+        assert np.isfinite(recorded[key])
+    # the same checkpoint re-evaluated on the validation shards gives the recorded numbers
+    val_shards = loaded.data_summary["val_shards"]
+    metrics = evaluate(best, cache, COMPONENTS, batch_size=7, shards=val_shards)
+    assert metrics["num_samples"] == 20
+    assert metrics["ego_minADE"] == pytest.approx(recorded["val/ego_minADE"], rel=1e-5)
+    assert metrics["topo_auc"] == pytest.approx(recorded["val/topo_auc"], rel=1e-5)
+    rows = list(csv.DictReader(open(next((full_run / "logs").rglob("metrics.csv")))))
+    val_rows = [r for r in rows if r.get("val/ego_minADE")]
+    assert len(val_rows) == 2  # validated every epoch
+    train_losses = [float(r["train/total_epoch"]) for r in rows if r.get("train/total_epoch")]
+    assert train_losses[-1] < train_losses[0]
+    assert "| val/ego_minADE |" in model_card_path(best).read_text()
+
+
+def test_interrupted_run_resumes_to_the_same_weights_and_seed_matters(cache, full_run, tmp_path):
+    cut = tmp_path / "cut"
+    fit(_cfg(cache, cut, "augmentation.enabled=true"), COMPONENTS, callbacks=[_StopAfterFirstEpoch()])
+    assert torch.load(cut / "lightning" / "last.ckpt", weights_only=False)["global_step"] == 10  # 80 / 8
+    first_epoch = _last_weights(cut)
+    fit(_cfg(cache, cut, "augmentation.enabled=true"), COMPONENTS)  # resume=auto picks up last.ckpt
+    full, resumed = _last_weights(full_run), _last_weights(cut)
+    assert sorted(full) == sorted(resumed)
+    for k in full:
+        torch.testing.assert_close(full[k], resumed[k], rtol=0, atol=0)
+    other = tmp_path / "other_seed"
+    fit(_cfg(cache, other, "augmentation.enabled=true", "seed=5"), COMPONENTS, callbacks=[_StopAfterFirstEpoch()])
+    assert any(not torch.equal(first_epoch[k], _last_weights(other)[k]) for k in first_epoch)
+    with pytest.raises(TrainingConfigError, match="resume: checkpoint .*absent.ckpt does not exist"):
+        fit(_cfg(cache, tmp_path / "x", f"resume={tmp_path / 'absent.ckpt'}"), COMPONENTS)
+
+
+# --------------------------------------------------------------------------------------------
+# End to end with the real generator, feature builder, BeTopNet and losses
+# --------------------------------------------------------------------------------------------
+
+
+TINY_BETOP = [
+    "+model.d_model=32", "+model.num_heads=2", "+model.ffn_dim=64", "+model.num_encoder_layers=1",
+    "+model.num_decoder_layers=1", "+model.num_modes=3", "+model.num_branches=2", "+model.topo_top_k=4",
+    "+model.num_interactive=2", "+model.map_hidden_dim=16", "+model.topo_hidden_dim=16",
+    "+model.pos_frequencies=4", "+model.dropout=0.0",
+]
+# scenes where ego yields or turns, so that a constant-velocity rollout is a beatable baseline
+E2E_TYPES = ("pedestrian_crossing", "unsignalized_intersection", "unprotected_left_turn")
+
+
+def test_betop_extractor_shapes_and_masks():
+    wiring = pytest.importorskip("betop_planner.training.wiring")
+    if not wiring.real_modules_available():
+        pytest.skip(f"real pipeline modules missing: {wiring.missing_modules()}")
+    model_fixtures = pytest.importorskip("model_fixtures")
+    overrides = {k.lstrip("+").split(".")[1]: v for k, v in (o.split("=") for o in TINY_BETOP)}
+    overrides = {k: float(v) if "." in v else int(v) for k, v in overrides.items()}
+    config = wiring.model_config_dict(overrides)
+    torch.manual_seed(0)
+    model = wiring.betop_model_factory(config).eval()
+    batch = model_fixtures.random_batch(2, num_agents=5, num_polylines=6, seed=3, valid_agents=4)
+    with torch.no_grad():
+        pb = wiring.betop_extractor(model(batch), batch)
+    k = config["num_modes"] * config["num_branches"]
+    assert pb.ego_plans.shape == (2, k, 80, 2) and pb.ego_plan_scores.shape == (2, k)
+    assert pb.agent_preds.shape == (2, 4, config["num_modes"], 80, 2)
+    np.testing.assert_array_equal(pb.ego_target, batch["agent_future"][:, 0, :, :2].numpy())
+    assert pb.topo_logits.shape == pb.topo_labels.shape == pb.topo_mask.shape == (2, 5, 5)
+    assert not pb.topo_mask[:, np.arange(5), np.arange(5)].any()  # no self pairs
+    invalid = ~batch["agent_mask"].numpy()
+    assert invalid.any()
+    assert not pb.topo_mask[invalid].any() and not pb.agent_target_mask[invalid[:, 1:]].any()
+    with pytest.raises(wiring.WiringError, match=r"model: unknown field\(s\) \['d_modle'\]"):
+        wiring.model_config_dict({"d_modle": 3})
+
+
+@pytest.mark.slow
+def test_end_to_end_beats_constant_velocity(tmp_path):
+    wiring = pytest.importorskip("betop_planner.training.wiring")
+    if not wiring.real_modules_available():
+        pytest.skip(f"real pipeline modules missing: {wiring.missing_modules()}")
+    from betop_planner.training.cache import CacheReader
+    from betop_planner.training.dataset import ShardedDataset
+    from betop_planner.training.metrics import MetricAccumulator, PredictionBatch, constant_velocity_positions
+    from betop_planner.training.trainer import main
+
+    cache_dir = tmp_path / "cache"
+    scenarios = ",".join(f"{t}:0-1" for t in E2E_TYPES)
+    overrides = [
+        f"data.cache_dir={cache_dir}", f"output_dir={tmp_path / 'run'}", f"data.build.scenarios='{scenarios}'",
+        "data.build.scenarios_per_shard=1", "data.val_fraction=0.2", "+spec.num_agents=9", "+spec.num_polylines=48",
+        "trainer.max_epochs=15", "trainer.batch_size=8", "trainer.num_threads=1", "trainer.grad_clip=1.0",
+        "optimizer.lr=5e-3", "scheduler.warmup_steps=10", *TINY_BETOP,
+    ]
+    best = main(overrides)  # builds the cache with the real generator + builder, then fits BeTopNet + its losses
+    assert CacheReader(cache_dir).manifest["feature_spec"]["num_agents"] == 9
+    components = wiring.betop_components({})
+    loaded = load_checkpoint(best, components.model_factory)
+    assert loaded.model_config["d_model"] == 32 and "data.build.scenarios" in loaded.training["command"]
+    val = loaded.data_summary["val_shards"]
+    metrics = evaluate(best, cache_dir, components, shards=val)
+    assert metrics["ego_minADE"] == pytest.approx(loaded.metrics["val/ego_minADE"], rel=1e-4)
+    # constant-velocity baseline on the same validation samples
+    ds = ShardedDataset(CacheReader(cache_dir), val)
+    acc = MetricAccumulator()
+    for i in range(len(ds)):
+        s = ds[i]
+        velocity = s["agent_history"][None, 0, -1, 4:6]  # ego's present velocity in its frame
+        plan = constant_velocity_positions(velocity, s["agent_future"].shape[1])
+        acc.update(PredictionBatch(plan, s["agent_future"][None, 0, :, :2], s["agent_future_mask"][None, 0]))
+    baseline = acc.compute()["ego_minADE"]
+    assert math.isfinite(metrics["ego_minADE"]) and metrics["ego_minADE"] < baseline, (metrics, baseline)

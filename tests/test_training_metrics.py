@@ -1,0 +1,103 @@
+"""Validation metrics on hand-built cases with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from betop_planner.training.metrics import (
+    MetricAccumulator,
+    PredictionBatch,
+    constant_velocity_positions,
+    roc_auc,
+    topology_accuracy,
+    trajectory_errors,
+)
+
+
+def _line(speed: float, steps: int = 4, lateral: float = 0.0) -> np.ndarray:
+    t = np.arange(1, steps + 1, dtype=float)
+    return np.stack([speed * t, np.full(steps, lateral)], -1)  # [T, 2]
+
+
+def test_min_ade_fde_pick_the_best_mode():
+    target = _line(1.0)[None]  # [1, 4, 2]
+    pred = np.stack([_line(1.0, lateral=3.0), _line(1.5)])[None]  # mode 0 offset 3 m, mode 1 too fast
+    err = trajectory_errors(pred, target, np.ones((1, 4), bool))
+    # mode 1 errors 0.5, 1, 1.5, 2 -> ADE 1.25, FDE 2; mode 0 errors all 3
+    assert err.min_ade[0] == pytest.approx(1.25)
+    assert err.min_fde[0] == pytest.approx(2.0)
+    assert not err.miss[0]  # 2.0 is not more than 2 m
+    err_tight = trajectory_errors(pred, target, np.ones((1, 4), bool), miss_threshold=1.9)
+    assert err_tight.miss[0]
+
+
+def test_masks_and_fde_step():
+    target = np.stack([_line(1.0), _line(2.0)])  # [2, 4, 2]
+    pred = np.stack([_line(1.0), _line(2.0)])[:, None] + np.array([0.0, 1.0])  # every step 1 m off laterally
+    mask = np.array([[True, True, False, False], [False, False, False, False]])
+    err = trajectory_errors(pred, target, mask)
+    assert err.ade_valid.tolist() == [True, False]
+    assert err.min_ade[0] == pytest.approx(1.0) and np.isnan(err.min_ade[1])
+    assert err.fde_valid.tolist() == [False, False]  # the last step is masked in both
+    err = trajectory_errors(pred, target, mask, fde_step=1)
+    assert err.fde_valid.tolist() == [True, False] and err.min_fde[0] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="disagree"):
+        trajectory_errors(pred, target[:, :3], mask)
+
+
+def test_auc_and_accuracy_known_values():
+    assert roc_auc([0.1, 0.4, 0.35, 0.8], [0, 0, 1, 1]) == pytest.approx(0.75)
+    assert roc_auc([1.0, 2.0, 3.0], [0, 1, 1]) == pytest.approx(1.0)
+    assert roc_auc([3.0, 2.0, 1.0], [0, 1, 1]) == pytest.approx(0.0)
+    assert roc_auc([0.5, 0.5], [0, 1]) == pytest.approx(0.5)  # a tie counts half
+    assert np.isnan(roc_auc([0.1, 0.2], [1, 1]))
+    assert topology_accuracy([-1.0, 2.0, 0.5, -0.1], [0, 1, 0, 1]) == pytest.approx(0.5)
+
+
+def test_accumulator_means_over_samples_not_batches():
+    acc = MetricAccumulator(miss_threshold=2.0)
+    t = _line(1.0)[None]
+    ones = np.ones((1, 4), bool)
+    acc.update(PredictionBatch(t[:, None] + [0.0, 3.0], t, ones))  # ADE 3, a miss
+    two = np.concatenate([t, t])
+    acc.update(PredictionBatch(two[:, None], two, np.ones((2, 4), bool)))  # two perfect samples
+    out = acc.compute()
+    assert out["ego_minADE"] == pytest.approx(1.0)  # (3 + 0 + 0) / 3, not mean of batch means (1.5)
+    assert out["ego_miss_rate"] == pytest.approx(1 / 3)
+    acc.reset()
+    assert acc.compute() == {}
+
+
+def test_accumulator_agents_topology_and_top1():
+    b, a, m, steps = 1, 3, 2, 4
+    target = np.stack([_line(1.0), _line(2.0), _line(3.0)])[None]  # [1, 3, 4, 2]
+    preds = np.repeat(target[:, :, None], m, axis=2).copy()  # [1, 3, 2, 4, 2]
+    preds[0, 1, :, :, 1] += 4.0  # agent 1: every mode 4 m off -> a miss
+    mask = np.ones((b, a, steps), bool)
+    mask[0, 2] = False  # agent 2: an empty slot
+    plans = np.stack([_line(1.0, lateral=1.0), _line(1.0)])[None]  # best plan is the second
+    acc = MetricAccumulator()
+    acc.update(
+        PredictionBatch(
+            plans,
+            target[:, 0],
+            mask[:, 0],
+            ego_plan_scores=np.array([[0.9, 0.1]]),  # but the first is the most confident
+            agent_preds=preds[:, 1:],
+            agent_target=target[:, 1:],
+            agent_target_mask=mask[:, 1:],
+            topo_logits=np.array([[2.0, -1.0, 5.0]]),
+            topo_labels=np.array([[1.0, 1.0, 0.0]]),
+            topo_mask=np.array([[True, True, False]]),
+        )
+    )
+    out = acc.compute()
+    assert out["ego_minADE"] == pytest.approx(0.0) and out["ego_top1_ADE"] == pytest.approx(1.0)
+    assert out["agent_minADE"] == pytest.approx(4.0) and out["agent_miss_rate"] == pytest.approx(1.0)
+    assert out["topo_accuracy"] == pytest.approx(0.5) and np.isnan(out["topo_auc"])
+
+
+def test_constant_velocity_positions():
+    pos = constant_velocity_positions(np.array([[2.0, -1.0]]), 3, dt=0.5)
+    np.testing.assert_allclose(pos[0, 0], [[1.0, -0.5], [2.0, -1.0], [3.0, -1.5]])

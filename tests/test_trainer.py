@@ -148,7 +148,7 @@ TINY_BETOP = [
     "+model.d_model=32", "+model.num_heads=2", "+model.ffn_dim=64", "+model.num_encoder_layers=1",
     "+model.num_decoder_layers=1", "+model.num_modes=3", "+model.num_branches=2", "+model.topo_top_k=4",
     "+model.num_interactive=2", "+model.map_hidden_dim=16", "+model.topo_hidden_dim=16",
-    "+model.pos_frequencies=4", "+model.dropout=0.0",
+    "+model.pos_frequencies=4", "+model.dropout=0.0", "+loss.ade_weight=1.0",
 ]
 # scenes where ego yields or turns, so that a constant-velocity rollout is a beatable baseline
 E2E_TYPES = ("pedestrian_crossing", "unsignalized_intersection", "unprotected_left_turn")

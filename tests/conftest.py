@@ -1,0 +1,28 @@
+"""Test collection: the core without torch (Python 3.9 with the devkit's pins) still tests itself.
+
+CI installs torch, so nothing is skipped there; where torch is absent, the test files that need it
+are left out of collection and the session header says so.
+"""
+
+import importlib.util
+
+TORCH_TEST_FILES = [
+    "test_cache.py",
+    "test_checkpoint.py",
+    "test_features.py",
+    "test_losses.py",
+    "test_model.py",
+    "test_topology.py",
+    "test_trainer.py",
+    "test_training_metrics.py",
+]
+
+HAS_TORCH = importlib.util.find_spec("torch") is not None
+collect_ignore = [] if HAS_TORCH else list(TORCH_TEST_FILES)
+
+
+def pytest_report_header(config):
+    """:return: a header line naming what was left out, when anything was."""
+    if HAS_TORCH:
+        return None
+    return f"torch is not installed: left out {', '.join(TORCH_TEST_FILES)}"

@@ -56,11 +56,11 @@ from betop_planner.planners.baselines import (
     braking_speeds,
     straight_line_trajectory,
 )
+from betop_planner.planners.fallback import FallbackGuard
 from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
 from betop_planner.scene import Scene
 
 LEAD_NONE, LEAD_AGENT, LEAD_RED_LIGHT, LEAD_ROUTE_END = "none", "agent", "red_light", "route_end"
-MAX_RECORDED_FALLBACKS = 20  # the report keeps the first reasons; the count is always complete
 _JUNCTION_TOLERANCE = 1e-3  # [m] lane_path_centerline's rule for dropping a duplicated junction point
 _PATH_BEHIND_S = 10.0  # [m] path kept behind ego for agent projection (agents alongside / just behind)
 
@@ -251,8 +251,7 @@ class IDMPlanner(AbstractPlanner):
         self._route: Tuple[str, ...] = ()
         self._path: Optional[RoutePath] = None
         self._num_path_builds = 0
-        self._fallbacks: List[Dict[str, object]] = []
-        self._num_fallbacks = 0
+        self._guard = FallbackGuard(self._config.strict)
         self._lead_counts: Dict[str, int] = {}
 
     @property
@@ -282,8 +281,8 @@ class IDMPlanner(AbstractPlanner):
             raise MapError(f"route {list(route)} holds no lanes on map '{road_map.name}'")
         self._map, self._route, self._path = road_map, route, None
         self._timer.reset()
-        self._num_path_builds, self._num_fallbacks = 0, 0
-        self._fallbacks = []
+        self._num_path_builds = 0
+        self._guard.reset()
         self._lead_counts = {k: 0 for k in (LEAD_NONE, LEAD_AGENT, LEAD_RED_LIGHT, LEAD_ROUTE_END)}
 
     def compute_planner_trajectory(self, current_input: PlannerInput) -> Trajectory:
@@ -293,17 +292,9 @@ class IDMPlanner(AbstractPlanner):
         self._timer.start()
         scene = current_input.scene
         try:
-            trajectory = self._plan(scene)
-        except Exception as error:  # a planner must not stop the simulation; the report says why
-            if self._config.strict:
-                self._timer.stop()
-                raise
-            trajectory = self._braking(scene)
-            self._num_fallbacks += 1
-            if len(self._fallbacks) < MAX_RECORDED_FALLBACKS:
-                self._fallbacks.append({"iteration": int(current_input.iteration), "reason": f"{type(error).__name__}: {error}"})
-        self._timer.stop()
-        return trajectory
+            return self._guard.run(current_input.iteration, lambda: self._plan(scene), lambda: self._braking(scene))
+        finally:
+            self._timer.stop()
 
     def generate_planner_report(self) -> Dict[str, object]:
         """:return: step count, compute time statistics, path builds, fallbacks and first-step leader kinds."""
@@ -311,8 +302,7 @@ class IDMPlanner(AbstractPlanner):
         report.update(
             {
                 "num_path_builds": self._num_path_builds,
-                "num_fallbacks": self._num_fallbacks,
-                "fallbacks": list(self._fallbacks),
+                **self._guard.report(),
                 "lead_counts": dict(self._lead_counts),
             }
         )

@@ -44,6 +44,7 @@ from betop_planner.common.state import DT, EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.maps.map_model import MapError, RoadMap
 from betop_planner.planners.baselines import PlannerConfigError, StepTimer, braking_speeds, straight_line_trajectory
+from betop_planner.planners.fallback import FallbackGuard
 from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
 from betop_planner.planners.pdm.motion_models import ConstantVelocityMotionModel, MotionModel
 from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
@@ -59,7 +60,6 @@ from betop_planner.planners.pdm.proposals import (
 from betop_planner.planners.pdm.scorer import PDMScorer, PDMScorerConfig, PDMScores
 from betop_planner.scene import Scene
 
-MAX_RECORDED_FALLBACKS = 20
 STAGES = ("forecast", "proposals", "simulation", "scoring")
 
 
@@ -153,8 +153,7 @@ class PDMClosedPlanner(AbstractPlanner):
         self._paths: Optional[ProposalPaths] = None
         self._collided: Set[str] = set()
         self._stage_s: Dict[str, List[float]] = {k: [] for k in STAGES}
-        self._fallbacks: List[Dict[str, object]] = []
-        self._num_fallbacks = 0
+        self._guard = FallbackGuard(self._config.strict)
         self._num_brakes = 0
         self._num_path_builds = 0
         self.last_step: Optional[PDMStep] = None
@@ -189,7 +188,8 @@ class PDMClosedPlanner(AbstractPlanner):
         self._collided = set()
         self._timer.reset()
         self._stage_s = {k: [] for k in STAGES}
-        self._fallbacks, self._num_fallbacks, self._num_brakes, self._num_path_builds = [], 0, 0, 0
+        self._num_brakes, self._num_path_builds = 0, 0
+        self._guard.reset()
         self.last_step = None
 
     def compute_planner_trajectory(self, current_input: PlannerInput) -> Trajectory:
@@ -199,17 +199,9 @@ class PDMClosedPlanner(AbstractPlanner):
         self._timer.start()
         scene = current_input.scene
         try:
-            trajectory = self._plan(scene)
-        except Exception as error:  # a planner must not stop the simulation; the report says why
-            if self._config.strict:
-                self._timer.stop()
-                raise
-            trajectory = self._braking(scene)
-            self._num_fallbacks += 1
-            if len(self._fallbacks) < MAX_RECORDED_FALLBACKS:
-                self._fallbacks.append({"iteration": int(current_input.iteration), "reason": f"{type(error).__name__}: {error}"})
-        self._timer.stop()
-        return trajectory
+            return self._guard.run(current_input.iteration, lambda: self._plan(scene), lambda: self._braking(scene))
+        finally:
+            self._timer.stop()
 
     def generate_planner_report(self) -> Dict[str, object]:
         """:return: step timings (total and per stage, ms), brakes, path builds and fallbacks."""
@@ -220,8 +212,7 @@ class PDMClosedPlanner(AbstractPlanner):
             {
                 "num_emergency_brakes": self._num_brakes,
                 "num_path_builds": self._num_path_builds,
-                "num_fallbacks": self._num_fallbacks,
-                "fallbacks": list(self._fallbacks),
+                **self._guard.report(),
             }
         )
         return report

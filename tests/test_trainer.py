@@ -148,7 +148,7 @@ TINY_BETOP = [
     "+model.d_model=32", "+model.num_heads=2", "+model.ffn_dim=64", "+model.num_encoder_layers=1",
     "+model.num_decoder_layers=1", "+model.num_modes=3", "+model.num_branches=2", "+model.topo_top_k=4",
     "+model.num_interactive=2", "+model.map_hidden_dim=16", "+model.topo_hidden_dim=16",
-    "+model.pos_frequencies=4", "+model.dropout=0.0", "+loss.ade_weight=1.0",
+    "+model.pos_frequencies=4", "+model.dropout=0.0",
 ]
 # scenes where ego yields or turns, so that a constant-velocity rollout is a beatable baseline
 E2E_TYPES = ("pedestrian_crossing", "unsignalized_intersection", "unprotected_left_turn")
@@ -196,7 +196,7 @@ def test_end_to_end_beats_constant_velocity(tmp_path):
         f"data.cache_dir={cache_dir}", f"output_dir={tmp_path / 'run'}", f"data.build.scenarios='{scenarios}'",
         "data.build.scenarios_per_shard=1", "data.val_fraction=0.2", "+spec.num_agents=9", "+spec.num_polylines=48",
         "trainer.max_epochs=15", "trainer.batch_size=8", "trainer.num_threads=1", "trainer.grad_clip=1.0",
-        "optimizer.lr=5e-3", "scheduler.warmup_steps=10", *TINY_BETOP,
+        "optimizer.lr=5e-3", "scheduler.warmup_steps=10", "+loss.ade_weight=1.0", *TINY_BETOP,
     ]
     best = main(overrides)  # builds the cache with the real generator + builder, then fits BeTopNet + its losses
     assert CacheReader(cache_dir).manifest["feature_spec"]["num_agents"] == 9

@@ -28,14 +28,13 @@ from __future__ import annotations
 
 import csv
 import io
-import os
-import tempfile
 from enum import Enum
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from betop_planner.common.io import atomic_write_text
 from betop_planner.common.controller import rollout_lqr_bicycle
 from betop_planner.common.state import EgoIndex
 from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
@@ -161,15 +160,7 @@ def write_csv_atomic(rows: Sequence[Dict[str, object]], path: Union[str, Path], 
     writer.writeheader()
     for row in rows:
         writer.writerow(row)
-    fd, tmp = tempfile.mkstemp(dir=str(path.parent), prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(buf.getvalue())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(path, buf.getvalue())
     return path
 
 

@@ -14,14 +14,13 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
-import tempfile
 from collections import defaultdict
 from pathlib import Path
 from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
+from betop_planner.common.io import atomic_write_text
 from betop_planner.metrics.closed_loop import closed_loop_metrics
 from betop_planner.metrics.open_loop import open_loop_metrics
 from betop_planner.sim.history import Challenge, SimulationHistory
@@ -96,18 +95,6 @@ def aggregate(rows: List[Dict[str, object]]) -> Dict[str, float]:
     return out
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _finite_or_none(values: Dict[str, object]) -> Dict[str, object]:
     # strict JSON has no NaN / inf: a metric nobody reported becomes null
     return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in values.items()}
@@ -130,7 +117,7 @@ def write_results(rows: List[Dict[str, object]], out_dir: Path) -> Tuple[Path, P
     for r in rows:
         writer.writerow({c: r.get(c, "") for c in cols})
     csv_path, json_path = out_dir / RESULTS_CSV, out_dir / RESULTS_JSON
-    _atomic_write(csv_path, buf.getvalue())
+    atomic_write_text(csv_path, buf.getvalue())
     payload = {"aggregate": _finite_or_none(summary), "scenarios": [_finite_or_none(r) for r in rows]}
-    _atomic_write(json_path, json.dumps(payload, indent=2, default=float, allow_nan=False) + "\n")
+    atomic_write_text(json_path, json.dumps(payload, indent=2, default=float, allow_nan=False) + "\n")
     return csv_path, json_path

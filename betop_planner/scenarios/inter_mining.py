@@ -11,11 +11,10 @@ is log replay; both PDMScores are computed at the scenario's start
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
+from betop_planner.common.io import atomic_write_text
 from betop_planner.metrics.pdm_score import PDMScoreVersion, pdm_score_scenarios
 from betop_planner.planners.baselines import LogReplayPlanner
 from betop_planner.planners.constant_acceleration import ConstantAccelerationPlanner
@@ -121,12 +120,7 @@ def write_mined(
         text = yaml.safe_dump(doc, sort_keys=False)
     else:
         text = json.dumps(doc, indent=2)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=str(path.parent), prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(path, text)
 
 
 def read_mined(path: Union[str, Path]) -> List[ScenarioKey]:

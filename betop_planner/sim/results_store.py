@@ -10,11 +10,11 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Dict, List, Mapping, Optional, Union
+
+from betop_planner.common.io import atomic_write_text
 
 ROW_SUFFIX = ".json"
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
@@ -85,17 +85,7 @@ class ResultsStore:
         if "scenario_id" not in row:
             raise ResultsStoreError("a result row needs a 'scenario_id'")
         target = self.path(str(row["scenario_id"]))
-        fd, tmp = tempfile.mkstemp(prefix="." + target.stem + ".", suffix=".tmp", dir=self.out_dir)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                json.dump(json_safe(row), f, sort_keys=True, indent=1, allow_nan=False)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, target)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        atomic_write_text(target, json.dumps(json_safe(row), sort_keys=True, indent=1, allow_nan=False))
         return target
 
     def read(self, scenario_id: str, expected_hash: Optional[str] = None) -> Optional[Dict[str, object]]:

@@ -31,7 +31,6 @@ import io
 import json
 import logging
 import multiprocessing
-import os
 import zipfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -40,6 +39,7 @@ from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from betop_planner.common.io import TMP_SUFFIX, atomic_write_bytes
 from betop_planner.features.spec import FEATURE_SPEC_VERSION, FeatureSpec
 
 logger = logging.getLogger(__name__)
@@ -47,7 +47,6 @@ logger = logging.getLogger(__name__)
 CACHE_FORMAT = "betop-cache-v1"
 MANIFEST_NAME = "manifest.json"
 SHARD_PATTERN = "shard_{:05d}.npz"
-TMP_SUFFIX = ".tmp"
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed member timestamp -> byte-identical shards
 _LENGTHS_SUFFIX = ".__lengths"
 _META_SCENARIO = "__scenario_id"
@@ -171,24 +170,6 @@ def sha256_file(path: Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write a file so that readers see either the old or the complete new content.
-
-    :param path: destination.
-    :param data: content.
-    """
-    tmp = path.with_name(f"{path.name}.{os.getpid()}{TMP_SUFFIX}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 # ---------------------------------------------------------------------------------------------

@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from betop_planner.features.spec import FEATURE_SPEC_VERSION
-from betop_planner.training.cache import atomic_write_bytes  # one tmp + os.replace writer for the package
+from betop_planner.common.io import atomic_write_bytes
 
 CHECKPOINT_FORMAT = "betop-checkpoint-v1"
 _MAX_LISTED = 8  # differences named in one error message

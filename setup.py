@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from setuptools import find_packages, setup
+from setuptools import find_namespace_packages, find_packages, setup
 
 ROOT = Path(__file__).parent
 version = {}
@@ -16,7 +16,9 @@ setup(
     long_description_content_type="text/markdown",
     license="Apache-2.0",
     python_requires=">=3.9",
-    packages=find_packages(include=["betop_planner", "betop_planner.*"]),
+    # hydra_plugins/ is a namespace package (no __init__.py): Hydra discovers our SearchPathPlugin there
+    packages=find_packages(include=["betop_planner", "betop_planner.*"])
+    + find_namespace_packages(include=["hydra_plugins.*"]),
     include_package_data=True,
     package_data={"betop_planner": ["assets/*", "assets/**/*", "config/**/*.yaml"]},
     install_requires=[

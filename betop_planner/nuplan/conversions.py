@@ -1,0 +1,208 @@
+"""nuPlan objects <-> core arrays: ego states, tracked objects, traffic lights, trajectories.
+
+Conventions (both sides agree, so the conversions are exact up to float rounding):
+
+- ego: rear-axle pose, body-frame rear-axle velocity / acceleration, tyre steering angle and rate;
+- agents: box centre pose, world-frame velocity, (length, width), keyed by nuPlan's track token;
+- time: a log index ``k`` sits at ``k * DT`` seconds, ``TimePoint(k * 100_000)`` microseconds.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Iterable, List, Optional, Sequence
+
+import numpy as np
+
+from betop_planner.common.state import DT, AgentIndex, AgentType, EgoIndex, TrafficLightStatus
+from betop_planner.planners.interface import Trajectory
+from betop_planner.scene import AgentTracks
+from nuplan.common.actor_state.agent import Agent
+from nuplan.common.actor_state.ego_state import EgoState
+from nuplan.common.actor_state.oriented_box import OrientedBox
+from nuplan.common.actor_state.scene_object import SceneObjectMetadata
+from nuplan.common.actor_state.state_representation import StateSE2, StateVector2D, TimePoint
+from nuplan.common.actor_state.static_object import StaticObject
+from nuplan.common.actor_state.tracked_objects import TrackedObjects
+from nuplan.common.actor_state.tracked_objects_types import TrackedObjectType
+from nuplan.common.actor_state.vehicle_parameters import VehicleParameters, get_pacifica_parameters
+from nuplan.common.maps.maps_datatypes import TrafficLightStatusData, TrafficLightStatusType
+from nuplan.planning.simulation.observation.observation_type import DetectionsTracks
+from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory
+
+US_PER_S = 1_000_000
+STEP_US = int(round(DT * US_PER_S))
+DEFAULT_BOX_HEIGHT = 1.5  # [m] agent box height (not in the core; nothing in the simulation path reads it)
+
+#: core agent type -> nuPlan tracked object type (static obstacles become generic static objects)
+CORE_TO_NUPLAN_TYPE: Dict[int, TrackedObjectType] = {
+    int(AgentType.VEHICLE): TrackedObjectType.VEHICLE,
+    int(AgentType.PEDESTRIAN): TrackedObjectType.PEDESTRIAN,
+    int(AgentType.BICYCLE): TrackedObjectType.BICYCLE,
+    int(AgentType.STATIC): TrackedObjectType.GENERIC_OBJECT,
+}
+#: nuPlan tracked object type -> core agent type (every static kind collapses to STATIC)
+NUPLAN_TO_CORE_TYPE: Dict[TrackedObjectType, int] = {
+    TrackedObjectType.VEHICLE: int(AgentType.VEHICLE),
+    TrackedObjectType.PEDESTRIAN: int(AgentType.PEDESTRIAN),
+    TrackedObjectType.BICYCLE: int(AgentType.BICYCLE),
+    TrackedObjectType.TRAFFIC_CONE: int(AgentType.STATIC),
+    TrackedObjectType.BARRIER: int(AgentType.STATIC),
+    TrackedObjectType.CZONE_SIGN: int(AgentType.STATIC),
+    TrackedObjectType.GENERIC_OBJECT: int(AgentType.STATIC),
+}
+_DYNAMIC_TYPES = {TrackedObjectType.VEHICLE, TrackedObjectType.PEDESTRIAN, TrackedObjectType.BICYCLE}
+
+
+class ConversionError(ValueError):
+    """A nuPlan object cannot be expressed in the core's types (or the reverse)."""
+
+
+def time_point_of_index(k: int) -> TimePoint:
+    """:param k: log index. :return: its nuPlan time point."""
+    return TimePoint(int(k) * STEP_US)
+
+
+# ----------------------------------------------------------------------------------------- ego
+def ego_state_to_array(ego: EgoState) -> np.ndarray:
+    """:param ego: nuPlan ego state. :return: [EgoIndex.SIZE] core ego row."""
+    out = np.zeros(int(EgoIndex.SIZE))
+    pose = ego.rear_axle
+    vel = ego.dynamic_car_state.rear_axle_velocity_2d
+    acc = ego.dynamic_car_state.rear_axle_acceleration_2d
+    out[[EgoIndex.X, EgoIndex.Y, EgoIndex.HEADING]] = (pose.x, pose.y, pose.heading)
+    out[[EgoIndex.VX, EgoIndex.VY]] = (vel.x, vel.y)
+    out[[EgoIndex.AX, EgoIndex.AY]] = (acc.x, acc.y)
+    out[EgoIndex.STEERING] = ego.tire_steering_angle
+    out[EgoIndex.STEERING_RATE] = ego.dynamic_car_state.tire_steering_rate
+    return out
+
+
+def ego_states_to_array(egos: Iterable[EgoState]) -> np.ndarray:
+    """:param egos: ego states, oldest first. :return: [T, EgoIndex.SIZE]."""
+    rows = [ego_state_to_array(e) for e in egos]
+    if not rows:
+        raise ConversionError("no ego states to convert")
+    return np.stack(rows)
+
+
+def ego_array_to_state(
+    row: np.ndarray, time_point: TimePoint, vehicle: Optional[VehicleParameters] = None
+) -> EgoState:
+    """:param row: [EgoIndex.SIZE] core ego row. :param time_point: its time. :param vehicle: geometry (Pacifica).
+    :return: nuPlan ego state at the rear axle."""
+    row = np.asarray(row, dtype=np.float64)
+    if row.shape != (int(EgoIndex.SIZE),) or not np.isfinite(row).all():
+        raise ConversionError(f"ego row must be finite [{int(EgoIndex.SIZE)}], got shape {row.shape}")
+    return EgoState.build_from_rear_axle(
+        rear_axle_pose=StateSE2(row[EgoIndex.X], row[EgoIndex.Y], row[EgoIndex.HEADING]),
+        rear_axle_velocity_2d=StateVector2D(row[EgoIndex.VX], row[EgoIndex.VY]),
+        rear_axle_acceleration_2d=StateVector2D(row[EgoIndex.AX], row[EgoIndex.AY]),
+        tire_steering_angle=float(row[EgoIndex.STEERING]),
+        time_point=time_point,
+        vehicle_parameters=vehicle or get_pacifica_parameters(),
+        is_in_auto_mode=True,
+        tire_steering_rate=float(row[EgoIndex.STEERING_RATE]),
+    )
+
+
+# ------------------------------------------------------------------------------------ agents
+def tracks_to_tracked_objects(tracks: AgentTracks, step: int, time_point: TimePoint) -> TrackedObjects:
+    """Agents valid at one step of core tracks as nuPlan tracked objects.
+
+    :param tracks: core tracks.
+    :param step: time index into the tracks.
+    :param time_point: the step's time (metadata timestamp).
+    :return: tracked objects (Agents for dynamic types, StaticObjects otherwise).
+    """
+    objects = []
+    for n in np.nonzero(tracks.valid[:, step])[0]:
+        s = tracks.states[n, step]
+        obj_type = CORE_TO_NUPLAN_TYPE[int(tracks.types[n])]
+        box = OrientedBox(
+            StateSE2(s[AgentIndex.X], s[AgentIndex.Y], s[AgentIndex.HEADING]),
+            float(tracks.sizes[n, 0]), float(tracks.sizes[n, 1]), DEFAULT_BOX_HEIGHT,
+        )
+        token = str(tracks.ids[n])
+        meta = SceneObjectMetadata(time_point.time_us, token=f"{token}@{step}", track_id=int(n), track_token=token)
+        if obj_type in _DYNAMIC_TYPES:
+            objects.append(Agent(obj_type, box, StateVector2D(s[AgentIndex.VX], s[AgentIndex.VY]), meta))
+        else:
+            objects.append(StaticObject(obj_type, box, meta))
+    return TrackedObjects(objects)
+
+
+def observations_to_tracks(observations: Sequence[DetectionsTracks]) -> AgentTracks:
+    """Tracks over a history buffer, keyed by track token, in order of first appearance.
+
+    :param observations: one DetectionsTracks per step, oldest first.
+    :return: tracks over len(observations) steps; an agent's size is its latest box.
+    """
+    num_steps = len(observations)
+    index: Dict[str, int] = {}
+    types: List[int] = []
+    sizes: List[List[float]] = []
+    entries: List[tuple] = []
+    for t, obs in enumerate(observations):
+        if not isinstance(obs, DetectionsTracks):
+            raise ConversionError(f"observation {t} is {type(obs).__name__}, expected DetectionsTracks")
+        for obj in obs.tracked_objects.tracked_objects:
+            if obj.tracked_object_type not in NUPLAN_TO_CORE_TYPE:
+                continue  # ego and unknown types are not agents
+            token = obj.track_token
+            if token not in index:
+                index[token] = len(index)
+                types.append(NUPLAN_TO_CORE_TYPE[obj.tracked_object_type])
+                sizes.append([0.0, 0.0])
+            n = index[token]
+            sizes[n] = [obj.box.length, obj.box.width]
+            vel = obj.velocity if isinstance(obj, Agent) else None
+            c = obj.center
+            entries.append((n, t, c.x, c.y, c.heading, vel.x if vel is not None else 0.0, vel.y if vel is not None else 0.0))
+    if not index:
+        return AgentTracks.empty(num_steps)
+    states = np.zeros((len(index), num_steps, int(AgentIndex.SIZE)))  # [N, T, 5]
+    valid = np.zeros((len(index), num_steps), dtype=bool)
+    e = np.asarray(entries, dtype=np.float64)
+    ni, ti = e[:, 0].astype(int), e[:, 1].astype(int)
+    states[ni, ti] = e[:, 2:]
+    valid[ni, ti] = True
+    vel_bad = ~np.isfinite(states[..., AgentIndex.VX:]).all(-1)
+    states[..., AgentIndex.VX:][vel_bad] = 0.0  # nuPlan marks unknown velocities with NaN
+    return AgentTracks(np.array(list(index), dtype=object), np.array(types), np.array(sizes), states, valid)
+
+
+# ------------------------------------------------------------------------------ traffic lights
+def traffic_lights_to_dict(data: Iterable[TrafficLightStatusData]) -> Dict[str, TrafficLightStatus]:
+    """:param data: nuPlan traffic light records. :return: lane connector id (str) -> core status."""
+    return {str(d.lane_connector_id): TrafficLightStatus(int(d.status.value)) for d in data}
+
+
+def traffic_lights_from_dict(lights: Dict[str, TrafficLightStatus], fid_of: Dict[str, str], time_point: TimePoint) -> List[TrafficLightStatusData]:
+    """:param lights: core lane connector id -> status. :param fid_of: core id -> nuPlan fid.
+    :param time_point: timestamp. :return: nuPlan traffic light records."""
+    out = []
+    for lid, status in lights.items():
+        if lid not in fid_of:
+            raise ConversionError(f"traffic light on unknown lane connector '{lid}'")
+        out.append(TrafficLightStatusData(TrafficLightStatusType(int(status)), int(fid_of[lid]), time_point.time_us))
+    return out
+
+
+# -------------------------------------------------------------------------------- trajectories
+def trajectory_to_interpolated(
+    trajectory: Trajectory, start_time_point: TimePoint, vehicle: Optional[VehicleParameters] = None
+) -> InterpolatedTrajectory:
+    """A core trajectory as nuPlan's InterpolatedTrajectory (states[0] at ``start_time_point``).
+
+    :param trajectory: core trajectory, validated.
+    :param start_time_point: time of states[0] (the current ego state's).
+    :param vehicle: geometry.
+    :return: the trajectory.
+    """
+    trajectory.validate(min_horizon_s=0.0)
+    step_us = int(round(trajectory.dt * US_PER_S))
+    states = [
+        ego_array_to_state(row, TimePoint(start_time_point.time_us + j * step_us), vehicle)
+        for j, row in enumerate(trajectory.states)
+    ]
+    return InterpolatedTrajectory(states)

@@ -1,0 +1,453 @@
+"""nuPlan adapter: in-memory maps DB under NuPlanMap, synthetic AbstractScenario, conversions,
+the core-planner wrapper inside nuPlan's own Simulation + metric engine, and the Hydra configs.
+
+Every test skips (with the reason) when the nuPlan devkit is not importable.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import List
+
+import numpy as np
+import pytest
+
+pytest.importorskip("nuplan", reason="nuPlan devkit not installed (see docs/nuplan.md); adapter tests need it")
+pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies missing (see docs/nuplan.md)")
+
+import shapely  # noqa: E402
+from hydra import compose, initialize_config_module  # noqa: E402
+from hydra.core.global_hydra import GlobalHydra  # noqa: E402
+from hydra.utils import instantiate  # noqa: E402
+
+from betop_planner.common.state import EgoIndex  # noqa: E402
+from betop_planner.nuplan.conversions import (  # noqa: E402
+    ego_array_to_state,
+    ego_state_to_array,
+    time_point_of_index,
+    trajectory_to_interpolated,
+)
+from betop_planner.nuplan.map_api import RoadMapCache, build_road_map  # noqa: E402
+from betop_planner.nuplan.maps_db import (  # noqa: E402
+    InMemoryMapsDB,
+    MapLayers,
+    MapsDBError,
+    REQUIRED_LAYERS,
+    build_map_layers,
+    nuplan_map_from_road_map,
+)
+from betop_planner.nuplan.planners import CorePlannerAdapter  # noqa: E402
+from betop_planner.nuplan.scenario import ScenarioAdapterError, SyntheticScenario  # noqa: E402
+from betop_planner.nuplan.scenario_builder import ScenarioSelectionError, SyntheticScenarioBuilder  # noqa: E402
+from betop_planner.planners.interface import AbstractPlanner as CoreAbstractPlanner  # noqa: E402
+from betop_planner.planners.interface import Trajectory  # noqa: E402
+from betop_planner.planners.registry import available_planners, build_planner, register_planner  # noqa: E402
+from betop_planner.scenarios import generate  # noqa: E402
+from nuplan.common.actor_state.state_representation import Point2D, TimePoint  # noqa: E402
+from nuplan.common.maps.maps_datatypes import SemanticMapLayer  # noqa: E402
+from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer  # noqa: E402
+from nuplan.planning.simulation.observation.observation_type import DetectionsTracks  # noqa: E402
+from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput  # noqa: E402
+from nuplan.planning.simulation.simulation_time_controller.simulation_iteration import SimulationIteration  # noqa: E402
+
+pytestmark = pytest.mark.nuplan
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+MAP_CASES = [("cut_in", 10000), ("unprotected_left_turn", 10000), ("zipper_merge", 10000)]
+
+
+@pytest.fixture(scope="module")
+def logs():
+    """:return: (type, seed) -> generated log, shared by the tests of this module."""
+    return {ref: generate(*ref) for ref in MAP_CASES}
+
+
+def _ensure_plugin_importable() -> None:
+    """The search-path plugin is found by Hydra once ``hydra_plugins`` is on sys.path (installed or repo root)."""
+    try:
+        importlib.import_module("hydra_plugins.betop_planner_searchpath.betop_planner_searchpath")
+    except ImportError:
+        sys.path.insert(0, str(REPO_ROOT))
+
+
+def _compose(overrides: List[str]):
+    _ensure_plugin_importable()
+    GlobalHydra.instance().clear()
+    initialize_config_module("nuplan.planning.script.config.simulation", version_base=None)
+    try:
+        return compose("default_simulation", overrides=overrides)
+    finally:
+        GlobalHydra.instance().clear()
+
+
+# ------------------------------------------------------------------------------------ maps DB
+@pytest.mark.parametrize("ref", MAP_CASES)
+def test_drivable_area_matches_road_map(logs, ref) -> None:
+    """NuPlanMap.is_in_layer(DRIVABLE_AREA) agrees with RoadMap.is_in_drivable_area away from edges."""
+    road_map = logs[ref].map
+    nmap, _ = nuplan_map_from_road_map(road_map)
+    x0, y0, x1, y1 = road_map.drivable_area.bounds
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([x0 - 5, y0 - 5], [x1 + 5, y1 + 5], size=(300, 2))
+    edge = shapely.distance(road_map.drivable_area.boundary, shapely.points(pts))
+    pts = pts[edge > 0.1]  # points on the edge are decided by float noise
+    core = road_map.is_in_drivable_area(pts)
+    ours = np.array([nmap.is_in_layer(Point2D(*p), SemanticMapLayer.DRIVABLE_AREA) for p in pts])
+    assert core.any() and (~core).any()
+    np.testing.assert_array_equal(ours, core)
+
+
+@pytest.mark.parametrize("ref", MAP_CASES)
+def test_lane_queries_match_road_map(logs, ref) -> None:
+    """get_one_map_object / get_proximal_map_objects / lane graph agree with the core map."""
+    road_map = logs[ref].map
+    nmap, layers = nuplan_map_from_road_map(road_map)
+    for lane in road_map.lanes.values():
+        mid = lane.centerline[len(lane.centerline) // 3]  # inside the lane, away from a bridged tail
+        layer = SemanticMapLayer.LANE_CONNECTOR if lane.is_connector else SemanticMapLayer.LANE
+        found = {o.id for o in nmap.get_all_map_objects(Point2D(*mid), layer)}
+        assert layers.fid(lane.id) in found, lane.id
+        if not lane.is_connector:  # a centreline point lies in exactly its own lane
+            assert nmap.get_one_map_object(Point2D(*mid), SemanticMapLayer.LANE).id == layers.fid(lane.id)
+        obj = nmap.get_map_object(layers.fid(lane.id), layer)
+        assert obj.speed_limit_mps == pytest.approx(lane.speed_limit)
+        assert layers.core_id_of[obj.get_roadblock_id()].split("@")[0] == lane.roadblock_id
+        # successors: through a bridge connector or directly (connector -> lane, lane -> connector)
+        succ = set()
+        for edge in obj.outgoing_edges:
+            core_id = layers.core_id_of[edge.id]
+            succ.add(layers.core_id_of[edge.outgoing_edges[0].id] if "__bridge__" in core_id else core_id)
+        assert succ == set(lane.successors), lane.id
+    center = logs[ref].ego[20, :2]
+    for radius in (20.0, 60.0):
+        near = nmap.get_proximal_map_objects(Point2D(*center), radius, [SemanticMapLayer.LANE])[SemanticMapLayer.LANE]
+        got = {layers.core_id_of[o.id] for o in near}
+        inner = {ln.id for ln in road_map.lanes_in_radius(center, radius - 2.0, include_connectors=False)}
+        outer = {ln.id for ln in road_map.lanes_in_radius(center, radius + 2.0, include_connectors=False)}
+        assert inner <= got <= outer
+
+
+@pytest.mark.parametrize("ref", MAP_CASES)
+def test_route_resolves_and_is_connected(logs, ref) -> None:
+    """Every expanded route element is a roadblock or connector and leads to the next one."""
+    log = logs[ref]
+    nmap, layers = nuplan_map_from_road_map(log.map)
+    route = layers.expand_route(log.route_roadblock_ids)
+    assert layers.core_route(route) == list(log.route_roadblock_ids)
+    objs = [nmap.get_map_object(r, SemanticMapLayer.ROADBLOCK) or nmap.get_map_object(r, SemanticMapLayer.ROADBLOCK_CONNECTOR) for r in route]
+    assert all(o is not None for o in objs)
+    for a, b in zip(objs[:-1], objs[1:]):
+        assert b.id in {e.id for e in a.outgoing_edges}, (a.id, b.id)
+
+
+def test_bad_map_inputs_raise_clear_errors(logs) -> None:
+    """Missing layer, unknown map / layer / route roadblock: errors that name the culprit."""
+    layers = build_map_layers(logs[("cut_in", 10000)].map)
+    broken = MapLayers(layers.map_name, {k: v for k, v in layers.layers.items() if k != "boundaries"}, layers.fid_of, layers.core_id_of)
+    with pytest.raises(MapsDBError, match="boundaries"):
+        InMemoryMapsDB([broken])
+    db = InMemoryMapsDB([layers])
+    with pytest.raises(MapsDBError, match="no map 'nowhere'"):
+        db.load_vector_layer("nowhere", "lanes_polygons")
+    with pytest.raises(MapsDBError, match="no vector layer 'drivable_areas'"):
+        db.load_vector_layer(layers.map_name, "drivable_areas")
+    with pytest.raises(MapsDBError, match="no_such_roadblock"):
+        layers.expand_route(["fwd_0", "no_such_roadblock"])
+    assert set(REQUIRED_LAYERS) <= set(db.vector_layer_names(layers.map_name))
+
+
+# ----------------------------------------------------------------------------- conversions
+def test_ego_and_trajectory_round_trip(logs) -> None:
+    """Core ego rows survive EgoState and InterpolatedTrajectory conversions exactly."""
+    ego = logs[("cut_in", 10000)].ego
+    for row in ego[[0, 57, 120]]:
+        np.testing.assert_allclose(ego_state_to_array(ego_array_to_state(row, TimePoint(0))), row, atol=1e-9)
+    traj = Trajectory(ego[20:101], start_time_s=0.0)
+    interp = trajectory_to_interpolated(traj, time_point_of_index(20))
+    assert interp.start_time.time_us == time_point_of_index(20).time_us
+    assert interp.end_time.time_us == time_point_of_index(100).time_us
+    mid = interp.get_state_at_time(TimePoint(time_point_of_index(30).time_us + 50_000))
+    np.testing.assert_allclose([mid.rear_axle.x, mid.rear_axle.y], 0.5 * (ego[30, :2] + ego[31, :2]), atol=1e-6)
+
+
+def _planner_input(scenario: SyntheticScenario, iteration: int) -> PlannerInput:
+    """The PlannerInput nuPlan's simulation builds at an iteration (expert past, as at iteration 0)."""
+    buffer = SimulationHistoryBuffer.initialize_from_list(
+        buffer_size=21,
+        ego_states=list(scenario.get_ego_past_trajectory(iteration, 2.0, 20)) + [scenario.get_ego_state_at_iteration(iteration)],
+        observations=list(scenario.get_past_tracked_objects(iteration, 2.0, 20)) + [scenario.get_tracked_objects_at_iteration(iteration)],
+        sample_interval=scenario.database_interval,
+    )
+    return PlannerInput(
+        iteration=SimulationIteration(scenario.get_time_point(iteration), iteration),
+        history=buffer,
+        traffic_light_data=list(scenario.get_traffic_light_status_at_iteration(iteration)),
+    )
+
+
+@pytest.mark.parametrize("ref,iteration", [(("unprotected_left_turn", 10000), 0), (("cut_in", 10000), 60)])
+def test_scene_from_nuplan_equals_core_scene(logs, ref, iteration) -> None:
+    """The adapter's Scene from nuPlan objects equals the core's Scene from the same log."""
+    log = logs[ref]
+    scenario = SyntheticScenario(log)
+    adapter = CorePlannerAdapter("idm")
+    adapter.initialize(PlannerInitialization(scenario.get_route_roadblock_ids(), scenario.get_mission_goal(), scenario.map_api))
+    ours = adapter._scene(_planner_input(scenario, iteration))
+    core = log.scene_at(iteration)
+    np.testing.assert_allclose(ours.ego_history, core.ego_history, atol=1e-9)
+    np.testing.assert_allclose(ours.mission_goal, core.mission_goal)
+    layers = scenario.map_layers
+    assert layers.core_route(list(ours.route_roadblock_ids)) == list(core.route_roadblock_ids)
+    assert {layers.core_id_of[k]: v for k, v in ours.traffic_lights.items()} == core.traffic_lights
+    seen = core.agents.valid.any(axis=1)  # nuPlan only knows agents observed in the window
+    core_agents = core.agents.select(seen)
+    order = {tok: n for n, tok in enumerate(ours.agents.ids)}
+    assert set(order) == set(core_agents.ids)
+    idx = np.array([order[i] for i in core_agents.ids])
+    np.testing.assert_array_equal(ours.agents.valid[idx], core_agents.valid)
+    np.testing.assert_array_equal(ours.agents.types[idx], core_agents.types)
+    np.testing.assert_allclose(ours.agents.sizes[idx], core_agents.sizes)
+    v = core_agents.valid
+    np.testing.assert_allclose(ours.agents.states[idx][v], core_agents.states[v], atol=1e-9)
+
+
+def test_map_api_region_matches_core_map(logs) -> None:
+    """The core map rebuilt from NuPlanMap keeps lanes, drivable area and the route centreline."""
+    log = logs[("cut_in", 10000)]
+    nmap, layers = nuplan_map_from_road_map(log.map)
+    route = layers.expand_route(log.route_roadblock_ids)
+    cache = RoadMapCache(radius=400.0)
+    region = cache.region(nmap, log.ego[20, :2], route)
+    assert cache.region(nmap, log.ego[20, :2] + 1.0, route) is region and cache.num_builds == 1
+    rebuilt = region.road_map
+    assert len(rebuilt.lanes) == len(layers.layers["lanes_polygons"]) + len(layers.layers["lane_connectors"])
+    assert set(log.map.lanes) <= {layers.core_id_of[lid] for lid in rebuilt.lanes}
+    diff = rebuilt.drivable_area.symmetric_difference(log.map.drivable_area).area
+    # the core buffers its union by 0.05 m once more on top of the served (already buffered) area
+    assert diff < 0.06 * log.map.drivable_area.length
+    ours = rebuilt.route_centerline(route, log.ego[20, :3])
+    core = log.map.route_centerline(log.route_roadblock_ids, log.ego[20, :3])
+    assert shapely.hausdorff_distance(shapely.LineString(ours), shapely.LineString(core)) < 0.05
+    with pytest.raises(ValueError, match="999999"):
+        build_road_map(nmap, log.ego[20, :2], 50.0, ["999999"])
+
+
+# -------------------------------------------------------------------------- planner wrapper
+class _RaisingPlanner(CoreAbstractPlanner):
+    """A core planner whose every step raises, to exercise the adapter's fallback."""
+
+    def name(self) -> str:
+        return "raising"
+
+    def initialize(self, initialization) -> None:
+        pass
+
+    def compute_planner_trajectory(self, current_input):
+        raise RuntimeError("boom at purpose")
+
+
+def test_adapter_falls_back_to_braking_and_records_why(logs) -> None:
+    """A core planner exception becomes an emergency-brake trajectory plus a report entry."""
+    register_planner("_test_raising", lambda **kw: _RaisingPlanner(), overwrite=True)
+    scenario = SyntheticScenario(logs[("cut_in", 10000)])
+    adapter = CorePlannerAdapter("_test_raising")
+    adapter.initialize(PlannerInitialization(scenario.get_route_roadblock_ids(), scenario.get_mission_goal(), scenario.map_api))
+    traj = adapter.compute_trajectory(_planner_input(scenario, 0))
+    states = traj.get_sampled_trajectory()
+    speeds = np.array([s.dynamic_car_state.speed for s in states])
+    assert speeds[0] > 1.0 and speeds[-1] < speeds[0] and np.all(np.diff(speeds) <= 1e-9)
+    assert (traj.end_time - traj.start_time).time_s >= 8.0 - 1e-6
+    assert "boom at purpose" in adapter.fallback_reasons[0]
+    report = adapter.generate_planner_report()
+    assert report.compute_summary_statistics()["num_fallbacks"] == 1.0
+    with pytest.raises(ValueError, match="unknown planner 'nope'"):
+        CorePlannerAdapter("nope")
+
+
+def _run_nuplan_simulation(scenario: SyntheticScenario, experiment: str, output_dir: Path):
+    """Build a Simulation the way the devkit's simulation builder does and run the wrapped IDM."""
+    from nuplan.planning.script.builders.metric_builder import build_metrics_engines
+    from nuplan.planning.script.builders.observation_builder import build_observations
+    from nuplan.planning.simulation.runner.simulations_runner import SimulationRunner
+    from nuplan.planning.simulation.simulation import Simulation
+    from nuplan.planning.simulation.simulation_setup import SimulationSetup
+
+    cfg = _compose([f"+simulation={experiment}", "planner=betop_core_idm", "worker=sequential", f"output_dir={output_dir}"])
+    setup = SimulationSetup(
+        time_controller=instantiate(cfg.simulation_time_controller, scenario=scenario),
+        observations=build_observations(cfg.observation, scenario=scenario),
+        ego_controller=instantiate(cfg.ego_controller, scenario=scenario),
+        scenario=scenario,
+    )
+    planner = instantiate(cfg.planner.betop_core_idm)
+    simulation = Simulation(setup, callback=None, simulation_history_buffer_duration=cfg.simulation_history_buffer_duration)
+    report = SimulationRunner(simulation, planner).run()
+    engine = build_metrics_engines(cfg, [scenario])[scenario.scenario_type]
+    metrics = engine.compute_metric_results(history=simulation.history, scenario=scenario)
+    return simulation.history, report, planner, metrics
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("experiment", ["closed_loop_nonreactive_agents", "closed_loop_reactive_agents"])
+def test_wrapped_idm_runs_in_nuplan_simulation(logs, experiment, tmp_path) -> None:
+    """149 planner steps in nuPlan's simulator, no fallback, and the metric engine scores the run."""
+    log = logs[("cut_in", 10000)]
+    history, report, planner, metrics = _run_nuplan_simulation(SyntheticScenario(log), experiment, tmp_path)
+    assert report.succeeded, report.error_message
+    assert len(history.data) == log.num_iterations - 1
+    assert len(report.planner_report.compute_trajectory_runtimes) == log.num_iterations - 1
+    assert report.planner_report.fallback_reasons == []
+    scores = {name: stats[0].metric_score for name, stats in metrics.items() if stats and stats[0].metric_score is not None}
+    for name in ("no_ego_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
+                 "ego_is_making_progress", "time_to_collision_within_bound", "speed_limit_compliance",
+                 "ego_progress_along_expert_route"):
+        assert name in scores, name
+        assert np.isfinite(scores[name])
+    # an IDM following its lane on a straight road stays on the road and keeps moving
+    assert scores["drivable_area_compliance"] == 1.0
+    assert scores["ego_is_making_progress"] == 1.0
+    final = history.data[-1].ego_state.rear_axle
+    start = log.ego[log.num_history]
+    assert np.hypot(final.x - start[0], final.y - start[1]) > 30.0
+
+
+@pytest.mark.slow
+def test_nuplan_and_core_simulators_agree_on_nonreactive_run(logs, tmp_path) -> None:
+    """Same scenario, same planner, non-reactive: nuPlan's and the core's ego paths nearly coincide."""
+    from betop_planner.sim.engine import simulate
+
+    log = logs[("cut_in", 10000)]
+    history, _, _, _ = _run_nuplan_simulation(SyntheticScenario(log), "closed_loop_nonreactive_agents", tmp_path)
+    ours = np.array([[s.ego_state.rear_axle.x, s.ego_state.rear_axle.y] for s in history.data])
+    core = simulate(log, build_planner("idm")).ego[: len(ours), [EgoIndex.X, EgoIndex.Y]]
+    assert np.max(np.linalg.norm(ours - core, axis=1)) < 1.0
+
+
+# ------------------------------------------------------------------------ scenario + builder
+def test_synthetic_scenario_interface(logs) -> None:
+    """Iterations, time, past / future sampling and bad iterations of the AbstractScenario."""
+    log = logs[("unprotected_left_turn", 10000)]
+    scenario = SyntheticScenario(log)
+    assert scenario.get_number_of_iterations() == 150
+    assert scenario.database_interval == pytest.approx(0.1)
+    assert scenario.token == "unprotected_left_turn-10000"
+    past = list(scenario.get_ego_past_trajectory(0, 2.0, 20))
+    assert len(past) == 20
+    np.testing.assert_allclose(ego_state_to_array(past[0]), log.ego[0], atol=1e-9)
+    future = list(scenario.get_ego_future_trajectory(10, 1.0, 5))
+    assert [f.time_point.time_us for f in future] == [time_point_of_index(log.num_history + 10 + 2 * j).time_us for j in range(1, 6)]
+    lights = list(scenario.get_traffic_light_status_at_iteration(0))
+    assert {scenario.map_layers.core_id_of[str(t.lane_connector_id)] for t in lights} == set(log.traffic_lights.lane_ids)
+    with pytest.raises(ScenarioAdapterError, match="iteration 150"):
+        scenario.get_ego_state_at_iteration(150)
+    # worker pools pickle scenarios: one made from (type, seed) travels by reference
+    import pickle
+
+    again = pickle.loads(pickle.dumps(SyntheticScenario.from_reference("unprotected_left_turn", 10000)))
+    assert again.token == scenario.token and again.get_route_roadblock_ids() == scenario.get_route_roadblock_ids()
+
+
+def test_static_objects_and_types_survive_conversion() -> None:
+    """Static obstacles become nuPlan StaticObjects and come back as STATIC; boxes keep their size."""
+    from betop_planner.common.state import AgentType
+    from betop_planner.nuplan.conversions import observations_to_tracks, tracks_to_tracked_objects
+    from betop_planner.scene import AgentTracks
+    from nuplan.common.actor_state.static_object import StaticObject
+
+    states = np.zeros((3, 2, 5))
+    states[:, :, 0] = [[0.0, 1.0], [10.0, 10.0], [5.0, 5.0]]
+    states[0, :, 3] = 10.0
+    tracks = AgentTracks(np.array(["car", "cone", "ped"], dtype=object), np.array([int(AgentType.VEHICLE), int(AgentType.STATIC), int(AgentType.PEDESTRIAN)]),
+                         np.array([[4.5, 2.0], [0.5, 0.5], [0.6, 0.6]]), states, np.array([[True, True], [True, True], [False, True]]))
+    frames = [DetectionsTracks(tracks_to_tracked_objects(tracks, t, time_point_of_index(t))) for t in range(2)]
+    assert isinstance(frames[0].tracked_objects.tracked_objects[1], StaticObject)
+    back = observations_to_tracks(frames)
+    order = [list(back.ids).index(i) for i in tracks.ids]
+    np.testing.assert_array_equal(back.types[order], tracks.types)
+    np.testing.assert_array_equal(back.valid[order], tracks.valid)
+    np.testing.assert_allclose(back.sizes[order], tracks.sizes)
+    np.testing.assert_allclose(back.states[order][tracks.valid], tracks.states[tracks.valid])
+
+
+@pytest.mark.slow
+def test_scenario_builder_filters_and_rejects_unknown_tokens() -> None:
+    """The builder honours scenario_types / tokens / per-type / limit and names unknown tokens."""
+    cfg = _compose(["scenario_builder=betop_synthetic", "scenario_filter=betop_synthetic_all",
+                    "scenario_builder.scenarios='cut_in:10000-10002,stop_and_go:10000'"])
+    builder = instantiate(cfg.scenario_builder)
+    assert isinstance(builder, SyntheticScenarioBuilder)
+    from nuplan.planning.script.builders.scenario_filter_builder import build_scenario_filter
+    from nuplan.planning.utils.multithreading.worker_sequential import Sequential
+
+    base = build_scenario_filter(cfg.scenario_filter)
+    worker = Sequential()
+
+    def tokens(**changes) -> List[str]:
+        filt = type(base)(**{**base.__dict__, **changes})
+        return [s.token for s in builder.get_scenarios(filt, worker)]
+
+    assert tokens(scenario_types=["stop_and_go"]) == ["stop_and_go-10000"]
+    assert tokens(scenario_tokens=["cut_in-10001"]) == ["cut_in-10001"]
+    assert tokens(scenario_tokens=[["betop_synthetic_cut_in", "cut_in-10002"]]) == ["cut_in-10002"]
+    assert tokens(scenario_types=["cut_in"], limit_total_scenarios=2) == ["cut_in-10000", "cut_in-10001"]
+    with pytest.raises(ScenarioSelectionError, match="cut_in-9999"):
+        tokens(scenario_tokens=["cut_in-9999"])
+    with pytest.raises(ScenarioSelectionError, match="no_such_type"):
+        tokens(scenario_types=["no_such_type"])
+    scenario = builder.get_scenarios(type(base)(**{**base.__dict__, "scenario_tokens": ["cut_in-10000"]}), worker)[0]
+    factory_map = builder.get_map_factory().build_map_from_name(scenario.map_api.map_name)
+    assert factory_map.map_name == scenario.map_api.map_name
+
+
+# ----------------------------------------------------------------------------------- Hydra
+@pytest.mark.slow
+def test_hydra_configs_compose_through_the_plugin() -> None:
+    """planner=betop_core_idm and scenario_builder=betop_synthetic resolve in nuPlan's config tree."""
+    cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=betop_core_idm", "scenario_builder=betop_synthetic"])
+    planner = instantiate(cfg.planner.betop_core_idm)
+    assert isinstance(planner, CorePlannerAdapter) and planner.name() == "betop_core_idm"
+    assert planner.observation_type() is DetectionsTracks
+    assert cfg.scenario_builder.vehicle_parameters.wheel_base == pytest.approx(3.089)
+    betop_cfg = _compose(["planner=betop"]).planner.betop
+    if "betop" in available_planners():
+        assert isinstance(instantiate(betop_cfg), CorePlannerAdapter)
+    else:
+        with pytest.raises(Exception, match="unknown planner 'betop'"):
+            instantiate(betop_cfg)
+
+
+def test_plugin_leaves_other_hydra_apps_alone() -> None:
+    """The search path grows only for applications that hold nuPlan's configs."""
+    from hydra._internal.config_search_path_impl import ConfigSearchPathImpl
+
+    from betop_planner.nuplan.hydra_plugin import BETOP_NUPLAN_CONFIG_PATH, BetopPlannerSearchPathPlugin
+
+    plugin = BetopPlannerSearchPathPlugin()
+    other = ConfigSearchPathImpl()
+    other.append("main", "pkg://betop_planner.config")
+    plugin.manipulate_search_path(other)
+    assert BETOP_NUPLAN_CONFIG_PATH not in [e.path for e in other.get_path()]
+    ours = ConfigSearchPathImpl()
+    ours.append("main", "file:///x/nuplan/planning/script/config/simulation")
+    plugin.manipulate_search_path(ours)
+    assert ours.get_path()[-1].path == BETOP_NUPLAN_CONFIG_PATH
+
+
+@pytest.mark.slow
+def test_run_simulation_cli_writes_metrics(tmp_path) -> None:
+    """The devkit's run_simulation.py, as a subprocess, runs our planner on a synthetic scenario."""
+    import nuplan.planning.script.run_simulation as run_simulation
+
+    env = dict(os.environ, NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1",
+               PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
+    cmd = [sys.executable, run_simulation.__file__, "+simulation=closed_loop_nonreactive_agents",
+           "planner=betop_core_idm", "scenario_builder=betop_synthetic", "scenario_filter=betop_synthetic_all",
+           "scenario_builder.scenarios='cut_in:10000'", "worker=sequential", f"output_dir={tmp_path}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    metric_files = list((tmp_path / "metrics").glob("*.parquet"))
+    assert metric_files, f"no metric files under {tmp_path / 'metrics'}"

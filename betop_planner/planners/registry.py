@@ -36,12 +36,28 @@ def _config_factory(planner_cls: Type[AbstractPlanner], config_cls: type, name: 
     return factory
 
 
+def _betop_factory(**kwargs: Any) -> AbstractPlanner:
+    """BeTop planner; imported here so that importing the registry does not import torch."""
+    from betop_planner.planners.betop import build_betop_planner
+
+    return build_betop_planner(**kwargs)
+
+
+def _betop_pdm_factory(**kwargs: Any) -> AbstractPlanner:
+    """PDM-Closed with the BeTopNet motion model; imported lazily (torch)."""
+    from betop_planner.planners.pdm.betop_motion_model import build_betop_pdm_planner
+
+    return build_betop_pdm_planner(**kwargs)
+
+
 _REGISTRY: Dict[str, PlannerFactory] = {
     "log_replay": _config_factory(LogReplayPlanner, LogReplayConfig, "log_replay"),
     "constant_velocity": _config_factory(ConstantVelocityPlanner, ConstantVelocityConfig, "constant_velocity"),
     "idm": _config_factory(IDMPlanner, IDMPlannerConfig, "idm"),
     "constant_acceleration": _config_factory(ConstantAccelerationPlanner, ConstantAccelerationConfig, "constant_acceleration"),
     "pdm_closed": _config_factory(PDMClosedPlanner, PDMClosedConfig, "pdm_closed"),
+    "betop": _betop_factory,
+    "betop_pdm": _betop_pdm_factory,
 }
 
 

@@ -1,0 +1,76 @@
+"""Step latency of the BeTop planner (features + BeTopNet + scoring), p50 / p95, with PDM-Closed in the same run.
+
+The model is BeTopNet at the paper's sizes with random weights (no checkpoint is shipped yet; the
+cost does not depend on the weights). Both planners step over the same logged scenes (open loop
+over the log). The imminent-collision check is off so every step runs the scorer (random
+predictions would often trigger the brake and skip scoring). Target: BeTop p50 <= 40 ms.
+
+Usage::
+
+    python benchmarks/bench_betop_planner.py --threads 2 --types cut_in stop_and_go unprotected_left_turn --every 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from typing import Dict, List
+
+import numpy as np
+import torch
+
+from betop_planner.model import BeTopNet, ModelConfig
+from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig
+from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
+from betop_planner.planners.pdm import PDMClosedPlanner
+from betop_planner.scenarios.generator import generate
+
+
+def _step_times(planner: AbstractPlanner, logs, every: int) -> np.ndarray:
+    times: List[float] = []
+    for log in logs:
+        planner.initialize(PlannerInitialization(log.map, log.route_roadblock_ids, log.mission_goal, log.scenario_id))
+        for it in range(0, log.num_iterations - 1, every):
+            scene = log.scene_at(it)
+            t0 = time.perf_counter()
+            planner.compute_planner_trajectory(PlannerInput(it, scene))
+            times.append(time.perf_counter() - t0)
+    return np.asarray(times) * 1e3
+
+
+def main() -> None:
+    """Run the benchmark and print the latency table."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--types", nargs="+", default=["cut_in", "stop_and_go", "unprotected_left_turn"])
+    parser.add_argument("--seed", type=int, default=10000)
+    parser.add_argument("--every", type=int, default=10, help="plan every n-th iteration")
+    parser.add_argument("--repeats", type=int, default=2, help="passes over the scenes (the last is reported)")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--scoring", default="contingency", choices=["contingency", "pdm"])
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    logs = [generate(t, args.seed) for t in args.types]
+    cfg = BeTopPlannerConfig(scoring=args.scoring, num_threads=args.threads, device=args.device, imminent_distance=0.0)
+    betop = BeTopPlanner(cfg, model=BeTopNet(ModelConfig()))
+    pdm = PDMClosedPlanner()
+    results: Dict[str, np.ndarray] = {}
+    for name, planner in (("pdm_closed", pdm), ("betop", betop)):
+        for _ in range(args.repeats):
+            results[name] = _step_times(planner, logs, args.every)
+    report = betop.generate_planner_report()
+    print(f"cpus={os.cpu_count()} torch_threads={torch.get_num_threads()} device={args.device} scoring={args.scoring} "
+          f"scenarios={[log.scenario_id for log in logs]} steps/planner={len(results['betop'])}")
+    for name, t in results.items():
+        print(f"{name:12s} p50 {np.percentile(t, 50):7.1f} ms  p95 {np.percentile(t, 95):7.1f} ms  mean {t.mean():7.1f} ms")
+    ratio = np.percentile(results["betop"], 50) / np.percentile(results["pdm_closed"], 50)
+    print(f"betop / pdm_closed p50 ratio {ratio:.2f}")
+    print("betop stages (last pass): " + ", ".join(
+        f"{s} mean {report[f'{s}_mean_ms']:.1f} / p95 {report[f'{s}_p95_ms']:.1f} ms" for s in ("features", "inference", "scoring")
+    ))
+    print(f"betop p50 target 40 ms: {'met' if np.percentile(results['betop'], 50) <= 40.0 else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main()

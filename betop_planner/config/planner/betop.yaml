@@ -1,0 +1,23 @@
+# BeTop planner: BeTopNet's 36 branched plans ranked by the contingency-branch scorer.
+# No checkpoint is shipped yet: pass one with planner.params.checkpoint=/path/to/model.pt
+name: betop
+params:
+  checkpoint: null
+  device: cpu
+  num_threads: null
+  scoring: contingency        # contingency (paper) | pdm (authors' released planner)
+  confidence: prob            # prob (paper: probabilities, not raw logits) | log_prob
+  lambda_m: 0.5               # score = confidence - lambda_m * short-term cost
+  use_branch_cost: false      # add each branch's cost against the joint predictions
+  branch_cost_weight: 1.0
+  repulsive_radius: null      # [m] phi = 1 / (1 + d) cut-off; null = the paper's phi
+  num_interactive: 4          # K_M
+  pdm_top_k: 10               # pdm scoring: plans simulated and scored
+  pdm_confidence_weight: 0.3  # pdm scoring: PDM score + w * softmax(confidence)
+  pdm_steps: 40               # pdm scoring: 4 s at 0.1 s
+  pdm_motion_mode: top1       # top1 | joint
+  pdm_observation_modes: most_likely  # most_likely | all
+  imminent_steps: 10          # safety net: all trunks within imminent_distance of an agent in 1 s -> brake
+  imminent_distance: 1.0      # [m]; 0 disables the check
+  emergency_decel: 4.05       # [m/s^2]
+  strict: false

@@ -1,0 +1,560 @@
+"""The BeTop planner: BeTopNet's branched ego plans ranked by the contingency-branch scorer.
+
+Each step: scene -> features (``features/builder.py``) -> batch of one (``features/collate.py``)
+-> BeTopNet forward -> M x M_J full 8 s ego plans, agent predictions and topology -> scoring ->
+the chosen plan in the world frame as rear-axle states at 0.1 s (states[0] = the present ego
+state, then the model's 80 future steps; velocities and accelerations from the path,
+``common/kinematics.ego_states_from_poses``).
+
+Scoring modes (``BeTopPlannerConfig.scoring``):
+
+- ``"contingency"`` (the paper's inference): score_k = confidence_k - lambda_m x C_k, see
+  :mod:`~betop_planner.planners.betop_scoring`.
+- ``"pdm"`` (what the authors' released planner does): the ``pdm_top_k`` most confident plans
+  are simulated for ``pdm_steps`` with the LQR tracker + kinematic bicycle and scored by
+  :class:`~betop_planner.planners.pdm.scorer.PDMScorer` against BeTopNet's own agent predictions
+  (:class:`~betop_planner.planners.pdm.betop_motion_model.BeTopMotionModel`); the rank is
+  PDM score + ``pdm_confidence_weight`` x softmax(confidence).
+
+Safety net: a non-finite network output, or every trunk passing within ``imminent_distance`` of
+a predicted agent within ``imminent_steps`` (all plans collide at once), outputs a straight brake
+and is recorded with its reason; any exception in a step is caught by
+:class:`~betop_planner.planners.fallback.FallbackGuard` (unless ``strict``).
+
+The model is loaded once per planner (constructor), on CPU unless ``device`` says otherwise, in
+eval mode, and run under ``torch.inference_mode()``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from betop_planner.common.controller import rollout_lqr_bicycle
+from betop_planner.common.geometry import project_points, to_global_poses
+from betop_planner.common.kinematics import ego_states_from_poses
+from betop_planner.common.state import DT, NUM_FUTURE_STEPS, EgoIndex
+from betop_planner.common.vehicle import PACIFICA, VehicleParameters
+from betop_planner.features.builder import build_features, select_agents
+from betop_planner.features.collate import collate_samples
+from betop_planner.features.spec import FeatureSpec
+from betop_planner.maps.map_model import MapError, RoadMap
+from betop_planner.model import ModelConfig
+from betop_planner.planners.baselines import MS_PER_S, PlannerConfigError, StepTimer, braking_speeds, straight_line_trajectory
+from betop_planner.planners.betop_scoring import (
+    CONFIDENCE_MODES,
+    contingency_scores,
+    imminent_collision,
+    pdm_combined_scores,
+    plan_confidence,
+    plan_costs,
+)
+from betop_planner.planners.fallback import FallbackGuard
+from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
+from betop_planner.planners.pdm.betop_motion_model import MOTION_MODES, forecast_from_outputs
+from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
+from betop_planner.planners.pdm.proposals import ProposalConfig, _polyline_window, build_proposal_paths
+from betop_planner.planners.pdm.scorer import PDMScorer, PDMScorerConfig
+from betop_planner.scene import Scene
+from betop_planner.training.checkpoint import load_checkpoint
+from betop_planner.training.wiring import betop_model_factory
+
+SCORING_CONTINGENCY = "contingency"
+SCORING_PDM = "pdm"
+SCORING_MODES = (SCORING_CONTINGENCY, SCORING_PDM)
+STAGES = ("features", "inference", "scoring")
+REASON_NON_FINITE = "non_finite_output"
+REASON_IMMINENT = "imminent_collision"
+REASON_EXCEPTION = "exception"
+MAX_RECORDED_FALLBACKS = 20
+REANCHOR_DISTANCE = 3.0  # [m] rebuild the scorer's centreline when ego is farther from it (PDM-Closed's value)
+
+ModelFactory = Callable[[Dict[str, object]], nn.Module]
+
+
+class BeTopPlannerError(ValueError):
+    """The BeTop planner cannot be built as asked (the message names the file / field and the difference)."""
+
+
+# ------------------------------------------------------------------------------------------ inference
+@dataclass(frozen=True)
+class BeTopOutputs:
+    """One BeTopNet step on one scene.
+
+    :param raw: the model's top-level outputs for a batch of one, on CPU (``layers`` dropped).
+    :param ego_pose: [3] world pose of the feature frame (ego rear axle).
+    :param agent_index: [N] indices into ``scene.agents`` of feature slots 1..N.
+    :param features_s: [s] feature building + collation time.
+    :param inference_s: [s] forward time.
+    """
+
+    raw: Dict[str, Tensor]
+    ego_pose: np.ndarray
+    agent_index: np.ndarray
+    features_s: float
+    inference_s: float
+
+    def is_finite(self) -> bool:
+        """:return: plans, plan scores and the valid agents' predictions and scores are all finite."""
+        raw = self.raw
+        valid = raw["agent_valid"][0]  # [A]
+        checks = (
+            raw["plan"], raw["plan_log_probs"], raw["trunk"], raw["branch"],
+            raw["agent_traj"][0, valid], raw["agent_logits"][0, valid], raw["topo_agent_logits"][0, 0],
+        )
+        return all(bool(torch.isfinite(t).all()) for t in checks)
+
+
+def check_model_compatible(config: ModelConfig, spec: FeatureSpec, what: str = "model") -> None:
+    """Raise :class:`BeTopPlannerError` naming every size where the model and the feature spec disagree.
+
+    :param config: the model's config.
+    :param spec: the feature spec the planner builds.
+    :param what: how to name the model in the message (e.g. the checkpoint path).
+    """
+    diffs = []
+    if config.num_history != spec.num_history:
+        diffs.append(f"num_history: model {config.num_history} vs features {spec.num_history}")
+    if config.num_future != spec.num_future:
+        diffs.append(f"num_future: model {config.num_future} vs features {spec.num_future}")
+    if config.num_future < NUM_FUTURE_STEPS:
+        diffs.append(f"num_future: model predicts {config.num_future} steps, a plan needs {NUM_FUTURE_STEPS} at {DT} s")
+    if diffs:
+        raise BeTopPlannerError(f"{what} is incompatible with the planner's features: {diffs}")
+
+
+class BeTopInference:
+    """Runs BeTopNet on scenes: features, collation, forward; the last result is cached per scene object.
+
+    :param model: a BeTopNet (anything with ``.config`` and the same forward outputs).
+    :param spec: feature sizes.
+    :param device: torch device ("cpu" or "cuda").
+    :param num_threads: torch CPU threads (None: leave torch's setting).
+    :param vehicle: ego geometry for the features.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        spec: FeatureSpec = FeatureSpec(),
+        device: str = "cpu",
+        num_threads: Optional[int] = None,
+        vehicle: VehicleParameters = PACIFICA,
+    ) -> None:
+        config = getattr(model, "config", None)
+        if not isinstance(config, ModelConfig):
+            raise BeTopPlannerError(f"model {type(model).__name__} has no ModelConfig 'config' attribute")
+        check_model_compatible(config, spec)
+        if num_threads is not None:
+            if int(num_threads) != num_threads or num_threads < 1:
+                raise BeTopPlannerError(f"num_threads must be a positive integer, got {num_threads!r}")
+            torch.set_num_threads(int(num_threads))
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.spec = spec
+        self.vehicle = vehicle
+        self._last_scene: Optional[Scene] = None
+        self._last: Optional[BeTopOutputs] = None
+        self._stage_s: Dict[str, List[float]] = {"features": [], "inference": []}
+
+    @staticmethod
+    def from_checkpoint(
+        checkpoint: Optional[str],
+        spec: FeatureSpec = FeatureSpec(),
+        device: str = "cpu",
+        num_threads: Optional[int] = None,
+        model_factory: ModelFactory = betop_model_factory,
+        vehicle: VehicleParameters = PACIFICA,
+    ) -> "BeTopInference":
+        """Load a checkpoint strictly (spec version, weights hash, keys and shapes) and wrap it.
+
+        :param checkpoint: checkpoint file.
+        :param spec: feature sizes (its version must be the checkpoint's).
+        :param device: torch device.
+        :param num_threads: torch CPU threads.
+        :param model_factory: config dict -> fresh model.
+        :param vehicle: ego geometry.
+        :return: the runner.
+        """
+        if checkpoint is None:
+            raise BeTopPlannerError(
+                "BeTop planner needs a 'checkpoint' (a BeTopNet checkpoint file from `betop_planner train`); "
+                "none is shipped yet, and none was given"
+            )
+        path = Path(checkpoint)
+        loaded = load_checkpoint(path, model_factory, expected_spec_version=spec.version)
+        model = loaded.model
+        config = getattr(model, "config", None)
+        if isinstance(config, ModelConfig):
+            check_model_compatible(config, spec, f"checkpoint {path}")
+        return BeTopInference(model, spec, device, num_threads, vehicle)
+
+    def run(self, scene: Scene) -> BeTopOutputs:
+        """:param scene: the present scene. :return: the model outputs (cached: the same scene object runs once)."""
+        if self._last is not None and scene is self._last_scene:
+            return self._last
+        t0 = time.perf_counter()
+        features = build_features(scene, self.spec, self.vehicle)
+        agent_index = select_agents(scene, self.spec, features["ego_pose"])
+        batch = collate_samples([features])
+        batch = {k: v.to(self.device) for k, v in batch.items()}
+        t1 = time.perf_counter()
+        with torch.inference_mode():
+            out = self.model(batch, all_layers=False)
+        raw = {k: v.detach().to("cpu") for k, v in out.items() if isinstance(v, Tensor)}
+        t2 = time.perf_counter()
+        self._stage_s["features"].append(t1 - t0)
+        self._stage_s["inference"].append(t2 - t1)
+        result = BeTopOutputs(raw, np.asarray(features["ego_pose"], dtype=np.float64), agent_index, t1 - t0, t2 - t1)
+        self._last_scene, self._last = scene, result
+        return result
+
+    def reset_timing(self) -> None:
+        """Forget the recorded stage times (called per scenario)."""
+        self._stage_s = {k: [] for k in self._stage_s}
+
+    def timing_report(self) -> Dict[str, float]:
+        """:return: mean / p95 feature and inference times [ms]."""
+        return _stage_report(self._stage_s)
+
+
+def _stage_report(stages: Dict[str, List[float]]) -> Dict[str, float]:
+    report: Dict[str, float] = {}
+    for stage, values in stages.items():
+        v = np.asarray(values) * MS_PER_S
+        report[f"{stage}_mean_ms"] = float(v.mean()) if len(v) else float("nan")
+        report[f"{stage}_p95_ms"] = float(np.percentile(v, 95)) if len(v) else float("nan")
+    return report
+
+
+# ------------------------------------------------------------------------------------------ planner
+@dataclass(frozen=True)
+class BeTopPlannerConfig:
+    """Configuration of :class:`BeTopPlanner` (defaults: the paper's inference).
+
+    :param checkpoint: BeTopNet checkpoint file (required unless a model is passed in code).
+    :param device: torch device ("cpu" or "cuda").
+    :param num_threads: torch CPU threads (None: leave torch's setting).
+    :param scoring: "contingency" (paper) or "pdm" (authors' released planner).
+    :param confidence: "prob" (plan probability, the paper) or "log_prob".
+    :param lambda_m: weight of the short-term cost (paper: 0.5).
+    :param use_branch_cost: add each branch's cost against the joint predictions.
+    :param branch_cost_weight: weight of that branch cost inside C_k.
+    :param repulsive_radius: [m] optional cut-off of phi = 1 / (1 + d) (None: the paper's phi).
+    :param num_interactive: K_M, interactive agents for the branch cost and the "joint" forecast.
+    :param pdm_top_k: plans (most confident first) simulated and scored in "pdm" mode.
+    :param pdm_confidence_weight: weight of softmax(confidence) added to the PDM score.
+    :param pdm_steps: simulated / scored steps in "pdm" mode (4 s).
+    :param pdm_motion_mode: forecast used by the PDM scorer: "top1" or "joint".
+    :param pdm_observation_modes: "most_likely" or "all" (how multi-modal forecasts become occupancy).
+    :param imminent_steps: steps of the imminent-collision check (1 s).
+    :param imminent_distance: [m] a trunk closer than this to a predicted agent counts as colliding
+        (rear axle to box centre; 0 disables the check).
+    :param emergency_decel: [m/s^2] deceleration of the fallback brake.
+    :param strict: re-raise step failures instead of braking (debugging / tests).
+    """
+
+    checkpoint: Optional[str] = None
+    device: str = "cpu"
+    num_threads: Optional[int] = None
+    scoring: str = SCORING_CONTINGENCY
+    confidence: str = "prob"
+    lambda_m: float = 0.5
+    use_branch_cost: bool = False
+    branch_cost_weight: float = 1.0
+    repulsive_radius: Optional[float] = None
+    num_interactive: int = 4
+    pdm_top_k: int = 10
+    pdm_confidence_weight: float = 0.3
+    pdm_steps: int = 40
+    pdm_motion_mode: str = "top1"
+    pdm_observation_modes: str = MODES_MOST_LIKELY
+    imminent_steps: int = 10
+    imminent_distance: float = 1.0
+    emergency_decel: float = 4.05
+    strict: bool = False
+
+    def __post_init__(self) -> None:
+        choices = {
+            "scoring": SCORING_MODES, "confidence": CONFIDENCE_MODES, "pdm_motion_mode": MOTION_MODES,
+            "pdm_observation_modes": (MODES_MOST_LIKELY, MODES_ALL),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise PlannerConfigError(f"BeTop planner '{name}' must be one of {allowed}, got {getattr(self, name)!r}")
+        for name in ("num_interactive", "pdm_top_k", "pdm_steps", "imminent_steps"):
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise PlannerConfigError(f"BeTop planner '{name}' must be a positive integer, got {value!r}")
+        for name in ("lambda_m", "branch_cost_weight", "pdm_confidence_weight", "imminent_distance"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise PlannerConfigError(f"BeTop planner '{name}' must be a non-negative number, got {value!r}")
+        if not (np.isfinite(self.emergency_decel) and self.emergency_decel > 0):
+            raise PlannerConfigError(f"BeTop planner 'emergency_decel' must be positive, got {self.emergency_decel!r}")
+
+
+@dataclass(frozen=True)
+class BeTopStep:
+    """What one step saw and decided (for renders, tests and reports); world frame.
+
+    :param plans_xy: [K, T, 2] rear-axle positions of every full plan.
+    :param confidence: [K] confidence term of each plan.
+    :param cost: [K] short-term cost C_k (contingency mode; NaN in "pdm" mode).
+    :param scores: [K] final ranking score (-inf for plans not considered in "pdm" mode).
+    :param chosen: index of the output plan (-1 when braking).
+    :param predictions: [N, M, T, 2] agents' predicted box centres (feature slots 1..N).
+    :param prediction_probs: [N, M] their mode probabilities.
+    :param prediction_agent_index: [N] indices into ``scene.agents``.
+    :param topology_scores: [N] ego -> agent topology probability (max over ego's modes).
+    :param fallback: why the step braked ("" when it did not).
+    """
+
+    plans_xy: np.ndarray
+    confidence: np.ndarray
+    cost: np.ndarray
+    scores: np.ndarray
+    chosen: int
+    predictions: np.ndarray
+    prediction_probs: np.ndarray
+    prediction_agent_index: np.ndarray
+    topology_scores: np.ndarray
+    fallback: str = ""
+
+
+class BeTopPlanner(AbstractPlanner):
+    """BeTopNet planner with the contingency-branch scorer (see the module docstring).
+
+    :param config: planner configuration.
+    :param model: a BeTopNet to use instead of loading ``config.checkpoint`` (tests, notebooks).
+    :param inference: a shared model runner (wins over ``model`` and ``checkpoint``).
+    :param spec: feature sizes.
+    :param model_factory: config dict -> fresh model, used to load the checkpoint.
+    :param vehicle: ego geometry.
+    """
+
+    def __init__(
+        self,
+        config: Optional[BeTopPlannerConfig] = None,
+        model: Optional[nn.Module] = None,
+        inference: Optional[BeTopInference] = None,
+        spec: FeatureSpec = FeatureSpec(),
+        model_factory: ModelFactory = betop_model_factory,
+        vehicle: VehicleParameters = PACIFICA,
+    ) -> None:
+        self._config = config or BeTopPlannerConfig()
+        cfg = self._config
+        if inference is None:
+            if model is not None:
+                inference = BeTopInference(model, spec, cfg.device, cfg.num_threads, vehicle)
+            else:
+                inference = BeTopInference.from_checkpoint(cfg.checkpoint, spec, cfg.device, cfg.num_threads, model_factory, vehicle)
+        self.inference = inference
+        self._vehicle = vehicle
+        self._timer = StepTimer()
+        self._guard = FallbackGuard(cfg.strict)
+        self._scoring_s: List[float] = []
+        self._records: List[Dict[str, object]] = []
+        self._reasons: Dict[str, int] = {REASON_NON_FINITE: 0, REASON_IMMINENT: 0}
+        self._map: Optional[RoadMap] = None
+        self._route: tuple = ()
+        self._scorer: Optional[PDMScorer] = None
+        self._paths = None
+        self._collided: set = set()
+        self.last_step: Optional[BeTopStep] = None
+
+    @property
+    def config(self) -> BeTopPlannerConfig:
+        """:return: the configuration."""
+        return self._config
+
+    def name(self) -> str:
+        """:return: planner name."""
+        return "betop"
+
+    def initialize(self, initialization: PlannerInitialization) -> None:
+        """Reset per-scenario state (the model stays loaded). :param initialization: map, route, goal."""
+        self._map, self._route = initialization.map, tuple(initialization.route_roadblock_ids)
+        self._scorer, self._paths, self._collided = None, None, set()
+        if self._config.scoring == SCORING_PDM:
+            if not self._route:
+                raise MapError(f"BeTop planner (pdm scoring) got an empty route for scenario '{initialization.scenario_id}'")
+            self._scorer = PDMScorer(self._map, self._route, PDMScorerConfig(), self._vehicle)
+        self._timer.reset()
+        self._guard.reset()
+        self.inference.reset_timing()
+        self._scoring_s, self._records = [], []
+        self._reasons = {k: 0 for k in self._reasons}
+        self.last_step = None
+
+    def compute_planner_trajectory(self, current_input: PlannerInput) -> Trajectory:
+        """:param current_input: the scene. :return: 8 s of states (the chosen plan, or a brake)."""
+        if self._map is None:
+            raise RuntimeError("BeTopPlanner.initialize() must be called before compute_planner_trajectory()")
+        self._timer.start()
+        scene = current_input.scene
+        try:
+            return self._guard.run(current_input.iteration, lambda: self._plan(scene), lambda: self._braking(scene))
+        finally:
+            self._timer.stop()
+
+    def generate_planner_report(self) -> Dict[str, object]:
+        """:return: step / stage timings (mean, p95 in ms), fallback counts and reasons, last chosen plan."""
+        report = self._timer.report()
+        report.update(self.inference.timing_report())
+        report.update(_stage_report({"scoring": self._scoring_s}))
+        guard = self._guard.report()
+        reasons = dict(self._reasons)
+        reasons[REASON_EXCEPTION] = int(guard["num_fallbacks"])
+        records = sorted(list(guard["fallbacks"]) + self._records, key=lambda r: int(r["iteration"]))
+        report.update(
+            {
+                "num_fallbacks": int(sum(reasons.values())),
+                "fallback_reasons": reasons,
+                "fallbacks": records[:MAX_RECORDED_FALLBACKS],
+                "last_chosen_plan": None if self.last_step is None else int(self.last_step.chosen),
+            }
+        )
+        return report
+
+    # ------------------------------------------------------------------ one step
+    def _plan(self, scene: Scene) -> Trajectory:
+        cfg = self._config
+        out = self.inference.run(scene)
+        t0 = time.perf_counter()
+        try:
+            if not out.is_finite():
+                return self._explicit_fallback(scene, out, REASON_NON_FINITE, "network output holds non-finite values")
+            raw = out.raw
+            trunk_xy = raw["trunk"][..., 0:2]  # [1, M, t_b, 2]
+            agent_xy = raw["agent_traj"][..., 0:2]  # [1, A, M, T, 2]
+            agent_valid = raw["agent_valid"]
+            if bool(imminent_collision(trunk_xy, agent_xy, agent_valid, cfg.imminent_steps, cfg.imminent_distance)[0]):
+                return self._explicit_fallback(
+                    scene, out, REASON_IMMINENT,
+                    f"every trunk passes within {cfg.imminent_distance} m of a predicted agent within {cfg.imminent_steps} steps",
+                )
+            confidence = plan_confidence(raw["plan_log_probs"], cfg.confidence)  # [1, K]
+            if cfg.scoring == SCORING_CONTINGENCY:
+                cost = plan_costs(
+                    trunk_xy, agent_xy, agent_valid, raw["branch"].shape[2], raw["branch"][..., 0:2],
+                    raw["agent_logits"], raw["topo_agent_logits"][:, 0], cfg.num_interactive,
+                    cfg.branch_cost_weight if cfg.use_branch_cost else 0.0, cfg.repulsive_radius,
+                )
+                scored = contingency_scores(confidence, cost, cfg.lambda_m)
+                scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()
+            else:
+                scores, chosen = self._pdm_rank(scene, out, confidence[0])
+                cost_np = np.full(len(scores), np.nan)
+            world = self._plans_world(out)  # [K, T, 3]
+            self._record_step(out, world, confidence[0].double().numpy(), cost_np, scores, chosen, "")
+            return self._trajectory(scene, world[chosen])
+        finally:
+            self._scoring_s.append(time.perf_counter() - t0)
+
+    def _pdm_rank(self, scene: Scene, out: BeTopOutputs, confidence: Tensor):
+        """Simulate and PDM-score the most confident plans. :return: ([K] scores, chosen index)."""
+        cfg, veh = self._config, self._vehicle
+        k_all = confidence.shape[0]
+        top = torch.argsort(confidence, descending=True, stable=True)[: cfg.pdm_top_k].numpy()  # [N]
+        ego = scene.ego_state
+        world = self._plans_world(out)[top]  # [N, T, 3]
+        poses = np.concatenate([np.broadcast_to(ego[None, None, : EgoIndex.HEADING + 1], (len(top), 1, 3)), world], 1)
+        steps = min(cfg.pdm_steps, poses.shape[1] - 1)
+        simulated = rollout_lqr_bicycle(np.repeat(ego[None], len(top), 0), poses[:, : steps + 1], DT, steps, DT, veh)
+        forecast = forecast_from_outputs(out, scene, steps, DT, cfg.pdm_motion_mode, cfg.num_interactive, out.raw["branch"].shape[2])
+        observation = PDMObservation.from_forecast(forecast, ego, tuple(self._collided), cfg.pdm_observation_modes, veh)
+        self._collided.update(observation.collided_track_ids)
+        centreline = self._centreline(ego, float(np.abs(simulated[:, -1, :2] - ego[:2]).sum(-1).max()))
+        pdm = self._scorer.score(simulated, observation, centreline, DT)
+        combined = pdm_combined_scores(torch.as_tensor(pdm.score), confidence[top].double(), cfg.pdm_confidence_weight)
+        scores = np.full(k_all, -np.inf)
+        scores[top] = combined.numpy()
+        return scores, int(top[int(torch.argmax(combined))])
+
+    def _centreline(self, ego: np.ndarray, reach: float) -> np.ndarray:
+        """The route centreline around ego (the PDM scorer's progress reference), rebuilt when ego left it."""
+        pose = ego[: EgoIndex.HEADING + 1]
+        if self._paths is not None:
+            _, d, _ = project_points(self._paths.route.polyline, pose[:2])
+            if abs(float(d)) > REANCHOR_DISTANCE:
+                self._paths = None
+        if self._paths is None:
+            self._paths = build_proposal_paths(self._map, self._route, pose, ProposalConfig())
+        s_ego, _, _ = project_points(self._paths.route.polyline, pose[:2])
+        centreline, _ = _polyline_window(self._paths.route, float(s_ego) - 10.0, float(s_ego) + reach + 10.0)
+        return centreline
+
+    def _plans_world(self, out: BeTopOutputs) -> np.ndarray:
+        """:return: [K, T, 3] every plan's rear-axle (x, y, heading) in the world frame."""
+        plan = out.raw["plan"][0].double().numpy()  # [K, T, 6] ego frame
+        return to_global_poses(plan[..., [0, 1, 5]], out.ego_pose)
+
+    def _trajectory(self, scene: Scene, plan_world: np.ndarray) -> Trajectory:
+        """The present state followed by the plan's poses, with kinematics from the path."""
+        ego = scene.ego_state
+        poses = np.concatenate([ego[None, : EgoIndex.HEADING + 1], plan_world], 0)  # [T+1, 3]
+        states = ego_states_from_poses(poses, DT, self._vehicle)
+        states[0] = ego
+        return Trajectory(states, scene.time_s, DT)
+
+    def _record_step(self, out: BeTopOutputs, world: np.ndarray, confidence: np.ndarray, cost: np.ndarray,
+                     scores: np.ndarray, chosen: int, fallback: str) -> None:
+        raw = out.raw
+        n = len(out.agent_index)
+        traj = raw["agent_traj"][0, 1 : 1 + n].double().numpy()  # [N, M, T, 6]
+        pred = to_global_poses(traj[..., [0, 1, 5]], out.ego_pose)[..., :2] if n else np.zeros((0,) + traj.shape[1:3] + (2,))
+        probs = torch.softmax(raw["agent_logits"][0, 1 : 1 + n].double(), -1).numpy()
+        topo = torch.sigmoid(raw["topo_agent_logits"][0, 0].double()).amax(0)[1 : 1 + n].numpy()  # [N]
+        self.last_step = BeTopStep(
+            plans_xy=world[..., :2], confidence=confidence, cost=cost, scores=scores, chosen=int(chosen),
+            predictions=pred, prediction_probs=probs, prediction_agent_index=out.agent_index.copy(),
+            topology_scores=topo, fallback=fallback,
+        )
+
+    def _explicit_fallback(self, scene: Scene, out: BeTopOutputs, reason: str, detail: str) -> Trajectory:
+        self._reasons[reason] += 1
+        if len(self._records) < MAX_RECORDED_FALLBACKS:
+            self._records.append({"iteration": int(scene.iteration), "reason": f"{reason}: {detail}"})
+        k = out.raw["plan"].shape[1]
+        nan = np.full(k, np.nan)
+        if reason == REASON_NON_FINITE:
+            self.last_step = BeTopStep(
+                np.zeros((0, 0, 2)), nan, nan, nan, -1, np.zeros((0, 0, 0, 2)), np.zeros((0, 0)),
+                out.agent_index.copy(), np.zeros(0), reason,
+            )
+        else:
+            self._record_step(out, self._plans_world(out), nan, nan, nan, -1, reason)
+        return self._braking(scene)
+
+    def _braking(self, scene: Scene) -> Trajectory:
+        ego = scene.ego_state
+        speed = float(ego[EgoIndex.VX]) if np.isfinite(ego[EgoIndex.VX]) else 0.0
+        speeds = braking_speeds(speed, self._config.emergency_decel, NUM_FUTURE_STEPS, DT)
+        return straight_line_trajectory(ego, speeds, scene.time_s, DT)
+
+
+def build_betop_planner(**options: Any) -> BeTopPlanner:
+    """Registry factory of ``betop``: keyword fields of :class:`BeTopPlannerConfig`.
+
+    :param options: config fields.
+    :return: the planner (model loaded here, once).
+    """
+    known = {f.name for f in dataclasses.fields(BeTopPlannerConfig)}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise PlannerConfigError(f"planner 'betop' has no option(s) {unknown}; known: {sorted(known)}")
+    return BeTopPlanner(BeTopPlannerConfig(**options))
+
+
+__all__ = [
+    "BeTopInference", "BeTopOutputs", "BeTopPlanner", "BeTopPlannerConfig", "BeTopPlannerError", "BeTopStep",
+    "build_betop_planner", "check_model_compatible",
+]

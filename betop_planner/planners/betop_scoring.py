@@ -1,0 +1,169 @@
+"""The contingency-branch scorer of the BeTop planner (paper appendix "Inference").
+
+BeTopNet outputs M x M_J full 8 s ego plans (plan k = trunk m followed by its branch j, k =
+m * M_J + j) with hierarchical scores. At inference the planner picks the full plan with the
+highest
+
+    score_k = confidence_k - lambda_m * C_k
+
+where ``confidence_k`` is the plan's probability (the paper: "probabilities, not raw logits") or
+its log-probability, and ``C_k`` is the short-term cost of its trunk: the repulsive potential
+phi = 1 / (1 + d) at the nearest marginal prediction of any other agent, averaged over the
+trunk's steps (t <= t_b) — the same ``C_M`` the training loss uses
+(:func:`~betop_planner.training.losses.trunk_marginal_cost`). Optionally the branch cost ``C_J``
+of branch j against joint mode j of the K_M interactive agents
+(:func:`~betop_planner.training.losses.branch_joint_cost`) is added with its own weight.
+
+The paper writes the combination as ``p + lambda_m C_M``; a cost that is added would reward
+proximity, so the cost enters with a minus sign here (higher cost ranks lower).
+
+Everything is torch over a leading batch axis so the costs are the loss's own functions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from betop_planner.training.losses import FAR_DISTANCE, branch_joint_cost, trunk_marginal_cost
+
+CONFIDENCE_PROB = "prob"
+CONFIDENCE_LOG_PROB = "log_prob"
+CONFIDENCE_MODES = (CONFIDENCE_PROB, CONFIDENCE_LOG_PROB)
+
+
+class ScoringError(ValueError):
+    """Scorer inputs have inconsistent shapes or an unknown option."""
+
+
+@dataclass(frozen=True)
+class PlanScores:
+    """Scores of the K = M x M_J plans of each sample.
+
+    :param confidence: [B, K] confidence term.
+    :param cost: [B, K] short-term (+ optional branch) cost C_k.
+    :param score: [B, K] confidence - lambda_m * cost.
+    :param best: [B] index of the highest score (first on ties).
+    """
+
+    confidence: Tensor
+    cost: Tensor
+    score: Tensor
+    best: Tensor
+
+
+def plan_confidence(plan_log_probs: Tensor, mode: str = CONFIDENCE_PROB) -> Tensor:
+    """Confidence of each plan.
+
+    :param plan_log_probs: [B, K] log p(m) + log p(j | m).
+    :param mode: "prob" (exp of the log-probability, in [0, 1]) or "log_prob" (the log-probability).
+    :return: [B, K] confidence.
+    """
+    if mode == CONFIDENCE_PROB:
+        return plan_log_probs.exp()
+    if mode == CONFIDENCE_LOG_PROB:
+        return plan_log_probs
+    raise ScoringError(f"confidence must be one of {CONFIDENCE_MODES}, got {mode!r}")
+
+
+def plan_costs(
+    trunk_xy: Tensor,
+    agent_xy: Tensor,
+    agent_valid: Tensor,
+    num_branches: int,
+    branch_xy: Optional[Tensor] = None,
+    agent_logits: Optional[Tensor] = None,
+    ego_topology: Optional[Tensor] = None,
+    num_interactive: int = 4,
+    branch_weight: float = 0.0,
+    radius: Optional[float] = None,
+) -> Tensor:
+    """Cost C_k of each full plan: its trunk's worst-case marginal cost, plus optionally its branch's joint cost.
+
+    :param trunk_xy: [B, M, t_b, 2] ego trunks.
+    :param agent_xy: [B, A, Mp, T, 2] marginal predictions (slot 0 = ego, ignored).
+    :param agent_valid: [B, A] bool.
+    :param num_branches: M_J.
+    :param branch_xy: [B, M, M_J, T - t_b, 2] branches (needed when ``branch_weight`` > 0).
+    :param agent_logits: [B, A, Mp] marginal mode logits (needed when ``branch_weight`` > 0).
+    :param ego_topology: [B, M, A] ego's topology logits (needed when ``branch_weight`` > 0).
+    :param num_interactive: K_M.
+    :param branch_weight: weight of C_J (0 = trunk cost only).
+    :param radius: optional phi cut-off [m].
+    :return: [B, M * M_J] costs (plan k = m * M_J + j).
+    """
+    marginal = trunk_marginal_cost(trunk_xy, agent_xy, agent_valid, radius)  # [B, M]
+    cost = marginal.repeat_interleave(num_branches, dim=1)  # [B, M * M_J]
+    if branch_weight > 0.0:
+        if branch_xy is None or agent_logits is None or ego_topology is None:
+            raise ScoringError("the branch cost needs branch_xy, agent_logits and ego_topology")
+        joint, _ = branch_joint_cost(branch_xy, agent_xy, agent_logits, agent_valid, ego_topology, num_interactive, radius)
+        cost = cost + branch_weight * joint.flatten(1)  # [B, M, M_J] -> [B, K]
+    return cost
+
+
+def contingency_scores(confidence: Tensor, cost: Tensor, lambda_m: float) -> PlanScores:
+    """score = confidence - lambda_m * cost.
+
+    :param confidence: [B, K].
+    :param cost: [B, K] (>= 0).
+    :param lambda_m: cost weight (paper: 0.5).
+    :return: the scores and the best plan per sample.
+    """
+    if confidence.shape != cost.shape:
+        raise ScoringError(f"confidence {tuple(confidence.shape)} and cost {tuple(cost.shape)} must have the same shape")
+    score = confidence - lambda_m * cost
+    return PlanScores(confidence=confidence, cost=cost, score=score, best=score.argmax(dim=-1))
+
+
+def nearest_agent_distance(trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, num_steps: int) -> Tensor:
+    """Distance of each trunk to the nearest predicted agent mode over its first steps.
+
+    :param trunk_xy: [B, M, >= num_steps, 2] ego trunks.
+    :param agent_xy: [B, A, Mp, >= num_steps, 2] marginal predictions (slot 0 = ego, ignored).
+    :param agent_valid: [B, A] bool.
+    :param num_steps: steps checked (from the first future step).
+    :return: [B, M] minimum distance [m] (FAR_DISTANCE with no other agent).
+    """
+    trunk = trunk_xy[:, :, :num_steps]
+    others = agent_xy[:, 1:, :, :num_steps]  # [B, A-1, Mp, n, 2]
+    if others.shape[1] == 0:
+        return trunk.new_full(trunk.shape[:2], FAR_DISTANCE)
+    dist = (trunk[:, :, None, None] - others[:, None]).norm(dim=-1)  # [B, M, A-1, Mp, n]
+    dist = dist.masked_fill(~agent_valid[:, None, 1:, None, None], FAR_DISTANCE)
+    return dist.flatten(2).amin(dim=-1)
+
+
+def imminent_collision(trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, num_steps: int, threshold: float) -> Tensor:
+    """Every trunk passes within ``threshold`` of some predicted agent mode within its first steps.
+
+    :param trunk_xy: [B, M, t_b, 2].
+    :param agent_xy: [B, A, Mp, T, 2].
+    :param agent_valid: [B, A] bool.
+    :param num_steps: steps checked.
+    :param threshold: [m] distance counted as a collision.
+    :return: [B] bool.
+    """
+    return (nearest_agent_distance(trunk_xy, agent_xy, agent_valid, num_steps) < threshold).all(dim=-1)
+
+
+def pdm_combined_scores(pdm_score: Tensor, confidence: Tensor, weight: float) -> Tensor:
+    """The authors' released ranking: PDM score + weight x softmax(confidence) over the candidates.
+
+    :param pdm_score: [N] PDM scores of the candidates.
+    :param confidence: [N] their confidences.
+    :param weight: softmax weight (authors: 0.3).
+    :return: [N] combined scores.
+    """
+    if pdm_score.shape != confidence.shape:
+        raise ScoringError(f"pdm_score {tuple(pdm_score.shape)} and confidence {tuple(confidence.shape)} differ in shape")
+    return pdm_score + weight * torch.softmax(confidence, dim=-1)
+
+
+__all__ = [
+    "CONFIDENCE_MODES", "PlanScores", "ScoringError", "plan_confidence", "plan_costs", "contingency_scores",
+    "nearest_agent_distance", "imminent_collision", "pdm_combined_scores",
+]

@@ -1,0 +1,420 @@
+"""BeTop planner: contingency-branch scorer, planner step, safety net, loading; BeTop-PDM motion model."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from betop_planner.common.geometry import to_global_poses  # noqa: E402
+from betop_planner.common.state import EgoIndex  # noqa: E402
+from betop_planner.features.builder import select_agents  # noqa: E402
+from betop_planner.features.spec import FeatureSpec  # noqa: E402
+from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
+from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
+from betop_planner.planners.betop import BeTopInference, BeTopPlanner, BeTopPlannerConfig, BeTopPlannerError  # noqa: E402
+from betop_planner.planners.betop_scoring import (  # noqa: E402
+    ScoringError,
+    contingency_scores,
+    imminent_collision,
+    plan_confidence,
+    plan_costs,
+)
+from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
+from betop_planner.planners.pdm import ConstantVelocityMotionModel, PDMClosedConfig, PDMClosedPlanner  # noqa: E402
+from betop_planner.planners.pdm.betop_motion_model import (  # noqa: E402
+    BeTopMotionModel,
+    BeTopMotionModelConfig,
+    BeTopPDMPlanner,
+    resample_poses,
+)
+from betop_planner.planners.registry import build_planner  # noqa: E402
+from betop_planner.scenarios import generate  # noqa: E402
+from betop_planner.training.checkpoint import CheckpointError, save_checkpoint  # noqa: E402
+from betop_planner.training.wiring import betop_model_factory  # noqa: E402
+
+TINY = ModelConfig(
+    d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1,
+    map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, pos_frequencies=4, dropout=0.0,
+)
+# the random-init model's predictions are arbitrary; the normal path is tested with the check off
+NO_IMMINENT = BeTopPlannerConfig(imminent_distance=0.0, strict=True)
+
+
+def tiny_model(seed: int = 0) -> BeTopNet:
+    torch.manual_seed(seed)
+    return BeTopNet(TINY).eval()
+
+
+@pytest.fixture(scope="module")
+def cut_in():
+    log = generate("cut_in", 10000)
+    return log, log.scene_at(10)
+
+
+def init(planner, log):
+    planner.initialize(PlannerInitialization(log.map, log.route_roadblock_ids, log.mission_goal, log.scenario_id))
+
+
+# ------------------------------------------------------------------------------------------ scorer
+def line(y: float, steps: int, speed: float = 10.0, dt: float = 0.1) -> torch.Tensor:
+    """[steps, 2] points along x at height y, from the first future step."""
+    t = dt * torch.arange(1, steps + 1, dtype=torch.float64)
+    return torch.stack([speed * t, torch.full_like(t, y)], -1)
+
+
+def two_trunk_case(agent_y: float = 10.0):
+    """Trunk 0 on y=0, trunk 1 on y=10; one agent (2 modes, both) driving exactly on y=agent_y."""
+    tb, t = 30, 80
+    trunk = torch.stack([line(0.0, tb), line(10.0, tb)])[None]  # [1, 2, tb, 2]
+    agent = line(agent_y, t)[None, None].expand(1, 2, t, 2)  # [1, Mp=2, T, 2]
+    agent_xy = torch.cat([torch.zeros(1, 1, 2, t, 2, dtype=torch.float64), agent[:, None]], 1)  # [1, A=2, 2, T, 2]
+    valid = torch.tensor([[True, True]])
+    return trunk, agent_xy, valid
+
+
+def test_scorer_prefers_confident_safe_plan_over_confident_colliding():
+    trunk, agent_xy, valid = two_trunk_case()
+    cost = plan_costs(trunk, agent_xy, valid, num_branches=1)
+    assert cost[0, 1] == pytest.approx(1.0)  # on the agent: phi = 1 / (1 + 0)
+    assert cost[0, 0] == pytest.approx(1.0 / 11.0)
+    conf = plan_confidence(torch.log(torch.tensor([[0.5, 0.5]], dtype=torch.float64)))
+    assert int(contingency_scores(conf, cost, 0.5).best[0]) == 0
+
+
+def test_lambda_decides_between_safe_unlikely_and_colliding_likely():
+    trunk, agent_xy, valid = two_trunk_case()
+    cost = plan_costs(trunk, agent_xy, valid, num_branches=1)  # [1/11, 1]
+    conf = plan_confidence(torch.log(torch.tensor([[0.3, 0.7]], dtype=torch.float64)))
+    # safe wins iff 0.3 - l/11 > 0.7 - l, i.e. l > 0.44
+    assert int(contingency_scores(conf, cost, 0.5).best[0]) == 0
+    assert int(contingency_scores(conf, cost, 0.3).best[0]) == 1
+    assert int(contingency_scores(conf, cost, 0.0).best[0]) == 1
+
+
+def test_higher_cost_ranks_lower_monotonic():
+    distances = [0.0, 0.5, 1.0, 2.0, 5.0, 20.0]
+    costs = []
+    for d in distances:
+        trunk, agent_xy, valid = two_trunk_case(agent_y=10.0 + d)
+        costs.append(float(plan_costs(trunk, agent_xy, valid, 1)[0, 1]))
+    assert all(a > b for a, b in zip(costs, costs[1:]))  # nearer agent -> higher cost
+    conf = torch.full((1, 4), 0.25, dtype=torch.float64)
+    cost = torch.tensor([[0.3, 0.1, 0.9, 0.5]], dtype=torch.float64)
+    score = contingency_scores(conf, cost, 0.5).score[0]
+    assert torch.equal(torch.argsort(score, descending=True), torch.argsort(cost[0]))
+
+
+def test_probability_and_log_probability_confidence():
+    log_p = torch.log(torch.tensor([[0.6, 0.4]], dtype=torch.float64))
+    assert torch.allclose(plan_confidence(log_p, "prob"), torch.tensor([[0.6, 0.4]], dtype=torch.float64))
+    assert torch.equal(plan_confidence(log_p, "log_prob"), log_p)
+    cost = torch.tensor([[0.5, 0.0]], dtype=torch.float64)
+    # prob: 0.6 - 0.25 < 0.4 ; log_prob: log 0.6 - 0.25 = -0.76 > log 0.4 = -0.92
+    assert int(contingency_scores(plan_confidence(log_p, "prob"), cost, 0.5).best[0]) == 1
+    assert int(contingency_scores(plan_confidence(log_p, "log_prob"), cost, 0.5).best[0]) == 0
+    with pytest.raises(ScoringError, match="confidence"):
+        plan_confidence(log_p, "logits")
+
+
+def test_branch_cost_penalises_the_branch_facing_its_joint_mode():
+    # one trunk far from everything, two branches: branch 1 drives onto the agent's mode 1
+    tb, t = 30, 80
+    trunk = line(-50.0, tb)[None, None]  # [1, 1, tb, 2]
+    branch = torch.stack([line(-50.0, t)[tb:], line(20.0, t)[tb:]])[None, None]  # [1, 1, 2, T-tb, 2]
+    agent_modes = torch.stack([line(-200.0, t), line(20.0, t)])  # mode 0 far away, mode 1 on branch 1
+    agent_xy = torch.cat([torch.zeros(1, 2, t, 2, dtype=torch.float64), agent_modes[None]], 0)[None]  # [1, 2, 2, T, 2]
+    logits = torch.tensor([[[0.0, 0.0], [2.0, 0.0]]], dtype=torch.float64)  # agent: mode 0 more likely
+    topo = torch.zeros(1, 1, 2, dtype=torch.float64)
+    valid = torch.tensor([[True, True]])
+    base = plan_costs(trunk, agent_xy, valid, 2)
+    assert torch.equal(base[0, 0], base[0, 1])
+    with_branch = plan_costs(trunk, agent_xy, valid, 2, branch, logits, topo, num_interactive=1, branch_weight=1.0)
+    assert with_branch[0, 1] > with_branch[0, 0] + 0.5
+    with pytest.raises(ScoringError, match="branch"):
+        plan_costs(trunk, agent_xy, valid, 2, branch_weight=1.0)
+
+
+def test_imminent_collision_needs_every_trunk():
+    trunk, agent_xy, valid = two_trunk_case()
+    assert not bool(imminent_collision(trunk, agent_xy, valid, 10, 1.0)[0])  # trunk 0 is 10 m away
+    agent_xy = agent_xy.clone()
+    agent_xy[0, 1, 0, :30] = trunk[0, 0]  # mode 0 on trunk 0, mode 1 on trunk 1
+    assert bool(imminent_collision(trunk, agent_xy, valid, 10, 1.0)[0])
+    assert not bool(imminent_collision(trunk, agent_xy, torch.tensor([[True, False]]), 10, 1.0)[0])
+
+
+# ------------------------------------------------------------------------------------------ planner
+def test_planner_returns_valid_world_frame_trajectory(cut_in):
+    log, scene = cut_in
+    planner = BeTopPlanner(NO_IMMINENT, model=tiny_model())
+    init(planner, log)
+    traj = planner.compute_planner_trajectory(PlannerInput(10, scene))
+    traj.validate()
+    assert traj.start_time_s == scene.time_s and traj.duration_s >= 8.0 - 1e-9
+    np.testing.assert_array_equal(traj.states[0], scene.ego_state)
+    step = planner.last_step
+    assert step.fallback == "" and 0 <= step.chosen < TINY.num_plans
+    assert step.scores[step.chosen] == step.scores.max()
+    # states[1:] are the chosen plan's poses taken to the world frame
+    plan = planner.inference.run(scene).raw["plan"][0, step.chosen].double().numpy()
+    world = to_global_poses(plan[:, [0, 1, 5]], scene.ego_state[[EgoIndex.X, EgoIndex.Y, EgoIndex.HEADING]])
+    np.testing.assert_allclose(traj.states[1:, :2], world[:, :2], atol=1e-9)
+    np.testing.assert_allclose(step.plans_xy[step.chosen], world[:, :2], atol=1e-9)
+    n = len(select_agents(scene, FeatureSpec()))
+    assert step.predictions.shape == (n, TINY.num_modes, TINY.num_future, 2)
+    assert step.topology_scores.shape == (n,) and ((step.topology_scores >= 0) & (step.topology_scores <= 1)).all()
+    report = planner.generate_planner_report()
+    assert report["num_fallbacks"] == 0 and report["last_chosen_plan"] == step.chosen
+    for key in ("features_mean_ms", "inference_p95_ms", "scoring_mean_ms"):
+        assert np.isfinite(report[key])
+
+
+def test_pdm_scoring_mode_picks_among_the_most_confident(cut_in):
+    log, scene = cut_in
+    cfg = dataclasses.replace(NO_IMMINENT, scoring="pdm", pdm_top_k=4)
+    planner = BeTopPlanner(cfg, model=tiny_model())
+    init(planner, log)
+    planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+    step = planner.last_step
+    top = np.argsort(-step.confidence, kind="stable")[:4]
+    assert step.chosen in top.tolist()
+    assert np.isfinite(step.scores[top]).all() and np.isneginf(np.delete(step.scores, top)).all()
+
+
+def test_non_finite_weights_fall_back_to_brake(cut_in):
+    log, scene = cut_in
+    model = tiny_model()
+    with torch.no_grad():
+        next(model.parameters()).fill_(float("nan"))
+    planner = BeTopPlanner(BeTopPlannerConfig(strict=True), model=model)
+    init(planner, log)
+    traj = planner.compute_planner_trajectory(PlannerInput(10, scene))
+    traj.validate()
+    speeds = traj.states[:, EgoIndex.VX]
+    assert speeds[-1] < speeds[0] and (np.diff(speeds) <= 1e-9).all()
+    report = planner.generate_planner_report()
+    assert report["fallback_reasons"]["non_finite_output"] == 1 and report["num_fallbacks"] == 1
+    assert "non_finite_output" in report["fallbacks"][0]["reason"]
+    assert planner.last_step.chosen == -1
+
+
+class AgentOnEveryTrunk(torch.nn.Module):
+    """Wraps a model and moves agent slot 1's modes onto the ego trunks (mode m on trunk m)."""
+
+    def __init__(self, model: BeTopNet) -> None:
+        super().__init__()
+        self.model = model
+        self.config = model.config
+
+    def forward(self, batch, all_layers=False):
+        out = dict(self.model(batch, all_layers=all_layers))
+        traj = out["agent_traj"].clone()
+        tb = out["trunk"].shape[2]
+        traj[:, 1, :, :tb, 0:2] = out["trunk"][..., 0:2]
+        out["agent_traj"] = traj
+        return out
+
+
+def test_forced_imminent_collision_brakes_and_says_why(cut_in):
+    log, scene = cut_in
+    planner = BeTopPlanner(BeTopPlannerConfig(strict=True), model=AgentOnEveryTrunk(tiny_model()))
+    init(planner, log)
+    planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+    report = planner.generate_planner_report()
+    assert report["fallback_reasons"]["imminent_collision"] == 1
+    assert "imminent_collision" in report["fallbacks"][0]["reason"]
+    assert planner.last_step.fallback == "imminent_collision"
+    # the same model with the check disabled plans normally
+    free = BeTopPlanner(NO_IMMINENT, model=AgentOnEveryTrunk(tiny_model()))
+    init(free, log)
+    free.compute_planner_trajectory(PlannerInput(10, scene))
+    assert free.generate_planner_report()["num_fallbacks"] == 0
+
+
+def test_exceptions_are_caught_by_the_guard(cut_in):
+    log, scene = cut_in
+    planner = BeTopPlanner(BeTopPlannerConfig(), model=tiny_model())
+    init(planner, log)
+    bad = dataclasses.replace(scene, ego_history=scene.ego_history.copy())
+    bad.ego_history[-1, EgoIndex.X] = np.nan
+    planner.compute_planner_trajectory(PlannerInput(10, bad))
+    report = planner.generate_planner_report()
+    assert report["fallback_reasons"]["exception"] == 1 and "FeatureError" in report["fallbacks"][0]["reason"]
+
+
+def save_tiny(path: Path, version: str = FeatureSpec().version) -> Path:
+    return save_checkpoint(path, tiny_model(), dataclasses.asdict(TINY), {"note": "test"}, feature_spec_version=version)
+
+
+def test_model_is_loaded_once_across_scenarios(tmp_path, cut_in):
+    ckpt = save_tiny(tmp_path / "tiny.pt")
+    calls = []
+
+    def factory(config):
+        calls.append(1)
+        return betop_model_factory(config)
+
+    cfg = dataclasses.replace(NO_IMMINENT, checkpoint=str(ckpt))
+    planner = BeTopPlanner(cfg, model_factory=factory)
+    other = generate("cut_in", 10001)
+    for log in (cut_in[0], other):
+        init(planner, log)
+        planner.compute_planner_trajectory(PlannerInput(10, log.scene_at(10))).validate()
+    assert len(calls) == 1
+    assert not planner.inference.model.training
+
+
+def test_loading_errors_name_the_problem(tmp_path):
+    with pytest.raises(BeTopPlannerError, match="checkpoint"):
+        BeTopPlanner(BeTopPlannerConfig())
+    with pytest.raises(BeTopPlannerError, match="checkpoint"):
+        build_planner("betop")
+    missing = tmp_path / "nope.pt"
+    with pytest.raises(CheckpointError, match="nope.pt"):
+        BeTopPlanner(BeTopPlannerConfig(checkpoint=str(missing)))
+    wrong = save_tiny(tmp_path / "old.pt", version="betop-features-v0")
+    with pytest.raises(CheckpointError, match="betop-features-v0"):
+        BeTopPlanner(BeTopPlannerConfig(checkpoint=str(wrong)))
+    torch.manual_seed(0)
+    short = BeTopNet(dataclasses.replace(TINY, num_history=11))
+    with pytest.raises(BeTopPlannerError, match="num_history"):
+        BeTopPlanner(model=short)
+    with pytest.raises(PlannerConfigError, match="lamda"):
+        build_planner("betop", lamda=0.5)
+    with pytest.raises(PlannerConfigError, match="scoring"):
+        BeTopPlannerConfig(scoring="best")
+
+
+def test_registry_import_does_not_import_torch():
+    code = "import sys, betop_planner.planners.registry as r; assert 'torch' not in sys.modules; print(r.available_planners())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "betop" in out.stdout and "betop_pdm" in out.stdout
+
+
+def test_yaml_params_are_config_fields():
+    yaml = pytest.importorskip("yaml")
+    root = Path(__file__).resolve().parents[1] / "betop_planner" / "config" / "planner"
+    betop = yaml.safe_load((root / "betop.yaml").read_text())
+    assert betop["name"] == "betop"
+    assert BeTopPlannerConfig(**betop["params"]) == BeTopPlannerConfig()  # YAML defaults are the code's
+    pdm = yaml.safe_load((root / "betop_pdm.yaml").read_text())
+    mm = {f.name for f in dataclasses.fields(BeTopMotionModelConfig)}
+    pdm_fields = {f.name for f in dataclasses.fields(PDMClosedConfig)}
+    assert set(pdm["params"]) <= mm | pdm_fields
+
+
+# ------------------------------------------------------------------------------------------ BeTop-PDM
+def test_resample_poses_interpolates_and_holds():
+    poses = np.zeros((3, 3))
+    poses[:, 0] = [0.0, 1.0, 2.0]
+    poses[:, 2] = [math.pi - 0.1, -math.pi + 0.1, -math.pi + 0.3]  # crosses the +-pi seam
+    out = resample_poses(poses, 0.1, 5, 0.05)
+    np.testing.assert_allclose(out[:, 0], [0.0, 0.5, 1.0, 1.5, 2.0, 2.0])
+    assert abs(abs(out[1, 2]) - math.pi) < 1e-9  # halfway across the seam, not through 0
+
+
+def test_motion_model_forecasts_the_selected_agents_from_their_present(cut_in):
+    log, scene = cut_in
+    inference = BeTopInference(tiny_model())
+    sel = select_agents(scene, FeatureSpec())
+    for mode in ("top1", "joint"):
+        fc = BeTopMotionModel(inference, BeTopMotionModelConfig(mode=mode, num_joint=3)).predict(scene, 40, 0.1)
+        assert fc.ids.tolist() == scene.agents.ids[sel].tolist()
+        assert fc.poses.shape == (len(sel), 1 if mode == "top1" else 3, 41, 3)
+        present = scene.agents.states[sel, -1, :3]
+        np.testing.assert_allclose(fc.poses[:, :, 0], np.broadcast_to(present[:, None], fc.poses[:, :, 0].shape))
+        np.testing.assert_allclose(fc.probabilities.sum(1), 1.0)
+        # step 1 is the model's first prediction in the world frame
+        out = inference.run(scene)
+        first = out.raw["agent_traj"][0, 1 : 1 + len(sel), :, 0].double().numpy()[..., [0, 1, 5]]
+        top = out.raw["agent_logits"][0, 1 : 1 + len(sel)].argmax(-1).numpy()
+        world = to_global_poses(first[np.arange(len(sel)), top][:, None], out.ego_pose)[:, 0]
+        np.testing.assert_allclose(fc.most_likely().poses[:, 0, 1, :2], world[:, :2], atol=1e-9)
+    near = BeTopMotionModel(inference, BeTopMotionModelConfig(radius=50.0)).predict(scene, 10, 0.1)
+    dist = np.linalg.norm(scene.agents.states[sel, -1, :2] - scene.ego_state[:2], axis=-1)
+    assert near.ids.tolist() == scene.agents.ids[sel[dist <= 50.0]].tolist()
+
+
+class ConstantVelocityNet(torch.nn.Module):
+    """Wraps a model and replaces its agent predictions by constant velocity along the present heading (ego frame)."""
+
+    def __init__(self, model: BeTopNet) -> None:
+        super().__init__()
+        self.model = model
+        self.config = model.config
+
+    def forward(self, batch, all_layers=False):
+        out = dict(self.model(batch, all_layers=all_layers))
+        present = batch["agent_history"][:, :, -1].double()  # [B, A, 8]
+        xy, cs, vel = present[..., 0:2], present[..., 2:4], present[..., 4:6]
+        speed = vel.norm(dim=-1, keepdim=True)
+        t = 0.1 * torch.arange(1, self.config.num_future + 1, dtype=torch.float64)
+        path = xy[:, :, None] + t[None, None, :, None] * (cs * speed)[:, :, None]  # [B, A, T, 2]
+        traj = out["agent_traj"].double().clone()
+        traj[..., 0:2] = path[:, :, None]
+        traj[..., 5] = torch.atan2(cs[..., 1], cs[..., 0])[:, :, None, None]
+        out["agent_traj"] = traj
+        return out
+
+
+def test_betop_pdm_equals_pdm_closed_when_predictions_are_constant_velocity(cut_in):
+    log, scene = cut_in
+    cfg = PDMClosedConfig(strict=True)
+    cv = PDMClosedPlanner(cfg, motion_model=ConstantVelocityMotionModel())
+    init(cv, log)
+    traj_cv = cv.compute_planner_trajectory(PlannerInput(10, scene))
+    same = BeTopPDMPlanner(cfg, BeTopMotionModel(BeTopInference(ConstantVelocityNet(tiny_model())), BeTopMotionModelConfig(radius=50.0)))
+    init(same, log)
+    traj_same = same.compute_planner_trajectory(PlannerInput(10, scene))
+    assert same.last_step.chosen == cv.last_step.chosen
+    np.testing.assert_allclose(traj_same.states, traj_cv.states, atol=1e-6)
+    # the random network's own predictions are a different forecast: the observation follows it
+    betop = BeTopPDMPlanner(cfg, BeTopMotionModel(BeTopInference(tiny_model()), BeTopMotionModelConfig(radius=50.0)))
+    init(betop, log)
+    betop.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+    fc = betop.motion_model.predict(scene, cfg.trajectory_steps, cfg.dt)
+    np.testing.assert_allclose(betop.last_step.observation.poses, fc.most_likely().poses[:, 0])
+    assert not np.allclose(betop.last_step.observation.poses[:, 1:, :2], same.last_step.observation.poses[:, 1:, :2])
+    assert betop.name() == "betop_pdm" and "inference_mean_ms" in betop.generate_planner_report()
+
+
+def test_network_runs_once_per_scene_for_planner_and_motion_model(cut_in):
+    log, scene = cut_in
+    inference = BeTopInference(tiny_model())
+    planner = BeTopPlanner(dataclasses.replace(NO_IMMINENT, scoring="pdm"), inference=inference)
+    init(planner, log)
+    planner.compute_planner_trajectory(PlannerInput(10, scene))
+    BeTopMotionModel(inference).predict(scene, 40, 0.1)
+    assert len(inference._stage_s["inference"]) == 1
+
+
+def test_joint_mode_most_likely_is_top1(cut_in):
+    log, scene = cut_in
+    inference = BeTopInference(tiny_model(3))
+    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mode="top1")).predict(scene, 40, 0.1)
+    joint = BeTopMotionModel(inference, BeTopMotionModelConfig(mode="joint", num_interactive=2, num_joint=4)).predict(scene, 40, 0.1)
+    np.testing.assert_allclose(joint.most_likely().poses, top1.poses)
+    # at most K_M agents have differing alternatives; the others repeat their top-1 future
+    varies = ~np.isclose(joint.poses, joint.poses[:, :1]).all(axis=(1, 2, 3))
+    assert 1 <= varies.sum() <= 2
+
+
+def test_betop_pdm_brakes_on_non_finite_predictions(cut_in):
+    log, scene = cut_in
+    model = tiny_model()
+    with torch.no_grad():
+        next(model.parameters()).fill_(float("nan"))
+    planner = BeTopPDMPlanner(PDMClosedConfig(), BeTopMotionModel(BeTopInference(model)))
+    init(planner, log)
+    planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+    report = planner.generate_planner_report()
+    assert report["num_fallbacks"] == 1 and "non-finite" in report["fallbacks"][0]["reason"]

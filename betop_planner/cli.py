@@ -212,7 +212,7 @@ def cmd_render(overrides: Sequence[str]) -> int:
     """:param overrides: Hydra overrides for render.yaml. :return: exit code."""
     from betop_planner.scenarios.generator import generate
     from betop_planner.scenarios.suites import parse_scenarios
-    from betop_planner.sim.engine import Simulator
+    from betop_planner.sim.engine import simulate
     from betop_planner.sim.history import Challenge
     from betop_planner.viz.render import render_history_gif, render_scene
 
@@ -221,15 +221,15 @@ def cmd_render(overrides: Sequence[str]) -> int:
     if len(specs) != 1:
         raise ValueError(f"render takes exactly one scenario (type:seed), got {len(specs)} from '{cfg.scenario}'")
     log = generate(*specs[0])
-    sim = Simulator(controller=controller_factory(str(cfg.controller))())
-    history = sim.run(log, planner_factory(cfg)(), Challenge.parse(str(cfg.challenge)))
+    challenge = Challenge.parse(str(cfg.challenge))
+    history = simulate(log, planner_factory(cfg)(), challenge, controller=controller_factory(str(cfg.controller))())
     out = Path(str(cfg.output))
     out.parent.mkdir(parents=True, exist_ok=True)
     if cfg.iteration is None:
         render_history_gif(history, out, every=int(cfg.every))
     else:
         it = int(cfg.iteration)
-        scene = log.scene_at(it, ego_history=None)
+        scene = history.scene_at(it)
         plan = history.trajectories[min(it, len(history.trajectories) - 1)]
         render_scene(scene, plan=plan, path=out.with_suffix(".png"))
         out = out.with_suffix(".png")

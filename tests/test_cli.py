@@ -67,3 +67,21 @@ def test_expert_beats_constant_velocity_which_collides_or_stalls():
         failures += int(failed)
     assert failures >= 2, f"constant velocity failed only {failures} of {len(specs)} interactive scenarios"
     assert np.mean(expert) > np.mean(cv) + 0.3, (expert, cv)
+
+
+def test_render_writes_a_frame_of_the_simulated_run(tmp_path, capsys):
+    out = tmp_path / "frame.gif"
+    assert main(["render", "planner=constant_velocity", "scenario=cut_in:10000", "iteration=5", f"output={out}"]) == 0
+    png = out.with_suffix(".png")
+    assert png.exists() and png.stat().st_size > 1000
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_history_scene_matches_the_log_in_open_loop():
+    log = generate("stop_and_go", 10000)
+    history = simulate(log, build_planner("constant_velocity"), "ols")
+    for it in (0, 30, 149):
+        mine, logged = history.scene_at(it), log.scene_at(it)
+        np.testing.assert_allclose(mine.ego_history, logged.ego_history)
+        np.testing.assert_allclose(mine.agents.states[mine.agents.valid], logged.agents.states[logged.agents.valid])
+        assert mine.traffic_lights == logged.traffic_lights

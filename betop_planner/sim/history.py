@@ -9,7 +9,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from betop_planner.planners.interface import Trajectory
-from betop_planner.scene import AgentTracks, ScenarioLog
+from betop_planner.scene import AgentTracks, ScenarioLog, Scene
 
 
 class Challenge(str, Enum):
@@ -71,3 +71,28 @@ class SimulationHistory:
         """:return: [I, EgoIndex.SIZE] the expert's ego states over the same iterations."""
         k = self.log.num_history
         return self.log.ego[k : k + self.num_iterations]
+
+    def scene_at(self, iteration: int) -> Scene:
+        """The scene the planner saw at an iteration: simulated past, the log's past before iteration 0.
+
+        :param iteration: 0 .. num_iterations-1.
+        :return: the scene (21-state history buffer).
+        """
+        if not 0 <= iteration < self.num_iterations:
+            raise ValueError(f"iteration {iteration} outside [0, {self.num_iterations})")
+        h = self.log.num_history
+        ego = np.concatenate([self.log.ego[:h], self.ego])  # [h + I, EgoIndex.SIZE]
+        states = np.concatenate([self.log.agents.states[:, :h], self.agents.states], axis=1)
+        valid = np.concatenate([self.log.agents.valid[:, :h], self.agents.valid], axis=1)
+        window = slice(iteration, iteration + h + 1)
+        return Scene(
+            scenario_id=self.log.scenario_id,
+            iteration=iteration,
+            time_s=iteration * self.log.dt,
+            map=self.log.map,
+            route_roadblock_ids=self.log.route_roadblock_ids,
+            mission_goal=self.log.mission_goal,
+            ego_history=ego[window],
+            agents=AgentTracks(self.agents.ids, self.agents.types, self.agents.sizes, states[:, window], valid[:, window]),
+            traffic_lights=self.log.traffic_lights.at(h + iteration),
+        )

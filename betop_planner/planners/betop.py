@@ -60,7 +60,7 @@ from betop_planner.planners.fallback import FallbackGuard
 from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
 from betop_planner.planners.pdm.betop_motion_model import MOTION_MODES, forecast_from_outputs
 from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
-from betop_planner.planners.pdm.proposals import ProposalConfig, _polyline_window, build_proposal_paths
+from betop_planner.planners.pdm.proposals import ProposalConfig, build_proposal_paths
 from betop_planner.planners.pdm.scorer import PDMScorer, PDMScorerConfig
 from betop_planner.scene import Scene
 from betop_planner.training.checkpoint import load_checkpoint
@@ -489,7 +489,7 @@ class BeTopPlanner(AbstractPlanner):
         if self._paths is None:
             self._paths = build_proposal_paths(self._map, self._route, pose, ProposalConfig())
         s_ego, _, _ = project_points(self._paths.route.polyline, pose[:2])
-        centreline, _ = _polyline_window(self._paths.route, float(s_ego) - 10.0, float(s_ego) + reach + 10.0)
+        centreline, _ = self._paths.route.window(float(s_ego) - 10.0, float(s_ego) + reach + 10.0)
         return centreline
 
     def _plans_world(self, out: BeTopOutputs) -> np.ndarray:

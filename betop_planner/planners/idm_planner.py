@@ -181,6 +181,17 @@ class RoutePath:
         """:return: [m] path length."""
         return float(self.stations[-1])
 
+    def window(self, start: float, stop: float) -> Tuple[np.ndarray, float]:
+        """:param start: [m] first station. :param stop: [m] last station.
+        :return: the polyline points covering [start, stop] (at least one segment) and the station of the first."""
+        st = self.stations
+        i0 = max(int(np.searchsorted(st, start, side="right")) - 1, 0)
+        i1 = min(int(np.searchsorted(st, stop, side="left")) + 1, len(st))
+        if i1 - i0 < 2:
+            i1 = min(i0 + 2, len(st))
+            i0 = max(i1 - 2, 0)
+        return self.polyline[i0:i1], float(st[i0])
+
 
 def build_route_path(road_map: RoadMap, route_roadblock_ids: Tuple[str, ...], pose: np.ndarray, config: IDMPlannerConfig) -> RoutePath:
     """The route lane path from the route lane best matching a pose.
@@ -353,7 +364,7 @@ class IDMPlanner(AbstractPlanner):
                 poses = present[idx, : AgentIndex.HEADING + 1]  # [A, 3]
                 corners = box_corners(poses, agents.sizes[idx, 0], agents.sizes[idx, 1])  # [A, 4, 2]
                 pts = np.concatenate([corners, poses[:, None, :2]], axis=1)  # [A, 5, 2], centre last
-                local = self._path_window(ego_station - _PATH_BEHIND_S, lookahead_end)
+                local = self._path.window(ego_station - _PATH_BEHIND_S, lookahead_end)
                 s, d, h = project_points(local[0], pts)  # [A, 5] each
                 s = s + local[1]
                 half = veh.half_width + cfg.lateral_margin
@@ -378,16 +389,6 @@ class IDMPlanner(AbstractPlanner):
         vel.append(0.0)
         kind.append(LEAD_ROUTE_END)
         return Leads(np.asarray(rear), np.asarray(vel), tuple(kind))
-
-    def _path_window(self, start: float, stop: float) -> Tuple[np.ndarray, float]:
-        """:return: the polyline points covering stations [start, stop] and the station of its first point."""
-        st = self._path.stations
-        i0 = max(int(np.searchsorted(st, start, side="right")) - 1, 0)
-        i1 = min(int(np.searchsorted(st, stop, side="left")) + 1, len(st))
-        if i1 - i0 < 2:  # keep at least one segment
-            i1 = min(i0 + 2, len(st))
-            i0 = i1 - 2
-        return self._path.polyline[i0:i1], float(st[i0])
 
     def _rollout(self, station: float, speed: float, leads: Leads) -> Tuple[np.ndarray, np.ndarray]:
         """IDM rollout behind the nearest leader, never passing the leader's rear.

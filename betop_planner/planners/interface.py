@@ -7,7 +7,7 @@ The same planner classes run in the built-in simulator and, through thin adapter
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, Tuple
 
 import numpy as np

@@ -540,7 +540,7 @@ def cyclist_alongside(rng: np.random.Generator) -> ScenarioSetup:
     actors = [ego, cyclist] + background + oncoming
 
     def outcome(result: SimulationResult, setup: ScenarioSetup) -> str:
-        e, c = result.index(EGO_ID), result.index("cyclist")
+        e = result.index(EGO_ID)
         if result.maneuver_step[e] < 0:
             return "ego_followed_cyclist"
         waited = result.speeds[e, : int(result.maneuver_step[e]) + 1].min() < 0.8 * ego_speed

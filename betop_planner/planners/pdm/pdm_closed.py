@@ -52,7 +52,6 @@ from betop_planner.planners.pdm.proposals import (
     ProposalConfig,
     ProposalPaths,
     Proposals,
-    _polyline_window,
     build_proposal_paths,
     generate_proposals,
     red_light_stations,
@@ -240,7 +239,7 @@ class PDMClosedPlanner(AbstractPlanner):
         t3 = time.perf_counter()
         # progress differences only need the stretch ego can reach; a short polyline projects faster
         reach = float(s_ego) + float(np.abs(proposals.stations[:, cfg.proposal_steps] - proposals.stations[:, 0]).max())
-        centreline, _ = _polyline_window(paths.route, float(s_ego) - 10.0, reach + 10.0)
+        centreline, _ = paths.route.window(float(s_ego) - 10.0, reach + 10.0)
         scores = self._scorer.score(simulated, observation, centreline, cfg.dt)
         t4 = time.perf_counter()
         for stage, dur in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):

@@ -45,17 +45,6 @@ _WINDOW_BEHIND = 10.0  # [m] centreline kept behind ego for locating objects alo
 _WINDOW_AHEAD = 10.0  # [m] beyond the farthest reachable station
 
 
-def _polyline_window(route: RoutePath, start: float, stop: float) -> Tuple[np.ndarray, float]:
-    """:return: the centreline points covering stations [start, stop] and the station of the first one."""
-    st = route.stations
-    i0 = max(int(np.searchsorted(st, start, side="right")) - 1, 0)
-    i1 = min(int(np.searchsorted(st, stop, side="left")) + 1, len(st))
-    if i1 - i0 < 2:
-        i1 = min(i0 + 2, len(st))
-        i0 = max(i1 - 2, 0)
-    return route.polyline[i0:i1], float(st[i0])
-
-
 @dataclass(frozen=True)
 class ProposalConfig:
     """Proposal set of PDM-Closed (tuplan_garage's ``pdm_closed_planner.yaml``).
@@ -217,7 +206,7 @@ def generate_proposals(
         poses = observation.poses[:, steps]  # [M, S, 3]
         # project onto the stretch ego can reach (projection cost grows with the polyline's length)
         reach = float(s_centre) + front + max(float(target.max()), float(speed0)) * num_steps * dt
-        window, s_first = _polyline_window(route, float(s_centre) - _WINDOW_BEHIND, reach + _WINDOW_AHEAD)
+        window, s_first = route.window(float(s_centre) - _WINDOW_BEHIND, reach + _WINDOW_AHEAD)
         sc, dc, hc = project_points(window, poses[..., :2])  # [M, S]
         sc = sc + s_first
         rel = poses[..., 2] - hc

@@ -109,3 +109,15 @@ def test_log_validation_names_the_problem():
         AgentTracks(np.array(["a", "a"], dtype=object), [0, 0], np.ones((2, 2)), np.zeros((2, 3, 5)), np.ones((2, 3), bool))
     with pytest.raises(SceneError, match="unknown agent types"):
         AgentTracks(np.array(["a"], dtype=object), [42], np.ones((1, 2)), np.zeros((1, 3, 5)), np.ones((1, 3), bool))
+
+
+def test_validate_route_names_the_problem():
+    m = _fork_map()
+    assert m.validate_route(["rb_a", "rbc_ab"]) == ("rb_a", "rbc_ab")
+    with pytest.raises(MapError, match="empty route \\(planner X\\)"):
+        m.validate_route([], "planner X")
+    with pytest.raises(MapError, match="no roadblock 'ghost'"):
+        m.validate_route(["rb_a", "ghost"])
+    empty = RoadMap("m", [_lane("a", "rb", (0, 0), (10, 0))], [Roadblock("rb", ("a",)), Roadblock("void", ())])
+    with pytest.raises(MapError, match="holds no lanes"):
+        empty.validate_route(["void"])

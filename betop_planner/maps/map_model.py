@@ -295,6 +295,22 @@ class RoadMap:
         return shapely.within(np.asarray(polygons, dtype=object), self.drivable_area)
 
     # ------------------------------------------------------------------ routing
+    def validate_route(self, route_roadblock_ids: Sequence[str], context: str = "") -> Tuple[str, ...]:
+        """Check that a route is usable: non-empty, known roadblocks, at least one lane.
+
+        :param route_roadblock_ids: the route.
+        :param context: who asks, for the message (e.g. "IDM planner, scenario 'cut_in/0001'").
+        :return: the route as a tuple; MapError naming the problem otherwise.
+        """
+        route = tuple(route_roadblock_ids)
+        where = f" ({context})" if context else ""
+        if not route:
+            raise MapError(f"empty route{where}")
+        lanes = [lid for rb in route for lid in self.roadblock(rb).lane_ids]  # names an unknown id
+        if not lanes:
+            raise MapError(f"route {list(route)} holds no lanes on map '{self.name}'{where}")
+        return route
+
     def route_roadblocks(self, start_roadblock: str, goal_roadblock: str) -> List[str]:
         """Shortest roadblock sequence (Dijkstra over roadblock successors, cost = mean lane length).
 

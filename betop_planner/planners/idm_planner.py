@@ -284,12 +284,10 @@ class IDMPlanner(AbstractPlanner):
 
         :param initialization: map, route, goal.
         """
-        road_map, route = initialization.map, tuple(initialization.route_roadblock_ids)
-        if not route:
-            raise MapError(f"IDM planner got an empty route for scenario '{initialization.scenario_id}'")
-        lanes = [lid for rb in route for lid in road_map.roadblock(rb).lane_ids]  # MapError names unknown ids
-        if not lanes:
-            raise MapError(f"route {list(route)} holds no lanes on map '{road_map.name}'")
+        road_map = initialization.map
+        route = road_map.validate_route(
+            initialization.route_roadblock_ids, f"IDM planner, scenario '{initialization.scenario_id}'"
+        )
         self._map, self._route, self._path = road_map, route, None
         self._timer.reset()
         self._num_path_builds = 0

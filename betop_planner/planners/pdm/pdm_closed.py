@@ -42,7 +42,7 @@ from betop_planner.common.geometry import project_points, wrap_angle
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
-from betop_planner.maps.map_model import MapError, RoadMap
+from betop_planner.maps.map_model import RoadMap
 from betop_planner.planners.baselines import PlannerConfigError, StepTimer, braking_speeds, straight_line_trajectory
 from betop_planner.planners.fallback import FallbackGuard
 from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
@@ -176,12 +176,10 @@ class PDMClosedPlanner(AbstractPlanner):
 
         :param initialization: map, route, goal.
         """
-        road_map, route = initialization.map, tuple(initialization.route_roadblock_ids)
-        if not route:
-            raise MapError(f"PDM-Closed got an empty route for scenario '{initialization.scenario_id}'")
-        lanes = [lid for rb in route for lid in road_map.roadblock(rb).lane_ids]  # MapError names unknown ids
-        if not lanes:
-            raise MapError(f"route {list(route)} holds no lanes on map '{road_map.name}'")
+        road_map = initialization.map
+        route = road_map.validate_route(
+            initialization.route_roadblock_ids, f"PDM-Closed, scenario '{initialization.scenario_id}'"
+        )
         self._map, self._route, self._paths = road_map, route, None
         self._scorer = PDMScorer(road_map, route, self._config.scorer, self._vehicle)
         self._collided = set()

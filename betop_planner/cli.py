@@ -119,7 +119,7 @@ def format_table(rows: List[Dict[str, object]], columns: Dict[str, str]) -> str:
 
 
 #: runner row keys carried into the results files besides the metrics
-KEPT_RUN_FIELDS = ("seed", "status", "failure", "error", "latency_p50_ms", "latency_p95_ms")
+KEPT_RUN_FIELDS = ("seed", "status", "failure", "error", "planner_fallbacks", "latency_p50_ms", "latency_p95_ms")
 
 
 def flatten_rows(rows: List[Dict[str, object]]) -> List[Dict[str, object]]:
@@ -175,6 +175,9 @@ def cmd_simulate(overrides: Sequence[str]) -> int:
     columns = {k: v for k, v in TABLE_COLUMNS[kind].items() if any(k in r for r in flat)}
     print(format_table(flat, columns))
     print("  " + ", ".join(f"{v} = {k}" for k, v in columns.items() if k != v))
+    fell_back = [r for r in flat if r.get("planner_fallbacks")]
+    if fell_back:
+        print(f"  {len(fell_back)} scenarios had planner fallbacks (brakes instead of plans), e.g. {fell_back[0]['scenario']}")
     errors = [r for r in flat if r.get("status") == "error"]
     for r in errors[:5]:
         print(f"  error in {r['scenario']}: {str(r.get('error', '')).strip().splitlines()[-1]}")

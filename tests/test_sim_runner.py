@@ -150,3 +150,23 @@ def test_defaults_generate_and_score_a_synthetic_scenario(tmp_path):
     assert row["status"] in ("ok", "planner_failure"), row["error"]
     assert row["num_planner_calls"] == 149
     assert "score" in row["metrics"] and 0.0 <= row["metrics"]["score"] <= 1.0
+
+
+def _off_road_idm_planner():
+    from betop_planner.planners.idm_planner import IDMPlanner
+
+    class BrokenStepIDM(IDMPlanner):
+        def _plan(self, scene):  # every step raises: the planner's guard brakes instead
+            raise RuntimeError("no path")
+
+    return BrokenStepIDM()
+
+
+def test_rows_count_the_planners_own_fallbacks(tmp_path):
+    rows = run_scenarios(
+        SPECS[:1], _off_road_idm_planner, Challenge.CLOSED_LOOP_NONREACTIVE, tmp_path,
+        log_factory=sf.log_from_spec, score_fn=sf.score, controller_factory=sf.make_controller, progress=False,
+    )
+    assert rows[0]["status"] == "ok" and rows[0]["planner_fallbacks"] == rows[0]["num_planner_calls"] > 0
+    normal = _run(tmp_path / "normal")
+    assert all(r["planner_fallbacks"] in (None, 0) for r in normal if r["status"] == "ok")

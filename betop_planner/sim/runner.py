@@ -166,6 +166,9 @@ class _Worker:
             row["num_planner_calls"] = int(history.report.get("num_planner_calls", len(times)))
             row["sim_overhead_s"] = float(history.report.get("sim_overhead_s", float("nan")))
             row["failure"] = history.failure
+            # a planner's own safety net (brake instead of a crash) is not a simulator failure: count it
+            fallbacks = history.report.get("planner_report", {}).get("num_fallbacks")
+            row["planner_fallbacks"] = int(fallbacks) if isinstance(fallbacks, (int, float)) else None
             row["metrics"] = {str(k): float(v) for k, v in dict(self.setup.score_fn(history)).items()}
             row["status"] = "planner_failure" if history.failure else "ok"
         except Exception:  # noqa: BLE001 - one broken scenario must not stop the others
@@ -190,6 +193,7 @@ def _empty_row(spec: ScenarioSpec, challenge: Challenge, chash: str) -> Dict[str
         "failure": None,
         "error": None,
         "num_planner_calls": 0,
+        "planner_fallbacks": None,
         "latency_p50_ms": None,
         "latency_p95_ms": None,
         "sim_overhead_s": None,

@@ -112,7 +112,7 @@ def test_inference_skips_only_unread_intermediate_outputs() -> None:
     model = _model(SMALL)
     batch = random_batch(2, 5, 6, seed=5)
     with torch.no_grad():
-        lean, full = model(batch), model(batch, all_layers=True)
+        lean, full = model(batch, all_layers=False), model(batch)
     assert set(lean["layers"][0]) == {"agent_traj", "topo_agent_logits", "topo_index"}
     for key in ("plan", "plan_log_probs", "agent_traj", "topo_map_logits"):
         torch.testing.assert_close(lean[key], full[key])

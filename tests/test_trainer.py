@@ -216,3 +216,21 @@ def test_end_to_end_beats_constant_velocity(tmp_path):
         acc.update(PredictionBatch(plan, s["agent_future"][None, 0, :, :2], s["agent_future_mask"][None, 0]))
     baseline = acc.compute()["ego_minADE"]
     assert math.isfinite(metrics["ego_minADE"]) and metrics["ego_minADE"] < baseline, (metrics, baseline)
+
+
+def test_validation_loss_works_with_a_deep_decoder(tmp_path):
+    """Validation runs the model in eval mode: its loss must still see every decoder layer."""
+    wiring = pytest.importorskip("betop_planner.training.wiring")
+    if not wiring.real_modules_available():
+        pytest.skip(f"real pipeline modules missing: {wiring.missing_modules()}")
+    from model_fixtures import random_batch
+
+    from betop_planner.model import BeTopNet, ModelConfig
+    from betop_planner.training.losses import betop_loss
+
+    model = BeTopNet(ModelConfig(d_model=32, num_heads=2, ffn_dim=64, num_encoder_layers=1, num_decoder_layers=2,
+                                 num_modes=3, num_branches=2, topo_top_k=4, num_interactive=2)).eval()
+    batch = random_batch(2, 5, 6, seed=1)
+    with torch.no_grad():
+        losses = betop_loss(model(batch), batch)
+    assert torch.isfinite(losses["total"]) and "layer1_total" in losses

@@ -105,14 +105,12 @@ class BeTopNet(nn.Module):
         self.heads = nn.ModuleList([IPPHeads(cfg) for _ in range(cfg.num_decoder_layers)])
         self.map_topo_heads = nn.ModuleList([MapTopoHead(cfg) for _ in range(cfg.num_decoder_layers)])
 
-    def forward(self, batch: Dict[str, Tensor], all_layers: Optional[bool] = None) -> Dict[str, Any]:
+    def forward(self, batch: Dict[str, Tensor], all_layers: bool = True) -> Dict[str, Any]:
         """:param batch: feature batch with a leading B (see ``features/spec.py``); A >= 1, P >= 0.
-        :param all_layers: give every layer the full set of outputs (deep supervision). Defaults
-            to ``self.training``; at inference the intermediate layers then carry only
-            ``agent_traj`` and the topology outputs, which is all the next layer reads.
+        :param all_layers: give every layer the full set of outputs (deep supervision; training and
+            validation losses need it). A planner passes False: the intermediate layers then carry
+            only ``agent_traj`` and the topology outputs, which is all the next layer reads.
         :return: outputs (see class docstring)."""
-        if all_layers is None:
-            all_layers = self.training
         validate_batch(batch, self.config)
         scene = self.encoder(batch)
         agent_tokens, map_tokens = scene["agent_tokens"], scene["map_tokens"]

@@ -23,22 +23,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the ad
 
 import test_nuplan_adapter as adapter_tests  # noqa: E402
 
+from betop_planner.cli import TABLE_COLUMNS  # noqa: E402
 from betop_planner.metrics.closed_loop import closed_loop_metrics  # noqa: E402
 from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
 from betop_planner.planners.registry import build_planner  # noqa: E402
 from betop_planner.scenarios import SCENARIO_TYPES, generate  # noqa: E402
 from betop_planner.sim.engine import simulate  # noqa: E402
 
-METRICS = {
-    "no_ego_at_fault_collisions": "NC",
-    "drivable_area_compliance": "DAC",
-    "driving_direction_compliance": "DDC",
-    "ego_is_making_progress": "MP",
-    "ego_progress_along_expert_route": "EP",
-    "time_to_collision_within_bound": "TTC",
-    "speed_limit_compliance": "SLC",
-    "ego_is_comfortable": "C",
-}
+# the closed-loop sub-metrics with the short names `betop simulate` prints
+METRICS = {k: v for k, v in TABLE_COLUMNS["closed_loop"].items() if k not in ("score", "latency_p50_ms")}
 
 
 def main() -> None:

@@ -56,8 +56,8 @@ from betop_planner.planners.betop_scoring import (
     plan_confidence,
     plan_costs,
 )
-from betop_planner.planners.fallback import FallbackGuard
-from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
+from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
+from betop_planner.planners.interface import PlannerInitialization, Trajectory
 from betop_planner.planners.pdm.betop_motion_model import MOTION_MODES, forecast_from_outputs
 from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
 from betop_planner.planners.pdm.proposals import ProposalConfig, build_proposal_paths
@@ -329,7 +329,7 @@ class BeTopStep:
     fallback: str = ""
 
 
-class BeTopPlanner(AbstractPlanner):
+class BeTopPlanner(GuardedPlanner):
     """BeTopNet planner with the contingency-branch scorer (see the module docstring).
 
     :param config: planner configuration.
@@ -393,17 +393,6 @@ class BeTopPlanner(AbstractPlanner):
         self._scoring_s, self._records = [], []
         self._reasons = {k: 0 for k in self._reasons}
         self.last_step = None
-
-    def compute_planner_trajectory(self, current_input: PlannerInput) -> Trajectory:
-        """:param current_input: the scene. :return: 8 s of states (the chosen plan, or a brake)."""
-        if self._map is None:
-            raise RuntimeError("BeTopPlanner.initialize() must be called before compute_planner_trajectory()")
-        self._timer.start()
-        scene = current_input.scene
-        try:
-            return self._guard.run(current_input.iteration, lambda: self._plan(scene), lambda: self._braking(scene))
-        finally:
-            self._timer.stop()
 
     def generate_planner_report(self) -> Dict[str, object]:
         """:return: step / stage timings (mean, p95 in ms), fallback counts and reasons, last chosen plan."""

@@ -3,9 +3,11 @@ brake and the report says why, so a planner inside a simulation never crashes it
 
 from __future__ import annotations
 
+import abc
 from typing import Callable, Dict, List
 
-from betop_planner.planners.interface import Trajectory
+from betop_planner.planners.interface import AbstractPlanner, PlannerInput, Trajectory
+from betop_planner.scene import Scene
 
 MAX_RECORDED_FALLBACKS = 20  # the report keeps the first reasons; the count is always complete
 
@@ -43,3 +45,30 @@ class FallbackGuard:
     def report(self) -> Dict[str, object]:
         """:return: ``num_fallbacks`` and the first recorded ``fallbacks``."""
         return {"num_fallbacks": self.count, "fallbacks": list(self.records)}
+
+
+class GuardedPlanner(AbstractPlanner):
+    """A planner whose every step is timed and guarded: subclasses write ``_plan`` and ``_braking``.
+
+    Subclasses set ``self._map`` in ``initialize`` (None before), ``self._timer`` (a
+    :class:`~betop_planner.planners.baselines.StepTimer`) and ``self._guard`` (a :class:`FallbackGuard`).
+    """
+
+    @abc.abstractmethod
+    def _plan(self, scene: Scene) -> Trajectory:
+        """:param scene: the present scene. :return: the plan (may raise: the guard brakes instead)."""
+
+    @abc.abstractmethod
+    def _braking(self, scene: Scene) -> Trajectory:
+        """:param scene: the present scene. :return: the fallback brake."""
+
+    def compute_planner_trajectory(self, current_input: PlannerInput) -> Trajectory:
+        """:param current_input: the scene. :return: the plan, or a brake when planning raised."""
+        if self._map is None:
+            raise RuntimeError(f"{type(self).__name__}.initialize() must be called before compute_planner_trajectory()")
+        self._timer.start()
+        scene = current_input.scene
+        try:
+            return self._guard.run(current_input.iteration, lambda: self._plan(scene), lambda: self._braking(scene))
+        finally:
+            self._timer.stop()

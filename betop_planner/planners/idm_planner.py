@@ -56,8 +56,8 @@ from betop_planner.planners.baselines import (
     braking_speeds,
     straight_line_trajectory,
 )
-from betop_planner.planners.fallback import FallbackGuard
-from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
+from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
+from betop_planner.planners.interface import PlannerInitialization, Trajectory
 from betop_planner.scene import Scene
 
 LEAD_NONE, LEAD_AGENT, LEAD_RED_LIGHT, LEAD_ROUTE_END = "none", "agent", "red_light", "route_end"
@@ -247,7 +247,7 @@ class Leads:
     kind: Tuple[str, ...]
 
 
-class IDMPlanner(AbstractPlanner):
+class IDMPlanner(GuardedPlanner):
     """Route-following IDM planner (see the module docstring for behaviour and deviations from nuPlan).
 
     :param config: IDM and path parameters.
@@ -293,17 +293,6 @@ class IDMPlanner(AbstractPlanner):
         self._num_path_builds = 0
         self._guard.reset()
         self._lead_counts = {k: 0 for k in (LEAD_NONE, LEAD_AGENT, LEAD_RED_LIGHT, LEAD_ROUTE_END)}
-
-    def compute_planner_trajectory(self, current_input: PlannerInput) -> Trajectory:
-        """:param current_input: the scene. :return: 8 s (by default) of states along the route."""
-        if self._map is None:
-            raise RuntimeError("IDMPlanner.initialize() must be called before compute_planner_trajectory()")
-        self._timer.start()
-        scene = current_input.scene
-        try:
-            return self._guard.run(current_input.iteration, lambda: self._plan(scene), lambda: self._braking(scene))
-        finally:
-            self._timer.stop()
 
     def generate_planner_report(self) -> Dict[str, object]:
         """:return: step count, compute time statistics, path builds, fallbacks and first-step leader kinds."""

@@ -44,8 +44,8 @@ from betop_planner.common.state import DT, EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.planners.baselines import PlannerConfigError, StepTimer, braking_speeds, straight_line_trajectory
-from betop_planner.planners.fallback import FallbackGuard
-from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
+from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
+from betop_planner.planners.interface import PlannerInitialization, Trajectory
 from betop_planner.planners.pdm.motion_models import ConstantVelocityMotionModel, MotionModel
 from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
 from betop_planner.planners.pdm.proposals import (
@@ -128,7 +128,7 @@ class PDMStep:
     emergency_brake: bool
 
 
-class PDMClosedPlanner(AbstractPlanner):
+class PDMClosedPlanner(GuardedPlanner):
     """PDM-Closed with a pluggable motion model (see the module docstring).
 
     :param config: planner configuration.
@@ -188,17 +188,6 @@ class PDMClosedPlanner(AbstractPlanner):
         self._num_brakes, self._num_path_builds = 0, 0
         self._guard.reset()
         self.last_step = None
-
-    def compute_planner_trajectory(self, current_input: PlannerInput) -> Trajectory:
-        """:param current_input: the scene. :return: 8 s of states (the best proposal, or a brake)."""
-        if self._map is None:
-            raise RuntimeError("PDMClosedPlanner.initialize() must be called before compute_planner_trajectory()")
-        self._timer.start()
-        scene = current_input.scene
-        try:
-            return self._guard.run(current_input.iteration, lambda: self._plan(scene), lambda: self._braking(scene))
-        finally:
-            self._timer.stop()
 
     def generate_planner_report(self) -> Dict[str, object]:
         """:return: step timings (total and per stage, ms), brakes, path builds and fallbacks."""

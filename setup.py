@@ -20,7 +20,9 @@ setup(
     packages=find_packages(include=["betop_planner", "betop_planner.*"])
     + find_namespace_packages(include=["hydra_plugins.*"]),
     include_package_data=True,
-    package_data={"betop_planner": ["assets/*", "assets/**/*", "config/**/*.yaml"]},
+    package_data={
+        "betop_planner": ["assets/*", "assets/**/*", "config/**/*.yaml", "scenarios/data/*.yaml", "checkpoints/*"]
+    },
     install_requires=[
         "numpy>=1.23",
         "scipy>=1.9",

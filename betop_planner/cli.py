@@ -5,6 +5,13 @@ Commands
              writes per-scenario JSON + CSV and the aggregate
   render     simulate one scenario and draw it (PNG for one iteration, GIF for the run)
   scenarios  list scenario types and suites
+  pdm_score  PDMScore at every scenario's start (4 s LQR + bicycle against the logged agents,
+             scored with PDM-Closed as the progress reference); per-scenario CSV + aggregate
+  mine       the BeTop paper's Inter criterion over a scenario pool -> a mined scenario list
+  evaluate   open-loop metrics of a checkpoint on a suite vs the constant-velocity baseline
+  cache      build (or finish) a training feature cache: ``betop cache data.build.suite=train``
+  train      build the cache if ``data.build`` names scenarios, then train BeTopNet
+             (``config/training/default.yaml``; the same as ``python -m betop_planner.training.trainer``)
 
 Overrides follow Hydra's syntax against the YAML files in ``betop_planner/config`` (for example
 ``betop simulate planner=constant_velocity challenge=cls_r suite=mini workers=1``);
@@ -243,18 +250,177 @@ def cmd_render(overrides: Sequence[str]) -> int:
 def cmd_scenarios(overrides: Sequence[str]) -> int:
     """:param overrides: unused. :return: exit code."""
     from betop_planner.scenarios.catalog import SCENARIO_TYPES
-    from betop_planner.scenarios.suites import SUITES, suite
+    from betop_planner.scenarios.suites import MINED_SUITES, SUITES, SuiteError, suite
 
     print("scenario types:")
     for name in SCENARIO_TYPES:
         print(f"  {name}")
     print("suites:")
     for name in SUITES:
-        print(f"  {name:<8} {len(suite(name))} scenarios")
+        print(f"  {name:<10} {len(suite(name))} scenarios")
+    for name, path in MINED_SUITES.items():
+        try:
+            print(f"  {name:<10} {len(suite(name))} scenarios (mined list {path.name})")
+        except SuiteError as error:
+            print(f"  {name:<10} unavailable: {error}")
     return 0
 
 
-COMMANDS = {"simulate": cmd_simulate, "render": cmd_render, "scenarios": cmd_scenarios}
+def _evaluate_pdm_scores(cfg: DictConfig, planner_cfg: DictConfig, specs, out_dir: Path) -> List[Dict[str, object]]:
+    """PDMScore rows of one planner through the scenario runner (process pool, resumable rows).
+
+    :param cfg: config with ``version``, ``workers``, ``resume``.
+    :param planner_cfg: a planner node (name, params).
+    :param specs: (type, seed) pairs.
+    :param out_dir: folder of the per-scenario rows and the CSV.
+    :return: flat rows (sub-scores as columns).
+    """
+    from betop_planner.metrics import write_results
+    from betop_planner.metrics.pdm_score import PDMScoreVersion, pdm_score_log
+    from betop_planner.sim.runner import run_scenarios
+
+    version = PDMScoreVersion.parse(str(cfg.version))
+    rows = run_scenarios(
+        specs,
+        planner_factory=planner_factory(OmegaConf.create({"planner": planner_cfg})),
+        challenge="cls_nr",  # unused by the evaluation; kept for the row layout
+        out_dir=out_dir,
+        workers=int(cfg.workers),
+        resume=bool(cfg.resume),
+        evaluate_fn=functools.partial(pdm_score_log, version=version),
+        task=f"pdm_score_{version.value}",
+        run_config={"planner": OmegaConf.to_container(planner_cfg, resolve=True), "version": version.value},
+    )
+    flat = flatten_rows(rows)
+    write_results(flat, out_dir)
+    return flat
+
+
+def cmd_pdm_score(overrides: Sequence[str]) -> int:
+    """:param overrides: Hydra overrides for pdm_score.yaml. :return: exit code."""
+    from betop_planner.metrics import aggregate
+
+    cfg = compose("pdm_score", overrides)
+    label, specs = scenario_specs(cfg)
+    out_dir = Path(str(cfg.output_dir))
+    print(f"betop pdm_score: planner={cfg.planner.name} version={cfg.version} scenarios={label} ({len(specs)}) -> {out_dir}")
+    flat = _evaluate_pdm_scores(cfg, cfg.planner, specs, out_dir)
+    print(format_table(flat, PDM_SCORE_COLUMNS))
+    errors = [r for r in flat if r.get("status") == "error"]
+    for r in errors[:5]:
+        print(f"  error in {r['scenario']}: {str(r.get('error', '')).strip().splitlines()[-1]}")
+    print(f"PDMScore {aggregate(flat)['score']:.4f} over {len(flat)} scenarios; results: {out_dir}")
+    return 0
+
+
+def cmd_mine(overrides: Sequence[str]) -> int:
+    """:param overrides: Hydra overrides for mine.yaml. :return: exit code."""
+    from betop_planner.scenarios.inter_mining import select_inter, write_mined
+
+    cfg = compose("mine", overrides)
+    label, specs = scenario_specs(cfg)
+    out_dir = Path(str(cfg.output_dir))
+    print(f"betop mine: scenarios={label} ({len(specs)}) version={cfg.version} gamma={cfg.gamma} -> {cfg.out}")
+    scores = {}
+    for role, name in (("cav", "constant_acceleration"), ("expert", "log_replay")):
+        flat = _evaluate_pdm_scores(cfg, OmegaConf.create({"name": name, "params": {}}), specs, out_dir / name)
+        bad = [r["scenario"] for r in flat if r.get("status") == "error"]
+        if bad:
+            raise ValueError(f"PDMScore of {name} failed on {len(bad)} scenarios, e.g. {bad[0]}; see {out_dir / name}")
+        scores[role] = {(str(r["scenario_type"]), int(r["seed"])): float(r["score"]) for r in flat}
+    mined = select_inter(scores["cav"], scores["expert"], float(cfg.gamma))
+    path = write_mined(str(cfg.out), mined, str(cfg.version), float(cfg.gamma), scores["cav"], scores["expert"])
+    counts: Dict[str, int] = {}
+    for t, _ in mined:
+        counts[t] = counts.get(t, 0) + 1
+    print(f"mined {len(mined)} of {len(specs)} scenarios -> {path}")
+    for t, n in sorted(counts.items()):
+        print(f"  {t:<28} {n}")
+    return 0
+
+
+def cmd_cache(overrides: Sequence[str]) -> int:
+    """Build or resume ``data.cache_dir`` from ``data.build`` (training config).
+
+    :param overrides: Hydra overrides of ``config/training/default.yaml``.
+    :return: exit code.
+    """
+    from betop_planner.training.wiring import build_cache_from_config
+    from betop_planner.training.trainer import _plain
+
+    cfg = _plain(compose("training/default", overrides))
+    manifest = build_cache_from_config(cfg)
+    failed = manifest.get("num_failed", 0)
+    print(
+        f"cache {cfg['data']['cache_dir']}: {manifest.get('num_samples')} samples in "
+        f"{manifest.get('num_shards')} shards, {failed} failed samples"
+    )
+    return 0
+
+
+def cmd_evaluate(overrides: Sequence[str]) -> int:
+    """:param overrides: Hydra overrides for evaluate.yaml. :return: exit code."""
+    import torch
+
+    from betop_planner.planners.shipped import resolve_checkpoint
+    from betop_planner.training.checkpoint import read_checkpoint, write_model_card
+    from betop_planner.training.trainer import constant_velocity_metrics, evaluate
+    from betop_planner.training.wiring import build_cache_from_config
+
+    cfg = compose("evaluate", overrides)
+    checkpoint = resolve_checkpoint(str(cfg.checkpoint))
+    label, specs = scenario_specs(cfg)
+    if cfg.num_threads:
+        torch.set_num_threads(int(cfg.num_threads))
+    # the sizes the model was trained with (the cache summary in its data summary), paper sizes otherwise
+    spec = dict(dict(read_checkpoint(checkpoint).get("data_summary", {})).get("train_feature_spec", {}) or {})
+    spec.pop("version", None)
+    build = {"scenarios": specs, "sample_every": int(cfg.sample_every),
+             "scenarios_per_shard": int(cfg.scenarios_per_shard), "workers": int(cfg.workers)}
+    manifest = build_cache_from_config({"data": {"cache_dir": str(cfg.cache_dir), "build": build}, "spec": spec})
+    kwargs = {"fde_step": int(cfg.fde_step), "miss_threshold": float(cfg.miss_threshold)}
+    model = evaluate(checkpoint, Path(str(cfg.cache_dir)), batch_size=int(cfg.batch_size), **kwargs)
+    baseline = constant_velocity_metrics(Path(str(cfg.cache_dir)), **kwargs)
+    print(f"betop evaluate: {checkpoint} on {label} ({len(specs)} scenarios, {int(model['num_samples'])} samples, "
+          f"{manifest.get('num_failed', 0)} failed)")
+    print(f"  {'metric':<24} {'model':>9} {'const. vel.':>11}")
+    for key in sorted(model):
+        if key != "num_samples":
+            print(f"  {key:<24} {model[key]:>9.4f} {baseline.get(key, float('nan')):>11.4f}")
+    if bool(cfg.card):
+        command = "betop evaluate " + " ".join(overrides)
+        section = {f"{k} ({label})": v for k, v in model.items()}
+        section.update({f"constant velocity {k} ({label})": v for k, v in baseline.items() if k.startswith("ego_")})
+        card = write_model_card(checkpoint, extra_sections={f"Test metrics: `{command}`": section})
+        print(f"  written to the model card {card}")
+    return 0
+
+
+def cmd_train(overrides: Sequence[str]) -> int:
+    """Train BeTopNet (building the cache first when ``data.build`` names scenarios).
+
+    :param overrides: Hydra overrides of ``config/training/default.yaml``.
+    :return: exit code.
+    """
+    from betop_planner.training.trainer import main as train_main
+
+    train_main(list(overrides), command="betop train " + " ".join(overrides))
+    return 0
+
+
+#: PDMScore table columns (pdm_score_log's sub-scores)
+PDM_SCORE_COLUMNS = {"score": "PDMS", "nc": "NC", "dac": "DAC", "ddc": "DDC", "ttc": "TTC", "c": "C", "ep": "EP"}
+
+COMMANDS = {
+    "simulate": cmd_simulate,
+    "pdm_score": cmd_pdm_score,
+    "mine": cmd_mine,
+    "evaluate": cmd_evaluate,
+    "render": cmd_render,
+    "scenarios": cmd_scenarios,
+    "cache": cmd_cache,
+    "train": cmd_train,
+}
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -269,8 +435,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--cfg", action="store_true", help="print the composed config and exit")
     args = parser.parse_intermixed_args(argv)
     args.overrides = [quote_list_override(o) for o in args.overrides]
-    if args.cfg and args.command in ("simulate", "render"):
-        print(OmegaConf.to_yaml(compose(args.command, args.overrides)))
+    if args.cfg and args.command in ("simulate", "render", "pdm_score", "mine", "evaluate", "cache", "train"):
+        name = "training/default" if args.command in ("cache", "train") else args.command
+        print(OmegaConf.to_yaml(compose(name, args.overrides)))
         return 0
     try:
         return COMMANDS[args.command](args.overrides)

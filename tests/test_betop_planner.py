@@ -28,6 +28,7 @@ from betop_planner.planners.betop_scoring import (  # noqa: E402
     plan_costs,
 )
 from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
+from betop_planner.planners.shipped import SHIPPED_CHECKPOINT, CheckpointNotFoundError  # noqa: E402
 from betop_planner.planners.pdm import ConstantVelocityMotionModel, PDMClosedConfig, PDMClosedPlanner  # noqa: E402
 from betop_planner.planners.pdm.betop_motion_model import (  # noqa: E402
     BeTopMotionModel,
@@ -273,13 +274,19 @@ def test_model_is_loaded_once_across_scenarios(tmp_path, cut_in):
 
 
 def test_loading_errors_name_the_problem(tmp_path):
-    with pytest.raises(BeTopPlannerError, match="checkpoint"):
-        BeTopPlanner(BeTopPlannerConfig())
-    with pytest.raises(BeTopPlannerError, match="checkpoint"):
-        build_planner("betop")
+    with pytest.raises(CheckpointNotFoundError, match="checkpoint"):
+        BeTopPlanner(BeTopPlannerConfig(checkpoint=None))
+    with pytest.raises(CheckpointNotFoundError, match="checkpoint"):
+        build_planner("betop", checkpoint=None)
     missing = tmp_path / "nope.pt"
-    with pytest.raises(CheckpointError, match="nope.pt"):
+    with pytest.raises(CheckpointNotFoundError, match="nope.pt"):
         BeTopPlanner(BeTopPlannerConfig(checkpoint=str(missing)))
+    with pytest.raises(CheckpointNotFoundError, match="nope.pt"):
+        build_planner("betop_pdm", checkpoint=str(missing))
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="garbage.pt"):
+        BeTopPlanner(BeTopPlannerConfig(checkpoint=str(garbage)))
     wrong = save_tiny(tmp_path / "old.pt", version="betop-features-v0")
     with pytest.raises(CheckpointError, match="betop-features-v0"):
         BeTopPlanner(BeTopPlannerConfig(checkpoint=str(wrong)))

@@ -187,8 +187,7 @@ def test_end_to_end_beats_constant_velocity(tmp_path):
         pytest.skip(f"real pipeline modules missing: {wiring.missing_modules()}")
     from betop_planner.training.cache import CacheReader
     from betop_planner.training.dataset import ShardedDataset
-    from betop_planner.training.metrics import MetricAccumulator, PredictionBatch, constant_velocity_positions
-    from betop_planner.training.trainer import main
+    from betop_planner.training.trainer import constant_velocity_metrics, main
 
     cache_dir = tmp_path / "cache"
     scenarios = ",".join(f"{t}:0-1" for t in E2E_TYPES)
@@ -206,15 +205,16 @@ def test_end_to_end_beats_constant_velocity(tmp_path):
     val = loaded.data_summary["val_shards"]
     metrics = evaluate(best, cache_dir, components, shards=val)
     assert metrics["ego_minADE"] == pytest.approx(loaded.metrics["val/ego_minADE"], rel=1e-4)
-    # constant-velocity baseline on the same validation samples
+    # constant-velocity baseline on the same validation samples, checked against a direct computation
+    baseline = constant_velocity_metrics(cache_dir, shards=val)["ego_minADE"]
     ds = ShardedDataset(CacheReader(cache_dir), val)
-    acc = MetricAccumulator()
+    errors = []
     for i in range(len(ds)):
         s = ds[i]
-        velocity = s["agent_history"][None, 0, -1, 4:6]  # ego's present velocity in its frame
-        plan = constant_velocity_positions(velocity, s["agent_future"].shape[1])
-        acc.update(PredictionBatch(plan, s["agent_future"][None, 0, :, :2], s["agent_future_mask"][None, 0]))
-    baseline = acc.compute()["ego_minADE"]
+        t = np.arange(1, s["agent_future"].shape[1] + 1)[:, None] * 0.1  # [T, 1]
+        gap = np.linalg.norm(s["agent_history"][0, -1, 4:6] * t - s["agent_future"][0, :, :2], axis=-1)  # [T]
+        errors.append(gap[s["agent_future_mask"][0]].mean())
+    assert baseline == pytest.approx(float(np.mean(errors)), rel=1e-6)
     assert math.isfinite(metrics["ego_minADE"]) and metrics["ego_minADE"] < baseline, (metrics, baseline)
 
 

@@ -63,6 +63,7 @@ from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY,
 from betop_planner.planners.pdm.proposals import ProposalConfig, build_proposal_paths
 from betop_planner.planners.pdm.scorer import PDMScorer, PDMScorerConfig
 from betop_planner.scene import Scene
+from betop_planner.planners.shipped import SHIPPED, resolve_checkpoint
 from betop_planner.training.checkpoint import load_checkpoint
 from betop_planner.training.wiring import betop_model_factory
 
@@ -175,7 +176,7 @@ class BeTopInference:
     ) -> "BeTopInference":
         """Load a checkpoint strictly (spec version, weights hash, keys and shapes) and wrap it.
 
-        :param checkpoint: checkpoint file.
+        :param checkpoint: checkpoint file, or ``"shipped"``.
         :param spec: feature sizes (its version must be the checkpoint's).
         :param device: torch device.
         :param num_threads: torch CPU threads.
@@ -183,12 +184,7 @@ class BeTopInference:
         :param vehicle: ego geometry.
         :return: the runner.
         """
-        if checkpoint is None:
-            raise BeTopPlannerError(
-                "BeTop planner needs a 'checkpoint' (a BeTopNet checkpoint file from `betop_planner train`); "
-                "none is shipped yet, and none was given"
-            )
-        path = Path(checkpoint)
+        path = resolve_checkpoint(checkpoint)
         loaded = load_checkpoint(path, model_factory, expected_spec_version=spec.version)
         model = loaded.model
         config = getattr(model, "config", None)
@@ -239,7 +235,8 @@ def _stage_report(stages: Dict[str, List[float]]) -> Dict[str, float]:
 class BeTopPlannerConfig:
     """Configuration of :class:`BeTopPlanner` (defaults: the paper's inference).
 
-    :param checkpoint: BeTopNet checkpoint file (required unless a model is passed in code).
+    :param checkpoint: BeTopNet checkpoint file; ``"shipped"`` (default) is the model shipped in the
+        package (``betop_planner/checkpoints/``, see its model card). Unused when a model is passed in code.
     :param device: torch device ("cpu" or "cuda").
     :param num_threads: torch CPU threads (None: leave torch's setting).
     :param scoring: "contingency" (paper) or "pdm" (authors' released planner).
@@ -261,7 +258,7 @@ class BeTopPlannerConfig:
     :param strict: re-raise step failures instead of braking (debugging / tests).
     """
 
-    checkpoint: Optional[str] = None
+    checkpoint: Optional[str] = SHIPPED
     device: str = "cpu"
     num_threads: Optional[int] = None
     scoring: str = SCORING_CONTINGENCY

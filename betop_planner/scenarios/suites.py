@@ -2,12 +2,15 @@
 
 Seed ranges are fixed per suite so that the test suite never overlaps what a model was trained
 or validated on: train uses seeds [0, 200), val [200, 220), test [10000, 10020); mini is the
-first two test seeds of every type (a quick held-out check for CI).
+first two test seeds of every type (a quick held-out check for CI). ``inter_pool`` (seeds
+[10000, 10080), held out like test) is what ``betop mine`` searches, and ``inter`` is the list it
+mined with the paper's Test14-Inter criterion, shipped in ``scenarios/data/synthetic_inter.yaml``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from betop_planner.scenarios.catalog import SCENARIO_TYPES
@@ -40,7 +43,24 @@ SUITES: Dict[str, SuiteSpec] = {
     "val": SuiteSpec(200, 20),
     "test": SuiteSpec(10000, 20),
     "mini": SuiteSpec(10000, 2),
+    "inter_pool": SuiteSpec(10000, 80),
 }
+#: suites that are mined lists shipped with the package: name -> file
+MINED_SUITES: Dict[str, Path] = {"inter": Path(__file__).with_name("data") / "synthetic_inter.yaml"}
+
+
+def mined_suite(name: str) -> List[ScenarioRef]:
+    """:param name: a key of :data:`MINED_SUITES`. :return: its (type, seed) pairs in file order."""
+    import yaml  # PyYAML ships with hydra-core
+
+    path = MINED_SUITES[name]
+    if not path.exists():
+        raise SuiteError(f"suite '{name}': its list {path} is missing; write it with `betop mine out={path}`")
+    doc = yaml.safe_load(path.read_text())
+    try:
+        return [(str(e["scenario_type"]), int(e["seed"])) for e in doc["scenarios"]]
+    except (KeyError, TypeError) as error:
+        raise SuiteError(f"suite '{name}': {path} is not a mined list ({error})") from None
 
 
 def _check_types(types: Sequence[str]) -> None:
@@ -52,14 +72,17 @@ def _check_types(types: Sequence[str]) -> None:
 def suite(name: str, types: Optional[Sequence[str]] = None) -> List[ScenarioRef]:
     """Scenarios of a named suite, type-major and in seed order.
 
-    :param name: one of :data:`SUITES` ('train', 'val', 'test', 'mini').
+    :param name: one of :data:`SUITES` ('train', 'val', 'test', 'mini', 'inter_pool') or of
+        :data:`MINED_SUITES` ('inter').
     :param types: restrict to these scenario types (default: all).
     :return: (scenario_type, seed) pairs.
     """
-    if name not in SUITES:
-        raise SuiteError(f"unknown suite '{name}'; valid choices: {sorted(SUITES)}")
+    if name not in SUITES and name not in MINED_SUITES:
+        raise SuiteError(f"unknown suite '{name}'; valid choices: {sorted(SUITES) + sorted(MINED_SUITES)}")
     types = list(SCENARIO_TYPES if types is None else types)
     _check_types(types)
+    if name in MINED_SUITES:
+        return [ref for ref in mined_suite(name) if ref[0] in types]
     return [(t, s) for t in types for s in SUITES[name].seeds()]
 
 

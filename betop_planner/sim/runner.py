@@ -50,6 +50,8 @@ _MS_PER_S = 1000.0
 _ERROR_TAIL_CHARS = 2000
 
 ScoreFn = Callable[[SimulationHistory], Mapping[str, float]]
+#: (log, planner) -> metrics: an evaluation that replaces the closed-loop run (e.g. PDMScore at the start)
+EvaluateFn = Callable[[ScenarioLog, AbstractPlanner], Mapping[str, float]]
 
 
 class RunnerError(ValueError):
@@ -122,6 +124,8 @@ class _WorkerSetup:
     score_fn: ScoreFn
     simulator_config: SimulatorConfig
     controller_factory: Optional[Callable[[], EgoController]]
+    evaluate_fn: Optional[EvaluateFn] = None
+    task: Optional[str] = None
 
 
 class _Worker:
@@ -148,7 +152,7 @@ class _Worker:
         :return: the row.
         """
         start = time.perf_counter()
-        row = _empty_row(spec, self.setup.simulator_config.challenge, chash)
+        row = _empty_row(spec, self.setup.task or self.setup.simulator_config.challenge.value, chash)
         row["planner"] = self.planner_name
         if self.build_error is not None:
             row.update(status="error", error=self.build_error)
@@ -157,6 +161,11 @@ class _Worker:
             log = self.setup.log_factory(spec)
             if not isinstance(log, ScenarioLog):
                 raise RunnerError(f"log_factory returned {type(log).__name__} for '{spec.scenario_id}', not a ScenarioLog")
+            if self.setup.evaluate_fn is not None:
+                row["metrics"] = {str(k): float(v) for k, v in dict(self.setup.evaluate_fn(log, self.planner)).items()}
+                row["status"] = "ok"
+                row["wall_s"] = time.perf_counter() - start
+                return row
             history = self.simulator.run(log, self.planner)
             row["planner"] = history.planner_name
             times = history.step_times_s[np.isfinite(history.step_times_s)]
@@ -181,13 +190,13 @@ def _tail(text: str) -> str:
     return text if len(text) <= _ERROR_TAIL_CHARS else "..." + text[-_ERROR_TAIL_CHARS:]
 
 
-def _empty_row(spec: ScenarioSpec, challenge: Challenge, chash: str) -> Dict[str, object]:
+def _empty_row(spec: ScenarioSpec, task: str, chash: str) -> Dict[str, object]:
     return {
         "scenario_id": spec.scenario_id,
         "scenario_type": spec.scenario_type,
         "seed": spec.seed,
         "planner": None,
-        "challenge": challenge.value,
+        "challenge": task,
         "status": None,
         "metrics": {},
         "failure": None,
@@ -246,6 +255,8 @@ def run_scenarios(
     run_config: Optional[Mapping[str, object]] = None,
     progress: bool = True,
     threads_per_worker: Optional[int] = 1,
+    evaluate_fn: Optional[EvaluateFn] = None,
+    task: Optional[str] = None,
 ) -> List[Dict[str, object]]:
     """Simulate a planner over scenarios and return one result row per scenario, in ``specs`` order.
 
@@ -264,6 +275,9 @@ def run_scenarios(
     :param progress: show a tqdm progress bar.
     :param threads_per_worker: torch threads in each pool worker (when its planner uses torch), so
         N workers do not oversubscribe the cores; None leaves torch's default. Unused with workers=1.
+    :param evaluate_fn: ``(log, planner) -> metrics`` run instead of the simulation and ``score_fn``
+        (e.g. PDMScore at the scenario's start); rows then carry no latency or failure fields.
+    :param task: the rows' ``challenge`` field when ``evaluate_fn`` is set (default: the challenge).
     :return: rows (see the module docstring).
     """
     specs = [ScenarioSpec.coerce(s) for s in specs]
@@ -282,6 +296,8 @@ def run_scenarios(
         score_fn=score_fn or default_score_fn,
         simulator_config=sim_config,
         controller_factory=controller_factory,
+        evaluate_fn=evaluate_fn,
+        task=task if evaluate_fn is not None else None,
     )
     store = ResultsStore(out_dir)
     shared = {
@@ -293,6 +309,8 @@ def run_scenarios(
         "score_fn": _describe(setup.score_fn),
         "run_config": dict(run_config or {}),
     }
+    if evaluate_fn is not None:  # only then, so closed-loop rows keep their hashes
+        shared["evaluate_fn"] = _describe(evaluate_fn)
     hashes = {s.scenario_id: config_hash({**shared, "scenario_id": s.scenario_id}) for s in specs}
 
     rows: Dict[str, Dict[str, object]] = {}
@@ -304,7 +322,8 @@ def run_scenarios(
         else:
             todo.append(spec)
 
-    with tqdm(total=len(specs), initial=len(specs) - len(todo), desc=f"simulate {challenge.value}", disable=not progress) as bar:
+    desc = f"{'evaluate' if evaluate_fn else 'simulate'} {setup.task or challenge.value}"
+    with tqdm(total=len(specs), initial=len(specs) - len(todo), desc=desc, disable=not progress) as bar:
         if todo and workers == 1:
             worker = _Worker(setup)
             for spec in todo:
@@ -323,7 +342,7 @@ def run_scenarios(
                     try:
                         row = future.result()
                     except Exception:  # noqa: BLE001 - a dead worker process is this scenario's error
-                        row = _empty_row(spec, challenge, hashes[spec.scenario_id])
+                        row = _empty_row(spec, setup.task or challenge.value, hashes[spec.scenario_id])
                         row.update(status="error", error=_tail(traceback.format_exc()))
                     rows[spec.scenario_id] = _finish(store, row, bar)
     return [rows[i] for i in ids]

@@ -35,7 +35,7 @@ import zipfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -54,8 +54,9 @@ _META_ITERATION = "__iteration"
 _MAX_ID_CHARS = 128
 _CODECS = {"deflate": zipfile.ZIP_DEFLATED, "lzma": zipfile.ZIP_LZMA}
 
-ScenarioRef = Tuple[str, int]  # (scenario type, seed)
-LogFactory = Callable[[str, int], object]  # (scenario type, seed) -> ScenarioLog
+ScenarioKey = Union[int, str]  # a generator seed, or a scenario token of another source (nuPlan)
+ScenarioRef = Tuple[str, ScenarioKey]  # (scenario type, seed or token)
+LogFactory = Callable[[str, ScenarioKey], object]  # (scenario type, seed or token) -> ScenarioLog
 SampleBuilder = Callable[[object, int], Dict[str, np.ndarray]]  # (ScenarioLog, iteration) -> sample
 
 
@@ -142,6 +143,15 @@ class ShardTask:
     config: CacheConfig
 
 
+def scenario_key(value: object) -> ScenarioKey:
+    """:param value: second element of a scenario ref. :return: it as an int (a seed) or a str (a token)."""
+    if isinstance(value, str):
+        return value
+    if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)):
+        return int(value)
+    raise CacheError(f"a scenario ref's seed / token must be an int or a str, got {type(value).__name__} {value!r}")
+
+
 def config_hash(config: CacheConfig, spec: FeatureSpec, scenarios: Sequence[ScenarioRef]) -> str:
     """Hash of everything that determines a cache's contents (not the worker count, not the level).
 
@@ -158,7 +168,7 @@ def config_hash(config: CacheConfig, spec: FeatureSpec, scenarios: Sequence[Scen
         "last_iteration": config.last_iteration,
         "scenarios_per_shard": config.scenarios_per_shard,
         "builder_id": config.builder_id,
-        "scenarios": [[str(t), int(s)] for t, s in scenarios],
+        "scenarios": [[str(t), scenario_key(s)] for t, s in scenarios],
     }
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
 
@@ -346,12 +356,12 @@ def build_shard(task: ShardTask) -> Dict[str, object]:
     failures: List[Dict[str, object]] = []
     schema: Optional[Dict[str, Dict[str, object]]] = None
     for ref in task.scenarios:
-        scenario_type, seed = str(ref[0]), int(ref[1])
+        scenario_type, seed = str(ref[0]), scenario_key(ref[1])
         try:
             log = task.log_factory(scenario_type, seed)
         except Exception as exc:
             reason = f"{type(exc).__name__}: {exc}"
-            logger.warning("scenario %s/%d failed to generate: %s", scenario_type, seed, reason)
+            logger.warning("scenario %s/%s failed to generate: %s", scenario_type, seed, reason)
             failures.append({"scenario": f"{scenario_type}/{seed}", "iteration": None, "reason": reason})
             continue
         sid = _scenario_id(log, (scenario_type, seed))
@@ -438,7 +448,7 @@ def build_cache(
     """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    scenarios = [(str(t), int(s)) for t, s in scenarios]
+    scenarios = [(str(t), scenario_key(s)) for t, s in scenarios]
     if not scenarios:
         raise CacheEmptyError(f"build_cache({root}): the scenario list is empty")
     if workers < 1:
@@ -618,6 +628,7 @@ class CacheReader:
             "num_failed": int(m.get("num_failed", 0)),
             "num_scenarios": int(m.get("num_scenarios", 0)),
             "num_shards": self.num_shards,
+            "feature_spec": dict(m.get("feature_spec", {})),
         }
 
 

@@ -234,11 +234,17 @@ def _table(rows: Mapping[str, object]) -> str:
     return "\n".join(lines)
 
 
-def write_model_card(checkpoint: Path, title: str = "BeTopNet planning checkpoint") -> Path:
+def write_model_card(
+    checkpoint: Path,
+    title: str = "BeTopNet planning checkpoint",
+    extra_sections: Optional[Mapping[str, Mapping[str, object]]] = None,
+) -> Path:
     """Write the markdown model card next to a checkpoint, from the checkpoint's own payload.
 
     :param checkpoint: checkpoint file (read and verified).
     :param title: heading.
+    :param extra_sections: heading -> key/value table added after the validation metrics (e.g. test
+        metrics); sections of an existing card are kept unless given again.
     :return: the card's path.
     """
     checkpoint = Path(checkpoint)
@@ -267,6 +273,10 @@ def write_model_card(checkpoint: Path, title: str = "BeTopNet planning checkpoin
         "",
         _table(payload.get("metrics", {})) if payload.get("metrics") else "(none recorded)",
         "",
+    ]
+    for heading, body in _extra_sections(model_card_path(checkpoint), extra_sections).items():
+        sections += [f"## {heading}", "", body, ""]
+    sections += [
         "## Model config",
         "",
         f"```json\n{json.dumps(payload['model_config'], indent=1, sort_keys=True)}\n```",
@@ -275,3 +285,19 @@ def write_model_card(checkpoint: Path, title: str = "BeTopNet planning checkpoin
     path = model_card_path(checkpoint)
     atomic_write_bytes(path, "\n".join(sections).encode())
     return path
+
+
+_EXTRA_MARK = "<!-- extra section -->"
+
+
+def _extra_sections(card: Path, new: Optional[Mapping[str, Mapping[str, object]]]) -> Dict[str, str]:
+    """Sections a card keeps across rewrites (marked), updated with ``new``: heading -> markdown body."""
+    kept: Dict[str, str] = {}
+    if card.exists():
+        for block in card.read_text().split("\n## ")[1:]:
+            heading, _, body = block.partition("\n")
+            if body.lstrip().startswith(_EXTRA_MARK):
+                kept[heading.strip()] = body.strip()
+    for heading, rows in (new or {}).items():
+        kept[str(heading)] = f"{_EXTRA_MARK}\n\n{_table(rows)}"
+    return kept

@@ -51,6 +51,8 @@ ModelFactory = Callable[[Dict[str, object]], nn.Module]
 
 TOTAL_KEY = "total"
 RESUME_DIR = "lightning"
+EGO_SLOT = 0  # agent slot of ego in every sample (features/spec.py)
+EGO_VELOCITY = slice(4, 6)  # vx, vy columns of agent_history (features/spec.py)
 LAST_CKPT = "last.ckpt"
 
 
@@ -518,10 +520,37 @@ def evaluate(
     return metrics
 
 
-def main(argv: Optional[Sequence[str]] = None) -> Path:
+def constant_velocity_metrics(
+    cache: Path, fde_step: int = -1, miss_threshold: float = 2.0, shards: Optional[Sequence[int]] = None
+) -> Dict[str, float]:
+    """The same open-loop metrics for ego driving on at its present velocity (the baseline to beat).
+
+    :param cache: cache directory.
+    :param fde_step: FDE / miss evaluation step.
+    :param miss_threshold: [m] miss distance.
+    :param shards: shard positions to evaluate (default all).
+    :return: ``ego_*`` metric name -> value, plus ``num_samples``.
+    """
+    from betop_planner.training.metrics import constant_velocity_positions
+
+    dataset = ShardedDataset(CacheReader(Path(cache), FEATURE_SPEC_VERSION), shards)
+    acc = MetricAccumulator(fde_step, miss_threshold)
+    for i in range(len(dataset)):
+        s = dataset[i]
+        velocity = s["agent_history"][None, EGO_SLOT, -1, EGO_VELOCITY]  # [1, 2] ego's present velocity, its frame
+        plan = constant_velocity_positions(velocity, s["agent_future"].shape[1])  # [1, 1, T, 2]
+        acc.update(PredictionBatch(plan, s["agent_future"][None, EGO_SLOT, :, :2], s["agent_future_mask"][None, EGO_SLOT]))
+    metrics = acc.compute()
+    metrics["num_samples"] = float(len(dataset))
+    return metrics
+
+
+def main(argv: Optional[Sequence[str]] = None, command: Optional[str] = None) -> Path:
     """``python -m betop_planner.training.trainer [hydra overrides]``: build the cache if asked, then fit.
 
     :param argv: overrides (default ``sys.argv[1:]``).
+    :param command: the command line recorded in the model card when the config has none
+        (default: this module's command with the overrides).
     :return: the best checkpoint.
     """
     from betop_planner.cli import compose
@@ -529,7 +558,7 @@ def main(argv: Optional[Sequence[str]] = None) -> Path:
     overrides = list(sys.argv[1:] if argv is None else argv)
     cfg = _plain(compose("training/default", overrides))
     if not cfg.get("command"):
-        cfg["command"] = "python -m betop_planner.training.trainer " + " ".join(overrides)
+        cfg["command"] = command or "python -m betop_planner.training.trainer " + " ".join(overrides)
     build = cfg["data"]["build"]
     if build.get("suite") or build.get("scenarios"):  # resumable: a finished cache is only re-checked
         from betop_planner.training.wiring import build_cache_from_config

@@ -1,8 +1,9 @@
 # BeTop planner: BeTopNet's 36 branched plans ranked by the contingency-branch scorer.
-# No checkpoint is shipped yet: pass one with planner.params.checkpoint=/path/to/model.pt
+# checkpoint: "shipped" = the model inside the package (betop_planner/checkpoints/, model card beside it);
+# or your own: planner.params.checkpoint=/path/to/best.pt
 name: betop
 params:
-  checkpoint: null
+  checkpoint: shipped
   device: cpu
   num_threads: null
   scoring: contingency        # contingency (paper) | pdm (authors' released planner)

@@ -1,9 +1,10 @@
 # BeTop-PDM: PDM-Closed with BeTopNet's agent predictions as its motion model.
-# No checkpoint is shipped yet: pass one with planner.params.checkpoint=/path/to/model.pt
+# checkpoint: "shipped" = the model inside the package (betop_planner/checkpoints/, model card beside it);
+# or your own: planner.params.checkpoint=/path/to/best.pt
 # Any PDM-Closed option (see pdm_closed.yaml / PDMClosedConfig) may be added here too.
 name: betop_pdm
 params:
-  checkpoint: null
+  checkpoint: shipped
   device: cpu
   num_threads: null
   mode: top1            # top1 (most probable mode per agent) | joint (K_M interactive agents' joint modes)

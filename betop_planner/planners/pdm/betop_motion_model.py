@@ -34,6 +34,7 @@ from betop_planner.common.state import DT, AgentIndex
 from betop_planner.planners.baselines import PlannerConfigError
 from betop_planner.planners.pdm.motion_models import AgentForecast, ForecastError, _check_horizon
 from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig, PDMClosedPlanner
+from betop_planner.planners.shipped import SHIPPED
 from betop_planner.scene import Scene
 from betop_planner.topology.joint import recombine_joint, select_interactive_agents
 
@@ -137,7 +138,7 @@ def forecast_from_outputs(
 class BeTopMotionModelConfig:
     """Options of :class:`BeTopMotionModel` (and the model it loads).
 
-    :param checkpoint: BeTopNet checkpoint file (None: a model must be given in code).
+    :param checkpoint: BeTopNet checkpoint file; "shipped" (default) is the model inside the package.
     :param device: torch device.
     :param num_threads: torch CPU threads (None: leave torch's setting).
     :param mode: "top1" or "joint".
@@ -147,7 +148,7 @@ class BeTopMotionModelConfig:
         axle (PDM's constant-velocity model uses 50 m); None keeps every agent the features hold.
     """
 
-    checkpoint: Optional[str] = None
+    checkpoint: Optional[str] = SHIPPED
     device: str = "cpu"
     num_threads: Optional[int] = None
     mode: str = MODE_TOP1

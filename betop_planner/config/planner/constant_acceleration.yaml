@@ -1,0 +1,2 @@
+name: constant_acceleration
+params: {}

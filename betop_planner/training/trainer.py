@@ -560,9 +560,9 @@ def main(argv: Optional[Sequence[str]] = None, command: Optional[str] = None) ->
     if not cfg.get("command"):
         cfg["command"] = command or "python -m betop_planner.training.trainer " + " ".join(overrides)
     build = cfg["data"]["build"]
-    if build.get("suite") or build.get("scenarios"):  # resumable: a finished cache is only re-checked
-        from betop_planner.training.wiring import build_cache_from_config
+    from betop_planner.training.wiring import build_cache_from_config, cache_build_requested
 
+    if cache_build_requested(build):  # resumable: a finished cache is only re-checked
         build_cache_from_config(cfg)
     best = fit(cfg)
     print(f"best checkpoint: {best}")

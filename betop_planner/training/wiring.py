@@ -96,14 +96,30 @@ def scenario_list(build: Mapping[str, Any]) -> List[Tuple[str, int]]:
     raise WiringError("data.build: set `suite` (a named suite) or `scenarios` to build a cache")
 
 
+def has_nuplan_source(build: Mapping[str, Any]) -> bool:
+    """:param build: the ``data.build`` node. :return: whether it names nuPlan scenarios (devkit overrides)."""
+    return bool((build.get("nuplan") or {}).get("overrides"))
+
+
+def cache_build_requested(build: Mapping[str, Any]) -> bool:
+    """:param build: the ``data.build`` node. :return: whether it names scenarios to cache (any source)."""
+    return bool(build.get("suite") or build.get("scenarios") or has_nuplan_source(build))
+
+
 def build_cache_from_config(cfg: Mapping[str, Any]) -> Dict[str, object]:
-    """Build (or resume) ``data.cache_dir`` from ``data.build`` with the real generator and builder.
+    """Build (or resume) ``data.cache_dir`` from ``data.build`` with the real generator and builder,
+    or, when ``data.build.nuplan.overrides`` names a devkit scenario builder + filter, from nuPlan
+    scenarios (:mod:`betop_planner.nuplan.cache_source`; needs the devkit).
 
     :param cfg: training config (``data.cache_dir``, ``data.build``; optional ``spec`` overrides).
     :return: the cache manifest.
     """
     data = cfg["data"]
     build = data["build"]
+    if has_nuplan_source(build):
+        from betop_planner.nuplan.cache_source import build_cache_from_nuplan_config  # needs the devkit
+
+        return build_cache_from_nuplan_config(cfg)
     spec = feature_spec(cfg.get("spec"))
     config = CacheConfig(
         sample_every=int(build.get("sample_every", 10)),

@@ -20,6 +20,9 @@ data:
     scenarios_per_shard: 16
     codec: deflate           # deflate (fast) | lzma (~40 % smaller shards, slower to write)
     workers: 2
+    nuplan:                  # nuPlan scenarios instead (needs the devkit; docs/nuplan_training.md)
+      overrides: null        # devkit overrides, e.g. [scenario_builder=nuplan_mini, scenario_filter=all_scenarios]
+      log: {}                # ScenarioLogConfig fields (betop_planner/nuplan/scenario_log.py)
 
 augmentation:                # ego present-state perturbation (training samples only), see training/dataset.py
   enabled: false

@@ -224,6 +224,7 @@ def cmd_render(overrides: Sequence[str]) -> int:
     from betop_planner.scenarios.suites import parse_scenarios
     from betop_planner.sim.engine import simulate
     from betop_planner.sim.history import Challenge
+    from betop_planner.viz.overlays import OverlayRecorder
     from betop_planner.viz.render import render_history_gif, render_scene
 
     cfg = compose("render", overrides)
@@ -232,16 +233,21 @@ def cmd_render(overrides: Sequence[str]) -> int:
         raise ValueError(f"render takes exactly one scenario (type:seed), got {len(specs)} from '{cfg.scenario}'")
     log = generate(*specs[0])
     challenge = Challenge.parse(str(cfg.challenge))
-    history = simulate(log, planner_factory(cfg)(), challenge, controller=controller_factory(str(cfg.controller))())
+    planner = planner_factory(cfg)()
+    recorder = None
+    if not getattr(planner, "requires_scenario", False):  # the oracle takes the log itself: nothing to record
+        planner = recorder = OverlayRecorder(planner, log.agents.num_agents)
+    history = simulate(log, planner, challenge, controller=controller_factory(str(cfg.controller))())
+    overlays = recorder.overlays if recorder is not None else {}
     out = Path(str(cfg.output))
     out.parent.mkdir(parents=True, exist_ok=True)
     if cfg.iteration is None:
-        render_history_gif(history, out, every=int(cfg.every))
+        render_history_gif(history, out, every=int(cfg.every), overlays=overlays)
     else:
         it = int(cfg.iteration)
         scene = history.scene_at(it)
         plan = history.trajectories[min(it, len(history.trajectories) - 1)]
-        render_scene(scene, plan=plan, path=out.with_suffix(".png"))
+        render_scene(scene, plan=plan, extra=overlays.get(it), path=out.with_suffix(".png"))
         out = out.with_suffix(".png")
     print(f"wrote {out}" + (f" (run failed: {history.failure})" if history.failure else ""))
     return 0

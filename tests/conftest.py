@@ -12,6 +12,8 @@ TORCH_TEST_FILES = [
     "test_features.py",
     "test_losses.py",
     "test_model.py",
+    "test_overlays.py",
+    "test_evaluate_cli.py",
     "test_topology.py",
     "test_trainer.py",
     "test_training_metrics.py",
@@ -19,6 +21,12 @@ TORCH_TEST_FILES = [
 
 HAS_TORCH = importlib.util.find_spec("torch") is not None
 collect_ignore = [] if HAS_TORCH else list(TORCH_TEST_FILES)
+if HAS_TORCH:
+    import torch
+
+    # Test models are tiny: one intra-op thread is as fast, and on a busy machine (a training run
+    # beside the tests) OpenMP's spinning threads otherwise slow them down by an order of magnitude.
+    torch.set_num_threads(1)
 
 
 def pytest_report_header(config):

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Union
+from typing import Dict, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -388,13 +388,21 @@ def render_scene(
     return renderer.save_png(path)
 
 
-def render_history_gif(history: SimulationHistory, path: PathLike, every: int = 2, config: Optional[RenderConfig] = None) -> str:
+def render_history_gif(
+    history: SimulationHistory,
+    path: PathLike,
+    every: int = 2,
+    config: Optional[RenderConfig] = None,
+    overlays: Optional[Mapping[int, RenderOverlays]] = None,
+) -> str:
     """Animate a simulation run: one frame per ``every`` iterations, with the plan made at that iteration.
 
     :param history: a simulation run.
     :param path: GIF file to write.
     :param every: iterations between frames (frame duration = every x dt).
     :param config: canvas and view.
+    :param overlays: iteration -> what the planner saw and decided then (branches, predictions,
+        topology; see :class:`~betop_planner.viz.overlays.OverlayRecorder`).
     :return: the path written.
     """
     from PIL import Image  # pillow is a declared dependency; imported here to keep module import light
@@ -409,7 +417,10 @@ def render_history_gif(history: SimulationHistory, path: PathLike, every: int = 
         lights = log.traffic_lights.at(min(log.num_history + i, log.num_steps - 1))
         plan = history.trajectories[i] if i < len(history.trajectories) else None
         label = f"{log.scenario_id}  {history.planner_name}  t={i * log.dt:.1f}s"
-        renderer.draw_frame(history.ego[start : i + 1], history.agents.slice_time(start, i + 1), lights, plan, None, label)
+        extra = (overlays or {}).get(i)
+        if extra is not None and extra.title:
+            label = f"{label}  {extra.title}"
+        renderer.draw_frame(history.ego[start : i + 1], history.agents.slice_time(start, i + 1), lights, plan, extra, label)
         frames.append(Image.fromarray(renderer.to_rgba()[..., :3]).quantize(colors=128, method=Image.Quantize.MEDIANCUT))
     path = os.fspath(path)
     parent = os.path.dirname(path)

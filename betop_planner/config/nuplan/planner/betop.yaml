@@ -1,9 +1,27 @@
-# BeTopNet planner through the same adapter. It instantiates once the core registers a planner
-# named "betop" (betop_planner.planners.registry.register_planner); until then instantiation
-# raises "unknown planner 'betop'".
+# BeTop planner (BeTopNet + contingency-branch scorer) behind nuPlan's planner API.
+# Fields are those of betop_planner.planners.betop.BeTopPlannerConfig; the values below are its
+# defaults (tests/test_nuplan_planners.py checks they agree). checkpoint: null -> the core
+# config's default checkpoint; override with planner.betop.checkpoint=/path/to/model.pt
 betop:
-  _target_: betop_planner.nuplan.planners.CorePlannerAdapter
+  _target_: betop_planner.nuplan.betop_planners.BeTopPlanner
   _convert_: 'all'
-  planner_name: betop
-  planner_params: {}
-  map_radius: 200.0
+  checkpoint: null
+  map_radius: 200.0           # [m] map region converted for the core planner
+  device: cpu
+  num_threads: null
+  scoring: contingency        # contingency (paper) | pdm (authors' released planner)
+  confidence: prob            # prob | log_prob
+  lambda_m: 0.5               # score = confidence - lambda_m * short-term cost
+  use_branch_cost: false
+  branch_cost_weight: 1.0
+  repulsive_radius: null
+  num_interactive: 4          # K_M
+  pdm_top_k: 10
+  pdm_confidence_weight: 0.3
+  pdm_steps: 40
+  pdm_motion_mode: top1       # top1 | joint
+  pdm_observation_modes: most_likely
+  imminent_steps: 10
+  imminent_distance: 1.0      # [m]; 0 disables the imminent-collision brake
+  emergency_decel: 4.05       # [m/s^2]
+  strict: false

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Run one nuPlan benchmark preset with a BeTop planner.
 # Usage: sim_configs/run_benchmark.sh PRESET PLANNER [extra Hydra overrides...]
-#   PRESET:  cls_nr_test14_hard | cls_r_test14_random | ols_test14_inter | ... (sim_configs/betop_benchmark/*.yaml)
+#   PRESET:  cls_nr_test14_hard | cls_r_test14_random | ols_test14_inter | ... (betop_planner/config/nuplan/betop_benchmark/*.yaml)
 #   PLANNER: betop | betop_pdm | pdm_closed
 # Needs NUPLAN_DEVKIT_ROOT (and NUPLAN_DATA_ROOT / NUPLAN_MAPS_ROOT for the nuPlan builder);
 # BETOP_CKPT (optional) is passed as the planner's checkpoint; BETOP_OUT (default ./results/nuplan).
@@ -10,9 +10,9 @@ if [ "$#" -lt 2 ]; then
   sed -n '2,7p' "$0"; exit 2
 fi
 PRESET="$1"; PLANNER="$2"; shift 2
-HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
-if [ ! -f "$HERE/betop_benchmark/$PRESET.yaml" ]; then
-  echo "unknown preset '$PRESET'; presets: $(cd "$HERE/betop_benchmark" && ls *.yaml | sed 's/\.yaml//' | tr '\n' ' ')" >&2
+PRESETS="$(cd "$(dirname "${BASH_SOURCE[0]}")/../betop_planner/config/nuplan/betop_benchmark" && pwd)"
+if [ ! -f "$PRESETS/$PRESET.yaml" ]; then
+  echo "unknown preset '$PRESET'; presets: $(cd "$PRESETS" && ls *.yaml | sed 's/\.yaml//' | tr '\n' ' ')" >&2
   exit 2
 fi
 : "${NUPLAN_DEVKIT_ROOT:?set NUPLAN_DEVKIT_ROOT to the nuplan-devkit clone}"
@@ -21,6 +21,5 @@ if [ -n "${BETOP_CKPT:-}" ] && [ "$PLANNER" != "pdm_closed" ]; then
   CKPT_ARGS=("planner.$PLANNER.checkpoint=$BETOP_CKPT")
 fi
 exec python "$NUPLAN_DEVKIT_ROOT/nuplan/planning/script/run_simulation.py" \
-  "hydra.searchpath=[pkg://nuplan.planning.script.config.common,pkg://nuplan.planning.script.experiments,file://$HERE]" \
   "+betop_benchmark=$PRESET" "planner=$PLANNER" "${CKPT_ARGS[@]}" \
   "worker=sequential" "output_dir=${BETOP_OUT:-results/nuplan}/$PLANNER/$PRESET" "$@"

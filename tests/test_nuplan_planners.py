@@ -47,7 +47,7 @@ pytestmark = pytest.mark.nuplan
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PLANNER_CONFIGS = REPO_ROOT / "betop_planner" / "config" / "nuplan" / "planner"
 SIM_CONFIGS = REPO_ROOT / "sim_configs"
-NUPLAN_SEARCH_PATH = "pkg://nuplan.planning.script.config.common,pkg://nuplan.planning.script.experiments"
+PRESETS = REPO_ROOT / "betop_planner" / "config" / "nuplan" / "betop_benchmark"
 TINY = ModelConfig(
     d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1,
     map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, pos_frequencies=4, dropout=0.0,
@@ -167,18 +167,18 @@ def test_planner_yaml_defaults_match_core_configs() -> None:
 
 @pytest.mark.slow
 def test_sim_config_presets_compose_with_the_devkit() -> None:
-    """Every sim_configs preset composes with planner=betop and picks its challenge, data and split."""
+    """Every preset composes with planner=betop, with no search-path override (the plugin finds it),
+    and picks its challenge, data and split."""
     expected_tokens = {"test14_hard": 272, "test14_random": 249, "test14_inter": 1364}
     challenges = {"cls_nr": ("closed_loop_nonreactive_agents", "TracksObservation"),
                   "cls_r": ("closed_loop_reactive_agents", "IDMAgents"),
                   "ols": ("open_loop_boxes", "TracksObservation")}
-    presets = sorted(p.stem for p in (SIM_CONFIGS / "betop_benchmark").glob("*.yaml"))
+    presets = sorted(p.stem for p in PRESETS.glob("*.yaml"))
     assert presets == sorted(f"{c}_{s}" for c in challenges for s in expected_tokens)
-    search_path = f"hydra.searchpath=[{NUPLAN_SEARCH_PATH},file://{SIM_CONFIGS}]"
     for preset in presets:
         challenge = next(c for c in challenges if preset.startswith(c + "_"))
         split = preset[len(challenge) + 1:]
-        cfg = _compose([search_path, f"+betop_benchmark={preset}", "planner=betop"])
+        cfg = _compose([f"+betop_benchmark={preset}", "planner=betop"])
         assert cfg.job_name == challenges[challenge][0], preset
         assert cfg.observation._target_.endswith(challenges[challenge][1]), preset
         assert cfg.planner.betop._target_.endswith("BeTopPlanner")
@@ -189,7 +189,8 @@ def test_sim_config_presets_compose_with_the_devkit() -> None:
 def test_sim_configs_readme_lists_a_command_per_benchmark() -> None:
     """The README gives one run_simulation.py command per preset and planner (betop, betop_pdm)."""
     text = (SIM_CONFIGS / "README.md").read_text()
-    for preset in (p.stem for p in (SIM_CONFIGS / "betop_benchmark").glob("*.yaml")):
+    assert "hydra.searchpath" not in text
+    for preset in (p.stem for p in PRESETS.glob("*.yaml")):
         for planner in ("betop", "betop_pdm"):
             lines = [ln for ln in text.splitlines() if f"+betop_benchmark={preset} " in ln and f"planner={planner} " in ln]
             assert len(lines) == 1, (preset, planner)

@@ -1,11 +1,11 @@
 # @package _global_
 # Preset: CLS-R: closed loop, reactive (IDM) agents
-#         on Test14-Inter (1364 tokens, BeTop), nuPlan test split.
-# Use:    +betop_benchmark=cls_r_test14_inter planner=betop   (see sim_configs/README.md)
+#         on Test14-Hard (272 tokens, PlanTF), nuPlan test split.
+# Use:    +betop_benchmark=cls_r_test14_hard planner=betop   (commands: sim_configs/README.md)
 # The planner is left to the command line; the data root comes from NUPLAN_DATA_ROOT / NUPLAN_MAPS_ROOT.
 defaults:
   - /simulation: closed_loop_reactive_agents
   - override /scenario_builder: nuplan_challenge
-  - override /scenario_filter: test14_inter
+  - override /scenario_filter: test14_hard
 
-betop_benchmark_name: cls_r_test14_inter
+betop_benchmark_name: cls_r_test14_hard

@@ -1,11 +1,11 @@
 # @package _global_
-# Preset: CLS-NR: closed loop, non-reactive (log-replay) agents
+# Preset: CLS-R: closed loop, reactive (IDM) agents
 #         on Test14-Random (249 tokens, frozen list from Pluto), nuPlan test split.
-# Use:    +betop_benchmark=cls_nr_test14_random planner=betop   (see sim_configs/README.md)
+# Use:    +betop_benchmark=cls_r_test14_random planner=betop   (commands: sim_configs/README.md)
 # The planner is left to the command line; the data root comes from NUPLAN_DATA_ROOT / NUPLAN_MAPS_ROOT.
 defaults:
-  - /simulation: closed_loop_nonreactive_agents
+  - /simulation: closed_loop_reactive_agents
   - override /scenario_builder: nuplan_challenge
   - override /scenario_filter: test14_random
 
-betop_benchmark_name: cls_nr_test14_random
+betop_benchmark_name: cls_r_test14_random

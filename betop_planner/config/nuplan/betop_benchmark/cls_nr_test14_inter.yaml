@@ -1,7 +1,7 @@
 # @package _global_
 # Preset: CLS-NR: closed loop, non-reactive (log-replay) agents
 #         on Test14-Inter (1364 tokens, BeTop), nuPlan test split.
-# Use:    +betop_benchmark=cls_nr_test14_inter planner=betop   (see sim_configs/README.md)
+# Use:    +betop_benchmark=cls_nr_test14_inter planner=betop   (commands: sim_configs/README.md)
 # The planner is left to the command line; the data root comes from NUPLAN_DATA_ROOT / NUPLAN_MAPS_ROOT.
 defaults:
   - /simulation: closed_loop_nonreactive_agents

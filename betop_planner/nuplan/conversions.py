@@ -15,7 +15,8 @@ import numpy as np
 
 from betop_planner.common.state import DT, AgentIndex, AgentType, EgoIndex, TrafficLightStatus
 from betop_planner.planners.interface import Trajectory
-from betop_planner.scene import AgentTracks
+from betop_planner.maps.map_model import RoadMap
+from betop_planner.scene import AgentTracks, Scene
 from nuplan.common.actor_state.agent import Agent
 from nuplan.common.actor_state.ego_state import EgoState
 from nuplan.common.actor_state.oriented_box import OrientedBox
@@ -189,6 +190,49 @@ def traffic_lights_from_dict(lights: Dict[str, TrafficLightStatus], fid_of: Dict
 
 
 # -------------------------------------------------------------------------------- trajectories
+def scene_from_nuplan(
+    ego_states: Sequence[EgoState],
+    observations: Sequence[DetectionsTracks],
+    traffic_light_data: Iterable[TrafficLightStatusData],
+    route_roadblock_ids: Sequence[str],
+    mission_goal: Optional[StateSE2],
+    road_map: RoadMap,
+    scenario_id: str,
+    iteration: int,
+    time_s: float,
+) -> Scene:
+    """A core scene from nuPlan objects: the one conversion planners, feature builders and scenario
+    sources share.
+
+    :param ego_states: ego history, oldest first, last = present.
+    :param observations: one DetectionsTracks per ego state.
+    :param traffic_light_data: lights at present.
+    :param route_roadblock_ids: route (map object ids).
+    :param mission_goal: goal pose; ego's present pose when None.
+    :param road_map: the core map of the region around ego.
+    :param scenario_id: id recorded in the scene.
+    :param iteration: nuPlan iteration index.
+    :param time_s: [s] time since iteration 0.
+    :return: the scene.
+    :raises ConversionError: the history's ego states and observations differ in number.
+    """
+    if len(ego_states) != len(observations):
+        raise ConversionError(f"{len(ego_states)} ego states but {len(observations)} observations in the history")
+    ego = ego_states_to_array(ego_states)  # [H+1, EgoIndex.SIZE]
+    goal = ego[-1, :3].copy() if mission_goal is None else np.array([mission_goal.x, mission_goal.y, mission_goal.heading])
+    return Scene(
+        scenario_id=str(scenario_id),
+        iteration=int(iteration),
+        time_s=float(time_s),
+        map=road_map,
+        route_roadblock_ids=tuple(str(r) for r in route_roadblock_ids),
+        mission_goal=goal,
+        ego_history=ego,
+        agents=observations_to_tracks(list(observations)),
+        traffic_lights=traffic_lights_to_dict(traffic_light_data),
+    )
+
+
 def trajectory_to_interpolated(
     trajectory: Trajectory, start_time_point: TimePoint, vehicle: Optional[VehicleParameters] = None
 ) -> InterpolatedTrajectory:

@@ -18,10 +18,11 @@ import torch
 from betop_planner.common.state import DT
 from betop_planner.features.builder import build_features, build_targets
 from betop_planner.features.spec import FeatureSpec
-from betop_planner.nuplan.conversions import ego_states_to_array, observations_to_tracks, traffic_lights_to_dict
+from betop_planner.nuplan import conversions
+from betop_planner.nuplan.conversions import ego_states_to_array, observations_to_tracks
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
 from betop_planner.nuplan.scenario_log import iteration_stride
-from betop_planner.scene import AgentTracks, Scene
+from betop_planner.scene import Scene
 from nuplan.common.actor_state.ego_state import EgoState
 from nuplan.common.actor_state.state_representation import StateSE2
 from nuplan.common.maps.abstract_map import AbstractMap
@@ -154,7 +155,7 @@ def scene_from_nuplan(
     iteration: int,
     time_s: float,
 ) -> Scene:
-    """A core scene from nuPlan objects (one implementation for scenarios and simulations).
+    """A core scene from nuPlan objects, its map the cached region around ego's present position.
 
     :param ego_states: ego history, oldest first, last = present.
     :param observations: one DetectionsTracks per ego state.
@@ -162,29 +163,19 @@ def scene_from_nuplan(
     :param route_roadblock_ids: route (map object ids).
     :param mission_goal: goal pose; ego's present pose when None.
     :param map_api: the map.
-    :param map_cache: region cache (the region around ego's present position is used).
+    :param map_cache: region cache.
     :param scenario_id: id recorded in the scene.
     :param iteration: nuPlan iteration index.
     :param time_s: [s] time since iteration 0.
-    :return: the scene.
+    :return: the scene (see :func:`betop_planner.nuplan.conversions.scene_from_nuplan`).
     """
     if len(ego_states) != len(observations):
         raise FeatureBuildError(f"{len(ego_states)} ego states but {len(observations)} observations in the history")
-    ego = ego_states_to_array(ego_states)  # [H+1, EgoIndex.SIZE]
-    route = tuple(str(r) for r in route_roadblock_ids)
-    region = map_cache.region(map_api, ego[-1, :2], route)
-    goal = ego[-1, :3].copy() if mission_goal is None else np.array([mission_goal.x, mission_goal.y, mission_goal.heading])
-    tracks: AgentTracks = observations_to_tracks(list(observations))
-    return Scene(
-        scenario_id=str(scenario_id),
-        iteration=int(iteration),
-        time_s=float(time_s),
-        map=region.road_map,
-        route_roadblock_ids=route,
-        mission_goal=goal,
-        ego_history=ego,
-        agents=tracks,
-        traffic_lights=traffic_lights_to_dict(traffic_light_data),
+    present = ego_states[-1].rear_axle
+    region = map_cache.region(map_api, np.array([present.x, present.y]), tuple(str(r) for r in route_roadblock_ids))
+    return conversions.scene_from_nuplan(
+        ego_states, observations, traffic_light_data, route_roadblock_ids, mission_goal, region.road_map,
+        scenario_id, iteration, time_s,
     )
 
 

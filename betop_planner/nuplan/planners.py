@@ -17,8 +17,7 @@ import numpy as np
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS
 from betop_planner.nuplan.conversions import (
     ego_states_to_array,
-    observations_to_tracks,
-    traffic_lights_to_dict,
+    scene_from_nuplan,
     trajectory_to_interpolated,
 )
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
@@ -173,17 +172,10 @@ class CorePlannerAdapter(AbstractPlanner):
                 mission_goal=np.array([goal.x, goal.y, goal.heading]) if goal is not None else ego[-1, :3].copy(),
                 scenario_id=self.name(),
             ))
-        goal = self._init.mission_goal
-        return Scene(
-            scenario_id=self.name(),
-            iteration=int(current_input.iteration.index),
-            time_s=float(current_input.iteration.index * DT),
-            map=self._region.road_map,
-            route_roadblock_ids=route,
-            mission_goal=np.array([goal.x, goal.y, goal.heading]) if goal is not None else ego[-1, :3].copy(),
-            ego_history=ego,
-            agents=observations_to_tracks(list(history.observations)),
-            traffic_lights=traffic_lights_to_dict(current_input.traffic_light_data or []),
+        return scene_from_nuplan(
+            history.ego_states, list(history.observations), current_input.traffic_light_data or [], route,
+            self._init.mission_goal, self._region.road_map, self.name(), int(current_input.iteration.index),
+            float(current_input.iteration.index * DT),
         )
 
 

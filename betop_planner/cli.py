@@ -327,15 +327,21 @@ def cmd_mine(overrides: Sequence[str]) -> int:
     label, specs = scenario_specs(cfg)
     out_dir = Path(str(cfg.output_dir))
     print(f"betop mine: scenarios={label} ({len(specs)}) version={cfg.version} gamma={cfg.gamma} -> {cfg.out}")
+    gamma = float(cfg.gamma)
     scores = {}
+    candidates = list(specs)
     for role, name in (("cav", "constant_acceleration"), ("expert", "log_replay")):
-        flat = _evaluate_pdm_scores(cfg, OmegaConf.create({"name": name, "params": {}}), specs, out_dir / name)
+        flat = _evaluate_pdm_scores(cfg, OmegaConf.create({"name": name, "params": {}}), candidates, out_dir / name)
         bad = [r["scenario"] for r in flat if r.get("status") == "error"]
         if bad:
             raise ValueError(f"PDMScore of {name} failed on {len(bad)} scenarios, e.g. {bad[0]}; see {out_dir / name}")
         scores[role] = {(str(r["scenario_type"]), int(r["seed"])): float(r["score"]) for r in flat}
-    mined = select_inter(scores["cav"], scores["expert"], float(cfg.gamma))
-    path = write_mined(str(cfg.out), mined, str(cfg.version), float(cfg.gamma), scores["cav"], scores["expert"])
+        if role == "cav":  # the criterion is a conjunction: the expert only matters where CAV fails
+            candidates = [key for key in candidates if scores["cav"][tuple(key)] < gamma]
+            print(f"  {len(candidates)} of {len(specs)} scenarios fail constant acceleration (< {gamma}); scoring the expert there")
+    cav = {key: scores["cav"][key] for key in scores["expert"]}
+    mined = select_inter(cav, scores["expert"], gamma)
+    path = write_mined(str(cfg.out), mined, str(cfg.version), gamma, cav, scores["expert"], num_candidates=len(specs))
     counts: Dict[str, int] = {}
     for t, _ in mined:
         counts[t] = counts.get(t, 0) + 1

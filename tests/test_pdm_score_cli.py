@@ -56,7 +56,9 @@ def test_mine_writes_a_list_that_meets_the_criterion(tmp_path, capsys):
     cav = {int(r["seed"]): float(r["score"]) for r in _read_csv(tmp_path / "rows" / "constant_acceleration" / "scenario_metrics.csv")}
     expert = {int(r["seed"]): float(r["score"]) for r in _read_csv(tmp_path / "rows" / "log_replay" / "scenario_metrics.csv")}
     mined = {int(e["seed"]) for e in doc["scenarios"]}
-    assert mined == {s for s in cav if is_inter(cav[s], expert[s])}
+    # the expert is scored exactly where constant acceleration fails (the criterion is a conjunction)
+    assert set(expert) == {s for s in cav if cav[s] < 0.1}
+    assert mined == {s for s in expert if is_inter(cav[s], expert[s])}
     assert mined, "the pool was chosen to hold at least one interactive zipper merge"
 
 

@@ -87,6 +87,7 @@ def write_mined(
     gamma: float,
     cav_scores: Optional[Mapping[ScenarioKey, float]] = None,
     expert_scores: Optional[Mapping[ScenarioKey, float]] = None,
+    num_candidates: Optional[int] = None,
 ) -> Path:
     """Write the mined list with its criterion, atomically.
 
@@ -96,6 +97,7 @@ def write_mined(
     :param gamma: threshold used.
     :param cav_scores: optional scores, recorded per mined scenario.
     :param expert_scores: optional scores, recorded per mined scenario.
+    :param num_candidates: scenarios searched (default: the number of CAV scores).
     :return: the path.
     """
     path = Path(path)
@@ -103,7 +105,7 @@ def write_mined(
         "criterion": f"PDMScore(constant_acceleration) < {gamma} and PDMScore(log_replay) >= {1.0 - gamma}",
         "gamma": gamma,
         "pdm_score_version": PDMScoreVersion.parse(version).value,
-        "num_candidates": len(cav_scores) if cav_scores is not None else None,
+        "num_candidates": num_candidates if num_candidates is not None else (len(cav_scores) if cav_scores is not None else None),
         "scenarios": [
             {
                 "scenario_type": t,

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Dict, List, Optional, Sequence, Tuple, Type
 
-from betop_planner.nuplan.maps_db import InMemoryMapsDB
+from betop_planner.nuplan.maps_db import InMemoryMapsDB, MapsDBError, build_map_layers
 from betop_planner.nuplan.scenario import SyntheticScenario, scenario_token
 from betop_planner.scenarios import SCENARIO_TYPES, generate, parse_scenarios, suite
 from nuplan.common.actor_state.vehicle_parameters import VehicleParameters
@@ -31,14 +31,35 @@ class ScenarioSelectionError(ValueError):
 
 
 class SyntheticMapFactory(AbstractMapFactory):
-    """Opens maps registered in an in-memory maps DB. :param maps_db: the DB."""
+    """Opens maps of an in-memory maps DB, building them from the builder's scenarios on a miss.
 
-    def __init__(self, maps_db: InMemoryMapsDB) -> None:
+    A map name is the core map's name plus a digest of its geometry, so it cannot be rebuilt from
+    the name alone; tools that only instantiate the builder (nuBoard never calls ``get_scenarios``)
+    get the map by generating the candidate scenarios until one has it.
+
+    :param maps_db: the DB.
+    :param candidates: (type, seed) pairs whose maps may be asked for.
+    """
+
+    def __init__(self, maps_db: InMemoryMapsDB, candidates: Sequence[ScenarioRef] = ()) -> None:
         self._maps_db = maps_db
+        self._candidates = list(candidates)
 
     def build_map_from_name(self, map_name: str) -> AbstractMap:
         """Inherited, see superclass."""
-        self._maps_db.map_layers(map_name)  # clear error for an unknown name
+        try:
+            self._maps_db.map_layers(map_name)
+        except MapsDBError:
+            for ref in self._candidates:
+                layers = build_map_layers(generate(*ref).map)
+                self._maps_db.register(layers)
+                if layers.map_name == map_name:
+                    break
+            else:
+                raise MapsDBError(
+                    f"map '{map_name}' is not the map of any of the builder's {len(self._candidates)} scenarios; "
+                    "give the tool the scenario_builder.scenarios / suite the simulation ran"
+                ) from None
         return NuPlanMap(self._maps_db, map_name)
 
 
@@ -130,7 +151,7 @@ class SyntheticScenarioBuilder(AbstractScenarioBuilder):
 
     def get_map_factory(self) -> AbstractMapFactory:
         """Inherited, see superclass."""
-        return SyntheticMapFactory(self._maps_db)
+        return SyntheticMapFactory(self._maps_db, self._candidates)
 
     @property
     def repartition_strategy(self) -> RepartitionStrategy:

@@ -1,6 +1,6 @@
 # `betop render [overrides]`: simulate one scenario and draw it to a PNG (one frame) or GIF (the run).
 defaults:
-  - planner: idm
+  - planner: betop
   - _self_
 
 scenario: cut_in:0         # type:seed

@@ -1,7 +1,7 @@
 # `betop simulate [overrides]`: run a planner over synthetic scenarios in the built-in simulator.
 # Any key can be overridden Hydra-style, e.g. `betop simulate planner=constant_velocity challenge=cls_r suite=mini`.
 defaults:
-  - planner: idm
+  - planner: betop
   - _self_
 
 challenge: closed_loop_nonreactive_agents  # or closed_loop_reactive_agents, open_loop_boxes (short: cls_nr, cls_r, ols)

@@ -8,9 +8,11 @@
 #       python -m betop_planner.nuplan.cache_source scenario_builder=nuplan_mini scenario_filter=one_of_each_scenario_type cache_dir=/opt/betop-planner/cache/nuplan
 #
 # The dependency set is the one the devkit is known to run with on Python 3.11 (numpy 1.26,
-# SQLAlchemy 1.4, shapely 2.0, protobuf 3.20, hydra-core 1.3, pytorch-lightning 1.9.5 for the
-# devkit's scripts). `lightning` 2.x, which betop's own trainer imports, needs pytorch-lightning 2.x
-# and is therefore not installed: train with the package's requirements outside this image.
+# SQLAlchemy 1.4, shapely 2.0, protobuf 3.20, hydra-core 1.3). run_simulation.py only needs
+# pytorch_lightning's seed_everything, which 2.x keeps, so the image carries lightning /
+# pytorch-lightning 2.6.6 (betop's trainer) instead of the devkit's 1.9.5 pin (checked: the devkit's
+# run_simulation.py runs our planner on a synthetic scenario with 2.6.6). The devkit's own
+# run_training.py needs 1.9.5 and is not supported in this image; train with `betop train`.
 FROM python:3.11-slim-bookworm
 
 # the devkit is not on PyPI: installed from its upstream repository at a pinned commit
@@ -48,7 +50,7 @@ RUN python -m pip install \
         "rtree==1.4.1" "pyquaternion==0.9.9" "casadi==3.8.2" "opencv-python-headless==4.10.0.84" \
         "tqdm==4.70.1" "psutil==7.2.2" "retry==0.9.2" "boto3==1.40.61" "aioboto3==15.5.0" \
         "aiofiles==25.1.0" "cachetools==8.0.5" "urllib3==1.26.20" "pillow==13.0.0" "matplotlib==3.9.4" \
-        "rasterio==1.4.4" "pytorch-lightning==1.9.5" "requests==2.34.2" "msgpack==1.2.4" "ujson==6.1.0" \
+        "rasterio==1.4.4" "lightning==2.6.6" "pytorch-lightning==2.6.6" "requests==2.34.2" "msgpack==1.2.4" "ujson==6.1.0" \
         "tensorboard==2.14.1" "pyarrow==17.0.0" "ray==2.61.0" "pyinstrument==5.1.4" "bokeh==2.4.3" \
         "setuptools==80.9.0" "pytest==9.2.0" "joblib==1.4.2" \
     && python -c "import nuplan.planning.simulation.simulation, nuplan.common.maps.nuplan_map.nuplan_map"

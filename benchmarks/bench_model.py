@@ -1,10 +1,14 @@
 """BeTopNet cost on CPU: parameters per component, forward latency, time per component.
 
 Usage: python benchmarks/bench_model.py [--threads 2] [--runs 20] [--batch-sizes 1 32]
-       [--polylines 64 256] [--agents 33] [--train-step]
+       [--polylines 64 256] [--agents 33] [--valid-polylines N] [--decoded-agents 8] [--train-step]
 
 Latency is the median of ``--runs`` timed eval-mode forwards (inference mode, after warm-up) on
 random batches that follow the feature spec, with the paper's planning sizes unless overridden.
+``forward_ms`` times the training-style forward (every layer's outputs); ``planner_forward_ms``
+times what a planner runs at batch 1 (``all_layers=False``), decoding every agent and then only
+``--decoded-agents`` of them, the variants interleaved run by run so that they share the
+machine's load; each is reported as wall time and as the main thread's CPU time.
 """
 
 from __future__ import annotations
@@ -67,12 +71,63 @@ def median_ms(fn: Callable[[], object], runs: int, warmup: int = 3) -> float:
     return 1e3 * statistics.median(times)
 
 
-def component_times(model: BeTopNet, batch: Dict[str, torch.Tensor], runs: int) -> Dict[str, float]:
+def interleaved_median_ms(
+    fns: Dict[str, Callable[[], object]], runs: int, warmup: int = 3
+) -> Dict[str, Dict[str, float]]:
+    """Time several calls in turn, run by run, so that a changing machine load hits each alike.
+
+    :param fns: name -> call.
+    :param runs: timed rounds (each call once per round).
+    :param warmup: untimed rounds first.
+    :return: "wall" / "main_thread_cpu" -> name -> median time [ms]. The main thread's CPU time
+        leaves out the time other processes held the core (the whole cost with one thread; with
+        more, the other threads' work is not in it).
+    """
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    wall: Dict[str, List[float]] = {name: [] for name in fns}
+    cpu: Dict[str, List[float]] = {name: [] for name in fns}
+    for _ in range(runs):
+        for name, fn in fns.items():
+            start, start_cpu = time.perf_counter(), time.thread_time()
+            fn()
+            wall[name].append(time.perf_counter() - start)
+            cpu[name].append(time.thread_time() - start_cpu)
+    return {
+        kind: {name: round(1e3 * statistics.median(v), 2) for name, v in times.items()}
+        for kind, times in (("wall", wall), ("main_thread_cpu", cpu))
+    }
+
+
+def planner_forward_ms(
+    model: BeTopNet, batch: Dict[str, torch.Tensor], decoded: List[int], runs: int
+) -> Dict[str, Dict[str, float]]:
+    """Planner-style forward (``all_layers=False``): every agent decoded vs only the first k slots.
+
+    :param model: eval-mode network.
+    :param batch: one batch.
+    :param decoded: the k values to time besides "all".
+    :param runs: timed rounds.
+    :return: "wall" / "main_thread_cpu" -> "all" / "k=<k>" / "encoder" -> median ms.
+    """
+    fns: Dict[str, Callable[[], object]] = {"all": lambda: model(batch, all_layers=False)}
+    for k in decoded:
+        fns[f"k={k}"] = lambda k=k: model(batch, all_layers=False, num_decoded_agents=k)
+    fns["encoder"] = lambda: model.encoder(batch)
+    with torch.inference_mode():
+        return interleaved_median_ms(fns, runs)
+
+
+def component_times(
+    model: BeTopNet, batch: Dict[str, torch.Tensor], runs: int, **forward_kwargs: object
+) -> Dict[str, float]:
     """Median time per component and forward, via forward hooks.
 
     :param model: eval-mode network.
     :param batch: one batch.
     :param runs: forwards to time.
+    :param forward_kwargs: passed to the forward (e.g. ``num_decoded_agents``).
     :return: component -> median ms summed over its calls in one forward.
     """
     parts = {
@@ -100,10 +155,10 @@ def component_times(model: BeTopNet, batch: Dict[str, torch.Tensor], runs: int) 
             handles += [module.register_forward_pre_hook(pre), module.register_forward_hook(post)]
     per_run: Dict[str, List[float]] = {name: [] for name in parts}
     with torch.inference_mode():
-        model(batch)
+        model(batch, **forward_kwargs)
         for _ in range(runs):
             acc.clear()
-            model(batch)
+            model(batch, **forward_kwargs)
             for name in parts:
                 per_run[name].append(1e3 * acc.get(name, 0.0))
     for h in handles:
@@ -131,8 +186,12 @@ def main() -> None:
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 32])
     parser.add_argument("--polylines", type=int, nargs="+", default=[64, 256])
     parser.add_argument("--agents", type=int, default=33)
+    parser.add_argument("--valid-polylines", type=int, default=None,
+                        help="valid polylines per sample (default: every slot; a planner's scene fills fewer)")
     parser.add_argument("--ffn-dim", type=int, default=None, help="override ModelConfig.ffn_dim")
     parser.add_argument("--d-model", type=int, default=None, help="override ModelConfig.d_model")
+    parser.add_argument("--decoded-agents", type=int, nargs="*", default=[8],
+                        help="k values of num_decoded_agents timed against decoding every agent (batch 1)")
     parser.add_argument("--train-step", action="store_true", help="also time forward+loss+backward")
     args = parser.parse_args()
 
@@ -146,17 +205,20 @@ def main() -> None:
     config = ModelConfig(**overrides)
     model = BeTopNet(config).eval()
     report: Dict[str, object] = {
-        "threads": args.threads, "runs": args.runs, "agents": args.agents, "torch": torch.__version__,
+        "threads": args.threads, "runs": args.runs, "agents": args.agents, "valid_polylines": args.valid_polylines,
+        "torch": torch.__version__,
         "config": {k: getattr(config, k) for k in ("d_model", "ffn_dim", "num_encoder_layers", "num_decoder_layers",
                                                    "num_modes", "num_branches", "topo_top_k")},
         "parameters": parameter_counts(model),
-        "forward_ms": {}, "forward_gflop": {}, "components_ms_batch1": {}, "train_step_ms": {},
+        "forward_ms": {}, "forward_gflop": {}, "planner_forward_ms_batch1": {}, "components_ms_batch1": {},
+        "train_step_ms": {},
     }
     if hasattr(os, "getloadavg"):
         report["load_average_1min_before"] = round(os.getloadavg()[0], 2)
     for p in args.polylines:
         for b in args.batch_sizes:
-            batch = random_batch(b, args.agents, p, seed=1, valid_agents=args.agents, valid_polylines=p)
+            batch = random_batch(b, args.agents, p, seed=1, valid_agents=args.agents,
+                                 valid_polylines=p if args.valid_polylines is None else min(args.valid_polylines, p))
             with torch.inference_mode():
                 ms = median_ms(lambda: model(batch), args.runs)
             report["forward_ms"][f"B={b},P={p}"] = round(ms, 2)
@@ -173,8 +235,18 @@ def main() -> None:
                 report["train_step_ms"][f"B={b},P={p}"] = round(ms, 1)
                 print(f"train step B={b} P={p}: {ms:.0f} ms", file=sys.stderr, flush=True)
                 model.eval()
-        batch = random_batch(1, args.agents, p, seed=1, valid_agents=args.agents, valid_polylines=p)
+        batch = random_batch(1, args.agents, p, seed=1, valid_agents=args.agents,
+                                 valid_polylines=p if args.valid_polylines is None else min(args.valid_polylines, p))
+        planner = planner_forward_ms(model, batch, args.decoded_agents, args.runs)
+        report["planner_forward_ms_batch1"][f"P={p}"] = planner
+        print(f"planner forward B=1 P={p} (wall; main-thread CPU): " + ", ".join(
+            f"{k} {v:.1f}; {planner['main_thread_cpu'][k]:.1f} ms" for k, v in planner["wall"].items()
+        ), file=sys.stderr, flush=True)
         report["components_ms_batch1"][f"P={p}"] = component_times(model, batch, args.runs)
+        for k in args.decoded_agents:
+            report["components_ms_batch1"][f"P={p},k={k}"] = component_times(
+                model, batch, args.runs, all_layers=False, num_decoded_agents=k
+            )
     if hasattr(os, "getloadavg"):
         report["load_average_1min_after"] = round(os.getloadavg()[0], 2)
     print(json.dumps(report, indent=2))

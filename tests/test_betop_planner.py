@@ -425,3 +425,90 @@ def test_betop_pdm_brakes_on_non_finite_predictions(cut_in):
     planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
     report = planner.generate_planner_report()
     assert report["num_fallbacks"] == 1 and "non-finite" in report["fallbacks"][0]["reason"]
+
+
+# ------------------------------------------------------------------------------------------ subset decoding
+def test_undecoded_agents_get_the_constant_velocity_forecast(cut_in):
+    log, scene = cut_in
+    k = 2  # ego and the nearest agent; the scene has 3 agents
+    full = BeTopInference(tiny_model()).run(scene)
+    sub = BeTopInference(tiny_model(), num_decoded_agents=k).run(scene)
+    raw, ref = sub.raw, full.raw
+    a = ref["agent_valid"].shape[1]
+    assert raw["agent_traj"].shape == ref["agent_traj"].shape and raw["agent_logits"].shape == ref["agent_logits"].shape
+    assert raw["agent_decoded"][0].tolist() == [True] * k + [False] * (a - k)
+    assert ref["agent_decoded"].all()
+    # ego's plans and the decoded agents' predictions are the full decode's
+    torch.testing.assert_close(raw["plan"], ref["plan"], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(raw["agent_traj"][:, :k], ref["agent_traj"][:, :k], atol=1e-5, rtol=1e-5)
+    # the others: PDM-Closed's constant velocity, in the feature frame, the same in every mode
+    sel = select_agents(scene, FeatureSpec())
+    assert len(sel) > k
+    cv = ConstantVelocityMotionModel(radius=np.inf).predict(scene, TINY.num_future, 0.1)
+    rows = [cv.ids.tolist().index(track) for track in scene.agents.ids[sel[k - 1 :]]]
+    local = raw["agent_traj"][0, k : 1 + len(sel), :, :, [0, 1, 5]].double().numpy()  # [S, M, T, 3]
+    world = to_global_poses(local, sub.ego_pose)
+    expected = np.broadcast_to(cv.poses[rows, :, 1:, :2], world[..., :2].shape)  # [S, 1, T, 2] -> [S, M, T, 2]
+    np.testing.assert_allclose(world[..., :2], expected, atol=1e-4)
+    assert torch.equal(raw["agent_logits"][0, k:], torch.zeros(a - k, TINY.num_modes))
+    assert sub.is_finite()
+
+
+def test_betop_pdm_with_ego_only_decoding_equals_pdm_closed(cut_in):
+    """Decoding ego alone leaves every agent to the constant-velocity forecast: PDM-Closed's own plan."""
+    log, scene = cut_in
+    cfg = PDMClosedConfig(strict=True)
+    cv = PDMClosedPlanner(cfg, motion_model=ConstantVelocityMotionModel())
+    init(cv, log)
+    traj_cv = cv.compute_planner_trajectory(PlannerInput(10, scene))
+    inference = BeTopInference(tiny_model(), num_decoded_agents=1)
+    betop = BeTopPDMPlanner(cfg, BeTopMotionModel(inference, BeTopMotionModelConfig(radius=50.0)))
+    init(betop, log)
+    traj = betop.compute_planner_trajectory(PlannerInput(10, scene))
+    assert betop.last_step.chosen == cv.last_step.chosen
+    np.testing.assert_allclose(traj.states, traj_cv.states, atol=1e-6)
+
+
+def test_planner_plans_with_subset_decoding_in_both_scoring_modes(cut_in):
+    log, scene = cut_in
+    n = len(select_agents(scene, FeatureSpec()))
+    for scoring in ("contingency", "pdm"):
+        cfg = dataclasses.replace(NO_IMMINENT, scoring=scoring, num_decoded_agents=2, use_branch_cost=True)
+        planner = BeTopPlanner(cfg, model=tiny_model())
+        assert planner.inference.num_decoded_agents == 2
+        init(planner, log)
+        planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+        step = planner.last_step
+        assert step.fallback == "" and step.predictions.shape == (n, TINY.num_modes, TINY.num_future, 2)
+        assert np.isfinite(step.predictions).all()
+    joint = BeTopMotionModel(planner.inference, BeTopMotionModelConfig(mode="joint", num_interactive=3, num_joint=4))
+    fc = joint.predict(scene, 40, 0.1)
+    # only slot 1 is decoded: it is the one interactive agent whose futures may differ
+    varies = ~np.isclose(fc.poses, fc.poses[:, :1]).all(axis=(1, 2, 3))
+    assert varies.sum() <= 1 and not varies[1:].any()
+
+
+def test_branch_cost_chooses_interactive_agents_among_the_eligible():
+    tb, t = 30, 80
+    trunk = line(-50.0, tb)[None, None]  # [1, 1, tb, 2]
+    branch = torch.stack([line(-50.0, t)[tb:], line(20.0, t)[tb:]])[None, None]  # [1, 1, 2, T-tb, 2]
+    agent_modes = torch.stack([line(-200.0, t), line(20.0, t)])  # mode 1 on branch 1
+    agent_xy = torch.cat([torch.zeros(1, 2, t, 2, dtype=torch.float64), agent_modes[None]], 0)[None]  # [1, 2, 2, T, 2]
+    logits = torch.tensor([[[0.0, 0.0], [2.0, 0.0]]], dtype=torch.float64)
+    topo = torch.zeros(1, 1, 2, dtype=torch.float64)
+    valid = torch.tensor([[True, True]])
+    args = (trunk, agent_xy, valid, 2, branch, logits, topo)
+    eligible = plan_costs(*args, num_interactive=1, branch_weight=1.0, interactive_valid=torch.tensor([[True, True]]))
+    excluded = plan_costs(*args, num_interactive=1, branch_weight=1.0, interactive_valid=torch.tensor([[True, False]]))
+    assert eligible[0, 1] > eligible[0, 0] + 0.5
+    torch.testing.assert_close(excluded, plan_costs(trunk, agent_xy, valid, 2))  # no interactive agent: trunk cost only
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True])
+def test_num_decoded_agents_must_be_positive(bad):
+    with pytest.raises(PlannerConfigError, match="num_decoded_agents"):
+        BeTopPlannerConfig(num_decoded_agents=bad)
+    with pytest.raises(PlannerConfigError, match="num_decoded_agents"):
+        BeTopMotionModelConfig(num_decoded_agents=bad)
+    with pytest.raises(PlannerConfigError, match="num_decoded_agents"):
+        BeTopInference(tiny_model(), num_decoded_agents=bad)

@@ -85,3 +85,19 @@ def test_history_scene_matches_the_log_in_open_loop():
         np.testing.assert_allclose(mine.ego_history, logged.ego_history)
         np.testing.assert_allclose(mine.agents.states[mine.agents.valid], logged.agents.states[logged.agents.valid])
         assert mine.traffic_lights == logged.traffic_lights
+
+
+def test_main_job_runs_the_shipped_betop_planner(tmp_path, capsys):
+    """`betop simulate` defaults to the BeTop planner with the checkpoint shipped in the package."""
+    pytest.importorskip("torch")
+    from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
+    from betop_planner.training.checkpoint import model_card_path, read_checkpoint
+
+    assert SHIPPED_CHECKPOINT.is_file() and SHIPPED_CHECKPOINT.stat().st_size <= 25 * 2**20
+    payload = read_checkpoint(SHIPPED_CHECKPOINT)  # verifies the weights' sha256
+    card = model_card_path(SHIPPED_CHECKPOINT).read_text()
+    assert payload["weights_sha256"] in card and "ego_minADE (test)" in card and "topo_auc (test)" in card
+    assert main(["simulate", "scenarios=cut_in:10000", "workers=1", f"output_dir={tmp_path}"]) == 0
+    assert "planner=betop " in capsys.readouterr().out
+    row = _read_csv(tmp_path / "scenario_metrics.csv")[0]
+    assert row["planner"] == "betop" and row["status"] == "ok", row

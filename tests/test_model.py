@@ -223,3 +223,98 @@ def test_config_validation() -> None:
     with pytest.raises(ModelConfigError, match="topo_top_k"):
         ModelConfig(topo_top_k=0)
     assert ModelConfig().num_plans == 36
+
+
+# ------------------------------------------------------------------------------------- subset decoding
+PER_AGENT_KEYS = ("agent_traj", "agent_logits", "topo_agent_logits", "topo_map_logits", "topo_index")
+EGO_KEYS = ("trunk", "branch", "plan", "trunk_logits", "branch_logits", "plan_log_probs")
+
+
+def test_decoding_every_agent_is_the_full_forward_exactly() -> None:
+    model = _model(SMALL)
+    a = 7
+    batch = random_batch(2, a, 6, seed=11)
+    with torch.no_grad():
+        full = model(batch, all_layers=False)
+        for k in (a, a + 5):  # a request beyond A clips to A
+            same = model(batch, all_layers=False, num_decoded_agents=k)
+            assert same["decoded_agents"] == full["decoded_agents"] == a
+            for key in PER_AGENT_KEYS + EGO_KEYS:
+                assert torch.equal(same[key], full[key]), key
+
+
+@pytest.mark.parametrize("all_layers", [False, True])
+def test_subset_decoding_gives_the_decoded_agents_the_full_outputs(all_layers: bool) -> None:
+    """Decoder rows are independent: the first k agents (and ego's plans) match the full decode."""
+    model = _model(SMALL)
+    b, a, p, k = 2, 7, 6, 3
+    batch = random_batch(b, a, p, seed=12)
+    with torch.no_grad():
+        full = model(batch, all_layers=all_layers)
+        sub = model(batch, all_layers=all_layers, num_decoded_agents=k)
+    cfg = SMALL
+    m, t = cfg.num_modes, cfg.num_future
+    expected = {
+        "agent_traj": (b, k, m, t, 6), "agent_logits": (b, k, m), "topo_agent_logits": (b, k, m, a),
+        "topo_map_logits": (b, k, m, p), "topo_index": (b, k, m, min(cfg.topo_top_k, a)),
+    }
+    assert sub["decoded_agents"] == k
+    assert tuple(sub["agent_valid"].shape) == (b, a)  # every agent is still described
+    for layer_sub, layer_full in zip(sub["layers"] + [sub], full["layers"] + [full]):
+        for key, shape in expected.items():
+            if key not in layer_sub:
+                continue  # lean intermediate layers skip the map topology
+            assert tuple(layer_sub[key].shape) == shape, key
+            if layer_sub[key].is_floating_point():
+                assert torch.isfinite(layer_sub[key]).all(), key
+                torch.testing.assert_close(layer_sub[key], layer_full[key][:, :k], atol=1e-5, rtol=1e-5)
+            else:
+                assert torch.equal(layer_sub[key], layer_full[key][:, :k]), key
+    for key in EGO_KEYS:
+        torch.testing.assert_close(sub[key], full[key], atol=1e-5, rtol=1e-5)
+    # Ego alone: the plans still come out (the decoded row is slot 0).
+    with torch.no_grad():
+        ego_only = model(batch, all_layers=False, num_decoded_agents=1)
+    assert ego_only["agent_traj"].shape[1] == 1
+    torch.testing.assert_close(ego_only["plan"], full["plan"], atol=1e-5, rtol=1e-5)
+
+
+def test_undecoded_agents_still_shape_the_decoded_outputs() -> None:
+    """An undecoded agent is still a token, a key and a topology column: moving it changes the decoded rows."""
+    model = _model(SMALL)
+    batch = random_batch(1, 6, 4, seed=13, valid_agents=6)
+    moved = {key: v.clone() for key, v in batch.items()}
+    moved["agent_history"][0, 5, :, 0:2] += 3.0  # slot 5 is not decoded with k = 2
+    with torch.no_grad():
+        ref = model(batch, all_layers=False, num_decoded_agents=2)
+        out = model(moved, all_layers=False, num_decoded_agents=2)
+    assert (out["agent_traj"] - ref["agent_traj"]).abs().max() > 1e-4
+    assert (out["topo_agent_logits"][..., 5] - ref["topo_agent_logits"][..., 5]).abs().max() > 1e-4
+
+
+@pytest.mark.parametrize("bad", [0, -2, 2.5, True])
+def test_bad_num_decoded_agents_raises(bad) -> None:
+    model = _model(SMALL)
+    with pytest.raises(InputError, match="num_decoded_agents"):
+        model(random_batch(1, 3, 2), all_layers=False, num_decoded_agents=bad)
+
+
+def test_pointnet_split_stage2_equals_the_concatenated_linear() -> None:
+    """stage2 applied to cat([h, pooled]) per point, written out from the module's own weights."""
+    torch.manual_seed(1)
+    net = PointNetEncoder(3, 8, 12).eval()
+    points = torch.randn(4, 5, 3)
+    mask = torch.rand(4, 5) > 0.3
+    mask[1] = False  # one empty set
+    mask[2, 0] = True
+    with torch.no_grad():
+        out = net(points, mask)
+        expected = torch.zeros(4, 12)
+        for s in range(4):
+            valid = points[s][mask[s]]
+            if len(valid) == 0:
+                continue
+            h = net.stage1(valid)  # [n, 8]
+            h2 = net.stage2(torch.cat([h, h.amax(0, keepdim=True).expand_as(h)], -1))  # [n, 12]
+            expected[s] = net.post(h2.amax(0).clamp(min=0.0))
+    torch.testing.assert_close(out, expected, atol=1e-5, rtol=1e-5)

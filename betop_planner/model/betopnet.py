@@ -72,6 +72,18 @@ def validate_batch(batch: Dict[str, Tensor], config: ModelConfig) -> None:
         raise InputError(f"batch samples {bad}: agent slot 0 (ego) must be valid at the present step")
 
 
+def decoded_agent_count(num_agents: int, num_decoded_agents: Optional[int]) -> int:
+    """:param num_agents: A, agent slots of the batch.
+    :param num_decoded_agents: requested Aq (None: all).
+    :return: Aq = min(requested, A).
+    :raises InputError: when the request is not a positive integer."""
+    if num_decoded_agents is None:
+        return num_agents
+    if isinstance(num_decoded_agents, bool) or int(num_decoded_agents) != num_decoded_agents or num_decoded_agents < 1:
+        raise InputError(f"num_decoded_agents must be a positive integer or None, got {num_decoded_agents!r}")
+    return min(int(num_decoded_agents), num_agents)
+
+
 class BeTopNet(nn.Module):
     """BeTopNet for integrated prediction and planning.
 
@@ -81,10 +93,20 @@ class BeTopNet(nn.Module):
     [B, A, M, A], ``topo_map_logits`` [B, A, M, P], ``topo_index`` [B, A, M, K], ``trunk``
     [B, M, t_b, 6], ``branch`` [B, M, M_J, T - t_b, 6], ``plan`` [B, M*M_J, T, 6],
     ``trunk_logits`` [B, M], ``branch_logits`` [B, M, M_J], ``plan_log_probs`` [B, M*M_J].
-    Also ``agent_valid`` [B, A] and ``map_valid`` [B, P]. Trajectory channels are mu_x, mu_y,
-    log sigma_x, log sigma_y, rho, heading in the ego frame; plan k = m * M_J + j is trunk m
-    followed by its branch j. ``agent_traj`` slot 0 is the ego's own marginal (auxiliary): the
-    planning outputs are ``trunk`` / ``branch`` / ``plan``, the predictions are slots 1..A-1.
+    Also ``agent_valid`` [B, A], ``map_valid`` [B, P] and ``decoded_agents`` (int Aq).
+
+    With ``num_decoded_agents=Aq`` only slots 0..Aq-1 (ego and the Aq-1 nearest agents: the
+    feature builder fills slots nearest first) get mode queries; every agent is still a key of
+    the topology-guided attention and a column of the topology logits. The per-agent outputs
+    then have Aq rows: ``agent_traj`` [B, Aq, M, T, 6], ``agent_logits`` [B, Aq, M],
+    ``topo_agent_logits`` [B, Aq, M, A], ``topo_map_logits`` [B, Aq, M, P], ``topo_index``
+    [B, Aq, M, K]; slots Aq.. have no prediction. The decoder rows are independent (see
+    ``decoder.py``), so the decoded agents' outputs, and the ego plans, equal the full decode's.
+
+    Trajectory channels are mu_x, mu_y, log sigma_x, log sigma_y, rho, heading in the ego frame;
+    plan k = m * M_J + j is trunk m followed by its branch j. ``agent_traj`` slot 0 is the ego's
+    own marginal (auxiliary): the planning outputs are ``trunk`` / ``branch`` / ``plan``, the
+    predictions are slots 1..A-1.
 
     :param config: model sizes; paper defaults when omitted.
     """
@@ -105,22 +127,38 @@ class BeTopNet(nn.Module):
         self.heads = nn.ModuleList([IPPHeads(cfg) for _ in range(cfg.num_decoder_layers)])
         self.map_topo_heads = nn.ModuleList([MapTopoHead(cfg) for _ in range(cfg.num_decoder_layers)])
 
-    def forward(self, batch: Dict[str, Tensor], all_layers: bool = True) -> Dict[str, Any]:
+    def forward(
+        self, batch: Dict[str, Tensor], all_layers: bool = True, num_decoded_agents: Optional[int] = None
+    ) -> Dict[str, Any]:
         """:param batch: feature batch with a leading B (see ``features/spec.py``); A >= 1, P >= 0.
         :param all_layers: give every layer the full set of outputs (deep supervision; training and
             validation losses need it). A planner passes False: the intermediate layers then carry
             only ``agent_traj`` and the topology outputs, which is all the next layer reads.
+        :param num_decoded_agents: Aq, decode only slots 0..Aq-1 (inference speed; clipped to A);
+            None decodes every slot (training: the losses read every agent).
         :return: outputs (see class docstring)."""
         validate_batch(batch, self.config)
-        scene = self.encoder(batch)
+        return self.decode(self.encoder(batch), all_layers, num_decoded_agents)
+
+    def decode(
+        self, scene: Dict[str, Tensor], all_layers: bool = True, num_decoded_agents: Optional[int] = None
+    ) -> Dict[str, Any]:
+        """The synergistic decoder and the heads on the encoder's outputs.
+
+        :param scene: :class:`SceneEncoder` outputs.
+        :param all_layers: see :meth:`forward`.
+        :param num_decoded_agents: see :meth:`forward`.
+        :return: outputs (see class docstring)."""
         agent_tokens, map_tokens = scene["agent_tokens"], scene["map_tokens"]
         agent_valid, map_valid = scene["agent_valid"], scene["map_valid"]
         b, a, _ = agent_tokens.shape
+        aq = decoded_agent_count(a, num_decoded_agents)
+        pose = scene["agent_pose"][:, :aq]  # [B, Aq, 4] the decoded agents' present poses
 
-        is_other = torch.ones(b, a, dtype=torch.long, device=agent_tokens.device)
+        is_other = torch.ones(b, aq, dtype=torch.long, device=agent_tokens.device)
         is_other[:, 0] = 0
-        queries = self.mode_queries[is_other] + self.query_proj(agent_tokens).unsqueeze(2)  # [B, A, M, D]
-        relation = self.relation_init(scene["agent_pose"])  # [B, A, A, D]
+        queries = self.mode_queries[is_other] + self.query_proj(agent_tokens[:, :aq]).unsqueeze(2)  # [B, Aq, M, D]
+        relation = self.relation_init(scene["agent_pose"], aq)  # [B, Aq, A, D]
 
         layers: List[Dict[str, Tensor]] = []
         previous_xy: Optional[Tensor] = None
@@ -130,19 +168,20 @@ class BeTopNet(nn.Module):
                 queries, relation, agent_tokens, map_tokens, agent_valid, map_valid, previous_xy
             )
             full = all_layers or i == last
-            out = heads(queries, scene["agent_pose"], trajectories_only=not full)
+            out = heads(queries, pose, trajectories_only=not full)
             out["topo_agent_logits"] = topo_logits
             out["topo_index"] = index
             if full:
                 out["topo_map_logits"] = map_head(queries, map_tokens)
             layers.append(out)
             # Fed back as displacements from each agent's present position (frame-shift invariant).
-            previous_xy = out["agent_traj"][..., 0:2] - scene["agent_pose"][:, :, None, None, 0:2]
+            previous_xy = out["agent_traj"][..., 0:2] - pose[:, :, None, None, 0:2]  # [B, Aq, M, T, 2]
         final: Dict[str, Any] = dict(layers[-1])
         final["layers"] = layers
         final["agent_valid"] = agent_valid
         final["map_valid"] = map_valid
+        final["decoded_agents"] = aq
         return final
 
 
-__all__ = ["BeTopNet", "validate_batch"]
+__all__ = ["BeTopNet", "decoded_agent_count", "validate_batch"]

@@ -6,6 +6,11 @@ For every agent n (ego included) and each of its M mode queries, layer l compute
   Q_A^l   = TransDecoder(Q_A^{l-1}, S_A, S_M, Y^{l-1}, e^l) mode queries      [B, A, M, D]
 TransDecoder's agent context comes from topology-guided local attention: each mode query attends
 only to the top-K agents ranked by its own row of e^l.
+
+Keys and values are encoder tokens (S_A, S_M), never other agents' queries, so agent n's row of
+every decoder tensor depends on n's own queries and relations only. Decoding a subset of agents
+(the first Aq slots: queries [B, Aq, M, D], relations [B, Aq, A, D], logits [B, Aq, M, A]) thus
+gives those agents the outputs of the full decode; every agent stays a key and a logit column.
 """
 
 from __future__ import annotations
@@ -29,16 +34,19 @@ def feedback_stride(num_future: int) -> int:
     return max(1, num_future // FEEDBACK_POINTS)
 
 
-def relative_attributes(pose: Tensor) -> Tensor:
+def relative_attributes(pose: Tensor, num_rows: Optional[int] = None) -> Tensor:
     """Relative attributes S_R of agent j seen from agent i (GoRela-style, frame invariant).
 
     :param pose: [B, A, 4] present x, y, cos h, sin h.
-    :return: [B, A, A, 7] (dx, dy in i's frame / scale, log(1 + distance), cos / sin relative
+    :param num_rows: Aq, compute the rows i < Aq only (the decoded agents); None: all A rows.
+    :return: [B, Aq, A, 7] (dx, dy in i's frame / scale, log(1 + distance), cos / sin relative
         heading, cos / sin bearing of j from i).
     """
+    rows = pose if num_rows is None else pose[:, :num_rows]
     xy, c, s = pose[..., :2], pose[..., 2], pose[..., 3]
-    d = xy.unsqueeze(1) - xy.unsqueeze(2)  # [B, i, j, 2] = x_j - x_i
-    ci, si = c.unsqueeze(2), s.unsqueeze(2)
+    xy_i, c_i, s_i = rows[..., :2], rows[..., 2], rows[..., 3]
+    d = xy.unsqueeze(1) - xy_i.unsqueeze(2)  # [B, i, j, 2] = x_j - x_i
+    ci, si = c_i.unsqueeze(2), s_i.unsqueeze(2)
     dx = ci * d[..., 0] + si * d[..., 1]
     dy = -si * d[..., 0] + ci * d[..., 1]
     dist = torch.sqrt(dx * dx + dy * dy + 1e-12)
@@ -67,10 +75,11 @@ class RelationInit(nn.Module):
             nn.Linear(config.d_model, config.d_model), nn.LayerNorm(config.d_model),
         )
 
-    def forward(self, pose: Tensor) -> Tensor:
+    def forward(self, pose: Tensor, num_rows: Optional[int] = None) -> Tensor:
         """:param pose: [B, A, 4] present poses.
-        :return: [B, A, A, D] Q_R^0."""
-        return self.mlp(relative_attributes(pose))
+        :param num_rows: Aq, relations of the first Aq agents (the decoded ones) only; None: all.
+        :return: [B, Aq, A, D] Q_R^0."""
+        return self.mlp(relative_attributes(pose, num_rows))
 
 
 class TopoDecoder(nn.Module):
@@ -92,14 +101,14 @@ class TopoDecoder(nn.Module):
         self.norm = nn.LayerNorm(d)
 
     def forward(self, queries: Tensor, relation: Tensor, agent_tokens: Tensor) -> Tensor:
-        """:param queries: [B, A, M, D] Q_A^{l-1}.
-        :param relation: [B, A, A, D] Q_R^{l-1}.
+        """:param queries: [B, Aq, M, D] Q_A^{l-1} of the decoded agents (Aq <= A).
+        :param relation: [B, Aq, A, D] Q_R^{l-1}.
         :param agent_tokens: [B, A, D] S_A.
-        :return: [B, A, A, D] Q_R^l."""
-        src = self.src(queries.amax(dim=2))  # [B, A, D]
+        :return: [B, Aq, A, D] Q_R^l."""
+        src = self.src(queries.amax(dim=2))  # [B, Aq, D]
         tgt = self.tgt(agent_tokens)  # [B, A, D]
         # The relation enters unprojected: one D x D product per pair (the output) is enough.
-        hidden = src.unsqueeze(2) + tgt.unsqueeze(1) + relation  # [B, i, j, D]
+        hidden = src.unsqueeze(2) + tgt.unsqueeze(1) + relation  # [B, i < Aq, j < A, D]
         return self.norm(relation + self.out(hidden))
 
 
@@ -122,11 +131,11 @@ class TopoHead(nn.Module):
         self.scale = h ** -0.5
 
     def forward(self, relation: Tensor, queries: Tensor) -> Tensor:
-        """:param relation: [B, A, A, D] Q_R^l.
-        :param queries: [B, A, M, D] mode queries.
-        :return: [B, A, M, A] logits (row: agent n, mode m; column: other agent j)."""
-        r = self.rel(relation)  # [B, A, A, h]
-        q = self.query(queries)  # [B, A, M, h]
+        """:param relation: [B, Aq, A, D] Q_R^l.
+        :param queries: [B, Aq, M, D] mode queries.
+        :return: [B, Aq, M, A] logits (row: agent n, mode m; column: other agent j)."""
+        r = self.rel(relation)  # [B, Aq, A, h]
+        q = self.query(queries)  # [B, Aq, M, h]
         return torch.einsum("bnmh,bnjh->bnmj", q, r) * self.scale + self.bias(r).squeeze(-1).unsqueeze(2)
 
 
@@ -144,9 +153,9 @@ class MapTopoHead(nn.Module):
         self.scale = h ** -0.5
 
     def forward(self, queries: Tensor, map_tokens: Tensor) -> Tensor:
-        """:param queries: [B, A, M, D].
+        """:param queries: [B, Aq, M, D].
         :param map_tokens: [B, P, D].
-        :return: [B, A, M, P] logits."""
+        :return: [B, Aq, M, P] logits."""
         return torch.einsum("bamh,bph->bamp", self.query(queries), self.key(map_tokens)) * self.scale
 
 
@@ -208,30 +217,31 @@ class TopoAttention(nn.Module):
     def forward(
         self, queries: Tensor, agent_tokens: Tensor, relation: Tensor, topo_logits: Tensor, agent_valid: Tensor
     ) -> Tuple[Tensor, Tensor]:
-        """:param queries: [B, A, M, D] mode queries.
-        :param agent_tokens: [B, A, D] S_A.
-        :param relation: [B, A, A, D] Q_R^l.
-        :param topo_logits: [B, A, M, A] e^l.
+        """:param queries: [B, Aq, M, D] mode queries of the decoded agents (Aq <= A).
+        :param agent_tokens: [B, A, D] S_A (every agent is a key).
+        :param relation: [B, Aq, A, D] Q_R^l.
+        :param topo_logits: [B, Aq, M, A] e^l.
         :param agent_valid: [B, A] bool.
-        :return: (context [B, A, M, D], attended agent indices [B, A, M, K])."""
-        b, a, m, d = queries.shape
+        :return: (context [B, Aq, M, D], attended agent indices [B, Aq, M, K])."""
+        b, aq, m, d = queries.shape
+        a = agent_tokens.shape[1]
         h, dh = self.num_heads, d // self.num_heads
         k = min(self.top_k, a)
         neg = torch.finfo(topo_logits.dtype).min
         ranked = topo_logits.detach().masked_fill(~agent_valid[:, None, None, :], neg)
-        index = ranked.topk(k, dim=-1).indices  # [B, A, M, K]
+        index = ranked.topk(k, dim=-1).indices  # [B, Aq, M, K]
         selected = torch.zeros_like(ranked, dtype=torch.bool).scatter_(-1, index, True)
-        selected = selected & agent_valid[:, None, None, :]  # [B, A(n), M, A(j)]
+        selected = selected & agent_valid[:, None, None, :]  # [B, Aq(n), M, A(j)]
 
-        q = self.q(queries).reshape(b, a * m, h, dh).transpose(1, 2)  # [B, H, A*M, dh]
+        q = self.q(queries).reshape(b, aq * m, h, dh).transpose(1, 2)  # [B, H, Aq*M, dh]
         keys, values = self.kv(agent_tokens).reshape(b, a, 2, h, dh).permute(2, 0, 3, 1, 4)  # [B, H, A, dh]
-        bias = self.rel_bias(relation).permute(0, 3, 1, 2)  # [B, H, A(n), A(j)]
-        bias = bias.unsqueeze(3).expand(-1, -1, -1, m, -1).reshape(b, h, a * m, a)
-        bias = bias.masked_fill(~selected.reshape(b, 1, a * m, a), float("-inf"))
+        bias = self.rel_bias(relation).permute(0, 3, 1, 2)  # [B, H, Aq(n), A(j)]
+        bias = bias.unsqueeze(3).expand(-1, -1, -1, m, -1).reshape(b, h, aq * m, a)
+        bias = bias.masked_fill(~selected.reshape(b, 1, aq * m, a), float("-inf"))
         context = F.scaled_dot_product_attention(
             q, keys, values, attn_mask=bias, dropout_p=self.dropout.p if self.training else 0.0
-        )  # [B, H, A*M, dh]
-        return self.out(context.transpose(1, 2).reshape(b, a, m, d)), index
+        )  # [B, H, Aq*M, dh]
+        return self.out(context.transpose(1, 2).reshape(b, aq, m, d)), index
 
 
 class MapAttention(nn.Module):
@@ -248,10 +258,10 @@ class MapAttention(nn.Module):
         self.attn = MaskedAttention(config)
 
     def forward(self, queries: Tensor, map_tokens: Tensor, map_valid: Tensor) -> Tensor:
-        """:param queries: [B, A, M, D].
+        """:param queries: [B, Aq, M, D].
         :param map_tokens: [B, P, D].
         :param map_valid: [B, P] bool.
-        :return: [B, A, M, D] map context."""
+        :return: [B, Aq, M, D] map context."""
         b, a, m, d = queries.shape
         keys = torch.cat([self.null.expand(b, -1, -1), map_tokens], dim=1)  # [B, 1+P, D]
         valid = torch.cat([map_valid.new_ones(b, 1), map_valid], dim=1)
@@ -302,16 +312,16 @@ class TransDecoder(nn.Module):
         map_valid: Tensor,
         previous_xy: Optional[Tensor],
     ) -> Tuple[Tensor, Tensor]:
-        """:param queries: [B, A, M, D] Q_A^{l-1}.
+        """:param queries: [B, Aq, M, D] Q_A^{l-1} of the decoded agents (slots 0..Aq-1, Aq <= A).
         :param agent_tokens: [B, A, D] S_A.
         :param map_tokens: [B, P, D] S_M.
-        :param relation: [B, A, A, D] Q_R^l.
-        :param topo_logits: [B, A, M, A] e^l.
+        :param relation: [B, Aq, A, D] Q_R^l.
+        :param topo_logits: [B, Aq, M, A] e^l.
         :param agent_valid: [B, A] bool.
         :param map_valid: [B, P] bool.
-        :param previous_xy: [B, A, M, T, 2] previous layer's mean trajectories as displacements
+        :param previous_xy: [B, Aq, M, T, 2] previous layer's mean trajectories as displacements
             from each agent's present position (None in layer 0).
-        :return: (Q_A^l [B, A, M, D], top-K indices [B, A, M, K])."""
+        :return: (Q_A^l [B, Aq, M, D], top-K indices [B, Aq, M, K])."""
         b, a, m, d = queries.shape
         if previous_xy is not None and self.feedback is not None:
             points = previous_xy.detach()[:, :, :, self.stride - 1 :: self.stride] / POSITION_NORMALISER
@@ -322,7 +332,7 @@ class TransDecoder(nn.Module):
 
         agent_context, index = self.topo_attn(queries, agent_tokens, relation, topo_logits, agent_valid)
         map_context = self.map_attn(queries, map_tokens, map_valid)
-        own = agent_tokens.unsqueeze(2).expand(-1, -1, m, -1)
+        own = agent_tokens[:, :a].unsqueeze(2).expand(-1, -1, m, -1)  # [B, Aq, M, D]
         queries = self.norm_fuse(queries + self.fuse(torch.cat([agent_context, map_context, own], dim=-1)))
         queries = self.norm_ffn(queries + self.ffn(queries))
         return queries, index
@@ -351,14 +361,14 @@ class SynergisticDecoderLayer(nn.Module):
         map_valid: Tensor,
         previous_xy: Optional[Tensor],
     ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
-        """:param queries: [B, A, M, D] Q_A^{l-1}.
-        :param relation: [B, A, A, D] Q_R^{l-1}.
+        """:param queries: [B, Aq, M, D] Q_A^{l-1} of the decoded agents (Aq <= A).
+        :param relation: [B, Aq, A, D] Q_R^{l-1}.
         :param agent_tokens: [B, A, D].
         :param map_tokens: [B, P, D].
         :param agent_valid: [B, A] bool.
         :param map_valid: [B, P] bool.
-        :param previous_xy: [B, A, M, T, 2] displacements or None.
-        :return: (Q_A^l, Q_R^l, e^l [B, A, M, A], top-K indices [B, A, M, K])."""
+        :param previous_xy: [B, Aq, M, T, 2] displacements or None.
+        :return: (Q_A^l, Q_R^l, e^l [B, Aq, M, A], top-K indices [B, Aq, M, K])."""
         relation = self.topo_decoder(queries, relation, agent_tokens)
         topo_logits = self.topo_head(relation, queries)
         queries, index = self.trans_decoder(

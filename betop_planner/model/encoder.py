@@ -100,7 +100,12 @@ class PointNetEncoder(nn.Module):
         pooled = h.new_full((num_sets, self.hidden_dim), neg).scatter_reduce(
             0, set_idx.unsqueeze(-1).expand_as(h), h, reduce="amax", include_self=True
         )  # [S, Hd]
-        h2 = self.stage2(torch.cat([h, pooled.index_select(0, set_idx)], dim=-1))  # [V, D]
+        # stage2's first Linear on cat([h, pooled[set]]) is W_h h + (W_p pooled + b)[set]: the pooled
+        # half is applied per set, not per point, which halves the per-point product (same weights).
+        linear, norm, act = self.stage2
+        w_point, w_set = linear.weight[:, : self.hidden_dim], linear.weight[:, self.hidden_dim :]
+        per_set = F.linear(pooled, w_set, linear.bias)  # [S, D]
+        h2 = act(norm(torch.addmm(per_set.index_select(0, set_idx), h, w_point.t())))  # [V, D]
         out = h2.new_full((num_sets, self.out_dim), neg).scatter_reduce(
             0, set_idx.unsqueeze(-1).expand_as(h2), h2, reduce="amax", include_self=True
         )  # [S, D]

@@ -14,9 +14,11 @@ from betop_planner.model.config import ModelConfig
 from betop_planner.model.encoder import POSITION_NORMALISER
 
 TRAJ_CHANNELS = 6
-# [m] unit of the raw mean outputs: an 8 s future spans ~0-100 m, so a unit of 10 m keeps the
-# regression targets O(1) for freshly initialised MLPs (and the NLL's mean gradient usable).
-MEAN_SCALE = 10.0
+# [m] unit of the raw mean outputs, which are per-step displacements summed along the horizon:
+# a step moves ~0-2 m, so every output row regresses an O(1) target and a constant velocity is a
+# constant output (absolute positions would need output weights growing with t, which trains
+# the 8 s end of the horizon orders of magnitude slower).
+STEP_SCALE = 1.0
 # Bounds keep the bivariate Gaussian well conditioned: sigma in [~5 cm, ~150 m], |rho| < 0.5.
 LOG_SIGMA_MIN = -3.0
 LOG_SIGMA_MAX = 5.0
@@ -48,12 +50,14 @@ def anchor_to_pose(traj: Tensor, pose: Tensor) -> Tensor:
 def to_trajectory(raw: Tensor, num_steps: int) -> Tensor:
     """Reshape a flat head output and bound its GMM parameters.
 
+    The mean is the running sum of per-step displacements (relative to the trajectory's start).
+
     :param raw: [..., num_steps * 6] head output.
     :param num_steps: steps in the trajectory.
     :return: [..., num_steps, 6] (mu_x, mu_y, log sigma_x, log sigma_y, rho, heading).
     """
     out = raw.reshape(*raw.shape[:-1], num_steps, TRAJ_CHANNELS)
-    mu = out[..., 0:2] * MEAN_SCALE
+    mu = torch.cumsum(out[..., 0:2] * STEP_SCALE, dim=-2)
     log_sigma = out[..., 2:4].clamp(LOG_SIGMA_MIN, LOG_SIGMA_MAX)
     rho = torch.tanh(out[..., 4:5]) * RHO_LIMIT
     return torch.cat([mu, log_sigma, rho, out[..., 5:6]], dim=-1)

@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
@@ -38,7 +37,7 @@ import torch
 from torch import Tensor, nn
 
 from betop_planner.common.controller import rollout_lqr_bicycle
-from betop_planner.common.geometry import project_points, to_global_poses
+from betop_planner.common.geometry import project_points, to_global_poses, to_local_poses
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS, EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
@@ -58,7 +57,8 @@ from betop_planner.planners.betop_scoring import (
 )
 from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
 from betop_planner.planners.interface import PlannerInitialization, Trajectory
-from betop_planner.planners.pdm.betop_motion_model import MOTION_MODES, forecast_from_outputs
+from betop_planner.planners.pdm.betop_motion_model import MOTION_MODES, check_num_decoded_agents, forecast_from_outputs
+from betop_planner.planners.pdm.motion_models import ConstantVelocityMotionModel
 from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
 from betop_planner.planners.pdm.proposals import ProposalConfig, build_proposal_paths
 from betop_planner.planners.pdm.scorer import PDMScorer, PDMScorerConfig
@@ -89,7 +89,9 @@ class BeTopPlannerError(ValueError):
 class BeTopOutputs:
     """One BeTopNet step on one scene.
 
-    :param raw: the model's top-level outputs for a batch of one, on CPU (``layers`` dropped).
+    :param raw: the model's top-level outputs for a batch of one, on CPU (``layers`` dropped), with
+        ``agent_traj`` / ``agent_logits`` completed to every agent slot and ``agent_decoded`` [1, A]
+        (see :func:`complete_undecoded_agents`).
     :param ego_pose: [3] world pose of the feature frame (ego rear axle).
     :param agent_index: [N] indices into ``scene.agents`` of feature slots 1..N.
     :param features_s: [s] feature building + collation time.
@@ -131,6 +133,51 @@ def check_model_compatible(config: ModelConfig, spec: FeatureSpec, what: str = "
         raise BeTopPlannerError(f"{what} is incompatible with the planner's features: {diffs}")
 
 
+def complete_undecoded_agents(
+    raw: Dict[str, Tensor], scene: Scene, agent_index: np.ndarray, ego_pose: np.ndarray
+) -> Dict[str, Tensor]:
+    """Give the agent slots the network did not decode PDM-Closed's constant-velocity forecast.
+
+    With ``num_decoded_agents`` the network predicts slots 0..Aq-1 only (ego and the nearest
+    agents). Every consumer (scorer, safety check, motion model) reads every slot, so the other
+    agents get :class:`~betop_planner.planners.pdm.motion_models.ConstantVelocityMotionModel`'s
+    forecast in the ego frame, the same in each mode, with uniform mode logits and zero
+    log-sigma / rho; ``agent_decoded`` says which rows are the network's.
+
+    :param raw: batch-of-one outputs: ``agent_traj`` [1, Aq, M, T, 6], ``agent_logits`` [1, Aq, M],
+        ``agent_valid`` [1, A].
+    :param scene: the scene the outputs were computed on.
+    :param agent_index: [N] indices into ``scene.agents`` of feature slots 1..N.
+    :param ego_pose: [3] world pose of the feature frame.
+    :return: a copy of ``raw`` with ``agent_traj`` [1, A, M, T, 6], ``agent_logits`` [1, A, M] and
+        ``agent_decoded`` [1, A] bool.
+    """
+    traj, logits = raw["agent_traj"], raw["agent_logits"]
+    b, aq, m, t, c = traj.shape
+    a = raw["agent_valid"].shape[1]
+    out = dict(raw)
+    out["agent_decoded"] = (torch.arange(a) < aq).unsqueeze(0).expand(b, a).clone()
+    if aq >= a:
+        return out
+    fill = traj.new_zeros(b, a - aq, m, t, c)  # padded slots stay zero (agent_valid is False there)
+    slots = np.arange(aq, min(a, len(agent_index) + 1))  # undecoded slots that hold an agent
+    if len(slots):
+        forecast = ConstantVelocityMotionModel(radius=np.inf).predict(scene, t, DT)
+        row_of = {track: i for i, track in enumerate(forecast.ids.tolist())}
+        tracks = scene.agents.ids[agent_index[slots - 1]]
+        missing = [str(track) for track in tracks if track not in row_of]
+        if missing:
+            raise BeTopPlannerError(f"agents {missing[:5]} fill feature slots but have no present state to extrapolate")
+        poses = forecast.poses[[row_of[track] for track in tracks], 0, 1:]  # [S, T, 3] world, steps 1..T
+        local = to_local_poses(poses, ego_pose)  # [S, T, 3]
+        cv = np.zeros((len(slots), t, c))
+        cv[..., 0:2], cv[..., 5] = local[..., 0:2], local[..., 2]
+        fill[0, slots - aq] = torch.as_tensor(cv, dtype=traj.dtype).unsqueeze(1)  # same in every mode
+    out["agent_traj"] = torch.cat([traj, fill], dim=1)
+    out["agent_logits"] = torch.cat([logits, logits.new_zeros(b, a - aq, m)], dim=1)
+    return out
+
+
 class BeTopInference:
     """Runs BeTopNet on scenes: features, collation, forward; the last result is cached per scene object.
 
@@ -139,6 +186,9 @@ class BeTopInference:
     :param device: torch device ("cpu" or "cuda").
     :param num_threads: torch CPU threads (None: leave torch's setting).
     :param vehicle: ego geometry for the features.
+    :param num_decoded_agents: decode only ego and the nearest ``num_decoded_agents - 1`` agents
+        (the others get a constant-velocity forecast, :func:`complete_undecoded_agents`); None
+        decodes every agent.
     """
 
     def __init__(
@@ -148,11 +198,14 @@ class BeTopInference:
         device: str = "cpu",
         num_threads: Optional[int] = None,
         vehicle: VehicleParameters = PACIFICA,
+        num_decoded_agents: Optional[int] = None,
     ) -> None:
         config = getattr(model, "config", None)
         if not isinstance(config, ModelConfig):
             raise BeTopPlannerError(f"model {type(model).__name__} has no ModelConfig 'config' attribute")
         check_model_compatible(config, spec)
+        check_num_decoded_agents(num_decoded_agents, "BeTop inference")
+        self.num_decoded_agents = num_decoded_agents
         if num_threads is not None:
             if int(num_threads) != num_threads or num_threads < 1:
                 raise BeTopPlannerError(f"num_threads must be a positive integer, got {num_threads!r}")
@@ -173,6 +226,7 @@ class BeTopInference:
         num_threads: Optional[int] = None,
         model_factory: ModelFactory = betop_model_factory,
         vehicle: VehicleParameters = PACIFICA,
+        num_decoded_agents: Optional[int] = None,
     ) -> "BeTopInference":
         """Load a checkpoint strictly (spec version, weights hash, keys and shapes) and wrap it.
 
@@ -182,6 +236,7 @@ class BeTopInference:
         :param num_threads: torch CPU threads.
         :param model_factory: config dict -> fresh model.
         :param vehicle: ego geometry.
+        :param num_decoded_agents: agents the decoder predicts (None: all).
         :return: the runner.
         """
         path = resolve_checkpoint(checkpoint)
@@ -190,7 +245,7 @@ class BeTopInference:
         config = getattr(model, "config", None)
         if isinstance(config, ModelConfig):
             check_model_compatible(config, spec, f"checkpoint {path}")
-        return BeTopInference(model, spec, device, num_threads, vehicle)
+        return BeTopInference(model, spec, device, num_threads, vehicle, num_decoded_agents)
 
     def run(self, scene: Scene) -> BeTopOutputs:
         """:param scene: the present scene. :return: the model outputs (cached: the same scene object runs once)."""
@@ -202,9 +257,12 @@ class BeTopInference:
         batch = collate_samples([features])
         batch = {k: v.to(self.device) for k, v in batch.items()}
         t1 = time.perf_counter()
+        # Only a subset request passes the argument: any model with BeTopNet's outputs still works.
+        subset = {} if self.num_decoded_agents is None else {"num_decoded_agents": self.num_decoded_agents}
         with torch.inference_mode():
-            out = self.model(batch, all_layers=False)
+            out = self.model(batch, all_layers=False, **subset)
         raw = {k: v.detach().to("cpu") for k, v in out.items() if isinstance(v, Tensor)}
+        raw = complete_undecoded_agents(raw, scene, agent_index, np.asarray(features["ego_pose"], dtype=np.float64))
         t2 = time.perf_counter()
         self._stage_s["features"].append(t1 - t0)
         self._stage_s["inference"].append(t2 - t1)
@@ -245,7 +303,8 @@ class BeTopPlannerConfig:
     :param use_branch_cost: add each branch's cost against the joint predictions.
     :param branch_cost_weight: weight of that branch cost inside C_k.
     :param repulsive_radius: [m] optional cut-off of phi = 1 / (1 + d) (None: the paper's phi).
-    :param num_interactive: K_M, interactive agents for the branch cost and the "joint" forecast.
+    :param num_interactive: K_M, interactive agents for the branch cost and the "joint" forecast
+        (chosen among the decoded agents).
     :param pdm_top_k: plans (most confident first) simulated and scored in "pdm" mode.
     :param pdm_confidence_weight: weight of softmax(confidence) added to the PDM score.
     :param pdm_steps: simulated / scored steps in "pdm" mode (4 s).
@@ -256,6 +315,8 @@ class BeTopPlannerConfig:
         (rear axle to box centre; 0 disables the check).
     :param emergency_decel: [m/s^2] deceleration of the fallback brake.
     :param strict: re-raise step failures instead of braking (debugging / tests).
+    :param num_decoded_agents: agents the network decodes, ego and the nearest ones (inference
+        speed; the others get a constant-velocity forecast); None decodes every feature slot.
     """
 
     checkpoint: Optional[str] = SHIPPED
@@ -277,6 +338,7 @@ class BeTopPlannerConfig:
     imminent_distance: float = 1.0
     emergency_decel: float = 4.05
     strict: bool = False
+    num_decoded_agents: Optional[int] = None
 
     def __post_init__(self) -> None:
         choices = {
@@ -296,6 +358,7 @@ class BeTopPlannerConfig:
                 raise PlannerConfigError(f"BeTop planner '{name}' must be a non-negative number, got {value!r}")
         if not (np.isfinite(self.emergency_decel) and self.emergency_decel > 0):
             raise PlannerConfigError(f"BeTop planner 'emergency_decel' must be positive, got {self.emergency_decel!r}")
+        check_num_decoded_agents(self.num_decoded_agents, "BeTop planner")
 
 
 @dataclass(frozen=True)
@@ -350,9 +413,11 @@ class BeTopPlanner(GuardedPlanner):
         cfg = self._config
         if inference is None:
             if model is not None:
-                inference = BeTopInference(model, spec, cfg.device, cfg.num_threads, vehicle)
+                inference = BeTopInference(model, spec, cfg.device, cfg.num_threads, vehicle, cfg.num_decoded_agents)
             else:
-                inference = BeTopInference.from_checkpoint(cfg.checkpoint, spec, cfg.device, cfg.num_threads, model_factory, vehicle)
+                inference = BeTopInference.from_checkpoint(
+                    cfg.checkpoint, spec, cfg.device, cfg.num_threads, model_factory, vehicle, cfg.num_decoded_agents
+                )
         self.inference = inference
         self._vehicle = vehicle
         self._timer = StepTimer()
@@ -433,6 +498,7 @@ class BeTopPlanner(GuardedPlanner):
                     trunk_xy, agent_xy, agent_valid, raw["branch"].shape[2], raw["branch"][..., 0:2],
                     raw["agent_logits"], raw["topo_agent_logits"][:, 0], cfg.num_interactive,
                     cfg.branch_cost_weight if cfg.use_branch_cost else 0.0, cfg.repulsive_radius,
+                    interactive_valid=agent_valid & raw["agent_decoded"],
                 )
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()
@@ -542,5 +608,5 @@ def build_betop_planner(**options: Any) -> BeTopPlanner:
 
 __all__ = [
     "BeTopInference", "BeTopOutputs", "BeTopPlanner", "BeTopPlannerConfig", "BeTopPlannerError", "BeTopStep",
-    "build_betop_planner", "check_model_compatible",
+    "build_betop_planner", "check_model_compatible", "complete_undecoded_agents",
 ]

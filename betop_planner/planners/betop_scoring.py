@@ -80,6 +80,7 @@ def plan_costs(
     num_interactive: int = 4,
     branch_weight: float = 0.0,
     radius: Optional[float] = None,
+    interactive_valid: Optional[Tensor] = None,
 ) -> Tensor:
     """Cost C_k of each full plan: its trunk's worst-case marginal cost, plus optionally its branch's joint cost.
 
@@ -93,6 +94,8 @@ def plan_costs(
     :param num_interactive: K_M.
     :param branch_weight: weight of C_J (0 = trunk cost only).
     :param radius: optional phi cut-off [m].
+    :param interactive_valid: [B, A] bool, agents that may be interactive for the branch cost (the
+        ones with the network's own multi-modal predictions); None: ``agent_valid``.
     :return: [B, M * M_J] costs (plan k = m * M_J + j).
     """
     marginal = trunk_marginal_cost(trunk_xy, agent_xy, agent_valid, radius)  # [B, M]
@@ -100,7 +103,8 @@ def plan_costs(
     if branch_weight > 0.0:
         if branch_xy is None or agent_logits is None or ego_topology is None:
             raise ScoringError("the branch cost needs branch_xy, agent_logits and ego_topology")
-        joint, _ = branch_joint_cost(branch_xy, agent_xy, agent_logits, agent_valid, ego_topology, num_interactive, radius)
+        eligible = agent_valid if interactive_valid is None else agent_valid & interactive_valid
+        joint, _ = branch_joint_cost(branch_xy, agent_xy, agent_logits, eligible, ego_topology, num_interactive, radius)
         cost = cost + branch_weight * joint.flatten(1)  # [B, M, M_J] -> [B, K]
     return cost
 

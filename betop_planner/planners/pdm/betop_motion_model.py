@@ -46,6 +46,14 @@ MODE_JOINT = "joint"
 MOTION_MODES = (MODE_TOP1, MODE_JOINT)
 
 
+def check_num_decoded_agents(value: Optional[int], what: str) -> None:
+    """:param value: a ``num_decoded_agents`` option (None: every agent).
+    :param what: how to name the option's owner in the message.
+    :raises PlannerConfigError: when it is not None or a positive integer."""
+    if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
+        raise PlannerConfigError(f"{what} 'num_decoded_agents' must be a positive integer or None, got {value!r}")
+
+
 def resample_poses(poses: np.ndarray, source_dt: float, num_steps: int, dt: float) -> np.ndarray:
     """Linear resampling of timed poses (index 0 = time 0) onto another step; past the end the last pose holds.
 
@@ -106,7 +114,8 @@ def forecast_from_outputs(
     if mode == MODE_TOP1:
         poses = top_poses
     else:
-        agent_valid = raw["agent_valid"]  # [1, A]
+        # Interactive agents come from the decoded slots: the others' modes are one constant-velocity future.
+        agent_valid = raw["agent_valid"] & raw.get("agent_decoded", raw["agent_valid"])  # [1, A]
         index, valid = select_interactive_agents(raw["topo_agent_logits"][:, 0], agent_valid, num_interactive)  # [1, K_M]
         inter_logits = raw["agent_logits"].gather(1, index[..., None].expand(-1, -1, m))  # [1, K_M, M]
         joint = recombine_joint(inter_logits, valid, num_joint)
@@ -146,6 +155,8 @@ class BeTopMotionModelConfig:
     :param num_joint: joint outcomes kept as alternative futures in "joint" mode.
     :param radius: [m] drop agents whose present box centre is farther than this from ego's rear
         axle (PDM's constant-velocity model uses 50 m); None keeps every agent the features hold.
+    :param num_decoded_agents: agents BeTopNet decodes (ego and the nearest); the others get a
+        constant-velocity forecast. None decodes every feature slot.
     """
 
     checkpoint: Optional[str] = SHIPPED
@@ -155,6 +166,7 @@ class BeTopMotionModelConfig:
     num_interactive: int = 4
     num_joint: int = 6
     radius: Optional[float] = None
+    num_decoded_agents: Optional[int] = None
 
     def __post_init__(self) -> None:
         if self.radius is not None and not (np.isfinite(self.radius) and self.radius > 0):
@@ -165,6 +177,7 @@ class BeTopMotionModelConfig:
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise PlannerConfigError(f"BeTop motion model '{name}' must be a positive integer, got {value!r}")
+        check_num_decoded_agents(self.num_decoded_agents, "BeTop motion model")
 
 
 class BeTopMotionModel:
@@ -226,11 +239,15 @@ def build_betop_pdm_planner(**options: Any) -> BeTopPDMPlanner:
         raise PlannerConfigError(f"planner 'betop_pdm' has no option(s) {unknown}; known: {sorted(mm_fields | pdm_fields)}")
     mm_cfg = BeTopMotionModelConfig(**{k: v for k, v in options.items() if k in mm_fields})
     pdm_cfg = PDMClosedConfig(**{k: v for k, v in options.items() if k in pdm_fields})
-    inference = BeTopInference.from_checkpoint(mm_cfg.checkpoint, device=mm_cfg.device, num_threads=mm_cfg.num_threads)
+    inference = BeTopInference.from_checkpoint(
+        mm_cfg.checkpoint, device=mm_cfg.device, num_threads=mm_cfg.num_threads,
+        num_decoded_agents=mm_cfg.num_decoded_agents,
+    )
     return BeTopPDMPlanner(pdm_cfg, BeTopMotionModel(inference, mm_cfg))
 
 
 __all__ = [
     "MOTION_MODES", "BeTopMotionModel", "BeTopMotionModelConfig", "BeTopPDMPlanner", "build_betop_pdm_planner",
+    "check_num_decoded_agents",
     "forecast_from_outputs", "resample_poses",
 ]

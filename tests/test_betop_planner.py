@@ -28,7 +28,7 @@ from betop_planner.planners.betop_scoring import (  # noqa: E402
     plan_costs,
 )
 from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
-from betop_planner.planners.shipped import SHIPPED_CHECKPOINT, CheckpointNotFoundError  # noqa: E402
+from betop_planner.planners.shipped import CheckpointNotFoundError  # noqa: E402
 from betop_planner.planners.pdm import ConstantVelocityMotionModel, PDMClosedConfig, PDMClosedPlanner  # noqa: E402
 from betop_planner.planners.pdm.betop_motion_model import (  # noqa: E402
     BeTopMotionModel,

@@ -6,6 +6,7 @@ params:
   checkpoint: shipped
   device: cpu
   num_threads: null
+  num_decoded_agents: null   # decode ego + the nearest k-1 agents only (others: constant velocity); null = all (paper)
   scoring: contingency        # contingency (paper) | pdm (authors' released planner)
   confidence: prob            # prob (paper: probabilities, not raw logits) | log_prob
   lambda_m: 0.5               # score = confidence - lambda_m * short-term cost

@@ -7,6 +7,7 @@ params:
   checkpoint: shipped
   device: cpu
   num_threads: null
+  num_decoded_agents: null   # decode ego + the nearest k-1 agents only (others: constant velocity); null = all (paper)
   mode: top1            # top1 (most probable mode per agent) | joint (K_M interactive agents' joint modes)
   num_interactive: 4    # K_M
   num_joint: 6          # joint outcomes kept as alternative futures

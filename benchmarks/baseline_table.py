@@ -1,11 +1,19 @@
-"""Markdown table of simulation results: one row per planner, CLS-NR / CLS-R / OLS and latency.
+"""Markdown benchmark table: one row per planner, CLS-NR / CLS-R / OLS, PDMScore with its
+sub-scores, and the planner step latency (p50 / p95) of the CLS-NR run.
 
-Reads the ``metrics_summary.json`` files that ``betop simulate`` writes, laid out as
-``<root>/<planner>/<challenge>/metrics_summary.json``:
+Reads the ``metrics_summary.json`` files that ``betop simulate`` and ``betop pdm_score`` write,
+laid out as ``<root>/<planner>/<challenge>/`` with challenge folders ``cls_nr``, ``cls_r``,
+``ols`` (or nuPlan's long names) and ``pdm_score_v1.0``:
 
-    for p in log_replay constant_velocity idm pdm_closed; do for c in cls_nr cls_r ols; do
-      betop simulate planner=$p challenge=$c suite=test workers=2 output_dir=runs/$p/$c; done; done
+    for p in log_replay constant_velocity constant_acceleration idm pdm_closed betop betop_pdm; do
+      for c in cls_nr cls_r ols; do
+        betop simulate planner=$p challenge=$c suite=inter workers=2 output_dir=runs/$p/$c; done
+      betop pdm_score planner=$p suite=inter workers=2 output_dir=runs/$p/pdm_score_v1.0; done
     python benchmarks/baseline_table.py --root runs
+
+A planner variant (e.g. BeTop with the authors' PDM scoring) is any other folder name under
+``<root>``; list it in ``--planners``. Latency is the mean over scenarios of each scenario's
+median (p50) and 95th percentile (p95) step time, measured in the same run as the scores.
 """
 
 from __future__ import annotations
@@ -20,13 +28,9 @@ CHALLENGES = {
     "CLS-R": ("closed_loop_reactive_agents", "cls_r"),
     "OLS": ("open_loop_boxes", "ols"),
 }
-SUB_METRICS = {  # of CLS-NR, shown beside the scores
-    "NC": "no_ego_at_fault_collisions",
-    "DAC": "drivable_area_compliance",
-    "EP": "ego_progress_along_expert_route",
-    "TTC": "time_to_collision_within_bound",
-    "C": "ego_is_comfortable",
-}
+PDM_FOLDER = "pdm_score_v1.0"
+PDM_SUB_SCORES = {"NC": "nc", "DAC": "dac", "DDC": "ddc", "TTC": "ttc", "C": "c", "EP": "ep"}
+DEFAULT_PLANNERS = "log_replay,constant_velocity,constant_acceleration,idm,pdm_closed,betop,betop_pdmscoring,betop_pdm"
 
 
 def _summary(folder: Path) -> Optional[Dict[str, float]]:
@@ -34,28 +38,35 @@ def _summary(folder: Path) -> Optional[Dict[str, float]]:
     return json.loads(path.read_text())["aggregate"] if path.exists() else None
 
 
+def _fmt(value: Optional[float], digits: int = 3) -> str:
+    return "–" if value is None or value != value else f"{value:.{digits}f}"
+
+
 def main() -> None:
     """Print the table."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", type=Path, required=True)
-    parser.add_argument("--planners", default="log_replay,constant_velocity,constant_acceleration,idm,pdm_closed,betop,betop_pdm")
+    parser.add_argument("--planners", default=DEFAULT_PLANNERS)
     args = parser.parse_args()
-    header = ["planner"] + list(CHALLENGES) + [f"NR {k}" for k in SUB_METRICS] + ["step p50 ms (NR)", "scenarios"]
+    header = (["planner"] + list(CHALLENGES) + ["PDMS"] + [f"PDMS {k}" for k in PDM_SUB_SCORES]
+              + ["step p50 ms", "step p95 ms", "scenarios"])
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
     for planner in args.planners.split(","):
-        row = [planner]
-        summaries = {}
-        for name, folders in CHALLENGES.items():
-            found = next((s for f in folders if (s := _summary(args.root / planner / f)) is not None), None)
-            summaries[name] = found
-            row.append(f"{found['score']:.3f}" if found else "–")
-        nr = summaries["CLS-NR"]
-        if all(s is None for s in summaries.values()):
+        summaries = {
+            name: next((s for f in folders if (s := _summary(args.root / planner / f)) is not None), None)
+            for name, folders in CHALLENGES.items()
+        }
+        pdm = _summary(args.root / planner / PDM_FOLDER)
+        if pdm is None and all(s is None for s in summaries.values()):
             continue
-        row += [f"{nr[m]:.3f}" if nr and m in nr else "–" for m in SUB_METRICS.values()]
-        row.append(f"{nr['latency_p50_ms']:.1f}" if nr and nr.get("latency_p50_ms") == nr.get("latency_p50_ms") else "–")
-        row.append(str(int(nr["num_scenarios"])) if nr else "–")
+        row = [planner] + [_fmt(s["score"]) if s else "–" for s in summaries.values()]
+        row.append(_fmt(pdm["score"]) if pdm else "–")
+        row += [_fmt(pdm.get(key)) if pdm else "–" for key in PDM_SUB_SCORES.values()]
+        nr = summaries["CLS-NR"]
+        row += [_fmt(nr.get("latency_p50_ms"), 1) if nr else "–", _fmt(nr.get("latency_p95_ms"), 1) if nr else "–"]
+        count = nr or pdm
+        row.append(str(int(count["num_scenarios"])) if count else "–")
         print("| " + " | ".join(row) + " |")
 
 

@@ -398,11 +398,12 @@ def cmd_evaluate(overrides: Sequence[str]) -> int:
     print(f"  {'metric':<24} {'model':>9} {'const. vel.':>11}")
     for key in sorted(model):
         if key != "num_samples":
-            print(f"  {key:<24} {model[key]:>9.4f} {baseline.get(key, float('nan')):>11.4f}")
+            cv = baseline.get(key, float("nan"))
+            print(f"  {key:<24} {model[key]:>9.4f} {'–' if cv != cv else f'{cv:.4f}':>11}")
     if bool(cfg.card):
         command = "betop evaluate " + " ".join(overrides)
         section = {f"{k} ({label})": v for k, v in model.items()}
-        section.update({f"constant velocity {k} ({label})": v for k, v in baseline.items() if k.startswith("ego_")})
+        section.update({f"constant velocity {k} ({label})": v for k, v in baseline.items() if v == v and k != "num_samples"})
         card = write_model_card(checkpoint, extra_sections={f"Test metrics: `{command}`": section})
         print(f"  written to the model card {card}")
     return 0

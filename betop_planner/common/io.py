@@ -11,6 +11,13 @@ from pathlib import Path
 from typing import Union
 
 TMP_SUFFIX = ".tmp"  # leftovers of an interrupted write end in this; readers never list them
+_FILE_MODE = 0o666  # before the umask, as open() would create the file (mkstemp alone gives 0o600)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_bytes(path: Union[str, Path], data: bytes) -> Path:
@@ -28,6 +35,7 @@ def atomic_write_bytes(path: Union[str, Path], data: bytes) -> Path:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, _FILE_MODE & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

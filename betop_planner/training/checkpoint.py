@@ -236,13 +236,13 @@ def _table(rows: Mapping[str, object]) -> str:
 
 def write_model_card(
     checkpoint: Path,
-    title: str = "BeTopNet planning checkpoint",
+    title: Optional[str] = None,
     extra_sections: Optional[Mapping[str, Mapping[str, object]]] = None,
 ) -> Path:
     """Write the markdown model card next to a checkpoint, from the checkpoint's own payload.
 
     :param checkpoint: checkpoint file (read and verified).
-    :param title: heading.
+    :param title: heading; None keeps an existing card's (default "BeTopNet planning checkpoint").
     :param extra_sections: heading -> key/value table added after the validation metrics (e.g. test
         metrics); sections of an existing card are kept unless given again.
     :return: the card's path.
@@ -250,6 +250,10 @@ def write_model_card(
     checkpoint = Path(checkpoint)
     payload = read_checkpoint(checkpoint)
     training = dict(payload.get("training", {}))
+    if title is None:
+        card = model_card_path(checkpoint)
+        first = card.read_text().splitlines()[0] if card.exists() else ""
+        title = first[2:].strip() if first.startswith("# ") else DEFAULT_CARD_TITLE
     n_params = sum(int(t.numel()) for t in payload["state_dict"].values())
     sections = [
         f"# {title}",
@@ -288,6 +292,7 @@ def write_model_card(
 
 
 _EXTRA_MARK = "<!-- extra section -->"
+DEFAULT_CARD_TITLE = "BeTopNet planning checkpoint"
 
 
 def _extra_sections(card: Path, new: Optional[Mapping[str, Mapping[str, object]]]) -> Dict[str, str]:

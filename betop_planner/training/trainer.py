@@ -523,13 +523,14 @@ def evaluate(
 def constant_velocity_metrics(
     cache: Path, fde_step: int = -1, miss_threshold: float = 2.0, shards: Optional[Sequence[int]] = None
 ) -> Dict[str, float]:
-    """The same open-loop metrics for ego driving on at its present velocity (the baseline to beat).
+    """The same open-loop metrics for every agent (ego included) driving on at its present velocity:
+    the baseline a trained model must beat.
 
     :param cache: cache directory.
     :param fde_step: FDE / miss evaluation step.
     :param miss_threshold: [m] miss distance.
     :param shards: shard positions to evaluate (default all).
-    :return: ``ego_*`` metric name -> value, plus ``num_samples``.
+    :return: ``ego_*`` and ``agent_*`` metric name -> value, plus ``num_samples``.
     """
     from betop_planner.training.metrics import constant_velocity_positions
 
@@ -537,9 +538,15 @@ def constant_velocity_metrics(
     acc = MetricAccumulator(fde_step, miss_threshold)
     for i in range(len(dataset)):
         s = dataset[i]
-        velocity = s["agent_history"][None, EGO_SLOT, -1, EGO_VELOCITY]  # [1, 2] ego's present velocity, its frame
-        plan = constant_velocity_positions(velocity, s["agent_future"].shape[1])  # [1, 1, T, 2]
-        acc.update(PredictionBatch(plan, s["agent_future"][None, EGO_SLOT, :, :2], s["agent_future_mask"][None, EGO_SLOT]))
+        num_steps = s["agent_future"].shape[1]
+        present = s["agent_history"][:, -1]  # [A, 8] present states in the sample frame
+        moved = constant_velocity_positions(present[:, EGO_VELOCITY], num_steps)[:, 0]  # [A, T, 2]
+        others = present[1:, None, 0:2] + moved[1:]  # [A-1, T, 2] from each agent's present position
+        mask = s["agent_future_mask"].astype(bool) & s["agent_mask"].astype(bool)[:, None]  # [A, T]
+        acc.update(PredictionBatch(
+            moved[None, EGO_SLOT : EGO_SLOT + 1], s["agent_future"][None, EGO_SLOT, :, :2], mask[None, EGO_SLOT],
+            agent_preds=others[None, :, None], agent_target=s["agent_future"][None, 1:, :, :2], agent_target_mask=mask[None, 1:],
+        ))
     metrics = acc.compute()
     metrics["num_samples"] = float(len(dataset))
     return metrics

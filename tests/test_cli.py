@@ -100,4 +100,4 @@ def test_main_job_runs_the_shipped_betop_planner(tmp_path, capsys):
     assert main(["simulate", "scenarios=cut_in:10000", "workers=1", f"output_dir={tmp_path}"]) == 0
     assert "planner=betop " in capsys.readouterr().out
     row = _read_csv(tmp_path / "scenario_metrics.csv")[0]
-    assert row["planner"] == "betop" and row["status"] == "ok", row
+    assert row["planner_name"] == "betop" and row["status"] == "ok", row

@@ -220,6 +220,9 @@ def load_checkpoint(
     )
 
 
+DEFAULT_CARD_TITLE = "BeTopNet planning checkpoint"
+
+
 def model_card_path(checkpoint: Path) -> Path:
     """:param checkpoint: checkpoint file. :return: its model card's path (same stem, ``.md``)."""
     checkpoint = Path(checkpoint)
@@ -292,7 +295,6 @@ def write_model_card(
 
 
 _EXTRA_MARK = "<!-- extra section -->"
-DEFAULT_CARD_TITLE = "BeTopNet planning checkpoint"
 
 
 def _extra_sections(card: Path, new: Optional[Mapping[str, Mapping[str, object]]]) -> Dict[str, str]:

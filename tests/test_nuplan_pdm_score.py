@@ -18,7 +18,9 @@ pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies miss
 from betop_planner.common.state import NUM_FUTURE_STEPS, NUM_HISTORY_STEPS  # noqa: E402
 from betop_planner.metrics.pdm_score import SUB_SCORES, pdm_score_log  # noqa: E402
 from betop_planner.nuplan.conversions import ego_state_to_array  # noqa: E402
+from betop_planner.nuplan.map_api import RoadMapCache  # noqa: E402
 from betop_planner.nuplan.pdm_score import (  # noqa: E402
+    PDM_LOG_CONFIG,
     NuPlanScoringError,
     build_nuplan_scenarios,
     check_tokens_found,
@@ -27,11 +29,11 @@ from betop_planner.nuplan.pdm_score import (  # noqa: E402
     mine_scenarios,
     parse_arguments,
     read_rows,
-    scenario_to_log,
     score_scenarios,
     with_betop_search_path,
 )
 from betop_planner.nuplan.scenario_builder import ScenarioSelectionError, SyntheticScenarioBuilder  # noqa: E402
+from betop_planner.nuplan.scenario_log import scenario_to_log  # noqa: E402
 from betop_planner.planners.interface import AbstractPlanner as CoreAbstractPlanner  # noqa: E402
 from betop_planner.planners.registry import build_planner, register_planner  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
@@ -89,9 +91,13 @@ def _core_row(log, planner: str, version: str):
 
 # ------------------------------------------------------------------------------------- conversion
 def test_scenario_becomes_a_short_core_log(scenarios, logs) -> None:
-    """2 s past, present and 8 s future of ego and agents, iteration 0 at the present, same route."""
+    """2 s past, present and 8 s future of ego and agents, iteration 0 at the present, same route;
+    the map region comes from the shared cache and is reused by a second conversion."""
     scenario = scenarios[1]
-    log = scenario_to_log(scenario)
+    maps = RoadMapCache()
+    log = scenario_to_log(scenario, PDM_LOG_CONFIG, maps)
+    assert scenario_to_log(scenario, PDM_LOG_CONFIG, maps).map is log.map and maps.num_builds == 1
+    assert log.traffic_lights.status.shape[0] == log.num_steps
     core = logs[scenario.token]
     assert log.scenario_id == scenario.token and log.num_iterations == 1 and log.num_history == NUM_HISTORY_STEPS
     assert log.num_steps == NUM_HISTORY_STEPS + 1 + NUM_FUTURE_STEPS

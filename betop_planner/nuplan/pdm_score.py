@@ -5,9 +5,10 @@ version=v1.0|v1.1 output_dir=DIR workers=N [gamma=0.1] [filter_name=NAME] [resum
 scenario_builder=... scenario_filter=... [any other override of nuPlan's simulation config]``
 
 Per scenario (one implementation, the core's): the nuPlan scenario becomes a short core
-:class:`~betop_planner.scene.ScenarioLog` around iteration 0 (:func:`scenario_to_log`: 2 s of
-logged past, the present, 8 s of logged future; the map region around ego from
-:mod:`~betop_planner.nuplan.map_api`; ego and agents through :mod:`~betop_planner.nuplan.conversions`),
+:class:`~betop_planner.scene.ScenarioLog` around iteration 0 (the one nuPlan -> log converter,
+:func:`betop_planner.nuplan.scenario_log.scenario_to_log` with :data:`PDM_LOG_CONFIG`: 2 s of
+logged past, the present, 8 s of logged future; the map is a fixed-radius region around ego from a
+:class:`~betop_planner.nuplan.map_api.RoadMapCache` shared by a worker's scenarios),
 and :func:`betop_planner.metrics.pdm_score.pdm_score_log` plans once, tracks 4 s with the LQR +
 kinematic bicycle against the logged (non-reactive) agents and scores with the core PDM scorer,
 PDM-Closed as the progress reference. ``planner`` is a core registry name (``pdm_closed``,
@@ -27,7 +28,7 @@ rows that hold an error are scored again):
 
 A filter naming scenario tokens that the builder does not return is an error naming them (the
 devkit's own builder drops unknown tokens silently). Traffic lights: the converted log holds the
-present status at every step; nothing on the scoring path reads another step's lights.
+logged status of every step.
 """
 
 from __future__ import annotations
@@ -43,14 +44,12 @@ from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from betop_planner.common.io import atomic_write_text
-from betop_planner.common.state import DT, NUM_FUTURE_STEPS, NUM_HISTORY_STEPS
 from betop_planner.metrics.pdm_score import SUB_SCORES, PDMScoreVersion, pdm_score_log
-from betop_planner.nuplan.conversions import ego_states_to_array, observations_to_tracks, traffic_lights_to_dict
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
+from betop_planner.nuplan.scenario_log import ScenarioLogConfig, scenario_to_log
 from betop_planner.planners.interface import AbstractPlanner
 from betop_planner.planners.registry import build_planner
 from betop_planner.scenarios.inter_mining import GAMMA, is_inter, select_inter
-from betop_planner.scene import ScenarioLog, TrafficLights
 from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
 from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
 
@@ -71,61 +70,9 @@ class NuPlanScoringError(ValueError):
     """Bad arguments, unknown scenario tokens, or a scenario that cannot become a core log."""
 
 
-# ------------------------------------------------------------------------------------ conversion
-def scenario_to_log(
-    scenario: AbstractScenario,
-    map_radius: float = DEFAULT_RADIUS,
-    maps: Optional[RoadMapCache] = None,
-    num_future: int = NUM_FUTURE_STEPS,
-) -> ScenarioLog:
-    """A nuPlan scenario around iteration 0 as a core log (one iteration, logged past and future).
-
-    :param scenario: nuPlan scenario.
-    :param map_radius: [m] radius of the converted map region around ego.
-    :param maps: region cache to reuse across scenarios of the same map (default: a fresh one).
-    :param num_future: future steps at 0.1 s (8 s: log replay's horizon, past the scorer's 4 s + TTC).
-    :return: the log; its scenario_id is the scenario token.
-    """
-    token = scenario.token
-    horizon_past, horizon_future = NUM_HISTORY_STEPS * DT, num_future * DT
-    past = list(scenario.get_ego_past_trajectory(0, horizon_past, NUM_HISTORY_STEPS))
-    if len(past) != NUM_HISTORY_STEPS:
-        raise NuPlanScoringError(f"scenario '{token}': {len(past)} past ego states, need {NUM_HISTORY_STEPS} (2 s at {DT} s)")
-    future = list(scenario.get_ego_future_trajectory(0, horizon_future, num_future))
-    observations = (
-        list(scenario.get_past_tracked_objects(0, horizon_past, NUM_HISTORY_STEPS))
-        + [scenario.get_tracked_objects_at_iteration(0)]
-        + list(scenario.get_future_tracked_objects(0, horizon_future, num_future))
-    )
-    ego_states = past + [scenario.get_ego_state_at_iteration(0)] + future
-    steps = min(len(ego_states), len(observations))  # a log ending early shortens both the same way
-    if len(observations) < NUM_HISTORY_STEPS + 1:
-        raise NuPlanScoringError(f"scenario '{token}': {len(observations)} tracked-object frames, need {NUM_HISTORY_STEPS + 1}")
-    ego = ego_states_to_array(ego_states[:steps])  # [T, EgoIndex.SIZE]
-    agents = observations_to_tracks(observations[:steps])
-    present = traffic_lights_to_dict(scenario.get_traffic_light_status_at_iteration(0))
-    lane_ids = tuple(present)
-    status = np.tile(np.array([int(present[k]) for k in lane_ids], dtype=np.int64), (steps, 1)).reshape(steps, len(lane_ids))
-    route = tuple(scenario.get_route_roadblock_ids())
-    cache = maps if maps is not None else RoadMapCache(radius=map_radius)
-    region = cache.region(scenario.map_api, ego[NUM_HISTORY_STEPS, :2], route)
-    goal = scenario.get_mission_goal()
-    if goal is None:
-        goal = scenario.get_expert_goal_state()
-    return ScenarioLog(
-        scenario_id=token,
-        scenario_type=scenario.scenario_type,
-        map=region.road_map,
-        route_roadblock_ids=route,
-        mission_goal=np.array([goal.x, goal.y, goal.heading]),
-        ego=ego,
-        agents=agents,
-        traffic_lights=TrafficLights(lane_ids, status),
-        num_history=NUM_HISTORY_STEPS,
-        num_iterations=1,
-        dt=DT,
-        metadata={"source": "nuplan", "log_name": scenario.log_name},
-    )
+#: the log PDMScore needs: iteration 0 with the 2 s of logged past and 8 s of logged future
+#: (log replay's horizon, past the scorer's 4 s + TTC)
+PDM_LOG_CONFIG = ScenarioLogConfig(max_iterations=1)
 
 
 # ---------------------------------------------------------------------------------------- scoring
@@ -151,7 +98,7 @@ def score_scenario(
         "planner": planner.name(), "version": version.value, "error": "",
     }
     try:
-        log = scenario_to_log(scenario, map_radius, maps)
+        log = scenario_to_log(scenario, PDM_LOG_CONFIG, maps if maps is not None else RoadMapCache(radius=map_radius))
         row.update(pdm_score_log(log, planner, version))
     except Exception as error:  # noqa: BLE001 - one bad scenario must not stop the batch (the core's rule)
         row.update({k: 0.0 for k in SUB_SCORES})
@@ -476,5 +423,5 @@ if __name__ == "__main__":  # pragma: no cover
 __all__ = [
     "CSV_COLUMNS", "NuPlanScoringError", "build_nuplan_scenarios", "check_tokens_found", "csv_path", "main",
     "mine_scenarios", "mined_filter_yaml", "parse_arguments", "read_rows", "score_scenario", "score_scenarios",
-    "scenario_to_log", "write_rows",
+    "PDM_LOG_CONFIG", "write_rows",
 ]

@@ -6,7 +6,9 @@ iteration and ``num_future`` steps after the last one. A scenario sampled faster
 
 Ids are nuPlan's: tracks by track token, traffic lights by lane connector id, route and map by
 map object id. The map is the region of the scenario's map around the whole ego path (plus a
-margin), converted once with :func:`betop_planner.nuplan.map_api.build_road_map`.
+margin), converted once with :func:`betop_planner.nuplan.map_api.build_road_map`, or, given a
+:class:`~betop_planner.nuplan.map_api.RoadMapCache`, the cache's fixed-radius region around ego's
+first iteration (PDMScore scores thousands of one-iteration logs on a few maps).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from betop_planner.common.state import DT, NUM_FUTURE_STEPS, NUM_HISTORY_STEPS, 
 from betop_planner.features.spec import FeatureSpec
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.nuplan.conversions import ego_states_to_array, observations_to_tracks, traffic_lights_to_dict
-from betop_planner.nuplan.map_api import build_road_map
+from betop_planner.nuplan.map_api import MapRegion, RoadMapCache, build_road_map
 from betop_planner.scene import ScenarioLog, TrafficLights
 from nuplan.common.actor_state.state_representation import StateSE2
 from nuplan.common.maps.abstract_map import AbstractMap
@@ -174,11 +176,17 @@ def _goal(scenario: AbstractScenario) -> np.ndarray:
     return np.array([goal.x, goal.y, goal.heading], dtype=np.float64)
 
 
-def scenario_to_log(scenario: AbstractScenario, config: ScenarioLogConfig = ScenarioLogConfig()) -> ScenarioLog:
+def scenario_to_log(
+    scenario: AbstractScenario, config: ScenarioLogConfig = ScenarioLogConfig(), maps: Optional[RoadMapCache] = None
+) -> ScenarioLog:
     """Convert a nuPlan scenario into a core log (scenario id = the scenario's token).
 
     :param scenario: any nuPlan ``AbstractScenario``.
     :param config: history / future / map margin.
+    :param maps: a region cache shared across scenarios of one map (PDMScore over many scenarios):
+        the map is then the cache's fixed-radius region around ego's first iteration, reused by
+        every scenario starting in the same cell; None converts the region around the whole ego
+        path (``config.map_margin``) for this scenario alone.
     :return: the log.
     """
     token = str(scenario.token)
@@ -224,8 +232,12 @@ def scenario_to_log(scenario: AbstractScenario, config: ScenarioLogConfig = Scen
     map_api = scenario.map_api
     check_map_layers(map_api, token)
     check_route(map_api, route, token)
-    centre, radius = map_region_of_path(ego[:, :2], config.map_margin)
-    road_map = convert_map_region(map_api, centre, radius, route, token)
+    if maps is None:
+        centre, radius = map_region_of_path(ego[:, :2], config.map_margin)
+        road_map = convert_map_region(map_api, centre, radius, route, token)
+    else:
+        region = cached_map_region(maps, map_api, ego[config.num_history, :2], route, token)
+        road_map, centre, radius = region.road_map, region.center, region.radius
     return ScenarioLog(
         scenario_id=token,
         scenario_type=str(scenario.scenario_type),
@@ -249,6 +261,27 @@ def scenario_to_log(scenario: AbstractScenario, config: ScenarioLogConfig = Scen
             "map_radius": float(radius),
         },
     )
+
+
+def cached_map_region(
+    maps: RoadMapCache, map_api: AbstractMap, centre: Sequence[float], route_roadblock_ids: Sequence[str], token: str
+) -> MapRegion:
+    """:meth:`RoadMapCache.region` with its failures named after the scenario.
+
+    :param maps: the region cache.
+    :param map_api: the scenario's map.
+    :param centre: (x, y) ego position at the first iteration.
+    :param route_roadblock_ids: route (always included).
+    :param token: scenario token, for the message.
+    :return: the cached region.
+    """
+    try:
+        return maps.region(map_api, centre, route_roadblock_ids)
+    except Exception as exc:  # noqa: BLE001 - as in convert_map_region
+        raise ScenarioLogConversionError(
+            f"scenario '{token}': converting the {maps.radius:.0f} m region of map '{map_api.map_name}' around "
+            f"{np.round(np.asarray(centre, dtype=float), 1).tolist()} failed: {type(exc).__name__}: {exc}"
+        ) from exc
 
 
 def convert_map_region(
@@ -280,6 +313,7 @@ __all__ = [
     "ScenarioLogConfig",
     "ScenarioLogConversionError",
     "UnknownRouteRoadblockError",
+    "cached_map_region",
     "check_map_layers",
     "check_route",
     "convert_map_region",

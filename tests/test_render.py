@@ -118,6 +118,11 @@ def test_plan_and_overlays_are_drawn_and_checked():
     assert np.any(with_overlays != with_plan)
     with pytest.raises(RenderError, match="predictions"):
         render_scene(scene, extra=RenderOverlays(predictions=np.zeros((2, 8, 2))), config=CONFIG)
+    # a step where the planner predicted no agent ([0, M, T, 2]) draws the plans alone
+    no_agents = RenderOverlays(predictions=np.zeros((0, 6, 17, 2)), prediction_probs=np.zeros((0, 6)),
+                               prediction_agent_index=np.zeros(0, dtype=int), ego_plans=branches, in_ego_frame=True)
+    only_plans = RenderOverlays(ego_plans=branches, in_ego_frame=True)
+    assert np.array_equal(render_scene(scene, plan, no_agents, config=CONFIG), render_scene(scene, plan, only_plans, config=CONFIG))
     with pytest.raises(RenderError, match="topology_scores"):
         render_scene(scene, extra=RenderOverlays(topology_scores=np.zeros(5)), config=CONFIG)
     with pytest.raises(RenderError, match="ego_plan_scores"):

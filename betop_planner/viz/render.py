@@ -295,10 +295,11 @@ class BirdsEyeRenderer:
         def world(points: np.ndarray) -> np.ndarray:  # [..., T, 2]
             return to_global_points(points, origin) if ov.in_ego_frame else points
 
-        if ov.predictions is not None:
-            pred = np.asarray(ov.predictions, dtype=np.float64)
-            if pred.ndim != 4 or pred.shape[-1] != 2:
-                raise RenderError(f"predictions must be [A, M, T, 2], got {pred.shape}")
+        pred = None if ov.predictions is None else np.asarray(ov.predictions, dtype=np.float64)
+        if pred is not None and (pred.ndim != 4 or pred.shape[-1] != 2):
+            raise RenderError(f"predictions must be [A, M, T, 2], got {pred.shape}")
+        # a scene with no agent to predict (A = 0) draws no prediction
+        if pred is not None and pred.size:
             a, m = pred.shape[:2]
             probs = np.full((a, m), 1.0 / max(m, 1)) if ov.prediction_probs is None else np.asarray(ov.prediction_probs, float)
             if probs.shape != (a, m):

@@ -318,3 +318,21 @@ def test_pointnet_split_stage2_equals_the_concatenated_linear() -> None:
             h2 = net.stage2(torch.cat([h, h.amax(0, keepdim=True).expand_as(h)], -1))  # [n, 12]
             expected[s] = net.post(h2.amax(0).clamp(min=0.0))
     torch.testing.assert_close(out, expected, atol=1e-5, rtol=1e-5)
+
+
+def test_initial_mode_queries_start_apart() -> None:
+    """Q_A^0 of one agent must differ across modes by more than the agent's own token moves them:
+    started nearly equal, winner-take-all trains one mode and the others collapse onto it."""
+    model = _model()
+    batch = random_batch(4, num_agents=5, num_polylines=6)
+    with torch.no_grad():
+        tokens = model.encoder(batch)["agent_tokens"]
+        queries = model.initial_queries(tokens, 3)  # [B, Aq, M, D]
+    assert queries.shape == (4, 3, SMALL.num_modes, SMALL.d_model)
+    across_modes = (queries - queries.mean(2, keepdim=True)).norm(dim=-1).mean()
+    across_agents = (queries - queries.mean(1, keepdim=True))[:, 1:].norm(dim=-1).mean()  # same mode, other agents
+    assert across_modes > across_agents
+    # slot 0 takes the ego's embeddings, the other slots the agents'
+    token_part = model.query_proj(tokens[:, :3]).unsqueeze(2)
+    assert torch.allclose(queries[:, 0] - token_part[:, 0], model.mode_queries[0].expand(4, -1, -1), atol=1e-5)
+    assert torch.allclose(queries[:, 2] - token_part[:, 2], model.mode_queries[1].expand(4, -1, -1), atol=1e-5)

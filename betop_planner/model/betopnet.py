@@ -117,8 +117,11 @@ class BeTopNet(nn.Module):
         cfg = self.config
         d = cfg.d_model
         self.encoder = SceneEncoder(cfg)
-        # Row 0: ego mode queries, row 1: other agents' mode queries.
-        self.mode_queries = nn.Parameter(torch.randn(2, cfg.num_modes, d) * 0.02)
+        # Row 0: ego mode queries, row 1: other agents' mode queries. Unit scale (an embedding's
+        # default), larger than the projected agent token: started at 0.02 the M queries of an
+        # agent began almost equal, winner-take-all kept training one of them, and the trained
+        # trunks and agent modes collapsed to one behaviour.
+        self.mode_queries = nn.Parameter(torch.randn(2, cfg.num_modes, d))
         self.query_proj = nn.Linear(d, d)
         self.relation_init = RelationInit(cfg)
         self.layers = nn.ModuleList(
@@ -140,6 +143,18 @@ class BeTopNet(nn.Module):
         validate_batch(batch, self.config)
         return self.decode(self.encoder(batch), all_layers, num_decoded_agents)
 
+    def initial_queries(self, agent_tokens: Tensor, num_decoded: int) -> Tensor:
+        """Q_A^0: the learned mode embeddings (ego's for slot 0, the agents' for the others) plus each
+        decoded agent's projected encoder token.
+
+        :param agent_tokens: [B, A, D] S_A.
+        :param num_decoded: Aq, slots 0..Aq-1 get queries.
+        :return: [B, Aq, M, D]."""
+        b = agent_tokens.shape[0]
+        is_other = torch.ones(b, num_decoded, dtype=torch.long, device=agent_tokens.device)
+        is_other[:, 0] = 0
+        return self.mode_queries[is_other] + self.query_proj(agent_tokens[:, :num_decoded]).unsqueeze(2)
+
     def decode(
         self, scene: Dict[str, Tensor], all_layers: bool = True, num_decoded_agents: Optional[int] = None
     ) -> Dict[str, Any]:
@@ -155,9 +170,7 @@ class BeTopNet(nn.Module):
         aq = decoded_agent_count(a, num_decoded_agents)
         pose = scene["agent_pose"][:, :aq]  # [B, Aq, 4] the decoded agents' present poses
 
-        is_other = torch.ones(b, aq, dtype=torch.long, device=agent_tokens.device)
-        is_other[:, 0] = 0
-        queries = self.mode_queries[is_other] + self.query_proj(agent_tokens[:, :aq]).unsqueeze(2)  # [B, Aq, M, D]
+        queries = self.initial_queries(agent_tokens, aq)  # [B, Aq, M, D]
         relation = self.relation_init(scene["agent_pose"], aq)  # [B, Aq, A, D]
 
         layers: List[Dict[str, Tensor]] = []

@@ -9,6 +9,7 @@ from betop_planner.training.metrics import (
     MetricAccumulator,
     PredictionBatch,
     constant_velocity_positions,
+    mode_spread,
     roc_auc,
     topology_accuracy,
     trajectory_errors,
@@ -96,6 +97,21 @@ def test_accumulator_agents_topology_and_top1():
     assert out["ego_minADE"] == pytest.approx(0.0) and out["ego_top1_ADE"] == pytest.approx(1.0)
     assert out["agent_minADE"] == pytest.approx(4.0) and out["agent_miss_rate"] == pytest.approx(1.0)
     assert out["topo_accuracy"] == pytest.approx(0.5) and np.isnan(out["topo_auc"])
+    # the two plans are 1 m apart laterally: each is 0.5 m from their mean; the agents' modes coincide
+    assert out["ego_spread_3s"] == pytest.approx(0.5) and out["agent_spread_8s"] == pytest.approx(0.0)
+
+
+def test_mode_spread_detects_collapse():
+    base = _line(1.0, steps=40)  # [T, 2]
+    collapsed = np.repeat(base[None, None], 6, axis=1)  # [1, 6, T, 2] six equal modes
+    assert mode_spread(collapsed, -1)[0] == pytest.approx(0.0)
+    fan = collapsed.copy()
+    fan[0, :, :, 1] += np.arange(6)[:, None] * 2.0 - 5.0  # laterals -5, -3, ..., 5 m
+    assert mode_spread(fan, -1)[0] == pytest.approx(np.mean(np.abs(np.arange(6) * 2.0 - 5.0)))
+    # the step picks the time: a fan that opens only after step 10 has no spread at step 5
+    late = collapsed.copy()
+    late[0, :, 10:, 1] += np.arange(6)[:, None] * 1.0
+    assert mode_spread(late, 5)[0] == pytest.approx(0.0) and mode_spread(late, 20)[0] > 1.0
 
 
 def test_constant_velocity_positions():

@@ -10,6 +10,10 @@ Definitions (over K modes, T steps, positions only):
 - top-1 variants (``ego_top1_ADE`` ...) score only the plan with the highest score.
 - miss = minFDE > threshold (2 m by default), defined where minFDE is (a sample is a miss when
   no mode ends within the threshold of the truth at 8 s).
+- mode spread = mean distance of the K modes' positions at one time from their mean, a collapse
+  detector (0 when every mode is the same trajectory): ``ego_spread_3s`` over the 36 plans at the
+  trunk's end (t_b = 3 s: the spread of the trunks), ``agent_spread_8s`` over each observed agent's
+  M modes at 8 s (the last step).
 - topology accuracy = share of valid pairs with (logit > 0) == label; AUC = ROC-AUC of the
   logits against the labels (Mann-Whitney statistic, ties counted half), NaN with one class.
 
@@ -27,6 +31,14 @@ from scipy.stats import rankdata
 
 MISS_THRESHOLD_M = 2.0  # [m] miss if no mode ends within this of the truth
 DT_S = 0.1  # [s] step of trajectories
+EGO_SPREAD_TIME_S = 3.0  # [s] the trunks' end, t_b: plans differ there only where the trunks do
+
+
+def mode_spread(preds: np.ndarray, step: int) -> np.ndarray:
+    """:param preds: [N, K, T, 2] K modes of N samples. :param step: time index (negative from the end).
+    :return: [N] mean distance of the K positions at ``step`` from their mean [m]."""
+    at = np.asarray(preds, dtype=np.float64)[:, :, step]  # [N, K, 2]
+    return np.linalg.norm(at - at.mean(axis=1, keepdims=True), axis=-1).mean(axis=1)
 
 
 @dataclass(frozen=True)
@@ -165,6 +177,9 @@ class MetricAccumulator:
         """:param batch: one batch of predictions and targets."""
         ego = trajectory_errors(batch.ego_plans, batch.ego_target, batch.ego_target_mask, self.fde_step, self.miss_threshold)
         self._add_errors("ego", ego)
+        plans = np.asarray(batch.ego_plans)
+        ego_step = min(int(round(EGO_SPREAD_TIME_S / DT_S)), plans.shape[2]) - 1
+        self._add("ego_spread_3s", mode_spread(plans, ego_step), np.ones(len(plans), dtype=bool))
         if batch.ego_plan_scores is not None:
             plans = np.asarray(batch.ego_plans)
             best = np.argmax(np.asarray(batch.ego_plan_scores), axis=-1)  # [B]
@@ -182,6 +197,8 @@ class MetricAccumulator:
                 self.miss_threshold,
             )
             self._add_errors("agent", err)
+            observed = np.asarray(batch.agent_target_mask, dtype=bool).reshape(b * a, t).any(-1)
+            self._add("agent_spread_8s", mode_spread(preds.reshape(b * a, m, t, -1), -1), observed)
         if batch.topo_logits is not None:
             logits = np.asarray(batch.topo_logits, dtype=np.float64)
             labels = np.asarray(batch.topo_labels, dtype=np.float64)

@@ -51,6 +51,9 @@ def compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
 
 #: overrides whose value is a comma-separated list, not a Hydra sweep
 LIST_VALUED_KEYS = ("scenarios", "scenario")
+#: `betop evaluate` keys that change how it runs, not its numbers (left out of the card's heading);
+#: the checkpoint is the card's own
+EVALUATE_RUNTIME_KEYS = ("checkpoint", "cache_dir", "workers", "num_threads", "batch_size", "card")
 
 
 def quote_list_override(override: str) -> str:
@@ -401,7 +404,8 @@ def cmd_evaluate(overrides: Sequence[str]) -> int:
             cv = baseline.get(key, float("nan"))
             print(f"  {key:<24} {model[key]:>9.4f} {'–' if cv != cv else f'{cv:.4f}':>11}")
     if bool(cfg.card):
-        command = "betop evaluate " + " ".join(overrides)
+        # the heading names what the numbers depend on, not where the cache lives or how many workers ran
+        command = " ".join(["betop evaluate"] + [o for o in overrides if o.split("=", 1)[0].lstrip("+~") not in EVALUATE_RUNTIME_KEYS])
         section = {f"{k} ({label})": v for k, v in model.items()}
         section.update({f"constant velocity {k} ({label})": v for k, v in baseline.items() if v == v and k != "num_samples"})
         card = write_model_card(checkpoint, extra_sections={f"Test metrics: `{command}`": section})

@@ -39,11 +39,18 @@ def test_evaluate_prints_model_and_baseline_and_records_them_in_the_card(tiny_ch
     model = evaluate(tiny_checkpoint, cache)
     baseline = constant_velocity_metrics(cache)
     card = model_card_path(tiny_checkpoint).read_text()
-    assert "## Test metrics: `betop evaluate" in card and "cut_in:10000" in card
+    # the heading names what the numbers depend on (scenarios, sampling), not paths or workers
+    assert "## Test metrics: `betop evaluate scenarios='cut_in:10000' sample_every=50`" in card
     assert f"{model['ego_minADE']:.4f}" in card and f"{baseline['ego_minADE']:.4f}" in card
     # a rewrite of the card (e.g. after more training) keeps the recorded test section
     write_model_card(tiny_checkpoint)
     assert "## Test metrics: `betop evaluate" in model_card_path(tiny_checkpoint).read_text()
+    # other weights saved over the file (a retrained model) get a card without the old model's numbers
+    torch.manual_seed(1)
+    save_checkpoint(tiny_checkpoint, BeTopNet(TINY).eval(), dataclasses.asdict(TINY), {"train_feature_spec": SPEC}, {})
+    write_model_card(tiny_checkpoint, extra_sections={"Reproduce": {"step": "retrained"}})
+    rewritten = model_card_path(tiny_checkpoint).read_text()
+    assert "## Test metrics" not in rewritten and "| step | retrained |" in rewritten
 
 
 def test_evaluate_names_a_missing_checkpoint(tmp_path, capsys):

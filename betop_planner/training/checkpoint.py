@@ -247,7 +247,7 @@ def write_model_card(
     :param checkpoint: checkpoint file (read and verified).
     :param title: heading; None keeps an existing card's (default "BeTopNet planning checkpoint").
     :param extra_sections: heading -> key/value table added after the validation metrics (e.g. test
-        metrics); sections of an existing card are kept unless given again.
+        metrics); sections of an existing card of the same weights are kept unless given again.
     :return: the card's path.
     """
     checkpoint = Path(checkpoint)
@@ -281,7 +281,7 @@ def write_model_card(
         _table(payload.get("metrics", {})) if payload.get("metrics") else "(none recorded)",
         "",
     ]
-    for heading, body in _extra_sections(model_card_path(checkpoint), extra_sections).items():
+    for heading, body in _extra_sections(model_card_path(checkpoint), extra_sections, payload["weights_sha256"]).items():
         sections += [f"## {heading}", "", body, ""]
     sections += [
         "## Model config",
@@ -297,10 +297,13 @@ def write_model_card(
 _EXTRA_MARK = "<!-- extra section -->"
 
 
-def _extra_sections(card: Path, new: Optional[Mapping[str, Mapping[str, object]]]) -> Dict[str, str]:
-    """Sections a card keeps across rewrites (marked), updated with ``new``: heading -> markdown body."""
+def _extra_sections(card: Path, new: Optional[Mapping[str, Mapping[str, object]]], weights_sha256: str) -> Dict[str, str]:
+    """Sections a card keeps across rewrites (marked), updated with ``new``: heading -> markdown body.
+
+    An existing card written for other weights (another sha256, e.g. a retrained model copied over
+    the old file) keeps nothing: its test metrics describe a different model."""
     kept: Dict[str, str] = {}
-    if card.exists():
+    if card.exists() and f"weights sha256 `{weights_sha256}`" in card.read_text():
         for block in card.read_text().split("\n## ")[1:]:
             heading, _, body = block.partition("\n")
             if body.lstrip().startswith(_EXTRA_MARK):

@@ -88,6 +88,7 @@ def test_accumulator_agents_topology_and_top1():
             agent_preds=preds[:, 1:],
             agent_target=target[:, 1:],
             agent_target_mask=mask[:, 1:],
+            agent_scores=np.array([[[0.0, 1.0], [0.0, 1.0]]]),
             topo_logits=np.array([[2.0, -1.0, 5.0]]),
             topo_labels=np.array([[1.0, 1.0, 0.0]]),
             topo_mask=np.array([[True, True, False]]),
@@ -117,3 +118,17 @@ def test_mode_spread_detects_collapse():
 def test_constant_velocity_positions():
     pos = constant_velocity_positions(np.array([[2.0, -1.0]]), 3, dt=0.5)
     np.testing.assert_allclose(pos[0, 0], [[1.0, -0.5], [2.0, -1.0], [3.0, -1.5]])
+
+
+def test_agent_top1_uses_the_highest_scored_mode():
+    target = _line(1.0)[None, None]  # [B=1, A=1, T, 2]
+    preds = np.repeat(target[:, :, None], 2, axis=2).copy()  # [1, 1, M=2, T, 2]
+    preds[0, 0, 1, :, 1] += 3.0  # mode 1 is 3 m to the side
+    mask = np.ones((1, 1, 4), bool)
+    ego = _line(1.0)[None]
+    for scores, top1 in (([[[2.0, 1.0]]], 0.0), ([[[1.0, 2.0]]], 3.0)):
+        acc = MetricAccumulator()
+        acc.update(PredictionBatch(ego[:, None], ego, mask[:, 0], agent_preds=preds, agent_target=target,
+                                   agent_target_mask=mask, agent_scores=np.array(scores)))
+        out = acc.compute()
+        assert out["agent_minADE"] == pytest.approx(0.0) and out["agent_top1_ADE"] == pytest.approx(top1)

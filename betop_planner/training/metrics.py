@@ -7,7 +7,8 @@ Definitions (over K modes, T steps, positions only):
   defined where the target has at least one valid step.
 - FDE_k = ||pred_k(t_f) - target(t_f)|| at the evaluation step t_f (default the last, 8 s);
   minFDE = min_k FDE_k, defined where the target is valid at t_f.
-- top-1 variants (``ego_top1_ADE`` ...) score only the plan with the highest score.
+- top-1 variants (``ego_top1_ADE`` ..., ``agent_top1_ADE`` ...) score only the plan / mode with
+  the highest score (what a planner or a motion model that keeps one mode uses).
 - miss = minFDE > threshold (2 m by default), defined where minFDE is (a sample is a miss when
   no mode ends within the threshold of the truth at 8 s).
 - mode spread = mean distance of the K modes' positions at one time from their mean, a collapse
@@ -131,6 +132,7 @@ class PredictionBatch:
     :param agent_preds: [B, A, M, T, 2] predictions of the other agents, or None.
     :param agent_target: [B, A, T, 2] their futures, or None.
     :param agent_target_mask: [B, A, T] bool (False for empty slots), or None.
+    :param agent_scores: [B, A, M] mode scores of the agents (higher = preferred) for top-1 errors, or None.
     :param topo_logits: [B, ...] topology logits, or None.
     :param topo_labels: same shape, in {0, 1}, or None.
     :param topo_mask: same shape, bool, pairs that count, or None.
@@ -143,6 +145,7 @@ class PredictionBatch:
     agent_preds: Optional[np.ndarray] = None
     agent_target: Optional[np.ndarray] = None
     agent_target_mask: Optional[np.ndarray] = None
+    agent_scores: Optional[np.ndarray] = None
     topo_logits: Optional[np.ndarray] = None
     topo_labels: Optional[np.ndarray] = None
     topo_mask: Optional[np.ndarray] = None
@@ -197,6 +200,17 @@ class MetricAccumulator:
                 self.miss_threshold,
             )
             self._add_errors("agent", err)
+            if batch.agent_scores is not None:
+                flat = preds.reshape(b * a, m, t, -1)
+                best = np.argmax(np.asarray(batch.agent_scores).reshape(b * a, m), axis=-1)
+                top1 = trajectory_errors(
+                    flat[np.arange(b * a), best][:, None],
+                    np.asarray(batch.agent_target).reshape(b * a, t, -1),
+                    np.asarray(batch.agent_target_mask, dtype=bool).reshape(b * a, t),
+                    self.fde_step,
+                    self.miss_threshold,
+                )
+                self._add_errors("agent", top1, top1=True)
             observed = np.asarray(batch.agent_target_mask, dtype=bool).reshape(b * a, t).any(-1)
             self._add("agent_spread_8s", mode_spread(preds.reshape(b * a, m, t, -1), -1), observed)
         if batch.topo_logits is not None:

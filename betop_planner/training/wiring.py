@@ -221,6 +221,7 @@ def betop_extractor(outputs: Dict[str, Any], batch: Dict[str, Tensor]) -> Predic
             agent_preds=traj[:, 1:].cpu().numpy(),
             agent_target=future[:, 1:].cpu().numpy(),
             agent_target_mask=fmask[:, 1:].cpu().numpy(),
+            agent_scores=outputs["agent_logits"][:, 1:].cpu().numpy(),
             topo_logits=topo_win.cpu().numpy(),
             topo_labels=labels.cpu().numpy(),
             topo_mask=pair.cpu().numpy(),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -222,6 +223,8 @@ def test_config_validation() -> None:
         ModelConfig(branch_steps=80)
     with pytest.raises(ModelConfigError, match="topo_top_k"):
         ModelConfig(topo_top_k=0)
+    with pytest.raises(ModelConfigError, match="mode_query_init_std"):
+        ModelConfig(mode_query_init_std=0.0)
     assert ModelConfig().num_plans == 36
 
 
@@ -332,6 +335,11 @@ def test_initial_mode_queries_start_apart() -> None:
     across_modes = (queries - queries.mean(2, keepdim=True)).norm(dim=-1).mean()
     across_agents = (queries - queries.mean(1, keepdim=True))[:, 1:].norm(dim=-1).mean()  # same mode, other agents
     assert across_modes > across_agents
+    # the pre-0.3.0 init (kept for reproducing the first shipped model) starts the modes together
+    old = BeTopNet(dataclasses.replace(SMALL, mode_query_init_std=0.02)).eval()
+    with torch.no_grad():
+        q_old = old.initial_queries(old.encoder(batch)["agent_tokens"], 3)
+    assert (q_old - q_old.mean(2, keepdim=True)).norm(dim=-1).mean() < (q_old - q_old.mean(1, keepdim=True))[:, 1:].norm(dim=-1).mean()
     # slot 0 takes the ego's embeddings, the other slots the agents'
     token_part = model.query_proj(tokens[:, :3]).unsqueeze(2)
     assert torch.allclose(queries[:, 0] - token_part[:, 0], model.mode_queries[0].expand(4, -1, -1), atol=1e-5)

@@ -117,11 +117,11 @@ class BeTopNet(nn.Module):
         cfg = self.config
         d = cfg.d_model
         self.encoder = SceneEncoder(cfg)
-        # Row 0: ego mode queries, row 1: other agents' mode queries. Unit scale (an embedding's
-        # default), larger than the projected agent token: started at 0.02 the M queries of an
+        # Row 0: ego mode queries, row 1: other agents' mode queries. Unit scale by default (an
+        # embedding's), larger than the projected agent token: started at 0.02 the M queries of an
         # agent began almost equal, winner-take-all kept training one of them, and the trained
         # trunks and agent modes collapsed to one behaviour.
-        self.mode_queries = nn.Parameter(torch.randn(2, cfg.num_modes, d))
+        self.mode_queries = nn.Parameter(torch.randn(2, cfg.num_modes, d) * cfg.mode_query_init_std)
         self.query_proj = nn.Linear(d, d)
         self.relation_init = RelationInit(cfg)
         self.layers = nn.ModuleList(

@@ -39,6 +39,8 @@ class ModelConfig:
     :param pos_frequencies: Fourier frequencies per coordinate of the pose encoding.
     :param pos_scale: [m] length scale of the lowest Fourier frequency.
     :param dropout: dropout probability (attention, feed-forward, fusion).
+    :param mode_query_init_std: std of the learned mode queries at initialisation (unit scale, an
+        embedding's default; 0.02 let the modes collapse: see ``BeTopNet``); training only.
     :param agent_features: per-step agent input features (feature spec).
     :param map_point_features: per-point map input features (feature spec).
     :param num_agent_types: agent categories (embedding rows).
@@ -65,6 +67,7 @@ class ModelConfig:
     pos_frequencies: int = 16
     pos_scale: float = 200.0
     dropout: float = 0.1
+    mode_query_init_std: float = 1.0
     agent_features: int = AGENT_FEATURES
     map_point_features: int = MAP_POINT_FEATURES
     num_agent_types: int = len(AgentCategory)
@@ -90,6 +93,8 @@ class ModelConfig:
             raise ModelConfigError(
                 f"ModelConfig.branch_steps must lie in (0, num_future={self.num_future}), got {self.branch_steps}"
             )
+        if not self.mode_query_init_std > 0:
+            raise ModelConfigError(f"ModelConfig.mode_query_init_std must be positive, got {self.mode_query_init_std}")
         if not 0.0 <= self.dropout < 1.0:
             raise ModelConfigError(f"ModelConfig.dropout must lie in [0, 1), got {self.dropout}")
 

@@ -113,21 +113,13 @@ def run_nuplan(scenario_type: str, seed: int, threads: int, output_dir: Path) ->
     from hydra.utils import instantiate
 
     from betop_planner.nuplan.scenario import SyntheticScenario
-    from nuplan.planning.script.builders.observation_builder import build_observations
+    from betop_planner.nuplan.simulation_setup import simulation_from_config
     from nuplan.planning.simulation.runner.simulations_runner import SimulationRunner
-    from nuplan.planning.simulation.simulation import Simulation
-    from nuplan.planning.simulation.simulation_setup import SimulationSetup
 
     cfg = _compose_nuplan_config(threads, output_dir)
     scenario = SyntheticScenario.from_reference(scenario_type, seed)
-    setup = SimulationSetup(
-        time_controller=instantiate(cfg.simulation_time_controller, scenario=scenario),
-        observations=build_observations(cfg.observation, scenario=scenario),
-        ego_controller=instantiate(cfg.ego_controller, scenario=scenario),
-        scenario=scenario,
-    )
     planner = instantiate(cfg.planner.betop)
-    simulation = Simulation(setup, callback=None, simulation_history_buffer_duration=cfg.simulation_history_buffer_duration)
+    simulation = simulation_from_config(cfg, scenario)
     t0 = time.perf_counter()
     report = SimulationRunner(simulation, planner).run()
     wall = time.perf_counter() - t0

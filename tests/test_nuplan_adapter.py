@@ -271,20 +271,12 @@ def test_adapter_falls_back_to_braking_and_records_why(logs) -> None:
 def _run_nuplan_simulation(scenario: SyntheticScenario, experiment: str, output_dir: Path):
     """Build a Simulation the way the devkit's simulation builder does and run the wrapped IDM."""
     from nuplan.planning.script.builders.metric_builder import build_metrics_engines
-    from nuplan.planning.script.builders.observation_builder import build_observations
+    from betop_planner.nuplan.simulation_setup import simulation_from_config
     from nuplan.planning.simulation.runner.simulations_runner import SimulationRunner
-    from nuplan.planning.simulation.simulation import Simulation
-    from nuplan.planning.simulation.simulation_setup import SimulationSetup
 
     cfg = _compose([f"+simulation={experiment}", "planner=betop_core_idm", "worker=sequential", f"output_dir={output_dir}"])
-    setup = SimulationSetup(
-        time_controller=instantiate(cfg.simulation_time_controller, scenario=scenario),
-        observations=build_observations(cfg.observation, scenario=scenario),
-        ego_controller=instantiate(cfg.ego_controller, scenario=scenario),
-        scenario=scenario,
-    )
     planner = instantiate(cfg.planner.betop_core_idm)
-    simulation = Simulation(setup, callback=None, simulation_history_buffer_duration=cfg.simulation_history_buffer_duration)
+    simulation = simulation_from_config(cfg, scenario)
     report = SimulationRunner(simulation, planner).run()
     engine = build_metrics_engines(cfg, [scenario])[scenario.scenario_type]
     metrics = engine.compute_metric_results(history=simulation.history, scenario=scenario)

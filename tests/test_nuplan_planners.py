@@ -77,24 +77,16 @@ def _initialize(planner, scenario: SyntheticScenario) -> None:
 @pytest.mark.parametrize("experiment", ["closed_loop_nonreactive_agents", "closed_loop_reactive_agents"])
 def test_betop_planner_runs_all_steps_in_nuplan_simulation(checkpoint, cut_in, experiment, tmp_path) -> None:
     """149 steps of nuPlan's Simulation with planner=betop; the report carries the core's stage times."""
-    from nuplan.planning.script.builders.observation_builder import build_observations
+    from betop_planner.nuplan.simulation_setup import simulation_from_config
     from nuplan.planning.simulation.runner.simulations_runner import SimulationRunner
-    from nuplan.planning.simulation.simulation import Simulation
-    from nuplan.planning.simulation.simulation_setup import SimulationSetup
 
     # the random model's predictions are arbitrary: the imminent-collision brake is switched off
     cfg = _compose([f"+simulation={experiment}", "planner=betop", f"planner.betop.checkpoint={checkpoint}",
                     "planner.betop.imminent_distance=0.0", "planner.betop.num_threads=1", "worker=sequential",
                     f"output_dir={tmp_path}"])
-    setup = SimulationSetup(
-        time_controller=instantiate(cfg.simulation_time_controller, scenario=cut_in),
-        observations=build_observations(cfg.observation, scenario=cut_in),
-        ego_controller=instantiate(cfg.ego_controller, scenario=cut_in),
-        scenario=cut_in,
-    )
     planner = instantiate(cfg.planner.betop)
     assert isinstance(planner, BeTopPlanner) and planner.name() == "betop" and planner.checkpoint == checkpoint
-    simulation = Simulation(setup, callback=None, simulation_history_buffer_duration=cfg.simulation_history_buffer_duration)
+    simulation = simulation_from_config(cfg, cut_in)
     report = SimulationRunner(simulation, planner).run()
     assert report.succeeded, report.error_message
     steps = cut_in.get_number_of_iterations() - 1

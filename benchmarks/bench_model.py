@@ -9,6 +9,9 @@ random batches that follow the feature spec, with the paper's planning sizes unl
 times what a planner runs at batch 1 (``all_layers=False``), decoding every agent and then only
 ``--decoded-agents`` of them, the variants interleaved run by run so that they share the
 machine's load; each is reported as wall time and as the main thread's CPU time.
+``planner_compute_floor_ms_batch1`` divides the planner forward's FLOP by the machine's matmul
+rate on the network's largest batch-1 product (``matmul_gflops``, same threads, same run): a
+lower bound on that forward's latency here, whatever the implementation.
 """
 
 from __future__ import annotations
@@ -166,16 +169,32 @@ def component_times(
     return {name: round(statistics.median(v), 2) for name, v in per_run.items()}
 
 
-def forward_gflop(model: BeTopNet, batch: Dict[str, torch.Tensor]) -> float:
+def forward_gflop(model: BeTopNet, batch: Dict[str, torch.Tensor], **forward_kwargs: object) -> float:
     """:param model: eval-mode network.
     :param batch: one batch.
+    :param forward_kwargs: passed to the forward (e.g. ``all_layers=False``).
     :return: GFLOP of one forward (matmul-type ops, as torch's flop counter counts them)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     counter = FlopCounterMode(display=False)
     with torch.inference_mode(), counter:
-        model(batch)
+        model(batch, **forward_kwargs)
     return counter.get_total_flops() / 1e9
+
+
+def matmul_gflops(rows: int, d_model: int, ffn_dim: int, runs: int) -> float:
+    """The machine's matmul rate on the model's largest batch-1 product (the encoder's FFN input
+    layer over every token), with the threads set: a best case for any layer of the network.
+
+    :param rows: tokens (agents + polylines).
+    :param d_model: D.
+    :param ffn_dim: the FFN width.
+    :param runs: timed repetitions.
+    :return: GFLOP/s."""
+    x, w, bias = torch.randn(rows, d_model), torch.randn(ffn_dim, d_model), torch.randn(ffn_dim)
+    with torch.inference_mode():
+        ms = median_ms(lambda: torch.nn.functional.linear(x, w, bias), max(runs, 50), warmup=10)
+    return 2.0 * rows * d_model * ffn_dim / (ms * 1e6)
 
 
 def main() -> None:
@@ -210,8 +229,8 @@ def main() -> None:
         "config": {k: getattr(config, k) for k in ("d_model", "ffn_dim", "num_encoder_layers", "num_decoder_layers",
                                                    "num_modes", "num_branches", "topo_top_k")},
         "parameters": parameter_counts(model),
-        "forward_ms": {}, "forward_gflop": {}, "planner_forward_ms_batch1": {}, "components_ms_batch1": {},
-        "train_step_ms": {},
+        "forward_ms": {}, "forward_gflop": {}, "planner_forward_ms_batch1": {}, "planner_forward_gflop_batch1": {},
+        "matmul_gflops": {}, "planner_compute_floor_ms_batch1": {}, "components_ms_batch1": {}, "train_step_ms": {},
     }
     if hasattr(os, "getloadavg"):
         report["load_average_1min_before"] = round(os.getloadavg()[0], 2)
@@ -242,6 +261,14 @@ def main() -> None:
         print(f"planner forward B=1 P={p} (wall; main-thread CPU): " + ", ".join(
             f"{k} {v:.1f}; {planner['main_thread_cpu'][k]:.1f} ms" for k, v in planner["wall"].items()
         ), file=sys.stderr, flush=True)
+        # Floor = FLOP / the best matmul rate: no implementation of this network runs faster here.
+        gflop = {"all": forward_gflop(model, batch, all_layers=False)}
+        for k in args.decoded_agents:
+            gflop[f"k={k}"] = forward_gflop(model, batch, all_layers=False, num_decoded_agents=k)
+        rate = matmul_gflops(args.agents + p, config.d_model, config.ffn_dim, args.runs)
+        report["planner_forward_gflop_batch1"][f"P={p}"] = {k: round(v, 3) for k, v in gflop.items()}
+        report["matmul_gflops"][f"P={p}"] = round(rate, 1)
+        report["planner_compute_floor_ms_batch1"][f"P={p}"] = {k: round(1e3 * v / rate, 1) for k, v in gflop.items()}
         report["components_ms_batch1"][f"P={p}"] = component_times(model, batch, args.runs)
         for k in args.decoded_agents:
             report["components_ms_batch1"][f"P={p},k={k}"] = component_times(

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from betop_planner.model import BeTopNet, InputError, ModelConfig, ModelConfigError
-from betop_planner.model.decoder import TopoAttention, relative_attributes
+from betop_planner.model.decoder import TopoAttention, feedback_steps, relative_attributes
 from betop_planner.model.encoder import PointNetEncoder, masked_max, pack_valid_tokens
 from model_fixtures import pad_batch, random_batch
 
@@ -114,9 +114,25 @@ def test_inference_skips_only_unread_intermediate_outputs() -> None:
     batch = random_batch(2, 5, 6, seed=5)
     with torch.no_grad():
         lean, full = model(batch, all_layers=False), model(batch)
-    assert set(lean["layers"][0]) == {"agent_traj", "topo_agent_logits", "topo_index"}
+    assert set(lean["layers"][0]) == {"topo_agent_logits", "topo_index"}
     for key in ("plan", "plan_log_probs", "agent_traj", "topo_map_logits"):
         torch.testing.assert_close(lean[key], full[key])
+
+
+def test_fed_back_points_equal_the_decoded_trajectory() -> None:
+    """The lean feedback path gives the same points as decoding the whole trajectory."""
+    model = _model(dataclasses.replace(SMALL, num_future=30, branch_steps=10))
+    head = model.heads[0].prediction
+    torch.manual_seed(3)
+    queries = torch.randn(2, 3, SMALL.num_modes, SMALL.d_model)
+    pose = torch.randn(2, 3, 4)
+    steps = feedback_steps(30)
+    assert steps.tolist() == [2, 5, 8, 11, 14, 17, 20, 23, 26, 29]
+    with torch.no_grad():
+        full = head.trajectories(queries, pose)[..., steps, 0:2] - pose[:, :, None, None, 0:2]
+        lean = head.mean_displacements(queries, steps)
+    torch.testing.assert_close(lean, full, atol=1e-5, rtol=1e-5)
+    assert full.abs().max() > 1e-2  # not a comparison of zeros
 
 
 def test_topology_guided_attention_is_local() -> None:

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from betop_planner.model.config import ModelConfig
-from betop_planner.model.decoder import MapTopoHead, RelationInit, SynergisticDecoderLayer
+from betop_planner.model.decoder import MapTopoHead, RelationInit, SynergisticDecoderLayer, feedback_steps
 from betop_planner.model.encoder import InputError, SceneEncoder
 from betop_planner.model.heads import IPPHeads
 
@@ -136,7 +136,8 @@ class BeTopNet(nn.Module):
         """:param batch: feature batch with a leading B (see ``features/spec.py``); A >= 1, P >= 0.
         :param all_layers: give every layer the full set of outputs (deep supervision; training and
             validation losses need it). A planner passes False: the intermediate layers then carry
-            only ``agent_traj`` and the topology outputs, which is all the next layer reads.
+            only the topology outputs, and the next layer's feedback comes from
+            :meth:`PredictionHead.mean_displacements`, which decodes only the fed-back points.
         :param num_decoded_agents: Aq, decode only slots 0..Aq-1 (inference speed; clipped to A);
             None decodes every slot (training: the losses read every agent).
         :return: outputs (see class docstring)."""
@@ -173,22 +174,23 @@ class BeTopNet(nn.Module):
         queries = self.initial_queries(agent_tokens, aq)  # [B, Aq, M, D]
         relation = self.relation_init(scene["agent_pose"], aq)  # [B, Aq, A, D]
 
+        steps = feedback_steps(self.config.num_future).to(agent_tokens.device)  # [F]
         layers: List[Dict[str, Tensor]] = []
-        previous_xy: Optional[Tensor] = None
+        feedback_xy: Optional[Tensor] = None
         last = len(self.layers) - 1
         for i, (layer, heads, map_head) in enumerate(zip(self.layers, self.heads, self.map_topo_heads)):
             queries, relation, topo_logits, index = layer(
-                queries, relation, agent_tokens, map_tokens, agent_valid, map_valid, previous_xy
+                queries, relation, agent_tokens, map_tokens, agent_valid, map_valid, feedback_xy
             )
-            full = all_layers or i == last
-            out = heads(queries, pose, trajectories_only=not full)
-            out["topo_agent_logits"] = topo_logits
-            out["topo_index"] = index
-            if full:
+            out: Dict[str, Tensor] = {"topo_agent_logits": topo_logits, "topo_index": index}
+            if all_layers or i == last:
+                out.update(heads(queries, pose))
                 out["topo_map_logits"] = map_head(queries, map_tokens)
+                # Fed back as displacements from each agent's present position (frame-shift invariant).
+                feedback_xy = out["agent_traj"][..., steps, 0:2] - pose[:, :, None, None, 0:2]  # [B, Aq, M, F, 2]
+            else:
+                feedback_xy = heads.prediction.mean_displacements(queries, steps)
             layers.append(out)
-            # Fed back as displacements from each agent's present position (frame-shift invariant).
-            previous_xy = out["agent_traj"][..., 0:2] - pose[:, :, None, None, 0:2]  # [B, Aq, M, T, 2]
         final: Dict[str, Any] = dict(layers[-1])
         final["layers"] = layers
         final["agent_valid"] = agent_valid

@@ -28,10 +28,12 @@ from betop_planner.model.encoder import POSITION_NORMALISER
 FEEDBACK_POINTS = 8
 
 
-def feedback_stride(num_future: int) -> int:
+def feedback_steps(num_future: int) -> Tensor:
     """:param num_future: future steps.
-    :return: step stride between fed-back points (10 steps = 1 s for an 8 s horizon)."""
-    return max(1, num_future // FEEDBACK_POINTS)
+    :return: [F] int64 steps of the previous layer's trajectory fed back into the next layer
+        (every 10th step = every 1 s for an 8 s horizon)."""
+    stride = max(1, num_future // FEEDBACK_POINTS)
+    return torch.arange(stride - 1, num_future, stride)
 
 
 def relative_attributes(pose: Tensor, num_rows: Optional[int] = None) -> Tensor:
@@ -279,8 +281,7 @@ class TransDecoder(nn.Module):
     def __init__(self, config: ModelConfig, use_feedback: bool = True) -> None:
         super().__init__()
         d = config.d_model
-        self.stride = feedback_stride(config.num_future)
-        num_feedback = len(range(self.stride - 1, config.num_future, self.stride))
+        num_feedback = len(feedback_steps(config.num_future))
         # Layer 0 has no previous trajectory; giving it no feedback MLP leaves no unused parameter.
         self.feedback: Optional[nn.Module] = None
         if use_feedback:
@@ -310,7 +311,7 @@ class TransDecoder(nn.Module):
         topo_logits: Tensor,
         agent_valid: Tensor,
         map_valid: Tensor,
-        previous_xy: Optional[Tensor],
+        feedback_xy: Optional[Tensor],
     ) -> Tuple[Tensor, Tensor]:
         """:param queries: [B, Aq, M, D] Q_A^{l-1} of the decoded agents (slots 0..Aq-1, Aq <= A).
         :param agent_tokens: [B, A, D] S_A.
@@ -319,13 +320,13 @@ class TransDecoder(nn.Module):
         :param topo_logits: [B, Aq, M, A] e^l.
         :param agent_valid: [B, A] bool.
         :param map_valid: [B, P] bool.
-        :param previous_xy: [B, Aq, M, T, 2] previous layer's mean trajectories as displacements
-            from each agent's present position (None in layer 0).
+        :param feedback_xy: [B, Aq, M, F, 2] previous layer's mean positions at the
+            :func:`feedback_steps`, as displacements from each agent's present position (None in
+            layer 0).
         :return: (Q_A^l [B, Aq, M, D], top-K indices [B, Aq, M, K])."""
         b, a, m, d = queries.shape
-        if previous_xy is not None and self.feedback is not None:
-            points = previous_xy.detach()[:, :, :, self.stride - 1 :: self.stride] / POSITION_NORMALISER
-            queries = queries + self.feedback(points.flatten(-2))
+        if feedback_xy is not None and self.feedback is not None:
+            queries = queries + self.feedback((feedback_xy.detach() / POSITION_NORMALISER).flatten(-2))
         flat = queries.reshape(b * a, m, d)
         attended = self.self_attn(flat, flat)
         queries = self.norm_self(flat + self.dropout(attended)).reshape(b, a, m, d)
@@ -359,7 +360,7 @@ class SynergisticDecoderLayer(nn.Module):
         map_tokens: Tensor,
         agent_valid: Tensor,
         map_valid: Tensor,
-        previous_xy: Optional[Tensor],
+        feedback_xy: Optional[Tensor],
     ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
         """:param queries: [B, Aq, M, D] Q_A^{l-1} of the decoded agents (Aq <= A).
         :param relation: [B, Aq, A, D] Q_R^{l-1}.
@@ -367,11 +368,11 @@ class SynergisticDecoderLayer(nn.Module):
         :param map_tokens: [B, P, D].
         :param agent_valid: [B, A] bool.
         :param map_valid: [B, P] bool.
-        :param previous_xy: [B, Aq, M, T, 2] displacements or None.
+        :param feedback_xy: [B, Aq, M, F, 2] fed-back displacements or None.
         :return: (Q_A^l, Q_R^l, e^l [B, Aq, M, A], top-K indices [B, Aq, M, K])."""
         relation = self.topo_decoder(queries, relation, agent_tokens)
         topo_logits = self.topo_head(relation, queries)
         queries, index = self.trans_decoder(
-            queries, agent_tokens, map_tokens, relation, topo_logits, agent_valid, map_valid, previous_xy
+            queries, agent_tokens, map_tokens, relation, topo_logits, agent_valid, map_valid, feedback_xy
         )
         return queries, relation, topo_logits, index

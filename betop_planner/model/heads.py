@@ -8,6 +8,7 @@ from __future__ import annotations
 from typing import Dict
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from betop_planner.model.config import ModelConfig
@@ -87,6 +88,27 @@ class PredictionHead(nn.Module):
         :return: [B, A, M, T, 6] trajectories only."""
         return anchor_to_pose(to_trajectory(self.traj(queries), self.num_future), pose.unsqueeze(2))
 
+    def mean_displacements(self, queries: Tensor, steps: Tensor) -> Tensor:
+        """The mean positions at a few steps, relative to each agent's present position, without
+        decoding the whole trajectory.
+
+        The mean is a running sum of the last layer's per-step outputs, so its value at step t is
+        one linear map of the last hidden features whose weights are the summed output rows up to
+        t: the next layer's feedback costs F x 2 outputs instead of T x 6.
+
+        :param queries: [B, A, M, D].
+        :param steps: [F] int64 step indices.
+        :return: [B, A, M, F, 2], equal to ``trajectories(...)[..., steps, 0:2]`` minus the pose.
+        """
+        hidden = queries
+        for module in list(self.traj)[:-1]:
+            hidden = module(hidden)  # [B, A, M, D]
+        last = self.traj[-1]
+        rows = last.weight.reshape(self.num_future, TRAJ_CHANNELS, -1)[:, 0:2].cumsum(0)[steps]  # [F, 2, D]
+        bias = last.bias.reshape(self.num_future, TRAJ_CHANNELS)[:, 0:2].cumsum(0)[steps]  # [F, 2]
+        out = F.linear(hidden, rows.flatten(0, 1) * STEP_SCALE, bias.flatten() * STEP_SCALE)
+        return out.unflatten(-1, (steps.shape[0], 2))
+
 
 class BranchedPlanningHead(nn.Module):
     """Ego contingency head: M trunks to t_b, then M_J branches per trunk to the horizon.
@@ -165,15 +187,11 @@ class IPPHeads(nn.Module):
         self.prediction = PredictionHead(config)
         self.planning = BranchedPlanningHead(config)
 
-    def forward(self, queries: Tensor, pose: Tensor, trajectories_only: bool = False) -> Dict[str, Tensor]:
+    def forward(self, queries: Tensor, pose: Tensor) -> Dict[str, Tensor]:
         """:param queries: [B, A, M, D] mode queries after the layer (slot 0 is ego).
         :param pose: [B, A, 4] present poses.
-        :param trajectories_only: compute only ``agent_traj`` (what the next layer feeds back);
-            used for intermediate layers at inference, where nothing else is read.
         :return: prediction outputs ``agent_traj``, ``agent_logits`` (every slot, ego included as
             an auxiliary marginal) and the ego planning outputs (see :class:`BranchedPlanningHead`)."""
-        if trajectories_only:
-            return {"agent_traj": self.prediction.trajectories(queries, pose)}
         pred = self.prediction(queries, pose)
         out = {"agent_traj": pred["traj"], "agent_logits": pred["logits"]}
         out.update(self.planning(queries[:, 0], pose[:, 0]))

@@ -14,29 +14,16 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
-from typing import Dict, List
+from typing import Dict
 
 import numpy as np
 import torch
 
 from betop_planner.model import BeTopNet, ModelConfig
 from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig
-from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
 from betop_planner.planners.pdm import PDMClosedPlanner
 from betop_planner.scenarios.generator import generate
-
-
-def _step_times(planner: AbstractPlanner, logs, every: int) -> np.ndarray:
-    times: List[float] = []
-    for log in logs:
-        planner.initialize(PlannerInitialization(log.map, log.route_roadblock_ids, log.mission_goal, log.scenario_id))
-        for it in range(0, log.num_iterations - 1, every):
-            scene = log.scene_at(it)
-            t0 = time.perf_counter()
-            planner.compute_planner_trajectory(PlannerInput(it, scene))
-            times.append(time.perf_counter() - t0)
-    return np.asarray(times) * 1e3
+from planner_timing import planner_step_times_ms
 
 
 def main() -> None:
@@ -58,7 +45,7 @@ def main() -> None:
     results: Dict[str, np.ndarray] = {}
     for name, planner in (("pdm_closed", pdm), ("betop", betop)):
         for _ in range(args.repeats):
-            results[name] = _step_times(planner, logs, args.every)
+            results[name] = planner_step_times_ms(planner, logs, args.every)
     report = betop.generate_planner_report()
     print(f"cpus={os.cpu_count()} torch_threads={torch.get_num_threads()} device={args.device} scoring={args.scoring} "
           f"scenarios={[log.scenario_id for log in logs]} steps/planner={len(results['betop'])}")

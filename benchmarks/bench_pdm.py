@@ -13,27 +13,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
-from typing import Dict, List
+from typing import Dict
 
 import numpy as np
 
 from betop_planner.planners.idm_planner import IDMPlanner
-from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
 from betop_planner.planners.pdm import PDMClosedPlanner
 from betop_planner.scenarios.generator import generate
-
-
-def _step_times(planner: AbstractPlanner, logs, every: int) -> np.ndarray:
-    times: List[float] = []
-    for log in logs:
-        planner.initialize(PlannerInitialization(log.map, log.route_roadblock_ids, log.mission_goal, log.scenario_id))
-        for it in range(0, log.num_iterations - 1, every):
-            scene = log.scene_at(it)
-            t0 = time.perf_counter()
-            planner.compute_planner_trajectory(PlannerInput(it, scene))
-            times.append(time.perf_counter() - t0)
-    return np.asarray(times) * 1e3
+from planner_timing import planner_step_times_ms
 
 
 def main() -> None:
@@ -55,7 +42,7 @@ def main() -> None:
     pdm = PDMClosedPlanner()
     for name, planner in (("idm", IDMPlanner()), ("pdm_closed", pdm)):
         for _ in range(args.repeats):
-            results[name] = _step_times(planner, logs, args.every)
+            results[name] = planner_step_times_ms(planner, logs, args.every)
     print(f"cpus={os.cpu_count()} scenarios={[log.scenario_id for log in logs]} steps/planner={len(results['idm'])}")
     for name, t in results.items():
         print(f"{name:>11}: p50 {np.percentile(t, 50):7.2f} ms  p95 {np.percentile(t, 95):7.2f} ms  max {t.max():7.2f} ms")

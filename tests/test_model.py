@@ -128,11 +128,48 @@ def test_fed_back_points_equal_the_decoded_trajectory() -> None:
     pose = torch.randn(2, 3, 4)
     steps = feedback_steps(30)
     assert steps.tolist() == [2, 5, 8, 11, 14, 17, 20, 23, 26, 29]
+    for prior in (None, torch.randn(2, 3, 2)):
+        with torch.no_grad():
+            full = head.trajectories(queries, pose, prior)[..., steps, 0:2] - pose[:, :, None, None, 0:2]
+            lean = head.mean_displacements(queries, steps, prior)
+        torch.testing.assert_close(lean, full, atol=1e-5, rtol=1e-5)
+        assert full.abs().max() > 1e-2  # not a comparison of zeros
+
+
+def test_velocity_prior_turns_zero_outputs_into_constant_velocity() -> None:
+    """With the prior on and the heads' step outputs zeroed, every mean trajectory (agents, trunks,
+    branches) is the constant-velocity rollout of the present velocity; the fed-back points agree."""
+    from betop_planner.common.state import DT
+
+    cfg = dataclasses.replace(SMALL, velocity_prior=True)
+    model = _model(cfg)
     with torch.no_grad():
-        full = head.trajectories(queries, pose)[..., steps, 0:2] - pose[:, :, None, None, 0:2]
-        lean = head.mean_displacements(queries, steps)
-    torch.testing.assert_close(lean, full, atol=1e-5, rtol=1e-5)
-    assert full.abs().max() > 1e-2  # not a comparison of zeros
+        for heads in model.heads:
+            for last in (heads.prediction.traj[-1], heads.planning.trunk[-1], heads.planning.branch[-1]):
+                last.weight.zero_()
+                last.bias.zero_()
+    batch = random_batch(2, 5, 6, seed=7)
+    with torch.no_grad():
+        out = model(batch)
+    present = batch["agent_history"][:, :, -1]  # [B, A, 8]
+    valid = batch["agent_history_mask"][:, :, -1] & batch["agent_mask"]  # [B, A]
+    t = torch.arange(1, cfg.num_future + 1, dtype=torch.float32)[:, None]  # [T, 1]
+    cv = present[:, :, None, 0:2] + t * present[:, :, None, 4:6] * DT  # [B, A, T, 2]
+    assert present[..., 4:6].abs().max() > 0.1  # the rollout moves
+    got = out["agent_traj"][..., 0:2]  # [B, A, M, T, 2]
+    for m in range(cfg.num_modes):
+        torch.testing.assert_close(got[:, :, m][valid], cv[valid], atol=1e-4, rtol=1e-4)
+    plans = out["plan"][..., 0:2]  # [B, 36, T, 2]
+    torch.testing.assert_close(plans, cv[:, 0:1].expand_as(plans), atol=1e-4, rtol=1e-4)
+    with torch.no_grad():
+        lean = model(batch, all_layers=False)
+    torch.testing.assert_close(lean["plan"], out["plan"])
+    # Off (the default and the shipped model), zeroed outputs stay at the present position.
+    plain = _model(SMALL)
+    plain.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        still = plain(batch)["plan"][..., 0:2]
+    torch.testing.assert_close(still, present[:, None, None, 0, 0:2].expand_as(still), atol=1e-5, rtol=1e-5)
 
 
 def test_topology_guided_attention_is_local() -> None:

@@ -7,6 +7,7 @@ from typing import Any, Dict, List, Optional
 import torch
 from torch import Tensor, nn
 
+from betop_planner.common.state import DT
 from betop_planner.model.config import ModelConfig
 from betop_planner.model.decoder import MapTopoHead, RelationInit, SynergisticDecoderLayer, feedback_steps
 from betop_planner.model.encoder import InputError, SceneEncoder
@@ -170,6 +171,8 @@ class BeTopNet(nn.Module):
         b, a, _ = agent_tokens.shape
         aq = decoded_agent_count(a, num_decoded_agents)
         pose = scene["agent_pose"][:, :aq]  # [B, Aq, 4] the decoded agents' present poses
+        # Constant-velocity rollout the heads regress residuals on (ModelConfig.velocity_prior).
+        step_prior = scene["agent_velocity"][:, :aq] * DT if self.config.velocity_prior else None  # [B, Aq, 2]
 
         queries = self.initial_queries(agent_tokens, aq)  # [B, Aq, M, D]
         relation = self.relation_init(scene["agent_pose"], aq)  # [B, Aq, A, D]
@@ -184,12 +187,12 @@ class BeTopNet(nn.Module):
             )
             out: Dict[str, Tensor] = {"topo_agent_logits": topo_logits, "topo_index": index}
             if all_layers or i == last:
-                out.update(heads(queries, pose))
+                out.update(heads(queries, pose, step_prior))
                 out["topo_map_logits"] = map_head(queries, map_tokens)
                 # Fed back as displacements from each agent's present position (frame-shift invariant).
                 feedback_xy = out["agent_traj"][..., steps, 0:2] - pose[:, :, None, None, 0:2]  # [B, Aq, M, F, 2]
             else:
-                feedback_xy = heads.prediction.mean_displacements(queries, steps)
+                feedback_xy = heads.prediction.mean_displacements(queries, steps, step_prior)
             layers.append(out)
         final: Dict[str, Any] = dict(layers[-1])
         final["layers"] = layers

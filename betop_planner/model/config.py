@@ -41,6 +41,9 @@ class ModelConfig:
     :param dropout: dropout probability (attention, feed-forward, fusion).
     :param mode_query_init_std: std of the learned mode queries at initialisation (unit scale, an
         embedding's default; 0.02 let the modes collapse: see ``BeTopNet``); training only.
+    :param velocity_prior: trajectory heads regress residuals on each agent's constant-velocity
+        rollout (present velocity x DT added to every step) instead of raw steps; not in the
+        paper, off by default (and for checkpoints that predate it).
     :param agent_features: per-step agent input features (feature spec).
     :param map_point_features: per-point map input features (feature spec).
     :param num_agent_types: agent categories (embedding rows).
@@ -68,6 +71,7 @@ class ModelConfig:
     pos_scale: float = 200.0
     dropout: float = 0.1
     mode_query_init_std: float = 1.0
+    velocity_prior: bool = False
     agent_features: int = AGENT_FEATURES
     map_point_features: int = MAP_POINT_FEATURES
     num_agent_types: int = len(AgentCategory)

@@ -5,7 +5,7 @@ Trajectory channels (last axis, 6): mu_x, mu_y, log sigma_x, log sigma_y, rho, h
 
 from __future__ import annotations
 
-from typing import Dict
+from typing import Dict, Optional
 
 import torch
 import torch.nn.functional as F
@@ -48,17 +48,22 @@ def anchor_to_pose(traj: Tensor, pose: Tensor) -> Tensor:
     return traj + shift
 
 
-def to_trajectory(raw: Tensor, num_steps: int) -> Tensor:
+def to_trajectory(raw: Tensor, num_steps: int, step_prior: Optional[Tensor] = None) -> Tensor:
     """Reshape a flat head output and bound its GMM parameters.
 
     The mean is the running sum of per-step displacements (relative to the trajectory's start).
 
     :param raw: [..., num_steps * 6] head output.
     :param num_steps: steps in the trajectory.
+    :param step_prior: [..., 2] displacement added to every step (the present velocity x DT: the
+        outputs are then residuals on a constant-velocity rollout), or None.
     :return: [..., num_steps, 6] (mu_x, mu_y, log sigma_x, log sigma_y, rho, heading).
     """
     out = raw.reshape(*raw.shape[:-1], num_steps, TRAJ_CHANNELS)
-    mu = torch.cumsum(out[..., 0:2] * STEP_SCALE, dim=-2)
+    steps = out[..., 0:2] * STEP_SCALE
+    if step_prior is not None:
+        steps = steps + step_prior.unsqueeze(-2)
+    mu = torch.cumsum(steps, dim=-2)
     log_sigma = out[..., 2:4].clamp(LOG_SIGMA_MIN, LOG_SIGMA_MAX)
     rho = torch.tanh(out[..., 4:5]) * RHO_LIMIT
     return torch.cat([mu, log_sigma, rho, out[..., 5:6]], dim=-1)
@@ -76,19 +81,22 @@ class PredictionHead(nn.Module):
         self.traj = _mlp(config.d_model, config.d_model, config.num_future * TRAJ_CHANNELS)
         self.score = _mlp(config.d_model, config.d_model, 1, bias=False)
 
-    def forward(self, queries: Tensor, pose: Tensor) -> Dict[str, Tensor]:
+    def forward(self, queries: Tensor, pose: Tensor, step_prior: Optional[Tensor] = None) -> Dict[str, Tensor]:
         """:param queries: [B, A, M, D].
         :param pose: [B, A, 4] present poses; trajectories are decoded relative to them.
+        :param step_prior: [B, A, 2] per-step displacement prior (see :func:`to_trajectory`) or None.
         :return: ``traj`` [B, A, M, T, 6] and ``logits`` [B, A, M]."""
-        return {"traj": self.trajectories(queries, pose), "logits": self.score(queries).squeeze(-1)}
+        return {"traj": self.trajectories(queries, pose, step_prior), "logits": self.score(queries).squeeze(-1)}
 
-    def trajectories(self, queries: Tensor, pose: Tensor) -> Tensor:
+    def trajectories(self, queries: Tensor, pose: Tensor, step_prior: Optional[Tensor] = None) -> Tensor:
         """:param queries: [B, A, M, D].
         :param pose: [B, A, 4] present poses.
+        :param step_prior: [B, A, 2] or None.
         :return: [B, A, M, T, 6] trajectories only."""
-        return anchor_to_pose(to_trajectory(self.traj(queries), self.num_future), pose.unsqueeze(2))
+        prior = None if step_prior is None else step_prior.unsqueeze(2)  # [B, A, 1, 2]
+        return anchor_to_pose(to_trajectory(self.traj(queries), self.num_future, prior), pose.unsqueeze(2))
 
-    def mean_displacements(self, queries: Tensor, steps: Tensor) -> Tensor:
+    def mean_displacements(self, queries: Tensor, steps: Tensor, step_prior: Optional[Tensor] = None) -> Tensor:
         """The mean positions at a few steps, relative to each agent's present position, without
         decoding the whole trajectory.
 
@@ -98,6 +106,7 @@ class PredictionHead(nn.Module):
 
         :param queries: [B, A, M, D].
         :param steps: [F] int64 step indices.
+        :param step_prior: [B, A, 2] or None.
         :return: [B, A, M, F, 2], equal to ``trajectories(...)[..., steps, 0:2]`` minus the pose.
         """
         hidden = queries
@@ -107,7 +116,10 @@ class PredictionHead(nn.Module):
         rows = last.weight.reshape(self.num_future, TRAJ_CHANNELS, -1)[:, 0:2].cumsum(0)[steps]  # [F, 2, D]
         bias = last.bias.reshape(self.num_future, TRAJ_CHANNELS)[:, 0:2].cumsum(0)[steps]  # [F, 2]
         out = F.linear(hidden, rows.flatten(0, 1) * STEP_SCALE, bias.flatten() * STEP_SCALE)
-        return out.unflatten(-1, (steps.shape[0], 2))
+        out = out.unflatten(-1, (steps.shape[0], 2))  # [B, A, M, F, 2]
+        if step_prior is not None:
+            out = out + (steps + 1).to(out.dtype)[:, None] * step_prior[:, :, None, None, :]
+        return out
 
 
 class BranchedPlanningHead(nn.Module):
@@ -140,14 +152,19 @@ class BranchedPlanningHead(nn.Module):
         )
         self.branch_score = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, 1, bias=False))
 
-    def forward(self, ego_queries: Tensor, ego_pose: Tensor) -> Dict[str, Tensor]:
+    def forward(self, ego_queries: Tensor, ego_pose: Tensor, step_prior: Optional[Tensor] = None) -> Dict[str, Tensor]:
         """:param ego_queries: [B, M, D] the ego's mode queries.
         :param ego_pose: [B, 4] the ego's present pose (the frame origin for ego-frame features).
+        :param step_prior: [B, 2] per-step displacement prior for trunks and branches, or None.
         :return: ``trunk`` [B, M, t_b, 6], ``branch`` [B, M, M_J, T - t_b, 6], ``plan`` [B, M*M_J, T, 6]
             (plan index = m * M_J + j), ``trunk_logits`` [B, M], ``branch_logits`` [B, M, M_J],
             ``plan_log_probs`` [B, M*M_J]."""
         b, m, d = ego_queries.shape
-        trunk = anchor_to_pose(to_trajectory(self.trunk(ego_queries), self.branch_steps), ego_pose.unsqueeze(1))
+        trunk_prior = None if step_prior is None else step_prior.unsqueeze(1)  # [B, 1, 2]
+        branch_prior = None if step_prior is None else step_prior[:, None, None]  # [B, 1, 1, 2]
+        trunk = anchor_to_pose(
+            to_trajectory(self.trunk(ego_queries), self.branch_steps, trunk_prior), ego_pose.unsqueeze(1)
+        )
         trunk_logits = self.trunk_score(ego_queries).squeeze(-1)  # [B, M]
         fixed = trunk.detach()
         heading = fixed[..., 5]
@@ -156,7 +173,7 @@ class BranchedPlanningHead(nn.Module):
         )  # [B, M, tb, 4]
         prior = self.prior(prior_in.flatten(-2)).reshape(b, m, self.num_branches, d)  # [B, M, MJ, D]
         hidden = self.branch_fuse(torch.cat([prior, ego_queries.unsqueeze(2).expand_as(prior)], dim=-1))
-        branch = to_trajectory(self.branch(hidden), self.tail_steps)  # [B, M, MJ, T-tb, 6]
+        branch = to_trajectory(self.branch(hidden), self.tail_steps, branch_prior)  # [B, M, MJ, T-tb, 6]
         end = fixed[:, :, None, -1:, :]  # [B, M, 1, 1, 6] trunk's last state
         offset = torch.zeros_like(end)
         offset[..., 0:2] = end[..., 0:2]
@@ -187,12 +204,13 @@ class IPPHeads(nn.Module):
         self.prediction = PredictionHead(config)
         self.planning = BranchedPlanningHead(config)
 
-    def forward(self, queries: Tensor, pose: Tensor) -> Dict[str, Tensor]:
+    def forward(self, queries: Tensor, pose: Tensor, step_prior: Optional[Tensor] = None) -> Dict[str, Tensor]:
         """:param queries: [B, A, M, D] mode queries after the layer (slot 0 is ego).
         :param pose: [B, A, 4] present poses.
+        :param step_prior: [B, A, 2] per-step displacement prior (present velocity x DT) or None.
         :return: prediction outputs ``agent_traj``, ``agent_logits`` (every slot, ego included as
             an auxiliary marginal) and the ego planning outputs (see :class:`BranchedPlanningHead`)."""
-        pred = self.prediction(queries, pose)
+        pred = self.prediction(queries, pose, step_prior)
         out = {"agent_traj": pred["traj"], "agent_logits": pred["logits"]}
-        out.update(self.planning(queries[:, 0], pose[:, 0]))
+        out.update(self.planning(queries[:, 0], pose[:, 0], None if step_prior is None else step_prior[:, 0]))
         return out

@@ -303,8 +303,9 @@ def _extra_sections(card: Path, new: Optional[Mapping[str, Mapping[str, object]]
     An existing card written for other weights (another sha256, e.g. a retrained model copied over
     the old file) keeps nothing: its test metrics describe a different model."""
     kept: Dict[str, str] = {}
-    if card.exists() and f"weights sha256 `{weights_sha256}`" in card.read_text():
-        for block in card.read_text().split("\n## ")[1:]:
+    text = card.read_text() if card.exists() else ""
+    if f"weights sha256 `{weights_sha256}`" in text:
+        for block in text.split("\n## ")[1:]:
             heading, _, body = block.partition("\n")
             if body.lstrip().startswith(_EXTRA_MARK):
                 kept[heading.strip()] = body.strip()

@@ -184,35 +184,23 @@ class MetricAccumulator:
         ego_step = min(int(round(EGO_SPREAD_TIME_S / DT_S)), plans.shape[2]) - 1
         self._add("ego_spread_3s", mode_spread(plans, ego_step), np.ones(len(plans), dtype=bool))
         if batch.ego_plan_scores is not None:
-            plans = np.asarray(batch.ego_plans)
             best = np.argmax(np.asarray(batch.ego_plan_scores), axis=-1)  # [B]
             chosen = plans[np.arange(len(plans)), best][:, None]  # [B, 1, T, 2]
             top1 = trajectory_errors(chosen, batch.ego_target, batch.ego_target_mask, self.fde_step, self.miss_threshold)
             self._add_errors("ego", top1, top1=True)
         if batch.agent_preds is not None:
-            preds = np.asarray(batch.agent_preds)
-            b, a, m, t = preds.shape[:4]
-            err = trajectory_errors(
-                preds.reshape(b * a, m, t, -1),
-                np.asarray(batch.agent_target).reshape(b * a, t, -1),
-                np.asarray(batch.agent_target_mask, dtype=bool).reshape(b * a, t),
-                self.fde_step,
-                self.miss_threshold,
-            )
+            b, a, m, t = np.shape(batch.agent_preds)[:4]
+            preds = np.asarray(batch.agent_preds).reshape(b * a, m, t, -1)  # one row per agent slot
+            target = np.asarray(batch.agent_target).reshape(b * a, t, -1)
+            target_mask = np.asarray(batch.agent_target_mask, dtype=bool).reshape(b * a, t)
+            err = trajectory_errors(preds, target, target_mask, self.fde_step, self.miss_threshold)
             self._add_errors("agent", err)
             if batch.agent_scores is not None:
-                flat = preds.reshape(b * a, m, t, -1)
                 best = np.argmax(np.asarray(batch.agent_scores).reshape(b * a, m), axis=-1)
-                top1 = trajectory_errors(
-                    flat[np.arange(b * a), best][:, None],
-                    np.asarray(batch.agent_target).reshape(b * a, t, -1),
-                    np.asarray(batch.agent_target_mask, dtype=bool).reshape(b * a, t),
-                    self.fde_step,
-                    self.miss_threshold,
-                )
+                chosen = preds[np.arange(b * a), best][:, None]  # [B*A, 1, T, 2]
+                top1 = trajectory_errors(chosen, target, target_mask, self.fde_step, self.miss_threshold)
                 self._add_errors("agent", top1, top1=True)
-            observed = np.asarray(batch.agent_target_mask, dtype=bool).reshape(b * a, t).any(-1)
-            self._add("agent_spread_8s", mode_spread(preds.reshape(b * a, m, t, -1), -1), observed)
+            self._add("agent_spread_8s", mode_spread(preds, -1), target_mask.any(-1))
         if batch.topo_logits is not None:
             logits = np.asarray(batch.topo_logits, dtype=np.float64)
             labels = np.asarray(batch.topo_labels, dtype=np.float64)

@@ -111,6 +111,46 @@ def _runs_with_both_sides_numpy(left: np.ndarray, right: np.ndarray, active: np.
     return (np.minimum(last_left, last_right) > last_break).any(-1)
 
 
+def _block_sides(
+    fx: np.ndarray, fy: np.ndarray, cos: np.ndarray, sin: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+    prox2: np.float32, tol: np.float32,
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sides of one scene's (rows x cols) block, time-major.
+
+    :param fx: [T, A] float32 future x (NaN where unobserved). :param fy: [T, A] future y.
+    :param cos: [A] float32 cos of the present heading. :param sin: [A] its sine.
+    :param rows: [R] agents i (movers). :param cols: [C] agents j (observed).
+    :param prox2: squared proximity bound. :param tol: touch dead band.
+    :return: left, right, active [T, R, C] bool: j strictly left / right of i at an active step.
+    """
+    xr, yr = fx[:, rows], fy[:, rows]  # [T, R]
+    xc, yc = fx[:, cols], fy[:, cols]  # [T, C]
+    # the diagonal needs no mask: an agent's lateral offset from itself is exactly 0, a touch
+    dx = np.subtract(xc[:, None, :], xr[:, :, None])  # [T, R(i), C(j)]  x_j - x_i
+    dy = np.subtract(yc[:, None, :], yr[:, :, None])
+    lateral = np.multiply(dy, cos[rows][None, :, None])  # y_j - y_i in i's present frame
+    lateral -= np.multiply(dx, sin[rows][None, :, None])
+    np.multiply(dx, dx, out=dx)
+    np.multiply(dy, dy, out=dy)
+    np.add(dx, dy, out=dx)  # squared pair distance
+    # a step is active when both samples are observed (NaN compares False) and near; an inactive
+    # step is on neither side
+    active = dx <= prox2
+    left = lateral > tol
+    left &= active
+    right = lateral < -tol
+    right &= active
+    return left, right, active
+
+
+def _any_over_time(flags: np.ndarray) -> np.ndarray:
+    """:param flags: [T, R, C] bool. :return: [R, C] bool, any over T.
+
+    A bitwise OR of the bool bytes (each 0 or 1) is their logical OR, and numpy reduces uint8
+    planes faster than bool ones."""
+    return np.bitwise_or.reduce(flags.view(np.uint8), axis=0).view(bool)
+
+
 def braid_labels(
     futures: np.ndarray,
     valid: np.ndarray,
@@ -140,40 +180,40 @@ def braid_labels(
     if b == 0 or t < 2 or a < 2:
         return out
     fx, fy, valid, cos, sin, moving = _prepare_numpy(futures, valid, poses, min_travel)
-    prox2 = np.float32(proximity * proximity)
-    tol = np.float32(touch_tolerance)
     observed = valid.any(-1)  # [B, A]
+    # time-major per scene [B, T, A]: the reductions over time then combine whole [R, C] planes,
+    # which numpy does far faster than reducing a short last axis
+    fx_t, fy_t = np.ascontiguousarray(fx.transpose(0, 2, 1)), np.ascontiguousarray(fy.transpose(0, 2, 1))
+
+    prox2, tol = np.float32(proximity * proximity), np.float32(touch_tolerance)
+    # pairs the one-step flip test cannot decide, all scenes': (scene, i, j) and left / right /
+    # active [U, T] each
+    where_u, left_u, right_u, active_u = [], [], [], []
     for k in range(b):
         # only rows of movers and columns of observed agents can hold a 1: work on that block
         rows = np.nonzero(moving[k] & observed[k])[0]  # [R]
         cols = np.nonzero(observed[k])[0]  # [C]
         if len(rows) == 0 or len(cols) < 2:
             continue
-        xr, yr = fx[k, rows], fy[k, rows]  # [R, T]
-        xc, yc = fx[k, cols], fy[k, cols]  # [C, T]
-        # the diagonal needs no mask: an agent's lateral offset from itself is exactly 0, a touch
-        dx = np.subtract(xc[None, :, :], xr[:, None, :])  # [R(i), C(j), T]  x_j - x_i
-        dy = np.subtract(yc[None, :, :], yr[:, None, :])
-        lateral = np.multiply(dy, cos[k, rows][:, None, None])  # y_j - y_i in i's present frame
-        lateral -= np.multiply(dx, sin[k, rows][:, None, None])
-        np.multiply(dx, dx, out=dx)
-        np.multiply(dy, dy, out=dy)
-        np.add(dx, dy, out=dx)  # squared pair distance
-        # a step is active when both samples are observed (NaN compares False) and near; inactive
-        # steps get a NaN lateral offset, so they are on neither side
-        lateral = np.where(dx <= prox2, lateral, np.float32(np.nan))
-        left = lateral > tol
-        right = lateral < -tol
-        flip = left[:, :, :-1] & right[:, :, 1:]
-        flip |= right[:, :, :-1] & left[:, :, 1:]
-        crossed = flip.any(-1)  # [R, C]
-        # both sides seen but no one-step flip: a passage through the touch band, or sides in
-        # different runs; decide those few pairs exactly
-        undecided = ~crossed & left.any(-1) & right.any(-1)
-        if undecided.any():
-            active = ~np.isnan(lateral[undecided])
-            crossed[undecided] = _runs_with_both_sides_numpy(left[undecided], right[undecided], active)
+        left, right, active = _block_sides(fx_t[k], fy_t[k], cos[k], sin[k], rows, cols, prox2, tol)
+        flip = left[:-1] & right[1:]
+        flip |= right[:-1] & left[1:]
+        crossed = _any_over_time(flip)  # [R, C]
         out[k, rows[:, None], cols[None, :]] = crossed
+        # both sides seen but no one-step flip: a passage through the touch band, or sides in
+        # different runs; those few pairs are decided exactly, after the loop
+        undecided = ~crossed & _any_over_time(left) & _any_over_time(right)
+        if undecided.any():
+            r, c = np.nonzero(undecided)  # row-major, as boolean indexing orders them
+            where_u.append((np.full(len(r), k), rows[r], cols[c]))
+            left_u.append(left[:, undecided].T)
+            right_u.append(right[:, undecided].T)
+            active_u.append(active[:, undecided].T)
+    if where_u:
+        scene_u, i_u, j_u = (np.concatenate(parts) for parts in zip(*where_u))
+        out[scene_u, i_u, j_u] = _runs_with_both_sides_numpy(
+            np.concatenate(left_u), np.concatenate(right_u), np.concatenate(active_u)
+        )
     return out
 
 

@@ -12,6 +12,9 @@ machine's load; each is reported as wall time and as the main thread's CPU time.
 ``planner_compute_floor_ms_batch1`` divides the planner forward's FLOP by the machine's matmul
 rate on the network's largest batch-1 product (``matmul_gflops``, same threads, same run): a
 lower bound on that forward's latency here, whatever the implementation.
+``planner_product_kernels_ms_batch1`` is the time the planner forward spends inside its matrix
+product and attention kernels at their real shapes (profiler self time): small products run far
+below the best rate, so this is the tighter floor for any implementation built on these kernels.
 """
 
 from __future__ import annotations
@@ -182,6 +185,36 @@ def forward_gflop(model: BeTopNet, batch: Dict[str, torch.Tensor], **forward_kwa
     return counter.get_total_flops() / 1e9
 
 
+# The kernels that do the network's products: matrix multiplies and fused attention.
+PRODUCT_KERNELS = (
+    "aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm",
+    "aten::_scaled_dot_product_flash_attention_for_cpu", "aten::_scaled_dot_product_attention_math",
+)
+
+
+def product_kernel_ms(model: BeTopNet, batch: Dict[str, torch.Tensor], runs: int, **forward_kwargs: object) -> float:
+    """Time the forward spends inside its matrix-product and attention kernels, at their real
+    shapes (torch.profiler self time, mean per forward): what the forward costs on this machine
+    even with every other op and all Python overhead removed.
+
+    :param model: eval-mode network.
+    :param batch: one batch.
+    :param runs: profiled forwards.
+    :param forward_kwargs: passed to the forward.
+    :return: ms per forward.
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    with torch.inference_mode():
+        for _ in range(3):
+            model(batch, **forward_kwargs)
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(runs):
+                model(batch, **forward_kwargs)
+    total_us = sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in PRODUCT_KERNELS)
+    return total_us / 1e3 / runs
+
+
 def matmul_gflops(rows: int, d_model: int, ffn_dim: int, runs: int) -> float:
     """The machine's matmul rate on the model's largest batch-1 product (the encoder's FFN input
     layer over every token), with the threads set: a best case for any layer of the network.
@@ -230,7 +263,8 @@ def main() -> None:
                                                    "num_modes", "num_branches", "topo_top_k")},
         "parameters": parameter_counts(model),
         "forward_ms": {}, "forward_gflop": {}, "planner_forward_ms_batch1": {}, "planner_forward_gflop_batch1": {},
-        "matmul_gflops": {}, "planner_compute_floor_ms_batch1": {}, "components_ms_batch1": {}, "train_step_ms": {},
+        "matmul_gflops": {}, "planner_compute_floor_ms_batch1": {}, "planner_product_kernels_ms_batch1": {},
+        "components_ms_batch1": {}, "train_step_ms": {},
     }
     if hasattr(os, "getloadavg"):
         report["load_average_1min_before"] = round(os.getloadavg()[0], 2)
@@ -269,6 +303,11 @@ def main() -> None:
         report["planner_forward_gflop_batch1"][f"P={p}"] = {k: round(v, 3) for k, v in gflop.items()}
         report["matmul_gflops"][f"P={p}"] = round(rate, 1)
         report["planner_compute_floor_ms_batch1"][f"P={p}"] = {k: round(1e3 * v / rate, 1) for k, v in gflop.items()}
+        # A second floor, at the real shapes: the products' kernels alone, as this machine runs them.
+        kernels = {"all": product_kernel_ms(model, batch, args.runs, all_layers=False)}
+        for k in args.decoded_agents:
+            kernels[f"k={k}"] = product_kernel_ms(model, batch, args.runs, all_layers=False, num_decoded_agents=k)
+        report["planner_product_kernels_ms_batch1"][f"P={p}"] = {k: round(v, 1) for k, v in kernels.items()}
         report["components_ms_batch1"][f"P={p}"] = component_times(model, batch, args.runs)
         for k in args.decoded_agents:
             report["components_ms_batch1"][f"P={p},k={k}"] = component_times(

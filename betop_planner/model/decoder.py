@@ -224,14 +224,16 @@ class TopoAttention(nn.Module):
         :param relation: [B, Aq, A, D] Q_R^l.
         :param topo_logits: [B, Aq, M, A] e^l.
         :param agent_valid: [B, A] bool.
-        :return: (context [B, Aq, M, D], attended agent indices [B, Aq, M, K])."""
+        :return: (context [B, Aq, M, D], attended agent indices [B, Aq, M, K], in no particular
+            order)."""
         b, aq, m, d = queries.shape
         a = agent_tokens.shape[1]
         h, dh = self.num_heads, d // self.num_heads
         k = min(self.top_k, a)
         neg = torch.finfo(topo_logits.dtype).min
         ranked = topo_logits.detach().masked_fill(~agent_valid[:, None, None, :], neg)
-        index = ranked.topk(k, dim=-1).indices  # [B, Aq, M, K]
+        # unsorted: only the set matters, and sorting 32 of 33 costs as much as the attention
+        index = ranked.topk(k, dim=-1, sorted=False).indices  # [B, Aq, M, K]
         selected = torch.zeros_like(ranked, dtype=torch.bool).scatter_(-1, index, True)
         selected = selected & agent_valid[:, None, None, :]  # [B, Aq(n), M, A(j)]
 

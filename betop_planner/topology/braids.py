@@ -78,20 +78,28 @@ def _prepare_numpy(
     fx, fy = futures[..., 0], futures[..., 1]  # [B, A, T]
     valid = valid & np.isfinite(fx) & np.isfinite(fy)
     heading = np.where(np.isfinite(poses[..., 2]), poses[..., 2], 0.0)  # [B, A]
-    ex = np.where(valid, fx - poses[:, :, None, 0], 0.0)
-    ey = np.where(valid, fy - poses[:, :, None, 1], 0.0)
-    disp2 = np.where(valid, ex * ex + ey * ey, -1.0)  # NaN present pose: comparison is False
+    invalid = ~valid
+    # in place: every [B, A, T] float64 temporary is ~0.7 MB that the allocator may map afresh
+    disp2 = fx - poses[:, :, None, 0]
+    disp2 *= disp2
+    ey = fy - poses[:, :, None, 1]
+    ey *= ey
+    disp2 += ey
+    np.copyto(disp2, -1.0, where=invalid)  # a NaN present pose stays NaN: its comparison is False
     moving = disp2.max(-1, initial=-1.0) > min_travel * min_travel  # [B, A]
     # float32 is exact enough once coordinates are relative to a point of the scene: its first
     # valid future sample (a plain copy, so numpy and torch subtract the very same numbers)
+    t = fx.shape[-1]
     first = np.argmax(valid.reshape(len(valid), -1), axis=-1)  # [B] first True (0 if none)
     batch = np.arange(len(fx))
-    ref_x = np.nan_to_num(fx.reshape(len(fx), -1)[batch, first], nan=0.0, posinf=0.0, neginf=0.0)  # [B]
-    ref_y = np.nan_to_num(fy.reshape(len(fy), -1)[batch, first], nan=0.0, posinf=0.0, neginf=0.0)
+    ref_x = np.nan_to_num(fx[batch, first // t, first % t], nan=0.0, posinf=0.0, neginf=0.0)  # [B]
+    ref_y = np.nan_to_num(fy[batch, first // t, first % t], nan=0.0, posinf=0.0, neginf=0.0)
     # unobserved samples become NaN: every comparison with them is False, so they can never be
     # near, left or right, and no separate validity mask has to be applied to the pair arrays
-    rx = np.where(valid, fx - ref_x[:, None, None], np.nan).astype(np.float32)
-    ry = np.where(valid, fy - ref_y[:, None, None], np.nan).astype(np.float32)
+    rx = (fx - ref_x[:, None, None]).astype(np.float32)
+    np.copyto(rx, np.float32(np.nan), where=invalid)
+    ry = (fy - ref_y[:, None, None]).astype(np.float32)
+    np.copyto(ry, np.float32(np.nan), where=invalid)
     cos = np.cos(heading).astype(np.float32)
     sin = np.sin(heading).astype(np.float32)
     return rx, ry, valid, cos, sin, moving
@@ -113,34 +121,44 @@ def _runs_with_both_sides_numpy(left: np.ndarray, right: np.ndarray, active: np.
 
 def _block_sides(
     fx: np.ndarray, fy: np.ndarray, cos: np.ndarray, sin: np.ndarray, rows: np.ndarray, cols: np.ndarray,
-    prox2: np.float32, tol: np.float32,
-) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sides of one scene's (rows x cols) block, time-major.
+    prox2: np.float32, tol: np.float32, scratch: Tuple[np.ndarray, ...],
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sides of one scene's (rows x cols) block, time-major, and their one-step flips.
 
     :param fx: [T, A] float32 future x (NaN where unobserved). :param fy: [T, A] future y.
     :param cos: [A] float32 cos of the present heading. :param sin: [A] its sine.
     :param rows: [R] agents i (movers). :param cols: [C] agents j (observed).
     :param prox2: squared proximity bound. :param tol: touch dead band.
-    :return: left, right, active [T, R, C] bool: j strictly left / right of i at an active step.
+    :param scratch: four flat float32 and five flat bool arrays of >= T x R x C elements, reused
+        block after block (fresh ~350 kB arrays per operation go to and from the OS whenever the
+        allocator maps such sizes, which costs more than the arithmetic); the results live in them.
+    :return: left, right, active [T, R, C] bool (j strictly left / right of i at an active step)
+        and flip [T-1, R, C] bool (the sides swap from one step to the next).
     """
+    shape = (fx.shape[0], len(rows), len(cols))
+    n = shape[0] * shape[1] * shape[2]
+    dx, dy, lateral, tmp, active, left, right, flip, flip2 = (buf[:n].reshape(shape) for buf in scratch)
     xr, yr = fx[:, rows], fy[:, rows]  # [T, R]
     xc, yc = fx[:, cols], fy[:, cols]  # [T, C]
     # the diagonal needs no mask: an agent's lateral offset from itself is exactly 0, a touch
-    dx = np.subtract(xc[:, None, :], xr[:, :, None])  # [T, R(i), C(j)]  x_j - x_i
-    dy = np.subtract(yc[:, None, :], yr[:, :, None])
-    lateral = np.multiply(dy, cos[rows][None, :, None])  # y_j - y_i in i's present frame
-    lateral -= np.multiply(dx, sin[rows][None, :, None])
+    np.subtract(xc[:, None, :], xr[:, :, None], out=dx)  # [T, R(i), C(j)]  x_j - x_i
+    np.subtract(yc[:, None, :], yr[:, :, None], out=dy)
+    np.multiply(dy, cos[rows][None, :, None], out=lateral)  # y_j - y_i in i's present frame
+    lateral -= np.multiply(dx, sin[rows][None, :, None], out=tmp)
     np.multiply(dx, dx, out=dx)
     np.multiply(dy, dy, out=dy)
     np.add(dx, dy, out=dx)  # squared pair distance
     # a step is active when both samples are observed (NaN compares False) and near; an inactive
     # step is on neither side
-    active = dx <= prox2
-    left = lateral > tol
+    np.less_equal(dx, prox2, out=active)
+    np.greater(lateral, tol, out=left)
     left &= active
-    right = lateral < -tol
+    np.less(lateral, -tol, out=right)
     right &= active
-    return left, right, active
+    flip, flip2 = flip[:-1], flip2[:-1]
+    np.logical_and(left[:-1], right[1:], out=flip)
+    flip |= np.logical_and(right[:-1], left[1:], out=flip2)
+    return left, right, active, flip
 
 
 def _any_over_time(flags: np.ndarray) -> np.ndarray:
@@ -189,15 +207,15 @@ def braid_labels(
     # pairs the one-step flip test cannot decide, all scenes': (scene, i, j) and left / right /
     # active [U, T] each
     where_u, left_u, right_u, active_u = [], [], [], []
+    size = t * a * a
+    scratch = tuple(np.empty(size, dtype=np.float32) for _ in range(4)) + tuple(np.empty(size, dtype=bool) for _ in range(5))
     for k in range(b):
         # only rows of movers and columns of observed agents can hold a 1: work on that block
         rows = np.nonzero(moving[k] & observed[k])[0]  # [R]
         cols = np.nonzero(observed[k])[0]  # [C]
         if len(rows) == 0 or len(cols) < 2:
             continue
-        left, right, active = _block_sides(fx_t[k], fy_t[k], cos[k], sin[k], rows, cols, prox2, tol)
-        flip = left[:-1] & right[1:]
-        flip |= right[:-1] & left[1:]
+        left, right, active, flip = _block_sides(fx_t[k], fy_t[k], cos[k], sin[k], rows, cols, prox2, tol, scratch)
         crossed = _any_over_time(flip)  # [R, C]
         out[k, rows[:, None], cols[None, :]] = crossed
         # both sides seen but no one-step flip: a passage through the touch band, or sides in

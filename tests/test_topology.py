@@ -200,6 +200,24 @@ def test_numpy_and_torch_agree_on_random_batches():
         assert 0 < e_np.mean() < 0.5
 
 
+def test_a_scene_labels_do_not_depend_on_its_batch():
+    """Blocks of different sizes share scratch memory and the undecided pairs of all scenes are
+    decided together: each scene must still get exactly its own labels."""
+    rng = np.random.default_rng(7)
+    fut, valid, poses = _random_scenes(rng, b=5, a=12, t=40)
+    valid &= rng.random(valid.shape) > 0.15  # gaps: undecided pairs in several scenes
+    valid[1, :3] = False  # a smaller block (movers only) after a full one
+    valid[1, 9:] = False
+    valid[2] = False  # an empty scene
+    valid[3, 2:] = False  # two agents only
+    batch = braid_labels(fut, valid, poses)
+    for k in range(len(fut)):
+        alone = braid_labels(fut[k : k + 1], valid[k : k + 1], poses[k : k + 1])[0]
+        np.testing.assert_array_equal(batch[k], alone)
+    np.testing.assert_array_equal(batch, _reference_braids(fut, valid, poses))
+    assert batch[0].any() and batch[1].any() and not batch[2].any()
+
+
 @pytest.mark.parametrize(
     "theta, shift", [(1.1, (300.0, -50.0)), (-2.9, (-1e4, 2e4)), (np.pi / 2, (0.0, 0.0)), (0.4, (6e5, 4.2e6))]
 )

@@ -64,26 +64,31 @@ def time_point_of_index(k: int) -> TimePoint:
 
 
 # ----------------------------------------------------------------------------------------- ego
+def _ego_row(ego: EgoState) -> List[float]:
+    """:param ego: nuPlan ego state. :return: its core ego row as a list (EgoIndex order)."""
+    pose = ego.rear_axle
+    dyn = ego.dynamic_car_state
+    vel, acc = dyn.rear_axle_velocity_2d, dyn.rear_axle_acceleration_2d
+    row = [0.0] * int(EgoIndex.SIZE)
+    row[EgoIndex.X], row[EgoIndex.Y], row[EgoIndex.HEADING] = pose.x, pose.y, pose.heading
+    row[EgoIndex.VX], row[EgoIndex.VY] = vel.x, vel.y
+    row[EgoIndex.AX], row[EgoIndex.AY] = acc.x, acc.y
+    row[EgoIndex.STEERING] = ego.tire_steering_angle
+    row[EgoIndex.STEERING_RATE] = dyn.tire_steering_rate
+    return row
+
+
 def ego_state_to_array(ego: EgoState) -> np.ndarray:
     """:param ego: nuPlan ego state. :return: [EgoIndex.SIZE] core ego row."""
-    out = np.zeros(int(EgoIndex.SIZE))
-    pose = ego.rear_axle
-    vel = ego.dynamic_car_state.rear_axle_velocity_2d
-    acc = ego.dynamic_car_state.rear_axle_acceleration_2d
-    out[[EgoIndex.X, EgoIndex.Y, EgoIndex.HEADING]] = (pose.x, pose.y, pose.heading)
-    out[[EgoIndex.VX, EgoIndex.VY]] = (vel.x, vel.y)
-    out[[EgoIndex.AX, EgoIndex.AY]] = (acc.x, acc.y)
-    out[EgoIndex.STEERING] = ego.tire_steering_angle
-    out[EgoIndex.STEERING_RATE] = ego.dynamic_car_state.tire_steering_rate
-    return out
+    return np.array(_ego_row(ego), dtype=np.float64)
 
 
 def ego_states_to_array(egos: Iterable[EgoState]) -> np.ndarray:
     """:param egos: ego states, oldest first. :return: [T, EgoIndex.SIZE]."""
-    rows = [ego_state_to_array(e) for e in egos]
+    rows = [_ego_row(e) for e in egos]
     if not rows:
         raise ConversionError("no ego states to convert")
-    return np.stack(rows)
+    return np.array(rows, dtype=np.float64)
 
 
 def ego_array_to_state(
@@ -94,15 +99,21 @@ def ego_array_to_state(
     row = np.asarray(row, dtype=np.float64)
     if row.shape != (int(EgoIndex.SIZE),) or not np.isfinite(row).all():
         raise ConversionError(f"ego row must be finite [{int(EgoIndex.SIZE)}], got shape {row.shape}")
+    return _ego_state(row.tolist(), time_point, vehicle or get_pacifica_parameters())
+
+
+def _ego_state(row: List[float], time_point: TimePoint, vehicle: VehicleParameters) -> EgoState:
+    """:param row: a checked core ego row as Python floats. :param time_point: its time.
+    :param vehicle: geometry. :return: nuPlan ego state at the rear axle."""
     return EgoState.build_from_rear_axle(
         rear_axle_pose=StateSE2(row[EgoIndex.X], row[EgoIndex.Y], row[EgoIndex.HEADING]),
         rear_axle_velocity_2d=StateVector2D(row[EgoIndex.VX], row[EgoIndex.VY]),
         rear_axle_acceleration_2d=StateVector2D(row[EgoIndex.AX], row[EgoIndex.AY]),
-        tire_steering_angle=float(row[EgoIndex.STEERING]),
+        tire_steering_angle=row[EgoIndex.STEERING],
         time_point=time_point,
-        vehicle_parameters=vehicle or get_pacifica_parameters(),
+        vehicle_parameters=vehicle,
         is_in_auto_mode=True,
-        tire_steering_rate=float(row[EgoIndex.STEERING_RATE]),
+        tire_steering_rate=row[EgoIndex.STEERING_RATE],
     )
 
 
@@ -244,9 +255,13 @@ def trajectory_to_interpolated(
     :return: the trajectory.
     """
     trajectory.validate(min_horizon_s=0.0)
+    rows = np.asarray(trajectory.states, dtype=np.float64)
+    if rows.ndim != 2 or rows.shape[1] != int(EgoIndex.SIZE) or not np.isfinite(rows).all():
+        raise ConversionError(f"trajectory states must be finite [T, {int(EgoIndex.SIZE)}], got shape {rows.shape}")
+    # checked once for the whole array, read as Python floats: a planner step builds 81 states
     step_us = int(round(trajectory.dt * US_PER_S))
-    states = [
-        ego_array_to_state(row, TimePoint(start_time_point.time_us + j * step_us), vehicle)
-        for j, row in enumerate(trajectory.states)
-    ]
-    return InterpolatedTrajectory(states)
+    vehicle = vehicle or get_pacifica_parameters()
+    start_us = start_time_point.time_us
+    return InterpolatedTrajectory(
+        [_ego_state(row, TimePoint(start_us + j * step_us), vehicle) for j, row in enumerate(rows.tolist())]
+    )

@@ -161,15 +161,15 @@ class CorePlannerAdapter(AbstractPlanner):
         """nuPlan planner input -> core scene; (re)initialises the core planner when the map region changes."""
         assert self._init is not None
         history = current_input.history
-        ego = ego_states_to_array(history.ego_states)  # [H+1, 9]
+        ego = ego_states_to_array([history.current_state[0]])[0]  # [EgoIndex.SIZE] the present state
         route = tuple(self._init.route_roadblock_ids)
-        if self._region is None or not self._region.covers(ego[-1, :2], REGION_MARGIN):
-            self._region = self._maps.region(self._init.map_api, ego[-1, :2], route)
+        if self._region is None or not self._region.covers(ego[:2], REGION_MARGIN):
+            self._region = self._maps.region(self._init.map_api, ego[:2], route)
             goal = self._init.mission_goal
             self._core.initialize(core.PlannerInitialization(
                 map=self._region.road_map,
                 route_roadblock_ids=route,
-                mission_goal=np.array([goal.x, goal.y, goal.heading]) if goal is not None else ego[-1, :3].copy(),
+                mission_goal=np.array([goal.x, goal.y, goal.heading]) if goal is not None else ego[:3].copy(),
                 scenario_id=self.name(),
             ))
         return scene_from_nuplan(

@@ -343,6 +343,34 @@ def test_synthetic_scenario_interface(logs) -> None:
     assert again.token == scenario.token and again.get_route_roadblock_ids() == scenario.get_route_roadblock_ids()
 
 
+def test_frame_cache_converts_each_frame_once_and_changes_nothing(logs, monkeypatch) -> None:
+    """A planner's history window shifts by one frame per step: with the cache each step converts
+    only the new frame, and the tracks equal the uncached conversion."""
+    from betop_planner.nuplan import conversions
+    from betop_planner.nuplan.conversions import FrameCache, observations_to_tracks
+
+    scenario = SyntheticScenario(logs[("cut_in", 10000)])
+    frames = [scenario.get_tracked_objects_at_iteration(k) for k in range(30)]
+    calls = []
+    convert = conversions._frame_rows
+    monkeypatch.setattr(conversions, "_frame_rows", lambda obs, t: calls.append(t) or convert(obs, t))
+    cache = FrameCache(capacity=24)
+    for start in range(8):
+        window = frames[start : start + 21]
+        before = len(calls)
+        cached = observations_to_tracks(window, cache)
+        assert len(calls) - before == (21 if start == 0 else 1)
+        plain = observations_to_tracks(window)
+        assert list(cached.ids) == list(plain.ids) and cached.states.shape[0] > 1
+        for field in ("types", "sizes", "states", "valid"):
+            np.testing.assert_array_equal(getattr(cached, field), getattr(plain, field))
+    # a new frame object is converted even when an old one had the same position in the window
+    fresh = [scenario.get_tracked_objects_at_iteration(k) for k in range(7, 28)]
+    before = len(calls)
+    observations_to_tracks(fresh, cache)
+    assert len(calls) - before == 21
+
+
 def test_static_objects_and_types_survive_conversion() -> None:
     """Static obstacles become nuPlan StaticObjects and come back as STATIC; boxes keep their size."""
     from betop_planner.common.state import AgentType

@@ -9,7 +9,8 @@ Conventions (both sides agree, so the conversions are exact up to float rounding
 
 from __future__ import annotations
 
-from typing import Dict, Iterable, List, Optional, Sequence
+from collections import OrderedDict
+from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -143,10 +144,62 @@ def tracks_to_tracked_objects(tracks: AgentTracks, step: int, time_point: TimePo
     return TrackedObjects(objects)
 
 
-def observations_to_tracks(observations: Sequence[DetectionsTracks]) -> AgentTracks:
+#: one kept object of a frame: token, core type, length, width, x, y, heading, vx, vy
+FrameRow = Tuple[str, int, float, float, float, float, float, float, float]
+
+
+def _frame_rows(obs: DetectionsTracks, t: int) -> List[FrameRow]:
+    """:param obs: one step's detections. :param t: its position in the history (for errors).
+    :return: its agents (ego and unknown types dropped) as plain rows."""
+    if not isinstance(obs, DetectionsTracks):
+        raise ConversionError(f"observation {t} is {type(obs).__name__}, expected DetectionsTracks")
+    rows = []
+    for obj in obs.tracked_objects.tracked_objects:
+        core_type = NUPLAN_TO_CORE_TYPE.get(obj.tracked_object_type)
+        if core_type is None:
+            continue  # ego and unknown types are not agents
+        box, c = obj.box, obj.center
+        vel = obj.velocity if isinstance(obj, Agent) else None
+        rows.append((
+            obj.track_token, core_type, box.length, box.width, c.x, c.y, c.heading,
+            vel.x if vel is not None else 0.0, vel.y if vel is not None else 0.0,
+        ))
+    return rows
+
+
+class FrameCache:
+    """Converted rows of recent observation frames: a planner's history buffer shifts by one frame
+    per step, so each frame is converted once instead of once per step it stays in the buffer.
+
+    Frames are matched by identity (the cache holds them, so an id is never reused while cached).
+
+    :param capacity: frames kept (oldest evicted first).
+    """
+
+    def __init__(self, capacity: int = 64) -> None:
+        self._capacity = capacity
+        self._frames: "OrderedDict[int, Tuple[DetectionsTracks, List[FrameRow]]]" = OrderedDict()
+
+    def rows(self, obs: DetectionsTracks, t: int) -> List[FrameRow]:
+        """:param obs: one step's detections. :param t: its position in the history.
+        :return: its rows (see :func:`observations_to_tracks`)."""
+        hit = self._frames.get(id(obs))
+        if hit is not None and hit[0] is obs:
+            return hit[1]
+        rows = _frame_rows(obs, t)
+        self._frames[id(obs)] = (obs, rows)
+        if len(self._frames) > self._capacity:
+            self._frames.popitem(last=False)
+        return rows
+
+
+def observations_to_tracks(
+    observations: Sequence[DetectionsTracks], cache: Optional[FrameCache] = None
+) -> AgentTracks:
     """Tracks over a history buffer, keyed by track token, in order of first appearance.
 
     :param observations: one DetectionsTracks per step, oldest first.
+    :param cache: converted frames to reuse (a planner's, across its steps), or None.
     :return: tracks over len(observations) steps; an agent's size is its latest box.
     """
     num_steps = len(observations)
@@ -155,21 +208,15 @@ def observations_to_tracks(observations: Sequence[DetectionsTracks]) -> AgentTra
     sizes: List[List[float]] = []
     entries: List[tuple] = []
     for t, obs in enumerate(observations):
-        if not isinstance(obs, DetectionsTracks):
-            raise ConversionError(f"observation {t} is {type(obs).__name__}, expected DetectionsTracks")
-        for obj in obs.tracked_objects.tracked_objects:
-            if obj.tracked_object_type not in NUPLAN_TO_CORE_TYPE:
-                continue  # ego and unknown types are not agents
-            token = obj.track_token
-            if token not in index:
-                index[token] = len(index)
-                types.append(NUPLAN_TO_CORE_TYPE[obj.tracked_object_type])
+        rows = cache.rows(obs, t) if cache is not None else _frame_rows(obs, t)
+        for token, core_type, length, width, x, y, heading, vx, vy in rows:
+            n = index.get(token)
+            if n is None:
+                n = index[token] = len(index)
+                types.append(core_type)
                 sizes.append([0.0, 0.0])
-            n = index[token]
-            sizes[n] = [obj.box.length, obj.box.width]
-            vel = obj.velocity if isinstance(obj, Agent) else None
-            c = obj.center
-            entries.append((n, t, c.x, c.y, c.heading, vel.x if vel is not None else 0.0, vel.y if vel is not None else 0.0))
+            sizes[n] = [length, width]
+            entries.append((n, t, x, y, heading, vx, vy))
     if not index:
         return AgentTracks.empty(num_steps)
     states = np.zeros((len(index), num_steps, int(AgentIndex.SIZE)))  # [N, T, 5]
@@ -211,6 +258,7 @@ def scene_from_nuplan(
     scenario_id: str,
     iteration: int,
     time_s: float,
+    frame_cache: Optional[FrameCache] = None,
 ) -> Scene:
     """A core scene from nuPlan objects: the one conversion planners, feature builders and scenario
     sources share.
@@ -224,6 +272,7 @@ def scene_from_nuplan(
     :param scenario_id: id recorded in the scene.
     :param iteration: nuPlan iteration index.
     :param time_s: [s] time since iteration 0.
+    :param frame_cache: converted observation frames to reuse across calls (see :class:`FrameCache`).
     :return: the scene.
     :raises ConversionError: the history's ego states and observations differ in number.
     """
@@ -239,7 +288,7 @@ def scene_from_nuplan(
         route_roadblock_ids=tuple(str(r) for r in route_roadblock_ids),
         mission_goal=goal,
         ego_history=ego,
-        agents=observations_to_tracks(list(observations)),
+        agents=observations_to_tracks(list(observations), frame_cache),
         traffic_lights=traffic_lights_to_dict(traffic_light_data),
     )
 

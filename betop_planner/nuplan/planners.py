@@ -16,6 +16,7 @@ import numpy as np
 
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS
 from betop_planner.nuplan.conversions import (
+    FrameCache,
     ego_states_to_array,
     scene_from_nuplan,
     trajectory_to_interpolated,
@@ -75,6 +76,7 @@ class CorePlannerAdapter(AbstractPlanner):
         self._maps = RoadMapCache(radius=map_radius)
         self._init: Optional[PlannerInitialization] = None
         self._region = None
+        self._frames = FrameCache()
         self._conversion_s: List[float] = []
         self._core_s: List[float] = []
         self._failures: List[str] = []
@@ -93,6 +95,7 @@ class CorePlannerAdapter(AbstractPlanner):
         position tells which map region to convert."""
         self._init = initialization
         self._region = None
+        self._frames = FrameCache()
         self._conversion_s, self._core_s, self._failures = [], [], []
 
     def compute_planner_trajectory(self, current_input: PlannerInput) -> AbstractTrajectory:
@@ -175,7 +178,7 @@ class CorePlannerAdapter(AbstractPlanner):
         return scene_from_nuplan(
             history.ego_states, list(history.observations), current_input.traffic_light_data or [], route,
             self._init.mission_goal, self._region.road_map, self.name(), int(current_input.iteration.index),
-            float(current_input.iteration.index * DT),
+            float(current_input.iteration.index * DT), self._frames,
         )
 
 

@@ -208,7 +208,9 @@ def braid_labels(
     # active [U, T] each
     where_u, left_u, right_u, active_u = [], [], [], []
     size = t * a * a
-    scratch = tuple(np.empty(size, dtype=np.float32) for _ in range(4)) + tuple(np.empty(size, dtype=bool) for _ in range(5))
+    scratch = tuple(np.empty(size, dtype=np.float32) for _ in range(4)) + tuple(
+        np.empty(size, dtype=bool) for _ in range(5)
+    )
     for k in range(b):
         # only rows of movers and columns of observed agents can hold a 1: work on that block
         rows = np.nonzero(moving[k] & observed[k])[0]  # [R]

@@ -9,6 +9,10 @@ Definitions (over K modes, T steps, positions only):
   minFDE = min_k FDE_k, defined where the target is valid at t_f.
 - top-1 variants (``ego_top1_ADE`` ..., ``agent_top1_ADE`` ...) score only the plan / mode with
   the highest score (what a planner or a motion model that keeps one mode uses).
+- ``ego_top1_trunk_minADE`` / ``_minFDE`` / ``_miss_rate``: the best of the M_J plans that share
+  the top-ranked trunk (trunk score = logsumexp of its plans' scores: log p(m) when the scores
+  are plan log-probabilities). Between ``ego_minADE`` and ``ego_top1_ADE``, it splits the top-1
+  gap into the trunk choice and the branch choice.
 - miss = minFDE > threshold (2 m by default), defined where minFDE is (a sample is a miss when
   no mode ends within the threshold of the truth at 8 s).
 - mode spread = mean distance of the K modes' positions at one time from their mean, a collapse
@@ -28,6 +32,7 @@ from dataclasses import dataclass
 from typing import Dict, List, Optional
 
 import numpy as np
+from scipy.special import logsumexp
 from scipy.stats import rankdata
 
 MISS_THRESHOLD_M = 2.0  # [m] miss if no mode ends within this of the truth
@@ -129,6 +134,8 @@ class PredictionBatch:
     :param ego_target: [B, T, 2] ego's expert future.
     :param ego_target_mask: [B, T] bool.
     :param ego_plan_scores: [B, K] plan scores (higher = preferred) for top-1 errors, or None.
+    :param ego_num_branches: M_J, plans k = m * M_J + j share trunk m (for the trunk-choice errors
+        with ``ego_plan_scores``), or None.
     :param agent_preds: [B, A, M, T, 2] predictions of the other agents, or None.
     :param agent_target: [B, A, T, 2] their futures, or None.
     :param agent_target_mask: [B, A, T] bool (False for empty slots), or None.
@@ -142,6 +149,7 @@ class PredictionBatch:
     ego_target: np.ndarray
     ego_target_mask: np.ndarray
     ego_plan_scores: Optional[np.ndarray] = None
+    ego_num_branches: Optional[int] = None
     agent_preds: Optional[np.ndarray] = None
     agent_target: Optional[np.ndarray] = None
     agent_target_mask: Optional[np.ndarray] = None
@@ -188,6 +196,8 @@ class MetricAccumulator:
             chosen = plans[np.arange(len(plans)), best][:, None]  # [B, 1, T, 2]
             top1 = trajectory_errors(chosen, batch.ego_target, batch.ego_target_mask, self.fde_step, self.miss_threshold)
             self._add_errors("ego", top1, top1=True)
+            if batch.ego_num_branches is not None:
+                self._add_trunk_choice(plans, np.asarray(batch.ego_plan_scores), int(batch.ego_num_branches), batch)
         if batch.agent_preds is not None:
             b, a, m, t = np.shape(batch.agent_preds)[:4]
             preds = np.asarray(batch.agent_preds).reshape(b * a, m, t, -1)  # one row per agent slot
@@ -209,6 +219,17 @@ class MetricAccumulator:
             mask = np.ones(logits.shape, bool) if batch.topo_mask is None else np.asarray(batch.topo_mask, dtype=bool)
             self._topo_logits.append(logits[mask])
             self._topo_labels.append(labels[mask])
+
+    def _add_trunk_choice(self, plans: np.ndarray, scores: np.ndarray, num_branches: int, batch: PredictionBatch) -> None:
+        b, k = scores.shape
+        if num_branches < 1 or k % num_branches:
+            raise ValueError(f"{k} plans do not split into trunks of ego_num_branches={num_branches}")
+        trunk_scores = logsumexp(scores.reshape(b, k // num_branches, num_branches), axis=-1)  # [B, M]
+        trunk = np.argmax(trunk_scores, axis=-1)  # [B]
+        shape = (b, k // num_branches, num_branches) + plans.shape[2:]
+        branches = plans.reshape(shape)[np.arange(b), trunk]  # [B, M_J, T, 2]
+        err = trajectory_errors(branches, batch.ego_target, batch.ego_target_mask, self.fde_step, self.miss_threshold)
+        self._add_errors("ego_top1_trunk", err)
 
     def compute(self) -> Dict[str, float]:
         """:return: metric name -> mean (NaN where nothing was counted); topo_accuracy / topo_auc if given."""

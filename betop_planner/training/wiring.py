@@ -218,6 +218,7 @@ def betop_extractor(outputs: Dict[str, Any], batch: Dict[str, Tensor]) -> Predic
             ego_target=future[:, EGO_SLOT].cpu().numpy(),
             ego_target_mask=fmask[:, EGO_SLOT].cpu().numpy(),
             ego_plan_scores=outputs["plan_log_probs"].cpu().numpy(),
+            ego_num_branches=int(outputs["branch_logits"].shape[-1]),
             agent_preds=traj[:, 1:].cpu().numpy(),
             agent_target=future[:, 1:].cpu().numpy(),
             agent_target_mask=fmask[:, 1:].cpu().numpy(),

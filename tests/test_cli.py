@@ -87,6 +87,22 @@ def test_history_scene_matches_the_log_in_open_loop():
         assert mine.traffic_lights == logged.traffic_lights
 
 
+@pytest.mark.parametrize("name", ["betop_synthetic_small.pt", "betop_synthetic_small_8ep.pt"])
+def test_packaged_checkpoints_load_and_carry_their_card(name):
+    """Every checkpoint in the package (the shipped one and the candidate) loads strictly into
+    the planner's model and has a model card naming its weights and test metrics."""
+    pytest.importorskip("torch")
+    from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
+    from betop_planner.training.checkpoint import load_checkpoint, model_card_path
+    from betop_planner.training.wiring import betop_model_factory
+
+    path = SHIPPED_CHECKPOINT.parent / name
+    assert path.is_file() and path.stat().st_size <= 25 * 2**20
+    loaded = load_checkpoint(path, betop_model_factory)  # strict; verifies the weights' sha256
+    card = model_card_path(path).read_text()
+    assert loaded.weights_sha256 in card and "ego_minADE (test)" in card and "topo_auc (test)" in card
+
+
 def test_main_job_runs_the_shipped_betop_planner(tmp_path, capsys):
     """`betop simulate` defaults to the BeTop planner with the checkpoint shipped in the package."""
     pytest.importorskip("torch")

@@ -1,8 +1,8 @@
 """Step latency of the BeTop planner (features + BeTopNet + scoring), p50 / p95, with PDM-Closed in the same run.
 
 The model is BeTopNet at the paper's sizes with random weights (the shipped checkpoint is a
-smaller variant; the cost does not depend on the weights). Both planners step over the same logged scenes (open loop
-over the log). The imminent-collision check is off so every step runs the scorer (random
+smaller variant; the cost does not depend on the weights). Both planners step over the same
+logged scenes (open loop over the log). The imminent-collision check is off so every step runs the scorer (random
 predictions would often trigger the brake and skip scoring). Target: BeTop p50 <= 40 ms.
 
 Usage::

@@ -172,6 +172,10 @@ def test_ego_and_trajectory_round_trip(logs) -> None:
     assert interp.end_time.time_us == time_point_of_index(100).time_us
     mid = interp.get_state_at_time(TimePoint(time_point_of_index(30).time_us + 50_000))
     np.testing.assert_allclose([mid.rear_axle.x, mid.rear_axle.y], 0.5 * (ego[30, :2] + ego[31, :2]), atol=1e-6)
+    bad = ego[20:101].copy()
+    bad[7, EgoIndex.VX] = np.nan
+    with pytest.raises(ValueError, match=r"non-finite values at steps \[7\]"):
+        trajectory_to_interpolated(Trajectory(bad, start_time_s=0.0), time_point_of_index(20))
 
 
 def _planner_input(scenario: SyntheticScenario, iteration: int) -> PlannerInput:

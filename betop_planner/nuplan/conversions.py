@@ -303,11 +303,9 @@ def trajectory_to_interpolated(
     :param vehicle: geometry.
     :return: the trajectory.
     """
-    trajectory.validate(min_horizon_s=0.0)
+    trajectory.validate(min_horizon_s=0.0)  # shape and finiteness, for the whole array at once
     rows = np.asarray(trajectory.states, dtype=np.float64)
-    if rows.ndim != 2 or rows.shape[1] != int(EgoIndex.SIZE) or not np.isfinite(rows).all():
-        raise ConversionError(f"trajectory states must be finite [T, {int(EgoIndex.SIZE)}], got shape {rows.shape}")
-    # checked once for the whole array, read as Python floats: a planner step builds 81 states
+    # read as Python floats, the vehicle built once: a planner step builds 81 states
     step_us = int(round(trajectory.dt * US_PER_S))
     vehicle = vehicle or get_pacifica_parameters()
     start_us = start_time_point.time_us

@@ -17,7 +17,7 @@ import numpy as np
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS
 from betop_planner.nuplan.conversions import (
     FrameCache,
-    ego_states_to_array,
+    ego_state_to_array,
     scene_from_nuplan,
     trajectory_to_interpolated,
 )
@@ -125,7 +125,7 @@ class CorePlannerAdapter(AbstractPlanner):
             core_s = time.perf_counter() - tick
         tick = time.perf_counter()
         if plan is None:
-            ego_row = ego_states_to_array([current])[0]
+            ego_row = ego_state_to_array(current)
             plan = emergency_brake_trajectory(ego_row, current_input.iteration.index * DT, NUM_FUTURE_STEPS)
         out = trajectory_to_interpolated(plan, current.time_point)
         self._conversion_s.append(convert_s + time.perf_counter() - tick)
@@ -164,7 +164,7 @@ class CorePlannerAdapter(AbstractPlanner):
         """nuPlan planner input -> core scene; (re)initialises the core planner when the map region changes."""
         assert self._init is not None
         history = current_input.history
-        ego = ego_states_to_array([history.current_state[0]])[0]  # [EgoIndex.SIZE] the present state
+        ego = ego_state_to_array(history.current_state[0])  # [EgoIndex.SIZE] the present state
         route = tuple(self._init.route_roadblock_ids)
         if self._region is None or not self._region.covers(ego[:2], REGION_MARGIN):
             self._region = self._maps.region(self._init.map_api, ego[:2], route)

@@ -192,12 +192,13 @@ class MetricAccumulator:
         ego_step = min(int(round(EGO_SPREAD_TIME_S / DT_S)), plans.shape[2]) - 1
         self._add("ego_spread_3s", mode_spread(plans, ego_step), np.ones(len(plans), dtype=bool))
         if batch.ego_plan_scores is not None:
-            best = np.argmax(np.asarray(batch.ego_plan_scores), axis=-1)  # [B]
+            scores = np.asarray(batch.ego_plan_scores)  # [B, K]
+            best = np.argmax(scores, axis=-1)  # [B]
             chosen = plans[np.arange(len(plans)), best][:, None]  # [B, 1, T, 2]
             top1 = trajectory_errors(chosen, batch.ego_target, batch.ego_target_mask, self.fde_step, self.miss_threshold)
             self._add_errors("ego", top1, top1=True)
             if batch.ego_num_branches is not None:
-                self._add_trunk_choice(plans, np.asarray(batch.ego_plan_scores), int(batch.ego_num_branches), batch)
+                self._add_trunk_choice(plans, scores, int(batch.ego_num_branches), batch)
         if batch.agent_preds is not None:
             b, a, m, t = np.shape(batch.agent_preds)[:4]
             preds = np.asarray(batch.agent_preds).reshape(b * a, m, t, -1)  # one row per agent slot

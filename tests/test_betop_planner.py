@@ -24,6 +24,7 @@ from betop_planner.planners.betop_scoring import (  # noqa: E402
     ScoringError,
     contingency_scores,
     imminent_collision,
+    nearest_agent_distance,
     plan_confidence,
     plan_costs,
 )
@@ -152,6 +153,39 @@ def test_imminent_collision_needs_every_trunk():
     assert not bool(imminent_collision(trunk, agent_xy, torch.tensor([[True, False]]), 10, 1.0)[0])
 
 
+def _alongside_case(lateral: float, steps: int = 30, num_trunks: int = 6):
+    """Every trunk drives east at 10 m/s on y = 0 (heading 0); one car (4.5 m x 1.9 m) drives beside
+    it at the same speed, its centre ``lateral`` metres to the left of the ego's rear axle."""
+    trunk = torch.cat([line(0.0, steps), torch.zeros(steps, 1, dtype=torch.float64)], -1)  # [tb, 3]
+    trunk = trunk[None, None].expand(1, num_trunks, steps, 3)
+    car = torch.cat([line(lateral, 80), torch.zeros(80, 1, dtype=torch.float64)], -1)
+    car[:, 0] += 1.5  # its centre level with the ego's body centre
+    agents = torch.stack([torch.zeros(80, 3, dtype=torch.float64), car])[None, :, None]  # [1, 2, 1, 80, 3]
+    size = torch.tensor([[[5.176, 2.297], [4.5, 1.9]]], dtype=torch.float64)
+    return trunk, agents, torch.tensor([[True, True]]), size
+
+
+def test_safety_net_fires_when_every_trunk_hits_a_body_and_not_on_a_free_road():
+    """2 m between the rear axle and the car's centre is a side-swipe (half widths 1.15 + 0.95): the
+    footprint clearance is 0 and the net fires; the point distance (2 m > 1 m) never saw it."""
+    trunk, agents, valid, size = _alongside_case(lateral=2.0)
+    assert float(nearest_agent_distance(trunk, agents, valid, 10, size)[0, 0]) == 0.0
+    assert bool(imminent_collision(trunk, agents, valid, 10, 0.5, size)[0])
+    assert not bool(imminent_collision(trunk[..., :2], agents[..., :2], valid, 10, 1.0)[0])  # centre distance
+    free = _alongside_case(lateral=10.0)
+    assert not bool(imminent_collision(*free[:3], 10, 0.5, free[3])[0])
+    assert not bool(imminent_collision(trunk, agents, torch.tensor([[True, False]]), 10, 0.5, size)[0])
+
+
+def test_footprint_cost_grows_as_the_bodies_close_in():
+    costs = []
+    for lateral in (10.0, 5.0, 4.0, 3.0, 2.0):
+        trunk, agents, valid, size = _alongside_case(lateral, num_trunks=1)
+        costs.append(float(plan_costs(trunk, agents, valid, 1, radius=3.0, agent_size=size)[0, 0]))
+    assert costs[0] == 0.0  # beyond the 3 m cut-off of clearance
+    assert all(a < b for a, b in zip(costs, costs[1:])) and costs[-1] == pytest.approx(1.0)
+
+
 # ------------------------------------------------------------------------------------------ planner
 def test_planner_returns_valid_world_frame_trajectory(cut_in):
     log, scene = cut_in
@@ -163,7 +197,15 @@ def test_planner_returns_valid_world_frame_trajectory(cut_in):
     np.testing.assert_array_equal(traj.states[0], scene.ego_state)
     step = planner.last_step
     assert step.fallback == "" and 0 <= step.chosen < TINY.num_plans
-    assert step.scores[step.chosen] == step.scores.max()
+    # the scores are the paper's confidence - lambda_m x C, recomputed here from the raw outputs
+    # with the footprint costs, and the chosen plan is their argmax
+    raw = planner.inference.run(scene).raw
+    pose = [0, 1, 5]
+    cost = plan_costs(raw["trunk"][..., pose], raw["agent_traj"][..., pose], raw["agent_valid"], TINY.num_branches,
+                      radius=3.0, agent_size=raw["agent_size"])
+    expected = (raw["plan_log_probs"].exp() - 0.5 * cost)[0].double().numpy()
+    np.testing.assert_allclose(step.scores, expected, rtol=1e-6, atol=1e-9)
+    assert step.chosen == int(np.argmax(expected))
     # states[1:] are the chosen plan's poses taken to the world frame
     plan = planner.inference.run(scene).raw["plan"][0, step.chosen].double().numpy()
     world = to_global_poses(plan[:, [0, 1, 5]], scene.ego_state[[EgoIndex.X, EgoIndex.Y, EgoIndex.HEADING]])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -9,6 +10,7 @@ import torch
 
 from betop_planner.model import BeTopNet, ModelConfig
 from betop_planner.training.losses import (
+    LOSS_BEFORE_0_5,
     LossConfig,
     LossInputError,
     average_displacement,
@@ -27,6 +29,9 @@ SMALL = ModelConfig(
     d_model=32, num_heads=2, ffn_dim=64, num_encoder_layers=1, num_decoder_layers=2,
     map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, dropout=0.0,
 )
+
+
+LEGACY = LOSS_BEFORE_0_5
 
 
 def _traj(xy: torch.Tensor, log_sigma: float = 0.0, rho: float = 0.0) -> torch.Tensor:
@@ -88,11 +93,11 @@ def _toy_layer() -> dict:
 def test_contingency_cost_known_values() -> None:
     layer = _toy_layer()
     valid = torch.tensor([[True, True]])
-    marginal, joint = contingency_cost(layer, valid, LossConfig())
+    marginal, joint = contingency_cost(layer, valid, LEGACY)
     assert marginal.item() == pytest.approx(1.0 / (1.0 + 3.0))  # worst case: the 3 m mode
     # Branch j faces joint mode j: 0.75 * phi(3) + 0.25 * phi(9).
     assert joint.item() == pytest.approx(0.75 * 0.25 + 0.25 * 0.1)
-    marginal, joint = contingency_cost(layer, valid, LossConfig(repulsive_radius=5.0))
+    marginal, joint = contingency_cost(layer, valid, dataclasses.replace(LEGACY, repulsive_radius=5.0))
     assert joint.item() == pytest.approx(0.75 * 0.25)
     # Per trunk (what the inference scorer uses): a trunk 2 m closer to the agent costs more.
     trunk = layer["trunk"][..., 0:2].clone()
@@ -102,6 +107,37 @@ def test_contingency_cost_known_values() -> None:
     # No other valid agent: no cost.
     marginal, joint = contingency_cost(layer, torch.tensor([[True, False]]), LossConfig())
     assert marginal.item() == 0.0 and joint.item() == 0.0
+
+
+def test_near_reduction_keeps_the_cost_size_when_few_steps_are_near() -> None:
+    """The authors' reduction divides by the entries within the cut-off: a trunk that comes near the
+    agent on one step of three costs as much per near step as one that stays near; the mean over
+    every step dilutes it (the inert contingency term of checkpoints before 0.5.0)."""
+    layer = _toy_layer()
+    layer["trunk"][0, :, 1:, 0] = 100.0  # both trunks leave after their first step
+    valid = torch.tensor([[True, True]])
+    config = LossConfig(repulsive_radius=5.0, footprint=False)
+    near, _ = contingency_cost(layer, valid, config)
+    mean, _ = contingency_cost(layer, valid, dataclasses.replace(config, contingency_reduction="mean"))
+    assert near.item() == pytest.approx(0.25)
+    assert mean.item() == pytest.approx(0.25 / 3)
+    # Beyond the cut-off nothing counts: phi(9) with a 5 m cut-off.
+    layer["agent_traj"][0, 1, 0, :, 0] = 9.0
+    near, _ = contingency_cost(layer, valid, config)
+    assert near.item() == 0.0
+
+
+def test_footprint_costs_see_the_bodies() -> None:
+    """The agent 3 m ahead of the rear axle overlaps the ego's body: footprint clearance 0, phi 1.
+    Point distance sees 3 m (phi 0.25)."""
+    layer = _toy_layer()
+    valid = torch.tensor([[True, True]])
+    size = torch.tensor([[[5.0, 2.0], [4.5, 1.9]]])
+    config = LossConfig(repulsive_radius=None)
+    marginal, _ = contingency_cost(layer, valid, config, agent_size=size)
+    assert marginal.item() == pytest.approx(1.0)
+    marginal, _ = contingency_cost(layer, valid, config)
+    assert marginal.item() == pytest.approx(0.25)
 
 
 def test_joint_cost_follows_the_ego_topology() -> None:
@@ -117,12 +153,13 @@ def test_joint_cost_follows_the_ego_topology() -> None:
         "agent_traj": _traj(agent_xy), "agent_logits": torch.zeros(1, 3, 1), "topo_agent_logits": topo,
     }
     valid = torch.ones(1, 3, dtype=torch.bool)
-    marginal, joint = contingency_cost(layer, valid, LossConfig(num_interactive=1))
+    config = dataclasses.replace(LEGACY, num_interactive=1)
+    marginal, joint = contingency_cost(layer, valid, config)
     assert marginal.item() == pytest.approx(0.25)  # the marginal cost still sees every agent
     assert joint.item() == pytest.approx(0.1)  # a single joint outcome: agent 2 at 9 m
     topo[0, 0, 1, 2] = -4.0
     topo[0, 0, 0, 1] = 4.0
-    _, joint = contingency_cost(layer, valid, LossConfig(num_interactive=1))
+    _, joint = contingency_cost(layer, valid, config)
     assert joint.item() == pytest.approx(0.25)
 
 
@@ -156,9 +193,11 @@ def test_losses_finite_and_differentiable(num_agents: int, num_polylines: int) -
     needed = ["layers.1.trans_decoder.topo_attn.kv.weight", "heads.1.planning.branch.2.weight",
               "heads.1.planning.trunk.4.weight", "encoder.layers.0.qkv.weight"]
     if num_agents > 1:
-        # With the ego alone the softmax over one key is constant, so only then may q get nothing.
-        needed += ["layers.1.trans_decoder.topo_attn.q.weight", "layers.1.trans_decoder.topo_attn.rel_bias.weight",
-                   "layers.1.topo_head.query.2.weight"]
+        needed += ["layers.1.topo_head.query.2.weight"]
+    if num_agents > 2:
+        # An agent attends to the others, not itself: with one other agent the softmax over that
+        # single key is constant, so only with two or more may q and the bias get gradient.
+        needed += ["layers.1.trans_decoder.topo_attn.q.weight", "layers.1.trans_decoder.topo_attn.rel_bias.weight"]
     for name in needed:
         assert grads[name] is not None and grads[name].abs().sum() > 0, name
     if num_agents >= 7 and num_polylines > 0:
@@ -168,7 +207,8 @@ def test_losses_finite_and_differentiable(num_agents: int, num_polylines: int) -
 
 def test_contingency_gradient_reaches_plans_not_predictions() -> None:
     model, batch = _model_and_batch(7, 6, seed=1)
-    losses = betop_loss(model(batch), batch)
+    # no cut-off: the random scene's agents are farther than 3 m from the untrained plans
+    losses = betop_loss(model(batch), batch, LossConfig(repulsive_radius=None))
     assert losses["contingency_marginal"] > 0 and losses["contingency_joint"] > 0
     losses["contingency"].backward()
     grads = dict(model.named_parameters())

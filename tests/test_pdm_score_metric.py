@@ -9,7 +9,7 @@ import pytest
 
 from betop_planner.common.state import NUM_HISTORY_STEPS, AgentType, EgoIndex
 from betop_planner.metrics.pdm_score import PDMScoreVersion, pdm_score_log, pdm_score_scenarios, scorer_config
-from betop_planner.planners.baselines import ConstantVelocityPlanner, LogReplayPlanner
+from betop_planner.planners.baselines import ConstantVelocityPlanner, LogReplayPlanner, straight_line_trajectory
 from metrics_fixtures import DT, TOTAL_STEPS, constant_speed_ego, ego_from_xy, make_log, moving_track, straight_map, tracks
 
 
@@ -55,11 +55,31 @@ def test_log_replay_high_constant_velocity_crashes():
     assert free["score"] >= 0.9
 
 
+class _StandStill(ConstantVelocityPlanner):
+    """Plans to stay where it is (zero speed along its heading)."""
+
+    def compute_planner_trajectory(self, current_input):
+        scene = current_input.scene
+        return straight_line_trajectory(scene.ego_state, np.zeros(80), scene.time_s, DT)
+
+
 def test_same_run_differs_between_versions_only_in_the_defined_ways():
     log = free_road_log()
     a = pdm_score_log(log, LogReplayPlanner(), "v1.0")
     b = pdm_score_log(log, LogReplayPlanner(), "v1.1")
     assert a == pytest.approx(b)  # no DDC violation, progress far above 5 m: both definitions agree
+    # A creeping scene: the reference (the expert at 0.5 m/s) progresses ~2 m in 4 s, between the
+    # versions' thresholds. v1.0 (0.1 m) normalises EP, so standing still scores a low EP; v1.1 (5 m)
+    # does not, so EP is 1. Every other sub-score is the same.
+    slow = make_log(straight_map(), constant_speed_ego(50.0, 0.5, t0=NUM_HISTORY_STEPS), None, "slow/0", "slow")
+    v10 = pdm_score_log(slow, _StandStill(), "v1.0", reference=LogReplayPlanner())
+    v11 = pdm_score_log(slow, _StandStill(), "v1.1", reference=LogReplayPlanner())
+    assert v10["ep"] < 0.5 and v11["ep"] == 1.0  # (the tracker still rolls a little while it brakes)
+    assert v10["score"] == pytest.approx((5 * v10["ep"] + 5 * v10["ttc"] + 2 * v10["c"]) / 12)
+    assert v11["score"] == pytest.approx((5 + 5 * v11["ttc"] + 2 * v11["c"]) / 12) and v11["score"] > v10["score"] + 0.2
+    assert {k: v for k, v in v10.items() if k not in ("ep", "score")} == {
+        k: v for k, v in v11.items() if k not in ("ep", "score")
+    }
 
 
 @pytest.mark.slow

@@ -157,24 +157,39 @@ def _random_scenes(rng, b=6, a=12, t=50):
     return fut, valid, poses
 
 
-def _reference_braids(fut, valid, poses, proximity=20.0, min_travel=3.0, tol=1e-3):
+def _reference_braids(fut, valid, poses, proximity=20.0, min_travel=3.0, tol=1e-3, gate="start", travel="path"):
     """The definition written as plain loops (slow, obviously right)."""
     b, a, t, _ = fut.shape
     out = np.zeros((b, a, a), bool)
     for k, i, j in itertools.product(range(b), range(a), range(a)):
         vi = valid[k, i]
-        if i == j or not vi.any() or np.linalg.norm(fut[k, i, vi] - poses[k, i, :2], axis=-1).max() <= min_travel:
+        if i == j or not vi.any():
+            continue
+        if travel == "path":
+            moved = sum(np.linalg.norm(fut[k, i, s + 1] - fut[k, i, s]) for s in range(t - 1) if vi[s] and vi[s + 1])
+        else:
+            moved = np.linalg.norm(fut[k, i, vi] - poses[k, i, :2], axis=-1).max()
+        if moved <= min_travel:
             continue
         c, s = np.cos(poses[k, i, 2]), np.sin(poses[k, i, 2])
+
+        def seen(step):
+            return valid[k, i, step] and valid[k, j, step]
+
+        def near(step):
+            return seen(step) and np.hypot(*(fut[k, j, step] - fut[k, i, step])) <= proximity
+
         run_sides = set()
-        for step in range(t):
-            d = fut[k, j, step] - fut[k, i, step]
-            if not (valid[k, i, step] and valid[k, j, step] and np.hypot(*d) <= proximity):
+        for step in range(t - 1):
+            active = near(step) and (seen(step + 1) if gate == "start" else near(step + 1))
+            if not active:
                 run_sides = set()
                 continue
-            lateral = c * d[1] - s * d[0]
-            if abs(lateral) > tol:
-                run_sides.add(lateral > 0)
+            for end in (step, step + 1):
+                d = fut[k, j, end] - fut[k, i, end]
+                lateral = c * d[1] - s * d[0]
+                if abs(lateral) > tol:
+                    run_sides.add(lateral > 0)
             if len(run_sides) == 2:
                 out[k, i, j] = True
                 break
@@ -188,6 +203,38 @@ def test_vectorised_labels_match_the_plain_definition():
     ref = _reference_braids(fut, valid, poses)
     assert 0 < ref.sum() < ref.size
     np.testing.assert_array_equal(braid_labels(fut, valid, poses), ref)
+    for gate, travel in (("both", "displacement"), ("both", "path"), ("start", "displacement")):
+        ref_v = _reference_braids(fut, valid, poses, gate=gate, travel=travel)
+        np.testing.assert_array_equal(braid_labels(fut, valid, poses, proximity_gate=gate, travel=travel), ref_v)
+        e_t = braid_labels_torch(torch.from_numpy(fut), torch.from_numpy(valid), torch.from_numpy(poses),
+                                 proximity_gate=gate, travel=travel)
+        np.testing.assert_array_equal(e_t.numpy(), ref_v)
+
+
+def test_proximity_is_gated_on_the_interval_start():
+    """The authors count an interval whose start sample is within 20 m even if its end is not."""
+    # i drives east at 10 m/s; j crosses i's lateral axis far ahead, moving fast enough that it
+    # is within 20 m at the sample before the crossing and outside it at the sample after
+    tt = np.arange(1, 6) * 0.1
+    i = np.stack([10.0 * tt, np.zeros(5)], -1)
+    j = np.stack([np.full(5, 19.0), np.array([-1.0, -0.5, 30.0, 60.0, 90.0])], -1)
+    fut = np.stack([i, j])[None]
+    valid = np.ones((1, 2, 5), bool)
+    poses = np.array([[[0.0, 0.0, 0.0], [19.0, -1.5, np.pi / 2]]])
+    assert braid_labels(fut, valid, poses)[0, 0, 1]
+    assert not braid_labels(fut, valid, poses, proximity_gate="both")[0, 0, 1]
+    assert bool(braid_labels_torch(torch.from_numpy(fut), torch.from_numpy(valid), torch.from_numpy(poses))[0, 0, 1])
+
+
+def test_travel_is_path_length():
+    """An agent that drives 2 m out and 2 m back travels 4 m (a mover), though it ends where it began."""
+    tt = np.arange(1, 41) * 0.1
+    x = 10.0 + np.where(tt < 2.0, tt, 4.0 - tt)  # 1 m/s out for 2 s, then back
+    i = np.stack([x, np.zeros(40)], -1)
+    j = line(11, -10, 0, 5)  # walks north across i's path
+    present = [[10, 0, 0], [11, -10, np.pi / 2]]
+    assert labels([i, j], present)[0, 1]
+    assert not labels([i, j], present, travel="displacement")[0, 1]
 
 
 def test_numpy_and_torch_agree_on_random_batches():

@@ -17,6 +17,11 @@ class ModelConfigError(ValueError):
     """A :class:`ModelConfig` field holds an impossible value."""
 
 
+# Values of fields that checkpoints written before the field existed were trained with: the model
+# factory fills them in for a stored config that lacks the key, so old models keep their behaviour.
+LEGACY_FIELD_VALUES = {"relation_per_mode": False, "topo_attend_self": True}
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Every size of BeTopNet; defaults are the paper's planning variant.
@@ -31,7 +36,16 @@ class ModelConfig:
     :param branch_steps: t_b in steps (3 s at 10 Hz); the ego trunk covers steps [0, t_b).
     :param num_future: future steps predicted (8 s at 10 Hz).
     :param num_history: H, history steps the features carry.
-    :param topo_top_k: K, agents gathered by topology-guided local attention.
+    :param topo_top_k: K, agents each mode query gathers by topology-guided local attention (ego's
+        own token excluded: it enters through the fusion). The paper's K = 32 was chosen on WOMD
+        scenes with far more agents; with 33 agent slots it attends everyone, and K >= the number
+        of agents is dense attention (the topology then guides nothing). The planning default is
+        the value the val sweep chose (docs/ARCHITECTURE.md).
+    :param relation_per_mode: the TopoDecoder's relation stream keeps one relation per mode query
+        ([B, A, M, A, D], the paper's e^l_n of M x N_a per agent: each mode has its own interactive
+        agents); False pools the mode queries first ([B, A, A, D], checkpoints before 0.5.0).
+    :param topo_attend_self: the agent's own token may be one of its top-K (checkpoints before 0.5.0;
+        its topology logit is never trained, so it took a slot at random).
     :param num_interactive: K_M, interactive agents recombined into joint modes.
     :param map_hidden_dim: per-point hidden size of the PointNet polyline encoder (cost driver).
     :param topo_hidden_dim: hidden size of the (mode x agent) topology logit head.
@@ -62,7 +76,7 @@ class ModelConfig:
     branch_steps: int = 30
     num_future: int = 80
     num_history: int = 21
-    topo_top_k: int = 32
+    topo_top_k: int = 4
     num_interactive: int = 4
     map_hidden_dim: int = 64
     topo_hidden_dim: int = 64
@@ -72,6 +86,8 @@ class ModelConfig:
     dropout: float = 0.1
     mode_query_init_std: float = 1.0
     velocity_prior: bool = False
+    relation_per_mode: bool = True
+    topo_attend_self: bool = False
     agent_features: int = AGENT_FEATURES
     map_point_features: int = MAP_POINT_FEATURES
     num_agent_types: int = len(AgentCategory)

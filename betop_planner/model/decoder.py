@@ -1,11 +1,14 @@
 """Synergistic decoder: per layer a TopoDecoder / TopoHead stream and a TransDecoder stream.
 
 For every agent n (ego included) and each of its M mode queries, layer l computes
-  Q_R^l   = TopoDecoder(Q_A^{l-1}, Q_R^{l-1}, S_A)          relation features [B, A, A, D]
+  Q_R^l   = TopoDecoder(Q_A^{l-1}, Q_R^{l-1}, S_A)          relation features [B, A, M, A, D]
   e^l     = TopoHead(Q_R^l, Q_A^{l-1})                      topology logits   [B, A, M, A]
   Q_A^l   = TransDecoder(Q_A^{l-1}, S_A, S_M, Y^{l-1}, e^l) mode queries      [B, A, M, D]
-TransDecoder's agent context comes from topology-guided local attention: each mode query attends
-only to the top-K agents ranked by its own row of e^l.
+Each mode query has its own relation to every agent (the paper's e^l_n is M x N_a: each mode has
+its own interactive agents); ``ModelConfig.relation_per_mode=False`` pools the modes first
+([B, A, A, D], checkpoints before 0.5.0). TransDecoder's agent context comes from
+topology-guided local attention: each mode query attends only to the top-K other agents ranked
+by its own row of e^l.
 
 Keys and values are encoder tokens (S_A, S_M), never other agents' queries, so agent n's row of
 every decoder tensor depends on n's own queries and relations only. Decoding a subset of agents
@@ -85,7 +88,7 @@ class RelationInit(nn.Module):
 
 
 class TopoDecoder(nn.Module):
-    """Updates relation features from (mode-pooled) queries of i and agent semantics of j, with a residual.
+    """Updates relation features from the mode queries of i and agent semantics of j, with a residual.
 
     The paper's concat-then-MLP is written as a sum of per-agent projections of the two query
     parts plus the relation itself, so the per-pair cost is a single D x D product.
@@ -101,16 +104,24 @@ class TopoDecoder(nn.Module):
         # One dropout only: on [B, A, A, D] pair tensors each mask draw is a visible cost.
         self.out = nn.Sequential(nn.ReLU(inplace=True), nn.Linear(d, d), nn.Dropout(config.dropout))
         self.norm = nn.LayerNorm(d)
+        self.per_mode = config.relation_per_mode
 
     def forward(self, queries: Tensor, relation: Tensor, agent_tokens: Tensor) -> Tensor:
         """:param queries: [B, Aq, M, D] Q_A^{l-1} of the decoded agents (Aq <= A).
-        :param relation: [B, Aq, A, D] Q_R^{l-1}.
+        :param relation: Q_R^{l-1}: [B, Aq, M, A, D] per mode, or [B, Aq, A, D] (Q_R^0, which is
+            broadcast to the modes; or every layer's when the modes are pooled).
         :param agent_tokens: [B, A, D] S_A.
-        :return: [B, Aq, A, D] Q_R^l."""
-        src = self.src(queries.amax(dim=2))  # [B, Aq, D]
+        :return: Q_R^l, [B, Aq, M, A, D] per mode ([B, Aq, A, D] pooled)."""
         tgt = self.tgt(agent_tokens)  # [B, A, D]
-        # The relation enters unprojected: one D x D product per pair (the output) is enough.
-        hidden = src.unsqueeze(2) + tgt.unsqueeze(1) + relation  # [B, i < Aq, j < A, D]
+        if not self.per_mode:
+            src = self.src(queries.amax(dim=2))  # [B, Aq, D]
+            # The relation enters unprojected: one D x D product per pair (the output) is enough.
+            hidden = src.unsqueeze(2) + tgt.unsqueeze(1) + relation  # [B, i < Aq, j < A, D]
+            return self.norm(relation + self.out(hidden))
+        if relation.dim() == 4:
+            relation = relation.unsqueeze(2)  # Q_R^0 [B, Aq, 1, A, D], the same for every mode
+        src = self.src(queries)  # [B, Aq, M, D]
+        hidden = src.unsqueeze(3) + tgt[:, None, None] + relation  # [B, i, m, j, D]
         return self.norm(relation + self.out(hidden))
 
 
@@ -133,12 +144,14 @@ class TopoHead(nn.Module):
         self.scale = h ** -0.5
 
     def forward(self, relation: Tensor, queries: Tensor) -> Tensor:
-        """:param relation: [B, Aq, A, D] Q_R^l.
+        """:param relation: Q_R^l, [B, Aq, M, A, D] per mode or [B, Aq, A, D] pooled.
         :param queries: [B, Aq, M, D] mode queries.
         :return: [B, Aq, M, A] logits (row: agent n, mode m; column: other agent j)."""
-        r = self.rel(relation)  # [B, Aq, A, h]
+        r = self.rel(relation)  # [B, Aq, M, A, h] ([B, Aq, A, h] pooled)
         q = self.query(queries)  # [B, Aq, M, h]
-        return torch.einsum("bnmh,bnjh->bnmj", q, r) * self.scale + self.bias(r).squeeze(-1).unsqueeze(2)
+        if r.dim() == 4:
+            return torch.einsum("bnmh,bnjh->bnmj", q, r) * self.scale + self.bias(r).squeeze(-1).unsqueeze(2)
+        return torch.einsum("bnmh,bnmjh->bnmj", q, r) * self.scale + self.bias(r).squeeze(-1)
 
 
 class MapTopoHead(nn.Module):
@@ -194,13 +207,15 @@ class MaskedAttention(nn.Module):
 
 
 class TopoAttention(nn.Module):
-    """Topology-guided local attention: each mode query attends to its top-K agents by e^l.
+    """Topology-guided local attention: each mode query attends to its top-K other agents by e^l.
 
     Keys / values are the selected agents' encoder tokens S_A (the paper's TopoAttn); a per-head
-    bias projected from the relation feature Q_R^l[n, j] tells the attention where j is relative
-    to n. The top-K set (K clipped to the number of agent slots, invalid agents never selected)
-    becomes a mask over the A agents: with A ~ 33 and K = 32 this dense-masked form computes
-    exactly the gathered local attention without materialising [B, A, M, K, D] gathers.
+    bias projected from the relation feature Q_R^l[n, (m,) j] tells the attention where j is
+    relative to n. The top-K set (K clipped to the number of agent slots; invalid agents and, by
+    default, the agent itself never selected) becomes a mask over the A agents: this dense-masked
+    form computes exactly the gathered local attention without materialising [B, A, M, K, D]
+    gathers. K >= the number of other valid agents is dense attention. An agent with no other
+    valid agent attends to its own token (a softmax needs one key).
 
     :param config: model sizes.
     """
@@ -209,6 +224,7 @@ class TopoAttention(nn.Module):
         super().__init__()
         d = config.d_model
         self.top_k = config.topo_top_k
+        self.attend_self = config.topo_attend_self
         self.num_heads = config.num_heads
         self.q = nn.Linear(d, d)
         self.kv = nn.Linear(d, 2 * d)
@@ -221,26 +237,35 @@ class TopoAttention(nn.Module):
     ) -> Tuple[Tensor, Tensor]:
         """:param queries: [B, Aq, M, D] mode queries of the decoded agents (Aq <= A).
         :param agent_tokens: [B, A, D] S_A (every agent is a key).
-        :param relation: [B, Aq, A, D] Q_R^l.
+        :param relation: Q_R^l, [B, Aq, M, A, D] per mode or [B, Aq, A, D] pooled.
         :param topo_logits: [B, Aq, M, A] e^l.
         :param agent_valid: [B, A] bool.
         :return: (context [B, Aq, M, D], attended agent indices [B, Aq, M, K], in no particular
-            order)."""
+            order; with fewer than K other valid agents some indices name masked slots)."""
         b, aq, m, d = queries.shape
         a = agent_tokens.shape[1]
         h, dh = self.num_heads, d // self.num_heads
         k = min(self.top_k, a)
         neg = torch.finfo(topo_logits.dtype).min
-        ranked = topo_logits.detach().masked_fill(~agent_valid[:, None, None, :], neg)
+        allowed = agent_valid[:, None, None, :]  # [B, 1, 1, A]
+        if not self.attend_self:
+            own = torch.eye(aq, a, dtype=torch.bool, device=queries.device)[None, :, None, :]  # [1, Aq, 1, A]
+            allowed = allowed & ~own
+        ranked = topo_logits.detach().masked_fill(~allowed, neg)
         # unsorted: only the set matters, and sorting 32 of 33 costs as much as the attention
         index = ranked.topk(k, dim=-1, sorted=False).indices  # [B, Aq, M, K]
         selected = torch.zeros_like(ranked, dtype=torch.bool).scatter_(-1, index, True)
-        selected = selected & agent_valid[:, None, None, :]  # [B, Aq(n), M, A(j)]
+        selected = selected & allowed  # [B, Aq(n), M, A(j)]
+        if not self.attend_self:
+            selected = selected | (own & ~selected.any(-1, keepdim=True))  # no other agent: itself
 
         q = self.q(queries).reshape(b, aq * m, h, dh).transpose(1, 2)  # [B, H, Aq*M, dh]
         keys, values = self.kv(agent_tokens).reshape(b, a, 2, h, dh).permute(2, 0, 3, 1, 4)  # [B, H, A, dh]
-        bias = self.rel_bias(relation).permute(0, 3, 1, 2)  # [B, H, Aq(n), A(j)]
-        bias = bias.unsqueeze(3).expand(-1, -1, -1, m, -1).reshape(b, h, aq * m, a)
+        bias = self.rel_bias(relation)  # [B, Aq(n), (M,) A(j), H]
+        if bias.dim() == 4:
+            bias = bias.permute(0, 3, 1, 2).unsqueeze(3).expand(-1, -1, -1, m, -1).reshape(b, h, aq * m, a)
+        else:
+            bias = bias.permute(0, 4, 1, 2, 3).reshape(b, h, aq * m, a)
         bias = bias.masked_fill(~selected.reshape(b, 1, aq * m, a), float("-inf"))
         context = F.scaled_dot_product_attention(
             q, keys, values, attn_mask=bias, dropout_p=self.dropout.p if self.training else 0.0
@@ -318,7 +343,7 @@ class TransDecoder(nn.Module):
         """:param queries: [B, Aq, M, D] Q_A^{l-1} of the decoded agents (slots 0..Aq-1, Aq <= A).
         :param agent_tokens: [B, A, D] S_A.
         :param map_tokens: [B, P, D] S_M.
-        :param relation: [B, Aq, A, D] Q_R^l.
+        :param relation: Q_R^l, [B, Aq, M, A, D] (or [B, Aq, A, D] pooled).
         :param topo_logits: [B, Aq, M, A] e^l.
         :param agent_valid: [B, A] bool.
         :param map_valid: [B, P] bool.
@@ -365,7 +390,7 @@ class SynergisticDecoderLayer(nn.Module):
         feedback_xy: Optional[Tensor],
     ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
         """:param queries: [B, Aq, M, D] Q_A^{l-1} of the decoded agents (Aq <= A).
-        :param relation: [B, Aq, A, D] Q_R^{l-1}.
+        :param relation: Q_R^{l-1}, [B, Aq, M, A, D] ([B, Aq, A, D] for Q_R^0 or pooled modes).
         :param agent_tokens: [B, A, D].
         :param map_tokens: [B, P, D].
         :param agent_valid: [B, A] bool.

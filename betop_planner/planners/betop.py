@@ -262,6 +262,7 @@ class BeTopInference:
         with torch.inference_mode():
             out = self.model(batch, all_layers=False, **subset)
         raw = {k: v.detach().to("cpu") for k, v in out.items() if isinstance(v, Tensor)}
+        raw["agent_size"] = batch["agent_history"][:, :, -1, 6:8].detach().to("cpu")  # [1, A, 2] length, width
         raw = complete_undecoded_agents(raw, scene, agent_index, np.asarray(features["ego_pose"], dtype=np.float64))
         t2 = time.perf_counter()
         self._stage_s["features"].append(t1 - t0)
@@ -302,7 +303,10 @@ class BeTopPlannerConfig:
     :param lambda_m: weight of the short-term cost (paper: 0.5).
     :param use_branch_cost: add each branch's cost against the joint predictions.
     :param branch_cost_weight: weight of that branch cost inside C_k.
-    :param repulsive_radius: [m] optional cut-off of phi = 1 / (1 + d) (None: the paper's phi).
+    :param repulsive_radius: [m] cut-off of phi = 1 / (1 + d), the training loss's (the authors' 3 m;
+        None: phi everywhere).
+    :param footprint: costs and the safety net on the footprint clearance between the ego's box
+        and each predicted agent's box (False: rear axle to box centre, before 0.5.0).
     :param num_interactive: K_M, interactive agents for the branch cost and the "joint" forecast
         (chosen among the decoded agents).
     :param pdm_top_k: plans (most confident first) simulated and scored in "pdm" mode.
@@ -312,7 +316,7 @@ class BeTopPlannerConfig:
     :param pdm_observation_modes: "most_likely" or "all" (how multi-modal forecasts become occupancy).
     :param imminent_steps: steps of the imminent-collision check (1 s).
     :param imminent_distance: [m] a trunk closer than this to a predicted agent counts as colliding
-        (rear axle to box centre; 0 disables the check).
+        (the footprint clearance, the gap between the two bodies; 0 disables the check).
     :param emergency_decel: [m/s^2] deceleration of the fallback brake.
     :param strict: re-raise step failures instead of braking (debugging / tests).
     :param num_decoded_agents: agents the network decodes, ego and the nearest ones (inference
@@ -327,7 +331,8 @@ class BeTopPlannerConfig:
     lambda_m: float = 0.5
     use_branch_cost: bool = False
     branch_cost_weight: float = 1.0
-    repulsive_radius: Optional[float] = None
+    repulsive_radius: Optional[float] = 3.0
+    footprint: bool = True
     num_interactive: int = 4
     pdm_top_k: int = 10
     pdm_confidence_weight: float = 0.3
@@ -335,7 +340,7 @@ class BeTopPlannerConfig:
     pdm_motion_mode: str = "top1"
     pdm_observation_modes: str = MODES_MOST_LIKELY
     imminent_steps: int = 10
-    imminent_distance: float = 1.0
+    imminent_distance: float = 0.5
     emergency_decel: float = 4.05
     strict: bool = False
     num_decoded_agents: Optional[int] = None
@@ -484,10 +489,14 @@ class BeTopPlanner(GuardedPlanner):
             if not out.is_finite():
                 return self._explicit_fallback(scene, out, REASON_NON_FINITE, "network output holds non-finite values")
             raw = out.raw
-            trunk_xy = raw["trunk"][..., 0:2]  # [1, M, t_b, 2]
-            agent_xy = raw["agent_traj"][..., 0:2]  # [1, A, M, T, 2]
+            pose = [0, 1, 5] if cfg.footprint else [0, 1]  # x, y (, heading)
+            size = raw["agent_size"] if cfg.footprint else None  # [1, A, 2]
+            trunk_xy = raw["trunk"][..., pose]  # [1, M, t_b, 2|3]
+            agent_xy = raw["agent_traj"][..., pose]  # [1, A, M, T, 2|3]
             agent_valid = raw["agent_valid"]
-            if bool(imminent_collision(trunk_xy, agent_xy, agent_valid, cfg.imminent_steps, cfg.imminent_distance)[0]):
+            if bool(imminent_collision(
+                trunk_xy, agent_xy, agent_valid, cfg.imminent_steps, cfg.imminent_distance, size
+            )[0]):
                 return self._explicit_fallback(
                     scene, out, REASON_IMMINENT,
                     f"every trunk passes within {cfg.imminent_distance} m of a predicted agent within {cfg.imminent_steps} steps",
@@ -495,10 +504,10 @@ class BeTopPlanner(GuardedPlanner):
             confidence = plan_confidence(raw["plan_log_probs"], cfg.confidence)  # [1, K]
             if cfg.scoring == SCORING_CONTINGENCY:
                 cost = plan_costs(
-                    trunk_xy, agent_xy, agent_valid, raw["branch"].shape[2], raw["branch"][..., 0:2],
+                    trunk_xy, agent_xy, agent_valid, raw["branch"].shape[2], raw["branch"][..., pose],
                     raw["agent_logits"], raw["topo_agent_logits"][:, 0], cfg.num_interactive,
                     cfg.branch_cost_weight if cfg.use_branch_cost else 0.0, cfg.repulsive_radius,
-                    interactive_valid=agent_valid & raw["agent_decoded"],
+                    interactive_valid=agent_valid & raw["agent_decoded"], agent_size=size,
                 )
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()

@@ -9,10 +9,11 @@ highest
 where ``confidence_k`` is the plan's probability (the paper: "probabilities, not raw logits") or
 its log-probability, and ``C_k`` is the short-term cost of its trunk: the repulsive potential
 phi = 1 / (1 + d) at the nearest marginal prediction of any other agent, averaged over the
-trunk's steps (t <= t_b) — the same ``C_M`` the training loss uses
-(:func:`~betop_planner.training.losses.trunk_marginal_cost`). Optionally the branch cost ``C_J``
-of branch j against joint mode j of the K_M interactive agents
-(:func:`~betop_planner.training.losses.branch_joint_cost`) is added with its own weight.
+trunk's steps (t <= t_b) — the same ``C_M`` the training loss uses, on the same distances
+(:mod:`~betop_planner.model.costs`): with agent sizes, the footprint clearance between the
+ego's box and each agent's box, cut off beyond the loss's 3 m. Optionally the branch cost
+``C_J`` of branch j against joint mode j of the K_M interactive agents is added with its own
+weight. The imminent-collision safety net reads the same clearances.
 
 The paper writes the combination as ``p + lambda_m C_M``; a cost that is added would reward
 proximity, so the cost enters with a minus sign here (higher cost ranks lower).
@@ -28,7 +29,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from betop_planner.training.losses import FAR_DISTANCE, branch_joint_cost, trunk_marginal_cost
+from betop_planner.model.costs import FAR_DISTANCE, branch_joint_cost, trunk_marginal_clearance, trunk_marginal_cost
 
 CONFIDENCE_PROB = "prob"
 CONFIDENCE_LOG_PROB = "log_prob"
@@ -81,11 +82,13 @@ def plan_costs(
     branch_weight: float = 0.0,
     radius: Optional[float] = None,
     interactive_valid: Optional[Tensor] = None,
+    agent_size: Optional[Tensor] = None,
 ) -> Tensor:
     """Cost C_k of each full plan: its trunk's worst-case marginal cost, plus optionally its branch's joint cost.
 
-    :param trunk_xy: [B, M, t_b, 2] ego trunks.
-    :param agent_xy: [B, A, Mp, T, 2] marginal predictions (slot 0 = ego, ignored).
+    :param trunk_xy: [B, M, t_b, 2] ego trunks; [B, M, t_b, 3] (x, y, heading) with ``agent_size``.
+    :param agent_xy: [B, A, Mp, T, 2] marginal predictions (slot 0 = ego, ignored); with
+        ``agent_size`` [B, A, Mp, T, 3].
     :param agent_valid: [B, A] bool.
     :param num_branches: M_J.
     :param branch_xy: [B, M, M_J, T - t_b, 2] branches (needed when ``branch_weight`` > 0).
@@ -96,15 +99,18 @@ def plan_costs(
     :param radius: optional phi cut-off [m].
     :param interactive_valid: [B, A] bool, agents that may be interactive for the branch cost (the
         ones with the network's own multi-modal predictions); None: ``agent_valid``.
+    :param agent_size: [B, A, 2] (length, width): footprint clearances; None: point distances.
     :return: [B, M * M_J] costs (plan k = m * M_J + j).
     """
-    marginal = trunk_marginal_cost(trunk_xy, agent_xy, agent_valid, radius)  # [B, M]
+    marginal = trunk_marginal_cost(trunk_xy, agent_xy, agent_valid, radius, agent_size)  # [B, M]
     cost = marginal.repeat_interleave(num_branches, dim=1)  # [B, M * M_J]
     if branch_weight > 0.0:
         if branch_xy is None or agent_logits is None or ego_topology is None:
             raise ScoringError("the branch cost needs branch_xy, agent_logits and ego_topology")
         eligible = agent_valid if interactive_valid is None else agent_valid & interactive_valid
-        joint, _ = branch_joint_cost(branch_xy, agent_xy, agent_logits, eligible, ego_topology, num_interactive, radius)
+        joint, _ = branch_joint_cost(
+            branch_xy, agent_xy, agent_logits, eligible, ego_topology, num_interactive, radius, agent_size
+        )
         cost = cost + branch_weight * joint.flatten(1)  # [B, M, M_J] -> [B, K]
     return cost
 
@@ -123,35 +129,39 @@ def contingency_scores(confidence: Tensor, cost: Tensor, lambda_m: float) -> Pla
     return PlanScores(confidence=confidence, cost=cost, score=score, best=score.argmax(dim=-1))
 
 
-def nearest_agent_distance(trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, num_steps: int) -> Tensor:
+def nearest_agent_distance(
+    trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, num_steps: int, agent_size: Optional[Tensor] = None
+) -> Tensor:
     """Distance of each trunk to the nearest predicted agent mode over its first steps.
 
-    :param trunk_xy: [B, M, >= num_steps, 2] ego trunks.
-    :param agent_xy: [B, A, Mp, >= num_steps, 2] marginal predictions (slot 0 = ego, ignored).
+    :param trunk_xy: [B, M, >= num_steps, 2] ego trunks ([..., 3] with heading, with ``agent_size``).
+    :param agent_xy: [B, A, Mp, >= num_steps, 2] marginal predictions (slot 0 = ego, ignored;
+        [..., 3] with ``agent_size``).
     :param agent_valid: [B, A] bool.
     :param num_steps: steps checked (from the first future step).
+    :param agent_size: [B, A, 2] (length, width): footprint clearance (0 = the boxes overlap);
+        None: rear axle to box centre.
     :return: [B, M] minimum distance [m] (FAR_DISTANCE with no other agent).
     """
-    trunk = trunk_xy[:, :, :num_steps]
-    others = agent_xy[:, 1:, :, :num_steps]  # [B, A-1, Mp, n, 2]
-    if others.shape[1] == 0:
-        return trunk.new_full(trunk.shape[:2], FAR_DISTANCE)
-    dist = (trunk[:, :, None, None] - others[:, None]).norm(dim=-1)  # [B, M, A-1, Mp, n]
-    dist = dist.masked_fill(~agent_valid[:, None, 1:, None, None], FAR_DISTANCE)
-    return dist.flatten(2).amin(dim=-1)
+    nearest = trunk_marginal_clearance(trunk_xy[:, :, :num_steps], agent_xy, agent_valid, agent_size)  # [B, M, n]
+    return nearest.amin(dim=-1)
 
 
-def imminent_collision(trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, num_steps: int, threshold: float) -> Tensor:
+def imminent_collision(
+    trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, num_steps: int, threshold: float,
+    agent_size: Optional[Tensor] = None,
+) -> Tensor:
     """Every trunk passes within ``threshold`` of some predicted agent mode within its first steps.
 
-    :param trunk_xy: [B, M, t_b, 2].
-    :param agent_xy: [B, A, Mp, T, 2].
+    :param trunk_xy: [B, M, t_b, 2] ([..., 3] with ``agent_size``).
+    :param agent_xy: [B, A, Mp, T, 2] ([..., 3] with ``agent_size``).
     :param agent_valid: [B, A] bool.
     :param num_steps: steps checked.
-    :param threshold: [m] distance counted as a collision.
+    :param threshold: [m] distance (footprint clearance with ``agent_size``) counted as a collision.
+    :param agent_size: [B, A, 2] or None (see :func:`nearest_agent_distance`).
     :return: [B] bool.
     """
-    return (nearest_agent_distance(trunk_xy, agent_xy, agent_valid, num_steps) < threshold).all(dim=-1)
+    return (nearest_agent_distance(trunk_xy, agent_xy, agent_valid, num_steps, agent_size) < threshold).all(dim=-1)
 
 
 def pdm_combined_scores(pdm_score: Tensor, confidence: Tensor, weight: float) -> Tensor:

@@ -17,14 +17,18 @@ max over time of a segment-intersection indicator in that plane):
   on neither side, so a touch that returns to the side it came from is *not* a crossing and a
   passage through the band (``-, 0, +``) is one. Whether rounding puts a touching sample at
   ``+1e-16`` or ``-1e-16`` therefore never changes the label.
-- *Where it counts*: a step is *active* for the pair when both samples are valid (and finite) and
-  the two agents are within ``proximity`` metres of each other at that step. ``e_ij = 1`` when
-  some maximal run of consecutive active steps holds a sample strictly on each side; an invalid or
-  far-apart step breaks the run, so a side change across an invalid step is never counted (the
-  authors' mask did not do this).
-- *Only movers*: row ``i`` is all zero unless ``i`` travels more than ``min_travel`` metres (the
-  largest distance of a valid future sample from ``i``'s present position), so a parked car's
-  heading does not define braids. The diagonal is zero.
+- *Where it counts* (``proximity_gate``): a step interval [t, t+1] is *active* for the pair when
+  both agents are observed (valid and finite) at both ends and, by default (``"start"``, the
+  authors' convention), within ``proximity`` metres of each other at its start sample t;
+  ``"both"`` (stricter) asks for the bound at both ends. ``e_ij = 1`` when some maximal run of
+  consecutive active intervals holds a sample strictly on each side; an inactive interval breaks
+  the run, so a side change across an invalid step is never counted (the authors' mask did not
+  do this).
+- *Only movers* (``travel``): row ``i`` is all zero unless ``i`` travels more than ``min_travel``
+  metres, so a parked car's heading does not define braids. By default (``"path"``, the
+  authors') travel is the path length of the valid future: the summed length of the intervals
+  whose two samples are both valid; ``"displacement"`` is the largest distance of a valid future
+  sample from the present position. The diagonal is zero.
 
 Only future samples enter (the present sample is the frame, not part of the strand), as in the
 authors' label code. The present position of ``i`` is used for the travel test only.
@@ -46,6 +50,15 @@ import torch
 DEFAULT_PROXIMITY = 20.0  # [m] the authors' pair-distance bound for counting an intertwine
 DEFAULT_MIN_TRAVEL = 3.0  # [m] an agent that moves less has no braid of its own
 DEFAULT_TOUCH_TOLERANCE = 1e-3  # [m] dead band around zero lateral difference (a "touch")
+GATE_START = "start"  # the proximity bound at an interval's start sample (the authors')
+GATE_BOTH = "both"  # ... at both of its samples (stricter)
+PROXIMITY_GATES = (GATE_START, GATE_BOTH)
+TRAVEL_PATH = "path"  # path length of the valid future (the authors')
+TRAVEL_DISPLACEMENT = "displacement"  # largest distance from the present position
+TRAVEL_MODES = (TRAVEL_PATH, TRAVEL_DISPLACEMENT)
+# Names the label definition inside cache hashes: bump it whenever a default above changes what
+# a label is, so that caches built with other labels are refused instead of mixed.
+LABELS_VERSION = "braids-v2-start-gate-path-travel"
 
 
 def _check_shapes(futures_shape: Tuple[int, ...], valid_shape: Tuple[int, ...], poses_shape: Tuple[int, ...]) -> None:
@@ -57,7 +70,13 @@ def _check_shapes(futures_shape: Tuple[int, ...], valid_shape: Tuple[int, ...], 
         raise ValueError(f"present_poses must be {(futures_shape[0], futures_shape[1], 3)}, got {tuple(poses_shape)}")
 
 
-def _check_params(proximity: float, min_travel: float, touch_tolerance: float) -> None:
+def _check_params(
+    proximity: float, min_travel: float, touch_tolerance: float, gate: str = GATE_START, travel: str = TRAVEL_PATH
+) -> None:
+    if gate not in PROXIMITY_GATES:
+        raise ValueError(f"proximity_gate must be one of {PROXIMITY_GATES}, got {gate!r}")
+    if travel not in TRAVEL_MODES:
+        raise ValueError(f"travel must be one of {TRAVEL_MODES}, got {travel!r}")
     if not proximity > 0:
         raise ValueError(f"proximity must be positive, got {proximity}")
     if not min_travel >= 0:
@@ -67,7 +86,7 @@ def _check_params(proximity: float, min_travel: float, touch_tolerance: float) -
 
 
 def _prepare_numpy(
-    futures: np.ndarray, valid: np.ndarray, poses: np.ndarray, min_travel: float
+    futures: np.ndarray, valid: np.ndarray, poses: np.ndarray, min_travel: float, travel: str = TRAVEL_PATH
 ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Shared float64 preamble: masking, travel test, float32 coordinates near the scene.
 
@@ -79,14 +98,17 @@ def _prepare_numpy(
     valid = valid & np.isfinite(fx) & np.isfinite(fy)
     heading = np.where(np.isfinite(poses[..., 2]), poses[..., 2], 0.0)  # [B, A]
     invalid = ~valid
-    # in place: every [B, A, T] float64 temporary is ~0.7 MB that the allocator may map afresh
-    disp2 = fx - poses[:, :, None, 0]
-    disp2 *= disp2
-    ey = fy - poses[:, :, None, 1]
-    ey *= ey
-    disp2 += ey
-    np.copyto(disp2, -1.0, where=invalid)  # a NaN present pose stays NaN: its comparison is False
-    moving = disp2.max(-1, initial=-1.0) > min_travel * min_travel  # [B, A]
+    if travel == TRAVEL_PATH:
+        moving = path_length_numpy(fx, fy, valid) > min_travel  # [B, A]
+    else:
+        # in place: every [B, A, T] float64 temporary is ~0.7 MB that the allocator may map afresh
+        disp2 = fx - poses[:, :, None, 0]
+        disp2 *= disp2
+        ey = fy - poses[:, :, None, 1]
+        ey *= ey
+        disp2 += ey
+        np.copyto(disp2, -1.0, where=invalid)  # a NaN present pose stays NaN: its comparison is False
+        moving = disp2.max(-1, initial=-1.0) > min_travel * min_travel  # [B, A]
     # float32 is exact enough once coordinates are relative to a point of the scene: its first
     # valid future sample (a plain copy, so numpy and torch subtract the very same numbers)
     t = fx.shape[-1]
@@ -105,39 +127,66 @@ def _prepare_numpy(
     return rx, ry, valid, cos, sin, moving
 
 
-def _runs_with_both_sides_numpy(left: np.ndarray, right: np.ndarray, active: np.ndarray) -> np.ndarray:
+def path_length_numpy(fx: np.ndarray, fy: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Path length of each valid future: the summed lengths of the intervals whose two samples are valid.
+
+    :param fx: [..., T] x. :param fy: [..., T] y. :param valid: [..., T] bool (finite where True).
+    :return: [...] float64 path length [m].
+    """
+    both = valid[..., 1:] & valid[..., :-1]
+    seg = np.hypot(np.diff(fx, axis=-1), np.diff(fy, axis=-1))
+    return np.where(both, seg, 0.0).sum(-1)
+
+
+def path_length_torch(xy: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Torch :func:`path_length_numpy` (the loss uses it to leave non-movers' rows out).
+
+    :param xy: [..., T, 2]. :param valid: [..., T] bool.
+    :return: [...] path length [m] in xy's dtype.
+    """
+    both = valid[..., 1:] & valid[..., :-1]
+    seg = (xy[..., 1:, :] - xy[..., :-1, :]).norm(dim=-1)
+    return torch.where(both, seg, torch.zeros_like(seg)).sum(-1)
+
+
+def _runs_with_both_sides_numpy(left: np.ndarray, right: np.ndarray, gate: np.ndarray) -> np.ndarray:
     """Exact run test for the few pairs the one-step flip test cannot decide.
 
-    :param left: [K, T] active samples strictly left. :param right: [K, T] strictly right.
-    :param active: [K, T] active samples.
-    :return: [K] True where one run of consecutive active steps holds samples on both sides.
+    :param left: [K, T] samples strictly left. :param right: [K, T] strictly right.
+    :param gate: [K, T-1] active intervals [t, t+1].
+    :return: [K] True where one run of consecutive active intervals holds samples on both sides.
     """
-    steps = np.arange(left.shape[-1], dtype=np.int32)
-    last_break = np.maximum.accumulate(np.where(active, -1, steps), axis=-1)
-    last_left = np.maximum.accumulate(np.where(left, steps, -1), axis=-1)
-    last_right = np.maximum.accumulate(np.where(right, steps, -1), axis=-1)
-    return (np.minimum(last_left, last_right) > last_break).any(-1)
+    t = left.shape[-1]
+    steps = np.arange(t, dtype=np.int32)
+    # interval t ends a run that started after the last inactive interval; its samples are
+    # [last_break + 1, t + 1]
+    last_break = np.maximum.accumulate(np.where(gate, -1, steps[: t - 1]), axis=-1)
+    last_left = np.maximum.accumulate(np.where(left, steps, -1), axis=-1)[:, 1:]
+    last_right = np.maximum.accumulate(np.where(right, steps, -1), axis=-1)[:, 1:]
+    return (gate & (np.minimum(last_left, last_right) > last_break)).any(-1)
 
 
 def _block_sides(
     fx: np.ndarray, fy: np.ndarray, cos: np.ndarray, sin: np.ndarray, rows: np.ndarray, cols: np.ndarray,
-    prox2: np.float32, tol: np.float32, scratch: Tuple[np.ndarray, ...],
-) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    prox2: np.float32, tol: np.float32, gate: str, scratch: Tuple[np.ndarray, ...],
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Sides of one scene's (rows x cols) block, time-major, and their one-step flips.
 
     :param fx: [T, A] float32 future x (NaN where unobserved). :param fy: [T, A] future y.
     :param cos: [A] float32 cos of the present heading. :param sin: [A] its sine.
     :param rows: [R] agents i (movers). :param cols: [C] agents j (observed).
     :param prox2: squared proximity bound. :param tol: touch dead band.
-    :param scratch: four flat float32 and five flat bool arrays of >= T x R x C elements, reused
+    :param gate: where the proximity bound applies (``GATE_START`` / ``GATE_BOTH``).
+    :param scratch: four flat float32 and six flat bool arrays of >= T x R x C elements, reused
         block after block (fresh ~350 kB arrays per operation go to and from the OS whenever the
         allocator maps such sizes, which costs more than the arithmetic); the results live in them.
-    :return: left, right, active [T, R, C] bool (j strictly left / right of i at an active step)
-        and flip [T-1, R, C] bool (the sides swap from one step to the next).
+    :return: left, right [T, R, C] bool (j strictly left / right of i at a sample that may belong
+        to an active interval), near, side [T, R, C] bool (the pair is within the bound / the
+        sample counts for a side) and flip [T-1, R, C] bool (the sides swap over an active interval).
     """
     shape = (fx.shape[0], len(rows), len(cols))
     n = shape[0] * shape[1] * shape[2]
-    dx, dy, lateral, tmp, active, left, right, flip, flip2 = (buf[:n].reshape(shape) for buf in scratch)
+    dx, dy, lateral, tmp, near, side, left, right, flip, flip2 = (buf[:n].reshape(shape) for buf in scratch)
     xr, yr = fx[:, rows], fy[:, rows]  # [T, R]
     xc, yc = fx[:, cols], fy[:, cols]  # [T, C]
     # the diagonal needs no mask: an agent's lateral offset from itself is exactly 0, a touch
@@ -147,18 +196,23 @@ def _block_sides(
     lateral -= np.multiply(dx, sin[rows][None, :, None], out=tmp)
     np.multiply(dx, dx, out=dx)
     np.multiply(dy, dy, out=dy)
-    np.add(dx, dy, out=dx)  # squared pair distance
-    # a step is active when both samples are observed (NaN compares False) and near; an inactive
-    # step is on neither side
-    np.less_equal(dx, prox2, out=active)
+    np.add(dx, dy, out=dx)  # squared pair distance (NaN where either sample is unobserved)
+    np.less_equal(dx, prox2, out=near)
+    if gate == GATE_START:
+        # a sample counts for a side when both are observed (NaN compares False); the bound is
+        # checked at each interval's start
+        np.less_equal(dx, np.float32(np.inf), out=side)
+    else:
+        np.copyto(side, near)
     np.greater(lateral, tol, out=left)
-    left &= active
+    left &= side
     np.less(lateral, -tol, out=right)
-    right &= active
+    right &= side
     flip, flip2 = flip[:-1], flip2[:-1]
     np.logical_and(left[:-1], right[1:], out=flip)
     flip |= np.logical_and(right[:-1], left[1:], out=flip2)
-    return left, right, active, flip
+    flip &= near[:-1]  # the interval's start is near (for "both" the sides already imply it)
+    return left, right, near, side, flip
 
 
 def _any_over_time(flags: np.ndarray) -> np.ndarray:
@@ -176,6 +230,8 @@ def braid_labels(
     proximity: float = DEFAULT_PROXIMITY,
     min_travel: float = DEFAULT_MIN_TRAVEL,
     touch_tolerance: float = DEFAULT_TOUCH_TOLERANCE,
+    proximity_gate: str = GATE_START,
+    travel: str = TRAVEL_PATH,
 ) -> np.ndarray:
     """Agent-agent edge topology ``e_ij`` (see the module docstring for the exact definition).
 
@@ -183,33 +239,35 @@ def braid_labels(
     :param valid: [B, A, T] bool, True where a future sample is observed; non-finite samples are
         treated as invalid.
     :param present_poses: [B, A, 3] present (x, y, heading) of each agent in the same frame.
-    :param proximity: [m] a step counts only while the pair is at most this far apart.
-    :param min_travel: [m] row i is zero unless i moves farther than this from its present position.
+    :param proximity: [m] an interval counts only while the pair is at most this far apart.
+    :param min_travel: [m] row i is zero unless i travels farther than this.
     :param touch_tolerance: [m] lateral differences within this band are touches, on neither side.
+    :param proximity_gate: "start" (the bound at an interval's start, the authors') or "both".
+    :param travel: "path" (path length of the valid future, the authors') or "displacement".
     :return: [B, A, A] bool, entry (b, i, j) = e_ij; the diagonal is False.
     """
     futures = np.asarray(futures, dtype=np.float64)
     valid = np.asarray(valid, dtype=bool)
     poses = np.asarray(present_poses, dtype=np.float64)
     _check_shapes(futures.shape, valid.shape, poses.shape)
-    _check_params(proximity, min_travel, touch_tolerance)
+    _check_params(proximity, min_travel, touch_tolerance, proximity_gate, travel)
     b, a, t, _ = futures.shape
     out = np.zeros((b, a, a), dtype=bool)
     if b == 0 or t < 2 or a < 2:
         return out
-    fx, fy, valid, cos, sin, moving = _prepare_numpy(futures, valid, poses, min_travel)
+    fx, fy, valid, cos, sin, moving = _prepare_numpy(futures, valid, poses, min_travel, travel)
     observed = valid.any(-1)  # [B, A]
     # time-major per scene [B, T, A]: the reductions over time then combine whole [R, C] planes,
     # which numpy does far faster than reducing a short last axis
     fx_t, fy_t = np.ascontiguousarray(fx.transpose(0, 2, 1)), np.ascontiguousarray(fy.transpose(0, 2, 1))
 
     prox2, tol = np.float32(proximity * proximity), np.float32(touch_tolerance)
-    # pairs the one-step flip test cannot decide, all scenes': (scene, i, j) and left / right /
-    # active [U, T] each
-    where_u, left_u, right_u, active_u = [], [], [], []
+    # pairs the one-step flip test cannot decide, all scenes': (scene, i, j) and left / right
+    # [U, T] and active intervals [U, T-1] each
+    where_u, left_u, right_u, gate_u = [], [], [], []
     size = t * a * a
     scratch = tuple(np.empty(size, dtype=np.float32) for _ in range(4)) + tuple(
-        np.empty(size, dtype=bool) for _ in range(5)
+        np.empty(size, dtype=bool) for _ in range(6)
     )
     for k in range(b):
         # only rows of movers and columns of observed agents can hold a 1: work on that block
@@ -217,22 +275,26 @@ def braid_labels(
         cols = np.nonzero(observed[k])[0]  # [C]
         if len(rows) == 0 or len(cols) < 2:
             continue
-        left, right, active, flip = _block_sides(fx_t[k], fy_t[k], cos[k], sin[k], rows, cols, prox2, tol, scratch)
+        left, right, near, side, flip = _block_sides(
+            fx_t[k], fy_t[k], cos[k], sin[k], rows, cols, prox2, tol, proximity_gate, scratch
+        )
         crossed = _any_over_time(flip)  # [R, C]
         out[k, rows[:, None], cols[None, :]] = crossed
-        # both sides seen but no one-step flip: a passage through the touch band, or sides in
-        # different runs; those few pairs are decided exactly, after the loop
+        # both sides seen but no one-step flip: a passage through the touch band, sides in
+        # different runs, or sides only at far samples; those few pairs are decided exactly,
+        # after the loop
         undecided = ~crossed & _any_over_time(left) & _any_over_time(right)
         if undecided.any():
             r, c = np.nonzero(undecided)  # row-major, as boolean indexing orders them
             where_u.append((np.full(len(r), k), rows[r], cols[c]))
             left_u.append(left[:, undecided].T)
             right_u.append(right[:, undecided].T)
-            active_u.append(active[:, undecided].T)
+            # interval [t, t+1] is active: near at its start, both ends counting for a side
+            gate_u.append((near[:-1, undecided] & side[1:, undecided] & side[:-1, undecided]).T)
     if where_u:
         scene_u, i_u, j_u = (np.concatenate(parts) for parts in zip(*where_u))
         out[scene_u, i_u, j_u] = _runs_with_both_sides_numpy(
-            np.concatenate(left_u), np.concatenate(right_u), np.concatenate(active_u)
+            np.concatenate(left_u), np.concatenate(right_u), np.concatenate(gate_u)
         )
     return out
 
@@ -244,6 +306,8 @@ def braid_labels_torch(
     proximity: float = DEFAULT_PROXIMITY,
     min_travel: float = DEFAULT_MIN_TRAVEL,
     touch_tolerance: float = DEFAULT_TOUCH_TOLERANCE,
+    proximity_gate: str = GATE_START,
+    travel: str = TRAVEL_PATH,
 ) -> torch.Tensor:
     """Torch twin of :func:`braid_labels`: the same operations in the same order and precision,
     so both give the same labels; runs on the input's device, without gradients.
@@ -254,10 +318,12 @@ def braid_labels_torch(
     :param proximity: [m] pair-distance bound.
     :param min_travel: [m] minimum travel of agent i.
     :param touch_tolerance: [m] dead band for touches.
+    :param proximity_gate: "start" or "both" (see :func:`braid_labels`).
+    :param travel: "path" or "displacement".
     :return: [B, A, A] bool tensor.
     """
     _check_shapes(tuple(futures.shape), tuple(valid.shape), tuple(present_poses.shape))
-    _check_params(proximity, min_travel, touch_tolerance)
+    _check_params(proximity, min_travel, touch_tolerance, proximity_gate, travel)
     device = futures.device
     b, a, t, _ = futures.shape
     out = torch.zeros((b, a, a), dtype=torch.bool, device=device)
@@ -272,10 +338,15 @@ def braid_labels_torch(
         fx, fy = futures[..., 0], futures[..., 1]
         valid = valid & torch.isfinite(fx) & torch.isfinite(fy)
         heading = torch.where(torch.isfinite(poses[..., 2]), poses[..., 2], zero)
-        ex = torch.where(valid, fx - poses[:, :, None, 0], zero)
-        ey = torch.where(valid, fy - poses[:, :, None, 1], zero)
-        disp2 = torch.where(valid, ex * ex + ey * ey, torch.full_like(ex, -1.0))
-        moving = disp2.max(-1).values > min_travel * min_travel
+        if travel == TRAVEL_PATH:
+            both = valid[..., 1:] & valid[..., :-1]
+            seg = torch.hypot(torch.diff(fx, dim=-1), torch.diff(fy, dim=-1))
+            moving = torch.where(both, seg, zero).sum(-1) > min_travel
+        else:
+            ex = torch.where(valid, fx - poses[:, :, None, 0], zero)
+            ey = torch.where(valid, fy - poses[:, :, None, 1], zero)
+            disp2 = torch.where(valid, ex * ex + ey * ey, torch.full_like(ex, -1.0))
+            moving = disp2.max(-1).values > min_travel * min_travel
         first = torch.argmax(valid.reshape(b, -1).to(torch.uint8), dim=-1)  # first True (0 if none)
         batch = torch.arange(b, device=device)
         ref_x = torch.nan_to_num(fx.reshape(b, -1)[batch, first], nan=0.0, posinf=0.0, neginf=0.0)
@@ -303,20 +374,23 @@ def braid_labels_torch(
             lateral -= dx * sin[k, rows][:, None, None]
             dist2 = dx * dx
             dist2 += dy * dy
-            lateral = torch.where(dist2 <= prox2, lateral, torch.full((), float("nan"), device=device))
-            left = lateral > tol
-            right = lateral < -tol
-            flip = (left[:, :, :-1] & right[:, :, 1:]) | (right[:, :, :-1] & left[:, :, 1:])
+            near = dist2 <= prox2
+            side = ~torch.isnan(dist2) if proximity_gate == GATE_START else near
+            left = (lateral > tol) & side
+            right = (lateral < -tol) & side
+            flip = ((left[:, :, :-1] & right[:, :, 1:]) | (right[:, :, :-1] & left[:, :, 1:])) & near[:, :, :-1]
             # sum > 0 rather than any(): torch's CPU any() over a short last axis is several times slower
             crossed = flip.sum(-1, dtype=torch.int32) > 0
             undecided = ~crossed & (left.sum(-1, dtype=torch.int32) > 0) & (right.sum(-1, dtype=torch.int32) > 0)
             if bool(undecided.any()):
-                act_u, left_u, right_u = ~torch.isnan(lateral[undecided]), left[undecided], right[undecided]
-                st = steps.expand_as(act_u)
+                left_u, right_u = left[undecided], right[undecided]
+                side_u = side[undecided]
+                gate_u = near[undecided][:, :-1] & side_u[:, 1:] & side_u[:, :-1]
+                st = steps.expand_as(left_u)
                 minus_one = torch.full_like(st, -1)
-                last_break = torch.cummax(torch.where(act_u, minus_one, st), dim=-1).values
-                last_left = torch.cummax(torch.where(left_u, st, minus_one), dim=-1).values
-                last_right = torch.cummax(torch.where(right_u, st, minus_one), dim=-1).values
-                crossed[undecided] = (torch.minimum(last_left, last_right) > last_break).any(-1)
+                last_break = torch.cummax(torch.where(gate_u, minus_one[:, :-1], st[:, :-1]), dim=-1).values
+                last_left = torch.cummax(torch.where(left_u, st, minus_one), dim=-1).values[:, 1:]
+                last_right = torch.cummax(torch.where(right_u, st, minus_one), dim=-1).values[:, 1:]
+                crossed[undecided] = (gate_u & (torch.minimum(last_left, last_right) > last_break)).any(-1)
             out[k, rows[:, None], cols[None, :]] = crossed
     return out

@@ -41,6 +41,7 @@ import numpy as np
 
 from betop_planner.common.io import TMP_SUFFIX, atomic_write_bytes
 from betop_planner.features.spec import FEATURE_SPEC_VERSION, FeatureSpec
+from betop_planner.topology.braids import LABELS_VERSION
 
 logger = logging.getLogger(__name__)
 
@@ -168,6 +169,7 @@ def config_hash(config: CacheConfig, spec: FeatureSpec, scenarios: Sequence[Scen
         "last_iteration": config.last_iteration,
         "scenarios_per_shard": config.scenarios_per_shard,
         "builder_id": config.builder_id,
+        "labels": LABELS_VERSION,
         "scenarios": [[str(t), scenario_key(s)] for t, s in scenarios],
     }
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()

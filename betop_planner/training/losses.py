@@ -7,19 +7,30 @@ scale of one layer):
   L^l = L_V + lambda_1 L_E + lambda_2 L_CL
 
 * L_V, imitation: winner-take-all by ADE, then the bivariate-Gaussian NLL of the winning mode
-  summed over valid steps, plus cross-entropy on the mode scores, plus an L1 heading term.
+  averaged over its valid steps (``regression_reduction="step_mean"``, as the authors average
+  their regression loss; "sum" is the paper's literal sum, ~80x larger), plus cross-entropy on
+  the mode scores, plus an L1 heading term.
   Ego: the winner is chosen among the M x M_J full plans (trunk + branch) at once; its score is
   log p(m) + log p(j | m), so the cross-entropy trains trunk and branch scores together.
   Other agents (and, as an auxiliary, the ego's own marginal head): among their M modes.
-* L_E, topology: BCE (optionally focal) of the winning mode's agent-agent row e^{m*}_n and
-  agent-map row, summed over valid columns, averaged over rows.
-* L_CL, contingency: C_M + sum_j P(Y_J^j) C_J^j with the repulsive potential phi = 1 / (1 + d).
-  C_M: for each trunk step, the worst case (nearest) over all other agents' marginal modes.
-  C_J: branch j of every trunk against joint mode j of the K_M interactive agents, chosen by the
-  ego's topology row max_M e_1 and recombined as the top M_J products of per-agent mode
-  probabilities (``topology/joint.py``), renormalised over the kept joint modes. Predictions
-  and joint probabilities are detached: the cost shapes the plan, not the predictions. Both
-  costs are averaged over steps and trunks.
+* L_E, topology: focal loss (the authors': alpha 0.25, gamma 2; plain BCE with
+  ``focal_gamma=0``) of the winning mode's agent-agent row e^{m*}_n and agent-map row. With the
+  authors' reduction (``topology_reduction="valid_mean"``, the default) every term is the mean
+  over the batch's valid pairs: rows of agents with a future that move (path length > 3 m, the
+  labels' own test: a non-mover's row is all zero by definition, so it is left out rather than
+  trained as negatives), columns of other agents with a future (agent-agent) or valid polylines
+  (agent-map). "sum" / "mean" reduce each row over its columns, then average over the rows.
+* L_CL, contingency: C_M + sum_j P(Y_J^j) C_J^j with the repulsive potential phi = 1 / (1 + d),
+  cut off beyond ``repulsive_radius`` (the authors' 3 m), on footprint clearances
+  (``model/costs.py``). C_M: for each trunk step, the worst case (nearest) over all other
+  agents' marginal modes. C_J: branch j of every trunk against joint mode j of the K_M
+  interactive agents, chosen by the ego's topology row max_M e_1 and recombined as the top M_J
+  products of per-agent mode probabilities (``topology/joint.py``), renormalised over the kept
+  joint modes. Predictions and joint probabilities are detached: the cost shapes the plan, not
+  the predictions. With the authors' reduction (``contingency_reduction="near"``, the default)
+  each cost is summed over the entries within the cut-off and divided by their number, so it
+  keeps its size however rarely the plans come near an agent; "mean" averages over every step
+  and trunk (most of them far, so the term and its gradient were ~100x smaller).
 """
 
 from __future__ import annotations
@@ -31,10 +42,21 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from betop_planner.topology.joint import gather_joint_trajectories, recombine_joint, select_interactive_agents
+from betop_planner.model.costs import (
+    FAR_DISTANCE,
+    branch_joint_clearance,
+    branch_joint_cost,
+    repulsive_cost,
+    trunk_marginal_clearance,
+    trunk_marginal_cost,
+)
+from betop_planner.topology.braids import DEFAULT_MIN_TRAVEL, path_length_torch
 
-# Distances [m] assigned to masked prediction entries: far enough that phi is ~0.
-FAR_DISTANCE = 1.0e4
+TOPOLOGY_REDUCTIONS = ("valid_mean", "sum", "mean")
+CONTINGENCY_REDUCTIONS = ("near", "mean")
+REGRESSION_REDUCTIONS = ("step_mean", "sum")
+# The authors' focal loss balance (RetinaNet's): weight of the positive class.
+FOCAL_ALPHA = 0.25
 
 
 class LossInputError(ValueError):
@@ -51,11 +73,25 @@ class LossConfig:
     :param ego_marginal_weight: weight of the ego marginal head's imitation (auxiliary, ours).
     :param ade_weight: weight of an extra ADE term on the winning mode / plan (ours; 0 = paper).
         The NLL alone can trade a wide sigma for a poor mean early in training.
-    :param focal_gamma: focal exponent for the topology loss (0 = plain BCE, the paper).
-    :param repulsive_radius: [m] optional cut-off beyond which phi is 0 (the authors' code uses
-        3 m); None keeps the paper's phi = 1 / (1 + d) everywhere.
+    :param focal_gamma: focal exponent for the topology loss (the authors' 2; 0 = plain BCE).
+    :param focal_alpha: weight of the positive class in the focal loss (the authors' 0.25); None
+        weighs both classes 1 (what plain BCE does).
+    :param repulsive_radius: [m] cut-off beyond which phi is 0 (the authors' code: 3 m); None
+        keeps phi = 1 / (1 + d) everywhere.
     :param num_interactive: K_M, agents recombined into joint modes.
-    :param topology_reduction: "sum" over a row's valid columns (the paper's sum_j) or "mean".
+    :param topology_reduction: "valid_mean" (the mean over the batch's valid pairs, the
+        authors'), or per row over its valid columns, "sum" (the paper's sum_j) or "mean", then
+        averaged over the rows.
+    :param mask_non_movers: leave the rows of agents that do not move (path length <= 3 m) out of
+        the agent-agent topology term (the authors'); False trains them as all-negative rows.
+    :param contingency_reduction: "near" (sum over the entries within the cut-off / their number,
+        the authors') or "mean" (over every step, trunk and sample).
+    :param footprint: costs on footprint clearances (ego box vs agent boxes); False: rear axle to
+        box centre distances.
+    :param regression_reduction: "step_mean" (the Gaussian NLL averaged over a trajectory's valid
+        steps, as the authors average their regression loss) or "sum" over the steps (the paper's
+        literal sum; 80 steps make it ~80x every other term, so under gradient clipping the plan
+        scores hardly learn).
     """
 
     topology_weight: float = 50.0
@@ -63,16 +99,46 @@ class LossConfig:
     heading_weight: float = 1.0
     ego_marginal_weight: float = 1.0
     ade_weight: float = 0.0
-    focal_gamma: float = 0.0
-    repulsive_radius: Optional[float] = None
+    focal_gamma: float = 2.0
+    focal_alpha: Optional[float] = FOCAL_ALPHA
+    repulsive_radius: Optional[float] = 3.0
     num_interactive: int = 4
-    topology_reduction: str = "sum"
+    topology_reduction: str = "valid_mean"
+    mask_non_movers: bool = True
+    contingency_reduction: str = "near"
+    footprint: bool = True
+    regression_reduction: str = "step_mean"
 
     def __post_init__(self) -> None:
-        if self.topology_reduction not in ("sum", "mean"):
-            raise ValueError(f"LossConfig.topology_reduction must be 'sum' or 'mean', got {self.topology_reduction!r}")
+        if self.regression_reduction not in REGRESSION_REDUCTIONS:
+            raise ValueError(
+                f"LossConfig.regression_reduction must be one of {REGRESSION_REDUCTIONS}, "
+                f"got {self.regression_reduction!r}"
+            )
+        if self.topology_reduction not in TOPOLOGY_REDUCTIONS:
+            raise ValueError(
+                f"LossConfig.topology_reduction must be one of {TOPOLOGY_REDUCTIONS}, got {self.topology_reduction!r}"
+            )
+        if self.contingency_reduction not in CONTINGENCY_REDUCTIONS:
+            raise ValueError(
+                f"LossConfig.contingency_reduction must be one of {CONTINGENCY_REDUCTIONS}, "
+                f"got {self.contingency_reduction!r}"
+            )
         if self.num_interactive < 1:
             raise ValueError(f"LossConfig.num_interactive must be >= 1, got {self.num_interactive}")
+        if self.focal_alpha is not None and not 0.0 < self.focal_alpha < 1.0:
+            raise ValueError(f"LossConfig.focal_alpha must lie in (0, 1) or be None, got {self.focal_alpha}")
+        if self.repulsive_radius is not None and not self.repulsive_radius > 0:
+            raise ValueError(f"LossConfig.repulsive_radius must be positive or None, got {self.repulsive_radius}")
+
+
+# The loss every checkpoint before 0.5.0 was trained with: plain BCE summed per row over every row
+# with a future, phi without a cut-off averaged over every step and trunk on rear-axle-to-centre
+# distances, and the NLL summed over the steps (for A/B comparisons and reproducing old runs).
+LOSS_BEFORE_0_5 = LossConfig(
+    focal_gamma=0.0, focal_alpha=None, repulsive_radius=None, topology_reduction="sum", mask_non_movers=False,
+    contingency_reduction="mean", footprint=False, regression_reduction="sum",
+)
 
 
 def _wrap(angle: Tensor) -> Tensor:
@@ -129,124 +195,86 @@ def heading_error(traj: Tensor, target_heading: Tensor, mask: Tensor) -> Tensor:
     return (err * m).sum(-1) / m.sum(-1).clamp(min=1.0)
 
 
-def topology_bce(logits: Tensor, target: Tensor, mask: Tensor, gamma: float = 0.0, reduction: str = "sum") -> Tensor:
+def topology_bce(
+    logits: Tensor, target: Tensor, mask: Tensor, gamma: float = 0.0, reduction: str = "sum",
+    alpha: Optional[float] = None,
+) -> Tensor:
     """(Focal) binary cross-entropy over the last axis where valid.
 
     :param logits: [..., N].
     :param target: [..., N] in {0, 1}.
     :param mask: [..., N] bool.
     :param gamma: focal exponent (0 = BCE).
-    :param reduction: "sum" or "mean" over the valid entries.
-    :return: [...] reduced loss.
+    :param reduction: "sum" or "mean" over each row's valid entries ([...] returned), or
+        "valid_mean" over every valid entry (a scalar).
+    :param alpha: focal class balance, the positives' weight (negatives: 1 - alpha); None: 1 each.
+    :return: [...] per-row losses, or a scalar for "valid_mean".
     """
     bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
     if gamma > 0.0:
         p = torch.sigmoid(logits)
         p_true = p * target + (1.0 - p) * (1.0 - target)
         bce = bce * (1.0 - p_true).pow(gamma)
+    if alpha is not None:
+        bce = bce * (alpha * target + (1.0 - alpha) * (1.0 - target))
     m = mask.to(bce.dtype)
+    if reduction == "valid_mean":
+        return (bce * m).sum() / m.sum().clamp(min=1.0)
     total = (bce * m).sum(-1)
     return total if reduction == "sum" else total / m.sum(-1).clamp(min=1.0)
 
 
-def repulsive_cost(distance: Tensor, radius: Optional[float]) -> Tensor:
-    """Repulsive potential phi = 1 / (1 + d), optionally cut off beyond ``radius``.
-
-    :param distance: [...] distances [m].
-    :param radius: [m] cut-off or None.
-    :return: [...] phi.
-    """
-    phi = 1.0 / (1.0 + distance)
-    if radius is not None:
-        phi = phi * (distance < radius).to(phi.dtype)
-    return phi
-
-
-def trunk_marginal_cost(
-    trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, radius: Optional[float] = None
-) -> Tensor:
-    """Worst-case short-term cost C_M of each ego trunk against all other agents' marginal modes.
-
-    Also the short-term cost the inference scorer adds to the plan confidence.
-
-    :param trunk_xy: [B, M, t_b, 2] ego trunks.
-    :param agent_xy: [B, A, Mp, >= t_b, 2] marginal predictions (slot 0, the ego, is ignored).
-    :param agent_valid: [B, A] bool.
-    :param radius: optional phi cut-off [m].
-    :return: [B, M] mean over steps of phi at the nearest agent mode (0 with no other agent).
-    """
-    tb = trunk_xy.shape[2]
-    others = agent_xy[:, 1:, :, :tb]  # [B, A-1, Mp, tb, 2]
-    other_valid = agent_valid[:, 1:]
-    if others.shape[1] == 0:
-        return trunk_xy.new_zeros(trunk_xy.shape[:2]) + 0.0 * trunk_xy.sum()
-    diff = trunk_xy[:, :, None, None] - others[:, None]  # [B, M, A-1, Mp, tb, 2]
-    dist = diff.norm(dim=-1).masked_fill(~other_valid[:, None, :, None, None], FAR_DISTANCE)
-    nearest = dist.flatten(2, 3).amin(dim=2)  # [B, M, tb]
-    phi = repulsive_cost(nearest, radius) * other_valid.any(dim=1).to(nearest.dtype)[:, None, None]
-    return phi.mean(-1)
-
-
-def branch_joint_cost(
-    branch_xy: Tensor,
-    agent_xy: Tensor,
-    agent_logits: Tensor,
-    agent_valid: Tensor,
-    ego_topology: Tensor,
-    num_interactive: int,
-    radius: Optional[float] = None,
-) -> Tuple[Tensor, Tensor]:
-    """Cost C_J of branch j of every trunk against joint mode j of the K_M interactive agents.
-
-    :param branch_xy: [B, M, M_J, T - t_b, 2] ego branches.
-    :param agent_xy: [B, A, Mp, T, 2] marginal predictions.
-    :param agent_logits: [B, A, Mp] marginal mode logits.
-    :param agent_valid: [B, A] bool.
-    :param ego_topology: [B, M, A] the ego's topology logits (ranks the interactive agents).
-    :param num_interactive: K_M.
-    :param radius: optional phi cut-off [m].
-    :return: (cost [B, M, M_J], joint-mode probabilities [B, M_J], renormalised over the kept
-        joint modes); zeros with no other agent.
-    """
-    b, m, num_branches, tail, _ = branch_xy.shape
-    if agent_xy.shape[1] < 2:
-        zero = branch_xy.new_zeros(b, m, num_branches) + 0.0 * branch_xy.sum()
-        return zero, branch_xy.new_full((b, num_branches), 1.0 / num_branches)
-    index, valid = select_interactive_agents(ego_topology, agent_valid, num_interactive)  # [B, K]
-    modes, steps = agent_xy.shape[2], agent_xy.shape[3]
-    inter_xy = agent_xy.gather(1, index[:, :, None, None, None].expand(-1, -1, modes, steps, 2))
-    inter_logits = agent_logits.gather(1, index[..., None].expand(-1, -1, modes))
-    joint = recombine_joint(inter_logits, valid, num_branches)
-    joint_xy = gather_joint_trajectories(inter_xy, joint.modes)  # [B, J, K, T, 2]
-    # The kept joint modes' probabilities, renormalised so that the cost's scale does not shrink
-    # with the number of interactive agents; slots without a joint outcome weigh 0.
-    joint_prob = joint.prob / joint.prob.sum(-1, keepdim=True).clamp(min=1e-12)
-    joint_tail = joint_xy[:, :, :, steps - tail:]  # [B, J, K, T-tb, 2]
-    diff = branch_xy[:, :, :, None] - joint_tail[:, None]  # [B, M, J, K, T-tb, 2]
-    dist = diff.norm(dim=-1).masked_fill(~valid[:, None, None, :, None], FAR_DISTANCE)
-    nearest = dist.amin(dim=3)  # [B, M, J, T-tb]
-    phi = repulsive_cost(nearest, radius).mean(-1) * valid.any(dim=1).to(nearest.dtype)[:, None, None]
-    return phi, joint_prob
+def _near_mean(phi: Tensor, near: Tensor, weight: Optional[Tensor] = None) -> Tensor:
+    """Sum of (weighted) phi over the entries within the cut-off, over their number (the authors')."""
+    m = near.to(phi.dtype)
+    w = m if weight is None else m * weight
+    return (phi * w).sum() / m.sum().clamp(min=1.0)
 
 
 def contingency_cost(
-    layer: Dict[str, Tensor], agent_valid: Tensor, config: LossConfig
+    layer: Dict[str, Tensor], agent_valid: Tensor, config: LossConfig, agent_size: Optional[Tensor] = None
 ) -> Tuple[Tensor, Tensor]:
     """C_M (worst case of each trunk against all marginal predictions up to t_b) and
-    sum_j P_j C_J (each branch against the recombined joint predictions), means over trunks and batch.
+    sum_j P_j C_J (each branch against the recombined joint predictions), reduced over the batch.
 
     :param layer: one layer's model outputs.
     :param agent_valid: [B, A] bool.
-    :param config: loss options.
+    :param config: loss options (cut-off, reduction).
+    :param agent_size: [B, A, 2] present (length, width): footprint clearances; None: point
+        distances of the rear axle and the box centres.
     :return: (marginal cost, joint cost), scalars.
     """
-    agent_xy = layer["agent_traj"][..., 0:2].detach()
-    marginal = trunk_marginal_cost(layer["trunk"][..., 0:2], agent_xy, agent_valid, config.repulsive_radius)
-    joint, joint_prob = branch_joint_cost(
-        layer["branch"][..., 0:2], agent_xy, layer["agent_logits"].detach(), agent_valid,
-        layer["topo_agent_logits"][:, 0], config.num_interactive, config.repulsive_radius,
-    )
-    return marginal.mean(), (joint * joint_prob[:, None, :]).sum(-1).mean()
+    pose = [0, 1] if agent_size is None else [0, 1, 5]  # x, y (, heading)
+    agents = layer["agent_traj"][..., pose].detach()
+    trunk, branch = layer["trunk"][..., pose], layer["branch"][..., pose]
+    radius = config.repulsive_radius
+    nearest_m = trunk_marginal_clearance(trunk, agents, agent_valid, agent_size)  # [B, M, tb]
+    nearest_j, joint_prob = branch_joint_clearance(
+        branch, agents, layer["agent_logits"].detach(), agent_valid, layer["topo_agent_logits"][:, 0],
+        config.num_interactive, agent_size,
+    )  # [B, M, J, T-tb], [B, J]
+    phi_m = repulsive_cost(nearest_m, radius) * (nearest_m < FAR_DISTANCE).to(nearest_m.dtype)
+    phi_j = repulsive_cost(nearest_j, radius) * (nearest_j < FAR_DISTANCE).to(nearest_j.dtype)
+    weight_j = joint_prob[:, None, :, None].expand_as(phi_j)
+    if config.contingency_reduction == "near":
+        limit = FAR_DISTANCE if radius is None else radius
+        return _near_mean(phi_m, nearest_m < limit), _near_mean(phi_j, nearest_j < limit, weight_j)
+    return phi_m.mean(), (phi_j.mean(-1) * joint_prob[:, None, :]).sum(-1).mean()
+
+
+def movers(future: Tensor, mask: Tensor, min_travel: float = DEFAULT_MIN_TRAVEL) -> Tensor:
+    """:param future: [B, A, T, >=2] future positions. :param mask: [B, A, T] bool.
+    :param min_travel: [m] path-length threshold (the braid labels' own).
+    :return: [B, A] bool, agents whose valid future is longer than ``min_travel``."""
+    return path_length_torch(future[..., 0:2], mask) > min_travel
+
+
+def _step_reduce(summed: Tensor, mask: Tensor, config: LossConfig) -> Tensor:
+    """:param summed: [...] a term summed over valid steps. :param mask: [..., T] bool.
+    :param config: ``regression_reduction``. :return: [...] the sum, or its mean over the valid steps."""
+    if config.regression_reduction == "sum":
+        return summed
+    return summed / mask.sum(-1).clamp(min=1).to(summed.dtype)
 
 
 def _targets(batch: Dict[str, Tensor], num_agents: int, num_future: int) -> Tuple[Tensor, Tensor]:
@@ -291,7 +319,7 @@ def layer_losses(
     best = ade.argmin(-1)  # [B, A]
     pick = best[..., None, None, None].expand(-1, -1, 1, t, agent_traj.shape[-1])
     best_traj = agent_traj.gather(2, pick).squeeze(2)  # [B, A, T, 6]
-    nll = gaussian_nll(best_traj, gt_xy, fmask)  # [B, A]
+    nll = _step_reduce(gaussian_nll(best_traj, gt_xy, fmask), fmask, config)  # [B, A]
     cls = F.cross_entropy(layer["agent_logits"].reshape(b * a, m), best.reshape(-1), reduction="none").reshape(b, a)
     head = heading_error(best_traj, gt_h, fmask)
     others = has_future.clone()
@@ -310,7 +338,7 @@ def layer_losses(
     plan_ade = average_displacement(plan[..., 0:2], gt_xy[:, 0], ego_mask)  # [B, MP]
     best_plan = plan_ade.argmin(-1)  # [B]
     best_plan_traj = plan[torch.arange(b), best_plan]  # [B, T, 6]
-    ego_nll = _masked_mean(gaussian_nll(best_plan_traj, gt_xy[:, 0], ego_mask), ego_has)
+    ego_nll = _masked_mean(_step_reduce(gaussian_nll(best_plan_traj, gt_xy[:, 0], ego_mask), ego_mask, config), ego_has)
     ego_cls = _masked_mean(-layer["plan_log_probs"][torch.arange(b), best_plan], ego_has)
     ego_head = _masked_mean(heading_error(best_plan_traj, gt_h[:, 0], ego_mask), ego_has)
     ego_ade = _masked_mean(plan_ade[torch.arange(b), best_plan], ego_has)
@@ -323,24 +351,42 @@ def layer_losses(
     if tuple(batch["topo_agent"].shape) != (b, a, a):
         raise LossInputError(f"batch['topo_agent'] has shape {tuple(batch['topo_agent'].shape)}, expected {(b, a, a)}")
     row = topo_logits.gather(2, best_mode[..., None, None].expand(-1, -1, 1, a)).squeeze(2)  # [B, A, A]
-    col_mask = agent_valid.unsqueeze(1) & ~torch.eye(a, dtype=torch.bool, device=row.device).unsqueeze(0)
-    topo_agent = _masked_mean(
-        topology_bce(row, batch["topo_agent"].to(row.dtype), col_mask.expand(b, -1, -1), config.focal_gamma,
-                     config.topology_reduction),
-        has_future,
-    )
+    eye = torch.eye(a, dtype=torch.bool, device=row.device).unsqueeze(0)
+    rows = has_future & movers(future, fmask) if config.mask_non_movers else has_future  # [B, A]
+    if config.topology_reduction == "valid_mean":
+        # the authors' pairs: rows of movers with a future, columns of other agents with a future
+        pair = rows[:, :, None] & has_future[:, None, :] & ~eye
+        topo_agent = topology_bce(row, batch["topo_agent"].to(row.dtype), pair, config.focal_gamma,
+                                  "valid_mean", config.focal_alpha)
+    else:
+        col_mask = (agent_valid.unsqueeze(1) & ~eye).expand(b, -1, -1)
+        topo_agent = _masked_mean(
+            topology_bce(row, batch["topo_agent"].to(row.dtype), col_mask, config.focal_gamma,
+                         config.topology_reduction, config.focal_alpha),
+            rows,
+        )
     map_logits = layer["topo_map_logits"]  # [B, A, M, P]
     p = map_logits.shape[-1]
     if tuple(batch["topo_map"].shape) != (b, a, p):
         raise LossInputError(f"batch['topo_map'] has shape {tuple(batch['topo_map'].shape)}, expected {(b, a, p)}")
     map_row = map_logits.gather(2, best_mode[..., None, None].expand(-1, -1, 1, p)).squeeze(2)  # [B, A, P]
-    topo_map = _masked_mean(
-        topology_bce(map_row, batch["topo_map"].to(map_row.dtype), map_valid.unsqueeze(1).expand(-1, a, -1),
-                     config.focal_gamma, config.topology_reduction),
-        has_future,
-    )
+    map_target = batch["topo_map"].to(map_row.dtype)
+    if config.topology_reduction == "valid_mean":
+        map_pair = has_future[:, :, None] & map_valid[:, None, :]
+        topo_map = topology_bce(map_row, map_target, map_pair, config.focal_gamma, "valid_mean", config.focal_alpha)
+    else:
+        topo_map = _masked_mean(
+            topology_bce(map_row, map_target, map_valid.unsqueeze(1).expand(-1, a, -1), config.focal_gamma,
+                         config.topology_reduction, config.focal_alpha),
+            has_future,
+        )
 
-    marginal_cost, joint_cost = contingency_cost(layer, agent_valid, config)
+    agent_size = None
+    if config.footprint:
+        if "agent_history" not in batch:
+            raise LossInputError("batch is missing 'agent_history' (agent sizes for the footprint costs)")
+        agent_size = batch["agent_history"][:, :a, -1, 6:8].float()  # [B, A, 2] present length, width
+    marginal_cost, joint_cost = contingency_cost(layer, agent_valid, config, agent_size)
 
     imitation = (
         ego_nll + ego_cls + config.heading_weight * ego_head + config.ade_weight * ego_ade
@@ -382,7 +428,7 @@ def betop_loss(
 
 
 __all__ = [
-    "LossConfig", "LossInputError", "betop_loss", "layer_losses", "contingency_cost",
-    "trunk_marginal_cost", "branch_joint_cost",
+    "LossConfig", "LossInputError", "LOSS_BEFORE_0_5", "betop_loss", "layer_losses", "contingency_cost", "movers",
+    "trunk_marginal_cost", "branch_joint_cost", "FAR_DISTANCE",
     "gaussian_nll", "average_displacement", "topology_bce", "repulsive_cost",
 ]

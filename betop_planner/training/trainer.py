@@ -69,6 +69,10 @@ class TrainingComponents:
     :param loss_fn: (outputs, batch) -> named scalar losses with a ``total`` entry.
     :param extractor: (outputs, batch) -> what the metrics need (numpy).
     :param collate: list of sample dicts -> batch of tensors.
+    :param grad_terms: losses -> the weighted terms whose gradient shares are recorded at the
+        first step and at the end of every epoch (:mod:`~betop_planner.training.grad_shares`);
+        None records none.
+    :param loss_summary: loss settings recorded in the checkpoint's training facts.
     """
 
     model_factory: ModelFactory
@@ -76,6 +80,8 @@ class TrainingComponents:
     loss_fn: LossFn
     extractor: Extractor
     collate: Collate
+    grad_terms: Optional[Callable[[Dict[str, Tensor]], Dict[str, Tensor]]] = None
+    loss_summary: Optional[Dict[str, object]] = None
 
 
 @dataclass(frozen=True)
@@ -157,14 +163,18 @@ class PlanningModule(L.LightningModule):
         optim: OptimConfig = OptimConfig(),
         fde_step: int = -1,
         miss_threshold: float = 2.0,
+        grad_terms: Optional[Callable[[Dict[str, Tensor]], Dict[str, Tensor]]] = None,
     ) -> None:
         super().__init__()
         self.model = model
         self.loss_fn = loss_fn
         self.extractor = extractor
         self.optim = optim
+        self.grad_terms = grad_terms
         self.val_metrics = MetricAccumulator(fde_step, miss_threshold)
         self.last_val_metrics: Dict[str, float] = {}
+        # gradient shares: at the first step ("step0") and at the last batch of the latest epoch ("end")
+        self.grad_shares: Dict[str, Dict[str, float]] = {}
 
     def forward(self, batch: Dict[str, Tensor]) -> Any:
         """:param batch: feature batch. :return: model outputs."""
@@ -185,9 +195,31 @@ class PlanningModule(L.LightningModule):
         """:param batch: feature batch. :param batch_idx: index. :return: total loss."""
         _, losses = self._losses(batch)
         n = self._batch_size(batch)
+        self._record_grad_shares(losses, batch_idx, n)
         self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=n, on_step=True, on_epoch=True)
         self.log("train/lr", self.optimizers().param_groups[0]["lr"], batch_size=n, on_step=True, on_epoch=False)
         return losses[TOTAL_KEY]
+
+    def _record_grad_shares(self, losses: Dict[str, Tensor], batch_idx: int, n: int) -> None:
+        """Each weighted term's gradient share at the first step and on each epoch's last batch."""
+        if self.grad_terms is None:
+            return
+        last = self.trainer is not None and batch_idx == int(self.trainer.num_training_batches) - 1
+        first = self.global_step == 0
+        if not (first or last):
+            return
+        from betop_planner.training.grad_shares import gradient_shares
+
+        shares = gradient_shares(self.model, self.grad_terms(losses))
+        step = {"step": float(self.global_step), **shares.shares}
+        if first:
+            self.grad_shares["step0"] = step
+        if last:
+            self.grad_shares["end"] = step
+        logger.info("gradient shares at step %d: %s", self.global_step,
+                    ", ".join(f"{k} {v:.3f}" for k, v in shares.shares.items()))
+        self.log_dict({f"train/grad_share/{k}": v for k, v in shares.shares.items()}, batch_size=n, on_step=True,
+                      on_epoch=False)
 
     def on_validation_epoch_start(self) -> None:
         """Reset the metric sums."""
@@ -258,16 +290,19 @@ class BestCheckpointExporter(Callback):
         self.elapsed_s = 0.0  # training time over all sessions of this run (restored on resume)
         self._session_start = time.time()
         self._session_base = 0.0
+        self.loss_summary: Dict[str, object] = {}
+        self._grad_shares: Dict[str, Dict[str, float]] = {}  # survives a resume (step0 is never recomputed)
 
     def state_dict(self) -> Dict[str, Any]:
         """:return: the state Lightning stores in its checkpoint."""
-        return {"best": self.best, "elapsed_s": self._elapsed()}
+        return {"best": self.best, "elapsed_s": self._elapsed(), "grad_shares": dict(self._grad_shares)}
 
     def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
         """:param state_dict: restored on resume."""
         self.best = state_dict.get("best")
         self._session_base = float(state_dict.get("elapsed_s", 0.0))
         self._session_start = time.time()
+        self._grad_shares = dict(state_dict.get("grad_shares", {}))
 
     def _elapsed(self) -> float:
         return self._session_base + (time.time() - self._session_start)
@@ -301,6 +336,12 @@ class BestCheckpointExporter(Callback):
             "monitor": f"{self.monitor} ({self.mode})",
             "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
         }
+        if self.loss_summary:
+            training["loss"] = dict(self.loss_summary)
+        self._grad_shares.update(getattr(pl_module, "grad_shares", {}) or {})
+        for when, shares in sorted(self._grad_shares.items()):
+            # flat keys: one row each in the model card's training table
+            training.update({f"grad_share_{when}/{k}": round(float(v), 4) for k, v in shares.items()})
         save_checkpoint(
             self.path, pl_module.model, self.model_config, self.data_summary, dict(metrics), training, FEATURE_SPEC_VERSION
         )
@@ -434,6 +475,7 @@ def fit(
         optim_config(cfg),
         int(cfg["metrics"]["fde_step"]),
         float(cfg["metrics"]["miss_threshold"]),
+        components.grad_terms,
     )
     command = cfg.get("command") or " ".join([Path(sys.executable).name] + sys.argv)
     exporter = BestCheckpointExporter(
@@ -444,6 +486,7 @@ def fit(
         str(cfg["checkpoint"]["mode"]),
         command,
     )
+    exporter.loss_summary = dict(components.loss_summary or {})
     resume_state = ModelCheckpoint(
         dirpath=str(out / RESUME_DIR),
         save_last=True,

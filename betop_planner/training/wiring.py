@@ -146,10 +146,18 @@ def model_config_dict(overrides: Optional[Mapping[str, Any]] = None) -> Dict[str
 
 
 def betop_model_factory(config: Mapping[str, Any]) -> nn.Module:
-    """:param config: a ModelConfig as a dict (as stored in checkpoints). :return: a fresh BeTopNet."""
-    from betop_planner.model import BeTopNet, ModelConfig
+    """A fresh BeTopNet from a stored config.
 
-    return BeTopNet(_dataclass_from(ModelConfig, dict(config), "model config"))
+    Fields a stored config lacks take :data:`~betop_planner.model.config.LEGACY_FIELD_VALUES`
+    (what the model was trained with before the field existed), not today's defaults.
+
+    :param config: a ModelConfig as a dict (as stored in checkpoints).
+    :return: a fresh BeTopNet."""
+    from betop_planner.model import BeTopNet, ModelConfig
+    from betop_planner.model.config import LEGACY_FIELD_VALUES
+
+    filled = {**LEGACY_FIELD_VALUES, **dict(config)}
+    return BeTopNet(_dataclass_from(ModelConfig, filled, "model config"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,6 +174,12 @@ class BeTopLoss:
         from betop_planner.training.losses import betop_loss
 
         return betop_loss(outputs, batch, self.config)
+
+    def weighted_terms(self, losses: Dict[str, Tensor]) -> Dict[str, Tensor]:
+        """:param losses: this loss's output. :return: imitation, lambda_1 x topology, lambda_2 x contingency."""
+        from betop_planner.training.grad_shares import weighted_terms
+
+        return weighted_terms(losses, self.config.topology_weight, self.config.contingency_weight)
 
 
 def betop_loss_fn(model_config: Mapping[str, Any], overrides: Optional[Mapping[str, Any]] = None) -> BeTopLoss:
@@ -190,7 +204,8 @@ def betop_extractor(outputs: Dict[str, Any], batch: Dict[str, Tensor]) -> Predic
     Ego plans are the M x M_J full plans with their log-probabilities as scores; agent
     predictions are the other slots' M marginal modes. Topology logits are taken from each
     agent's winning mode (lowest ADE of its marginal trajectory, as in the loss) against the
-    ``topo_agent`` labels, over pairs of valid, distinct agents whose row has a future.
+    ``topo_agent`` labels, over the authors' pairs: rows of agents with a future that move (a
+    non-mover's row is zero by definition), columns of other valid agents.
 
     :param outputs: ``BeTopNet.forward`` output.
     :param batch: the collated batch with targets.
@@ -209,9 +224,12 @@ def betop_extractor(outputs: Dict[str, Any], batch: Dict[str, Tensor]) -> Predic
         b, a, _, a2 = topo.shape
         index = winner[:, :, None, None].expand(b, a, 1, a2)
         topo_win = topo.gather(2, index).squeeze(2)  # [B, A, A]
+        from betop_planner.training.losses import movers
+
         has_future = fmask.any(-1)  # [B, A]
+        rows = has_future & movers(batch["agent_future"].float(), fmask)
         eye = torch.eye(a, dtype=torch.bool, device=topo.device)[None]
-        pair = has_future[:, :, None] & agent_valid[:, None, :a2] & ~eye[:, :, :a2]  # [B, A, A]
+        pair = rows[:, :, None] & agent_valid[:, None, :a2] & ~eye[:, :, :a2]  # [B, A, A]
         labels = batch["topo_agent"][:, :a, :a2]
         return PredictionBatch(
             ego_plans=outputs["plan"][..., :2].cpu().numpy(),
@@ -235,10 +253,13 @@ def betop_components(cfg: Mapping[str, Any]):
     from betop_planner.training.trainer import TrainingComponents
 
     model_config = model_config_dict(cfg.get("model"))
+    loss_fn = betop_loss_fn(model_config, cfg.get("loss"))
     return TrainingComponents(
         model_factory=betop_model_factory,
         model_config=model_config,
-        loss_fn=betop_loss_fn(model_config, cfg.get("loss")),
+        loss_fn=loss_fn,
         extractor=betop_extractor,
         collate=collate_samples,
+        grad_terms=loss_fn.weighted_terms,
+        loss_summary=dataclasses.asdict(loss_fn.config),
     )

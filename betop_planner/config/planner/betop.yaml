@@ -12,7 +12,8 @@ params:
   lambda_m: 0.5               # score = confidence - lambda_m * short-term cost
   use_branch_cost: false      # add each branch's cost against the joint predictions
   branch_cost_weight: 1.0
-  repulsive_radius: null      # [m] phi = 1 / (1 + d) cut-off; null = the paper's phi
+  repulsive_radius: 3.0       # [m] phi = 1 / (1 + d) cut-off, the training loss's (authors' 3 m); null = none
+  footprint: true             # costs / safety net on ego-box vs agent-box clearance (false: axle to centre)
   num_interactive: 4          # K_M
   pdm_top_k: 10               # pdm scoring: plans simulated and scored
   pdm_confidence_weight: 0.3  # pdm scoring: PDM score + w * softmax(confidence)
@@ -20,6 +21,6 @@ params:
   pdm_motion_mode: top1       # top1 | joint
   pdm_observation_modes: most_likely  # most_likely | all
   imminent_steps: 10          # safety net: all trunks within imminent_distance of an agent in 1 s -> brake
-  imminent_distance: 1.0      # [m]; 0 disables the check
+  imminent_distance: 0.5      # [m] footprint gap; 0 disables the check
   emergency_decel: 4.05       # [m/s^2]
   strict: false

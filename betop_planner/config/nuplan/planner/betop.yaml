@@ -14,7 +14,8 @@ betop:
   lambda_m: 0.5               # score = confidence - lambda_m * short-term cost
   use_branch_cost: false
   branch_cost_weight: 1.0
-  repulsive_radius: null
+  repulsive_radius: 3.0       # [m] the training loss's cut-off
+  footprint: true             # ego-box vs agent-box clearance
   num_interactive: 4          # K_M
   pdm_top_k: 10
   pdm_confidence_weight: 0.3
@@ -22,6 +23,6 @@ betop:
   pdm_motion_mode: top1       # top1 | joint
   pdm_observation_modes: most_likely
   imminent_steps: 10
-  imminent_distance: 1.0      # [m]; 0 disables the imminent-collision brake
+  imminent_distance: 0.5      # [m] footprint gap; 0 disables the imminent-collision brake
   emergency_decel: 4.05       # [m/s^2]
   strict: false

@@ -39,6 +39,7 @@ from torch.utils.data import DataLoader
 from betop_planner.features.spec import FEATURE_SPEC_VERSION
 from betop_planner.training.cache import CacheReader
 from betop_planner.training.checkpoint import load_checkpoint, save_checkpoint, write_model_card
+from betop_planner.training.closed_loop_val import ClosedLoopValidation, closed_loop_val_config
 from betop_planner.training.dataset import ShardedDataset, ShardGroupedSampler, StatePerturbation, split_shards
 from betop_planner.training.metrics import MetricAccumulator, PredictionBatch
 
@@ -487,6 +488,10 @@ def fit(
         command,
     )
     exporter.loss_summary = dict(components.loss_summary or {})
+    extra: List[Callback] = []
+    closed_loop = closed_loop_val_config(cfg.get("closed_loop_val"))
+    if closed_loop is not None:
+        extra.append(ClosedLoopValidation(closed_loop, out, components.model_config, summary, command))
     resume_state = ModelCheckpoint(
         dirpath=str(out / RESUME_DIR),
         save_last=True,
@@ -512,7 +517,7 @@ def fit(
         log_every_n_steps=int(tr["log_every_n_steps"]),
         limit_train_batches=tr.get("limit_train_batches"),
         limit_val_batches=tr.get("limit_val_batches"),
-        callbacks=[exporter, resume_state, *callbacks],
+        callbacks=[exporter, resume_state, *extra, *callbacks],
         logger=loggers,
         default_root_dir=str(out),
         enable_progress_bar=False,

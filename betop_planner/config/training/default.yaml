@@ -67,6 +67,11 @@ metrics:
   miss_threshold: 2.0        # [m] at the FDE step
   fde_step: -1               # index of the evaluation step (-1 = last = 8 s)
 
+closed_loop_val:             # the BeTop planner drives val scenarios with the weights in training (built-in simulator)
+  scenarios: null            # e.g. "all:200" (11 val scenarios); null disables; best -> output_dir/best_closed_loop.pt
+  every_n_train_steps: 400
+  challenge: cls_nr
+
 checkpoint:
   monitor: val/ego_minADE    # the exported best.pt minimises (or maximises) this
   mode: min

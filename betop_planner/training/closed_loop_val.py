@@ -1,0 +1,175 @@
+"""Choose checkpoints by closed-loop driving, not only by open-loop error.
+
+Open-loop minADE ranks checkpoints poorly as planners (a lower minADE checkpoint has driven worse
+in this project's runs more than once). :class:`ClosedLoopValidation` runs the BeTop planner with
+the weights being trained through the built-in simulator on a small fixed list of val-suite
+scenarios every ``every_n_train_steps`` steps (and at the end of training), logs the mean score
+as ``val/closed_loop_score`` (CLS-NR by default), and exports the best weights so far as their own
+checkpoint (``best_closed_loop.pt`` beside ``best.pt``, with its model card).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import Callback
+
+from betop_planner.features.spec import FEATURE_SPEC_VERSION
+from betop_planner.training.checkpoint import save_checkpoint, write_model_card
+
+logger = logging.getLogger(__name__)
+
+CLOSED_LOOP_METRIC = "val/closed_loop_score"
+
+
+@dataclass(frozen=True)
+class ClosedLoopValConfig:
+    """:param scenarios: (type, seed) pairs simulated each time (keep them few: each costs ~149 planner steps).
+    :param every_n_train_steps: steps between evaluations (also once at the end of training).
+    :param challenge: challenge name (``cls_nr``, ``cls_r``).
+    :param checkpoint_name: file the best weights by this score are exported to.
+    """
+
+    scenarios: Tuple[Tuple[str, int], ...]
+    every_n_train_steps: int = 400
+    challenge: str = "cls_nr"
+    checkpoint_name: str = "best_closed_loop.pt"
+
+    def __post_init__(self) -> None:
+        if not self.scenarios:
+            raise ValueError("closed_loop_val.scenarios must name at least one scenario")
+        if int(self.every_n_train_steps) != self.every_n_train_steps or self.every_n_train_steps < 1:
+            raise ValueError(f"closed_loop_val.every_n_train_steps must be a positive integer, got {self.every_n_train_steps!r}")
+
+
+def closed_loop_score(model: torch.nn.Module, scenarios: Sequence[Tuple[str, int]], challenge: str = "cls_nr") -> Dict[str, float]:
+    """Mean closed-loop score of the BeTop planner driven by ``model`` on ``scenarios``.
+
+    :param model: a BeTopNet (a copy is put in eval mode; the caller's model is not touched).
+    :param scenarios: (type, seed) pairs.
+    :param challenge: challenge name.
+    :return: ``score`` (mean), ``num_scenarios``, ``num_failed`` and ``seconds``.
+    """
+    # lazy: training does not need the simulator unless this hook is on
+    from betop_planner.metrics import score_history
+    from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig
+    from betop_planner.scenarios.generator import generate
+    from betop_planner.sim.engine import simulate
+
+    start = time.perf_counter()
+    planner = BeTopPlanner(BeTopPlannerConfig(), model=copy.deepcopy(model).cpu().eval())
+    scores: List[float] = []
+    failed = 0
+    for scenario_type, seed in scenarios:
+        history = simulate(generate(scenario_type, int(seed)), planner, challenge)
+        if history.failure:
+            failed += 1
+        scores.append(float(score_history(history)["score"]))
+    return {
+        "score": float(np.mean(scores)),
+        "num_scenarios": float(len(scores)),
+        "num_failed": float(failed),
+        "seconds": time.perf_counter() - start,
+    }
+
+
+class ClosedLoopValidation(Callback):
+    """Every N training steps, drive the val scenarios with the current weights; keep the best.
+
+    :param config: scenarios, cadence, challenge.
+    :param output_dir: where the best checkpoint is written.
+    :param model_config: stored in the checkpoint.
+    :param data_summary: stored in the checkpoint.
+    :param command: training command for the model card.
+    """
+
+    def __init__(
+        self,
+        config: ClosedLoopValConfig,
+        output_dir: Path,
+        model_config: Mapping[str, object],
+        data_summary: Mapping[str, object],
+        command: str = "",
+    ) -> None:
+        self.config = config
+        self.path = Path(output_dir) / config.checkpoint_name
+        self.model_config = dict(model_config)
+        self.data_summary = dict(data_summary)
+        self.command = command
+        self.best: Optional[float] = None
+        self.history: List[Dict[str, float]] = []
+        self._last_step = -1
+
+    def state_dict(self) -> Dict[str, object]:
+        """:return: what a resumed run must remember."""
+        return {"best": self.best, "history": list(self.history), "last_step": self._last_step}
+
+    def load_state_dict(self, state_dict: Dict[str, object]) -> None:
+        """:param state_dict: restored on resume."""
+        self.best = state_dict.get("best")  # type: ignore[assignment]
+        self.history = list(state_dict.get("history", []))  # type: ignore[arg-type]
+        self._last_step = int(state_dict.get("last_step", -1))  # type: ignore[arg-type]
+
+    def _evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule, log: bool = True) -> None:
+        step = int(trainer.global_step)
+        if step == self._last_step:
+            return
+        self._last_step = step
+        result = closed_loop_score(pl_module.model, self.config.scenarios, self.config.challenge)
+        result["step"] = float(step)
+        self.history.append(result)
+        logger.info("closed-loop validation at step %d: %s %.4f over %d scenarios (%.0f s)", step,
+                    self.config.challenge, result["score"], int(result["num_scenarios"]), result["seconds"])
+        if log:  # Lightning refuses self.log() once training has ended
+            pl_module.log(CLOSED_LOOP_METRIC, result["score"], on_step=True, on_epoch=False, batch_size=1)
+        if self.best is None or result["score"] > self.best:
+            self.best = result["score"]
+            metrics = {**getattr(pl_module, "last_val_metrics", {}), CLOSED_LOOP_METRIC: result["score"]}
+            training = {
+                "command": self.command,
+                "global_step": step,
+                "selected_by": f"{CLOSED_LOOP_METRIC} ({self.config.challenge}, max) over "
+                               f"{len(self.config.scenarios)} val scenarios",
+                "closed_loop_scenarios": ",".join(f"{t}:{s}" for t, s in self.config.scenarios),
+                "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+            }
+            save_checkpoint(self.path, pl_module.model, self.model_config, self.data_summary, metrics, training,
+                            FEATURE_SPEC_VERSION)
+            write_model_card(self.path)
+
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: object) -> None:
+        """Evaluate every N optimizer steps."""
+        step = int(trainer.global_step)
+        if step > 0 and step % int(self.config.every_n_train_steps) == 0:
+            self._evaluate(trainer, pl_module)
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Evaluate the final weights too."""
+        self._evaluate(trainer, pl_module, log=False)
+
+
+def closed_loop_val_config(node: Optional[Mapping[str, object]]) -> Optional[ClosedLoopValConfig]:
+    """:param node: the training config's ``closed_loop_val`` node (``scenarios: null`` disables).
+    :return: the config, or None when disabled."""
+    if not node or not node.get("scenarios"):
+        return None
+    from betop_planner.scenarios.suites import parse_scenarios
+
+    scenarios = tuple((str(t), int(s)) for t, s in parse_scenarios(str(node["scenarios"])))
+    return ClosedLoopValConfig(
+        scenarios=scenarios,
+        every_n_train_steps=int(node.get("every_n_train_steps", 400)),
+        challenge=str(node.get("challenge", "cls_nr")),
+        checkpoint_name=str(node.get("checkpoint_name", "best_closed_loop.pt")),
+    )
+
+
+__all__ = ["CLOSED_LOOP_METRIC", "ClosedLoopValConfig", "ClosedLoopValidation", "closed_loop_score", "closed_loop_val_config"]

@@ -1,0 +1,80 @@
+"""Closed-loop validation during training: drive val scenarios, export the best weights by score."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from betop_planner.model import BeTopNet, ModelConfig
+from betop_planner.training.checkpoint import load_checkpoint
+from betop_planner.training.closed_loop_val import (
+    CLOSED_LOOP_METRIC,
+    ClosedLoopValConfig,
+    ClosedLoopValidation,
+    closed_loop_score,
+    closed_loop_val_config,
+)
+from betop_planner.training.wiring import betop_model_factory, model_config_dict
+
+torch.set_num_threads(1)
+
+TINY = dict(d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1, map_hidden_dim=8,
+            topo_hidden_dim=8, dropout=0.0)
+SCENARIOS = (("cut_in", 200),)
+
+
+def _model(seed: int) -> BeTopNet:
+    torch.manual_seed(seed)
+    return BeTopNet(ModelConfig(**TINY))
+
+
+def test_config_parsing_and_errors():
+    assert closed_loop_val_config({"scenarios": None}) is None
+    cfg = closed_loop_val_config({"scenarios": "cut_in:200-201,stop_and_go:200", "every_n_train_steps": 50})
+    assert cfg.scenarios == (("cut_in", 200), ("cut_in", 201), ("stop_and_go", 200)) and cfg.every_n_train_steps == 50
+    with pytest.raises(ValueError, match="every_n_train_steps"):
+        ClosedLoopValConfig(SCENARIOS, every_n_train_steps=0)
+
+
+def test_closed_loop_score_drives_the_given_weights():
+    model = _model(0)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    result = closed_loop_score(model, SCENARIOS)
+    assert 0.0 <= result["score"] <= 1.0 and result["num_scenarios"] == 1.0
+    assert model.training  # the caller's model is untouched (a copy is evaluated)
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+
+
+class _Module(SimpleNamespace):
+    def log(self, name, value, **kwargs):
+        self.logged[name] = value
+
+
+def test_best_weights_by_score_are_exported(tmp_path, monkeypatch):
+    """The second evaluation scores lower: the file keeps the first weights; a third, higher, replaces them."""
+    scores = iter([0.5, 0.2, 0.9])
+    monkeypatch.setattr(
+        "betop_planner.training.closed_loop_val.closed_loop_score",
+        lambda model, scenarios, challenge: {"score": next(scores), "num_scenarios": 1.0, "num_failed": 0.0,
+                                             "seconds": 0.0},
+    )
+    config = model_config_dict(TINY)
+    hook = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS, every_n_train_steps=10), tmp_path, config, {"n": 1})
+    models = [_model(1), _model(2), _model(3)]
+    for step, model in zip((10, 20, 30), models):
+        module = _Module(model=model, logged={}, last_val_metrics={})
+        hook.on_train_batch_end(SimpleNamespace(global_step=step), module)
+        assert module.logged[CLOSED_LOOP_METRIC] is not None
+        loaded = load_checkpoint(hook.path, betop_model_factory)
+        expected = models[0] if step < 30 else models[2]
+        for key, value in expected.state_dict().items():
+            assert torch.equal(loaded.model.state_dict()[key], value), (step, key)
+    assert hook.best == 0.9 and [h["step"] for h in hook.history] == [10.0, 20.0, 30.0]
+    assert loaded.metrics[CLOSED_LOOP_METRIC] == pytest.approx(0.9)
+    hook.on_train_batch_end(SimpleNamespace(global_step=35), _Module(model=models[0], logged={}))  # not a multiple
+    assert len(hook.history) == 3
+    restored = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS), tmp_path, config, {})
+    restored.load_state_dict(hook.state_dict())
+    assert restored.best == 0.9 and len(restored.history) == 3

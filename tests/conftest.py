@@ -17,6 +17,8 @@ TORCH_TEST_FILES = [
     "test_topology.py",
     "test_trainer.py",
     "test_training_metrics.py",
+    "test_mechanisms.py",
+    "test_closed_loop_val.py",
 ]
 
 HAS_TORCH = importlib.util.find_spec("torch") is not None

@@ -234,3 +234,35 @@ def test_validation_loss_works_with_a_deep_decoder(tmp_path):
     with torch.no_grad():
         losses = betop_loss(model(batch), batch)
     assert torch.isfinite(losses["total"]) and "layer1_total" in losses
+
+
+# The paper-size recipe of docs/nuplan_training.md section 6, less what needs GPUs and nuPlan data.
+PAPER_RECIPE = [
+    "trainer.max_epochs=25", "optimizer.lr=1e-4", "optimizer.weight_decay=0.01", "scheduler.name=step",
+    "scheduler.step_size=1000", "scheduler.gamma=0.5", "scheduler.warmup_steps=500", "trainer.every_n_train_steps=1000",
+    "resume=auto",
+]
+
+
+@pytest.mark.slow
+def test_paper_recipe_dry_run(tmp_path):
+    """Two CPU steps of the paper-size model with the documented recipe: it builds, trains and exports."""
+    wiring = pytest.importorskip("betop_planner.training.wiring")
+    if not wiring.real_modules_available():
+        pytest.skip(f"real pipeline modules missing: {wiring.missing_modules()}")
+    from betop_planner.training.trainer import main
+
+    overrides = [
+        f"data.cache_dir={tmp_path / 'cache'}", f"output_dir={tmp_path / 'run'}", "data.build.scenarios=cut_in:0-1",
+        "data.build.sample_every=50", "data.build.scenarios_per_shard=1", "data.val_fraction=0.5",
+        "+spec.num_polylines=64", *PAPER_RECIPE,
+        # CPU dry run: two steps at batch 2 instead of 25 epochs of 4 x 32 on GPUs
+        "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.limit_val_batches=1", "trainer.batch_size=2",
+        "trainer.num_threads=1",
+    ]
+    best = main(overrides)
+    loaded = load_checkpoint(best, wiring.betop_components({}).model_factory)
+    cfg = loaded.model_config
+    assert (cfg["d_model"], cfg["num_encoder_layers"], cfg["num_decoder_layers"]) == (128, 4, 4)
+    assert (cfg["num_modes"], cfg["num_branches"], cfg["branch_steps"], cfg["num_interactive"]) == (6, 6, 30, 4)
+    assert loaded.training["global_step"] == 2 and "grad_share_step0/planning/contingency" in loaded.training

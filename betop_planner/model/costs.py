@@ -85,12 +85,15 @@ def footprint_clearance(
     """
     e_off, e_rad = ego_disc_cover(vehicle, ego)
     a_off, a_rad = disc_cover(agent_size[..., 0], agent_size[..., 1])  # [..., n], [...]
-    e_dir = torch.stack([torch.cos(ego[..., 2]), torch.sin(ego[..., 2])], -1)  # [..., 2]
-    a_dir = torch.stack([torch.cos(agents[..., 2]), torch.sin(agents[..., 2])], -1)
-    e_disc = ego[..., None, :2] + e_off[:, None] * e_dir[..., None, :]  # [..., ne, 2]
-    a_disc = agents[..., None, :2] + a_off[..., None] * a_dir[..., None, :]  # [..., na, 2]
-    diff = e_disc[..., :, None, :] - a_disc[..., None, :, :]  # [..., ne, na, 2]
-    centre = torch.sqrt((diff * diff).sum(-1) + _EPS2).flatten(-2).amin(-1)  # [...]
+    # disc centres per coordinate ([..., n]); the pair axes are [..., ne, na]
+    e_x = ego[..., 0:1] + e_off * torch.cos(ego[..., 2:3])
+    e_y = ego[..., 1:2] + e_off * torch.sin(ego[..., 2:3])
+    a_x = agents[..., 0:1] + a_off * torch.cos(agents[..., 2:3])
+    a_y = agents[..., 1:2] + a_off * torch.sin(agents[..., 2:3])
+    dx = e_x.unsqueeze(-1) - a_x.unsqueeze(-2)
+    dy = e_y.unsqueeze(-1) - a_y.unsqueeze(-2)
+    # sqrt is monotonic: take it once, after the minimum over the disc pairs
+    centre = torch.sqrt((dx * dx + dy * dy).flatten(-2).amin(-1) + _EPS2)  # [...]
     return (centre - e_rad - a_rad).clamp(min=0.0)
 
 

@@ -196,12 +196,12 @@ class PlanningModule(L.LightningModule):
         """:param batch: feature batch. :param batch_idx: index. :return: total loss."""
         _, losses = self._losses(batch)
         n = self._batch_size(batch)
-        self._record_grad_shares(losses, batch_idx, n)
+        self._record_grad_shares(losses, batch_idx)
         self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=n, on_step=True, on_epoch=True)
         self.log("train/lr", self.optimizers().param_groups[0]["lr"], batch_size=n, on_step=True, on_epoch=False)
         return losses[TOTAL_KEY]
 
-    def _record_grad_shares(self, losses: Dict[str, Tensor], batch_idx: int, n: int) -> None:
+    def _record_grad_shares(self, losses: Dict[str, Tensor], batch_idx: int) -> None:
         """Each weighted term's gradient share at the first step and on each epoch's last batch."""
         if self.grad_terms is None:
             return
@@ -219,8 +219,9 @@ class PlanningModule(L.LightningModule):
             self.grad_shares["end"] = step
         logger.info("gradient shares at step %d: %s", self.global_step,
                     ", ".join(f"{k} {v:.3f}" for k, v in shares.shares.items()))
-        self.log_dict({f"train/grad_share/{k}": v for k, v in shares.shares.items()}, batch_size=n, on_step=True,
-                      on_epoch=False)
+        # straight to the loggers, at this step only (self.log would repeat the value in every row)
+        for sink in getattr(self, "loggers", None) or []:
+            sink.log_metrics({f"train/grad_share/{k}": v for k, v in shares.shares.items()}, step=self.global_step)
 
     def on_validation_epoch_start(self) -> None:
         """Reset the metric sums."""

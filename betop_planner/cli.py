@@ -16,37 +16,176 @@ Commands
 Overrides follow Hydra's syntax against the YAML files in ``betop_planner/config`` (for example
 ``betop simulate planner=constant_velocity challenge=cls_r suite=mini workers=1``);
 ``betop <command> --cfg`` prints the composed config.
+
+Exit status (``simulate``, ``pdm_score``; the others exit 0 or 2)
+  0  every scenario ran (fallbacks inside a planner are counted in the table, not failures)
+  1  the run finished but some scenarios failed (a row with status ``error`` or ``planner_failure``)
+  2  nothing ran: a bad override, a planner that cannot be built, an output folder that cannot be
+     written; one line on stderr names the cause and no summary is written
 """
 
 from __future__ import annotations
 
 import argparse
+import difflib
 import functools
+import re
 import sys
+import warnings
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from omegaconf import DictConfig, OmegaConf
 
 CONFIG_MODULE = "betop_planner.config"
+CONFIG_DIR = Path(__file__).resolve().parent / "config"
+#: exit statuses (see the module docstring)
+EXIT_OK, EXIT_SCENARIOS_FAILED, EXIT_USAGE = 0, 1, 2
 
 
-def compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
-    """Compose a command's config with Hydra, so overrides behave as in nuPlan's scripts.
+class ConfigError(ValueError):
+    """A command cannot start as asked; the one-line message names the override or file and the choices."""
 
-    :param config_name: YAML file name under betop_planner/config without extension.
-    :param overrides: Hydra overrides.
-    :return: the resolved config.
-    """
+
+def _hydra_compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
     from hydra import compose as hydra_compose
     from hydra import initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
 
     GlobalHydra.instance().clear()
     with initialize_config_module(config_module=CONFIG_MODULE, version_base=None):
-        cfg = hydra_compose(config_name=config_name, overrides=list(overrides))
+        return hydra_compose(config_name=config_name, overrides=list(overrides))
+
+
+def _group_choices(group: str) -> List[str]:
+    """:param group: a config group, e.g. ``planner``. :return: its option names (YAML files)."""
+    return sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
+
+
+def _suggest(name: str, known: Sequence[str]) -> str:
+    close = difflib.get_close_matches(name, list(known), n=1)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def _keys_at(config_name: str, dotted: str) -> List[str]:
+    """:return: the keys of the node above ``dotted`` in the command's default config (for the message)."""
+    node: object = _hydra_compose(config_name, [])
+    for part in dotted.split(".")[:-1]:
+        node = node.get(part) if isinstance(node, DictConfig) else None
+    return sorted(str(k) for k in node.keys()) if isinstance(node, DictConfig) else []
+
+
+def _composition_error(config_name: str, error: Exception) -> ConfigError:
+    """Hydra's multi-line composition errors -> one line with the known choices."""
+    text = str(error)
+    missing = re.search(r"Could not find '([^']+)/([^'/]+)'", text)
+    if missing:
+        group, name = missing.groups()
+        choices = _group_choices(group)
+        return ConfigError(f"unknown {group} '{name}'{_suggest(name, choices)}; choose one of {choices}")
+    override = re.search(r"Could not override '([^']+)'", text)
+    if override:
+        key = override.group(1)
+        known = _keys_at(config_name, key)
+        leaf = key.split(".")[-1]
+        where = f" under '{key.rsplit('.', 1)[0]}'" if "." in key else ""
+        return ConfigError(f"unknown key '{key}'{_suggest(leaf, known)}; known keys{where}: {known}")
+    return ConfigError(" ".join(line.strip() for line in text.splitlines() if line.strip())[:500])
+
+
+def compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
+    """Compose a command's config with Hydra, so overrides behave as in nuPlan's scripts.
+
+    Bad overrides become one-line :class:`ConfigError` messages: an unknown group option or key
+    names the known choices, and ``+key=value`` may not add a top-level key the command does not
+    have (Hydra would add it and nothing would read it, e.g. ``+suit=mini``). Nested additions
+    (``+model.d_model=64``, ``+planner.params.x=1``) are left to the code that reads them, which
+    names unknown fields itself.
+
+    :param config_name: YAML file name under betop_planner/config without extension.
+    :param overrides: Hydra overrides.
+    :return: the resolved config.
+    """
+    from hydra.errors import HydraException
+
+    try:
+        cfg = _hydra_compose(config_name, overrides)
+    except HydraException as error:
+        raise _composition_error(config_name, error) from None
+    added = [o.split("=", 1)[0].lstrip("+") for o in overrides if o.startswith("+") and "=" in o]
+    top_level = [key for key in added if "." not in key]
+    if top_level:
+        known = sorted(str(k) for k in _hydra_compose(config_name, []).keys())
+        unknown = [key for key in top_level if key not in known]
+        if unknown:
+            key = unknown[0]
+            raise ConfigError(f"unknown key '+{key}'{_suggest(key, known)}: '{config_name}' has no such option; known keys: {known}")
     OmegaConf.resolve(cfg)
     return cfg
+
+
+def positive_int(value: object, name: str) -> int:
+    """:param value: a config value. :param name: its key (for the message). :return: the value as an int.
+
+    Refuses floats (``workers=1.5`` would otherwise run with 1), booleans, strings and values < 1."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def check_output_dir(path: Path, what: str = "output_dir") -> Path:
+    """Make sure results can be written to a folder before anything runs.
+
+    A folder that is a file, cannot be created, is read-only or is full would otherwise fail at
+    the first result, after the planner was built and a scenario simulated.
+
+    :param path: the folder (created when missing).
+    :param what: the option that names it (for the message).
+    :return: the path.
+    """
+    from betop_planner.common.io import atomic_write_text
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{what} '{path}' exists and is not a folder")
+    probe = path / ".betop_write_probe"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(probe, "x" * 4096)  # a few KiB, so a (nearly) full disk shows here
+        probe.unlink()
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise ConfigError(f"{what} '{path}' cannot be written: {reason}") from None
+    return path
+
+
+def build_planner_or_fail(cfg: DictConfig):
+    """Build the configured planner once, before any scenario runs.
+
+    :param cfg: config with a ``planner`` node.
+    :return: the planner (reused by an in-process run).
+    """
+    try:
+        return planner_factory(cfg)()
+    except Exception as error:  # noqa: BLE001 - any cause is reported as one line, not a traceback
+        text = " ".join(line.strip() for line in str(error).splitlines() if line.strip()) or type(error).__name__
+        raise ConfigError(f"cannot build planner '{cfg.planner.name}': {text}") from None
+
+
+def _one_line(text: object) -> str:
+    lines = [line.strip() for line in str(text or "").strip().splitlines() if line.strip()]
+    return lines[-1] if lines else ""
+
+
+#: config keys that say where or how fast a run happens, not what it computes: left out of the
+#: result rows' config hash, so that moving a results folder or changing workers reuses it
+RUNTIME_KEYS = ("output_dir", "resume", "workers")
+
+
+def result_config(cfg: DictConfig) -> Dict[str, object]:
+    """:param cfg: a command's config. :return: what its results depend on (no :data:`RUNTIME_KEYS`)."""
+    config = OmegaConf.to_container(cfg, resolve=True)
+    return {k: v for k, v in config.items() if k not in RUNTIME_KEYS}
 
 
 #: overrides whose value is a comma-separated list, not a Hydra sweep
@@ -162,22 +301,27 @@ def cmd_simulate(overrides: Sequence[str]) -> int:
 
     cfg = compose("simulate", overrides)
     challenge = Challenge.parse(str(cfg.challenge))
+    workers = positive_int(cfg.workers, "workers")
     label, specs = scenario_specs(cfg)
-    out_dir = Path(str(cfg.output_dir))
+    out_dir = check_output_dir(Path(str(cfg.output_dir)))
+    controller = controller_factory(str(cfg.controller))
+    planner = build_planner_or_fail(cfg)
     print(
         f"betop simulate: planner={cfg.planner.name} challenge={challenge.value} "
-        f"scenarios={label} ({len(specs)}) workers={cfg.workers} -> {out_dir}"
+        f"scenarios={label} ({len(specs)}) workers={workers} -> {out_dir}"
     )
     rows = run_scenarios(
         specs,
         planner_factory=planner_factory(cfg),
         challenge=challenge,
         out_dir=out_dir,
-        workers=int(cfg.workers),
+        workers=workers,
         resume=bool(cfg.resume),
-        controller_factory=controller_factory(str(cfg.controller)),
-        run_config=OmegaConf.to_container(cfg, resolve=True),
+        controller_factory=controller,
+        run_config=result_config(cfg),
+        planner=planner if workers == 1 else None,
     )
+    del planner  # the pool workers hold their own
     flat = flatten_rows(rows)
     csv_path, json_path = write_results(flat, out_dir)
     summary = aggregate(flat)
@@ -190,9 +334,20 @@ def cmd_simulate(overrides: Sequence[str]) -> int:
         print(f"  {len(fell_back)} scenarios had planner fallbacks (brakes instead of plans), e.g. {fell_back[0]['scenario']}")
     errors = [r for r in flat if r.get("status") == "error"]
     for r in errors[:5]:
-        print(f"  error in {r['scenario']}: {str(r.get('error', '')).strip().splitlines()[-1]}")
+        print(f"  error in {r['scenario']}: {_one_line(r.get('error'))}")
     print(f"overall score {summary['score']:.4f} over {len(flat)} scenarios; results: {csv_path} , {json_path}")
-    return 0
+    return _exit_status("simulate", flat)
+
+
+def _exit_status(command: str, flat: List[Dict[str, object]]) -> int:
+    """:return: 0 when every scenario ran, else 1 with one line on stderr saying how many did not."""
+    failed = [r for r in flat if r.get("status") != "ok"]
+    if not failed:
+        return EXIT_OK
+    kinds = sorted({str(r.get("status")) for r in failed})
+    print(f"betop {command}: {len(failed)} of {len(flat)} scenarios failed ({', '.join(kinds)}), e.g. {failed[0]['scenario']}",
+          file=sys.stderr)
+    return EXIT_SCENARIOS_FAILED
 
 
 #: table columns per challenge kind, with the short header each gets (nuPlan's metric names in files)
@@ -289,12 +444,17 @@ def _evaluate_pdm_scores(cfg: DictConfig, planner_cfg: DictConfig, specs, out_di
     from betop_planner.sim.runner import run_scenarios
 
     version = PDMScoreVersion.parse(str(cfg.version))
+    workers = positive_int(cfg.workers, "workers")
+    check_output_dir(out_dir)
+    planner_cfg_node = OmegaConf.create({"planner": planner_cfg})
+    planner = build_planner_or_fail(planner_cfg_node)
     rows = run_scenarios(
         specs,
-        planner_factory=planner_factory(OmegaConf.create({"planner": planner_cfg})),
+        planner_factory=planner_factory(planner_cfg_node),
+        planner=planner if workers == 1 else None,
         challenge="cls_nr",  # unused by the evaluation; kept for the row layout
         out_dir=out_dir,
-        workers=int(cfg.workers),
+        workers=workers,
         resume=bool(cfg.resume),
         evaluate_fn=functools.partial(pdm_score_log, version=version),
         task=f"pdm_score_{version.value}",
@@ -317,9 +477,9 @@ def cmd_pdm_score(overrides: Sequence[str]) -> int:
     print(format_table(flat, PDM_SCORE_COLUMNS))
     errors = [r for r in flat if r.get("status") == "error"]
     for r in errors[:5]:
-        print(f"  error in {r['scenario']}: {str(r.get('error', '')).strip().splitlines()[-1]}")
+        print(f"  error in {r['scenario']}: {_one_line(r.get('error'))}")
     print(f"PDMScore {aggregate(flat)['score']:.4f} over {len(flat)} scenarios; results: {out_dir}")
-    return 0
+    return _exit_status("pdm_score", flat)
 
 
 def cmd_mine(overrides: Sequence[str]) -> int:
@@ -364,6 +524,9 @@ def cmd_cache(overrides: Sequence[str]) -> int:
     from betop_planner.training.trainer import _plain
 
     cfg = _plain(compose("training/default", overrides))
+    build = dict(cfg.get("data", {}).get("build") or {})
+    if "workers" in build:
+        positive_int(build["workers"], "data.build.workers")
     manifest = build_cache_from_config(cfg)
     failed = manifest.get("num_failed", 0)
     print(
@@ -452,15 +615,33 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--cfg", action="store_true", help="print the composed config and exit")
     args = parser.parse_intermixed_args(argv)
     args.overrides = [quote_list_override(o) for o in args.overrides]
-    if args.cfg and args.command in ("simulate", "render", "pdm_score", "mine", "evaluate", "cache", "train"):
-        name = "training/default" if args.command in ("cache", "train") else args.command
-        print(OmegaConf.to_yaml(compose(name, args.overrides)))
-        return 0
+    previous_format = warnings.formatwarning
+    # one line per warning (e.g. a result row that is recomputed because it was edited)
+    warnings.formatwarning = _format_warning
     try:
-        return COMMANDS[args.command](args.overrides)
-    except (ValueError, KeyError, FileNotFoundError) as exc:
-        print(f"betop {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        try:
+            if args.cfg and args.command in ("simulate", "render", "pdm_score", "mine", "evaluate", "cache", "train"):
+                name = "training/default" if args.command in ("cache", "train") else args.command
+                print(OmegaConf.to_yaml(compose(name, args.overrides)))
+                return EXIT_OK
+            return COMMANDS[args.command](args.overrides)
+        except (ValueError, KeyError, OSError) as exc:
+            print(f"betop {args.command}: error: {_one_line_error(exc)}", file=sys.stderr)
+            return EXIT_USAGE
+    finally:
+        warnings.formatwarning = previous_format
+
+
+def _format_warning(message, category, filename, lineno, line=None) -> str:  # noqa: ANN001 - warnings' signature
+    return f"warning: {message}\n"
+
+
+def _one_line_error(exc: BaseException) -> str:
+    if isinstance(exc, KeyError):
+        return f"missing key {exc}"
+    if isinstance(exc, OSError) and exc.strerror:
+        return f"{exc.strerror}: {exc.filename}" if exc.filename else exc.strerror
+    return " ".join(line.strip() for line in str(exc).splitlines() if line.strip())
 
 
 if __name__ == "__main__":

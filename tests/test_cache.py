@@ -178,8 +178,10 @@ def test_bad_caches_are_clear_errors(tmp_path):
     _build(tmp_path / "c")
     with pytest.raises(CacheVersionError, match="built for feature spec 'betop-features-v1'.*expects 'betop-features-v9'"):
         CacheReader(tmp_path / "c", expected_spec_version="betop-features-v9")
-    with pytest.raises(CacheConfigError, match="config hash"):
+    # names what the CLI really has (data.cache_dir), not a keyword argument no command exposes
+    with pytest.raises(CacheConfigError, match=r"config hash.*data\.cache_dir") as raised:
         _build(tmp_path / "c", config=CacheConfig(sample_every=5, scenarios_per_shard=2))
+    assert "overwrite=True" not in str(raised.value)
     assert _build(tmp_path / "c", config=CacheConfig(sample_every=5, scenarios_per_shard=2), overwrite=True)["complete"]
     _build(tmp_path / "e", builder=FakeBuilder(fail_iterations=tuple(ITERATIONS)), scenarios=SCENARIOS[:2])
     with pytest.raises(CacheEmptyError, match="holds no samples .*no lane near ego"):

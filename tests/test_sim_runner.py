@@ -8,7 +8,7 @@ import pytest
 
 import sim_fixtures as sf
 from betop_planner.sim.history import Challenge
-from betop_planner.sim.results_store import ResultsStore, config_hash, json_safe, row_filename
+from betop_planner.sim.results_store import ResultsStore, ResultsStoreWarning, config_hash, json_safe, row_filename
 from betop_planner.sim.runner import RunnerError, ScenarioSpec, run_scenarios, strip_timings
 
 SPECS = [("cruise", 0), ("cruise", 1), ("stopper", 2), ("crasher", 3), ("broken", 4)]
@@ -129,12 +129,14 @@ def test_results_store_round_trip_and_hash():
 
 def test_store_ignores_damaged_and_foreign_rows(tmp_path):
     store = ResultsStore(tmp_path)
-    store.write({"scenario_id": "a/0001", "config_hash": "h1", "metrics": {}})
+    store.write({"scenario_id": "a/0001", "config_hash": "h1", "status": "ok", "metrics": {"score": 0.5}})
     assert store.read("a/0001", "h1")["config_hash"] == "h1"
     assert store.read("a/0001", "other") is None
     store.path("b/0002").write_text("{not json")
-    assert store.read("b/0002") is None
-    assert [r["scenario_id"] for r in store.load_all()] == ["a/0001"]
+    with pytest.warns(ResultsStoreWarning, match="b__0002.json"):
+        assert store.read("b/0002") is None
+    with pytest.warns(ResultsStoreWarning):
+        assert [r["scenario_id"] for r in store.load_all()] == ["a/0001"]
 
 
 @pytest.mark.slow

@@ -86,6 +86,11 @@ def suite(name: str, types: Optional[Sequence[str]] = None) -> List[ScenarioRef]
     return [(t, s) for t in types for s in SUITES[name].seeds()]
 
 
+#: most scenarios one list may name: a typo such as ``0-99999999999`` is refused before a list of
+#: that size is allocated (the largest shipped suite is a few thousand scenarios)
+MAX_LISTED_SCENARIOS = 100_000
+
+
 def _parse_seeds(text: str, item: str) -> List[int]:
     seeds: List[int] = []
     for part in text.split("+"):
@@ -95,9 +100,15 @@ def _parse_seeds(text: str, item: str) -> List[int]:
                 lo, hi = (int(x) for x in part.split("-", 1))
                 if hi < lo:
                     raise ValueError
+                if hi - lo + 1 + len(seeds) > MAX_LISTED_SCENARIOS:
+                    raise SuiteError(
+                        f"seeds '{part}' in '{item}' name {hi - lo + 1:,} scenarios; at most {MAX_LISTED_SCENARIOS:,} per list"
+                    )
                 seeds.extend(range(lo, hi + 1))
             else:
                 seeds.append(int(part))
+        except SuiteError:
+            raise
         except ValueError:
             raise SuiteError(f"bad seeds '{part}' in '{item}': use N, N-M (inclusive) or N+M") from None
     if any(s < 0 for s in seeds):
@@ -131,6 +142,8 @@ def parse_scenarios(spec: str) -> List[ScenarioRef]:
         types = list(SCENARIO_TYPES) if name == "all" else [name]
         _check_types(types)
         seeds = _parse_seeds(seeds_text, item)
+        if len(out) + len(types) * len(seeds) > MAX_LISTED_SCENARIOS:
+            raise SuiteError(f"'{spec[:80]}' names more than {MAX_LISTED_SCENARIOS:,} scenarios")
         out.extend((t, s) for t in types for s in seeds)
     seen = set()
     unique = []

@@ -10,14 +10,17 @@ function that raises, a planner that cannot be constructed all become a row with
 (and no metrics); a planner that fails *inside* the simulation is a row with ``failure`` set and
 metrics computed on the emergency-braked run. Each row is stored as its own JSON file in
 ``out_dir`` the moment it is known (see :mod:`betop_planner.sim.results_store`); on a rerun with
-``resume=True`` a row whose ``config_hash`` matches is read back instead of recomputed (rows with ``status == "error"`` are
-always recomputed: an error says nothing about the planner, it may be transient).
+``resume=True`` a row whose ``config_hash`` matches and whose digest and schema are intact is read
+back instead of recomputed (rows with ``status == "error"`` are always recomputed: an error says
+nothing about the planner, it may be transient; a row that is not intact is recomputed with a
+warning naming its file).
 
 A row: ``scenario_id, scenario_type, seed, planner, challenge, status`` (``ok`` /
 ``planner_failure`` / ``error``), ``metrics`` (name -> value, non-finite values stored as null),
 ``failure``, ``error``, ``num_planner_calls``, ``latency_p50_ms``, ``latency_p95_ms``,
-``sim_overhead_s``, ``wall_s``, ``config_hash``. The last five are timings and are the only
-fields expected to change between two runs of the same configuration.
+``sim_overhead_s``, ``wall_s``, ``config_hash``, ``row_sha256`` (written by the store). The
+timings and the digest are the only fields expected to change between two runs of the same
+configuration.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ from betop_planner.planners.interface import AbstractPlanner
 from betop_planner.scene import ScenarioLog
 from betop_planner.sim.engine import EgoController, Simulator, SimulatorConfig, planner_display_name
 from betop_planner.sim.history import Challenge, SimulationHistory
-from betop_planner.sim.results_store import ResultsStore, config_hash
+from betop_planner.sim.results_store import ROW_DIGEST_KEY, ResultsStore, config_hash
 
 #: bump when a change to the simulator changes results, so stored rows are recomputed
 SIM_VERSION = "1"
@@ -131,13 +134,13 @@ class _WorkerSetup:
 class _Worker:
     """One process's planner and simulator, built once (the planner construction error is kept, not raised)."""
 
-    def __init__(self, setup: _WorkerSetup) -> None:
+    def __init__(self, setup: _WorkerSetup, planner: Optional[AbstractPlanner] = None) -> None:
         self.setup = setup
         self.planner: Optional[AbstractPlanner] = None
         self.planner_name: Optional[str] = None
         self.build_error: Optional[str] = None
         try:
-            self.planner = setup.planner_factory()
+            self.planner = planner if planner is not None else setup.planner_factory()
             self.planner_name = planner_display_name(self.planner)
             controller = setup.controller_factory() if setup.controller_factory is not None else None
             self.simulator = Simulator(setup.simulator_config, controller=controller)
@@ -257,6 +260,7 @@ def run_scenarios(
     threads_per_worker: Optional[int] = 1,
     evaluate_fn: Optional[EvaluateFn] = None,
     task: Optional[str] = None,
+    planner: Optional[AbstractPlanner] = None,
 ) -> List[Dict[str, object]]:
     """Simulate a planner over scenarios and return one result row per scenario, in ``specs`` order.
 
@@ -278,6 +282,9 @@ def run_scenarios(
     :param evaluate_fn: ``(log, planner) -> metrics`` run instead of the simulation and ``score_fn``
         (e.g. PDMScore at the scenario's start); rows then carry no latency or failure fields.
     :param task: the rows' ``challenge`` field when ``evaluate_fn`` is set (default: the challenge).
+    :param planner: a planner the caller already built with ``planner_factory`` (e.g. to check that
+        it can be built before any scenario runs); used instead of building another one when
+        ``workers == 1``. The config hash is still taken from ``planner_factory``.
     :return: rows (see the module docstring).
     """
     specs = [ScenarioSpec.coerce(s) for s in specs]
@@ -325,7 +332,7 @@ def run_scenarios(
     desc = f"{'evaluate' if evaluate_fn else 'simulate'} {setup.task or challenge.value}"
     with tqdm(total=len(specs), initial=len(specs) - len(todo), desc=desc, disable=not progress) as bar:
         if todo and workers == 1:
-            worker = _Worker(setup)
+            worker = _Worker(setup, planner)
             for spec in todo:
                 rows[spec.scenario_id] = _finish(store, worker.run(spec, hashes[spec.scenario_id]), bar)
         elif todo:
@@ -357,5 +364,5 @@ def _finish(store: ResultsStore, row: Dict[str, object], bar: object) -> Dict[st
 
 
 def strip_timings(row: Mapping[str, object]) -> Dict[str, object]:
-    """:param row: a result row. :return: the row without its timing fields (for comparing runs)."""
-    return {k: v for k, v in row.items() if k not in TIMING_FIELDS}
+    """:param row: a result row. :return: the row without its timing fields and digest (for comparing runs)."""
+    return {k: v for k, v in row.items() if k not in TIMING_FIELDS and k != ROW_DIGEST_KEY}

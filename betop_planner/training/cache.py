@@ -467,7 +467,7 @@ def build_cache(
             if not overwrite:
                 raise CacheConfigError(
                     f"{manifest_path}: existing cache was built with config hash {old.get('config_hash')}, "
-                    f"this build has {digest}; use another directory or overwrite=True"
+                    f"this build has {digest}; build into another folder (data.cache_dir=...) or delete this one"
                 )
         else:
             for entry in old.get("shards", []):

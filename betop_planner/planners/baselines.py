@@ -15,13 +15,14 @@ import numpy as np
 
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS, EgoIndex
+from betop_planner.planners.fallback import FallbackGuard
 from betop_planner.planners.interface import (
     AbstractPlanner,
     PlannerInitialization,
     PlannerInput,
     Trajectory,
 )
-from betop_planner.scene import ScenarioLog
+from betop_planner.scene import ScenarioLog, Scene
 
 MS_PER_S = 1000.0
 
@@ -144,28 +145,48 @@ class ConstantVelocityPlanner(AbstractPlanner):
     def __init__(self, config: Optional[ConstantVelocityConfig] = None) -> None:
         self._config = config or ConstantVelocityConfig()
         self._timer = StepTimer()
+        self._guard = FallbackGuard()
 
     def name(self) -> str:
         """:return: planner name."""
         return "constant_velocity"
 
     def initialize(self, initialization: PlannerInitialization) -> None:
-        """Nothing to prepare; resets the timing statistics. :param initialization: unused."""
+        """Nothing to prepare; resets the timing and fallback statistics. :param initialization: unused."""
         self._timer.reset()
+        self._guard.reset()
 
     def compute_planner_trajectory(self, current_input: PlannerInput) -> Trajectory:
-        """:param current_input: the scene. :return: the straight constant-speed trajectory."""
+        """:param current_input: the scene. :return: the straight constant-speed trajectory (checked by the guard)."""
         self._timer.start()
         scene = current_input.scene
-        speed = float(scene.ego_state[EgoIndex.VX])
-        speeds = np.full(self._config.num_steps + 1, speed)
-        trajectory = straight_line_trajectory(scene.ego_state, speeds, scene.time_s, self._config.dt)
-        self._timer.stop()
-        return trajectory
+        cfg = self._config
+
+        def plan() -> Trajectory:
+            speeds = np.full(cfg.num_steps + 1, float(scene.ego_state[EgoIndex.VX]))
+            return straight_line_trajectory(scene.ego_state, speeds, scene.time_s, cfg.dt)
+
+        def brake() -> Trajectory:
+            return straight_line_trajectory(scene.ego_state, braking_speeds(_finite_speed(scene), FALLBACK_DECEL, cfg.num_steps, cfg.dt), scene.time_s, cfg.dt)
+
+        try:
+            return self._guard.run(current_input.iteration, plan, brake, scene)
+        finally:
+            self._timer.stop()
 
     def generate_planner_report(self) -> Dict[str, object]:
-        """:return: step count and compute time statistics."""
-        return self._timer.report()
+        """:return: step count, compute time statistics and fallbacks."""
+        return {**self._timer.report(), **self._guard.report()}
+
+
+#: [m/s^2] brake of a baseline whose plan the guard refused (nuPlan's comfort bound on deceleration)
+FALLBACK_DECEL = 4.05
+
+
+def _finite_speed(scene: "Scene") -> float:
+    """:return: [m/s] ego's present longitudinal speed, 0 when it is not finite (the brake must be finite)."""
+    speed = float(scene.ego_state[EgoIndex.VX])
+    return speed if np.isfinite(speed) else 0.0
 
 
 @dataclass(frozen=True)

@@ -421,7 +421,7 @@ class BeTopPlanner(GuardedPlanner):
         self.inference = inference
         self._vehicle = vehicle
         self._timer = StepTimer()
-        self._guard = FallbackGuard(cfg.strict)
+        self._guard = FallbackGuard(cfg.strict, blind_check=True)  # planners/blind.py: no map -> brake, recorded
         self._scoring_s: List[float] = []
         self._records: List[Dict[str, object]] = []
         self._reasons: Dict[str, int] = {REASON_NON_FINITE: 0, REASON_IMMINENT: 0}
@@ -462,6 +462,7 @@ class BeTopPlanner(GuardedPlanner):
         report.update(self.inference.timing_report())
         report.update(_stage_report({"scoring": self._scoring_s}))
         guard = self._guard.report()
+        report.update({k: v for k, v in guard.items() if k not in ("num_fallbacks", "fallbacks")})  # kinds, blind steps, NaN agents
         reasons = dict(self._reasons)
         reasons[REASON_EXCEPTION] = int(guard["num_fallbacks"])
         records = sorted(list(guard["fallbacks"]) + self._records, key=lambda r: int(r["iteration"]))

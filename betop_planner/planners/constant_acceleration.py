@@ -12,7 +12,15 @@ from typing import Dict, Optional
 import numpy as np
 
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS, EgoIndex
-from betop_planner.planners.baselines import PlannerConfigError, StepTimer, straight_line_trajectory
+from betop_planner.planners.baselines import (
+    FALLBACK_DECEL,
+    PlannerConfigError,
+    StepTimer,
+    _finite_speed,
+    braking_speeds,
+    straight_line_trajectory,
+)
+from betop_planner.planners.fallback import FallbackGuard
 from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
 
 
@@ -62,25 +70,36 @@ class ConstantAccelerationPlanner(AbstractPlanner):
     def __init__(self, config: Optional[ConstantAccelerationConfig] = None) -> None:
         self._config = config or ConstantAccelerationConfig()
         self._timer = StepTimer()
+        self._guard = FallbackGuard()
 
     def name(self) -> str:
         """:return: planner name."""
         return "constant_acceleration"
 
     def initialize(self, initialization: PlannerInitialization) -> None:
-        """Nothing to prepare; resets the timing statistics. :param initialization: unused."""
+        """Nothing to prepare; resets the timing and fallback statistics. :param initialization: unused."""
         self._timer.reset()
+        self._guard.reset()
 
     def compute_planner_trajectory(self, current_input: PlannerInput) -> Trajectory:
-        """:param current_input: the scene. :return: the straight constant-acceleration trajectory."""
+        """:param current_input: the scene. :return: the straight constant-acceleration trajectory (checked by the guard)."""
         self._timer.start()
-        ego = current_input.scene.ego_state
+        scene = current_input.scene
+        ego = scene.ego_state
         cfg = self._config
-        speeds = constant_acceleration_speeds(float(ego[EgoIndex.VX]), float(ego[EgoIndex.AX]), cfg.num_steps, cfg.dt, cfg.max_speed)
-        trajectory = straight_line_trajectory(ego, speeds, current_input.scene.time_s, cfg.dt)
-        self._timer.stop()
-        return trajectory
+
+        def plan() -> Trajectory:
+            speeds = constant_acceleration_speeds(float(ego[EgoIndex.VX]), float(ego[EgoIndex.AX]), cfg.num_steps, cfg.dt, cfg.max_speed)
+            return straight_line_trajectory(ego, speeds, scene.time_s, cfg.dt)
+
+        def brake() -> Trajectory:
+            return straight_line_trajectory(ego, braking_speeds(_finite_speed(scene), FALLBACK_DECEL, cfg.num_steps, cfg.dt), scene.time_s, cfg.dt)
+
+        try:
+            return self._guard.run(current_input.iteration, plan, brake, scene)
+        finally:
+            self._timer.stop()
 
     def generate_planner_report(self) -> Dict[str, object]:
-        """:return: step count and compute time statistics."""
-        return self._timer.report()
+        """:return: step count, compute time statistics and fallbacks."""
+        return {**self._timer.report(), **self._guard.report()}

@@ -362,8 +362,12 @@ class IDMPlanner(GuardedPlanner):
                 if hit.any():
                     vxy = present[idx[hit], AgentIndex.VX : AgentIndex.VY + 1]  # [H, 2]
                     hc = h[hit, 4]
+                    along = vxy[:, 0] * np.cos(hc) + vxy[:, 1] * np.sin(hc)
+                    # an agent whose velocity is not finite is where it is but its speed is unknown:
+                    # treat it as standing (the cautious reading) instead of poisoning the rollout
+                    along = np.where(np.isfinite(along), along, 0.0)
                     rear.extend(s[hit, :4].min(-1).tolist())
-                    vel.extend((vxy[:, 0] * np.cos(hc) + vxy[:, 1] * np.sin(hc)).tolist())
+                    vel.extend(along.tolist())
                     kind.extend([LEAD_AGENT] * int(hit.sum()))
 
         ego_front = ego_station + veh.front_length

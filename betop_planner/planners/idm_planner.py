@@ -362,7 +362,8 @@ class IDMPlanner(GuardedPlanner):
                 if hit.any():
                     vxy = present[idx[hit], AgentIndex.VX : AgentIndex.VY + 1]  # [H, 2]
                     hc = h[hit, 4]
-                    along = vxy[:, 0] * np.cos(hc) + vxy[:, 1] * np.sin(hc)
+                    with np.errstate(invalid="ignore"):
+                        along = vxy[:, 0] * np.cos(hc) + vxy[:, 1] * np.sin(hc)
                     # an agent whose velocity is not finite is where it is but its speed is unknown:
                     # treat it as standing (the cautious reading) instead of poisoning the rollout
                     along = np.where(np.isfinite(along), along, 0.0)

@@ -10,6 +10,7 @@ from betop_planner.training.checkpoint import (
     CheckpointError,
     load_checkpoint,
     model_card_path,
+    model_config_sha256,
     read_checkpoint,
     save_checkpoint,
     weights_sha256,
@@ -27,10 +28,12 @@ def _saved(tmp_path, config=TINY_CONFIG, name="best.pt"):
     return model, path
 
 
-def _rewrite(path, edit):
+def _rewrite(path, edit, rehash_config=True):
     payload = read_checkpoint(path)
     edit(payload)
     payload["weights_sha256"] = weights_sha256(payload["state_dict"])
+    if rehash_config and "model_config_sha256" in payload:  # a deliberate rewrite, digests kept consistent
+        payload["model_config_sha256"] = model_config_sha256(payload["model_config"])
     torch.save(payload, path)
 
 
@@ -90,7 +93,7 @@ def test_tampered_weights_and_foreign_files(tmp_path):
     with pytest.raises(CheckpointError, match="format 'None' is not 'betop-checkpoint-v1'"):
         load_checkpoint(tmp_path / "lightning.ckpt", tiny_factory)
     (tmp_path / "junk.pt").write_bytes(b"not a torch file")
-    with pytest.raises(CheckpointError, match="junk.pt cannot be read"):
+    with pytest.raises(CheckpointError, match="junk.pt is a text file, not a torch checkpoint"):
         load_checkpoint(tmp_path / "junk.pt", tiny_factory)
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "absent.pt", tiny_factory)
@@ -113,3 +116,80 @@ def test_model_card_lists_command_data_duration_hardware_metrics(tmp_path):
     for needle in (TRAINING["command"], "| num_samples | 120 |", "| duration_s | 12.5000 |", "| hardware | 2 CPUs |",
                    "| val/ego_minADE | 0.7500 |", read_checkpoint(path)["weights_sha256"], '"num_modes": 3'):
         assert needle in text
+
+
+# ------------------------------------------------------------------ integrity covers what changes behaviour
+def test_an_edited_model_config_is_refused(tmp_path):
+    _, path = _saved(tmp_path)
+    assert read_checkpoint(path)["model_config_sha256"] == model_config_sha256(TINY_CONFIG)
+    _rewrite(path, lambda p: p["model_config"].update(velocity_prior=True), rehash_config=False)
+    with pytest.raises(CheckpointError, match="model config does not match its recorded sha256"):
+        load_checkpoint(path, tiny_factory)
+
+
+def test_shipped_checkpoints_without_a_config_digest_are_checked_against_their_card(tmp_path):
+    import shutil
+
+    from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
+    from betop_planner.training.wiring import betop_model_factory
+
+    path = tmp_path / SHIPPED_CHECKPOINT.name
+    shutil.copy(SHIPPED_CHECKPOINT, path)
+    shutil.copy(model_card_path(SHIPPED_CHECKPOINT), model_card_path(path))
+    payload = read_checkpoint(path)
+    assert "model_config_sha256" not in payload  # written before the digest existed: still loads
+    load_checkpoint(path, betop_model_factory)
+    flipped = not payload["model_config"].get("velocity_prior", False)
+    _rewrite(path, lambda p: p["model_config"].update(velocity_prior=flipped))
+    with pytest.raises(CheckpointError, match=r"differs from its model card .*'velocity_prior'"):
+        load_checkpoint(path, betop_model_factory)
+
+
+def test_a_card_recording_other_weights_is_refused(tmp_path):
+    _, path = _saved(tmp_path)
+    card = write_model_card(path)
+    load_checkpoint(path, tiny_factory)
+    text = card.read_text()
+    sha = read_checkpoint(path)["weights_sha256"]
+    card.write_text(text.replace(sha, "0" * 64))
+    with pytest.raises(CheckpointError, match="records weights sha256 0000000000000000"):
+        load_checkpoint(path, tiny_factory)
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (b"", r"is empty \(0 bytes\)"),
+        (b"this is a text file\n" * 5, "is a text file, not a torch checkpoint"),
+        (bytes(range(256)) * 16, "is not a torch checkpoint"),
+    ],
+)
+def test_foreign_files_get_a_clear_message_that_never_advises_unsafe_loading(tmp_path, content, message):
+    path = tmp_path / "bad.pt"
+    path.write_bytes(content)
+    with pytest.raises(CheckpointError, match=message) as raised:
+        read_checkpoint(path)
+    assert "weights_only" not in str(raised.value) and raised.value.__cause__ is None
+
+
+class _Arbitrary:
+    """An object the safe loader must refuse."""
+
+
+def test_a_pickle_with_arbitrary_objects_is_refused_without_unsafe_advice(tmp_path):
+    path = tmp_path / "objects.pt"
+    torch.save({"format": "betop-checkpoint-v1", "x": _Arbitrary()}, path)
+    with pytest.raises(CheckpointError, match="holds objects other than tensors") as raised:
+        read_checkpoint(path)
+    assert "weights_only" not in str(raised.value)
+    path.write_bytes(path.read_bytes()[:200])  # truncated zip archive
+    with pytest.raises(CheckpointError, match="damaged or truncated") as raised:
+        read_checkpoint(path)
+    assert "weights_only" not in str(raised.value)
+
+
+def test_a_payload_without_weights_is_a_checkpoint_error(tmp_path):
+    path = tmp_path / "no_weights.pt"
+    torch.save({"format": "betop-checkpoint-v1"}, path)
+    with pytest.raises(CheckpointError, match="no state_dict"):
+        read_checkpoint(path)

@@ -23,7 +23,6 @@ from betop_planner.scene import Scene
 OFF_MAP_DISTANCE = 100.0
 BLIND_EMPTY_MAP = "empty_map"
 BLIND_OFF_MAP = "off_map"
-BLIND_NON_FINITE_EGO = "non_finite_ego"
 WARN_NO_ROUTE = "no_route"
 
 
@@ -37,7 +36,7 @@ def blind_reason(scene: Scene, off_map_distance: float = OFF_MAP_DISTANCE) -> Op
     ego = np.asarray(scene.ego_state, dtype=np.float64)
     pose = ego[[EgoIndex.X, EgoIndex.Y, EgoIndex.HEADING]]
     if not np.isfinite(pose).all():
-        return f"{BLIND_NON_FINITE_EGO}: ego pose {pose.tolist()} is not finite"
+        return None  # not a map question: the planner raises on it and the guard's fallback holds
     if not scene.map.lanes:
         return f"{BLIND_EMPTY_MAP}: map '{scene.map.name}' has no lanes"
     if not scene.map.lanes_in_radius(pose[:2], off_map_distance):

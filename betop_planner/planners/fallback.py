@@ -44,7 +44,7 @@ class PlanLimits:
     """What a trackable plan may imply; far beyond comfort, so only impossible plans are refused.
 
     :param max_acceleration: [m/s^2] largest acceleration or deceleration from the present speed
-        to the plan's first step, the step the controller tracks next (5 g: no car does it; later
+        to the plan's first step, the step the controller tracks next (10 g: no car does it; later
         steps are not bounded, since a planner's hard stop behind a leader or the jump from BeTop's
         trunk to its branch at 3 s is still a plan the tracker follows).
     :param max_steering_angle: [rad] the kinematic bicycle's steering limit (nuPlan's pi / 3); the
@@ -55,9 +55,9 @@ class PlanLimits:
     :param yaw_steps: steps from the present whose yaw rate is bounded (the first second).
     """
 
-    max_acceleration: float = 50.0
+    max_acceleration: float = 100.0
     max_steering_angle: float = math.pi / 3.0
-    min_yaw_speed: float = 5.0
+    min_yaw_speed: float = 10.0
     wheel_base: float = PACIFICA.wheel_base
     yaw_steps: int = 10
 

@@ -7,14 +7,22 @@ A checkpoint is one ``torch.save`` file holding only plain data (loadable with
     state_dict           parameter / buffer name -> tensor (CPU)
     weights_sha256       sha256 over (name, dtype, shape, bytes) of every tensor, sorted by name
     model_config         the model's config as a dict (e.g. ``dataclasses.asdict(ModelConfig)``)
+    model_config_sha256  sha256 of that dict's canonical JSON, as stored (checkpoints written
+                         before it existed have none; their model card stands in, see below)
     feature_spec_version the feature spec the model was trained on
     data_summary         what it was trained on (cache hash, sample counts, ...)
     metrics              validation metrics of this checkpoint
     training             free-form facts (epoch, step, command, duration, hardware)
 
-Loading is strict: the spec version must match, the weights hash must match, and the model built
-from ``model_config`` must have exactly the checkpoint's keys and shapes; any difference is a
-:class:`CheckpointError` that lists it, never a partial load. Writes go through a temporary file
+Loading is strict: the spec version must match, the weights hash must match, the config digest
+must match the stored config (the dict as stored, not one with later defaults filled in), and the
+model built from ``model_config`` must have exactly the checkpoint's keys and shapes; any
+difference is a :class:`CheckpointError` that lists it, never a partial load. When a model card
+lies next to the checkpoint, :func:`load_checkpoint` also checks that it describes these weights
+(its recorded weights sha256) and, for a checkpoint without a config digest, this config (the
+card's JSON block): everything that changes behaviour is covered. A file that is empty, text,
+random bytes or holds objects other than plain data gets a message saying which, never advice to
+load it less safely. Writes go through a temporary file
 and ``os.replace``. The model card is a markdown file next to the checkpoint (``<name>.md``).
 """
 
@@ -23,6 +31,8 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import pickle
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, List, Mapping, Optional
@@ -34,6 +44,7 @@ from betop_planner.features.spec import FEATURE_SPEC_VERSION
 from betop_planner.common.io import atomic_write_bytes
 
 CHECKPOINT_FORMAT = "betop-checkpoint-v1"
+_ZIP_MAGIC = b"PK\x03\x04"  # torch.save's (zip) format; anything else is not one of our checkpoints
 _MAX_LISTED = 8  # differences named in one error message
 
 ModelFactory = Callable[[Dict[str, object]], nn.Module]
@@ -86,6 +97,12 @@ def _plain(value: object) -> object:
     return json.loads(json.dumps(value, default=str))
 
 
+def model_config_sha256(model_config: Mapping[str, object]) -> str:
+    """:param model_config: a config dict as stored in a checkpoint. :return: hex sha256 of its canonical JSON."""
+    text = json.dumps(_plain(dict(model_config)), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
 def save_checkpoint(
     path: Path,
     model: nn.Module,
@@ -114,6 +131,7 @@ def save_checkpoint(
         "state_dict": state,
         "weights_sha256": weights_sha256(state),
         "model_config": _plain(dict(model_config)),
+        "model_config_sha256": model_config_sha256(model_config),
         "feature_spec_version": str(feature_spec_version),
         "data_summary": _plain(dict(data_summary)),
         "metrics": {str(k): float(v) for k, v in (metrics or {}).items()},
@@ -152,20 +170,88 @@ def read_checkpoint(path: Path) -> Dict[str, object]:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
+    _check_container(path)
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        # torch's own message suggests turning the safe loader off: never pass that on
+        raise CheckpointError(
+            f"checkpoint {path} holds objects other than tensors and plain data; it is not a betop checkpoint "
+            f"and is not loaded (only files written by save_checkpoint are)"
+        ) from None
     except Exception as exc:  # torch raises several types for damaged / foreign files
-        raise CheckpointError(f"checkpoint {path} cannot be read: {exc}") from exc
+        raise CheckpointError(
+            f"checkpoint {path} cannot be read as a torch checkpoint (damaged or truncated: {type(exc).__name__})"
+        ) from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(f"checkpoint {path}: format '{found}' is not '{CHECKPOINT_FORMAT}'")
+    if not isinstance(payload.get("state_dict"), dict):
+        raise CheckpointError(f"checkpoint {path} has no state_dict (weights) mapping")
     digest = weights_sha256(payload["state_dict"])
     if digest != payload.get("weights_sha256"):
         raise CheckpointError(
             f"checkpoint {path}: weights sha256 {digest[:16]}... does not match the recorded "
             f"{str(payload.get('weights_sha256'))[:16]}... (file damaged or edited)"
         )
+    recorded = payload.get("model_config_sha256")
+    if recorded is not None and recorded != model_config_sha256(payload.get("model_config", {})):
+        raise CheckpointError(
+            f"checkpoint {path}: model config does not match its recorded sha256 {str(recorded)[:16]}... (config edited)"
+        )
     return payload
+
+
+def _check_container(path: Path) -> None:
+    """Name what a file is when it is not a torch zip archive (empty, text, other bytes)."""
+    with open(path, "rb") as f:
+        head = f.read(512)
+    if not head:
+        raise CheckpointError(f"checkpoint {path} is empty (0 bytes)")
+    if head.startswith(_ZIP_MAGIC):
+        return
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        text = None
+    if text is not None and all(c.isprintable() or c.isspace() for c in text):
+        raise CheckpointError(f"checkpoint {path} is a text file, not a torch checkpoint (starts {text[:40]!r})")
+    raise CheckpointError(f"checkpoint {path} is not a torch checkpoint (no zip archive header: damaged or another format)")
+
+
+def verify_model_card(path: Path, payload: Mapping[str, object]) -> None:
+    """Check that the model card next to a checkpoint describes it (no card: nothing to check).
+
+    The card records the weights' sha256 and the model config; a card whose sha256 differs
+    describes other weights, and for a checkpoint written before configs carried a digest the card's
+    config is what an edited config is caught against.
+
+    :param path: checkpoint file.
+    :param payload: its verified payload.
+    """
+    card = model_card_path(path)
+    if not card.is_file():
+        return
+    text = card.read_text(encoding="utf-8", errors="replace")
+    found = re.search(r"weights sha256 `([0-9a-f]{64})`", text)
+    if found is None:
+        raise CheckpointError(f"model card {card} records no weights sha256; rewrite it with write_model_card")
+    if found.group(1) != payload["weights_sha256"]:
+        raise CheckpointError(
+            f"model card {card} records weights sha256 {found.group(1)[:16]}..., the checkpoint holds "
+            f"{str(payload['weights_sha256'])[:16]}... (card or checkpoint replaced)"
+        )
+    if payload.get("model_config_sha256") is None:
+        block = re.search(r"## Model config\s+```json\n(.*?)\n```", text, re.S)
+        if block is None:
+            raise CheckpointError(f"checkpoint {path} has no config digest and its model card {card} no config to check it against")
+        card_config = json.loads(block.group(1))
+        stored = _plain(dict(payload.get("model_config", {})))
+        diffs = sorted(k for k in set(card_config) | set(stored) if card_config.get(k, "<absent>") != stored.get(k, "<absent>"))
+        if diffs:
+            raise CheckpointError(
+                f"checkpoint {path}: model config differs from its model card {card.name} in {diffs[:_MAX_LISTED]} (config edited)"
+            )
 
 
 def load_checkpoint(
@@ -184,6 +270,7 @@ def load_checkpoint(
     """
     path = Path(path)
     payload = read_checkpoint(path)
+    verify_model_card(path, payload)
     version = payload.get("feature_spec_version")
     if version != expected_spec_version:
         raise CheckpointError(

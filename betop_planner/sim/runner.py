@@ -39,6 +39,7 @@ from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Uni
 import numpy as np
 from tqdm import tqdm
 
+from betop_planner.common.parent_watch import exit_with_parent
 from betop_planner.planners.interface import AbstractPlanner
 from betop_planner.scene import ScenarioLog
 from betop_planner.sim.engine import EgoController, Simulator, SimulatorConfig, planner_display_name
@@ -221,6 +222,7 @@ _PROCESS_WORKER: Optional[_Worker] = None
 
 def _init_process(setup: _WorkerSetup, threads_per_worker: Optional[int]) -> None:
     global _PROCESS_WORKER
+    exit_with_parent()  # first, so a parent killed while the planner loads leaves no orphan either
     _PROCESS_WORKER = _Worker(setup)
     torch = sys.modules.get("torch")  # only when the planner brought it in: importing torch costs seconds
     if threads_per_worker is not None and torch is not None:

@@ -40,6 +40,7 @@ from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Uni
 import numpy as np
 
 from betop_planner.common.io import TMP_SUFFIX, atomic_write_bytes
+from betop_planner.common.parent_watch import exit_with_parent
 from betop_planner.features.spec import FEATURE_SPEC_VERSION, FeatureSpec
 
 logger = logging.getLogger(__name__)
@@ -507,7 +508,8 @@ def build_cache(
             record(build_shard(task))
     else:
         ctx = multiprocessing.get_context(mp_context or _default_context())
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        # workers exit when this process dies (kill -9 would otherwise leave them under PID 1)
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=exit_with_parent) as pool:
             futures = [pool.submit(build_shard, task) for task in todo]
             for future in as_completed(futures):
                 record(future.result())

@@ -1,0 +1,79 @@
+"""kill -9 of a run with a process pool leaves no worker (and no resource tracker) behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc")
+
+SCRIPT = textwrap.dedent(
+    """
+    import os, sys, time
+    sys.path.insert(0, {tests!r})
+    import sim_fixtures as sf
+    from betop_planner.sim.runner import run_scenarios
+
+    class Sleepy:
+        def __call__(self, spec):
+            open(os.path.join({flags!r}, str(os.getpid())), "w").close()
+            time.sleep(120)
+
+    if __name__ == "__main__":
+        run_scenarios([("a", 1), ("a", 2)], sf.make_planner, "cls_nr", {out!r}, workers=2,
+                      log_factory=Sleepy(), score_fn=sf.score, progress=False)
+    """
+)
+
+
+def _children(pid: int):
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"  # a zombie has exited; only its entry waits to be reaped
+
+
+def test_pool_workers_and_resource_tracker_exit_when_the_parent_is_killed(tmp_path):
+    flags = tmp_path / "flags"
+    flags.mkdir()
+    script = tmp_path / "run.py"
+    script.write_text(SCRIPT.format(tests=str(Path(__file__).parent), flags=str(flags), out=str(tmp_path / "out")))
+    parent = subprocess.Popen([sys.executable, str(script)])
+    try:
+        deadline = time.time() + 60
+        while len(list(flags.iterdir())) < 2 and time.time() < deadline:
+            time.sleep(0.2)
+        assert len(list(flags.iterdir())) == 2, "the workers did not start"
+        children = _children(parent.pid)
+        workers = [int(p.name) for p in flags.iterdir()]
+        assert set(workers) <= set(children)
+    finally:
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+    deadline = time.time() + 15
+    while any(_alive(c) for c in children) and time.time() < deadline:
+        time.sleep(0.2)
+    left = [c for c in children if _alive(c)]
+    for pid in left:  # do not leave them to the next test either
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"processes outlived their parent: {left}"

@@ -391,7 +391,7 @@ def cmd_render(overrides: Sequence[str]) -> int:
         raise ValueError(f"render takes exactly one scenario (type:seed), got {len(specs)} from '{cfg.scenario}'")
     log = generate(*specs[0])
     challenge = Challenge.parse(str(cfg.challenge))
-    planner = planner_factory(cfg)()
+    planner = build_planner_or_fail(cfg)
     recorder = None
     if not getattr(planner, "requires_scenario", False):  # the oracle takes the log itself: nothing to record
         planner = recorder = OverlayRecorder(planner, log.agents.num_agents)

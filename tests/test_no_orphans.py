@@ -14,23 +14,40 @@ import pytest
 
 pytestmark = pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc")
 
-SCRIPT = textwrap.dedent(
-    """
-    import os, sys, time
-    sys.path.insert(0, {tests!r})
-    import sim_fixtures as sf
-    from betop_planner.sim.runner import run_scenarios
+HEADER = """
+import os, sys, time
+sys.path.insert(0, {tests!r})
 
-    class Sleepy:
-        def __call__(self, spec):
-            open(os.path.join({flags!r}, str(os.getpid())), "w").close()
-            time.sleep(120)
 
-    if __name__ == "__main__":
-        run_scenarios([("a", 1), ("a", 2)], sf.make_planner, "cls_nr", {out!r}, workers=2,
-                      log_factory=Sleepy(), score_fn=sf.score, progress=False)
-    """
-)
+class Sleepy:
+    def __call__(self, *args):
+        open(os.path.join({flags!r}, str(os.getpid())), "w").close()
+        time.sleep(120)
+
+"""
+SCRIPTS = {
+    # `betop simulate ... workers=2`: the scenario runner's spawn pool
+    "runner": HEADER + textwrap.dedent(
+        """
+        import sim_fixtures as sf
+        from betop_planner.sim.runner import run_scenarios
+
+        if __name__ == "__main__":
+            run_scenarios([("a", 1), ("a", 2)], sf.make_planner, "cls_nr", {out!r}, workers=2,
+                          log_factory=Sleepy(), score_fn=sf.score, progress=False)
+        """
+    ),
+    # `betop cache ... data.build.workers=2`: the cache builder's pool
+    "cache": HEADER + textwrap.dedent(
+        """
+        from betop_planner.training.cache import CacheConfig, build_cache
+
+        if __name__ == "__main__":
+            from pathlib import Path
+            build_cache(Path({out!r}), [("a", 1), ("a", 2)], Sleepy(), Sleepy(), CacheConfig(scenarios_per_shard=1), workers=2)
+        """
+    ),
+}
 
 
 def _children(pid: int):
@@ -53,11 +70,12 @@ def _alive(pid: int) -> bool:
     return state != "Z"  # a zombie has exited; only its entry waits to be reaped
 
 
-def test_pool_workers_and_resource_tracker_exit_when_the_parent_is_killed(tmp_path):
+@pytest.mark.parametrize("kind", sorted(SCRIPTS))
+def test_pool_workers_and_resource_tracker_exit_when_the_parent_is_killed(tmp_path, kind):
     flags = tmp_path / "flags"
     flags.mkdir()
     script = tmp_path / "run.py"
-    script.write_text(SCRIPT.format(tests=str(Path(__file__).parent), flags=str(flags), out=str(tmp_path / "out")))
+    script.write_text(SCRIPTS[kind].format(tests=str(Path(__file__).parent), flags=str(flags), out=str(tmp_path / "out")))
     parent = subprocess.Popen([sys.executable, str(script)])
     try:
         deadline = time.time() + 60

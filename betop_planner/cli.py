@@ -67,15 +67,20 @@ def _suggest(name: str, known: Sequence[str]) -> str:
     return f" (did you mean '{close[0]}'?)" if close else ""
 
 
-def _keys_at(config_name: str, dotted: str) -> List[str]:
-    """:return: the keys of the node above ``dotted`` in the command's default config (for the message)."""
-    node: object = _hydra_compose(config_name, [])
+def _keys_at(config_name: str, dotted: str, overrides: Sequence[str] = ()) -> List[str]:
+    """:return: the keys of the node above ``dotted`` (for the message), in the config composed with
+    the overrides that pick group options (``planner=idm``), so the keys are those of the chosen option."""
+    picks = [o for o in overrides if "=" in o and o[0] not in "+~" and "." not in o.split("=", 1)[0]]
+    try:
+        node: object = _hydra_compose(config_name, picks)
+    except Exception:  # noqa: BLE001 - one of the picks is itself bad: name the defaults' keys
+        node = _hydra_compose(config_name, [])
     for part in dotted.split(".")[:-1]:
         node = node.get(part) if isinstance(node, DictConfig) else None
     return sorted(str(k) for k in node.keys()) if isinstance(node, DictConfig) else []
 
 
-def _composition_error(config_name: str, error: Exception) -> ConfigError:
+def _composition_error(config_name: str, error: Exception, overrides: Sequence[str] = ()) -> ConfigError:
     """Hydra's multi-line composition errors -> one line with the known choices."""
     text = str(error)
     missing = re.search(r"Could not find '([^']+)/([^'/]+)'", text)
@@ -86,10 +91,11 @@ def _composition_error(config_name: str, error: Exception) -> ConfigError:
     override = re.search(r"Could not override '([^']+)'", text)
     if override:
         key = override.group(1)
-        known = _keys_at(config_name, key)
+        known = _keys_at(config_name, key, overrides)
         leaf = key.split(".")[-1]
         where = f" under '{key.rsplit('.', 1)[0]}'" if "." in key else ""
-        return ConfigError(f"unknown key '{key}'{_suggest(leaf, known)}; known keys{where}: {known}")
+        hint = f"; a new key is added as '+{key}=...'" if not _suggest(leaf, known) else ""
+        return ConfigError(f"unknown key '{key}'{_suggest(leaf, known)}; known keys{where}: {known}{hint}")
     return ConfigError(" ".join(line.strip() for line in text.splitlines() if line.strip())[:500])
 
 
@@ -100,7 +106,7 @@ def compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
     names the known choices, and ``+key=value`` may not add a top-level key the command does not
     have (Hydra would add it and nothing would read it, e.g. ``+suit=mini``). Nested additions
     (``+model.d_model=64``, ``+planner.params.x=1``) are left to the code that reads them, which
-    names unknown fields itself.
+    names unknown fields itself, but their top-level node must exist (``+modl.d_model`` is refused).
 
     :param config_name: YAML file name under betop_planner/config without extension.
     :param overrides: Hydra overrides.
@@ -111,12 +117,12 @@ def compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
     try:
         cfg = _hydra_compose(config_name, overrides)
     except HydraException as error:
-        raise _composition_error(config_name, error) from None
+        raise _composition_error(config_name, error, overrides) from None
     added = [o.split("=", 1)[0].lstrip("+") for o in overrides if o.startswith("+") and "=" in o]
-    top_level = [key for key in added if "." not in key]
+    top_level = [key.split(".", 1)[0] for key in added]  # '+modl.d_model' would be ignored as silently
     if top_level:
         known = sorted(str(k) for k in _hydra_compose(config_name, []).keys())
-        unknown = [key for key in top_level if key not in known]
+        unknown = [key for key in dict.fromkeys(top_level) if key not in known]
         if unknown:
             key = unknown[0]
             raise ConfigError(f"unknown key '+{key}'{_suggest(key, known)}: '{config_name}' has no such option; known keys: {known}")

@@ -83,6 +83,7 @@ def test_exit_status_says_some_scenarios_failed(tmp_path, capsys):
         ("scenarios=cut_in:0-99999999999", "at most 100,000"),
         ("workers=1.5", "workers must be a positive integer, got 1.5"),
         ("workers=0", "workers must be a positive integer, got 0"),
+        ("planner.params.lamda_m=1", "known keys under 'planner.params': []; a new key is added as '+planner.params.lamda_m=...'"),
     ],
 )
 def test_bad_overrides_give_one_line_with_the_choices(tmp_path, capsys, override, expected):
@@ -91,6 +92,15 @@ def test_bad_overrides_give_one_line_with_the_choices(tmp_path, capsys, override
     line = _error_line(capsys)
     assert expected in line, line
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
+
+
+def test_a_training_override_that_adds_an_unknown_node_is_refused(capsys):
+    assert main(["cache", "+modl.d_model=64"]) == 2
+    assert "unknown key '+modl' (did you mean 'model'?)" in _error_line(capsys)
+    assert main(["cache", "data.build.worker=2"]) == 2
+    assert "unknown key 'data.build.worker' (did you mean 'workers'?)" in _error_line(capsys)
+    assert main(["cache", "data.build.workers=1.5"]) == 2
+    assert "data.build.workers must be a positive integer" in _error_line(capsys)
 
 
 def test_an_output_dir_that_cannot_be_written_fails_before_the_first_scenario(tmp_path, capsys, monkeypatch):

@@ -40,6 +40,7 @@ from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Uni
 import numpy as np
 
 from betop_planner.common.io import TMP_SUFFIX, atomic_write_bytes
+from betop_planner.common.parent_watch import exit_with_parent
 from betop_planner.features.spec import FEATURE_SPEC_VERSION, FeatureSpec
 from betop_planner.topology.braids import LABELS_VERSION
 
@@ -469,7 +470,7 @@ def build_cache(
             if not overwrite:
                 raise CacheConfigError(
                     f"{manifest_path}: existing cache was built with config hash {old.get('config_hash')}, "
-                    f"this build has {digest}; use another directory or overwrite=True"
+                    f"this build has {digest}; build into another folder (data.cache_dir=...) or delete this one"
                 )
         else:
             for entry in old.get("shards", []):
@@ -509,7 +510,8 @@ def build_cache(
             record(build_shard(task))
     else:
         ctx = multiprocessing.get_context(mp_context or _default_context())
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        # workers exit when this process dies (kill -9 would otherwise leave them under PID 1)
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=exit_with_parent) as pool:
             futures = [pool.submit(build_shard, task) for task in todo]
             for future in as_completed(futures):
                 record(future.result())

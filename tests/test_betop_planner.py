@@ -42,9 +42,11 @@ from betop_planner.scenarios import generate  # noqa: E402
 from betop_planner.training.checkpoint import CheckpointError, save_checkpoint  # noqa: E402
 from betop_planner.training.wiring import betop_model_factory  # noqa: E402
 
+# velocity prior: the untrained plans start at ego's speed (a random first step can imply an
+# acceleration the planner guard refuses)
 TINY = ModelConfig(
     d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1,
-    map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, pos_frequencies=4, dropout=0.0,
+    map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, pos_frequencies=4, dropout=0.0, velocity_prior=True,
 )
 # the random-init model's predictions are arbitrary; the normal path is tested with the check off
 NO_IMMINENT = BeTopPlannerConfig(imminent_distance=0.0, strict=True)

@@ -29,7 +29,7 @@ TINY = ModelConfig(
 )
 # A term below ~1% of a group's gradient is inert (the contingency term of checkpoints before
 # 0.5.0 had 0.04% of the planning heads'); 5% is far above that and far below the shares the
-# defaults give at initialisation (~25% contingency on the planning heads, ~55% topology on the
+# defaults give at initialisation (~12% contingency on the planning heads, ~57% topology on the
 # encoder), so the floor fails on a regression to the old reductions, not on noise.
 SHARE_FLOOR = 0.05
 

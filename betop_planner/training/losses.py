@@ -21,8 +21,11 @@ scale of one layer):
   trained as negatives), columns of other agents with a future (agent-agent) or valid polylines
   (agent-map). "sum" / "mean" reduce each row over its columns, then average over the rows.
 * L_CL, contingency: C_M + sum_j P(Y_J^j) C_J^j with the repulsive potential phi = 1 / (1 + d),
-  cut off beyond ``repulsive_radius`` (the authors' 3 m), on footprint clearances
-  (``model/costs.py``). C_M: for each trunk step, the worst case (nearest) over all other
+  cut off beyond ``repulsive_radius`` (the authors' 3 m), on the authors' distances: the plan's
+  point (rear axle) to each agent's predicted box centre (``model/costs.py``). Footprint
+  clearances (``footprint=True``, what the planner's scorer uses) make every car in the next lane
+  "near" at 3 m: in an 800-step A/B the non-winning trunks, which only this term trains, then fled
+  the neighbouring traffic off the road (closed loop CLS-NR 0.00 on 22 val scenarios vs 0.49). C_M: for each trunk step, the worst case (nearest) over all other
   agents' marginal modes. C_J: branch j of every trunk against joint mode j of the K_M
   interactive agents, chosen by the ego's topology row max_M e_1 and recombined as the top M_J
   products of per-agent mode probabilities (``topology/joint.py``), renormalised over the kept
@@ -86,8 +89,8 @@ class LossConfig:
         the agent-agent topology term (the authors'); False trains them as all-negative rows.
     :param contingency_reduction: "near" (sum over the entries within the cut-off / their number,
         the authors') or "mean" (over every step, trunk and sample).
-    :param footprint: costs on footprint clearances (ego box vs agent boxes); False: rear axle to
-        box centre distances.
+    :param footprint: costs on footprint clearances (ego box vs agent boxes); False (the authors'):
+        rear axle to box centre distances.
     :param regression_reduction: "step_mean" (the Gaussian NLL averaged over a trajectory's valid
         steps, as the authors average their regression loss) or "sum" over the steps (the paper's
         literal sum; 80 steps make it ~80x every other term, so under gradient clipping the plan
@@ -106,7 +109,7 @@ class LossConfig:
     topology_reduction: str = "valid_mean"
     mask_non_movers: bool = True
     contingency_reduction: str = "near"
-    footprint: bool = True
+    footprint: bool = False
     regression_reduction: str = "step_mean"
 
     def __post_init__(self) -> None:

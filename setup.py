@@ -17,6 +17,10 @@ setup(
     license="Apache-2.0",
     python_requires=">=3.9",
     # hydra_plugins/ is a namespace package (no __init__.py): Hydra discovers our SearchPathPlugin there
+    # An explicit root package dir makes setuptools' default editable install a plain .pth entry
+    # for the repository root (its "src-layout-ish" case) instead of an import hook: Hydra finds its
+    # plugins by listing the hydra_plugins namespace with pkgutil, which cannot see through the hook.
+    package_dir={"": "."},
     packages=find_packages(include=["betop_planner", "betop_planner.*"])
     + find_namespace_packages(include=["hydra_plugins.*"]),
     include_package_data=True,

@@ -19,6 +19,9 @@ from shapely.strtree import STRtree
 
 from betop_planner.common.geometry import arc_length, project_points, wrap_angle
 
+#: [m] buffer of a map's drivable union: closes slivers between lane polygons built from sampled boundaries
+DRIVABLE_AREA_BUFFER = 0.05
+
 
 class MapError(ValueError):
     """A map object is malformed or a query names an object the map does not hold."""
@@ -152,6 +155,8 @@ class RoadMap:
     :param crosswalks: pedestrian crossings.
     :param stop_lines: stop lines.
     :param extra_drivable_areas: polygons drivable beyond the lanes (car parks, shoulders).
+    :param drivable_buffer: [m] buffer of the drivable union (0: the union as it is, for a map whose
+        ``extra_drivable_areas`` already are a finished drivable surface, such as nuPlan's layer).
     """
 
     def __init__(
@@ -162,6 +167,7 @@ class RoadMap:
         crosswalks: Iterable[Crosswalk] = (),
         stop_lines: Iterable[StopLine] = (),
         extra_drivable_areas: Iterable[np.ndarray] = (),
+        drivable_buffer: float = DRIVABLE_AREA_BUFFER,
     ) -> None:
         self.name = name
         self.lanes: Dict[str, Lane] = {}
@@ -201,8 +207,9 @@ class RoadMap:
         self._rb_ids: List[str] = list(self.roadblocks)
         self._rb_tree = STRtree([self.roadblocks[i].polygon for i in self._rb_ids])
         drivable = shapely.union_all([rb.polygon for rb in self.roadblocks.values()] + self.extra_drivable_areas)
-        # a tiny buffer closes slivers between adjacent lane polygons built from sampled boundaries
-        self.drivable_area = drivable.buffer(0.05)
+        # a tiny buffer closes slivers between adjacent lane polygons built from sampled boundaries;
+        # a map rebuilt from a surface that was buffered already passes 0 so the road does not grow twice
+        self.drivable_area = drivable.buffer(drivable_buffer) if drivable_buffer > 0 else drivable
         shapely.prepare(self.drivable_area)
 
     # ------------------------------------------------------------------ lookups

@@ -9,6 +9,7 @@ Conventions (both sides agree, so the conversions are exact up to float rounding
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
@@ -92,20 +93,59 @@ def ego_states_to_array(egos: Iterable[EgoState]) -> np.ndarray:
     return np.array(rows, dtype=np.float64)
 
 
+def yaw_rate_of_row(row: Sequence[float], vehicle: VehicleParameters) -> float:
+    """The kinematic-bicycle yaw rate of a core ego row, ``vx * tan(steering) / wheel_base``: what
+    nuPlan's ``KinematicBicycleModel`` gives every state it propagates and what the core's metrics
+    (``metrics/samples.py``) assume.
+
+    :param row: core ego row (EgoIndex order).
+    :param vehicle: geometry (wheel base).
+    :return: [rad/s] yaw rate.
+    """
+    return float(row[EgoIndex.VX]) * math.tan(float(row[EgoIndex.STEERING])) / vehicle.wheel_base
+
+
 def ego_array_to_state(
-    row: np.ndarray, time_point: TimePoint, vehicle: Optional[VehicleParameters] = None
+    row: np.ndarray,
+    time_point: TimePoint,
+    vehicle: Optional[VehicleParameters] = None,
+    previous_row: Optional[np.ndarray] = None,
+    dt: float = DT,
 ) -> EgoState:
-    """:param row: [EgoIndex.SIZE] core ego row. :param time_point: its time. :param vehicle: geometry (Pacifica).
-    :return: nuPlan ego state at the rear axle."""
+    """A core ego row as a nuPlan ego state whose yaw rate matches its steering angle.
+
+    A state built with yaw rate 0 while the wheels are turned makes nuPlan's bicycle model jump to
+    the steering's yaw rate in one step: a yaw-acceleration spike at step 1 that the comfort
+    metric (through the centre acceleration) reads as a jerk no real ride had.
+
+    :param row: [EgoIndex.SIZE] core ego row.
+    :param time_point: its time.
+    :param vehicle: geometry (Pacifica).
+    :param previous_row: the row ``dt`` earlier, for the yaw acceleration (a backward difference,
+        as the bicycle model computes it); None gives yaw acceleration 0.
+    :param dt: [s] time between ``previous_row`` and ``row``.
+    :return: nuPlan ego state at the rear axle.
+    """
+    vehicle = vehicle or get_pacifica_parameters()
+    checked = _checked_row(row)
+    yaw_accel = 0.0
+    if previous_row is not None:
+        yaw_accel = (yaw_rate_of_row(checked, vehicle) - yaw_rate_of_row(_checked_row(previous_row), vehicle)) / dt
+    return _ego_state(checked, time_point, vehicle, yaw_accel)
+
+
+def _checked_row(row: np.ndarray) -> List[float]:
+    """:param row: a core ego row. :return: it as Python floats; ConversionError when not finite [EgoIndex.SIZE]."""
     row = np.asarray(row, dtype=np.float64)
     if row.shape != (int(EgoIndex.SIZE),) or not np.isfinite(row).all():
         raise ConversionError(f"ego row must be finite [{int(EgoIndex.SIZE)}], got shape {row.shape}")
-    return _ego_state(row.tolist(), time_point, vehicle or get_pacifica_parameters())
+    return row.tolist()
 
 
-def _ego_state(row: List[float], time_point: TimePoint, vehicle: VehicleParameters) -> EgoState:
+def _ego_state(row: List[float], time_point: TimePoint, vehicle: VehicleParameters, yaw_accel: float = 0.0) -> EgoState:
     """:param row: a checked core ego row as Python floats. :param time_point: its time.
-    :param vehicle: geometry. :return: nuPlan ego state at the rear axle."""
+    :param vehicle: geometry. :param yaw_accel: [rad/s^2] yaw acceleration.
+    :return: nuPlan ego state at the rear axle, yaw rate from the steering angle."""
     return EgoState.build_from_rear_axle(
         rear_axle_pose=StateSE2(row[EgoIndex.X], row[EgoIndex.Y], row[EgoIndex.HEADING]),
         rear_axle_velocity_2d=StateVector2D(row[EgoIndex.VX], row[EgoIndex.VY]),
@@ -114,6 +154,8 @@ def _ego_state(row: List[float], time_point: TimePoint, vehicle: VehicleParamete
         time_point=time_point,
         vehicle_parameters=vehicle,
         is_in_auto_mode=True,
+        angular_vel=yaw_rate_of_row(row, vehicle),
+        angular_accel=yaw_accel,
         tire_steering_rate=row[EgoIndex.STEERING_RATE],
     )
 
@@ -309,6 +351,9 @@ def trajectory_to_interpolated(
     step_us = int(round(trajectory.dt * US_PER_S))
     vehicle = vehicle or get_pacifica_parameters()
     start_us = start_time_point.time_us
+    plain = rows.tolist()
+    rates = [yaw_rate_of_row(r, vehicle) for r in plain]
+    accels = [0.0] + [(b - a) / trajectory.dt for a, b in zip(rates[:-1], rates[1:])]
     return InterpolatedTrajectory(
-        [_ego_state(row, TimePoint(start_us + j * step_us), vehicle) for j, row in enumerate(rows.tolist())]
+        [_ego_state(row, TimePoint(start_us + j * step_us), vehicle, accels[j]) for j, row in enumerate(plain)]
     )

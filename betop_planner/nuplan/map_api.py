@@ -16,7 +16,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from betop_planner.maps.map_model import Crosswalk, Lane, RoadMap, Roadblock, StopLine
+from betop_planner.maps.map_model import DRIVABLE_AREA_BUFFER, Crosswalk, Lane, RoadMap, Roadblock, StopLine
 from nuplan.common.actor_state.state_representation import Point2D
 from nuplan.common.maps.abstract_map import AbstractMap
 from nuplan.common.maps.maps_datatypes import SemanticMapLayer
@@ -129,7 +129,11 @@ def build_road_map(
             polygon=rb.polygon,
         ))
     crosswalks = [Crosswalk(c.id, _polygon_points(c.polygon)) for c in found[SemanticMapLayer.CROSSWALK]]
-    return RoadMap(map_api.map_name, lanes, roadblocks, crosswalks, stop_lines, _drivable_surfaces(map_api, center, radius))
+    surfaces = _drivable_surfaces(map_api, center, radius)
+    # nuPlan's DRIVABLE_AREA layer is the finished surface its metrics judge (for a synthetic map, the
+    # core map's area, buffered once already): buffer it again and the planner sees a wider road
+    return RoadMap(map_api.map_name, lanes, roadblocks, crosswalks, stop_lines, surfaces,
+                   drivable_buffer=0.0 if surfaces else DRIVABLE_AREA_BUFFER)
 
 
 def _drivable_surfaces(map_api: AbstractMap, center: Sequence[float], radius: float) -> List[np.ndarray]:

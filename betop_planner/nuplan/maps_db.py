@@ -29,7 +29,11 @@ from nuplan.common.maps.nuplan_map.nuplan_map import NuPlanMap
 from nuplan.database.maps_db.imapsdb import IMapsDB
 from nuplan.database.maps_db.layer import MapLayer
 
-BRIDGE_LENGTH = 1.0  # [m] tail of a lane turned into a bridge connector (capped at half the lane)
+# [m] tail of a lane turned into a bridge connector (capped at half the lane). It must be longer than
+# one 0.1 s step of travel (5 m: up to 50 m/s): nuPlan's route extraction follows ego lane by lane
+# from sample to sample, and a sample that jumps over a connector loses its length from the
+# progress metric and counts as leaving the connected route.
+BRIDGE_LENGTH = 5.0
 MAPS_DB_VERSION = "betop-synthetic-1"
 BRIDGE_SUFFIX = "__bridge__"
 # GPKG maps hold NaN where a baseline belongs to the other kind of object; the devkit casts the column

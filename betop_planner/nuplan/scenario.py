@@ -107,7 +107,10 @@ class SyntheticScenario(AbstractScenario):
         return [i for i in idx if i < self._log.num_steps]
 
     def _ego(self, k: int) -> EgoState:
-        return ego_array_to_state(self._log.ego[k], time_point_of_index(k), self.ego_vehicle_parameters)
+        """:param k: log index. :return: the expert's state there, yaw rate from its steering and yaw
+        acceleration from the row before (as nuPlan's bicycle model would have propagated it)."""
+        previous = self._log.ego[k - 1] if k > 0 else None
+        return ego_array_to_state(self._log.ego[k], time_point_of_index(k), self.ego_vehicle_parameters, previous, self._log.dt)
 
     def _objects(self, k: int) -> DetectionsTracks:
         return DetectionsTracks(tracks_to_tracked_objects(self._log.agents, k, time_point_of_index(k)))

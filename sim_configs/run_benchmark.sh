@@ -16,10 +16,17 @@ if [ ! -f "$PRESETS/$PRESET.yaml" ]; then
   exit 2
 fi
 : "${NUPLAN_DEVKIT_ROOT:?set NUPLAN_DEVKIT_ROOT to the nuplan-devkit clone}"
+# nuPlan's metric aggregator only reads metric files whose path names the challenge: without it
+# the run ends with "No metric files found for aggregation!" and no final score
+case "$PRESET" in
+  cls_nr_*) CHALLENGE=closed_loop_nonreactive_agents ;;
+  cls_r_*) CHALLENGE=closed_loop_reactive_agents ;;
+  ols_*) CHALLENGE=open_loop_boxes ;;
+esac
 CKPT_ARGS=()
 if [ -n "${BETOP_CKPT:-}" ] && [ "$PLANNER" != "pdm_closed" ]; then
   CKPT_ARGS=("planner.$PLANNER.checkpoint=$BETOP_CKPT")
 fi
 exec python "$NUPLAN_DEVKIT_ROOT/nuplan/planning/script/run_simulation.py" \
   "+betop_benchmark=$PRESET" "planner=$PLANNER" "${CKPT_ARGS[@]}" \
-  "worker=sequential" "output_dir=${BETOP_OUT:-results/nuplan}/$PLANNER/$PRESET" "$@"
+  "worker=sequential" "output_dir=${BETOP_OUT:-results/nuplan}/$PLANNER/$PRESET/$CHALLENGE" "$@"

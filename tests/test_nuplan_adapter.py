@@ -6,7 +6,7 @@ Every test skips (with the reason) when the nuPlan devkit is not importable.
 
 from __future__ import annotations
 
-import importlib
+import math
 import os
 import subprocess
 import sys
@@ -20,8 +20,6 @@ pytest.importorskip("nuplan", reason="nuPlan devkit not installed (see docs/nupl
 pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies missing (see docs/nuplan.md)")
 
 import shapely  # noqa: E402
-from hydra import compose, initialize_config_module  # noqa: E402
-from hydra.core.global_hydra import GlobalHydra  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
 
 from betop_planner.common.state import EgoIndex  # noqa: E402
@@ -43,6 +41,7 @@ from betop_planner.nuplan.maps_db import (  # noqa: E402
 from betop_planner.nuplan.planners import CorePlannerAdapter  # noqa: E402
 from betop_planner.nuplan.scenario import ScenarioAdapterError, SyntheticScenario  # noqa: E402
 from betop_planner.nuplan.scenario_builder import ScenarioSelectionError, SyntheticScenarioBuilder  # noqa: E402
+from betop_planner.nuplan.simulation_setup import compose_simulation_config, run_in_nuplan  # noqa: E402
 from betop_planner.planners.interface import AbstractPlanner as CoreAbstractPlanner  # noqa: E402
 from betop_planner.planners.interface import Trajectory  # noqa: E402
 from betop_planner.planners.registry import available_planners, build_planner, register_planner  # noqa: E402
@@ -66,39 +65,42 @@ def logs():
     return {ref: generate(*ref) for ref in MAP_CASES}
 
 
-def _ensure_plugin_importable() -> None:
-    """The search-path plugin is found by Hydra once ``hydra_plugins`` is on sys.path (installed or repo root)."""
-    try:
-        importlib.import_module("hydra_plugins.betop_planner_searchpath.betop_planner_searchpath")
-    except ImportError:
-        sys.path.insert(0, str(REPO_ROOT))
-
-
 def _compose(overrides: List[str]):
-    _ensure_plugin_importable()
-    GlobalHydra.instance().clear()
-    initialize_config_module("nuplan.planning.script.config.simulation", version_base=None)
-    try:
-        return compose("default_simulation", overrides=overrides)
-    finally:
-        GlobalHydra.instance().clear()
+    """nuPlan's simulation config; our groups resolve through the installed plugin only."""
+    return compose_simulation_config(overrides)
 
 
 # ------------------------------------------------------------------------------------ maps DB
+def _points_near_drivable_edge(road_map, num: int = 400, band: float = 0.1, seed: int = 0):
+    """Points within ``band`` of the drivable area's edge, on both sides, none closer than 1e-4 m
+    (where float noise decides): a surface grown by a few centimetres shows up here."""
+    rng = np.random.default_rng(seed)
+    edge = road_map.drivable_area.boundary
+    along = rng.uniform(0.0, edge.length, size=num)
+    base = shapely.get_coordinates(shapely.line_interpolate_point(edge, along))
+    offsets = rng.uniform(-band, band, size=(num, 2))
+    pts = base + offsets
+    dist = shapely.distance(edge, shapely.points(pts))
+    return pts[dist > 1e-4]
+
+
 @pytest.mark.parametrize("ref", MAP_CASES)
 def test_drivable_area_matches_road_map(logs, ref) -> None:
-    """NuPlanMap.is_in_layer(DRIVABLE_AREA) agrees with RoadMap.is_in_drivable_area away from edges."""
-    road_map = logs[ref].map
-    nmap, _ = nuplan_map_from_road_map(road_map)
+    """NuPlanMap.is_in_layer(DRIVABLE_AREA) and the core map rebuilt from NuPlanMap (what a planner
+    inside nuPlan sees) agree with RoadMap.is_in_drivable_area, within centimetres of the edge."""
+    log = logs[ref]
+    road_map = log.map
+    nmap, layers = nuplan_map_from_road_map(road_map)
     x0, y0, x1, y1 = road_map.drivable_area.bounds
     rng = np.random.default_rng(0)
-    pts = rng.uniform([x0 - 5, y0 - 5], [x1 + 5, y1 + 5], size=(300, 2))
-    edge = shapely.distance(road_map.drivable_area.boundary, shapely.points(pts))
-    pts = pts[edge > 0.1]  # points on the edge are decided by float noise
+    far = rng.uniform([x0 - 5, y0 - 5], [x1 + 5, y1 + 5], size=(200, 2))
+    pts = np.concatenate([far, _points_near_drivable_edge(road_map)])
     core = road_map.is_in_drivable_area(pts)
     ours = np.array([nmap.is_in_layer(Point2D(*p), SemanticMapLayer.DRIVABLE_AREA) for p in pts])
     assert core.any() and (~core).any()
     np.testing.assert_array_equal(ours, core)
+    rebuilt = build_road_map(nmap, log.ego[20, :2], 1000.0, layers.expand_route(log.route_roadblock_ids))
+    np.testing.assert_array_equal(rebuilt.is_in_drivable_area(pts), core)
 
 
 @pytest.mark.parametrize("ref", MAP_CASES)
@@ -160,6 +162,36 @@ def test_bad_map_inputs_raise_clear_errors(logs) -> None:
     assert set(REQUIRED_LAYERS) <= set(db.vector_layer_names(layers.map_name))
 
 
+@pytest.mark.parametrize("ref", [("pedestrian_crossing", 10000), ("cyclist_alongside", 10000)])
+def test_expert_route_crosses_every_bridge(ref) -> None:
+    """nuPlan's route extraction, fed the expert's 0.1 s samples, passes through each bridge
+    connector: no sample jumps from a lane straight into the next roadblock's lane (a skipped
+    connector costs its length in nuPlan's progress metric)."""
+    from betop_planner.nuplan.maps_db import BRIDGE_SUFFIX
+    from nuplan.common.maps.abstract_map_objects import LaneConnector
+    from nuplan.planning.metrics.utils.route_extractor import get_route
+
+    log = generate(*ref)
+    nmap, layers = nuplan_map_from_road_map(log.map)
+    scenario = SyntheticScenario(log, reference=ref)
+    centres = np.array([[c.x, c.y] for c in (scenario.get_ego_state_at_iteration(k).center for k in range(log.num_iterations))])
+    fastest = np.linalg.norm(np.diff(centres, axis=0), axis=1).max()
+    assert fastest >= 1.0  # metres per 0.1 s step: the speeds that jumped over the old 1 m bridges
+    # whatever the sampling phase (a closed-loop ego passes a bridge at any offset), no step skips it
+    for phase in np.linspace(0.0, 0.9, 10):
+        t = np.arange(log.num_iterations - 1) + phase
+        xy = np.stack([np.interp(t, np.arange(len(centres)), centres[:, d]) for d in range(2)], -1)
+        route = [objs[0] for objs in get_route(scenario.map_api, [Point2D(*p) for p in xy]) if objs]
+        ids = [o.id for k, o in enumerate(route) if k == 0 or o.id != route[k - 1].id]
+        assert any(BRIDGE_SUFFIX in scenario.map_layers.core_id_of[i] for i in ids), "no bridge crossed"
+        objs = {o.id: o for o in route}
+        for a, b in zip(ids[:-1], ids[1:]):
+            # a lane change stays in its roadblock; lane -> lane across roadblocks skipped a connector
+            lanes = not isinstance(objs[a], LaneConnector) and not isinstance(objs[b], LaneConnector)
+            assert not lanes or objs[a].get_roadblock_id() == objs[b].get_roadblock_id(), (
+                phase, scenario.map_layers.core_id_of[a], scenario.map_layers.core_id_of[b])
+
+
 # ----------------------------------------------------------------------------- conversions
 def test_ego_and_trajectory_round_trip(logs) -> None:
     """Core ego rows survive EgoState and InterpolatedTrajectory conversions exactly."""
@@ -176,6 +208,42 @@ def test_ego_and_trajectory_round_trip(logs) -> None:
     bad[7, EgoIndex.VX] = np.nan
     with pytest.raises(ValueError, match=r"non-finite values at steps \[7\]"):
         trajectory_to_interpolated(Trajectory(bad, start_time_s=0.0), time_point_of_index(20))
+
+
+def test_ego_states_carry_the_steering_yaw_rate(logs) -> None:
+    """A scenario's ego state has the kinematic-bicycle yaw rate of its steering angle, so nuPlan's
+    bicycle model, holding the steering, keeps the yaw rate instead of jumping to it in one step
+    (the jump made a yaw-acceleration spike at step 1 and failed the comfort metric)."""
+    from nuplan.planning.simulation.controller.motion_model.kinematic_bicycle import KinematicBicycleModel
+
+    log = logs[("unprotected_left_turn", 10000)]
+    scenario = SyntheticScenario(log)
+    wheel_base = scenario.ego_vehicle_parameters.wheel_base
+    k = int(np.argmax(np.abs(log.ego[log.num_history:, EgoIndex.STEERING] * log.ego[log.num_history:, EgoIndex.VX])))
+    row = log.ego[log.num_history + k]
+    assert abs(row[EgoIndex.STEERING]) > 0.02 and row[EgoIndex.VX] > 1.0  # a turn in progress
+    state = scenario.get_ego_state_at_iteration(k)
+    expected = row[EgoIndex.VX] * math.tan(row[EgoIndex.STEERING]) / wheel_base
+    assert state.dynamic_car_state.angular_velocity == pytest.approx(expected, rel=1e-12)
+    prev = log.ego[log.num_history + k - 1]
+    prev_rate = prev[EgoIndex.VX] * math.tan(prev[EgoIndex.STEERING]) / wheel_base
+    assert state.dynamic_car_state.angular_acceleration == pytest.approx((expected - prev_rate) / log.dt, rel=1e-9)
+    # hold speed and steering for one step: the yaw acceleration stays near 0 (it was yaw rate / dt)
+    held = ego_array_to_state(np.where(np.arange(row.size) == EgoIndex.AX, 0.0, row), state.time_point)
+    from nuplan.common.actor_state.dynamic_car_state import DynamicCarState
+    from nuplan.common.actor_state.state_representation import StateVector2D
+
+    command = DynamicCarState.build_from_rear_axle(
+        held.car_footprint.rear_axle_to_center_dist, held.dynamic_car_state.rear_axle_velocity_2d,
+        StateVector2D(0.0, 0.0), tire_steering_rate=0.0,
+    )
+    model = KinematicBicycleModel(scenario.ego_vehicle_parameters)
+    nxt = model.propagate_state(held, command, TimePoint(int(log.dt * 1e6)))
+    assert abs(nxt.dynamic_car_state.angular_acceleration) < 0.05 * abs(expected) / log.dt
+    # trajectories carry the same yaw rate on every state
+    traj = trajectory_to_interpolated(Trajectory(log.ego[log.num_history + k : log.num_history + k + 81], start_time_s=0.0), state.time_point)
+    first = traj.get_sampled_trajectory()[0]
+    assert first.dynamic_car_state.angular_velocity == pytest.approx(expected, rel=1e-12)
 
 
 def _planner_input(scenario: SyntheticScenario, iteration: int) -> PlannerInput:
@@ -231,8 +299,9 @@ def test_map_api_region_matches_core_map(logs) -> None:
     assert len(rebuilt.lanes) == len(layers.layers["lanes_polygons"]) + len(layers.layers["lane_connectors"])
     assert set(log.map.lanes) <= {layers.core_id_of[lid] for lid in rebuilt.lanes}
     diff = rebuilt.drivable_area.symmetric_difference(log.map.drivable_area).area
-    # the core buffers its union by 0.05 m once more on top of the served (already buffered) area
-    assert diff < 0.06 * log.map.drivable_area.length
+    # the served surface is the core's, buffered once: rebuilt, it is not buffered again (a second
+    # 5 cm buffer would leave ~0.05 m x the perimeter)
+    assert diff < 1e-4 * log.map.drivable_area.length
     ours = rebuilt.route_centerline(route, log.ego[20, :3])
     core = log.map.route_centerline(log.route_roadblock_ids, log.ego[20, :3])
     assert shapely.hausdorff_distance(shapely.LineString(ours), shapely.LineString(core)) < 0.05
@@ -273,18 +342,9 @@ def test_adapter_falls_back_to_braking_and_records_why(logs) -> None:
 
 
 def _run_nuplan_simulation(scenario: SyntheticScenario, experiment: str, output_dir: Path):
-    """Build a Simulation the way the devkit's simulation builder does and run the wrapped IDM."""
-    from nuplan.planning.script.builders.metric_builder import build_metrics_engines
-    from betop_planner.nuplan.simulation_setup import simulation_from_config
-    from nuplan.planning.simulation.runner.simulations_runner import SimulationRunner
-
-    cfg = _compose([f"+simulation={experiment}", "planner=betop_core_idm", "worker=sequential", f"output_dir={output_dir}"])
-    planner = instantiate(cfg.planner.betop_core_idm)
-    simulation = simulation_from_config(cfg, scenario)
-    report = SimulationRunner(simulation, planner).run()
-    engine = build_metrics_engines(cfg, [scenario])[scenario.scenario_type]
-    metrics = engine.compute_metric_results(history=simulation.history, scenario=scenario)
-    return simulation.history, report, planner, metrics
+    """The wrapped IDM in nuPlan's Simulation, scored by the challenge's metric engine."""
+    run = run_in_nuplan(scenario, experiment, "betop_core_idm", output_dir)
+    return run.history, run.report, run.planner, run.metrics
 
 
 @pytest.mark.slow

@@ -522,16 +522,26 @@ def test_plugin_leaves_other_hydra_apps_alone() -> None:
 
 
 @pytest.mark.slow
-def test_run_simulation_cli_writes_metrics(tmp_path) -> None:
-    """The devkit's run_simulation.py, as a subprocess, runs our planner on a synthetic scenario."""
+def test_run_simulation_cli_writes_metrics_and_a_final_score(tmp_path) -> None:
+    """The devkit's run_simulation.py, as a subprocess with no PYTHONPATH (the installed plugin finds
+    our configs), runs our planner on a synthetic scenario and its aggregator writes a final score
+    into an output folder named by the challenge, as docs/nuplan.md says."""
+    import pandas as pd
+
     import nuplan.planning.script.run_simulation as run_simulation
 
-    env = dict(os.environ, NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1",
-               PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
+    out = tmp_path / "closed_loop_nonreactive_agents"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["NUPLAN_SIMULATION_ALLOW_ANY_BUILDER"] = "1"
     cmd = [sys.executable, run_simulation.__file__, "+simulation=closed_loop_nonreactive_agents",
            "planner=betop_core_idm", "scenario_builder=betop_synthetic", "scenario_filter=betop_synthetic_all",
-           "scenario_builder.scenarios='cut_in:10000'", "worker=sequential", f"output_dir={tmp_path}"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+           "scenario_builder.scenarios='cut_in:10000'", "worker=sequential", f"output_dir={out}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    metric_files = list((tmp_path / "metrics").glob("*.parquet"))
-    assert metric_files, f"no metric files under {tmp_path / 'metrics'}"
+    assert list((out / "metrics").glob("*.parquet")), f"no metric files under {out / 'metrics'}"
+    assert list(out.glob("*.nuboard")), "no .nuboard file"
+    aggregated = list((out / "aggregator_metric").glob("*.parquet"))
+    assert aggregated, "the aggregator wrote no final score"
+    table = pd.read_parquet(aggregated[0])
+    final = table[table["scenario"] == "final_score"]["score"]
+    assert len(final) == 1 and 0.0 <= float(final.iloc[0]) <= 1.0

@@ -250,3 +250,39 @@ def test_stage_times_survive_core_reinitialisation(cut_in) -> None:
         for iteration in (0, 1):
             planner.compute_trajectory(_planner_input(cut_in, iteration))
     assert planner.generate_planner_report().compute_summary_statistics()["core_num_steps"] == 2
+
+
+# ------------------------------------------------------------------------------- model per process
+def test_model_loads_once_per_process_and_stays_out_of_pickles(checkpoint, cut_in, tmp_path, monkeypatch) -> None:
+    """nuPlan builds one planner per scenario in its main process and pickles them to its workers:
+    construction loads nothing, a pickle carries no weights, and every planner of one process
+    shares one load per checkpoint content (an edited file is a new key)."""
+    import pickle
+    import shutil
+
+    from betop_planner.nuplan import betop_planners
+
+    monkeypatch.setattr(betop_planners, "_MODELS", {})
+    monkeypatch.setattr(betop_planners, "MODEL_LOADS", [])
+    planners = [BeTopPlanner(checkpoint=str(checkpoint)), BeTopPDMPlanner(checkpoint=str(checkpoint)),
+                BeTopPlanner(checkpoint=str(checkpoint))]
+    assert betop_planners.MODEL_LOADS == []
+    shipped = [pickle.loads(pickle.dumps(p)) for p in planners]  # what a worker receives
+    assert all(len(pickle.dumps(p)) < checkpoint.stat().st_size for p in planners)
+    for p in shipped:
+        _initialize(p, cut_in)
+        p.compute_trajectory(_planner_input(cut_in, 0))
+    assert len(betop_planners.MODEL_LOADS) == 1
+    assert shipped[0].core_planner.inference.model is shipped[2].core_planner.inference.model
+    # an initialised planner pickles without its model too, and rebuilds from the cache
+    again = pickle.loads(pickle.dumps(shipped[0]))
+    _initialize(again, cut_in)
+    assert len(betop_planners.MODEL_LOADS) == 1
+    other = tmp_path / "retrained.pt"
+    torch.manual_seed(1)
+    save_checkpoint(other, BeTopNet(TINY).eval(), dataclasses.asdict(TINY), {"note": "other weights"})
+    _initialize(BeTopPlanner(checkpoint=str(other)), cut_in)
+    copy = tmp_path / "copy.pt"
+    shutil.copy(checkpoint, copy)
+    _initialize(BeTopPlanner(checkpoint=str(copy)), cut_in)  # same bytes, same key
+    assert len(betop_planners.MODEL_LOADS) == 2

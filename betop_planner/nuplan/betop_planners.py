@@ -10,6 +10,11 @@ or ``BeTopMotionModelConfig().checkpoint``, ``"shipped"``: the model in ``betop_
 in Hydra's original working directory (nuPlan's scripts change into the output folder) and beside
 the package; a checkpoint that is not given, or not found, fails at construction naming the path.
 
+Models: BeTop and BeTop-PDM build their core planner when nuPlan initialises them, in the process
+that runs the scenario (nuPlan builds all planners in its main process and pickles them to its
+workers), and take BeTopNet from a per-process cache keyed by the checkpoint file's SHA-256 and the
+device: a worker process loads each checkpoint once, however many scenarios it runs.
+
 Stage times: the core planner keeps cumulative stage statistics from its last ``initialize``, and
 the adapter re-initialises it whenever the converted map region changes. The adapter therefore
 snapshots the core's report around each step and keeps one snapshot per core "segment"; the
@@ -20,6 +25,8 @@ once the core was re-initialised).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import logging
 import math
 import os
 from dataclasses import dataclass, field
@@ -34,6 +41,8 @@ from nuplan.planning.simulation.planner.abstract_planner import PlannerInitializ
 from nuplan.planning.simulation.planner.planner_report import PlannerReport
 from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory
 
+logger = logging.getLogger(__name__)
+
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # .../betop_planner
 NUM_STEPS_KEY = "num_steps"
 #: core report counters summed over segments (every other numeric key ending in "_ms" is a timing)
@@ -43,6 +52,40 @@ SUMMARY_PREFIX = "core_"
 
 class CheckpointPathError(CheckpointNotFoundError):
     """A learned planner's checkpoint is not given or does not exist (the message names the path)."""
+
+
+# ------------------------------------------------------------------------------------ model cache
+#: (checkpoint SHA-256, device) -> the loaded BeTopNet, for this process
+_MODELS: Dict[tuple, Any] = {}
+#: checkpoint loads this process has done (the cache's misses)
+MODEL_LOADS: List[str] = []
+
+
+def checkpoint_digest(path: Path) -> str:
+    """:param path: a checkpoint file. :return: its SHA-256 (hex): the cache key, so an edited file is reloaded."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def cached_model(path: Path, device: str, num_threads: Optional[int]) -> Any:
+    """BeTopNet from a checkpoint, loaded (strictly checked) once per process and device.
+
+    :param path: checkpoint file.
+    :param device: torch device.
+    :param num_threads: torch CPU threads of the first load.
+    :return: the model (shared: inference only, it holds no per-scenario state).
+    """
+    from betop_planner.planners.betop import BeTopInference
+
+    key = (checkpoint_digest(path), str(device))
+    if key not in _MODELS:
+        _MODELS[key] = BeTopInference.from_checkpoint(str(path), device=device, num_threads=num_threads).model
+        MODEL_LOADS.append(key[0])
+        logger.info("betop_planner: loaded BeTopNet %s (sha256 %s) in process %d", path, key[0][:12], os.getpid())
+    return _MODELS[key]
 
 
 # ------------------------------------------------------------------------------------ checkpoints
@@ -256,6 +299,8 @@ class BeTopPlanner(_StageReportingAdapter):
         (device, num_threads, scoring, lambda_m, pdm_top_k, imminent_distance, strict, ...).
     """
 
+    lazy_core = True
+
     def __init__(self, checkpoint: Optional[str] = None, map_radius: float = DEFAULT_RADIUS, **config_fields: Any) -> None:
         from betop_planner.planners.betop import BeTopPlannerConfig
 
@@ -263,6 +308,16 @@ class BeTopPlanner(_StageReportingAdapter):
         path = resolve_checkpoint(checkpoint, BeTopPlannerConfig().checkpoint, "betop")
         super().__init__("betop", {**config_fields, "checkpoint": str(path)}, map_radius, "betop")
         self.checkpoint = path
+
+    def _build_core(self):  # type: ignore[no-untyped-def]
+        """:return: the core BeTop planner around this process's cached model."""
+        from betop_planner.planners.betop import BeTopInference, BeTopPlannerConfig
+        from betop_planner.planners.betop import BeTopPlanner as CoreBeTopPlanner
+
+        cfg = BeTopPlannerConfig(**self._params)
+        model = cached_model(self.checkpoint, cfg.device, cfg.num_threads)
+        inference = BeTopInference(model, device=cfg.device, num_threads=cfg.num_threads, num_decoded_agents=cfg.num_decoded_agents)
+        return CoreBeTopPlanner(cfg, inference=inference)
 
 
 class BeTopPDMPlanner(_StageReportingAdapter):
@@ -275,6 +330,8 @@ class BeTopPDMPlanner(_StageReportingAdapter):
         :class:`~betop_planner.planners.pdm.pdm_closed.PDMClosedConfig` (``proposal`` / ``scorer`` as mappings).
     """
 
+    lazy_core = True
+
     def __init__(self, checkpoint: Optional[str] = None, map_radius: float = DEFAULT_RADIUS, **config_fields: Any) -> None:
         from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModelConfig
         from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig
@@ -284,6 +341,21 @@ class BeTopPDMPlanner(_StageReportingAdapter):
         options = coerce_nested_configs(PDMClosedConfig, config_fields)
         super().__init__("betop_pdm", {**options, "checkpoint": str(path)}, map_radius, "betop_pdm")
         self.checkpoint = path
+
+    def _build_core(self):  # type: ignore[no-untyped-def]
+        """:return: the core BeTop-PDM planner around this process's cached model."""
+        from betop_planner.planners.betop import BeTopInference
+        from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig
+        from betop_planner.planners.pdm.betop_motion_model import BeTopPDMPlanner as CoreBeTopPDMPlanner
+        from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig
+
+        mm_names = {f.name for f in dataclasses.fields(BeTopMotionModelConfig)}
+        mm_cfg = BeTopMotionModelConfig(**{k: v for k, v in self._params.items() if k in mm_names})
+        pdm_cfg = PDMClosedConfig(**{k: v for k, v in self._params.items() if k not in mm_names})
+        model = cached_model(self.checkpoint, mm_cfg.device, mm_cfg.num_threads)
+        inference = BeTopInference(model, device=mm_cfg.device, num_threads=mm_cfg.num_threads,
+                                   num_decoded_agents=mm_cfg.num_decoded_agents)
+        return CoreBeTopPDMPlanner(pdm_cfg, BeTopMotionModel(inference, mm_cfg))
 
 
 class PDMClosedPlanner(_StageReportingAdapter):
@@ -308,6 +380,6 @@ NUPLAN_PLANNERS: Dict[str, Type[_StageReportingAdapter]] = {
 }
 
 __all__ = [
-    "BeTopPDMPlanner", "BeTopPlanner", "CheckpointPathError", "CoreStageReport", "NUPLAN_PLANNERS", "PDMClosedPlanner",
-    "coerce_nested_configs", "resolve_checkpoint", "summarize_stage_segments",
+    "BeTopPDMPlanner", "BeTopPlanner", "CheckpointPathError", "CoreStageReport", "MODEL_LOADS", "NUPLAN_PLANNERS",
+    "PDMClosedPlanner", "cached_model", "checkpoint_digest", "coerce_nested_configs", "resolve_checkpoint", "summarize_stage_segments",
 ]

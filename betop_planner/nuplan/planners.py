@@ -67,12 +67,16 @@ class CorePlannerAdapter(AbstractPlanner):
     :param map_radius: [m] radius of the map region handed to the core planner.
     """
 
+    #: build the core planner when the planner is initialised, in the process that runs it, and
+    #: leave it out of pickles. nuPlan builds every scenario's planner in the main process and ships
+    #: it to its workers (Ray, process pools): a planner that holds a model would carry it through
+    #: every pickle. Subclasses with a heavy core (a network) set it.
+    lazy_core: bool = False
+
     def __init__(self, planner_name: str, planner_params: Optional[Mapping[str, Any]] = None, map_radius: float = DEFAULT_RADIUS) -> None:
         self._planner_name = str(planner_name)
         self._params = dict(planner_params or {})
-        self._core: core.AbstractPlanner = build_planner(self._planner_name, **self._params)
-        if getattr(self._core, "requires_scenario", False):
-            raise ValueError(f"core planner '{planner_name}' reads the scenario log; it cannot run behind nuPlan's planner API")
+        self._core_instance: Optional[core.AbstractPlanner] = None if self.lazy_core else self._build_core()
         self._maps = RoadMapCache(radius=map_radius)
         self._init: Optional[PlannerInitialization] = None
         self._region = None
@@ -80,6 +84,27 @@ class CorePlannerAdapter(AbstractPlanner):
         self._conversion_s: List[float] = []
         self._core_s: List[float] = []
         self._failures: List[str] = []
+
+    def _build_core(self) -> core.AbstractPlanner:
+        """:return: a fresh core planner from the registry name and options."""
+        planner = build_planner(self._planner_name, **self._params)
+        if getattr(planner, "requires_scenario", False):
+            raise ValueError(f"core planner '{self._planner_name}' reads the scenario log; it cannot run behind nuPlan's planner API")
+        return planner
+
+    @property
+    def _core(self) -> core.AbstractPlanner:
+        """The core planner, built on first use (see :attr:`lazy_core`)."""
+        if self._core_instance is None:
+            self._core_instance = self._build_core()
+        return self._core_instance
+
+    def __getstate__(self) -> Dict[str, Any]:
+        """Pickled state; a lazy core is rebuilt where the planner is unpickled."""
+        state = self.__dict__.copy()
+        if self.lazy_core:
+            state["_core_instance"] = None
+        return state
 
     # ------------------------------------------------------------------ AbstractPlanner
     def name(self) -> str:
@@ -94,6 +119,7 @@ class CorePlannerAdapter(AbstractPlanner):
         """Inherited, see superclass. The core planner is initialised at the first step, once ego's
         position tells which map region to convert."""
         self._init = initialization
+        self._core  # noqa: B018 - a lazy core is built here, not inside the first step's timing
         self._region = None
         self._frames = FrameCache()
         self._conversion_s, self._core_s, self._failures = [], [], []

@@ -545,3 +545,22 @@ def test_run_simulation_cli_writes_metrics_and_a_final_score(tmp_path) -> None:
     table = pd.read_parquet(aggregated[0])
     final = table[table["scenario"] == "final_score"]["score"]
     assert len(final) == 1 and 0.0 <= float(final.iloc[0]) <= 1.0
+
+
+def test_reactive_agent_parameters_match_nuplan_except_bicycles() -> None:
+    """The core IDM agents use nuPlan's IDM-agent parameters; the one documented difference in what
+    they keep is BICYCLE (nuPlan's CLS-R drops bicycles, ours replay them: docs/crosscheck.md)."""
+    from betop_planner.common.state import AgentType
+    from betop_planner.sim.agents import IDMAgentsConfig
+
+    theirs = _compose(["+simulation=closed_loop_reactive_agents"]).observation
+    ours = IDMAgentsConfig()
+    for name in ("target_velocity", "min_gap_to_lead_agent", "headway_time", "accel_max", "decel_max",
+                 "minimum_path_length", "radius"):
+        assert getattr(ours, name) == pytest.approx(float(theirs[name])), name
+    from betop_planner.nuplan.conversions import NUPLAN_TO_CORE_TYPE
+    from nuplan.common.actor_state.tracked_objects_types import TrackedObjectType
+
+    their_types = {NUPLAN_TO_CORE_TYPE[TrackedObjectType[t]] for t in theirs.open_loop_detections_types}
+    assert set(ours.open_loop_types) - their_types == {int(AgentType.BICYCLE)}
+    assert their_types <= set(ours.open_loop_types)

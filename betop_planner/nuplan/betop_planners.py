@@ -215,11 +215,17 @@ class CoreStageReport(CorePlannerReport):
     """
 
     core_stage_segments: List[Dict[str, float]] = field(default_factory=list, compare=False)
+    process_id: float = field(default_factory=lambda: float(os.getpid()), compare=False)
+    process_model_loads: float = field(default_factory=lambda: float(len(MODEL_LOADS)), compare=False)
 
     def compute_summary_statistics(self) -> Dict[str, float]:
-        """:return: the adapter's runtime statistics plus :func:`summarize_stage_segments` of the core's."""
+        """:return: the adapter's runtime statistics plus :func:`summarize_stage_segments` of the core's,
+        and the process that ran the scenario with the checkpoint loads it had done by then (nuPlan
+        writes these into ``runner_report.parquet``: a worker's loads stay at 1 per checkpoint)."""
         summary = super().compute_summary_statistics()
         summary.update(summarize_stage_segments(self.core_stage_segments))
+        summary["process_id"] = self.process_id
+        summary["process_model_loads"] = self.process_model_loads
         return summary
 
 

@@ -136,7 +136,9 @@ def closed_loop_metrics(history: SimulationHistory, config: ClosedLoopConfig = C
         "ego_progress_along_expert_route": ratio,
         "time_to_collision_within_bound": ttc_score(ttc, config.ttc),
         "speed_limit_compliance": speed_limit_compliance(queries, ego.speed, center_route, ego.timestamps_us, config.speed_limit),
-        "ego_is_comfortable": ego_is_comfortable(ego.states, ego.timestamps_us, dt, config.comfort),
+        "ego_is_comfortable": ego_is_comfortable(
+            ego.states, ego.timestamps_us, dt, config.comfort, history.log.ego[k - 1] if k > 0 else None
+        ),
     }
     out["score"] = weighted_score(out)
     return out

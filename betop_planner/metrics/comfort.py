@@ -23,7 +23,7 @@ Bounds: lon acceleration (-4.05, 2.40), |lat acceleration| < 4.89, |jerk| < 8.37
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict
+from typing import Dict, Optional
 
 import numpy as np
 from scipy.signal import savgol_filter
@@ -75,7 +75,8 @@ def _phase_unwrap(headings: np.ndarray) -> np.ndarray:
 
 
 def comfort_signals(
-    states: np.ndarray, timestamps_us: np.ndarray, dt: float, vehicle: VehicleParameters = PACIFICA
+    states: np.ndarray, timestamps_us: np.ndarray, dt: float, vehicle: VehicleParameters = PACIFICA,
+    previous_state: Optional[np.ndarray] = None,
 ) -> Dict[str, np.ndarray]:
     """The six filtered signals nuPlan bounds.
 
@@ -83,12 +84,14 @@ def comfort_signals(
     :param timestamps_us: [S] sample times.
     :param dt: [s] step (for the yaw acceleration of the centre shift).
     :param vehicle: ego geometry.
+    :param previous_state: the state before the first sample, for its yaw acceleration (see
+        :func:`~betop_planner.metrics.samples.ego_yaw_rate_and_accel`).
     :return: name -> [S] signal (nuPlan's metric names).
     """
     states = np.asarray(states, dtype=np.float64)
     t_s = np.asarray(timestamps_us, dtype=np.float64) / MICROSECONDS_PER_SECOND
     n = len(states)
-    acc_c = center_acceleration(states, dt, vehicle)  # [S, 2]
+    acc_c = center_acceleration(states, dt, vehicle, previous_state)  # [S, 2]
     acc_mag = np.hypot(states[:, EgoIndex.AX], states[:, EgoIndex.AY])
 
     def smooth(x: np.ndarray) -> np.ndarray:
@@ -120,8 +123,11 @@ def comfort_within_bounds(signals: Dict[str, np.ndarray], config: ComfortConfig 
 
 
 def ego_is_comfortable(
-    states: np.ndarray, timestamps_us: np.ndarray, dt: float, config: ComfortConfig = ComfortConfig()
+    states: np.ndarray, timestamps_us: np.ndarray, dt: float, config: ComfortConfig = ComfortConfig(),
+    previous_state: Optional[np.ndarray] = None,
 ) -> float:
     """:param states: [S, EgoIndex.SIZE]. :param timestamps_us: [S]. :param dt: [s]. :param config: bounds.
+    :param previous_state: the state before the first sample (see :func:`comfort_signals`).
     :return: 1.0 if all six signals stay within their bounds, else 0.0."""
-    return float(all(comfort_within_bounds(comfort_signals(states, timestamps_us, dt), config).values()))
+    signals = comfort_signals(states, timestamps_us, dt, previous_state=previous_state)
+    return float(all(comfort_within_bounds(signals, config).values()))

@@ -13,12 +13,14 @@ rear-axle velocity, and the "centre" acceleration adds the rigid-body shift
 ``d * (yaw_rate^2 + yaw_accel)`` to the rear-axle longitudinal acceleration (``d`` = rear axle to
 centre), exactly as ``get_acceleration_shifted`` does. Yaw rate is the kinematic-bicycle value
 ``vx * tan(steering) / wheel_base`` and yaw acceleration its backward difference, as nuPlan's
-``KinematicBicycleModel.propagate_state`` sets them.
+``KinematicBicycleModel.propagate_state`` sets them (the first sample's against the log state before
+iteration 0, which nuPlan's initial ego state of a synthetic scenario carries too).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
@@ -133,32 +135,43 @@ def ego_samples(states: np.ndarray, dt: float, vehicle: VehicleParameters = PACI
     )
 
 
-def ego_yaw_rate_and_accel(states: np.ndarray, dt: float, vehicle: VehicleParameters = PACIFICA) -> np.ndarray:
+def ego_yaw_rate_and_accel(
+    states: np.ndarray, dt: float, vehicle: VehicleParameters = PACIFICA, previous_state: Optional[np.ndarray] = None
+) -> np.ndarray:
     """Kinematic-bicycle yaw rate and its backward-difference rate of change.
 
     :param states: [S, EgoIndex.SIZE] rear-axle states.
     :param dt: [s] step.
     :param vehicle: ego geometry (wheel base).
-    :return: [S, 2] (yaw rate [rad/s], yaw acceleration [rad/s^2]); the first sample repeats the
-        second's yaw acceleration because the state before it is unknown.
+    :param previous_state: [EgoIndex.SIZE] the state ``dt`` before the first sample (the log's, before
+        iteration 0): the first yaw acceleration is its backward difference, as nuPlan's initial ego
+        state carries it (``betop_planner.nuplan.scenario``). None: the first sample repeats the
+        second's, as nothing earlier is known.
+    :return: [S, 2] (yaw rate [rad/s], yaw acceleration [rad/s^2]).
     """
     omega = states[:, EgoIndex.VX] * np.tan(states[:, EgoIndex.STEERING]) / vehicle.wheel_base  # [S]
     alpha = np.zeros_like(omega)
     if len(omega) > 1:
         alpha[1:] = np.diff(omega) / dt
         alpha[0] = alpha[1]
+    if previous_state is not None and len(omega):
+        prev = np.asarray(previous_state, dtype=np.float64)
+        alpha[0] = (omega[0] - prev[EgoIndex.VX] * np.tan(prev[EgoIndex.STEERING]) / vehicle.wheel_base) / dt
     return np.stack([omega, alpha], -1)
 
 
-def center_acceleration(states: np.ndarray, dt: float, vehicle: VehicleParameters = PACIFICA) -> np.ndarray:
+def center_acceleration(
+    states: np.ndarray, dt: float, vehicle: VehicleParameters = PACIFICA, previous_state: Optional[np.ndarray] = None
+) -> np.ndarray:
     """nuPlan's ``DynamicCarState.center_acceleration_2d``.
 
     :param states: [S, EgoIndex.SIZE] rear-axle states.
     :param dt: [s] step.
     :param vehicle: ego geometry.
+    :param previous_state: the state before the first sample (see :func:`ego_yaw_rate_and_accel`).
     :return: [S, 2] body-frame (longitudinal, lateral) acceleration at the box centre.
     """
-    rates = ego_yaw_rate_and_accel(states, dt, vehicle)
+    rates = ego_yaw_rate_and_accel(states, dt, vehicle, previous_state)
     shift = vehicle.rear_axle_to_center * (rates[:, 0] ** 2 + rates[:, 1])
     return np.stack([states[:, EgoIndex.AX] + shift, states[:, EgoIndex.AY]], -1)
 

@@ -153,3 +153,54 @@ def test_pin_set_has_what_the_devkit_imports_and_betop_train_needs() -> None:
     assert pins.get("lightning", "").startswith("2.")
     assert pins.get("pytorch-lightning", "2").startswith("2.")
     assert pins.get("ray")
+
+
+@pytest.mark.nuplan
+@pytest.mark.slow
+def test_ray_worker_scores_like_sequential_and_loads_the_model_once_per_process(tmp_path) -> None:
+    """run_simulation.py planner=betop with worker=ray_distributed (local Ray, 2 processes) gives the
+    sequential worker's scores, and no worker process loads the checkpoint more than once."""
+    if not HAS_NUPLAN or importlib.util.find_spec("ray") is None:
+        pytest.skip("nuPlan devkit or ray not installed (see docs/nuplan.md)")
+    _require_installed(tmp_path)
+    import pandas as pd
+
+    import nuplan.planning.script.run_simulation as run_simulation
+
+    env = dict(_clean_env(), NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1")
+    results = {}
+    for worker in (["worker=sequential"], ["worker=ray_distributed", "worker.threads_per_node=2"]):
+        out = tmp_path / worker[0].split("=")[1] / "closed_loop_nonreactive_agents"
+        cmd = [sys.executable, run_simulation.__file__, "+simulation=closed_loop_nonreactive_agents", "planner=betop",
+               "scenario_builder=betop_synthetic", "scenario_filter=betop_synthetic_all",
+               "scenario_builder.scenarios='cut_in:10000-10001,stop_and_go:10000'", *worker, f"output_dir={out}"]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        table = pd.read_parquet(next((out / "aggregator_metric").glob("*.parquet")))
+        runs = pd.read_parquet(out / "runner_report.parquet")
+        assert runs["succeeded"].all()
+        assert (runs["process_model_loads"] == 1.0).all(), runs[["scenario_name", "process_id", "process_model_loads"]]
+        results[worker[0]] = dict(zip(table["scenario"], table["score"]))
+    seq, ray = results["worker=sequential"], results["worker=ray_distributed"]
+    assert set(seq) == set(ray) and "final_score" in seq
+    for key in seq:
+        assert ray[key] == pytest.approx(seq[key], abs=1e-9), key
+
+
+@pytest.mark.slow
+def test_wheel_ships_the_plugin_and_the_nuplan_configs(tmp_path) -> None:
+    """A non-editable install gets hydra_plugins/betop_planner_searchpath and every nuPlan config
+    group (built as pip builds it, without network: no build isolation)."""
+    import zipfile
+
+    if importlib.util.find_spec("setuptools") is None:
+        pytest.skip("setuptools not installed: cannot build the wheel without network")
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+                           str(REPO_ROOT), "-w", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    names = zipfile.ZipFile(next(tmp_path.glob("*.whl"))).namelist()
+    assert "hydra_plugins/betop_planner_searchpath/betop_planner_searchpath.py" in names
+    assert not any(n.startswith("hydra_plugins/__init__") for n in names)  # a namespace, shared with other plugins
+    configs = REPO_ROOT / "betop_planner" / "config" / "nuplan"
+    shipped = sorted(p.relative_to(REPO_ROOT).as_posix() for p in configs.rglob("*.yaml"))
+    assert shipped and set(shipped) <= set(names)

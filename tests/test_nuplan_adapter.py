@@ -142,7 +142,12 @@ def test_route_resolves_and_is_connected(logs, ref) -> None:
     assert layers.core_route(route) == list(log.route_roadblock_ids)
     objs = [nmap.get_map_object(r, SemanticMapLayer.ROADBLOCK) or nmap.get_map_object(r, SemanticMapLayer.ROADBLOCK_CONNECTOR) for r in route]
     assert all(o is not None for o in objs)
-    for a, b in zip(objs[:-1], objs[1:]):
+    # a split connector's other (from, to) pairs follow its driven one: all of it is on the route
+    owner = {layers.fid_of[g]: rb for rb, groups in layers.connector_groups.items() for g in groups.values()}
+    for rb in set(owner.values()) & set(log.route_roadblock_ids):
+        assert {layers.fid_of[g] for g in layers.connector_groups[rb].values()} <= set(route), rb
+    driven = [o for k, o in enumerate(objs) if k == 0 or owner.get(o.id) is None or owner.get(o.id) != owner.get(objs[k - 1].id)]
+    for a, b in zip(driven[:-1], driven[1:]):
         assert b.id in {e.id for e in a.outgoing_edges}, (a.id, b.id)
 
 

@@ -100,8 +100,13 @@ class MapLayers:
     def expand_route(self, route_roadblock_ids: Sequence[str]) -> List[str]:
         """Translate a core route to fids, inserting bridge connectors between directly linked roadblocks.
 
+        A core roadblock connector served as several (one per (from, to) pair) enters the route as
+        the pair the route drives through, followed by its other pairs: the core route names the
+        whole connector, so every lane connector in it is on the route for a planner inside nuPlan
+        too (BeTop's map features flag on-route lanes; with one pair only, the others' flags flipped).
+
         :param route_roadblock_ids: core roadblock / roadblock-connector ids in driving order.
-        :return: fid strings in driving order.
+        :return: fid strings in driving order (a split connector's other pairs right after its driven one).
         """
         unknown = [rb for rb in route_roadblock_ids if rb not in self.fid_of]
         if unknown:
@@ -117,7 +122,9 @@ class MapLayers:
             if groups:
                 match = [g for (a, b), g in sorted(groups.items()) if a in (prev, None) or b in (nxt, None)]
                 exact = [g for (a, b), g in sorted(groups.items()) if (prev is None or a == prev) and (nxt is None or b == nxt)]
-                out.append(self.fid_of[(exact or match or sorted(groups.values()))[0]])
+                driven = (exact or match or sorted(groups.values()))[0]
+                out.append(self.fid_of[driven])
+                out.extend(self.fid_of[g] for g in sorted(groups.values()) if g != driven)
             else:
                 out.append(self.fid_of[rb])
         return out
@@ -136,7 +143,9 @@ class MapLayers:
                 raise MapsDBError(f"route names unknown roadblock fid '{f}' on map '{self.map_name}'")
             core = self.core_id_of[f]
             if core not in bridge_ids:
-                out.append(group_owner.get(core, core))
+                owner = group_owner.get(core, core)
+                if not out or out[-1] != owner:  # a split connector's pairs are one core connector
+                    out.append(owner)
         return out
 
 

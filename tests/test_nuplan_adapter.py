@@ -301,15 +301,21 @@ def test_map_api_region_matches_core_map(logs) -> None:
     region = cache.region(nmap, log.ego[20, :2], route)
     assert cache.region(nmap, log.ego[20, :2] + 1.0, route) is region and cache.num_builds == 1
     rebuilt = region.road_map
-    assert len(rebuilt.lanes) == len(layers.layers["lanes_polygons"]) + len(layers.layers["lane_connectors"])
-    assert set(log.map.lanes) <= {layers.core_id_of[lid] for lid in rebuilt.lanes}
+    # bridge connectors go back onto the lanes they were cut from: the core map's lanes, one to one
+    assert layers.bridges and len(rebuilt.lanes) == len(log.map.lanes)
+    assert {layers.core_id_of[lid] for lid in rebuilt.lanes} == set(log.map.lanes)
+    for lid, lane in rebuilt.lanes.items():
+        core_lane = log.map.lanes[layers.core_id_of[lid]]
+        assert lane.length == pytest.approx(core_lane.length, abs=1e-6)
+        assert {layers.core_id_of[s] for s in lane.successors} == set(core_lane.successors)
     diff = rebuilt.drivable_area.symmetric_difference(log.map.drivable_area).area
     # the served surface is the core's, buffered once: rebuilt, it is not buffered again (a second
     # 5 cm buffer would leave ~0.05 m x the perimeter)
     assert diff < 1e-4 * log.map.drivable_area.length
-    ours = rebuilt.route_centerline(route, log.ego[20, :3])
+    # the merged bridges leave the route (CorePlannerAdapter drops them the same way)
+    ours = rebuilt.route_centerline([r for r in route if r in rebuilt.roadblocks], log.ego[20, :3])
     core = log.map.route_centerline(log.route_roadblock_ids, log.ego[20, :3])
-    assert shapely.hausdorff_distance(shapely.LineString(ours), shapely.LineString(core)) < 0.05
+    assert shapely.hausdorff_distance(shapely.LineString(ours), shapely.LineString(core)) < 1e-6
     with pytest.raises(ValueError, match="999999"):
         build_road_map(nmap, log.ego[20, :2], 50.0, ["999999"])
 

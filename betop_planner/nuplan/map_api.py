@@ -8,9 +8,10 @@ near its last region reuses the map instead of rebuilding it each step.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, FrozenSet, List, Sequence, Tuple
 
 import numpy as np
 import shapely
@@ -129,11 +130,78 @@ def build_road_map(
             polygon=rb.polygon,
         ))
     crosswalks = [Crosswalk(c.id, _polygon_points(c.polygon)) for c in found[SemanticMapLayer.CROSSWALK]]
+    lanes, roadblocks = _merge_bridges(lanes, roadblocks, bridge_roadblock_ids(map_api))
     surfaces = _drivable_surfaces(map_api, center, radius)
     # nuPlan's DRIVABLE_AREA layer is the finished surface its metrics judge (for a synthetic map, the
     # core map's area, buffered once already): buffer it again and the planner sees a wider road
     return RoadMap(map_api.map_name, lanes, roadblocks, crosswalks, stop_lines, surfaces,
                    drivable_buffer=0.0 if surfaces else DRIVABLE_AREA_BUFFER)
+
+
+def bridge_roadblock_ids(map_api: AbstractMap) -> FrozenSet[str]:
+    """The bridge roadblock connectors of a synthetic map served by our in-memory maps DB.
+
+    nuPlan joins lanes only through connectors, so the maps DB cuts the tail of a lane that links
+    straight to the next lane into a *bridge* connector (``maps_db``). Rebuilt as is, that lane is
+    shorter than the core map's, its map segments fall elsewhere and BeTop's map features differ.
+
+    :param map_api: a nuPlan map.
+    :return: fids of its bridge roadblock connectors (empty for every other map, nuPlan's included).
+    """
+    from betop_planner.nuplan.maps_db import InMemoryMapsDB
+
+    db = getattr(map_api, "_maps_db", None)
+    if not isinstance(db, InMemoryMapsDB):
+        return frozenset()
+    layers = db.map_layers(map_api.map_name)
+    return frozenset(layers.fid_of[rbc] for rbc in layers.bridges.values())
+
+
+def _merge_bridges(lanes: List[Lane], roadblocks: List[Roadblock], bridges: FrozenSet[str]) -> Tuple[List[Lane], List[Roadblock]]:
+    """Put each bridge connector back onto the lane it was cut from, as the core map has it.
+
+    :param lanes: the region's lanes and connectors (nuPlan ids).
+    :param roadblocks: the region's roadblocks and connectors.
+    :param bridges: bridge roadblock connector ids (see :func:`bridge_roadblock_ids`).
+    :return: (lanes, roadblocks) without the bridges whose source lane is in the region.
+    """
+    if not bridges:
+        return lanes, roadblocks
+    by_id = {ln.id: ln for ln in lanes}
+    rb_of = {ln.id: ln.roadblock_id for ln in lanes}
+    merged: Dict[str, str] = {}  # bridge lane -> the lane it extends
+    for bridge in [ln for ln in lanes if ln.roadblock_id in bridges]:
+        if len(bridge.predecessors) != 1 or bridge.predecessors[0] not in by_id:
+            continue  # its source lane is outside the region: keep the stub
+        src = by_id[bridge.predecessors[0]]
+        succ = tuple(s for b in src.successors for s in ((bridge.successors) if b == bridge.id else (b,)))
+        by_id[src.id] = dataclasses.replace(
+            src,
+            centerline=np.concatenate([src.centerline, bridge.centerline[1:]]),
+            left_boundary=np.concatenate([src.left_boundary, bridge.left_boundary[1:]]),
+            right_boundary=np.concatenate([src.right_boundary, bridge.right_boundary[1:]]),
+            successors=succ,
+        )
+        merged[bridge.id] = src.id
+        del by_id[bridge.id]
+    for lid, ln in list(by_id.items()):
+        if any(p in merged for p in ln.predecessors):
+            by_id[lid] = dataclasses.replace(ln, predecessors=tuple(merged.get(p, p) for p in ln.predecessors))
+    gone = {rb.id for rb in roadblocks if rb.id in bridges and all(l in merged for l in rb.lane_ids)}
+    grown = {rb_of[src] for src in merged.values()}
+    out_rbs = []
+    for rb in roadblocks:
+        if rb.id in gone:
+            continue
+        after = {b: next((rbb.successors for rbb in roadblocks if rbb.id == b), ()) for b in rb.successors if b in gone}
+        before = {b: next((rbb.predecessors for rbb in roadblocks if rbb.id == b), ()) for b in rb.predecessors if b in gone}
+        out_rbs.append(dataclasses.replace(
+            rb,
+            successors=tuple(dict.fromkeys(s for b in rb.successors for s in after.get(b, (b,)))),
+            predecessors=tuple(dict.fromkeys(p for b in rb.predecessors for p in before.get(b, (b,)))),
+            polygon=None if rb.id in grown else rb.polygon,  # the union of its (now longer) lanes
+        ))
+    return list(by_id.values()), out_rbs
 
 
 def _drivable_surfaces(map_api: AbstractMap, center: Sequence[float], radius: float) -> List[np.ndarray]:

@@ -80,6 +80,7 @@ class CorePlannerAdapter(AbstractPlanner):
         self._maps = RoadMapCache(radius=map_radius)
         self._init: Optional[PlannerInitialization] = None
         self._region = None
+        self._initialized_region = None
         self._frames = FrameCache()
         self._conversion_s: List[float] = []
         self._core_s: List[float] = []
@@ -121,6 +122,7 @@ class CorePlannerAdapter(AbstractPlanner):
         self._init = initialization
         self._core  # noqa: B018 - a lazy core is built here, not inside the first step's timing
         self._region = None
+        self._initialized_region = None
         self._frames = FrameCache()
         self._conversion_s, self._core_s, self._failures = [], [], []
 
@@ -194,6 +196,10 @@ class CorePlannerAdapter(AbstractPlanner):
         route = tuple(self._init.route_roadblock_ids)
         if self._region is None or not self._region.covers(ego[:2], REGION_MARGIN):
             self._region = self._maps.region(self._init.map_api, ego[:2], route)
+        # every route roadblock is in the region, except bridge connectors merged back into their lanes
+        route = tuple(r for r in route if r in self._region.road_map.roadblocks)
+        if self._region is not self._initialized_region:
+            self._initialized_region = self._region
             goal = self._init.mission_goal
             self._core.initialize(core.PlannerInitialization(
                 map=self._region.road_map,

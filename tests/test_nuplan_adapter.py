@@ -224,7 +224,8 @@ def test_ego_states_carry_the_steering_yaw_rate(logs) -> None:
     log = logs[("unprotected_left_turn", 10000)]
     scenario = SyntheticScenario(log)
     wheel_base = scenario.ego_vehicle_parameters.wheel_base
-    k = int(np.argmax(np.abs(log.ego[log.num_history:, EgoIndex.STEERING] * log.ego[log.num_history:, EgoIndex.VX])))
+    window = log.ego[log.num_history + 1 : log.num_history + log.num_iterations]  # iterations 1 .. I-1
+    k = 1 + int(np.argmax(np.abs(window[:, EgoIndex.STEERING] * window[:, EgoIndex.VX])))
     row = log.ego[log.num_history + k]
     assert abs(row[EgoIndex.STEERING]) > 0.02 and row[EgoIndex.VX] > 1.0  # a turn in progress
     state = scenario.get_ego_state_at_iteration(k)

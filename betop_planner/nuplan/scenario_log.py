@@ -238,6 +238,9 @@ def scenario_to_log(
     else:
         region = cached_map_region(maps, map_api, ego[config.num_history, :2], route, token)
         road_map, centre, radius = region.road_map, region.center, region.radius
+    # every route roadblock is in the converted map, except the bridge connectors of synthetic maps
+    # that the conversion merges back into their lanes (as the planner adapter drops them)
+    route = tuple(r for r in route if r in road_map.roadblocks)
     return ScenarioLog(
         scenario_id=token,
         scenario_type=str(scenario.scenario_type),

@@ -27,22 +27,14 @@ import numpy as np
 
 from betop_planner.metrics.closed_loop import closed_loop_metrics
 from betop_planner.nuplan.scenario import SyntheticScenario
+from betop_planner.cli import TABLE_COLUMNS
 from betop_planner.nuplan.simulation_setup import run_in_nuplan
 from betop_planner.planners.registry import build_planner
 from betop_planner.scenarios import SCENARIO_TYPES, generate
 from betop_planner.sim.engine import simulate
 
 #: the closed-loop sub-metrics, by nuPlan's metric names, with the short names `betop simulate` prints
-METRICS = {
-    "no_ego_at_fault_collisions": "NC",
-    "drivable_area_compliance": "DAC",
-    "driving_direction_compliance": "DDC",
-    "ego_is_making_progress": "MP",
-    "ego_progress_along_expert_route": "EP",
-    "time_to_collision_within_bound": "TTC",
-    "speed_limit_compliance": "SLC",
-    "ego_is_comfortable": "C",
-}
+METRICS = {k: v for k, v in TABLE_COLUMNS["closed_loop"].items() if k not in ("score", "latency_p50_ms")}
 #: core planner name -> the nuPlan planner config that wraps it
 NUPLAN_PLANNER = {"idm": "betop_core_idm", "constant_velocity": "betop_core_constant_velocity",
                   "pdm_closed": "pdm_closed", "betop": "betop", "betop_pdm": "betop_pdm"}

@@ -1,10 +1,12 @@
 """Atomic file writes: readers see the old content or the complete new one, never half a file.
 
-Every result, cache shard, checkpoint and manifest of the package is written through here.
+Every result, cache shard, checkpoint and manifest of the package is written through here; files
+are hashed here too (``sha256_file``).
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -47,3 +49,12 @@ def atomic_write_bytes(path: Union[str, Path], data: bytes) -> Path:
 def atomic_write_text(path: Union[str, Path], text: str) -> Path:
     """:param path: destination. :param text: content (UTF-8). :return: the destination path."""
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def sha256_file(path: Path) -> str:
+    """:param path: a file. :return: hex sha256 of its bytes (read in 1 MiB blocks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

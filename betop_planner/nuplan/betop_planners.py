@@ -25,7 +25,6 @@ once the core was re-initialised).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import logging
 import math
 import os
@@ -33,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Type
 
+from betop_planner.common.io import sha256_file
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS
 from betop_planner.nuplan.planners import CorePlannerAdapter, CorePlannerReport
 from betop_planner.planners.baselines import PlannerConfigError
@@ -63,11 +63,7 @@ MODEL_LOADS: List[str] = []
 
 def checkpoint_digest(path: Path) -> str:
     """:param path: a checkpoint file. :return: its SHA-256 (hex): the cache key, so an edited file is reloaded."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    return sha256_file(path)
 
 
 def cached_model(path: Path, device: str, num_threads: Optional[int]) -> Any:

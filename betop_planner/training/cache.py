@@ -39,7 +39,7 @@ from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Uni
 
 import numpy as np
 
-from betop_planner.common.io import TMP_SUFFIX, atomic_write_bytes
+from betop_planner.common.io import TMP_SUFFIX, atomic_write_bytes, sha256_file
 from betop_planner.common.parent_watch import exit_with_parent
 from betop_planner.features.spec import FEATURE_SPEC_VERSION, FeatureSpec
 from betop_planner.topology.braids import LABELS_VERSION
@@ -174,15 +174,6 @@ def config_hash(config: CacheConfig, spec: FeatureSpec, scenarios: Sequence[Scen
         "scenarios": [[str(t), scenario_key(s)] for t, s in scenarios],
     }
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
-
-
-def sha256_file(path: Path) -> str:
-    """:param path: a file. :return: hex sha256 of its bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------------------------------

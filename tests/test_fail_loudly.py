@@ -8,6 +8,8 @@ import json
 import os
 import shutil
 
+import importlib.util
+
 import pytest
 
 import sim_fixtures as sf
@@ -26,15 +28,19 @@ def _error_line(capsys) -> str:
     return err[0]
 
 
+# the BeTop planners and the training commands need torch (the core on Python 3.9 runs without it)
+needs_torch = pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="needs torch")
+
+
 # ------------------------------------------------------------------ item 1: unbuildable planners
 @pytest.mark.parametrize(
     "overrides, cause",
     [
-        (["planner.params.checkpoint={tmp}/missing.pt"], "missing.pt does not exist"),
+        pytest.param(["planner.params.checkpoint={tmp}/missing.pt"], "missing.pt does not exist", marks=needs_torch),
         (["planner=idm", "+planner.params.x=1"], "no option(s) ['x']"),
-        (["planner.params.num_threads=0"], "num_threads must be a positive integer"),
-        (["planner.params.scoring=nosuch"], "'scoring' must be one of"),
-        (["planner=betop_pdm", "planner.params.checkpoint={tmp}/random.pt"], "random.pt"),
+        pytest.param(["planner.params.num_threads=0"], "num_threads must be a positive integer", marks=needs_torch),
+        pytest.param(["planner.params.scoring=nosuch"], "'scoring' must be one of", marks=needs_torch),
+        pytest.param(["planner=betop_pdm", "planner.params.checkpoint={tmp}/random.pt"], "random.pt", marks=needs_torch),
     ],
 )
 def test_a_planner_that_cannot_be_built_stops_the_run_before_any_scenario(tmp_path, capsys, overrides, cause):
@@ -47,6 +53,7 @@ def test_a_planner_that_cannot_be_built_stops_the_run_before_any_scenario(tmp_pa
     assert not (out / "metrics_summary.json").exists() and not list(out.glob("*.json"))
 
 
+@needs_torch
 def test_pdm_score_with_an_unbuildable_planner_exits_nonzero(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["pdm_score", "planner=betop", f"planner.params.checkpoint={tmp_path}/missing.pt", ONE,
@@ -94,6 +101,7 @@ def test_bad_overrides_give_one_line_with_the_choices(tmp_path, capsys, override
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
 
 
+@needs_torch
 def test_a_training_override_that_adds_an_unknown_node_is_refused(capsys):
     assert main(["cache", "+modl.d_model=64"]) == 2
     assert "unknown key '+modl' (did you mean 'model'?)" in _error_line(capsys)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import signal
 import subprocess
@@ -72,6 +73,8 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.parametrize("kind", sorted(SCRIPTS))
 def test_pool_workers_and_resource_tracker_exit_when_the_parent_is_killed(tmp_path, kind):
+    if kind == "cache" and importlib.util.find_spec("torch") is None:
+        pytest.skip("the cache builder needs torch")
     flags = tmp_path / "flags"
     flags.mkdir()
     script = tmp_path / "run.py"

@@ -195,6 +195,8 @@ def test_wheel_ships_the_plugin_and_the_nuplan_configs(tmp_path) -> None:
 
     if importlib.util.find_spec("setuptools") is None:
         pytest.skip("setuptools not installed: cannot build the wheel without network")
+    if importlib.util.find_spec("wheel") is None and importlib.util.find_spec("setuptools.command.bdist_wheel") is None:
+        pytest.skip("neither wheel nor a setuptools with bdist_wheel: cannot build the wheel without network")
     proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
                            str(REPO_ROOT), "-w", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]

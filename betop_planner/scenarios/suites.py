@@ -1,7 +1,9 @@
 """Named sets of synthetic scenarios, as (scenario_type, seed) pairs, and a parser for explicit lists.
 
 Seed ranges are fixed per suite so that the test suite never overlaps what a model was trained
-or validated on: train uses seeds [0, 200), val [200, 220), test [10000, 10020); mini is the
+or validated on: train uses seeds [0, 200), val [200, 220), test [10000, 10020); ``train_large``
+adds seeds [1000, 2000) (5x train's scenarios, for long runs: ``scenarios=train,train_large``,
+also disjoint from val, test and the Inter pool); mini is the
 first two test seeds of every type (a quick held-out check for CI). ``inter_pool`` (seeds
 [10000, 10080), held out like test) is what ``betop mine`` searches, and ``inter`` is the list it
 mined with the paper's Test14-Inter criterion, shipped in ``scenarios/data/synthetic_inter.yaml``.
@@ -40,6 +42,7 @@ class SuiteSpec:
 
 SUITES: Dict[str, SuiteSpec] = {
     "train": SuiteSpec(0, 200),
+    "train_large": SuiteSpec(1000, 1000),
     "val": SuiteSpec(200, 20),
     "test": SuiteSpec(10000, 20),
     "mini": SuiteSpec(10000, 2),

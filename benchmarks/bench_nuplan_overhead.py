@@ -16,7 +16,7 @@ so per-step times are compared as distributions, not step by step.
 
 Needs the nuPlan devkit (run it with the devkit's interpreter)::
 
-    /work/scratch/nuplan311/bin/python benchmarks/bench_nuplan_overhead.py --scenario cut_in:10000 --runs 3 --threads 1
+    <devkit venv>/bin/python benchmarks/bench_nuplan_overhead.py --scenario cut_in:10000 --runs 3 --threads 1
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ def require_devkit() -> None:
         sys.exit(
             f"bench_nuplan_overhead: the nuPlan devkit is required but {missing} cannot be imported by "
             f"{sys.executable}; run it with the devkit's interpreter (see docs/nuplan.md), e.g. "
-            f"/work/scratch/nuplan311/bin/python {Path(__file__).name}"
+            f"<devkit venv>/bin/python {Path(__file__).name}"
         )
 
 

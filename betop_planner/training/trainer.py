@@ -310,7 +310,7 @@ class BestCheckpointExporter(Callback):
         return self._session_base + (time.time() - self._session_start)
 
     def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        """Start this session's clock."""
+        """Start the clock of this process's part of the run."""
         self._session_start = time.time()
 
     def _improved(self, value: float) -> bool:

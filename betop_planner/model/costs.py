@@ -46,6 +46,13 @@ def repulsive_cost(distance: Tensor, radius: Optional[float]) -> Tensor:
     return phi
 
 
+def clearance_cost(nearest: Tensor, radius: Optional[float]) -> Tensor:
+    """:param nearest: [...] per-step nearest distances (FAR_DISTANCE where no agent counts).
+    :param radius: phi cut-off [m] or None.
+    :return: [...] phi, 0 at the entries without any agent."""
+    return repulsive_cost(nearest, radius) * (nearest < FAR_DISTANCE).to(nearest.dtype)
+
+
 def disc_cover(length: Tensor, width: Tensor, num_discs: int = NUM_DISCS) -> Tuple[Tensor, Tensor]:
     """Discs covering boxes: centres along the heading, relative to the box centre.
 
@@ -151,7 +158,7 @@ def trunk_marginal_cost(
     :return: [B, M] (0 with no other agent).
     """
     nearest = trunk_marginal_clearance(trunk, agents, agent_valid, agent_size, vehicle)
-    return (repulsive_cost(nearest, radius) * (nearest < FAR_DISTANCE).to(nearest.dtype)).mean(-1)
+    return clearance_cost(nearest, radius).mean(-1)
 
 
 def branch_joint_clearance(
@@ -226,10 +233,10 @@ def branch_joint_cost(
     nearest, joint_prob = branch_joint_clearance(
         branch, agents, agent_logits, agent_valid, ego_topology, num_interactive, agent_size, vehicle
     )
-    return (repulsive_cost(nearest, radius) * (nearest < FAR_DISTANCE).to(nearest.dtype)).mean(-1), joint_prob
+    return clearance_cost(nearest, radius).mean(-1), joint_prob
 
 
 __all__ = [
-    "FAR_DISTANCE", "NUM_DISCS", "repulsive_cost", "disc_cover", "ego_disc_cover", "footprint_clearance",
+    "FAR_DISTANCE", "NUM_DISCS", "repulsive_cost", "clearance_cost", "disc_cover", "ego_disc_cover", "footprint_clearance",
     "trunk_marginal_clearance", "trunk_marginal_cost", "branch_joint_clearance", "branch_joint_cost",
 ]

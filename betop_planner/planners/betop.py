@@ -46,6 +46,7 @@ from betop_planner.features.collate import collate_samples
 from betop_planner.features.spec import FeatureSpec
 from betop_planner.maps.map_model import MapError, RoadMap
 from betop_planner.model import ModelConfig
+from betop_planner.model.costs import trunk_marginal_clearance
 from betop_planner.planners.baselines import MS_PER_S, PlannerConfigError, StepTimer, braking_speeds, straight_line_trajectory
 from betop_planner.planners.betop_scoring import (
     CONFIDENCE_MODES,
@@ -495,8 +496,10 @@ class BeTopPlanner(GuardedPlanner):
             trunk_xy = raw["trunk"][..., pose]  # [1, M, t_b, 2|3]
             agent_xy = raw["agent_traj"][..., pose]  # [1, A, M, T, 2|3]
             agent_valid = raw["agent_valid"]
+            # one clearance computation serves the safety net and the trunk cost
+            clearance = trunk_marginal_clearance(trunk_xy, agent_xy, agent_valid, size)  # [1, M, t_b]
             if bool(imminent_collision(
-                trunk_xy, agent_xy, agent_valid, cfg.imminent_steps, cfg.imminent_distance, size
+                trunk_xy, agent_xy, agent_valid, cfg.imminent_steps, cfg.imminent_distance, size, clearance
             )[0]):
                 return self._explicit_fallback(
                     scene, out, REASON_IMMINENT,
@@ -508,7 +511,7 @@ class BeTopPlanner(GuardedPlanner):
                     trunk_xy, agent_xy, agent_valid, raw["branch"].shape[2], raw["branch"][..., pose],
                     raw["agent_logits"], raw["topo_agent_logits"][:, 0], cfg.num_interactive,
                     cfg.branch_cost_weight if cfg.use_branch_cost else 0.0, cfg.repulsive_radius,
-                    interactive_valid=agent_valid & raw["agent_decoded"], agent_size=size,
+                    interactive_valid=agent_valid & raw["agent_decoded"], agent_size=size, trunk_clearance=clearance,
                 )
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()

@@ -29,7 +29,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from betop_planner.model.costs import FAR_DISTANCE, branch_joint_cost, trunk_marginal_clearance, trunk_marginal_cost
+from betop_planner.model.costs import branch_joint_cost, clearance_cost, trunk_marginal_clearance
 
 CONFIDENCE_PROB = "prob"
 CONFIDENCE_LOG_PROB = "log_prob"
@@ -83,6 +83,7 @@ def plan_costs(
     radius: Optional[float] = None,
     interactive_valid: Optional[Tensor] = None,
     agent_size: Optional[Tensor] = None,
+    trunk_clearance: Optional[Tensor] = None,
 ) -> Tensor:
     """Cost C_k of each full plan: its trunk's worst-case marginal cost, plus optionally its branch's joint cost.
 
@@ -100,9 +101,14 @@ def plan_costs(
     :param interactive_valid: [B, A] bool, agents that may be interactive for the branch cost (the
         ones with the network's own multi-modal predictions); None: ``agent_valid``.
     :param agent_size: [B, A, 2] (length, width): footprint clearances; None: point distances.
+    :param trunk_clearance: [B, M, t_b] the trunks' per-step nearest distances when already
+        computed (:func:`trunk_marginal_clearance` of the same inputs; the planner's safety net reads
+        them too), else computed here.
     :return: [B, M * M_J] costs (plan k = m * M_J + j).
     """
-    marginal = trunk_marginal_cost(trunk_xy, agent_xy, agent_valid, radius, agent_size)  # [B, M]
+    if trunk_clearance is None:
+        trunk_clearance = trunk_marginal_clearance(trunk_xy, agent_xy, agent_valid, agent_size)
+    marginal = clearance_cost(trunk_clearance, radius).mean(-1)  # [B, M]
     cost = marginal.repeat_interleave(num_branches, dim=1)  # [B, M * M_J]
     if branch_weight > 0.0:
         if branch_xy is None or agent_logits is None or ego_topology is None:
@@ -130,7 +136,8 @@ def contingency_scores(confidence: Tensor, cost: Tensor, lambda_m: float) -> Pla
 
 
 def nearest_agent_distance(
-    trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, num_steps: int, agent_size: Optional[Tensor] = None
+    trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, num_steps: int, agent_size: Optional[Tensor] = None,
+    trunk_clearance: Optional[Tensor] = None,
 ) -> Tensor:
     """Distance of each trunk to the nearest predicted agent mode over its first steps.
 
@@ -141,15 +148,17 @@ def nearest_agent_distance(
     :param num_steps: steps checked (from the first future step).
     :param agent_size: [B, A, 2] (length, width): footprint clearance (0 = the boxes overlap);
         None: rear axle to box centre.
+    :param trunk_clearance: [B, M, >= num_steps] per-step nearest distances when already computed.
     :return: [B, M] minimum distance [m] (FAR_DISTANCE with no other agent).
     """
-    nearest = trunk_marginal_clearance(trunk_xy[:, :, :num_steps], agent_xy, agent_valid, agent_size)  # [B, M, n]
-    return nearest.amin(dim=-1)
+    if trunk_clearance is None:
+        trunk_clearance = trunk_marginal_clearance(trunk_xy[:, :, :num_steps], agent_xy, agent_valid, agent_size)
+    return trunk_clearance[:, :, :num_steps].amin(dim=-1)
 
 
 def imminent_collision(
     trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, num_steps: int, threshold: float,
-    agent_size: Optional[Tensor] = None,
+    agent_size: Optional[Tensor] = None, trunk_clearance: Optional[Tensor] = None,
 ) -> Tensor:
     """Every trunk passes within ``threshold`` of some predicted agent mode within its first steps.
 
@@ -159,9 +168,11 @@ def imminent_collision(
     :param num_steps: steps checked.
     :param threshold: [m] distance (footprint clearance with ``agent_size``) counted as a collision.
     :param agent_size: [B, A, 2] or None (see :func:`nearest_agent_distance`).
+    :param trunk_clearance: [B, M, >= num_steps] per-step nearest distances when already computed.
     :return: [B] bool.
     """
-    return (nearest_agent_distance(trunk_xy, agent_xy, agent_valid, num_steps, agent_size) < threshold).all(dim=-1)
+    nearest = nearest_agent_distance(trunk_xy, agent_xy, agent_valid, num_steps, agent_size, trunk_clearance)
+    return (nearest < threshold).all(dim=-1)
 
 
 def pdm_combined_scores(pdm_score: Tensor, confidence: Tensor, weight: float) -> Tensor:

@@ -49,6 +49,7 @@ from betop_planner.model.costs import (
     FAR_DISTANCE,
     branch_joint_clearance,
     branch_joint_cost,
+    clearance_cost,
     repulsive_cost,
     trunk_marginal_clearance,
     trunk_marginal_cost,
@@ -256,8 +257,7 @@ def contingency_cost(
         branch, agents, layer["agent_logits"].detach(), agent_valid, layer["topo_agent_logits"][:, 0],
         config.num_interactive, agent_size,
     )  # [B, M, J, T-tb], [B, J]
-    phi_m = repulsive_cost(nearest_m, radius) * (nearest_m < FAR_DISTANCE).to(nearest_m.dtype)
-    phi_j = repulsive_cost(nearest_j, radius) * (nearest_j < FAR_DISTANCE).to(nearest_j.dtype)
+    phi_m, phi_j = clearance_cost(nearest_m, radius), clearance_cost(nearest_j, radius)
     weight_j = joint_prob[:, None, :, None].expand_as(phi_j)
     if config.contingency_reduction == "near":
         limit = FAR_DISTANCE if radius is None else radius

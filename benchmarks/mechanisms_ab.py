@@ -72,7 +72,8 @@ def measure(checkpoint: Path, cache: Path, loss: LossConfig, share_batches: int,
                 if isinstance(m, torch.nn.Dropout):
                     m.eval()
             losses = betop_loss(model(batch), batch, loss)
-            shares.append(gradient_shares(model, weighted_terms(losses, loss.topology_weight, loss.contingency_weight)).shares)
+            terms = weighted_terms(losses, loss.topology_weight, loss.contingency_weight)
+            shares.append(gradient_shares(model, terms).shares)
             model.zero_grad(set_to_none=True)
         model.eval()
         with torch.no_grad():

@@ -62,21 +62,26 @@ def gradient_shares(model: nn.Module, terms: Mapping[str, Tensor]) -> GradientSh
     :param terms: term name -> weighted scalar term (e.g. ``{"contingency": lambda_2 * L_CL}``).
     :return: the norms and shares.
     """
+    groups = parameter_groups(model)
+    params = [p for ps in groups.values() for p in ps]  # one backward per term covers every group
+    squares: Dict[str, Dict[str, float]] = {g: {} for g in groups}
+    for name, term in terms.items():
+        grads = (
+            torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
+            if params and term.requires_grad else [None] * len(params)
+        )
+        start = 0
+        for group, ps in groups.items():
+            part = grads[start:start + len(ps)]
+            start += len(ps)
+            squares[group][name] = sum(float((g.detach() ** 2).sum()) for g in part if g is not None)
     norms: Dict[str, float] = {}
     shares: Dict[str, float] = {}
-    for group, params in parameter_groups(model).items():
-        group_norms = {}
-        for name, term in terms.items():
-            if not params or not term.requires_grad:
-                group_norms[name] = 0.0
-                continue
-            grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
-            sq = sum(float((g.detach() ** 2).sum()) for g in grads if g is not None)
-            group_norms[name] = sq ** 0.5
-        total = sum(group_norms.values())
-        for name, value in group_norms.items():
-            norms[f"{group}/{name}"] = value
-            shares[f"{group}/{name}"] = value / total if total > 0 else 0.0
+    for group, per_term in squares.items():
+        total = sum(v ** 0.5 for v in per_term.values())
+        for name, sq in per_term.items():
+            norms[f"{group}/{name}"] = sq ** 0.5
+            shares[f"{group}/{name}"] = sq ** 0.5 / total if total > 0 else 0.0
     return GradientShares(norms, shares)
 
 

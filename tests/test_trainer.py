@@ -266,3 +266,32 @@ def test_paper_recipe_dry_run(tmp_path):
     assert (cfg["d_model"], cfg["num_encoder_layers"], cfg["num_decoder_layers"]) == (128, 4, 4)
     assert (cfg["num_modes"], cfg["num_branches"], cfg["branch_steps"], cfg["num_interactive"]) == (6, 6, 30, 4)
     assert loaded.training["global_step"] == 2 and "grad_share_step0/planning/contingency" in loaded.training
+
+
+def test_warm_start_copies_the_parent_weights_and_records_the_lineage(cache, full_run, tmp_path):
+    """init_from: step 0 starts from the parent's weights (not a fresh init), the card names the parent,
+    and a checkpoint of other shapes is refused with one line naming the difference."""
+    parent = full_run / "best.pt"
+    parent_state = load_checkpoint(parent, tiny_factory).model.state_dict()
+    seen = {}
+
+    class _FirstBatch(Callback):
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+            if trainer.global_step == 0:
+                seen.update({k: v.detach().clone() for k, v in pl_module.model.state_dict().items()})
+
+    child = fit(_cfg(cache, tmp_path / "warm", f"init_from={parent}", "trainer.max_epochs=1",
+                     "trainer.limit_train_batches=2"), COMPONENTS, callbacks=[_FirstBatch()])
+    assert all(torch.equal(seen[k], v) for k, v in parent_state.items())
+    cold = fit(_cfg(cache, tmp_path / "cold", "seed=5", "trainer.max_epochs=1", "trainer.limit_train_batches=2"),
+               COMPONENTS)
+    training = load_checkpoint(child, tiny_factory).training
+    assert training["init_from"] == str(parent) and training["lineage"].startswith(f"{parent} (weights ")
+    assert training["init_from_config_changes"] == "none"
+    assert "| lineage |" in model_card_path(child).read_text()
+    grandchild = fit(_cfg(cache, tmp_path / "warm2", f"init_from={child}", "trainer.max_epochs=1",
+                          "trainer.limit_train_batches=1"), COMPONENTS)
+    assert load_checkpoint(grandchild, tiny_factory).training["lineage"].endswith(training["lineage"])
+    wider = TrainingComponents(tiny_factory, {**TINY_CONFIG, "hidden": 32}, tiny_loss, tiny_extractor, stack_collate)
+    with pytest.raises(TrainingConfigError, match="does not fit the model being trained"):
+        fit(_cfg(cache, tmp_path / "bad", f"init_from={cold}", "trainer.max_epochs=1"), wider)

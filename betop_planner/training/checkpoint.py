@@ -143,7 +143,7 @@ def save_checkpoint(
     return path
 
 
-def _describe_mismatch(expected: Mapping[str, torch.Tensor], found: Mapping[str, torch.Tensor]) -> List[str]:
+def describe_mismatch(expected: Mapping[str, torch.Tensor], found: Mapping[str, torch.Tensor]) -> List[str]:
     missing = sorted(set(expected) - set(found))
     unexpected = sorted(set(found) - set(expected))
     shapes = [
@@ -291,7 +291,7 @@ def load_checkpoint(
     except Exception as exc:
         raise CheckpointError(f"checkpoint {path}: cannot build the model from its config {config}: {exc}") from exc
     state = payload["state_dict"]
-    problems = _describe_mismatch(model.state_dict(), state)
+    problems = describe_mismatch(model.state_dict(), state)
     if problems:
         raise CheckpointError(f"checkpoint {path} does not fit the model built from its config: " + "; ".join(problems))
     model.load_state_dict(state, strict=True)

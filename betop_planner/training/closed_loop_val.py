@@ -89,6 +89,7 @@ class ClosedLoopValidation(Callback):
     :param model_config: stored in the checkpoint.
     :param data_summary: stored in the checkpoint.
     :param command: training command for the model card.
+    :param lineage: warm-start facts for the model card (``init_from``, ``lineage``).
     """
 
     def __init__(
@@ -98,8 +99,10 @@ class ClosedLoopValidation(Callback):
         model_config: Mapping[str, object],
         data_summary: Mapping[str, object],
         command: str = "",
+        lineage: Optional[Mapping[str, object]] = None,
     ) -> None:
         self.config = config
+        self.lineage = dict(lineage or {})
         self.path = Path(output_dir) / config.checkpoint_name
         self.model_config = dict(model_config)
         self.data_summary = dict(data_summary)
@@ -140,6 +143,7 @@ class ClosedLoopValidation(Callback):
                                f"{len(self.config.scenarios)} val scenarios",
                 "closed_loop_scenarios": ",".join(f"{t}:{s}" for t, s in self.config.scenarios),
                 "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+                **self.lineage,
             }
             save_checkpoint(self.path, pl_module.model, self.model_config, self.data_summary, metrics, training,
                             FEATURE_SPEC_VERSION)

@@ -38,7 +38,7 @@ from torch.utils.data import DataLoader
 
 from betop_planner.features.spec import FEATURE_SPEC_VERSION
 from betop_planner.training.cache import CacheReader
-from betop_planner.training.checkpoint import load_checkpoint, save_checkpoint, write_model_card
+from betop_planner.training.checkpoint import describe_mismatch, load_checkpoint, save_checkpoint, write_model_card
 from betop_planner.training.closed_loop_val import ClosedLoopValidation, closed_loop_val_config
 from betop_planner.training.dataset import ShardedDataset, ShardGroupedSampler, StatePerturbation, split_shards
 from betop_planner.training.metrics import MetricAccumulator, PredictionBatch
@@ -293,6 +293,7 @@ class BestCheckpointExporter(Callback):
         self._session_start = time.time()
         self._session_base = 0.0
         self.loss_summary: Dict[str, object] = {}
+        self.lineage: Dict[str, object] = {}  # set by fit() for a warm start (init_from)
         self._grad_shares: Dict[str, Dict[str, float]] = {}  # survives a resume (step0 is never recomputed)
 
     def state_dict(self) -> Dict[str, Any]:
@@ -340,6 +341,7 @@ class BestCheckpointExporter(Callback):
         }
         if self.loss_summary:
             training["loss"] = dict(self.loss_summary)
+        training.update(self.lineage)
         self._grad_shares.update(getattr(pl_module, "grad_shares", {}) or {})
         for when, shares in sorted(self._grad_shares.items()):
             # flat keys: one row each in the model card's training table
@@ -445,6 +447,42 @@ def _resume_path(cfg: Mapping[str, Any], out: Path) -> Optional[str]:
     return str(path)
 
 
+def warm_start(model: nn.Module, model_config: Mapping[str, object], path: Path, model_factory: ModelFactory) -> Dict[str, object]:
+    """Start training from a checkpoint's weights (``init_from``) instead of a fresh initialisation.
+
+    The checkpoint is loaded strictly (its own file, card and config checks), then its tensors are
+    copied into ``model``, which must have exactly the same names and shapes. The configs may differ
+    in fields that change behaviour but not parameters (``topo_top_k``, ``relation_per_mode``, ...):
+    those differences are recorded, as is the parent's own lineage, so a model card names every
+    run its weights passed through.
+
+    :param model: the freshly built model of this run (modified in place).
+    :param model_config: this run's model config.
+    :param path: the parent checkpoint.
+    :param model_factory: config dict -> model, to build the parent.
+    :return: the ``init_from*`` / ``lineage`` facts for the model card.
+    """
+    loaded = load_checkpoint(Path(path), model_factory)
+    parent = loaded.model.state_dict()
+    problems = describe_mismatch(model.state_dict(), parent)
+    if problems:
+        raise TrainingConfigError(f"init_from: {path} does not fit the model being trained: " + "; ".join(problems))
+    model.load_state_dict(parent, strict=True)
+    changes = [
+        f"{k}: {loaded.model_config.get(k, '<absent>')!r} -> {model_config.get(k, '<absent>')!r}"
+        for k in sorted(set(loaded.model_config) | set(model_config))
+        if loaded.model_config.get(k, "<absent>") != model_config.get(k, "<absent>")
+    ]
+    link = f"{path} (weights {loaded.weights_sha256[:12]}, {loaded.training.get('global_step', '?')} steps)"
+    parent_lineage = loaded.training.get("lineage")
+    return {
+        "init_from": str(path),
+        "init_from_weights_sha256": loaded.weights_sha256,
+        "init_from_config_changes": ", ".join(changes) if changes else "none",
+        "lineage": f"{link} <- {parent_lineage}" if parent_lineage else link,
+    }
+
+
 def fit(
     cfg: Union[DictConfig, Mapping[str, Any]],
     components: Optional[TrainingComponents] = None,
@@ -470,6 +508,9 @@ def fit(
     L.seed_everything(int(cfg["seed"]), workers=True, verbose=False)
     train_loader, val_loader, summary = make_loaders(cfg, components.collate)
     model = components.model_factory(dict(components.model_config))
+    lineage: Dict[str, object] = {}
+    if cfg.get("init_from"):  # a resumed run's weights then come from its own last.ckpt
+        lineage = warm_start(model, components.model_config, Path(str(cfg["init_from"])), components.model_factory)
     module = PlanningModule(
         model,
         components.loss_fn,
@@ -489,10 +530,11 @@ def fit(
         command,
     )
     exporter.loss_summary = dict(components.loss_summary or {})
+    exporter.lineage = dict(lineage)
     extra: List[Callback] = []
     closed_loop = closed_loop_val_config(cfg.get("closed_loop_val"))
     if closed_loop is not None:
-        extra.append(ClosedLoopValidation(closed_loop, out, components.model_config, summary, command))
+        extra.append(ClosedLoopValidation(closed_loop, out, components.model_config, summary, command, lineage))
     resume_state = ModelCheckpoint(
         dirpath=str(out / RESUME_DIR),
         save_last=True,

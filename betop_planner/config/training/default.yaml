@@ -4,6 +4,7 @@
 seed: 0                      # seeds torch / numpy / python and the data order (with the epoch)
 output_dir: outputs/training # logs/, lightning/ (resume state), best.pt + best.md (model card)
 resume: auto                 # auto: continue from output_dir/lightning/last.ckpt if present; null: fresh; or a path
+init_from: null               # warm start: one of our checkpoints (best.pt, ...) with the same parameter shapes; the card records the lineage
 command: null                # recorded in the model card; null records the process's argv
 
 data:

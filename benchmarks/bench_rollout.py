@@ -18,7 +18,7 @@ from typing import Callable, List, Tuple  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from betop_planner.common.controller import rollout_lqr_bicycle  # noqa: E402
+from betop_planner.control.controller import rollout_lqr_bicycle  # noqa: E402
 from betop_planner.common.state import DT, EgoIndex  # noqa: E402
 
 

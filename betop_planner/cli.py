@@ -232,7 +232,7 @@ def planner_factory(cfg: DictConfig):
 
 def controller_factory(name: str):
     """:param name: two_stage or perfect_tracking. :return: picklable zero-arg controller factory."""
-    from betop_planner.common.controller import PerfectTrackingController, TwoStageController
+    from betop_planner.control.controller import PerfectTrackingController, TwoStageController
 
     choices = {"two_stage": TwoStageController, "perfect_tracking": PerfectTrackingController}
     if name not in choices:
@@ -302,7 +302,7 @@ def flatten_rows(rows: List[Dict[str, object]]) -> List[Dict[str, object]]:
 def cmd_simulate(overrides: Sequence[str]) -> int:
     """:param overrides: Hydra overrides for simulate.yaml. :return: exit code."""
     from betop_planner.metrics import aggregate, write_results
-    from betop_planner.sim.history import Challenge
+    from betop_planner.history import Challenge
     from betop_planner.sim.runner import run_scenarios
 
     cfg = compose("simulate", overrides)
@@ -387,7 +387,7 @@ def cmd_render(overrides: Sequence[str]) -> int:
     from betop_planner.scenarios.generator import generate
     from betop_planner.scenarios.suites import parse_scenarios
     from betop_planner.sim.engine import simulate
-    from betop_planner.sim.history import Challenge
+    from betop_planner.history import Challenge
     from betop_planner.viz.overlays import OverlayRecorder
     from betop_planner.viz.render import render_history_gif, render_scene
 
@@ -446,7 +446,7 @@ def _evaluate_pdm_scores(cfg: DictConfig, planner_cfg: DictConfig, specs, out_di
     :return: flat rows (sub-scores as columns).
     """
     from betop_planner.metrics import write_results
-    from betop_planner.metrics.pdm_score import PDMScoreVersion, pdm_score_log
+    from betop_planner.evaluation.pdm_score import PDMScoreVersion, pdm_score_log
     from betop_planner.sim.runner import run_scenarios
 
     version = PDMScoreVersion.parse(str(cfg.version))
@@ -490,7 +490,7 @@ def cmd_pdm_score(overrides: Sequence[str]) -> int:
 
 def cmd_mine(overrides: Sequence[str]) -> int:
     """:param overrides: Hydra overrides for mine.yaml. :return: exit code."""
-    from betop_planner.scenarios.inter_mining import select_inter, write_mined
+    from betop_planner.evaluation.inter_mining import select_inter, write_mined
 
     cfg = compose("mine", overrides)
     label, specs = scenario_specs(cfg)

@@ -15,9 +15,9 @@ from betop_planner.common.geometry import offset_polyline
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS, NUM_HISTORY_STEPS, NUM_ITERATIONS, AgentIndex, EgoIndex
 from betop_planner.maps.map_model import Lane, Roadblock, RoadMap
-from betop_planner.planners.interface import Trajectory
+from betop_planner.trajectory import Trajectory
 from betop_planner.scene import AgentTracks, ScenarioLog, TrafficLights
-from betop_planner.sim.history import Challenge, SimulationHistory
+from betop_planner.history import Challenge, SimulationHistory
 
 SEGMENT = 100.0
 LANE_WIDTH = 4.0

@@ -18,9 +18,10 @@ import numpy as np
 
 from betop_planner.common.state import AgentIndex, AgentType, EgoIndex, TrafficLightStatus
 from betop_planner.maps.map_model import Lane, RoadMap, Roadblock, StopLine
-from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
+from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
+from betop_planner.trajectory import Trajectory
 from betop_planner.scene import AgentTracks, ScenarioLog, TrafficLights
-from betop_planner.sim.history import SimulationHistory
+from betop_planner.history import SimulationHistory
 
 LANE_WIDTH = 3.5
 LANE_Y = {"r": 0.0, "l": LANE_WIDTH}
@@ -173,7 +174,7 @@ def make_log(
 
 
 class PerfectTrackingStub:
-    """TEST DOUBLE of ``betop_planner.common.controller.PerfectTrackingController``: the next ego
+    """TEST DOUBLE of ``betop_planner.control.controller.PerfectTrackingController``: the next ego
     state is the trajectory's state one step after the present (nuPlan's perfect tracking)."""
 
     def step(self, ego_state: np.ndarray, trajectory: Trajectory, time_s: float, dt: float = DT) -> np.ndarray:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from betop_planner.common.controller import (
+from betop_planner.control.controller import (
     PerfectTrackingController,
     TwoStageController,
     rollout_lqr_bicycle,
@@ -25,7 +25,7 @@ from betop_planner.common.lqr import (
 )
 from betop_planner.common.state import EgoIndex
 from betop_planner.common.vehicle import PACIFICA
-from betop_planner.planners.interface import Trajectory, TrajectoryError
+from betop_planner.trajectory import Trajectory, TrajectoryError
 
 DT = 0.1
 WHEEL_BASE = PACIFICA.wheel_base

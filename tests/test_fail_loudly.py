@@ -15,7 +15,7 @@ import pytest
 import sim_fixtures as sf
 from betop_planner.cli import main
 from betop_planner.planners.registry import register_planner
-from betop_planner.sim.history import Challenge
+from betop_planner.history import Challenge
 from betop_planner.sim.results_store import ROW_DIGEST_KEY, ResultsStore, ResultsStoreWarning
 from betop_planner.sim.runner import run_scenarios
 

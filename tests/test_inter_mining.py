@@ -11,7 +11,7 @@ from betop_planner.common.state import EgoIndex
 from betop_planner.planners.constant_acceleration import ConstantAccelerationPlanner, constant_acceleration_speeds
 from betop_planner.planners.interface import PlannerInput
 from betop_planner.planners.registry import build_planner
-from betop_planner.scenarios.inter_mining import MiningError, is_inter, mine_inter, read_mined, select_inter, write_mined
+from betop_planner.evaluation.inter_mining import MiningError, is_inter, mine_inter, read_mined, select_inter, write_mined
 from test_pdm_score_metric import free_road_log, stopped_car_log
 
 

@@ -16,7 +16,7 @@ pytest.importorskip("nuplan", reason="nuPlan devkit not installed (see docs/nupl
 pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies missing (see docs/nuplan.md)")
 
 from betop_planner.common.state import NUM_FUTURE_STEPS, NUM_HISTORY_STEPS  # noqa: E402
-from betop_planner.metrics.pdm_score import SUB_SCORES, pdm_score_log  # noqa: E402
+from betop_planner.evaluation.pdm_score import SUB_SCORES, pdm_score_log  # noqa: E402
 from betop_planner.nuplan.conversions import ego_state_to_array  # noqa: E402
 from betop_planner.nuplan.map_api import RoadMapCache  # noqa: E402
 from betop_planner.nuplan.pdm_score import (  # noqa: E402
@@ -37,7 +37,7 @@ from betop_planner.nuplan.scenario_log import scenario_to_log  # noqa: E402
 from betop_planner.planners.interface import AbstractPlanner as CoreAbstractPlanner  # noqa: E402
 from betop_planner.planners.registry import build_planner, register_planner  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
-from betop_planner.scenarios.inter_mining import is_inter  # noqa: E402
+from betop_planner.evaluation.inter_mining import is_inter  # noqa: E402
 from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter  # noqa: E402
 from nuplan.planning.utils.multithreading.worker_sequential import Sequential  # noqa: E402
 

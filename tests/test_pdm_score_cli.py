@@ -6,10 +6,10 @@ import pytest
 import yaml
 
 from betop_planner.cli import main
-from betop_planner.metrics.pdm_score import pdm_score_scenarios
+from betop_planner.evaluation.pdm_score import pdm_score_scenarios
 from betop_planner.planners.constant_acceleration import ConstantAccelerationPlanner
 from betop_planner.scenarios import suites
-from betop_planner.scenarios.inter_mining import is_inter
+from betop_planner.evaluation.inter_mining import is_inter
 
 SCENARIOS = "zipper_merge:10000,stop_and_go:10003"
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from betop_planner.common.state import NUM_HISTORY_STEPS, AgentType, EgoIndex
-from betop_planner.metrics.pdm_score import PDMScoreVersion, pdm_score_log, pdm_score_scenarios, scorer_config
+from betop_planner.evaluation.pdm_score import PDMScoreVersion, pdm_score_log, pdm_score_scenarios, scorer_config
 from betop_planner.planners.baselines import ConstantVelocityPlanner, LogReplayPlanner, straight_line_trajectory
 from metrics_fixtures import DT, TOTAL_STEPS, constant_speed_ego, ego_from_xy, make_log, moving_track, straight_map, tracks
 

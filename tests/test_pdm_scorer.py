@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from betop_planner.common.state import AgentType, EgoIndex
-from betop_planner.metrics.pdm_score import scorer_config
+from betop_planner.evaluation.pdm_score import scorer_config
 from betop_planner.planners.pdm.motion_models import AgentForecast
 from betop_planner.planners.pdm.observation import PDMObservation
-from betop_planner.planners.pdm.scorer import PDMScorer, PDMScorerConfig, aggregate_progress, batched_comfort
+from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, aggregate_progress, batched_comfort
 from metrics_fixtures import ego_from_xy, straight_map
 
 DT = 0.1

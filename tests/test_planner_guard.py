@@ -13,7 +13,8 @@ from betop_planner.common.state import AgentIndex, EgoIndex
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.planners.baselines import braking_speeds, straight_line_trajectory
 from betop_planner.planners.fallback import FallbackGuard, PlanLimits, plan_problem
-from betop_planner.planners.interface import PlannerInitialization, PlannerInput, Trajectory
+from betop_planner.planners.interface import PlannerInitialization, PlannerInput
+from betop_planner.trajectory import Trajectory
 from betop_planner.planners.registry import build_planner
 from betop_planner.scenarios import generate
 

@@ -17,7 +17,7 @@ from betop_planner.maps.map_model import Crosswalk, RoadMap
 from betop_planner.planners.baselines import ConstantVelocityPlanner
 from betop_planner.planners.interface import PlannerInitialization, PlannerInput
 from betop_planner.scene import ScenarioLog, TrafficLights
-from betop_planner.sim.history import Challenge, SimulationHistory
+from betop_planner.history import Challenge, SimulationHistory
 from betop_planner.viz import EGO_COLOR, RenderConfig, RenderError, RenderOverlays, render_history_gif, render_scene
 from betop_planner.viz.render import AGENT_COLORS, LIGHT_COLORS
 

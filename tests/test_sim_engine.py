@@ -9,7 +9,7 @@ import sim_fixtures as sf
 from betop_planner.common.geometry import arc_length, interpolate_polyline
 from betop_planner.common.state import AgentIndex, AgentType, EgoIndex, TrafficLightStatus
 from betop_planner.common.vehicle import PACIFICA
-from betop_planner.planners.interface import Trajectory
+from betop_planner.trajectory import Trajectory
 from betop_planner.sim.agents import (
     AgentPolicyError,
     IDMAgents,
@@ -23,7 +23,7 @@ from betop_planner.sim.engine import (
     SimulatorConfig,
     emergency_brake_trajectory,
 )
-from betop_planner.sim.history import Challenge
+from betop_planner.history import Challenge
 
 H = sf.H
 
@@ -363,7 +363,7 @@ def test_generated_scenarios_run_in_every_challenge(generated_log, challenge):
 
 
 def test_default_controller_is_the_two_stage_controller_and_tracks_a_straight_plan(log):
-    pytest.importorskip("betop_planner.common.controller")
+    pytest.importorskip("betop_planner.control.controller")
     simulator = Simulator(SimulatorConfig(Challenge.CLOSED_LOOP_NONREACTIVE))
     history = simulator.run(log, sf.SpeedPlanner(8.0))
     assert type(simulator.controller).__name__ == "TwoStageController"

@@ -7,7 +7,7 @@ import json
 import pytest
 
 import sim_fixtures as sf
-from betop_planner.sim.history import Challenge
+from betop_planner.history import Challenge
 from betop_planner.sim.results_store import ResultsStore, ResultsStoreWarning, config_hash, json_safe, row_filename
 from betop_planner.sim.runner import RunnerError, ScenarioSpec, run_scenarios, strip_timings
 
@@ -143,7 +143,7 @@ def test_store_ignores_damaged_and_foreign_rows(tmp_path):
 def test_defaults_generate_and_score_a_synthetic_scenario(tmp_path):
     generator = pytest.importorskip("betop_planner.scenarios.generator")
     pytest.importorskip("betop_planner.metrics")
-    pytest.importorskip("betop_planner.common.controller")
+    pytest.importorskip("betop_planner.control.controller")
     from betop_planner.planners.baselines import ConstantVelocityPlanner
 
     scenario_type = sorted(generator.SCENARIO_TYPES)[0]

@@ -1,4 +1,4 @@
-"""nuPlan's scoring over the core's :class:`~betop_planner.sim.history.SimulationHistory`.
+"""nuPlan's scoring over the core's :class:`~betop_planner.history.SimulationHistory`.
 
 Closed loop (CLS-NR / CLS-R): :func:`closed_loop_metrics`; open loop (OLS):
 :func:`open_loop_metrics`; :func:`score_history` picks by challenge; :func:`aggregate` and

@@ -36,7 +36,7 @@ from betop_planner.metrics.samples import (
 )
 from betop_planner.metrics.speed_limit import SpeedLimitConfig, speed_limit_compliance
 from betop_planner.metrics.ttc import TTCConfig, time_to_collision, ttc_score
-from betop_planner.sim.history import SimulationHistory
+from betop_planner.history import SimulationHistory
 
 MULTIPLIER_METRICS: Tuple[str, ...] = (
     "no_ego_at_fault_collisions",

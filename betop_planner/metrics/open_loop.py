@@ -31,8 +31,8 @@ from betop_planner.common.state import EgoIndex
 from betop_planner.common.vehicle import PACIFICA, rear_axle_to_center
 from betop_planner.metrics.closed_loop import weighted_score
 from betop_planner.metrics.samples import MetricInputError, num_metric_samples
-from betop_planner.planners.interface import Trajectory
-from betop_planner.sim.history import SimulationHistory
+from betop_planner.trajectory import Trajectory
+from betop_planner.history import SimulationHistory
 
 OPEN_LOOP_MULTIPLIERS: Tuple[str, ...] = ("planner_miss_rate_within_bound",)
 OPEN_LOOP_WEIGHTS: Dict[str, float] = {

@@ -23,7 +23,7 @@ import numpy as np
 from betop_planner.common.io import atomic_write_text
 from betop_planner.metrics.closed_loop import closed_loop_metrics
 from betop_planner.metrics.open_loop import open_loop_metrics
-from betop_planner.sim.history import Challenge, SimulationHistory
+from betop_planner.history import Challenge, SimulationHistory
 
 ID_COLUMNS: Tuple[str, ...] = (
     "scenario", "scenario_type", "seed", "planner_name", "challenge", "status", "failure", "error",

@@ -28,7 +28,7 @@ from betop_planner.common.geometry import box_corners
 from betop_planner.common.state import AgentIndex, AgentType, EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters, rear_axle_to_center
 from betop_planner.scene import AgentTracks
-from betop_planner.sim.history import SimulationHistory
+from betop_planner.history import SimulationHistory
 
 MICROSECONDS_PER_SECOND = 1_000_000
 

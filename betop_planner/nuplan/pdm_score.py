@@ -9,7 +9,7 @@ Per scenario (one implementation, the core's): the nuPlan scenario becomes a sho
 :func:`betop_planner.nuplan.scenario_log.scenario_to_log` with :data:`PDM_LOG_CONFIG`: 2 s of
 logged past, the present, 8 s of logged future; the map is a fixed-radius region around ego from a
 :class:`~betop_planner.nuplan.map_api.RoadMapCache` shared by a worker's scenarios),
-and :func:`betop_planner.metrics.pdm_score.pdm_score_log` plans once, tracks 4 s with the LQR +
+and :func:`betop_planner.evaluation.pdm_score.pdm_score_log` plans once, tracks 4 s with the LQR +
 kinematic bicycle against the logged (non-reactive) agents and scores with the core PDM scorer,
 PDM-Closed as the progress reference. ``planner`` is a core registry name (``pdm_closed``,
 ``betop``, ``betop_pdm``, ``constant_acceleration``, ``log_replay``, ...); ``planner.FIELD`` are its
@@ -21,7 +21,7 @@ rows that hold an error are scored again):
 - ``score``: ``DIR/pdm_score_<planner>_<version>.csv``, one row per scenario token with nc, dac,
   ddc, ttc, c, ep, score;
 - ``mine``: the two score tables of ``constant_acceleration`` and ``log_replay``, then the BeTop
-  criterion (:func:`betop_planner.scenarios.inter_mining.select_inter`) written as a nuPlan
+  criterion (:func:`betop_planner.evaluation.inter_mining.select_inter`) written as a nuPlan
   scenario filter ``DIR/scenario_filter/<filter_name>.yaml``; run it with
   ``hydra.searchpath=[pkg://nuplan.planning.script.config.common,pkg://nuplan.planning.script.experiments,file://DIR]
   scenario_filter=<filter_name>``. A scenario whose CAV or expert row holds an error is not mined.
@@ -44,12 +44,12 @@ from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from betop_planner.common.io import atomic_write_text
-from betop_planner.metrics.pdm_score import SUB_SCORES, PDMScoreVersion, pdm_score_log
+from betop_planner.evaluation.pdm_score import SUB_SCORES, PDMScoreVersion, pdm_score_log
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
 from betop_planner.nuplan.scenario_log import ScenarioLogConfig, scenario_to_log
 from betop_planner.planners.interface import AbstractPlanner
 from betop_planner.planners.registry import build_planner
-from betop_planner.scenarios.inter_mining import GAMMA, is_inter, select_inter
+from betop_planner.evaluation.inter_mining import GAMMA, is_inter, select_inter
 from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
 from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
 

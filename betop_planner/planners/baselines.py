@@ -16,12 +16,8 @@ import numpy as np
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS, EgoIndex
 from betop_planner.planners.fallback import FallbackGuard
-from betop_planner.planners.interface import (
-    AbstractPlanner,
-    PlannerInitialization,
-    PlannerInput,
-    Trajectory,
-)
+from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
+from betop_planner.trajectory import Trajectory
 from betop_planner.scene import ScenarioLog, Scene
 
 MS_PER_S = 1000.0

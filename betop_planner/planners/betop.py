@@ -12,7 +12,7 @@ Scoring modes (``BeTopPlannerConfig.scoring``):
   :mod:`~betop_planner.planners.betop_scoring`.
 - ``"pdm"`` (what the authors' released planner does): the ``pdm_top_k`` most confident plans
   are simulated for ``pdm_steps`` with the LQR tracker + kinematic bicycle and scored by
-  :class:`~betop_planner.planners.pdm.scorer.PDMScorer` against BeTopNet's own agent predictions
+  :class:`~betop_planner.metrics.pdm_scorer.PDMScorer` against BeTopNet's own agent predictions
   (:class:`~betop_planner.planners.pdm.betop_motion_model.BeTopMotionModel`); the rank is
   PDM score + ``pdm_confidence_weight`` x softmax(confidence).
 
@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from betop_planner.common.controller import rollout_lqr_bicycle
+from betop_planner.control.controller import rollout_lqr_bicycle
 from betop_planner.common.geometry import project_points, to_global_poses, to_local_poses
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS, EgoIndex
@@ -57,12 +57,13 @@ from betop_planner.planners.betop_scoring import (
     plan_costs,
 )
 from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
-from betop_planner.planners.interface import PlannerInitialization, Trajectory
+from betop_planner.planners.interface import PlannerInitialization
+from betop_planner.trajectory import Trajectory
 from betop_planner.planners.pdm.betop_motion_model import MOTION_MODES, check_num_decoded_agents, forecast_from_outputs
 from betop_planner.planners.pdm.motion_models import ConstantVelocityMotionModel
 from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
 from betop_planner.planners.pdm.proposals import ProposalConfig, build_proposal_paths
-from betop_planner.planners.pdm.scorer import PDMScorer, PDMScorerConfig
+from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig
 from betop_planner.scene import Scene
 from betop_planner.planners.shipped import SHIPPED, resolve_checkpoint
 from betop_planner.training.checkpoint import load_checkpoint

@@ -21,7 +21,8 @@ from betop_planner.planners.baselines import (
     straight_line_trajectory,
 )
 from betop_planner.planners.fallback import FallbackGuard
-from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
+from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
+from betop_planner.trajectory import Trajectory
 
 
 @dataclass(frozen=True)

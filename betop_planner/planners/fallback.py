@@ -27,7 +27,8 @@ import numpy as np
 from betop_planner.common.geometry import wrap_angle
 from betop_planner.common.state import EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
-from betop_planner.planners.interface import AbstractPlanner, PlannerInput, Trajectory, TrajectoryError
+from betop_planner.planners.interface import AbstractPlanner, PlannerInput
+from betop_planner.trajectory import Trajectory, TrajectoryError
 from betop_planner.scene import Scene
 
 MAX_RECORDED_FALLBACKS = 20  # the report keeps the first reasons; the count is always complete

@@ -57,7 +57,8 @@ from betop_planner.planners.baselines import (
     straight_line_trajectory,
 )
 from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
-from betop_planner.planners.interface import PlannerInitialization, Trajectory
+from betop_planner.planners.interface import PlannerInitialization
+from betop_planner.trajectory import Trajectory
 from betop_planner.scene import Scene
 
 LEAD_NONE, LEAD_AGENT, LEAD_RED_LIGHT, LEAD_ROUTE_END = "none", "agent", "red_light", "route_end"

@@ -44,16 +44,11 @@ import numpy as np
 
 from betop_planner.common.state import DT, EgoIndex
 from betop_planner.planners.baselines import braking_speeds, straight_line_trajectory
-from betop_planner.planners.interface import (
-    MIN_PLAN_HORIZON_S,
-    AbstractPlanner,
-    PlannerInitialization,
-    PlannerInput,
-    Trajectory,
-)
+from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
+from betop_planner.trajectory import MIN_PLAN_HORIZON_S, Trajectory
 from betop_planner.scene import AgentTracks, ScenarioLog, Scene
 from betop_planner.sim.agents import AgentPolicy, IDMAgents, IDMAgentsConfig, LogReplayAgents
-from betop_planner.sim.history import Challenge, SimulationHistory
+from betop_planner.history import Challenge, SimulationHistory
 
 #: [m/s^2] deceleration of the emergency brake after a planner failure; just inside nuPlan's
 #: comfort bound on longitudinal deceleration (-4.05 m/s^2) so the brake alone is not a comfort failure
@@ -71,7 +66,7 @@ class PlannerFailure(Exception):
 
 
 class EgoController(Protocol):
-    """What the simulator needs of an ego controller (``betop_planner.common.controller``).
+    """What the simulator needs of an ego controller (``betop_planner.control.controller``).
 
     ``step`` maps the present state, the trajectory to track and the present time to the state one
     step later. A controller may also define ``reset()``; the simulator calls it before each run.
@@ -90,7 +85,7 @@ class EgoController(Protocol):
 
 def default_controller() -> EgoController:
     """:return: nuPlan's default ego controller (two-stage: LQR tracker + kinematic bicycle)."""
-    from betop_planner.common.controller import TwoStageController  # lazy: the sim imports without it
+    from betop_planner.control.controller import TwoStageController  # lazy: the sim imports without it
 
     return TwoStageController()
 

@@ -43,7 +43,7 @@ from betop_planner.common.parent_watch import exit_with_parent
 from betop_planner.planners.interface import AbstractPlanner
 from betop_planner.scene import ScenarioLog
 from betop_planner.sim.engine import EgoController, Simulator, SimulatorConfig, planner_display_name
-from betop_planner.sim.history import Challenge, SimulationHistory
+from betop_planner.history import Challenge, SimulationHistory
 from betop_planner.sim.results_store import ROW_DIGEST_KEY, ResultsStore, config_hash
 
 #: bump when a change to the simulator changes results, so stored rows are recomputed

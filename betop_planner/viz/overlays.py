@@ -13,7 +13,8 @@ from typing import Dict, Optional
 
 import numpy as np
 
-from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
+from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
+from betop_planner.trajectory import Trajectory
 from betop_planner.viz.render import RenderOverlays
 
 #: plans drawn per frame (highest scores first); 36 branches are legible, more are not needed

@@ -26,9 +26,9 @@ from betop_planner.common.geometry import box_corners, to_global_points
 from betop_planner.common.state import AgentIndex, AgentType, EgoIndex, TrafficLightStatus
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters, rear_axle_to_center
 from betop_planner.maps.map_model import RoadMap
-from betop_planner.planners.interface import Trajectory
+from betop_planner.trajectory import Trajectory
 from betop_planner.scene import AgentTracks, Scene
-from betop_planner.sim.history import SimulationHistory
+from betop_planner.history import SimulationHistory
 
 PathLike = Union[str, "os.PathLike[str]"]
 

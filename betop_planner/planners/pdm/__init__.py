@@ -11,7 +11,7 @@ from betop_planner.planners.pdm.motion_models import (
 )
 from betop_planner.planners.pdm.observation import PDMObservation
 from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig, PDMClosedPlanner
-from betop_planner.planners.pdm.scorer import PDMScorer, PDMScorerConfig, PDMScores
+from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, PDMScores
 
 __all__ = [
     "AgentForecast",

@@ -7,8 +7,8 @@ Each step:
 2. (re)build the centreline when ego has left it, and unroll the 15 IDM proposals
    (:mod:`~betop_planner.planners.pdm.proposals`) over the full 8 s at once;
 3. simulate the first 4 s (40 steps) of every proposal with the batched LQR tracker + kinematic
-   bicycle (:func:`~betop_planner.common.controller.rollout_lqr_bicycle`);
-4. score them (:class:`~betop_planner.planners.pdm.scorer.PDMScorer`);
+   bicycle (:func:`~betop_planner.control.controller.rollout_lqr_bicycle`);
+4. score them (:class:`~betop_planner.metrics.pdm_scorer.PDMScorer`);
 5. emergency brake (tuplan_garage's ``PDMEmergencyBrake``, mode "collision"): when the best
    proposal has an at-fault collision within 2 s and ego is at most 5 m/s, brake; otherwise
    output the best proposal's 8 s unroll (tuplan_garage extends the winner with the same IDM
@@ -37,7 +37,7 @@ from typing import Dict, List, Optional, Set
 
 import numpy as np
 
-from betop_planner.common.controller import rollout_lqr_bicycle
+from betop_planner.control.controller import rollout_lqr_bicycle
 from betop_planner.common.geometry import project_points, wrap_angle
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, EgoIndex
@@ -45,7 +45,8 @@ from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.planners.baselines import PlannerConfigError, StepTimer, braking_speeds, straight_line_trajectory
 from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
-from betop_planner.planners.interface import PlannerInitialization, Trajectory
+from betop_planner.planners.interface import PlannerInitialization
+from betop_planner.trajectory import Trajectory
 from betop_planner.planners.pdm.motion_models import ConstantVelocityMotionModel, MotionModel
 from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
 from betop_planner.planners.pdm.proposals import (
@@ -56,7 +57,7 @@ from betop_planner.planners.pdm.proposals import (
     generate_proposals,
     red_light_stations,
 )
-from betop_planner.planners.pdm.scorer import PDMScorer, PDMScorerConfig, PDMScores
+from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, PDMScores
 from betop_planner.scene import Scene
 
 STAGES = ("forecast", "proposals", "simulation", "scoring")

@@ -8,7 +8,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from betop_planner.planners.interface import Trajectory
+from betop_planner.trajectory import Trajectory
 from betop_planner.scene import AgentTracks, ScenarioLog, Scene
 
 

@@ -24,7 +24,7 @@ from betop_planner.common.lqr import (
 )
 from betop_planner.common.state import DT, EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
-from betop_planner.planners.interface import Trajectory, TrajectoryError
+from betop_planner.trajectory import Trajectory, TrajectoryError
 
 # nuPlan's perfect tracking refuses trajectories this fast: they point at a broken planner.
 MAX_TRACKED_SPEED = 50.0  # [m/s]

@@ -5,7 +5,7 @@ The BeTop paper's criterion (appendix "Test14-Inter"):
 the constant-acceleration planner
 (:class:`~betop_planner.planners.constant_acceleration.ConstantAccelerationPlanner`) and the expert
 is log replay; both PDMScores are computed at the scenario's start
-(:func:`~betop_planner.metrics.pdm_score.pdm_score_scenarios`).
+(:func:`~betop_planner.evaluation.pdm_score.pdm_score_scenarios`).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 from betop_planner.common.io import atomic_write_text
-from betop_planner.metrics.pdm_score import PDMScoreVersion, pdm_score_scenarios
+from betop_planner.evaluation.pdm_score import PDMScoreVersion, pdm_score_scenarios
 from betop_planner.planners.baselines import LogReplayPlanner
 from betop_planner.planners.constant_acceleration import ConstantAccelerationPlanner
 from betop_planner.scene import ScenarioLog

@@ -3,7 +3,7 @@
 The score of a planner on a scenario, as the BeTop paper computes it on Test14-Inter: at the
 scenario's start (iteration 0) the planner plans once; its trajectory and PDM-Closed's
 (the reference) are tracked for 4 s by the LQR + kinematic bicycle
-(:func:`~betop_planner.common.controller.rollout_lqr_bicycle`) from the logged ego state, and both
+(:func:`~betop_planner.control.controller.rollout_lqr_bicycle`) from the logged ego state, and both
 are scored together by the PDM scorer against the logged (non-reactive) agents, so ego progress
 is normalised by the better of the two. Sub-scores: NC (no at-fault collision), DAC (drivable
 area), DDC (driving direction), TTC, C (comfort), EP (ego progress) and the score.
@@ -35,15 +35,17 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from betop_planner.common.io import atomic_write_text
-from betop_planner.common.controller import rollout_lqr_bicycle
+from betop_planner.control.controller import rollout_lqr_bicycle
 from betop_planner.common.state import EgoIndex
-from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput, Trajectory
+from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
+from betop_planner.trajectory import Trajectory
 from betop_planner.planners.pdm.motion_models import LogReplayMotionModel
 from betop_planner.planners.pdm.observation import PDMObservation
 from betop_planner.planners.pdm.pdm_closed import PDMClosedPlanner
 from betop_planner.planners.pdm.proposals import ProposalConfig, build_proposal_paths
-from betop_planner.planners.pdm.scorer import PDMScorer, PDMScorerConfig
+from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig
 from betop_planner.scene import ScenarioLog
+from betop_planner.sim.runner import ScenarioSpec, default_log_factory
 
 HORIZON_STEPS = 40  # 4 s at 0.1 s (navsim's proposal sampling)
 DRIVING_DIRECTION_HORIZON_S = 1.0  # navsim's driving_direction_horizon
@@ -184,7 +186,6 @@ def pdm_score_scenarios(
     :param reference_factory: builds the reference planner; default PDM-Closed.
     :return: rows with scenario_id, scenario_type, seed, planner, version, nc, dac, ddc, ttc, c, ep, score, error.
     """
-    from betop_planner.sim.runner import ScenarioSpec, default_log_factory  # lazy: keeps metrics importable alone
 
     version = PDMScoreVersion.parse(version)
     make_log = log_factory or default_log_factory

@@ -24,7 +24,7 @@ Behaviour follows tuplan_garage's ``scoring/pdm_scorer.py`` (and navsim's copy o
 tuplan_garage has no "making progress" multiplier; neither do we. The version knobs navsim v1.1
 introduced (driving direction as a weight-0 weighted metric instead of a multiplier, a 5 m
 progress threshold, a 1 s sliding window for driving direction) are config fields here; see
-``betop_planner/metrics/pdm_score.py``.
+``betop_planner/evaluation/pdm_score.py``.
 
 Everything is batched over proposals x steps x objects (separating-axis box tests); only the
 lane-containment tests loop, once per nearby lane polygon.

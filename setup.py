@@ -44,7 +44,7 @@ setup(
         # versions it is known to run with on Python 3.11.
         "nuplan": ["SQLAlchemy>=1.4,<2", "protobuf>=3.20,<4", "numpy<2"],
     },
-    entry_points={"console_scripts": ["betop=betop_planner.cli:main"]},
+    entry_points={"console_scripts": ["betop=betop_planner.app.cli:main"]},
     classifiers=[
         "Programming Language :: Python :: 3",
         "Topic :: Scientific/Engineering :: Artificial Intelligence",

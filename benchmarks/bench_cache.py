@@ -25,7 +25,8 @@ import torch
 
 from betop_planner.features.spec import FeatureSpec
 from betop_planner.scenarios.catalog import SCENARIO_TYPES
-from betop_planner.training import wiring
+from betop_planner.app import wiring
+from betop_planner.training import components as training_components
 from betop_planner.training.cache import CacheConfig, CacheReader, build_cache
 from betop_planner.training.dataset import ShardedDataset, ShardGroupedSampler
 
@@ -106,7 +107,7 @@ def main() -> None:
     # 4. training throughput, batch 32, from the cache through the real collate
     overrides = {} if args.model == "paper" else {"d_model": 64, "num_encoder_layers": 2, "num_decoder_layers": 2,
                                                   "ffn_dim": 256}
-    components = wiring.betop_components({"model": overrides})
+    components = training_components.betop_components({"model": overrides})
     model = components.model_factory(components.model_config)
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.01)

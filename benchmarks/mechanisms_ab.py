@@ -32,12 +32,12 @@ sys.path.insert(0, str(ROOT))
 
 from betop_planner.features.spec import FEATURE_SPEC_VERSION  # noqa: E402
 from betop_planner.training.cache import CacheReader  # noqa: E402
-from betop_planner.training.checkpoint import load_checkpoint  # noqa: E402
+from betop_planner.model.checkpoint import load_checkpoint  # noqa: E402
 from betop_planner.training.dataset import ShardedDataset, ShardGroupedSampler  # noqa: E402
 from betop_planner.training.grad_shares import gradient_shares, weighted_terms  # noqa: E402
 from betop_planner.training.losses import LOSS_BEFORE_0_5, LossConfig, betop_loss  # noqa: E402
 from betop_planner.training.metrics import MetricAccumulator  # noqa: E402
-from betop_planner.training.wiring import betop_components  # noqa: E402
+from betop_planner.training.components import betop_components  # noqa: E402
 
 LOSSES = {"default": LossConfig(), "before_0_5": LOSS_BEFORE_0_5}
 COLUMNS = (

@@ -27,7 +27,7 @@ import numpy as np
 
 from betop_planner.metrics.closed_loop import closed_loop_metrics
 from betop_planner.nuplan.scenario import SyntheticScenario
-from betop_planner.cli import TABLE_COLUMNS
+from betop_planner.app.cli import TABLE_COLUMNS
 from betop_planner.nuplan.simulation_setup import run_in_nuplan
 from betop_planner.planners.registry import build_planner
 from betop_planner.scenarios import SCENARIO_TYPES, generate

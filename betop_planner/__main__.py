@@ -2,6 +2,6 @@
 
 import sys
 
-from betop_planner.cli import main
+from betop_planner.app.cli import main
 
 sys.exit(main())

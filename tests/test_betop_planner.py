@@ -39,8 +39,8 @@ from betop_planner.planners.pdm.betop_motion_model import (  # noqa: E402
 )
 from betop_planner.planners.registry import build_planner  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
-from betop_planner.training.checkpoint import CheckpointError, save_checkpoint  # noqa: E402
-from betop_planner.training.wiring import betop_model_factory  # noqa: E402
+from betop_planner.model.checkpoint import CheckpointError, save_checkpoint  # noqa: E402
+from betop_planner.model.build import betop_model_factory  # noqa: E402
 
 # velocity prior: the untrained plans start at ego's speed (a random first step can imply an
 # acceleration the planner guard refuses)

@@ -6,7 +6,7 @@ import torch
 import pytest
 from training_fixtures import TINY_CONFIG, TinyPlanner, tiny_factory
 
-from betop_planner.training.checkpoint import (
+from betop_planner.model.checkpoint import (
     CheckpointError,
     load_checkpoint,
     model_card_path,
@@ -131,7 +131,7 @@ def test_shipped_checkpoints_without_a_config_digest_are_checked_against_their_c
     import shutil
 
     from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
-    from betop_planner.training.wiring import betop_model_factory
+    from betop_planner.model.build import betop_model_factory
 
     path = tmp_path / SHIPPED_CHECKPOINT.name
     shutil.copy(SHIPPED_CHECKPOINT, path)

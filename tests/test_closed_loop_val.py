@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from betop_planner.model import BeTopNet, ModelConfig
-from betop_planner.training.checkpoint import load_checkpoint
+from betop_planner.model.checkpoint import load_checkpoint
 from betop_planner.training.closed_loop_val import (
     CLOSED_LOOP_METRIC,
     ClosedLoopValConfig,
@@ -16,7 +16,7 @@ from betop_planner.training.closed_loop_val import (
     closed_loop_score,
     closed_loop_val_config,
 )
-from betop_planner.training.wiring import betop_model_factory, model_config_dict
+from betop_planner.model.build import betop_model_factory, model_config_dict
 
 torch.set_num_threads(1)
 

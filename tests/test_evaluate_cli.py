@@ -6,9 +6,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from betop_planner.cli import main  # noqa: E402
+from betop_planner.app.cli import main  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
-from betop_planner.training.checkpoint import model_card_path, save_checkpoint, write_model_card  # noqa: E402
+from betop_planner.model.checkpoint import model_card_path, save_checkpoint, write_model_card  # noqa: E402
 from betop_planner.training.trainer import constant_velocity_metrics, evaluate  # noqa: E402
 
 TINY = ModelConfig(d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1,

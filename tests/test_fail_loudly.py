@@ -13,7 +13,7 @@ import importlib.util
 import pytest
 
 import sim_fixtures as sf
-from betop_planner.cli import main
+from betop_planner.app.cli import main
 from betop_planner.planners.registry import register_planner
 from betop_planner.history import Challenge
 from betop_planner.sim.results_store import ROW_DIGEST_KEY, ResultsStore, ResultsStoreWarning

@@ -143,8 +143,8 @@ def test_checkpoints_before_0_5_keep_their_decoder(name):
     from pathlib import Path
 
     import betop_planner
-    from betop_planner.training.checkpoint import load_checkpoint
-    from betop_planner.training.wiring import betop_model_factory
+    from betop_planner.model.checkpoint import load_checkpoint
+    from betop_planner.model.build import betop_model_factory
 
     path = Path(betop_planner.__file__).parent / "checkpoints" / name
     loaded = load_checkpoint(path, betop_model_factory)

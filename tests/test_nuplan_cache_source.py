@@ -31,8 +31,8 @@ from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
 from betop_planner.nuplan.scenario_log import scenario_to_log  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 from betop_planner.training.cache import CacheConfig, CacheError, CacheReader, build_cache  # noqa: E402
-from betop_planner.training.wiring import log_factory as core_log_factory  # noqa: E402
-from betop_planner.training.wiring import sample_builder  # noqa: E402
+from betop_planner.app.wiring import log_factory as core_log_factory  # noqa: E402
+from betop_planner.features.factory import sample_builder  # noqa: E402
 
 pytestmark = pytest.mark.nuplan
 

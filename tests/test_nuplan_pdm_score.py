@@ -246,7 +246,7 @@ def test_learned_planner_scores_like_the_core_path(scenarios, logs, tmp_path) ->
     """BeTop (random tiny checkpoint) through the nuPlan path equals the core path on the same log."""
     torch = pytest.importorskip("torch")
     from betop_planner.model import BeTopNet, ModelConfig
-    from betop_planner.training.checkpoint import save_checkpoint
+    from betop_planner.model.checkpoint import save_checkpoint
 
     tiny = ModelConfig(d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1,
                        map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, pos_frequencies=4, dropout=0.0)

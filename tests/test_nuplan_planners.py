@@ -37,7 +37,7 @@ from betop_planner.planners.betop import BeTopPlannerConfig  # noqa: E402
 from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModelConfig  # noqa: E402
 from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig  # noqa: E402
 from betop_planner.planners.shipped import SHIPPED, SHIPPED_CHECKPOINT  # noqa: E402
-from betop_planner.training.checkpoint import save_checkpoint  # noqa: E402
+from betop_planner.model.checkpoint import save_checkpoint  # noqa: E402
 from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization  # noqa: E402
 from test_nuplan_adapter import _compose, _planner_input  # noqa: E402
 

@@ -5,7 +5,7 @@ import csv
 import pytest
 import yaml
 
-from betop_planner.cli import main
+from betop_planner.app.cli import main
 from betop_planner.evaluation.pdm_score import pdm_score_scenarios
 from betop_planner.planners.constant_acceleration import ConstantAccelerationPlanner
 from betop_planner.scenarios import suites

@@ -12,9 +12,9 @@ import torch
 from lightning.pytorch.callbacks import Callback
 from training_fixtures import TINY_CONFIG, FakeBuilder, fake_log_factory, tiny_extractor, tiny_factory, tiny_loss
 
-from betop_planner.cli import compose
+from betop_planner.app.compose import compose
 from betop_planner.training.cache import CacheConfig, build_cache
-from betop_planner.training.checkpoint import load_checkpoint, model_card_path
+from betop_planner.model.checkpoint import load_checkpoint, model_card_path
 from betop_planner.training.dataset import stack_collate
 from betop_planner.training.trainer import (
     OptimConfig,
@@ -155,7 +155,7 @@ E2E_TYPES = ("pedestrian_crossing", "unsignalized_intersection", "unprotected_le
 
 
 def test_betop_extractor_shapes_and_masks():
-    wiring = pytest.importorskip("betop_planner.training.wiring")
+    wiring = pytest.importorskip("betop_planner.training.components")
     if not wiring.real_modules_available():
         pytest.skip(f"real pipeline modules missing: {wiring.missing_modules()}")
     model_fixtures = pytest.importorskip("model_fixtures")
@@ -182,12 +182,13 @@ def test_betop_extractor_shapes_and_masks():
 
 @pytest.mark.slow
 def test_end_to_end_beats_constant_velocity(tmp_path):
-    wiring = pytest.importorskip("betop_planner.training.wiring")
+    wiring = pytest.importorskip("betop_planner.training.components")
     if not wiring.real_modules_available():
         pytest.skip(f"real pipeline modules missing: {wiring.missing_modules()}")
     from betop_planner.training.cache import CacheReader
     from betop_planner.training.dataset import ShardedDataset
-    from betop_planner.training.trainer import constant_velocity_metrics, main
+    from betop_planner.app.train import main
+    from betop_planner.training.trainer import constant_velocity_metrics
 
     cache_dir = tmp_path / "cache"
     scenarios = ",".join(f"{t}:0-1" for t in E2E_TYPES)
@@ -220,7 +221,7 @@ def test_end_to_end_beats_constant_velocity(tmp_path):
 
 def test_validation_loss_works_with_a_deep_decoder(tmp_path):
     """Validation runs the model in eval mode: its loss must still see every decoder layer."""
-    wiring = pytest.importorskip("betop_planner.training.wiring")
+    wiring = pytest.importorskip("betop_planner.training.components")
     if not wiring.real_modules_available():
         pytest.skip(f"real pipeline modules missing: {wiring.missing_modules()}")
     from model_fixtures import random_batch
@@ -247,10 +248,10 @@ PAPER_RECIPE = [
 @pytest.mark.slow
 def test_paper_recipe_dry_run(tmp_path):
     """Two CPU steps of the paper-size model with the documented recipe: it builds, trains and exports."""
-    wiring = pytest.importorskip("betop_planner.training.wiring")
+    wiring = pytest.importorskip("betop_planner.training.components")
     if not wiring.real_modules_available():
         pytest.skip(f"real pipeline modules missing: {wiring.missing_modules()}")
-    from betop_planner.training.trainer import main
+    from betop_planner.app.train import main
 
     overrides = [
         f"data.cache_dir={tmp_path / 'cache'}", f"output_dir={tmp_path / 'run'}", "data.build.scenarios=cut_in:0-1",

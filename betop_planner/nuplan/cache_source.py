@@ -28,7 +28,7 @@ from betop_planner.features.spec import FeatureSpec
 from betop_planner.nuplan.scenario_log import ScenarioLogConfig, scenario_to_log
 from betop_planner.scene import ScenarioLog
 from betop_planner.training.cache import CacheConfig, ScenarioRef, build_cache
-from betop_planner.training.wiring import BUILDER_ID, feature_spec, sample_builder
+from betop_planner.features.factory import BUILDER_ID, feature_spec, sample_builder
 from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
 from nuplan.planning.scenario_builder.abstract_scenario_builder import AbstractScenarioBuilder
 from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
@@ -263,7 +263,7 @@ def build_cache_from_nuplan_config(cfg: Mapping[str, Any]) -> Dict[str, object]:
     """The training config's hook: ``data.build.nuplan.overrides`` (a list of devkit overrides) set.
 
     Reads ``data.cache_dir`` and ``data.build`` (sample_every, scenarios_per_shard, codec, workers)
-    as :func:`betop_planner.training.wiring.build_cache_from_config` does, plus optional
+    as :func:`betop_planner.app.wiring.build_cache_from_config` does, plus optional
     ``data.build.nuplan.log`` (:class:`ScenarioLogConfig` fields) and ``spec`` overrides.
 
     :param cfg: training config.

@@ -66,8 +66,8 @@ from betop_planner.planners.pdm.proposals import ProposalConfig, build_proposal_
 from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig
 from betop_planner.scene import Scene
 from betop_planner.planners.shipped import SHIPPED, resolve_checkpoint
-from betop_planner.training.checkpoint import load_checkpoint
-from betop_planner.training.wiring import betop_model_factory
+from betop_planner.model.checkpoint import load_checkpoint
+from betop_planner.model.build import betop_model_factory
 
 SCORING_CONTINGENCY = "contingency"
 SCORING_PDM = "pdm"

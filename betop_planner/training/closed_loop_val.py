@@ -23,7 +23,7 @@ import torch
 from lightning.pytorch.callbacks import Callback
 
 from betop_planner.features.spec import FEATURE_SPEC_VERSION
-from betop_planner.training.checkpoint import save_checkpoint, write_model_card
+from betop_planner.model.checkpoint import save_checkpoint, write_model_card
 
 logger = logging.getLogger(__name__)
 

@@ -1,12 +1,12 @@
 """Training loop: a Lightning module around a model + loss, the fit / evaluate entry points.
 
 ``fit(cfg)`` takes the composed ``config/training/default.yaml`` (Hydra overrides from the command
-line: ``python -m betop_planner.training.trainer trainer.max_epochs=5 optimizer.lr=3e-4``) and
-returns the exported best checkpoint (our format, :mod:`betop_planner.training.checkpoint`) with
+line: ``python -m betop_planner.app.train trainer.max_epochs=5 optimizer.lr=3e-4``) and
+returns the exported best checkpoint (our format, :mod:`betop_planner.model.checkpoint`) with
 its model card. Lightning's own ``lightning/last.ckpt`` (optimizer, scheduler, loop state) is
 only the resume state. Everything model-specific comes in through :class:`TrainingComponents`
 (model factory, loss, collate, output -> metric adapter), so the loop is tested with stand-ins
-and wired to BeTopNet in :mod:`betop_planner.training.wiring`.
+and wired to BeTopNet in :mod:`betop_planner.training.components`.
 
 Determinism: ``lightning.seed_everything(seed)``, ``Trainer(deterministic=True)`` and a data
 order drawn from ``(seed, epoch)`` (:class:`ShardGroupedSampler`, whose ``set_epoch`` Lightning
@@ -38,7 +38,7 @@ from torch.utils.data import DataLoader
 
 from betop_planner.features.spec import FEATURE_SPEC_VERSION
 from betop_planner.training.cache import CacheReader
-from betop_planner.training.checkpoint import describe_mismatch, load_checkpoint, save_checkpoint, write_model_card
+from betop_planner.model.checkpoint import describe_mismatch, load_checkpoint, save_checkpoint, write_model_card
 from betop_planner.training.closed_loop_val import ClosedLoopValidation, closed_loop_val_config
 from betop_planner.training.dataset import ShardedDataset, ShardGroupedSampler, StatePerturbation, split_shards
 from betop_planner.training.metrics import MetricAccumulator, PredictionBatch
@@ -491,13 +491,13 @@ def fit(
     """Train and export the best checkpoint.
 
     :param cfg: the composed training config (see ``config/training/default.yaml``).
-    :param components: model-specific pieces; default BeTopNet's (:mod:`betop_planner.training.wiring`).
+    :param components: model-specific pieces; default BeTopNet's (:mod:`betop_planner.training.components`).
     :param callbacks: extra Lightning callbacks (progress reporting, early stop, ...).
     :return: path of the exported best checkpoint (its model card lies beside it).
     """
     cfg = _plain(cfg)
     if components is None:
-        from betop_planner.training.wiring import betop_components
+        from betop_planner.training.components import betop_components
 
         components = betop_components(cfg)
     out = Path(cfg["output_dir"])
@@ -593,7 +593,7 @@ def evaluate(
     :return: metric name -> value (keys as in :class:`MetricAccumulator`, plus ``num_samples``).
     """
     if components is None:
-        from betop_planner.training.wiring import betop_components
+        from betop_planner.training.components import betop_components
 
         components = betop_components({})
     loaded = load_checkpoint(Path(checkpoint), components.model_factory, FEATURE_SPEC_VERSION)
@@ -641,31 +641,3 @@ def constant_velocity_metrics(
     metrics = acc.compute()
     metrics["num_samples"] = float(len(dataset))
     return metrics
-
-
-def main(argv: Optional[Sequence[str]] = None, command: Optional[str] = None) -> Path:
-    """``python -m betop_planner.training.trainer [hydra overrides]``: build the cache if asked, then fit.
-
-    :param argv: overrides (default ``sys.argv[1:]``).
-    :param command: the command line recorded in the model card when the config has none
-        (default: this module's command with the overrides).
-    :return: the best checkpoint.
-    """
-    from betop_planner.cli import compose
-
-    overrides = list(sys.argv[1:] if argv is None else argv)
-    cfg = _plain(compose("training/default", overrides))
-    if not cfg.get("command"):
-        cfg["command"] = command or "python -m betop_planner.training.trainer " + " ".join(overrides)
-    build = cfg["data"]["build"]
-    from betop_planner.training.wiring import build_cache_from_config, cache_build_requested
-
-    if cache_build_requested(build):  # resumable: a finished cache is only re-checked
-        build_cache_from_config(cfg)
-    best = fit(cfg)
-    print(f"best checkpoint: {best}")
-    return best
-
-
-if __name__ == "__main__":
-    main()

@@ -1,5 +1,5 @@
 # @package _global_
-# `python -m betop_planner.training.trainer [overrides]`: cache -> BeTopNet training -> checkpoint.
+# `python -m betop_planner.app.train [overrides]`: cache -> BeTopNet training -> checkpoint.
 # Any key can be overridden Hydra-style, e.g. `trainer.max_epochs=2 optimizer.lr=3e-4 augmentation.enabled=true`.
 seed: 0                      # seeds torch / numpy / python and the data order (with the epoch)
 output_dir: outputs/training # logs/, lightning/ (resume state), best.pt + best.md (model card)

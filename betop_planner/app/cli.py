@@ -11,7 +11,7 @@ Commands
   evaluate   open-loop metrics of a checkpoint on a suite vs the constant-velocity baseline
   cache      build (or finish) a training feature cache: ``betop cache data.build.suite=train``
   train      build the cache if ``data.build`` names scenarios, then train BeTopNet
-             (``config/training/default.yaml``; the same as ``python -m betop_planner.training.trainer``)
+             (``config/training/default.yaml``; the same as ``python -m betop_planner.app.train``)
 
 Overrides follow Hydra's syntax against the YAML files in ``betop_planner/config`` (for example
 ``betop simulate planner=constant_velocity challenge=cls_r suite=mini workers=1``);
@@ -37,97 +37,10 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 from omegaconf import DictConfig, OmegaConf
 
-CONFIG_MODULE = "betop_planner.config"
-CONFIG_DIR = Path(__file__).resolve().parent / "config"
+from betop_planner.app.compose import CONFIG_DIR, ConfigError, compose
+
 #: exit statuses (see the module docstring)
 EXIT_OK, EXIT_SCENARIOS_FAILED, EXIT_USAGE = 0, 1, 2
-
-
-class ConfigError(ValueError):
-    """A command cannot start as asked; the one-line message names the override or file and the choices."""
-
-
-def _hydra_compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_module
-    from hydra.core.global_hydra import GlobalHydra
-
-    GlobalHydra.instance().clear()
-    with initialize_config_module(config_module=CONFIG_MODULE, version_base=None):
-        return hydra_compose(config_name=config_name, overrides=list(overrides))
-
-
-def _group_choices(group: str) -> List[str]:
-    """:param group: a config group, e.g. ``planner``. :return: its option names (YAML files)."""
-    return sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
-
-
-def _suggest(name: str, known: Sequence[str]) -> str:
-    close = difflib.get_close_matches(name, list(known), n=1)
-    return f" (did you mean '{close[0]}'?)" if close else ""
-
-
-def _keys_at(config_name: str, dotted: str, overrides: Sequence[str] = ()) -> List[str]:
-    """:return: the keys of the node above ``dotted`` (for the message), in the config composed with
-    the overrides that pick group options (``planner=idm``), so the keys are those of the chosen option."""
-    picks = [o for o in overrides if "=" in o and o[0] not in "+~" and "." not in o.split("=", 1)[0]]
-    try:
-        node: object = _hydra_compose(config_name, picks)
-    except Exception:  # noqa: BLE001 - one of the picks is itself bad: name the defaults' keys
-        node = _hydra_compose(config_name, [])
-    for part in dotted.split(".")[:-1]:
-        node = node.get(part) if isinstance(node, DictConfig) else None
-    return sorted(str(k) for k in node.keys()) if isinstance(node, DictConfig) else []
-
-
-def _composition_error(config_name: str, error: Exception, overrides: Sequence[str] = ()) -> ConfigError:
-    """Hydra's multi-line composition errors -> one line with the known choices."""
-    text = str(error)
-    missing = re.search(r"Could not find '([^']+)/([^'/]+)'", text)
-    if missing:
-        group, name = missing.groups()
-        choices = _group_choices(group)
-        return ConfigError(f"unknown {group} '{name}'{_suggest(name, choices)}; choose one of {choices}")
-    override = re.search(r"Could not override '([^']+)'", text)
-    if override:
-        key = override.group(1)
-        known = _keys_at(config_name, key, overrides)
-        leaf = key.split(".")[-1]
-        where = f" under '{key.rsplit('.', 1)[0]}'" if "." in key else ""
-        hint = f"; a new key is added as '+{key}=...'" if not _suggest(leaf, known) else ""
-        return ConfigError(f"unknown key '{key}'{_suggest(leaf, known)}; known keys{where}: {known}{hint}")
-    return ConfigError(" ".join(line.strip() for line in text.splitlines() if line.strip())[:500])
-
-
-def compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
-    """Compose a command's config with Hydra, so overrides behave as in nuPlan's scripts.
-
-    Bad overrides become one-line :class:`ConfigError` messages: an unknown group option or key
-    names the known choices, and ``+key=value`` may not add a top-level key the command does not
-    have (Hydra would add it and nothing would read it, e.g. ``+suit=mini``). Nested additions
-    (``+model.d_model=64``, ``+planner.params.x=1``) are left to the code that reads them, which
-    names unknown fields itself, but their top-level node must exist (``+modl.d_model`` is refused).
-
-    :param config_name: YAML file name under betop_planner/config without extension.
-    :param overrides: Hydra overrides.
-    :return: the resolved config.
-    """
-    from hydra.errors import HydraException
-
-    try:
-        cfg = _hydra_compose(config_name, overrides)
-    except HydraException as error:
-        raise _composition_error(config_name, error, overrides) from None
-    added = [o.split("=", 1)[0].lstrip("+") for o in overrides if o.startswith("+") and "=" in o]
-    top_level = [key.split(".", 1)[0] for key in added]  # '+modl.d_model' would be ignored as silently
-    if top_level:
-        known = sorted(str(k) for k in _hydra_compose(config_name, []).keys())
-        unknown = [key for key in dict.fromkeys(top_level) if key not in known]
-        if unknown:
-            key = unknown[0]
-            raise ConfigError(f"unknown key '+{key}'{_suggest(key, known)}: '{config_name}' has no such option; known keys: {known}")
-    OmegaConf.resolve(cfg)
-    return cfg
 
 
 def positive_int(value: object, name: str) -> int:
@@ -526,7 +439,7 @@ def cmd_cache(overrides: Sequence[str]) -> int:
     :param overrides: Hydra overrides of ``config/training/default.yaml``.
     :return: exit code.
     """
-    from betop_planner.training.wiring import build_cache_from_config
+    from betop_planner.app.wiring import build_cache_from_config
     from betop_planner.training.trainer import _plain
 
     cfg = _plain(compose("training/default", overrides))
@@ -547,9 +460,9 @@ def cmd_evaluate(overrides: Sequence[str]) -> int:
     import torch
 
     from betop_planner.planners.shipped import resolve_checkpoint
-    from betop_planner.training.checkpoint import read_checkpoint, write_model_card
+    from betop_planner.model.checkpoint import read_checkpoint, write_model_card
     from betop_planner.training.trainer import constant_velocity_metrics, evaluate
-    from betop_planner.training.wiring import build_cache_from_config
+    from betop_planner.app.wiring import build_cache_from_config
 
     cfg = compose("evaluate", overrides)
     checkpoint = resolve_checkpoint(str(cfg.checkpoint))
@@ -588,7 +501,7 @@ def cmd_train(overrides: Sequence[str]) -> int:
     :param overrides: Hydra overrides of ``config/training/default.yaml``.
     :return: exit code.
     """
-    from betop_planner.training.trainer import main as train_main
+    from betop_planner.app.train import main as train_main
 
     train_main(list(overrides), command="betop train " + " ".join(overrides))
     return 0

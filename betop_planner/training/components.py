@@ -1,21 +1,19 @@
-"""Wires the real pieces into the training pipeline: scenario generator -> feature builder ->
-cache, and BeTopNet + its losses -> trainer. The cache, dataset, trainer and checkpoint modules
-only see callables; this is the one place that names the concrete implementations.
+"""BeTopNet's pieces for the trainer: the model factory, its loss, the metric extractor and the
+collate function. The cache, dataset, trainer and checkpoint modules only see callables; this is
+the one place that names BeTopNet's concrete implementations for training.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import importlib
-from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Tuple
+from typing import Any, Dict, List, Mapping, Optional
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from betop_planner.features.spec import FeatureSpec
-from betop_planner.training.cache import CacheConfig, build_cache
+from betop_planner.common.overrides import WiringError, dataclass_from
+from betop_planner.model.build import betop_model_factory, model_config_dict
 from betop_planner.training.metrics import PredictionBatch
 
 REAL_MODULES = (
@@ -25,12 +23,20 @@ REAL_MODULES = (
     "betop_planner.model",
     "betop_planner.training.losses",
 )
-BUILDER_ID = "betop_planner.features.builder.build_sample"
 EGO_SLOT = 0
 
-
-class WiringError(ValueError):
-    """A config names a model / loss / spec field that does not exist."""
+# WiringError is re-exported: the loss and model factories raise it for unknown config fields.
+__all__ = [
+    "BeTopLoss",
+    "WiringError",
+    "betop_components",
+    "betop_extractor",
+    "betop_loss_fn",
+    "betop_model_factory",
+    "missing_modules",
+    "model_config_dict",
+    "real_modules_available",
+]
 
 
 def missing_modules() -> List[str]:
@@ -47,117 +53,6 @@ def missing_modules() -> List[str]:
 def real_modules_available() -> bool:
     """:return: True when generator, builder, collate, model and losses all import."""
     return not missing_modules()
-
-
-def _dataclass_from(cls: type, overrides: Mapping[str, Any], what: str) -> Any:
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(overrides) - names)
-    if unknown:
-        raise WiringError(f"{what}: unknown field(s) {unknown}; valid fields: {sorted(names)}")
-    return cls(**dict(overrides))
-
-
-def feature_spec(overrides: Optional[Mapping[str, Any]] = None) -> FeatureSpec:
-    """:param overrides: FeatureSpec fields to change. :return: the spec."""
-    return _dataclass_from(FeatureSpec, dict(overrides or {}), "spec")
-
-
-def log_factory(scenario_type: str, seed: int):
-    """:param scenario_type: type name. :param seed: seed. :return: the generated ScenarioLog (picklable top-level function)."""
-    from betop_planner.scenarios.generator import generate
-
-    return generate(scenario_type, int(seed))
-
-
-def sample_builder(spec: FeatureSpec):
-    """:param spec: sizes. :return: picklable ``(log, iteration) -> sample`` calling the real builder."""
-    from betop_planner.features.builder import build_sample
-
-    return functools.partial(build_sample, spec=spec)
-
-
-def scenario_list(build: Mapping[str, Any]) -> List[Tuple[str, int]]:
-    """Scenarios of a cache build: an explicit list, a ``type:seeds`` string, or a named suite.
-
-    :param build: the ``data.build`` node (``scenarios`` or ``suite``).
-    :return: [(scenario type, seed)].
-    """
-    explicit = build.get("scenarios")
-    if explicit:
-        if isinstance(explicit, str):
-            from betop_planner.scenarios.suites import parse_scenarios
-
-            return [(str(t), int(s)) for t, s in parse_scenarios(explicit)]
-        return [(str(t), int(s)) for t, s in explicit]
-    if build.get("suite"):
-        from betop_planner.scenarios import suites
-
-        return [(str(t), int(s)) for t, s in suites.suite(str(build["suite"]))]
-    raise WiringError("data.build: set `suite` (a named suite) or `scenarios` to build a cache")
-
-
-def has_nuplan_source(build: Mapping[str, Any]) -> bool:
-    """:param build: the ``data.build`` node. :return: whether it names nuPlan scenarios (devkit overrides)."""
-    return bool((build.get("nuplan") or {}).get("overrides"))
-
-
-def cache_build_requested(build: Mapping[str, Any]) -> bool:
-    """:param build: the ``data.build`` node. :return: whether it names scenarios to cache (any source)."""
-    return bool(build.get("suite") or build.get("scenarios") or has_nuplan_source(build))
-
-
-def build_cache_from_config(cfg: Mapping[str, Any]) -> Dict[str, object]:
-    """Build (or resume) ``data.cache_dir`` from ``data.build`` with the real generator and builder,
-    or, when ``data.build.nuplan.overrides`` names a devkit scenario builder + filter, from nuPlan
-    scenarios (:mod:`betop_planner.nuplan.cache_source`; needs the devkit).
-
-    :param cfg: training config (``data.cache_dir``, ``data.build``; optional ``spec`` overrides).
-    :return: the cache manifest.
-    """
-    data = cfg["data"]
-    build = data["build"]
-    if has_nuplan_source(build):
-        from betop_planner.nuplan.cache_source import build_cache_from_nuplan_config  # needs the devkit
-
-        return build_cache_from_nuplan_config(cfg)
-    spec = feature_spec(cfg.get("spec"))
-    config = CacheConfig(
-        sample_every=int(build.get("sample_every", 10)),
-        scenarios_per_shard=int(build.get("scenarios_per_shard", 16)),
-        codec=str(build.get("codec", "deflate")),
-        builder_id=BUILDER_ID,
-    )
-    return build_cache(
-        Path(data["cache_dir"]),
-        scenario_list(build),
-        log_factory,
-        sample_builder(spec),
-        config,
-        spec,
-        workers=int(build.get("workers", 1)),
-    )
-
-
-def model_config_dict(overrides: Optional[Mapping[str, Any]] = None) -> Dict[str, object]:
-    """:param overrides: ModelConfig fields to change. :return: the full config as a dict."""
-    from betop_planner.model import ModelConfig
-
-    return dataclasses.asdict(_dataclass_from(ModelConfig, dict(overrides or {}), "model"))
-
-
-def betop_model_factory(config: Mapping[str, Any]) -> nn.Module:
-    """A fresh BeTopNet from a stored config.
-
-    Fields a stored config lacks take :data:`~betop_planner.model.config.LEGACY_FIELD_VALUES`
-    (what the model was trained with before the field existed), not today's defaults.
-
-    :param config: a ModelConfig as a dict (as stored in checkpoints).
-    :return: a fresh BeTopNet."""
-    from betop_planner.model import BeTopNet, ModelConfig
-    from betop_planner.model.config import LEGACY_FIELD_VALUES
-
-    filled = {**LEGACY_FIELD_VALUES, **dict(config)}
-    return BeTopNet(_dataclass_from(ModelConfig, filled, "model config"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,7 +90,7 @@ def betop_loss_fn(model_config: Mapping[str, Any], overrides: Optional[Mapping[s
     shared = ("branch_steps", "num_interactive")  # sizes the loss may repeat from the model
     fields = {k: model_config[k] for k in shared if k in names and k in model_config}
     fields.update(dict(overrides or {}))
-    return BeTopLoss(_dataclass_from(LossConfig, fields, "loss"))
+    return BeTopLoss(dataclass_from(LossConfig, fields, "loss"))
 
 
 def betop_extractor(outputs: Dict[str, Any], batch: Dict[str, Tensor]) -> PredictionBatch:

@@ -1,0 +1,37 @@
+"""Training entry point: ``python -m betop_planner.app.train [hydra overrides]`` (or ``betop train``)
+composes ``config/training/default.yaml``, builds the cache when ``data.build`` names scenarios,
+then fits."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+from betop_planner.app.compose import compose
+from betop_planner.app.wiring import build_cache_from_config, cache_build_requested
+from betop_planner.training.trainer import _plain, fit
+
+
+def main(argv: Optional[Sequence[str]] = None, command: Optional[str] = None) -> Path:
+    """``python -m betop_planner.app.train [hydra overrides]``: build the cache if asked, then fit.
+
+    :param argv: overrides (default ``sys.argv[1:]``).
+    :param command: the command line recorded in the model card when the config has none
+        (default: this module's command with the overrides).
+    :return: the best checkpoint.
+    """
+    overrides = list(sys.argv[1:] if argv is None else argv)
+    cfg = _plain(compose("training/default", overrides))
+    if not cfg.get("command"):
+        cfg["command"] = command or "python -m betop_planner.app.train " + " ".join(overrides)
+    build = cfg["data"]["build"]
+    if cache_build_requested(build):  # resumable: a finished cache is only re-checked
+        build_cache_from_config(cfg)
+    best = fit(cfg)
+    print(f"best checkpoint: {best}")
+    return best
+
+
+if __name__ == "__main__":
+    main()

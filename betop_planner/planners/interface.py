@@ -12,7 +12,6 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-from betop_planner.common.state import DT, NUM_FUTURE_STEPS, EgoIndex
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.scene import Scene
 from betop_planner.trajectory import MIN_PLAN_HORIZON_S, Trajectory, TrajectoryError

@@ -40,16 +40,17 @@ import bisect
 import math
 import numbers
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from betop_planner.common.geometry import arc_length, box_corners, interpolate_polyline, project_points, wrap_angle
+from betop_planner.common.geometry import box_corners, interpolate_polyline, project_points, wrap_angle
 from betop_planner.common.idm import idm_acceleration
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, AgentIndex, EgoIndex, TrafficLightStatus
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
-from betop_planner.maps.map_model import MapError, RoadMap
+from betop_planner.maps.map_model import RoadMap
+from betop_planner.maps.route_path import RoutePath, build_route_path
 from betop_planner.planners.baselines import (
     PlannerConfigError,
     StepTimer,
@@ -62,7 +63,6 @@ from betop_planner.trajectory import Trajectory
 from betop_planner.scene import Scene
 
 LEAD_NONE, LEAD_AGENT, LEAD_RED_LIGHT, LEAD_ROUTE_END = "none", "agent", "red_light", "route_end"
-_JUNCTION_TOLERANCE = 1e-3  # [m] lane_path_centerline's rule for dropping a duplicated junction point
 _PATH_BEHIND_S = 10.0  # [m] path kept behind ego for agent projection (agents alongside / just behind)
 
 
@@ -156,82 +156,6 @@ class IDMPlannerConfig:
     def idm_update_steps(self) -> int:
         """:return: output steps between two IDM evaluations (>= 1)."""
         return max(int(round(self.idm_update_interval / self.dt)), 1)
-
-
-@dataclass(frozen=True)
-class RoutePath:
-    """The centreline ego follows and where its lanes start, for station lookups.
-
-    :param lane_ids: lanes and connectors in driving order.
-    :param polyline: [P, 2] concatenated centrelines.
-    :param stations: [P] arc length of each polyline point.
-    :param lane_start: [L] station where each lane starts.
-    :param lane_target_speed: [L] desired speed on each lane [m/s].
-    :param stop_stations: connector id -> station of its stop point (stop line, else its start).
-    """
-
-    lane_ids: Tuple[str, ...]
-    polyline: np.ndarray
-    stations: np.ndarray
-    lane_start: np.ndarray
-    lane_target_speed: np.ndarray
-    stop_stations: Dict[str, float]
-
-    @property
-    def length(self) -> float:
-        """:return: [m] path length."""
-        return float(self.stations[-1])
-
-    def window(self, start: float, stop: float) -> Tuple[np.ndarray, float]:
-        """:param start: [m] first station. :param stop: [m] last station.
-        :return: the polyline points covering [start, stop] (at least one segment) and the station of the first."""
-        st = self.stations
-        i0 = max(int(np.searchsorted(st, start, side="right")) - 1, 0)
-        i1 = min(int(np.searchsorted(st, stop, side="left")) + 1, len(st))
-        if i1 - i0 < 2:
-            i1 = min(i0 + 2, len(st))
-            i0 = max(i1 - 2, 0)
-        return self.polyline[i0:i1], float(st[i0])
-
-
-def build_route_path(road_map: RoadMap, route_roadblock_ids: Tuple[str, ...], pose: np.ndarray, config: IDMPlannerConfig) -> RoutePath:
-    """The route lane path from the route lane best matching a pose.
-
-    :param road_map: the map.
-    :param route_roadblock_ids: route, in driving order.
-    :param pose: [3] ego rear-axle pose.
-    :param config: planner config (target speed fallback, search distance).
-    :return: the path; MapError when no route lane lies within ``config.max_route_distance``.
-    """
-    route_lanes = [lid for rb in route_roadblock_ids for lid in road_map.roadblock(rb).lane_ids]
-    lane = road_map.nearest_lane(pose, candidates=route_lanes, max_distance=config.max_route_distance)
-    if lane is None:
-        raise MapError(
-            f"no route lane within {config.max_route_distance} m of ego pose {tuple(np.round(pose, 2))} on map '{road_map.name}'"
-        )
-    lane_ids = tuple(road_map.route_lane_path(route_roadblock_ids, lane.id))
-    polyline = road_map.lane_path_centerline(lane_ids)
-    lanes = [road_map.lane(i) for i in lane_ids]
-    starts = [0.0]
-    for prev, nxt in zip(lanes[:-1], lanes[1:]):
-        gap = float(np.linalg.norm(nxt.centerline[0] - prev.centerline[-1]))
-        starts.append(starts[-1] + prev.length + (gap if gap >= _JUNCTION_TOLERANCE else 0.0))
-    limits = np.array(
-        [ln.speed_limit if (config.use_speed_limit and ln.speed_limit is not None) else config.target_velocity for ln in lanes]
-    )
-    stop_lines: Dict[str, List[np.ndarray]] = {}
-    for line in road_map.stop_lines.values():
-        stop_lines.setdefault(line.lane_id, []).append(line.polygon)
-    stop_stations: Dict[str, float] = {}
-    for i, ln in enumerate(lanes):
-        if not ln.is_connector:
-            continue
-        stop = starts[i]
-        if ln.id in stop_lines:
-            pts = np.concatenate(stop_lines[ln.id])  # [Q, 2]
-            stop = float(project_points(polyline, pts)[0].min())
-        stop_stations[ln.id] = stop
-    return RoutePath(lane_ids, polyline, arc_length(polyline), np.asarray(starts), limits, stop_stations)
 
 
 @dataclass(frozen=True)

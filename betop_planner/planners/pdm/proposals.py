@@ -4,7 +4,7 @@ Behaviour follows tuplan_garage (``proposal/pdm_generator.py``, ``batch_idm_poli
 ``abstract_pdm_closed_planner.py`` and ``pdm_closed_planner.yaml``):
 
 - the centreline is the route lane path from the lane ego is on (the IDM planner's
-  :func:`~betop_planner.planners.idm_planner.build_route_path`, which searches the route graph);
+  :func:`~betop_planner.maps.route_path.build_route_path`, which searches the route graph);
 - paths: the centreline shifted by each lateral offset (-1, 0, +1 m);
 - longitudinal policies: IDM with target speed = fraction x speed limit of ego's lane
   (fractions 0.2 .. 1.0; 15 m/s where the lane has none), min gap 1 m, headway 1.5 s,
@@ -37,7 +37,8 @@ from betop_planner.common.state import EgoIndex, TrafficLightStatus
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.planners.baselines import PlannerConfigError
-from betop_planner.planners.idm_planner import IDMPlannerConfig, RoutePath, build_route_path
+from betop_planner.maps.route_path import RoutePath, build_route_path
+from betop_planner.planners.idm_planner import IDMPlannerConfig
 from betop_planner.planners.pdm.observation import PDMObservation
 
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Run one nuPlan benchmark preset with a BeTop planner.
 # Usage: sim_configs/run_benchmark.sh PRESET PLANNER [extra Hydra overrides...]
-#   PRESET:  cls_nr_test14_hard | cls_r_test14_random | ols_test14_inter | ... (betop_planner/config/nuplan/betop_benchmark/*.yaml)
+#   PRESET:  cls_nr_test14_hard | cls_r_test14_random | ols_test14_inter | ... (sim_configs/betop_benchmark/*.yaml)
 #   PLANNER: betop | betop_pdm | pdm_closed
 # Needs NUPLAN_DEVKIT_ROOT (and NUPLAN_DATA_ROOT / NUPLAN_MAPS_ROOT for the nuPlan builder);
 # BETOP_CKPT (optional) is passed as the planner's checkpoint; BETOP_OUT (default ./results/nuplan).
@@ -10,7 +10,7 @@ if [ "$#" -lt 2 ]; then
   sed -n '2,7p' "$0"; exit 2
 fi
 PRESET="$1"; PLANNER="$2"; shift 2
-PRESETS="$(cd "$(dirname "${BASH_SOURCE[0]}")/../betop_planner/config/nuplan/betop_benchmark" && pwd)"
+PRESETS="$(cd "$(dirname "${BASH_SOURCE[0]}")/betop_benchmark" && pwd)"
 if [ ! -f "$PRESETS/$PRESET.yaml" ]; then
   echo "unknown preset '$PRESET'; presets: $(cd "$PRESETS" && ls *.yaml | sed 's/\.yaml//' | tr '\n' ' ')" >&2
   exit 2

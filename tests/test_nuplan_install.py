@@ -203,6 +203,8 @@ def test_wheel_ships_the_plugin_and_the_nuplan_configs(tmp_path) -> None:
     names = zipfile.ZipFile(next(tmp_path.glob("*.whl"))).namelist()
     assert "hydra_plugins/betop_planner_searchpath/betop_planner_searchpath.py" in names
     assert not any(n.startswith("hydra_plugins/__init__") for n in names)  # a namespace, shared with other plugins
-    configs = REPO_ROOT / "betop_planner" / "config" / "nuplan"
-    shipped = sorted(p.relative_to(REPO_ROOT).as_posix() for p in configs.rglob("*.yaml"))
+    # config/nuplan/ and the presets of sim_configs/ install as betop_planner/config/nuplan/
+    configs = [("betop_planner/", REPO_ROOT, REPO_ROOT / "config" / "nuplan"),
+               ("betop_planner/config/nuplan/", REPO_ROOT / "sim_configs", REPO_ROOT / "sim_configs")]
+    shipped = sorted(prefix + p.relative_to(base).as_posix() for prefix, base, folder in configs for p in folder.rglob("*.yaml"))
     assert shipped and set(shipped) <= set(names)

@@ -13,7 +13,7 @@ Commands
   train      build the cache if ``data.build`` names scenarios, then train BeTopNet
              (``config/training/default.yaml``; the same as ``python -m betop_planner.app.train``)
 
-Overrides follow Hydra's syntax against the YAML files in ``betop_planner/config`` (for example
+Overrides follow Hydra's syntax against the YAML files in ``config/`` (for example
 ``betop simulate planner=constant_velocity challenge=cls_r suite=mini workers=1``);
 ``betop <command> --cfg`` prints the composed config.
 

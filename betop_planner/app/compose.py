@@ -79,7 +79,7 @@ def compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
     (``+model.d_model=64``, ``+planner.params.x=1``) are left to the code that reads them, which
     names unknown fields itself, but their top-level node must exist (``+modl.d_model`` is refused).
 
-    :param config_name: YAML file name under betop_planner/config without extension.
+    :param config_name: YAML file name under config/ without extension.
     :param overrides: Hydra overrides.
     :return: the resolved config.
     """

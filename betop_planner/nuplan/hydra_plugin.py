@@ -1,4 +1,5 @@
-"""Hydra ``SearchPathPlugin`` that puts ``betop_planner/config/nuplan`` on the search path of
+"""Hydra ``SearchPathPlugin`` that puts ``betop_planner.config.nuplan`` (``config/nuplan`` with the
+``sim_configs/`` presets) on the search path of
 nuPlan's scripts (``run_simulation.py`` etc.), so ``planner=betop_core_idm`` or
 ``scenario_builder=betop_synthetic`` resolve with no ``hydra.searchpath`` override.
 

@@ -49,7 +49,8 @@ def main() -> None:
     ratio = np.percentile(results["pdm_closed"], 50) / np.percentile(results["idm"], 50)
     print(f"pdm_closed / idm p50 ratio: {ratio:.1f}x")
     report = pdm.generate_planner_report()
-    print("pdm_closed stage means (ms): " + ", ".join(f"{k}={report[f'{k}_mean_ms']:.2f}" for k in ("forecast", "proposals", "simulation", "scoring")))
+    stages = ("forecast", "proposals", "simulation", "scoring")
+    print("pdm_closed stage means (ms): " + ", ".join(f"{k}={report[f'{k}_mean_ms']:.2f}" for k in stages))
 
 
 if __name__ == "__main__":

@@ -457,7 +457,8 @@ def test_static_objects_and_types_survive_conversion() -> None:
     states = np.zeros((3, 2, 5))
     states[:, :, 0] = [[0.0, 1.0], [10.0, 10.0], [5.0, 5.0]]
     states[0, :, 3] = 10.0
-    tracks = AgentTracks(np.array(["car", "cone", "ped"], dtype=object), np.array([int(AgentType.VEHICLE), int(AgentType.STATIC), int(AgentType.PEDESTRIAN)]),
+    tracks = AgentTracks(np.array(["car", "cone", "ped"], dtype=object),
+                         np.array([int(AgentType.VEHICLE), int(AgentType.STATIC), int(AgentType.PEDESTRIAN)]),
                          np.array([[4.5, 2.0], [0.5, 0.5], [0.6, 0.6]]), states, np.array([[True, True], [True, True], [False, True]]))
     frames = [DetectionsTracks(tracks_to_tracked_objects(tracks, t, time_point_of_index(t))) for t in range(2)]
     assert isinstance(frames[0].tracked_objects.tracked_objects[1], StaticObject)

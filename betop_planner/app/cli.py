@@ -27,9 +27,7 @@ Exit status (``simulate``, ``pdm_score``; the others exit 0 or 2)
 from __future__ import annotations
 
 import argparse
-import difflib
 import functools
-import re
 import sys
 import warnings
 from pathlib import Path
@@ -37,7 +35,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 from omegaconf import DictConfig, OmegaConf
 
-from betop_planner.app.compose import CONFIG_DIR, ConfigError, compose
+from betop_planner.app.compose import ConfigError, compose
 
 #: exit statuses (see the module docstring)
 EXIT_OK, EXIT_SCENARIOS_FAILED, EXIT_USAGE = 0, 1, 2
@@ -179,10 +177,10 @@ def format_table(rows: List[Dict[str, object]], columns: Dict[str, str]) -> str:
     for t in sorted(by_type):
         lines.append(summarise(t, by_type[t]))
     lines.append(summarise("ALL", rows))
-    widths = [max(len(header[i]), *(len(l[i]) for l in lines)) for i in range(len(header))]
+    widths = [max(len(header[i]), *(len(row[i]) for row in lines)) for i in range(len(header))]
     fmt = "  ".join("{:<%d}" % w for w in widths)
     out = [fmt.format(*header), fmt.format(*["-" * w for w in widths])]
-    out += [fmt.format(*l) for l in lines[:-1]] + [fmt.format(*["-" * w for w in widths]), fmt.format(*lines[-1])]
+    out += [fmt.format(*row) for row in lines[:-1]] + [fmt.format(*["-" * w for w in widths]), fmt.format(*lines[-1])]
     return "\n".join(out)
 
 

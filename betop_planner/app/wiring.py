@@ -6,7 +6,7 @@ trainer are in :mod:`betop_planner.training.components`.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Tuple
+from typing import Any, Dict, List, Mapping, Tuple
 
 from betop_planner.common.overrides import WiringError
 from betop_planner.features.factory import BUILDER_ID, feature_spec, sample_builder

@@ -6,7 +6,8 @@ dataclass), and its report adds the core planner's per-stage times (BeTop: featu
 scoring; PDM-Closed: forecast / proposals / simulation / scoring; BeTop-PDM: both sets).
 
 Checkpoints: ``checkpoint=None`` means the core config's default (``BeTopPlannerConfig().checkpoint``
-or ``BeTopMotionModelConfig().checkpoint``, ``"shipped"``: the model in ``betop_planner/checkpoints/``). A relative path is looked up in the working directory,
+or ``BeTopMotionModelConfig().checkpoint``, ``"shipped"``: the model in ``betop_planner/checkpoints/``).
+A relative path is looked up in the working directory,
 in Hydra's original working directory (nuPlan's scripts change into the output folder) and beside
 the package; a checkpoint that is not given, or not found, fails at construction naming the path.
 

@@ -187,7 +187,7 @@ def _merge_bridges(lanes: List[Lane], roadblocks: List[Roadblock], bridges: Froz
     for lid, ln in list(by_id.items()):
         if any(p in merged for p in ln.predecessors):
             by_id[lid] = dataclasses.replace(ln, predecessors=tuple(merged.get(p, p) for p in ln.predecessors))
-    gone = {rb.id for rb in roadblocks if rb.id in bridges and all(l in merged for l in rb.lane_ids)}
+    gone = {rb.id for rb in roadblocks if rb.id in bridges and all(lane in merged for lane in rb.lane_ids)}
     grown = {rb_of[src] for src in merged.values()}
     out_rbs = []
     for rb in roadblocks:

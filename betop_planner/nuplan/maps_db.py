@@ -380,11 +380,19 @@ def build_map_layers(road_map: RoadMap) -> MapLayers:
     gda_rows = [{"fid": fresh()} for _ in extra]
 
     layers = {
-        "lanes_polygons": _frame(lane_rows, lane_geoms, ["lane_fid", "lane_group_fid", "lane_index", "speed_limit_mps", "left_boundary_fid", "right_boundary_fid"]),
+        "lanes_polygons": _frame(
+            lane_rows, lane_geoms,
+            ["lane_fid", "lane_group_fid", "lane_index", "speed_limit_mps", "left_boundary_fid", "right_boundary_fid"],
+        ),
         "baseline_paths": _frame(base_rows, base_geoms, ["lane_fid", "lane_connector_fid"]),
         "boundaries": _frame(bnd_rows, bnd_geoms, ["boundary_type_fid"]),
-        "lane_connectors": _frame(conn_rows, conn_geoms, ["exit_lane_fid", "entry_lane_fid", "lane_group_connector_fid", "speed_limit_mps", "traffic_light_stop_line_fids"]),
-        "gen_lane_connectors_scaled_width_polygons": _frame(cpoly_rows, cpoly_geoms, ["lane_connector_fid", "left_boundary_fid", "right_boundary_fid"]),
+        "lane_connectors": _frame(
+            conn_rows, conn_geoms,
+            ["exit_lane_fid", "entry_lane_fid", "lane_group_connector_fid", "speed_limit_mps", "traffic_light_stop_line_fids"],
+        ),
+        "gen_lane_connectors_scaled_width_polygons": _frame(
+            cpoly_rows, cpoly_geoms, ["lane_connector_fid", "left_boundary_fid", "right_boundary_fid"]
+        ),
         "lane_groups_polygons": _frame(group_rows, group_geoms, []),
         "lane_group_connectors": _frame(gconn_rows, gconn_geoms, ["from_lane_group_fid", "to_lane_group_fid", "intersection_fid"]),
         "intersections": _frame(inter_rows, inter_polys, ["intersection_type_fid"]),

@@ -205,7 +205,8 @@ def scenario_to_log(
     if config.num_history:
         egos += list(scenario.get_ego_past_trajectory(first, past_s, config.num_history))
         observations += list(scenario.get_past_tracked_objects(first, past_s, config.num_history))
-        lights += [traffic_lights_to_dict(s.traffic_lights) for s in scenario.get_past_traffic_light_status_history(first, past_s, config.num_history)]
+        past = scenario.get_past_traffic_light_status_history(first, past_s, config.num_history)
+        lights += [traffic_lights_to_dict(s.traffic_lights) for s in past]
         counts = {"ego states": len(egos), "tracked objects": len(observations), "traffic light records": len(lights)}
         short = {k: v for k, v in counts.items() if v != config.num_history}
         if short:
@@ -219,7 +220,8 @@ def scenario_to_log(
     if config.num_future:
         future_ego = list(scenario.get_ego_future_trajectory(last, future_s, config.num_future))
         future_obs = list(scenario.get_future_tracked_objects(last, future_s, config.num_future))
-        future_lights = [traffic_lights_to_dict(s.traffic_lights) for s in scenario.get_future_traffic_light_status_history(last, future_s, config.num_future)]
+        future = scenario.get_future_traffic_light_status_history(last, future_s, config.num_future)
+        future_lights = [traffic_lights_to_dict(s.traffic_lights) for s in future]
         # near the end of a log the future is cut short; keep what all three sources have
         n = min(len(future_ego), len(future_obs), len(future_lights))
         egos += future_ego[:n]

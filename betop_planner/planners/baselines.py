@@ -163,7 +163,8 @@ class ConstantVelocityPlanner(AbstractPlanner):
             return straight_line_trajectory(scene.ego_state, speeds, scene.time_s, cfg.dt)
 
         def brake() -> Trajectory:
-            return straight_line_trajectory(scene.ego_state, braking_speeds(_finite_speed(scene), FALLBACK_DECEL, cfg.num_steps, cfg.dt), scene.time_s, cfg.dt)
+            speeds = braking_speeds(_finite_speed(scene), FALLBACK_DECEL, cfg.num_steps, cfg.dt)
+            return straight_line_trajectory(scene.ego_state, speeds, scene.time_s, cfg.dt)
 
         try:
             return self._guard.run(current_input.iteration, plan, brake, scene)

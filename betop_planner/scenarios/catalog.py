@@ -488,7 +488,8 @@ def pedestrian_crossing(rng: np.random.Generator) -> ScenarioSetup:
             )
         )
         key_ids.append(f"pedestrian_{k}")
-    oncoming = _stream("oncoming_", build_path(road, _road_lanes("bwd", 0, cfg.num_segments)), rng, float(rng.uniform(200.0, 300.0)), 3, (3.0, 7.0), 11.0)
+    oncoming_path = build_path(road, _road_lanes("bwd", 0, cfg.num_segments))
+    oncoming = _stream("oncoming_", oncoming_path, rng, float(rng.uniform(200.0, 300.0)), 3, (3.0, 7.0), 11.0)
     actors += oncoming
 
     def outcome(result: SimulationResult, setup: ScenarioSetup) -> str:

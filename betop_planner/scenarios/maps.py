@@ -167,7 +167,8 @@ def _rect(center: np.ndarray, heading: float, length: float, width: float) -> np
 
 # ------------------------------------------------------------------------------------- straight road
 def road_lane_id(direction: str, segment: int, index: int) -> str:
-    """:param direction: 'fwd' (+x) or 'bwd' (-x). :param segment: segment in driving order. :param index: 0 = next to the centre line. :return: lane id."""
+    """:param direction: 'fwd' (+x) or 'bwd' (-x). :param segment: segment in driving order.
+    :param index: 0 = next to the centre line. :return: lane id."""
     return f"{direction}_{segment}_{index}"
 
 

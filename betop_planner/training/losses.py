@@ -25,7 +25,8 @@ scale of one layer):
   point (rear axle) to each agent's predicted box centre (``model/costs.py``). Footprint
   clearances (``footprint=True``, what the planner's scorer uses) make every car in the next lane
   "near" at 3 m: in an 800-step A/B the non-winning trunks, which only this term trains, then fled
-  the neighbouring traffic off the road (closed loop CLS-NR 0.00 on 22 val scenarios vs 0.49). C_M: for each trunk step, the worst case (nearest) over all other
+  the neighbouring traffic off the road (closed loop CLS-NR 0.00 on 22 val scenarios vs 0.49).
+  C_M: for each trunk step, the worst case (nearest) over all other
   agents' marginal modes. C_J: branch j of every trunk against joint mode j of the K_M
   interactive agents, chosen by the ego's topology row max_M e_1 and recombined as the top M_J
   products of per-agent mode probabilities (``topology/joint.py``), renormalised over the kept

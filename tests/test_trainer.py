@@ -295,3 +295,15 @@ def test_warm_start_copies_the_parent_weights_and_records_the_lineage(cache, ful
     wider = TrainingComponents(tiny_factory, {**TINY_CONFIG, "hidden": 32}, tiny_loss, tiny_extractor, stack_collate)
     with pytest.raises(TrainingConfigError, match="does not fit the model being trained"):
         fit(_cfg(cache, tmp_path / "bad", f"init_from={cold}", "trainer.max_epochs=1"), wider)
+
+
+def test_cache_scenarios_accept_a_quoted_string_or_a_list_of_entries():
+    """Hydra reads an unquoted `train,val` as a sweep: both the quoted string and the list form give the same scenarios."""
+    from betop_planner.training.wiring import scenario_list
+
+    text = scenario_list({"scenarios": "cut_in:3-4,stop_and_go:7"})
+    assert text == [("cut_in", 3), ("cut_in", 4), ("stop_and_go", 7)]
+    assert scenario_list({"scenarios": ["cut_in:3-4", "stop_and_go:7"]}) == text
+    assert scenario_list({"scenarios": [["cut_in", 3]]}) == [("cut_in", 3)]
+    composed = compose("training/default", ["data.build.scenarios=[cut_in:3-4,stop_and_go:7]"])
+    assert scenario_list(composed.data.build) == text

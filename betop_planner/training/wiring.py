@@ -77,17 +77,21 @@ def sample_builder(spec: FeatureSpec):
 
 
 def scenario_list(build: Mapping[str, Any]) -> List[Tuple[str, int]]:
-    """Scenarios of a cache build: an explicit list, a ``type:seeds`` string, or a named suite.
+    """Scenarios of a cache build: (type, seed) pairs, a ``type:seeds,...`` string (or a list of its
+    entries), or a named suite.
 
     :param build: the ``data.build`` node (``scenarios`` or ``suite``).
     :return: [(scenario type, seed)].
     """
     explicit = build.get("scenarios")
     if explicit:
-        if isinstance(explicit, str):
+        # Hydra reads an unquoted `a,b` as a sweep, so a list of entries ([train,train_large]) is
+        # accepted as well as the quoted string 'train,train_large'.
+        if isinstance(explicit, str) or all(isinstance(e, str) for e in explicit):
             from betop_planner.scenarios.suites import parse_scenarios
 
-            return [(str(t), int(s)) for t, s in parse_scenarios(explicit)]
+            text = explicit if isinstance(explicit, str) else ",".join(explicit)
+            return [(str(t), int(s)) for t, s in parse_scenarios(text)]
         return [(str(t), int(s)) for t, s in explicit]
     if build.get("suite"):
         from betop_planner.scenarios import suites

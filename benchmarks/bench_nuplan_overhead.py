@@ -3,7 +3,7 @@
 Both sides run the same synthetic scenario closed loop with non-reactive agents (CLS-NR, every
 step) and the shipped BeTopNet checkpoint:
 
-- nuPlan: ``betop_planner.nuplan.betop_planners.BeTopPlanner`` in the devkit's ``Simulation``
+- nuPlan: ``betop_planner.nuplan.betop_planners.NuPlanBeTopPlanner`` in the devkit's ``Simulation``
   (configs composed from the devkit's ``+simulation=closed_loop_nonreactive_agents``); the step time
   is nuPlan's ``compute_trajectory`` runtime from the planner report, which contains the
   nuPlan -> core scene and core -> nuPlan trajectory conversions (``conversion_runtimes``).
@@ -102,7 +102,7 @@ def _compose_nuplan_config(threads: int, output_dir: Path):  # type: ignore[no-u
 
 
 def run_nuplan(scenario_type: str, seed: int, threads: int, output_dir: Path) -> RunTimes:
-    """One CLS-NR run of the nuPlan BeTopPlanner in the devkit's Simulation.
+    """One CLS-NR run of NuPlanBeTopPlanner in the devkit's Simulation.
 
     :param scenario_type: synthetic scenario type.
     :param seed: its seed.

@@ -17,25 +17,22 @@ pytest.importorskip("nuplan", reason="nuPlan devkit not installed (see docs/nupl
 pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies missing (see docs/nuplan.md)")
 torch = pytest.importorskip("torch")
 
-import yaml  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
 
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.nuplan.betop_planners import (  # noqa: E402
-    BeTopPDMPlanner,
-    BeTopPlanner,
+    NuPlanBeTopPDMPlanner,
+    NuPlanBeTopPlanner,
     CheckpointPathError,
     CoreStageReport,
-    PDMClosedPlanner,
-    resolve_checkpoint,
+    NuPlanPDMClosedPlanner,
+    resolve_nuplan_checkpoint,
     summarize_stage_segments,
 )
 from betop_planner.nuplan.planners import CorePlannerAdapter  # noqa: E402
 from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
 from betop_planner.planners.betop import BeTopPlannerConfig  # noqa: E402
-from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModelConfig  # noqa: E402
-from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig  # noqa: E402
 from betop_planner.planners.shipped import SHIPPED, SHIPPED_CHECKPOINT  # noqa: E402
 from betop_planner.model.checkpoint import save_checkpoint  # noqa: E402
 from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization  # noqa: E402
@@ -51,7 +48,6 @@ TINY = ModelConfig(
     d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1,
     map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, pos_frequencies=4, dropout=0.0,
 )
-CLASS_NAMES = {"betop": "BeTopPlanner", "betop_pdm": "BeTopPDMPlanner", "pdm_closed": "PDMClosedPlanner"}
 STAGE_KEYS = ("core_features_mean_ms", "core_inference_mean_ms", "core_scoring_mean_ms")
 
 
@@ -85,7 +81,7 @@ def test_betop_planner_runs_all_steps_in_nuplan_simulation(checkpoint, cut_in, e
                     "planner.betop.imminent_distance=0.0", "planner.betop.num_threads=1", "worker=sequential",
                     f"output_dir={tmp_path}"])
     planner = instantiate(cfg.planner.betop)
-    assert isinstance(planner, BeTopPlanner) and planner.name() == "betop" and planner.checkpoint == checkpoint
+    assert isinstance(planner, NuPlanBeTopPlanner) and planner.name() == "betop" and planner.checkpoint == checkpoint
     simulation = simulation_from_config(cfg, cut_in)
     report = SimulationRunner(simulation, planner).run()
     assert report.succeeded, report.error_message
@@ -114,14 +110,14 @@ def test_hydra_composes_and_instantiates_betop_pdm_and_pdm_closed(checkpoint, cu
     cfg = _compose(["planner=betop_pdm", f"planner.betop_pdm.checkpoint={checkpoint}", "planner.betop_pdm.mode=joint",
                     "+planner.betop_pdm.proposal.lateral_offsets=[-0.5,0.0,0.5]"])
     betop_pdm = instantiate(cfg.planner.betop_pdm)
-    assert isinstance(betop_pdm, BeTopPDMPlanner) and betop_pdm.name() == "betop_pdm"
+    assert isinstance(betop_pdm, NuPlanBeTopPDMPlanner) and betop_pdm.name() == "betop_pdm"
     assert betop_pdm.core_planner.name() == "betop_pdm"
     assert betop_pdm.core_planner.motion_model.config.mode == "joint"
     assert betop_pdm.core_planner.config.proposal.lateral_offsets == (-0.5, 0.0, 0.5)
     cfg = _compose(["planner=pdm_closed", "+planner.pdm_closed.proposal.headway_time=1.0",
                     "+planner.pdm_closed.scorer.progress_weight=3.0"])
     pdm = instantiate(cfg.planner.pdm_closed)
-    assert isinstance(pdm, PDMClosedPlanner) and isinstance(pdm, CorePlannerAdapter)
+    assert isinstance(pdm, NuPlanPDMClosedPlanner) and isinstance(pdm, CorePlannerAdapter)
     assert pdm.core_planner.config.proposal.headway_time == 1.0
     assert pdm.core_planner.config.scorer.progress_weight == 3.0
     stats = {}
@@ -136,24 +132,6 @@ def test_hydra_composes_and_instantiates_betop_pdm_and_pdm_closed(checkpoint, cu
         assert math.isfinite(values["core_scoring_mean_ms"]) and values["core_scoring_mean_ms"] > 0, name
     # BeTop-PDM reports BeTopNet's stages next to PDM-Closed's; PDM-Closed has no network
     assert stats["betop_pdm"]["core_inference_mean_ms"] > 0 and "core_inference_mean_ms" not in stats["pdm_closed"]
-
-
-def test_planner_yaml_defaults_match_core_configs() -> None:
-    """The values written in the planner YAMLs are the core config dataclasses' defaults."""
-    cases = {"betop": [BeTopPlannerConfig], "betop_pdm": [BeTopMotionModelConfig, PDMClosedConfig], "pdm_closed": [PDMClosedConfig]}
-    for name, classes in cases.items():
-        node = yaml.safe_load((PLANNER_CONFIGS / f"{name}.yaml").read_text())[name]
-        assert node["_target_"] == f"betop_planner.nuplan.betop_planners.{CLASS_NAMES[name]}"
-        defaults = {}
-        for cls in classes:
-            defaults.update({f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING})
-        fields = {k: v for k, v in node.items() if k not in ("_target_", "_convert_", "checkpoint", "map_radius")}
-        assert fields, name
-        for key, value in fields.items():
-            assert key in defaults, f"{name}.yaml: '{key}' is no core config field"
-            assert value == defaults[key], f"{name}.yaml: {key}={value!r}, core default {defaults[key]!r}"
-        if "checkpoint" in node:
-            assert node["checkpoint"] is None  # the core default decides
 
 
 @pytest.mark.slow
@@ -192,23 +170,23 @@ def test_sim_configs_readme_lists_a_command_per_benchmark() -> None:
 def test_checkpoint_errors_name_the_path(checkpoint, tmp_path, monkeypatch) -> None:
     """Missing / nonexistent checkpoints and unknown options fail at construction, naming the culprit."""
     missing = tmp_path / "nowhere" / "model.pt"
-    for cls in (BeTopPlanner, BeTopPDMPlanner):
+    for cls in (NuPlanBeTopPlanner, NuPlanBeTopPDMPlanner):
         with pytest.raises(CheckpointPathError, match=str(missing)):
             cls(checkpoint=str(missing))
     with pytest.raises(CheckpointPathError, match="none was given"):
-        resolve_checkpoint(None, None, "betop")
+        resolve_nuplan_checkpoint(None, None, "betop")
     # the default is the core config's ("shipped": the package's model, which may not be built yet)
     if BeTopPlannerConfig().checkpoint == SHIPPED and not SHIPPED_CHECKPOINT.is_file():
         with pytest.raises(CheckpointPathError, match=str(SHIPPED_CHECKPOINT)):
-            BeTopPlanner()
-    assert resolve_checkpoint(None, str(checkpoint), "betop") == checkpoint.resolve()
+            NuPlanBeTopPlanner()
+    assert resolve_nuplan_checkpoint(None, str(checkpoint), "betop") == checkpoint.resolve()
     with pytest.raises(PlannerConfigError, match="lamda_m"):
-        BeTopPlanner(checkpoint=str(checkpoint), lamda_m=0.5)
+        NuPlanBeTopPlanner(checkpoint=str(checkpoint), lamda_m=0.5)
     with pytest.raises(PlannerConfigError, match="headway"):
-        PDMClosedPlanner(proposal={"headway": 1.0})
+        NuPlanPDMClosedPlanner(proposal={"headway": 1.0})
     # a relative path resolves against the working directory
     monkeypatch.chdir(checkpoint.parent)
-    assert BeTopPlanner(checkpoint=checkpoint.name).checkpoint == checkpoint.resolve()
+    assert NuPlanBeTopPlanner(checkpoint=checkpoint.name).checkpoint == checkpoint.resolve()
 
 
 # ---------------------------------------------------------------------------------- stage times
@@ -229,7 +207,7 @@ def test_stage_segments_merge_by_step_weight() -> None:
 
 def test_stage_times_survive_core_reinitialisation(cut_in) -> None:
     """A small map region makes the adapter re-initialise the core as ego drives; no step is lost."""
-    planner = PDMClosedPlanner(map_radius=90.0)  # covers only 10 m around its centre (80 m margin)
+    planner = NuPlanPDMClosedPlanner(map_radius=90.0)  # covers only 10 m around its centre (80 m margin)
     _initialize(planner, cut_in)
     iterations = (0, 40, 80, 120, 121)
     for iteration in iterations:
@@ -264,8 +242,8 @@ def test_model_loads_once_per_process_and_stays_out_of_pickles(checkpoint, cut_i
 
     monkeypatch.setattr(betop_planners, "_MODELS", {})
     monkeypatch.setattr(betop_planners, "MODEL_LOADS", [])
-    planners = [BeTopPlanner(checkpoint=str(checkpoint)), BeTopPDMPlanner(checkpoint=str(checkpoint)),
-                BeTopPlanner(checkpoint=str(checkpoint))]
+    planners = [NuPlanBeTopPlanner(checkpoint=str(checkpoint)), NuPlanBeTopPDMPlanner(checkpoint=str(checkpoint)),
+                NuPlanBeTopPlanner(checkpoint=str(checkpoint))]
     assert betop_planners.MODEL_LOADS == []
     shipped = [pickle.loads(pickle.dumps(p)) for p in planners]  # what a worker receives
     assert all(len(pickle.dumps(p)) < checkpoint.stat().st_size for p in planners)
@@ -281,8 +259,8 @@ def test_model_loads_once_per_process_and_stays_out_of_pickles(checkpoint, cut_i
     other = tmp_path / "retrained.pt"
     torch.manual_seed(1)
     save_checkpoint(other, BeTopNet(TINY).eval(), dataclasses.asdict(TINY), {"note": "other weights"})
-    _initialize(BeTopPlanner(checkpoint=str(other)), cut_in)
+    _initialize(NuPlanBeTopPlanner(checkpoint=str(other)), cut_in)
     copy = tmp_path / "copy.pt"
     shutil.copy(checkpoint, copy)
-    _initialize(BeTopPlanner(checkpoint=str(copy)), cut_in)  # same bytes, same key
+    _initialize(NuPlanBeTopPlanner(checkpoint=str(copy)), cut_in)  # same bytes, same key
     assert len(betop_planners.MODEL_LOADS) == 2

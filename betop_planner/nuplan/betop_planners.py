@@ -97,7 +97,7 @@ def _original_cwd() -> Optional[Path]:
         return None
 
 
-def resolve_checkpoint(checkpoint: Optional[str], default: Optional[str], planner: str) -> Path:
+def resolve_nuplan_checkpoint(checkpoint: Optional[str], default: Optional[str], planner: str) -> Path:
     """The checkpoint file a learned planner loads.
 
     :param checkpoint: path given to the nuPlan planner, or ``"shipped"`` (None: use ``default``).
@@ -293,7 +293,7 @@ class _StageReportingAdapter(CorePlannerAdapter):
         return report
 
 
-class BeTopPlanner(_StageReportingAdapter):
+class NuPlanBeTopPlanner(_StageReportingAdapter):
     """The core BeTop planner (BeTopNet + contingency-branch scorer) inside nuPlan (``planner=betop``).
 
     :param checkpoint: BeTopNet checkpoint (None: ``BeTopPlannerConfig().checkpoint``).
@@ -308,22 +308,21 @@ class BeTopPlanner(_StageReportingAdapter):
         from betop_planner.planners.betop import BeTopPlannerConfig
 
         _check_fields("betop", config_fields, [BeTopPlannerConfig])
-        path = resolve_checkpoint(checkpoint, BeTopPlannerConfig().checkpoint, "betop")
+        path = resolve_nuplan_checkpoint(checkpoint, BeTopPlannerConfig().checkpoint, "betop")
         super().__init__("betop", {**config_fields, "checkpoint": str(path)}, map_radius, "betop")
         self.checkpoint = path
 
     def _build_core(self):  # type: ignore[no-untyped-def]
         """:return: the core BeTop planner around this process's cached model."""
-        from betop_planner.planners.betop import BeTopInference, BeTopPlannerConfig
-        from betop_planner.planners.betop import BeTopPlanner as CoreBeTopPlanner
+        from betop_planner.planners.betop import BeTopInference, BeTopPlanner, BeTopPlannerConfig
 
         cfg = BeTopPlannerConfig(**self._params)
         model = cached_model(self.checkpoint, cfg.device, cfg.num_threads)
         inference = BeTopInference(model, device=cfg.device, num_threads=cfg.num_threads, num_decoded_agents=cfg.num_decoded_agents)
-        return CoreBeTopPlanner(cfg, inference=inference)
+        return BeTopPlanner(cfg, inference=inference)
 
 
-class BeTopPDMPlanner(_StageReportingAdapter):
+class NuPlanBeTopPDMPlanner(_StageReportingAdapter):
     """PDM-Closed with BeTopNet as motion model inside nuPlan (``planner=betop_pdm``).
 
     :param checkpoint: BeTopNet checkpoint (None: ``BeTopMotionModelConfig().checkpoint``).
@@ -340,7 +339,7 @@ class BeTopPDMPlanner(_StageReportingAdapter):
         from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig
 
         _check_fields("betop_pdm", config_fields, [BeTopMotionModelConfig, PDMClosedConfig])
-        path = resolve_checkpoint(checkpoint, BeTopMotionModelConfig().checkpoint, "betop_pdm")
+        path = resolve_nuplan_checkpoint(checkpoint, BeTopMotionModelConfig().checkpoint, "betop_pdm")
         options = coerce_nested_configs(PDMClosedConfig, config_fields)
         super().__init__("betop_pdm", {**options, "checkpoint": str(path)}, map_radius, "betop_pdm")
         self.checkpoint = path
@@ -349,7 +348,7 @@ class BeTopPDMPlanner(_StageReportingAdapter):
         """:return: the core BeTop-PDM planner around this process's cached model."""
         from betop_planner.planners.betop import BeTopInference
         from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig
-        from betop_planner.planners.pdm.betop_motion_model import BeTopPDMPlanner as CoreBeTopPDMPlanner
+        from betop_planner.planners.pdm.betop_motion_model import BeTopPDMPlanner
         from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig
 
         mm_names = {f.name for f in dataclasses.fields(BeTopMotionModelConfig)}
@@ -358,10 +357,10 @@ class BeTopPDMPlanner(_StageReportingAdapter):
         model = cached_model(self.checkpoint, mm_cfg.device, mm_cfg.num_threads)
         inference = BeTopInference(model, device=mm_cfg.device, num_threads=mm_cfg.num_threads,
                                    num_decoded_agents=mm_cfg.num_decoded_agents)
-        return CoreBeTopPDMPlanner(pdm_cfg, BeTopMotionModel(inference, mm_cfg))
+        return BeTopPDMPlanner(pdm_cfg, BeTopMotionModel(inference, mm_cfg))
 
 
-class PDMClosedPlanner(_StageReportingAdapter):
+class NuPlanPDMClosedPlanner(_StageReportingAdapter):
     """The core PDM-Closed (constant-velocity forecasts) inside nuPlan (``planner=pdm_closed``).
 
     :param map_radius: [m] map region converted for the core planner.
@@ -377,12 +376,13 @@ class PDMClosedPlanner(_StageReportingAdapter):
 
 
 NUPLAN_PLANNERS: Dict[str, Type[_StageReportingAdapter]] = {
-    "betop": BeTopPlanner,
-    "betop_pdm": BeTopPDMPlanner,
-    "pdm_closed": PDMClosedPlanner,
+    "betop": NuPlanBeTopPlanner,
+    "betop_pdm": NuPlanBeTopPDMPlanner,
+    "pdm_closed": NuPlanPDMClosedPlanner,
 }
 
 __all__ = [
-    "BeTopPDMPlanner", "BeTopPlanner", "CheckpointPathError", "CoreStageReport", "MODEL_LOADS", "NUPLAN_PLANNERS",
-    "PDMClosedPlanner", "cached_model", "checkpoint_digest", "coerce_nested_configs", "resolve_checkpoint", "summarize_stage_segments",
+    "CheckpointPathError", "CoreStageReport", "MODEL_LOADS", "NUPLAN_PLANNERS", "NuPlanBeTopPDMPlanner", "NuPlanBeTopPlanner",
+    "NuPlanPDMClosedPlanner", "cached_model", "checkpoint_digest", "coerce_nested_configs", "resolve_nuplan_checkpoint",
+    "summarize_stage_segments",
 ]

@@ -1,9 +1,9 @@
 # BeTop planner (BeTopNet + contingency-branch scorer) behind nuPlan's planner API.
 # Fields are those of betop_planner.planners.betop.BeTopPlannerConfig; the values below are its
-# defaults (tests/test_nuplan_planners.py checks they agree). checkpoint: null -> the core
+# defaults (tests/test_planner_yaml_defaults.py checks they agree, without the devkit). checkpoint: null -> the core
 # config's default checkpoint; override with planner.betop.checkpoint=/path/to/model.pt
 betop:
-  _target_: betop_planner.nuplan.betop_planners.BeTopPlanner
+  _target_: betop_planner.nuplan.betop_planners.NuPlanBeTopPlanner
   _convert_: 'all'
   checkpoint: null
   map_radius: 200.0           # [m] map region converted for the core planner

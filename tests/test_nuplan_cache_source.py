@@ -135,9 +135,9 @@ def test_command_line_parsing_and_usage_errors(tmp_path, capsys) -> None:
 
 def test_cache_refuses_refs_that_are_neither_seeds_nor_tokens(tmp_path) -> None:
     """The widened cache key: ints and strs are kept apart in the hash, anything else is refused by name."""
-    from betop_planner.training.cache import config_hash
+    from betop_planner.training.cache import cache_config_hash
 
     spec = FeatureSpec()
-    assert config_hash(CacheConfig(), spec, [("a", 1)]) != config_hash(CacheConfig(), spec, [("a", "1")])
+    assert cache_config_hash(CacheConfig(), spec, [("a", 1)]) != cache_config_hash(CacheConfig(), spec, [("a", "1")])
     with pytest.raises(CacheError, match="float 1.5"):
         build_cache(tmp_path, [("cut_in", 1.5)], core_log_factory, sample_builder(spec))

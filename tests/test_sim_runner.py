@@ -8,7 +8,7 @@ import pytest
 
 import sim_fixtures as sf
 from betop_planner.history import Challenge
-from betop_planner.sim.results_store import ResultsStore, ResultsStoreWarning, config_hash, json_safe, row_filename
+from betop_planner.sim.results_store import ResultsStore, ResultsStoreWarning, json_safe, run_config_hash, row_filename
 from betop_planner.sim.runner import RunnerError, ScenarioSpec, run_scenarios, strip_timings
 
 SPECS = [("cruise", 0), ("cruise", 1), ("stopper", 2), ("crasher", 3), ("broken", 4)]
@@ -120,8 +120,8 @@ def test_bad_arguments_raise(tmp_path):
 
 def test_results_store_round_trip_and_hash():
     assert row_filename("cut in/0003") == "cut_in__0003.json"
-    assert config_hash({"a": 1, "b": [1, 2]}) == config_hash({"b": [1, 2], "a": 1})
-    assert config_hash({"a": 1}) != config_hash({"a": 2})
+    assert run_config_hash({"a": 1, "b": [1, 2]}) == run_config_hash({"b": [1, 2], "a": 1})
+    assert run_config_hash({"a": 1}) != run_config_hash({"a": 2})
     cleaned = json_safe({"x": float("nan"), "y": [float("inf"), 1.5]})
     assert cleaned == {"x": None, "y": [None, 1.5]}
     json.dumps(cleaned, allow_nan=False)

@@ -84,7 +84,7 @@ def row_problem(row: object, scenario_id: Optional[str] = None) -> Optional[str]
     return None
 
 
-def config_hash(config: Mapping[str, object]) -> str:
+def run_config_hash(config: Mapping[str, object]) -> str:
     """Stable hash of a configuration (JSON with sorted keys; non-JSON values by their ``str``).
 
     :param config: what determines a scenario's result (challenge, planner, spec, versions).

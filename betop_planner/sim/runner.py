@@ -44,7 +44,7 @@ from betop_planner.planners.interface import AbstractPlanner
 from betop_planner.scene import ScenarioLog
 from betop_planner.sim.engine import EgoController, Simulator, SimulatorConfig, planner_display_name
 from betop_planner.history import Challenge, SimulationHistory
-from betop_planner.sim.results_store import ROW_DIGEST_KEY, ResultsStore, config_hash
+from betop_planner.sim.results_store import ROW_DIGEST_KEY, ResultsStore, run_config_hash
 
 #: bump when a change to the simulator changes results, so stored rows are recomputed
 SIM_VERSION = "1"
@@ -320,7 +320,7 @@ def run_scenarios(
     }
     if evaluate_fn is not None:  # only then, so closed-loop rows keep their hashes
         shared["evaluate_fn"] = _describe(evaluate_fn)
-    hashes = {s.scenario_id: config_hash({**shared, "scenario_id": s.scenario_id}) for s in specs}
+    hashes = {s.scenario_id: run_config_hash({**shared, "scenario_id": s.scenario_id}) for s in specs}
 
     rows: Dict[str, Dict[str, object]] = {}
     todo: List[ScenarioSpec] = []

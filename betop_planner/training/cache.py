@@ -154,7 +154,7 @@ def scenario_key(value: object) -> ScenarioKey:
     raise CacheError(f"a scenario ref's seed / token must be an int or a str, got {type(value).__name__} {value!r}")
 
 
-def config_hash(config: CacheConfig, spec: FeatureSpec, scenarios: Sequence[ScenarioRef]) -> str:
+def cache_config_hash(config: CacheConfig, spec: FeatureSpec, scenarios: Sequence[ScenarioRef]) -> str:
     """Hash of everything that determines a cache's contents (not the worker count, not the level).
 
     :param config: cache settings.
@@ -447,7 +447,7 @@ def build_cache(
         raise CacheEmptyError(f"build_cache({root}): the scenario list is empty")
     if workers < 1:
         raise CacheError(f"build_cache: workers must be >= 1, got {workers}")
-    digest = config_hash(config, spec, scenarios)
+    digest = cache_config_hash(config, spec, scenarios)
     for stale in root.glob(f"*{TMP_SUFFIX}"):  # leftovers of an interrupted write, never listed
         stale.unlink()
     groups = [

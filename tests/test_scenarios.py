@@ -16,7 +16,9 @@ from betop_planner.common.vehicle import PACIFICA, rear_axle_to_center
 from betop_planner.scene import ScenarioLog
 from betop_planner.scenarios import maps as M
 from betop_planner.scenarios.catalog import EGO_ID, SCENARIO_TYPES
-from betop_planner.scenarios.driver import IMPATIENCE_FLOOR, ActorSpec, Maneuver, Personality, SimulationResult, simulate
+from betop_planner.scenarios.actors import ActorSpec, Maneuver, Personality, SimulationResult
+from betop_planner.scenarios.driver import simulate_actors
+from betop_planner.scenarios.driver_params import IMPATIENCE_FLOOR
 from betop_planner.scenarios.generator import ScenarioGenerationError, generate, generate_with_result
 from betop_planner.scenarios.paths import build_path
 from betop_planner.scenarios.suites import SUITES, SuiteError, parse_scenarios, suite
@@ -69,7 +71,7 @@ def test_car_following_keeps_a_gap_and_matches_the_leader() -> None:
     road = M.straight_road(M.StraightRoadConfig(num_backward=0))
     path = build_path(road, tuple(M.road_lane_id("fwd", k, 0) for k in range(4)))
     slow = _car("lead", path, 60.0, 5.0, speed_schedule=((0, 5.0 / M.URBAN_SPEED_LIMIT),))
-    res = simulate([_car("follower", path, 10.0, 12.0), slow], 200)
+    res = simulate_actors([_car("follower", path, 10.0, 12.0), slow], 200)
     gap = res.stations[1] - res.stations[0] - 4.8
     assert gap.min() > 1.0
     assert abs(res.speeds[0, -1] - res.speeds[1, -1]) < 0.3
@@ -82,7 +84,7 @@ def test_red_light_stops_before_the_stop_line_and_green_releases() -> None:
     path = build_path(road, lanes)
     status = np.full(200, int(TrafficLightStatus.RED))
     status[120:] = int(TrafficLightStatus.GREEN)
-    res = simulate([_car("car", path, path.lane_starts[1] - 50.0, 10.0)], 200, {lanes[1]: status})
+    res = simulate_actors([_car("car", path, path.lane_starts[1] - 50.0, 10.0)], 200, {lanes[1]: status})
     front = res.stations[0] + 2.4
     stop = path.lane_starts[1]
     assert front[:120].max() <= stop + 1e-6
@@ -97,11 +99,11 @@ def test_left_turn_yields_to_oncoming_straight_and_goes_without_it() -> None:
     d = left.lane_starts[1]
     turner = _car("turner", left, d - 30.0, 9.0, u=0.2)
     oncoming = _car("oncoming", straight, d - 32.0, 9.0)
-    res = simulate([turner, oncoming], 150)
+    res = simulate_actors([turner, oncoming], 150)
     entry = res.zone_entry_steps(0, 1, [4.8, 4.8])
     assert entry is not None and entry[1] < entry[0], "the oncoming car has priority and goes first"
     assert res.yielded[0, 1] > 0 and res.yielded[1, 0] == 0
-    alone = simulate([turner], 150)
+    alone = simulate_actors([turner], 150)
     assert alone.speeds[0].min() > res.speeds[0].min() + 2.0
 
 
@@ -111,23 +113,23 @@ def test_vehicle_yields_to_pedestrian_on_crosswalk() -> None:
     walk = build_path(None, polyline=np.array([[120.0, -6.0], [120.0, 6.0]]), speed_limit=1.4, key="walk", extension=2.0)
     ped = ActorSpec("ped", AgentType.PEDESTRIAN, 0.6, 0.6, walk, 0.0, 0.0, Personality.from_assertiveness(0.8))
     car = _car("car", path, 60.0, 10.0)
-    res = simulate([car, ped], 200)
+    res = simulate_actors([car, ped], 200)
     entry = res.zone_entry_steps(0, 1, [4.8, 0.6])
     assert entry[1] < entry[0], "the pedestrian reaches the car's lane first"
     assert res.yielded[0, 1] > 0
-    assert res.speeds[0].min() < simulate([car], 200).speeds[0].min() - 2.0
+    assert res.speeds[0].min() < simulate_actors([car], 200).speeds[0].min() - 2.0
 
 
 def test_lane_change_completes_in_free_traffic_and_waits_for_a_gap() -> None:
     road = M.straight_road(M.StraightRoadConfig(num_forward=2, num_backward=0))
     path = build_path(road, tuple(M.road_lane_id("fwd", k, 0) for k in range(4)))
     changer = _car("changer", path, 50.0, 10.0, start_offset=-3.5, maneuver=Maneuver("lane_change", 0.0, earliest_step=10))
-    res = simulate([changer], 150)
+    res = simulate_actors([changer], 150)
     assert res.maneuver_step[0] == 10
     assert abs(res.offsets[0, -1]) < 1e-9 and res.offsets[0, 0] == -3.5
     # a faster, impolite car right beside it: the change waits until that car has pulled ahead
     blocker = _car("blocker", path, 52.0, 12.0, u=1.0)
-    res = simulate([changer, blocker], 250)
+    res = simulate_actors([changer, blocker], 250)
     t0 = res.maneuver_step[0]
     assert t0 > 10
     # it accepted a gap no shorter than its (impatience-shrunk) time gap at its speed
@@ -145,7 +147,7 @@ def test_driver_bad_inputs() -> None:
     with pytest.raises(ValueError, match="obstacle_id"):
         Maneuver("pass", 3.5)
     with pytest.raises(ValueError, match="at least one actor"):
-        simulate([], 10)
+        simulate_actors([], 10)
 
 
 # ------------------------------------------------------------------------------------- generated logs

@@ -17,7 +17,7 @@ from betop_planner.common.state import NUM_FUTURE_STEPS, NUM_HISTORY_STEPS, NUM_
 from betop_planner.common.vehicle import PACIFICA
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.scenarios import maps as M
-from betop_planner.scenarios.driver import ActorSpec, Maneuver, Personality, SimulationResult
+from betop_planner.scenarios.actors import ActorSpec, Maneuver, Personality, SimulationResult
 from betop_planner.scenarios.paths import ActorPath, build_path
 
 NUM_STEPS = NUM_HISTORY_STEPS + NUM_ITERATIONS + NUM_FUTURE_STEPS  # 250 steps of 0.1 s

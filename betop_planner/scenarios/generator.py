@@ -15,7 +15,8 @@ from betop_planner.common.state import AgentIndex, AgentType
 from betop_planner.common.vehicle import center_to_rear_axle
 from betop_planner.scene import AgentTracks, ScenarioLog, TrafficLights
 from betop_planner.scenarios.catalog import EGO_ID, NUM_STEPS, SCENARIO_BUILDERS, SCENARIO_TYPES, ScenarioSetup
-from betop_planner.scenarios.driver import SimulationResult, simulate
+from betop_planner.scenarios.actors import SimulationResult
+from betop_planner.scenarios.driver import simulate_actors
 
 
 class ScenarioGenerationError(ValueError):
@@ -121,7 +122,7 @@ def generate_with_result(scenario_type: str, seed: int, remove_key_agents: bool 
     :return: (log, simulation result).
     """
     setup = build_setup(scenario_type, seed, remove_key_agents)
-    result = simulate(setup.actors, NUM_STEPS, setup.light_status)
+    result = simulate_actors(setup.actors, NUM_STEPS, setup.light_status)
     return _to_log(scenario_type, seed, setup, result, remove_key_agents), result
 
 

@@ -564,7 +564,7 @@ def test_reactive_agent_parameters_match_nuplan_except_bicycles() -> None:
     """The core IDM agents use nuPlan's IDM-agent parameters; the one documented difference in what
     they keep is BICYCLE (nuPlan's CLS-R drops bicycles, ours replay them: docs/crosscheck.md)."""
     from betop_planner.common.state import AgentType
-    from betop_planner.sim.agents import IDMAgentsConfig
+    from betop_planner.sim.idm_agents import IDMAgentsConfig
 
     theirs = _compose(["+simulation=closed_loop_reactive_agents"]).observation
     ours = IDMAgentsConfig()

@@ -10,12 +10,9 @@ from betop_planner.common.geometry import arc_length, interpolate_polyline
 from betop_planner.common.state import AgentIndex, AgentType, EgoIndex, TrafficLightStatus
 from betop_planner.common.vehicle import PACIFICA
 from betop_planner.trajectory import Trajectory
-from betop_planner.sim.agents import (
-    AgentPolicyError,
-    IDMAgents,
-    IDMAgentsConfig,
-    interpolate_padded_polylines,
-)
+from betop_planner.sim.agents import AgentPolicyError
+from betop_planner.sim.idm_agents import IDMAgents, IDMAgentsConfig
+from betop_planner.sim.lane_rails import interpolate_padded_polylines
 from betop_planner.sim.engine import (
     EMERGENCY_DECELERATION,
     SimulationError,

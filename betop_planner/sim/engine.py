@@ -15,7 +15,7 @@ Challenges (nuPlan's ``open_loop_boxes`` / ``closed_loop_nonreactive_agents`` /
   still called every step and its trajectories are recorded for the open-loop metrics.
 - CLOSED_LOOP_NONREACTIVE: the controller (nuPlan's two-stage LQR + kinematic bicycle by default)
   tracks the planner's trajectory; agents replay the log.
-- CLOSED_LOOP_REACTIVE: as above, with vehicles as IDM agents (:class:`~betop_planner.sim.agents.IDMAgents`).
+- CLOSED_LOOP_REACTIVE: as above, with vehicles as IDM agents (:class:`~betop_planner.sim.idm_agents.IDMAgents`).
 
 Oracle planners (``requires_scenario = True``, e.g. log replay) receive the log through
 ``planner.initialize_with_log(log)``, called right before ``planner.initialize``; any other planner
@@ -47,7 +47,8 @@ from betop_planner.planners.baselines import braking_speeds, straight_line_traje
 from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
 from betop_planner.trajectory import MIN_PLAN_HORIZON_S, Trajectory
 from betop_planner.scene import AgentTracks, ScenarioLog, Scene
-from betop_planner.sim.agents import AgentPolicy, IDMAgents, IDMAgentsConfig, LogReplayAgents
+from betop_planner.sim.agents import AgentPolicy, LogReplayAgents
+from betop_planner.sim.idm_agents import IDMAgents, IDMAgentsConfig
 from betop_planner.history import Challenge, SimulationHistory
 
 #: [m/s^2] deceleration of the emergency brake after a planner failure; just inside nuPlan's

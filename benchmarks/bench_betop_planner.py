@@ -23,7 +23,7 @@ from betop_planner.model import BeTopNet, ModelConfig
 from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig
 from betop_planner.planners.pdm import PDMClosedPlanner
 from betop_planner.scenarios.generator import generate
-from planner_timing import planner_step_times_ms
+from timing import planner_step_times_ms
 
 
 def main() -> None:

@@ -12,8 +12,7 @@ Usage: ``python benchmarks/bench_features_labels.py [--runs 20] [--seed 0]``
 from __future__ import annotations
 
 import argparse
-import time
-from typing import Callable, List, Tuple
+from typing import List, Tuple
 
 import numpy as np
 import torch
@@ -22,24 +21,10 @@ from betop_planner.features.builder import build_features, build_targets
 from betop_planner.features.spec import FeatureSpec
 from betop_planner.scene import ScenarioLog
 from betop_planner.topology import agent_map_labels, braid_labels, braid_labels_torch, recombine_joint
+from timing import median_ms
 
 BATCH, AGENTS, STEPS = 32, 33, 80
 POLYLINES, POINTS = 256, 20
-
-
-def median_ms(fn: Callable[[], object], runs: int) -> Tuple[float, float]:
-    """:param fn: work to time. :param runs: repetitions after one warm-up.
-    :return: median wall time and median CPU time of this process [ms] (CPU time is the steadier
-        number on a shared machine)."""
-    fn()
-    wall: List[float] = []
-    cpu: List[float] = []
-    for _ in range(runs):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    return float(np.median(wall) * 1e3), float(np.median(cpu) * 1e3)
 
 
 def fmt(t: Tuple[float, float]) -> str:

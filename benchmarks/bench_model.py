@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT / "tests"))  # the spec-following random batches liv
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.training.losses import betop_loss  # noqa: E402
 from model_fixtures import random_batch  # noqa: E402
+from timing import interleaved_median_ms, median_ms  # noqa: E402
 
 
 def parameter_counts(model: BeTopNet) -> Dict[str, int]:
@@ -59,50 +60,6 @@ def parameter_counts(model: BeTopNet) -> Dict[str, int]:
         "heads.prediction": count([h.prediction for h in model.heads]),
         "heads.branched_planning": count([h.planning for h in model.heads]),
         "total": count([model]),
-    }
-
-
-def median_ms(fn: Callable[[], object], runs: int, warmup: int = 3) -> float:
-    """:param fn: the call to time.
-    :param runs: timed repetitions.
-    :param warmup: untimed repetitions first.
-    :return: median wall time [ms]."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
-
-
-def interleaved_median_ms(
-    fns: Dict[str, Callable[[], object]], runs: int, warmup: int = 3
-) -> Dict[str, Dict[str, float]]:
-    """Time several calls in turn, run by run, so that a changing machine load hits each alike.
-
-    :param fns: name -> call.
-    :param runs: timed rounds (each call once per round).
-    :param warmup: untimed rounds first.
-    :return: "wall" / "main_thread_cpu" -> name -> median time [ms]. The main thread's CPU time
-        leaves out the time other processes held the core (the whole cost with one thread; with
-        more, the other threads' work is not in it).
-    """
-    for _ in range(warmup):
-        for fn in fns.values():
-            fn()
-    wall: Dict[str, List[float]] = {name: [] for name in fns}
-    cpu: Dict[str, List[float]] = {name: [] for name in fns}
-    for _ in range(runs):
-        for name, fn in fns.items():
-            start, start_cpu = time.perf_counter(), time.thread_time()
-            fn()
-            wall[name].append(time.perf_counter() - start)
-            cpu[name].append(time.thread_time() - start_cpu)
-    return {
-        kind: {name: round(1e3 * statistics.median(v), 2) for name, v in times.items()}
-        for kind, times in (("wall", wall), ("main_thread_cpu", cpu))
     }
 
 
@@ -226,7 +183,7 @@ def matmul_gflops(rows: int, d_model: int, ffn_dim: int, runs: int) -> float:
     :return: GFLOP/s."""
     x, w, bias = torch.randn(rows, d_model), torch.randn(ffn_dim, d_model), torch.randn(ffn_dim)
     with torch.inference_mode():
-        ms = median_ms(lambda: torch.nn.functional.linear(x, w, bias), max(runs, 50), warmup=10)
+        ms = median_ms(lambda: torch.nn.functional.linear(x, w, bias), max(runs, 50), warmup=10)[0]
     return 2.0 * rows * d_model * ffn_dim / (ms * 1e6)
 
 
@@ -273,7 +230,7 @@ def main() -> None:
             batch = random_batch(b, args.agents, p, seed=1, valid_agents=args.agents,
                                  valid_polylines=p if args.valid_polylines is None else min(args.valid_polylines, p))
             with torch.inference_mode():
-                ms = median_ms(lambda: model(batch), args.runs)
+                ms = median_ms(lambda: model(batch), args.runs, warmup=3)[0]
             report["forward_ms"][f"B={b},P={p}"] = round(ms, 2)
             print(f"forward B={b} P={p}: {ms:.1f} ms", file=sys.stderr, flush=True)
             report["forward_gflop"][f"B={b},P={p}"] = round(forward_gflop(model, batch), 3)
@@ -284,7 +241,7 @@ def main() -> None:
                     model.zero_grad(set_to_none=True)
                     betop_loss(model(batch), batch)["total"].backward()
 
-                ms = median_ms(step, max(3, args.runs // 5), warmup=1)
+                ms = median_ms(step, max(3, args.runs // 5), warmup=1)[0]
                 report["train_step_ms"][f"B={b},P={p}"] = round(ms, 1)
                 print(f"train step B={b} P={p}: {ms:.0f} ms", file=sys.stderr, flush=True)
                 model.eval()

@@ -20,7 +20,7 @@ import numpy as np
 from betop_planner.planners.idm_planner import IDMPlanner
 from betop_planner.planners.pdm import PDMClosedPlanner
 from betop_planner.scenarios.generator import generate
-from planner_timing import planner_step_times_ms
+from timing import planner_step_times_ms
 
 
 def main() -> None:

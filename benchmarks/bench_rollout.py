@@ -13,13 +13,12 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
-import time  # noqa: E402
-from typing import Callable, List, Tuple  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from betop_planner.control.controller import rollout_lqr_bicycle  # noqa: E402
 from betop_planner.common.state import DT, EgoIndex  # noqa: E402
+from timing import median_ms  # noqa: E402
 
 
 def make_proposals(num: int, steps: int, seed: int = 0) -> np.ndarray:
@@ -40,24 +39,6 @@ def make_proposals(num: int, steps: int, seed: int = 0) -> np.ndarray:
         out[b, 1:, 0] = np.cumsum(DT * speed[:-1] * np.cos(heading[:-1]))
         out[b, 1:, 1] = np.cumsum(DT * speed[:-1] * np.sin(heading[:-1])) + rng.uniform(-1.0, 1.0)
     return out
-
-
-def median_ms(fn: Callable[[], object], runs: int) -> Tuple[float, float]:
-    """Median wall time and median CPU time of this process (unaffected by other jobs on a shared machine).
-
-    :param fn: work to time.
-    :param runs: repetitions (after one warm-up).
-    :return: (wall, cpu) medians [ms].
-    """
-    fn()
-    wall: List[float] = []
-    cpu: List[float] = []
-    for _ in range(runs):
-        start_wall, start_cpu = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - start_wall)
-        cpu.append(time.process_time() - start_cpu)
-    return 1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu))
 
 
 def main() -> None:

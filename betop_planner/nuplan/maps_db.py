@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import geopandas as gpd
 import numpy as np
@@ -183,13 +183,17 @@ def synthetic_map_name(road_map: RoadMap) -> str:
     return f"{road_map.name}-{_map_digest(road_map)}"
 
 
-def build_map_layers(road_map: RoadMap) -> MapLayers:
-    """Convert a core map into nuPlan's vector layers.
+def _bridge_direct_links(
+    road_map: RoadMap,
+) -> Tuple[Dict[str, Lane], Dict[str, Lane], Dict[str, Tuple[str, str]], Dict[Tuple[str, str], str], Dict[str, List[str]]]:
+    """Split lanes that link directly to lanes: their tail becomes a bridge connector (nuPlan's schema
+    links lanes only through lane connectors).
 
     :param road_map: the core map.
-    :return: layers and id tables.
+    :return: lanes (the split ones shortened), bridge connector id -> lane, bridge connector id ->
+        (from lane, to lane), (from roadblock, to roadblock) -> bridge roadblock connector id,
+        bridge roadblock connector id -> its bridge connector ids.
     """
-    # ---- split lanes that link directly to lanes: their tail becomes a bridge connector
     lanes: Dict[str, Lane] = dict(road_map.lanes)
     bridge_lanes: Dict[str, Lane] = {}  # bridge connector id -> lane
     bridge_links: Dict[str, Tuple[str, str]] = {}  # bridge connector id -> (from lane, to lane)
@@ -221,8 +225,16 @@ def build_map_layers(road_map: RoadMap) -> MapLayers:
             bridge_lanes[bid] = Lane(bid, rbc_id, tail_c, tail_l, tail_r, lane.speed_limit, is_connector=True)
             bridge_links[bid] = (lane.id, succ)
             bridge_members.setdefault(rbc_id, []).append(bid)
+    return lanes, bridge_lanes, bridge_links, bridges, bridge_members
 
-    # ---- a roadblock connector joining several roadblocks (a merge) becomes one per (from, to) pair
+
+def _split_merge_connectors(road_map: RoadMap) -> Tuple[Dict[str, Dict[Tuple[str, str], str]], Dict[str, str]]:
+    """A roadblock connector joining several roadblocks (a merge) becomes one per (from, to) pair, as
+    nuPlan's lane group connectors join exactly one lane group to one.
+
+    :param road_map: the core map.
+    :return: roadblock connector id -> (from, to) -> group id, and lane connector id -> its group id.
+    """
     connector_groups: Dict[str, Dict[Tuple[str, str], str]] = {}
     group_of_lane: Dict[str, str] = {}
     for rb in road_map.roadblocks.values():
@@ -245,8 +257,20 @@ def build_map_layers(road_map: RoadMap) -> MapLayers:
                 connector_groups[rb.id][pair] = gid
                 for lid in lids:
                     group_of_lane[lid] = gid
+    return connector_groups, group_of_lane
 
-    # ---- integer fids for everything, in a deterministic order
+
+def _assign_fids(
+    road_map: RoadMap,
+    lanes: Dict[str, Lane],
+    bridge_lanes: Dict[str, Lane],
+    bridge_members: Dict[str, List[str]],
+    connector_groups: Dict[str, Dict[Tuple[str, str], str]],
+) -> Dict[str, str]:
+    """Integer fids for every map object, in a deterministic order.
+
+    :return: core id -> fid (a decimal string, as GPKG maps have).
+    """
     fid_of: Dict[str, str] = {}
 
     def assign(core_id: str) -> str:
@@ -267,15 +291,16 @@ def build_map_layers(road_map: RoadMap) -> MapLayers:
         assign(sid)
     for cid in road_map.crosswalks:
         assign(cid)
+    return fid_of
 
-    next_fid = [len(fid_of) + 1]
 
-    def fresh() -> str:
-        value = str(next_fid[0])
-        next_fid[0] += 1
-        return value
+def _intersections(road_map: RoadMap, fresh: Callable[[], str]) -> Tuple[List[object], List[str], Dict[str, float]]:
+    """Intersections: connected groups of (non-bridge) roadblock connectors.
 
-    # ---- intersections: connected groups of (non-bridge) roadblock connectors
+    :param road_map: the core map.
+    :param fresh: the next unused fid.
+    :return: intersection polygons, their fids, roadblock connector id -> its intersection fid (NaN: none).
+    """
     conn_rbs = [rb for rb in road_map.roadblocks.values() if rb.is_connector]
     inter_polys = list(getattr(shapely.union_all([rb.polygon for rb in conn_rbs]), "geoms", [])) if conn_rbs else []
     if conn_rbs and not inter_polys:
@@ -286,8 +311,14 @@ def build_map_layers(road_map: RoadMap) -> MapLayers:
         rp = rb.polygon.representative_point()
         hit = [f for f, p in zip(inter_fids, inter_polys) if p.buffer(1e-6).contains(rp)]
         inter_of_rb[rb.id] = float(hit[0]) if hit else np.nan
+    return inter_polys, inter_fids, inter_of_rb
 
-    # ---- stop lines (traffic-light ones are what lane connectors point at)
+
+def _stop_line_rows(road_map: RoadMap, fid_of: Dict[str, str]) -> Tuple[List[Dict[str, object]], List[Polygon], Dict[str, List[str]]]:
+    """Stop lines (traffic-light ones are what lane connectors point at).
+
+    :return: stop polygon rows and geometries, lane connector id -> its traffic-light stop line fids.
+    """
     tl_stops: Dict[str, List[str]] = {}
     stop_rows, stop_geoms = [], []
     for s in road_map.stop_lines.values():
@@ -295,8 +326,25 @@ def build_map_layers(road_map: RoadMap) -> MapLayers:
         stop_geoms.append(Polygon(s.polygon))
         if s.kind == "traffic_light":
             tl_stops.setdefault(s.lane_id, []).append(fid_of[s.id])
+    return stop_rows, stop_geoms, tl_stops
 
-    # ---- lanes, connectors, their baselines and boundaries
+
+def _lane_rows(
+    road_map: RoadMap,
+    lanes: Dict[str, Lane],
+    bridge_lanes: Dict[str, Lane],
+    bridge_links: Dict[str, Tuple[str, str]],
+    group_of_lane: Dict[str, str],
+    fid_of: Dict[str, str],
+    tl_stops: Dict[str, List[str]],
+    fresh: Callable[[], str],
+) -> Tuple[List[Dict[str, object]], List[object], List[Dict[str, object]], List[object], List[Dict[str, object]], List[object],
+           List[Dict[str, object]], List[object], List[Dict[str, object]], List[object]]:
+    """Lanes, lane connectors, their baselines and boundaries.
+
+    :return: rows and geometries of lanes_polygons, lane_connectors,
+        gen_lane_connectors_scaled_width_polygons, baseline_paths and boundaries.
+    """
     lane_rows, lane_geoms, conn_rows, conn_geoms, cpoly_rows, cpoly_geoms = [], [], [], [], [], []
     base_rows, base_geoms, bnd_rows, bnd_geoms = [], [], [], []
     all_lanes = {**lanes, **bridge_lanes}
@@ -340,8 +388,24 @@ def build_map_layers(road_map: RoadMap) -> MapLayers:
         })
         cpoly_geoms.append(lane.polygon)
         base_rows.append({"fid": fresh(), "lane_fid": _NO_FID, "lane_connector_fid": int(fid)})
+    return lane_rows, lane_geoms, conn_rows, conn_geoms, cpoly_rows, cpoly_geoms, base_rows, base_geoms, bnd_rows, bnd_geoms
 
-    # ---- roadblocks (lane groups) and roadblock connectors (lane group connectors)
+
+def _lane_group_rows(
+    road_map: RoadMap,
+    lanes: Dict[str, Lane],
+    bridge_lanes: Dict[str, Lane],
+    bridges: Dict[Tuple[str, str], str],
+    bridge_members: Dict[str, List[str]],
+    connector_groups: Dict[str, Dict[Tuple[str, str], str]],
+    group_of_lane: Dict[str, str],
+    fid_of: Dict[str, str],
+    inter_of_rb: Dict[str, float],
+) -> Tuple[List[Dict[str, object]], List[object], List[Dict[str, object]], List[object]]:
+    """Roadblocks (lane groups) and roadblock connectors (lane group connectors).
+
+    :return: rows and geometries of lane_groups_polygons and lane_group_connectors.
+    """
     group_rows, group_geoms, gconn_rows, gconn_geoms = [], [], [], []
     for rb in road_map.roadblocks.values():
         if not rb.is_connector:
@@ -369,6 +433,35 @@ def build_map_layers(road_map: RoadMap) -> MapLayers:
             "intersection_fid": np.nan,
         })
         gconn_geoms.append(shapely.union_all([bridge_lanes[i].polygon for i in bridge_members[rbc_id]]))
+    return group_rows, group_geoms, gconn_rows, gconn_geoms
+
+
+def build_map_layers(road_map: RoadMap) -> MapLayers:
+    """Convert a core map into nuPlan's vector layers.
+
+    :param road_map: the core map.
+    :return: layers and id tables.
+    """
+    lanes, bridge_lanes, bridge_links, bridges, bridge_members = _bridge_direct_links(road_map)
+    connector_groups, group_of_lane = _split_merge_connectors(road_map)
+    fid_of = _assign_fids(road_map, lanes, bridge_lanes, bridge_members, connector_groups)
+
+    next_fid = [len(fid_of) + 1]
+
+    def fresh() -> str:
+        value = str(next_fid[0])
+        next_fid[0] += 1
+        return value
+
+    # the fresh fids are handed out in this order: intersections, then lane boundaries / baselines, then drivable surface
+    inter_polys, inter_fids, inter_of_rb = _intersections(road_map, fresh)
+    stop_rows, stop_geoms, tl_stops = _stop_line_rows(road_map, fid_of)
+    lane_rows, lane_geoms, conn_rows, conn_geoms, cpoly_rows, cpoly_geoms, base_rows, base_geoms, bnd_rows, bnd_geoms = _lane_rows(
+        road_map, lanes, bridge_lanes, bridge_links, group_of_lane, fid_of, tl_stops, fresh
+    )
+    group_rows, group_geoms, gconn_rows, gconn_geoms = _lane_group_rows(
+        road_map, lanes, bridge_lanes, bridges, bridge_members, connector_groups, group_of_lane, fid_of, inter_of_rb
+    )
 
     # ---- drivable surface: exactly the core map's drivable area (road segments + intersections)
     pieces = list(getattr(road_map.drivable_area, "geoms", [road_map.drivable_area]))

@@ -160,6 +160,53 @@ def _intersection_path(road_map: RoadMap, arm: int, movement: str, lane: int = 0
     return build_path(road_map, lanes), lanes
 
 
+def _ego_approaching_arm_1(
+    road: RoadMap,
+    movement: str,
+    rng: np.random.Generator,
+    speed_range: Tuple[float, float],
+    distance_range: Tuple[float, float],
+    box_front_at_distance: bool = True,
+) -> Tuple[ActorSpec, ActorPath, Tuple[str, ...], float, float, float]:
+    """The intersection builders' shared start: ego on arm 1 heading for the stop line.
+
+    Draws the speed, then the distance to the stop line, from ``rng`` (in this order, as every
+    builder's seeded outcome depends on it), then ego's personality.
+
+    :param road: the intersection map.
+    :param movement: ego's movement through the junction (straight / left / right).
+    :param rng: the scenario's seeded generator.
+    :param speed_range: [m/s] ego's start speed is drawn from it.
+    :param distance_range: [m] ego's distance to the stop line is drawn from it.
+    :param box_front_at_distance: the distance is to the box front (else to the box centre).
+    :return: ego's spec, path, lanes, the stop line's station on the path, start speed, start station.
+    """
+    ego_path, ego_lanes = _intersection_path(road, 1, movement)
+    stop_station = ego_path.lane_starts[1]
+    ego_speed = float(rng.uniform(*speed_range))
+    ego_station = stop_station - float(rng.uniform(*distance_range))
+    if box_front_at_distance:
+        ego_station = ego_station - PACIFICA.length / 2.0
+    ego = _ego(ego_path, ego_station, ego_speed, rng)
+    return ego, ego_path, ego_lanes, stop_station, ego_speed, ego_station
+
+
+def _road_lanes(direction: str, index: int, segments: int) -> Tuple[str, ...]:
+    return tuple(M.road_lane_id(direction, k, index) for k in range(segments))
+
+
+def _straight_road_lane(cfg: M.StraightRoadConfig, lane: int) -> Tuple[RoadMap, Tuple[str, ...], ActorPath]:
+    """The straight-road builders' shared start: the road and the path along one forward lane.
+
+    :param cfg: the road.
+    :param lane: forward lane index (0: leftmost).
+    :return: the map, the lane ids over every segment, the path along them.
+    """
+    road = M.straight_road(cfg)
+    lanes = _road_lanes("fwd", lane, cfg.num_segments)
+    return road, lanes, build_path(road, lanes)
+
+
 def _station_for_eta(path: ActorPath, target: float, speed: float, eta: float, length: float) -> float:
     """Station of a box centre whose front reaches ``target`` after ``eta`` s at ``speed``."""
     return float(np.clip(target - speed * eta - length / 2.0, 0.0, path.length - 1.0))
@@ -206,11 +253,9 @@ def unprotected_left_turn(rng: np.random.Generator) -> ScenarioSetup:
     lanes = int(rng.integers(1, 3))
     cfg = M.IntersectionConfig(lanes_per_direction=lanes, traffic_lights=True)
     road = M.intersection(cfg)
-    ego_path, ego_lanes = _intersection_path(road, 1, "left")
-    stop_station = ego_path.lane_starts[1]
-    ego_speed = float(rng.uniform(7.0, 10.0))
-    ego_station = stop_station - float(rng.uniform(30.0, 50.0)) - PACIFICA.length / 2.0
-    ego = _ego(ego_path, ego_station, ego_speed, rng)
+    ego, ego_path, ego_lanes, stop_station, ego_speed, ego_station = _ego_approaching_arm_1(
+        road, "left", rng, (7.0, 10.0), (30.0, 50.0)
+    )
     # ego reaches the crossing point ~ (distance + 12 m) / speed from now
     t_ego = (stop_station - ego_station + 12.0) / ego_speed
     delta = float(rng.uniform(-3.0, 3.0))
@@ -249,11 +294,9 @@ def unsignalized_intersection(rng: np.random.Generator) -> ScenarioSetup:
     stops = {"all_way_stop": (0, 1, 2, 3), "ego_minor": (1, 3), "ego_major": (0, 2)}[control]
     road = M.intersection(M.IntersectionConfig(stop_signs=stops))
     movement = ["straight", "straight", "left", "right"][int(rng.integers(0, 4))]
-    ego_path, ego_lanes = _intersection_path(road, 1, movement)
-    stop_station = ego_path.lane_starts[1]
-    ego_speed = float(rng.uniform(6.0, 10.0))
-    ego_station = stop_station - float(rng.uniform(25.0, 45.0)) - PACIFICA.length / 2.0
-    ego = _ego(ego_path, ego_station, ego_speed, rng)
+    ego, ego_path, ego_lanes, stop_station, ego_speed, ego_station = _ego_approaching_arm_1(
+        road, movement, rng, (6.0, 10.0), (25.0, 45.0)
+    )
     t_ego = (stop_station - ego_station) / ego_speed + (2.5 if 1 in stops else 0.0)
     actors: List[ActorSpec] = [ego]
     key_ids: List[str] = []
@@ -284,11 +327,9 @@ def signalized_intersection(rng: np.random.Generator) -> ScenarioSetup:
     """
     road = M.intersection(M.IntersectionConfig(traffic_lights=True, lanes_per_direction=int(rng.integers(1, 3))))
     movement = ["straight", "straight", "right"][int(rng.integers(0, 3))]
-    ego_path, ego_lanes = _intersection_path(road, 1, movement)
-    stop_station = ego_path.lane_starts[1]
-    ego_speed = float(rng.uniform(8.0, 12.0))
-    ego_station = stop_station - float(rng.uniform(45.0, 80.0))
-    ego = _ego(ego_path, ego_station, ego_speed, rng)
+    ego, ego_path, ego_lanes, stop_station, ego_speed, ego_station = _ego_approaching_arm_1(
+        road, movement, rng, (8.0, 12.0), (45.0, 80.0), box_front_at_distance=False
+    )
     lead_path, _ = _intersection_path(road, 1, "straight")
     lead = _vehicle("lead", lead_path, ego_station + float(rng.uniform(12.0, 25.0)), ego_speed, rng)
     green_at = int(rng.integers(50, 130))
@@ -356,10 +397,6 @@ def zipper_merge(rng: np.random.Generator) -> ScenarioSetup:
     )
 
 
-def _road_lanes(direction: str, index: int, segments: int) -> Tuple[str, ...]:
-    return tuple(M.road_lane_id(direction, k, index) for k in range(segments))
-
-
 def cut_in(rng: np.random.Generator) -> ScenarioSetup:
     """A faster car in the left lane overtakes ego and cuts into ego's lane in front of it.
 
@@ -367,9 +404,7 @@ def cut_in(rng: np.random.Generator) -> ScenarioSetup:
     :return: the set-up.
     """
     cfg = M.StraightRoadConfig(length=520.0, num_forward=2, num_backward=1, speed_limit=M.ARTERIAL_SPEED_LIMIT)
-    road = M.straight_road(cfg)
-    ego_lanes = _road_lanes("fwd", 1, cfg.num_segments)
-    path = build_path(road, ego_lanes)
+    road, ego_lanes, path = _straight_road_lane(cfg, 1)
     ego_speed = float(rng.uniform(9.0, 11.5))
     ego_station = float(rng.uniform(40.0, 70.0))
     ego = _ego(path, ego_station, ego_speed, rng, speed_schedule=((0, 0.85),))
@@ -410,9 +445,7 @@ def stop_and_go(rng: np.random.Generator) -> ScenarioSetup:
     :return: the set-up.
     """
     cfg = M.StraightRoadConfig(length=520.0, num_forward=1, num_backward=1)
-    road = M.straight_road(cfg)
-    ego_lanes = _road_lanes("fwd", 0, cfg.num_segments)
-    path = build_path(road, ego_lanes)
+    road, ego_lanes, path = _straight_road_lane(cfg, 0)
     speed = float(rng.uniform(6.0, 10.0))
     ego_station = float(rng.uniform(30.0, 60.0))
     ego = _ego(path, ego_station, speed, rng)
@@ -454,9 +487,7 @@ def pedestrian_crossing(rng: np.random.Generator) -> ScenarioSetup:
     """
     x_c = float(rng.uniform(150.0, 200.0))
     cfg = M.StraightRoadConfig(length=520.0, num_forward=1, num_backward=1, crosswalk_x=x_c)
-    road = M.straight_road(cfg)
-    ego_lanes = _road_lanes("fwd", 0, cfg.num_segments)
-    path = build_path(road, ego_lanes)
+    road, ego_lanes, path = _straight_road_lane(cfg, 0)
     ego_speed = float(rng.uniform(9.0, 12.0))
     ego_station = float(rng.uniform(60.0, 100.0))
     ego = _ego(path, ego_station, ego_speed, rng)
@@ -516,9 +547,7 @@ def cyclist_alongside(rng: np.random.Generator) -> ScenarioSetup:
     :return: the set-up.
     """
     cfg = M.StraightRoadConfig(length=520.0, num_forward=2, num_backward=1)
-    road = M.straight_road(cfg)
-    ego_lanes = _road_lanes("fwd", 1, cfg.num_segments)
-    path = build_path(road, ego_lanes)
+    road, ego_lanes, path = _straight_road_lane(cfg, 1)
     ego_speed = float(rng.uniform(8.0, 11.0))
     ego_station = float(rng.uniform(40.0, 70.0))
     ego = _ego(path, ego_station, ego_speed, rng, maneuver=Maneuver("pass", cfg.lane_width, obstacle_id="cyclist"))
@@ -562,9 +591,7 @@ def lane_change_dense_traffic(rng: np.random.Generator) -> ScenarioSetup:
     :return: the set-up.
     """
     cfg = M.StraightRoadConfig(length=520.0, num_forward=2, num_backward=1, num_segments=4, drop_forward_lane_at_segment=2)
-    road = M.straight_road(cfg)
-    ref_lanes = _road_lanes("fwd", 0, cfg.num_segments)
-    path = build_path(road, ref_lanes)
+    road, ref_lanes, path = _straight_road_lane(cfg, 0)
     lane_end = cfg.length / cfg.num_segments * 2
     speed = float(rng.uniform(7.0, 11.0))
     ego_station = float(rng.uniform(70.0, 120.0))
@@ -608,9 +635,7 @@ def parked_vehicle_pass(rng: np.random.Generator) -> ScenarioSetup:
     :return: the set-up.
     """
     cfg = M.StraightRoadConfig(length=520.0, num_forward=1, num_backward=1)
-    road = M.straight_road(cfg)
-    ego_lanes = _road_lanes("fwd", 0, cfg.num_segments)
-    path = build_path(road, ego_lanes)
+    road, ego_lanes, path = _straight_road_lane(cfg, 0)
     ego_speed = float(rng.uniform(7.0, 10.0))
     ego_station = float(rng.uniform(50.0, 80.0))
     parked_station = ego_station + float(rng.uniform(45.0, 70.0))
@@ -656,11 +681,9 @@ def t_junction_left_turn(rng: np.random.Generator) -> ScenarioSetup:
     :return: the set-up.
     """
     road = M.intersection(M.IntersectionConfig(arms=(0, 1, 2), stop_signs=(1,)))
-    ego_path, ego_lanes = _intersection_path(road, 1, "left")
-    stop_station = ego_path.lane_starts[1]
-    ego_speed = float(rng.uniform(5.0, 9.0))
-    ego_station = stop_station - float(rng.uniform(20.0, 40.0)) - PACIFICA.length / 2.0
-    ego = _ego(ego_path, ego_station, ego_speed, rng)
+    ego, ego_path, ego_lanes, stop_station, ego_speed, ego_station = _ego_approaching_arm_1(
+        road, "left", rng, (5.0, 9.0), (20.0, 40.0)
+    )
     t_ego = (stop_station - ego_station) / ego_speed + 3.0
     actors: List[ActorSpec] = [ego]
     key_ids: List[str] = []

@@ -197,6 +197,38 @@ def test_expert_route_crosses_every_bridge(ref) -> None:
                 phase, scenario.map_layers.core_id_of[a], scenario.map_layers.core_id_of[b])
 
 
+@pytest.mark.parametrize("stop", [60, 140])
+def test_progress_along_the_expert_route_counts_bridges_as_nuplan_does(stop) -> None:
+    """Ego and the expert pass a parked car in the oncoming lane, against its baselines and across
+    the bridge cut at a lane -> lane link; nuPlan's per-frame progress adds what is left of each
+    roadblock left, so the bridge's roadblock and the shorter predecessor change both sums. The
+    core's progress ratio is nuPlan's on the maps DB's lane graph, whether ego stops in the
+    oncoming lane (``stop`` 60) or back in its own (140)."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from betop_planner.metrics.closed_loop import closed_loop_metrics
+    from betop_planner.sim.engine import simulate
+    from nuplan.planning.metrics.evaluation_metrics.common.ego_progress_along_expert_route import (
+        EgoProgressAlongExpertRouteStatistics,
+    )
+
+    log = generate("parked_vehicle_pass", 42000)
+    scenario = SyntheticScenario(log)
+    history = simulate(log, build_planner("constant_velocity"))
+    k, num = log.num_history, len(history.trajectories)
+    # ego follows the expert's path and halts at sample `stop`
+    ego = np.array(log.ego[k : k + history.ego.shape[0]], dtype=np.float64)
+    ego[stop:] = ego[stop]
+    ego[stop:, EgoIndex.VX :] = 0.0
+    ours = closed_loop_metrics(dataclasses.replace(history, ego=ego))["ego_progress_along_expert_route"]
+    states = [ego_array_to_state(row, time_point_of_index(k + i)) for i, row in enumerate(ego[:num])]
+    metric = EgoProgressAlongExpertRouteStatistics("ego_progress_along_expert_route", "Planning")
+    stats = metric.compute(SimpleNamespace(extract_ego_state=states, map_api=scenario.map_api), scenario)
+    assert 0.1 < ours < 1.0  # neither floor nor saturation hides a difference
+    assert abs(stats[0].metric_score - ours) <= 1e-9
+
+
 # ----------------------------------------------------------------------------- conversions
 def test_ego_and_trajectory_round_trip(logs) -> None:
     """Core ego rows survive EgoState and InterpolatedTrajectory conversions exactly."""

@@ -22,6 +22,7 @@ from typing import Dict, Mapping, Tuple
 
 import numpy as np
 
+from betop_planner.maps.bridges import bridged_map
 from betop_planner.metrics.collisions import CollisionConfig, find_collisions
 from betop_planner.metrics.comfort import ComfortConfig, ego_is_comfortable
 from betop_planner.metrics.drivable_area import DrivableAreaConfig, drivable_area_compliance
@@ -124,7 +125,10 @@ def closed_loop_metrics(history: SimulationHistory, config: ClosedLoopConfig = C
     # nuPlan compares against the whole expert trajectory of the scenario, however long the run was
     k = history.log.num_history
     expert = ego_samples(history.log.ego[k : k + history.log.num_iterations], dt)
-    ratio, _, _ = progress_ratio(queries, center_xy, expert.center[:, :2], config.progress)
+    # progress runs on the lane graph as nuPlan sees it (bridge connectors cut in): its per-frame
+    # accounting depends on where roadblocks end, the other metrics' results do not
+    bridged = map_queries(bridged_map(history.log.map))
+    ratio, _, _ = progress_ratio(bridged, center_xy, expert.center[:, :2], config.progress)
 
     out: Dict[str, float] = {
         "no_ego_at_fault_collisions": collisions.score,

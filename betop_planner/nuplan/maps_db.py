@@ -20,22 +20,16 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import geopandas as gpd
 import numpy as np
 import shapely
-from shapely.geometry import LineString, Point, Polygon
-from shapely.ops import substring
+from shapely.geometry import LineString, Polygon
 
-from betop_planner.maps.map_model import Lane, RoadMap
+from betop_planner.maps.bridges import BRIDGE_LENGTH, BRIDGE_SUFFIX, split_direct_links  # noqa: F401 (re-exported)
+from betop_planner.maps.map_model import MapError, RoadMap
 from nuplan.common.maps.maps_datatypes import StopLineType
 from nuplan.common.maps.nuplan_map.nuplan_map import NuPlanMap
 from nuplan.database.maps_db.imapsdb import IMapsDB
 from nuplan.database.maps_db.layer import MapLayer
 
-# [m] tail of a lane turned into a bridge connector (capped at half the lane). It must be longer than
-# one 0.1 s step of travel (5 m: up to 50 m/s): nuPlan's route extraction follows ego lane by lane
-# from sample to sample, and a sample that jumps over a connector loses its length from the
-# progress metric and counts as leaving the connected route.
-BRIDGE_LENGTH = 5.0
 MAPS_DB_VERSION = "betop-synthetic-1"
-BRIDGE_SUFFIX = "__bridge__"
 # GPKG maps hold NaN where a baseline belongs to the other kind of object; the devkit casts the column
 # to int before comparing, which warns on NaN, so a sentinel that matches no fid stands in for it
 _NO_FID = -1
@@ -159,16 +153,6 @@ def _frame(rows: List[Dict[str, object]], geometries: List[object], columns: Seq
     return frame
 
 
-def _split_line(line: np.ndarray, cut: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Cut a polyline at the projection of a point. :return: ([P1, 2] head, [P2, 2] tail), sharing the cut point."""
-    ls = LineString(line)
-    s = ls.project(Point(cut))
-    s = min(max(s, 1e-3), ls.length - 1e-3)
-    head = np.asarray(substring(ls, 0.0, s).coords)
-    tail = np.asarray(substring(ls, s, ls.length).coords)
-    return head, tail
-
-
 def _map_digest(road_map: RoadMap) -> str:
     """:return: 8 hex digits over the lane geometry, so two seeds of one map type get distinct names."""
     h = hashlib.sha1()
@@ -190,37 +174,12 @@ def build_map_layers(road_map: RoadMap) -> MapLayers:
     :return: layers and id tables.
     """
     # ---- split lanes that link directly to lanes: their tail becomes a bridge connector
-    lanes: Dict[str, Lane] = dict(road_map.lanes)
-    bridge_lanes: Dict[str, Lane] = {}  # bridge connector id -> lane
-    bridge_links: Dict[str, Tuple[str, str]] = {}  # bridge connector id -> (from lane, to lane)
-    bridges: Dict[Tuple[str, str], str] = {}
-    bridge_members: Dict[str, List[str]] = {}
-    for lane in road_map.lanes.values():
-        direct = [s for s in lane.successors if road_map.lanes[s].is_connector == lane.is_connector]
-        if not direct:
-            continue
-        if lane.is_connector:
-            raise MapsDBError(
-                f"lane connector '{lane.id}' links directly to connector(s) {direct}: nuPlan's schema "
-                "has no connector-to-connector edges"
-            )
-        cut_s = lane.length - min(BRIDGE_LENGTH, lane.length / 2.0)
-        cl = LineString(lane.centerline)
-        cut = np.asarray(cl.interpolate(cut_s).coords[0])
-        head_c, tail_c = _split_line(lane.centerline, cut)
-        head_l, tail_l = _split_line(lane.left_boundary, cut)
-        head_r, tail_r = _split_line(lane.right_boundary, cut)
-        lanes[lane.id] = Lane(
-            lane.id, lane.roadblock_id, head_c, head_l, head_r, lane.speed_limit, lane.predecessors,
-            tuple(s for s in lane.successors if s not in direct), False, lane.left_neighbor, lane.right_neighbor,
-        )
-        for succ in direct:
-            rb_pair = (lane.roadblock_id, road_map.lanes[succ].roadblock_id)
-            rbc_id = bridges.setdefault(rb_pair, f"{rb_pair[0]}{BRIDGE_SUFFIX}{rb_pair[1]}")
-            bid = f"{lane.id}{BRIDGE_SUFFIX}{succ}"
-            bridge_lanes[bid] = Lane(bid, rbc_id, tail_c, tail_l, tail_r, lane.speed_limit, is_connector=True)
-            bridge_links[bid] = (lane.id, succ)
-            bridge_members.setdefault(rbc_id, []).append(bid)
+    try:
+        split = split_direct_links(road_map)
+    except MapError as err:  # one error type for every map the schema cannot hold
+        raise MapsDBError(str(err)) from None
+    lanes, bridge_lanes, bridge_links = split.lanes, split.bridge_lanes, split.bridge_links
+    bridges, bridge_members = split.bridges, split.bridge_members
 
     # ---- a roadblock connector joining several roadblocks (a merge) becomes one per (from, to) pair
     connector_groups: Dict[str, Dict[Tuple[str, str], str]] = {}

@@ -119,8 +119,8 @@ def main() -> None:
                     bad = [k for k in METRICS if not abs(row["nuplan"][k] - row["ours"][k]) <= args.tol]
                     print(f"  {planner} {CHALLENGES[challenge]} {row['scenario']}: dev {row['max_ego_dev_m']:.1e} m, "
                           f"{'agree' if not bad else 'differ: ' + ' '.join(METRICS[k] for k in bad)}", flush=True)
-    if args.json is not None:
-        args.json.write_text(json.dumps(rows, indent=1))
+                    if args.json is not None:  # after every row, so a run cut short keeps what it measured
+                        args.json.write_text(json.dumps(rows, indent=1))
 
     scenarios = args.scenarios or f"all {len(SCENARIO_TYPES)} types x seeds {args.seeds}"
     print(f"\n{len(cases)} scenarios ({scenarios}), tolerance {args.tol:g}, {time.perf_counter() - start:.0f} s\n")

@@ -48,6 +48,16 @@ SCRIPTS = {
             build_cache(Path({out!r}), [("a", 1), ("a", 2)], Sleepy(), Sleepy(), CacheConfig(scenarios_per_shard=1), workers=2)
         """
     ),
+    # `python -m betop_planner.nuplan.pdm_score ... workers=2`: the nuPlan PDM-score table's spawn pool
+    "pdm_score": HEADER + textwrap.dedent(
+        """
+        import betop_planner.nuplan.pdm_score as pdm_score
+
+        if __name__ == "__main__":
+            pdm_score._worker_score = Sleepy()  # what each worker runs per scenario: here it only waits
+            list(pdm_score._rows_in_order([1, 2], "constant_velocity", {{}}, "v1.1", 50.0, workers=2))
+        """
+    ),
 }
 
 
@@ -71,10 +81,12 @@ def _alive(pid: int) -> bool:
     return state != "Z"  # a zombie has exited; only its entry waits to be reaped
 
 
-@pytest.mark.parametrize("kind", sorted(SCRIPTS))
+@pytest.mark.parametrize("kind", [pytest.param(k, marks=pytest.mark.nuplan) if k == "pdm_score" else k for k in sorted(SCRIPTS)])
 def test_pool_workers_and_resource_tracker_exit_when_the_parent_is_killed(tmp_path, kind):
     if kind == "cache" and importlib.util.find_spec("torch") is None:
         pytest.skip("the cache builder needs torch")
+    if kind == "pdm_score" and importlib.util.find_spec("nuplan") is None:
+        pytest.skip("the nuPlan PDM-score table needs the nuPlan devkit (see docs/nuplan.md)")
     flags = tmp_path / "flags"
     flags.mkdir()
     script = tmp_path / "run.py"

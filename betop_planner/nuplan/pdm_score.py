@@ -44,6 +44,7 @@ from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from betop_planner.common.io import atomic_write_text
+from betop_planner.common.parent_watch import exit_with_parent
 from betop_planner.metrics.pdm_score import SUB_SCORES, PDMScoreVersion, pdm_score_log
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
 from betop_planner.nuplan.scenario_log import ScenarioLogConfig, scenario_to_log
@@ -137,6 +138,7 @@ _WORKER: Dict[str, object] = {}
 
 
 def _worker_init(planner_name: str, planner_params: Dict[str, Any], version: str, map_radius: float) -> None:
+    exit_with_parent()  # first, so a parent killed while the planner loads leaves no orphan either
     _WORKER.update(planner=build_planner(planner_name, **planner_params), version=version, map_radius=map_radius,
                    maps=RoadMapCache(radius=map_radius))
 

@@ -134,3 +134,30 @@ def test_conflict_zones() -> None:
     merge_end = merge_start + ramp_road.lane(f"{M.MERGE_RB}_1").length
     # the ramp touches the main lane inside the merge area and has joined it by its end
     assert merge_start < zones[0].start_b < zones[0].end_b <= merge_end + 1.0
+
+
+def test_bridged_map_cuts_direct_links_as_the_maps_db_does() -> None:
+    """Each lane -> lane link becomes head + bridge connector (the progress metric's lane graph):
+    the pieces keep the lane's length and ends, the bridge links predecessor head to successor, and
+    a map without direct links is its own bridged map."""
+    from betop_planner.maps.bridges import BRIDGE_LENGTH, BRIDGE_SUFFIX, bridged_map
+
+    road = MAPS["straight"]
+    bridged = bridged_map(road)
+    assert bridged_map(road) is bridged  # cached
+    bridges = [ln for ln in bridged.lanes.values() if BRIDGE_SUFFIX in ln.id]
+    direct = [(a.id, s) for a in road.lanes.values() for s in a.successors
+              if road.lanes[s].is_connector == a.is_connector]
+    assert direct and len(bridges) == len(direct)
+    for b in bridges:
+        src, dst = b.predecessors[0], b.successors[0]
+        head, orig = bridged.lanes[src], road.lanes[src]
+        assert b.is_connector and abs(b.length - min(BRIDGE_LENGTH, orig.length / 2)) < 1e-6
+        assert abs(head.length + b.length - orig.length) < 1e-6
+        np.testing.assert_allclose(head.centerline[-1], b.centerline[0], atol=1e-9)
+        np.testing.assert_allclose(b.centerline[-1], orig.centerline[-1], atol=1e-9)
+        assert b.id in head.successors and dst not in head.successors and b.id in bridged.lanes[dst].predecessors
+        assert b.roadblock_id in bridged.roadblocks and bridged.roadblocks[b.roadblock_id].is_connector
+    plain = MAPS["intersection"]
+    assert not any(plain.lanes[s].is_connector == a.is_connector for a in plain.lanes.values() for s in a.successors)
+    assert bridged_map(plain) is plain

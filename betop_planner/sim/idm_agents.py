@@ -231,6 +231,37 @@ class IDMAgents(AgentPolicy):
         if any([self._plan_route(int(a), red, green) for a in short]):
             self._pack()
 
+        gap, lead_speed = self._leaders(act, k, ego_state, ego_centre, red)
+
+        acc = idm_acceleration(
+            self._speed[act], gap, lead_speed, self._target[act],
+            cfg.min_gap_to_lead_agent, cfg.headway_time, cfg.accel_max, cfg.decel_max,
+        )
+        self._progress[act], self._speed[act] = idm_step(self._progress[act], self._speed[act], acc, log.dt)
+        self._update_footprints(act)
+        return self._observe(k_next)
+
+    def report(self) -> Dict[str, object]:
+        """:return: IDM agent count, vehicles dropped at start, agents removed for range."""
+        return {
+            "num_idm_agents": int(len(self._rows)),
+            "num_dropped_vehicles": self._num_dropped,
+            "num_removed_out_of_range": self._num_removed,
+        }
+
+    # ------------------------------------------------------------------ internals
+    def _leaders(self, act: np.ndarray, k: int, ego_state: np.ndarray, ego_centre: np.ndarray, red: set) -> Tuple[np.ndarray, np.ndarray]:
+        """Each active agent's leader: the obstacle nearest its footprint among those in its path-to-go corridor.
+
+        :param act: [A'] active agent indices.
+        :param k: log step of the present.
+        :param ego_state: [EgoIndex.SIZE] ego at the present.
+        :param ego_centre: [3] ego's box-centre pose.
+        :param red: lane connector ids with a RED light.
+        :return: (gap [A'] to the leader, or to the path's end when there is none [m], the leader's
+            speed along the agent's heading [A'] [m/s]).
+        """
+        log = self._log
         # obstacles: ego, every active agent's footprint, open-loop objects now, red stop lines on routes
         tracks = log.agents
         ol_rows = self._open_loop_rows[tracks.valid[self._open_loop_rows, k]]
@@ -277,24 +308,8 @@ class IDMAgents(AgentPolicy):
         lead_speed = np.where(has_leader, geom_speed[nearest] * np.cos(rel_heading), 0.0)
         # no leader: the end of the path is a standing leader (nuPlan)
         gap = np.where(has_leader, dist[np.arange(n_a), nearest], self._end[act] - self._progress[act] - self._size[act, 0] / 2.0)
+        return gap, lead_speed
 
-        acc = idm_acceleration(
-            self._speed[act], gap, lead_speed, self._target[act],
-            cfg.min_gap_to_lead_agent, cfg.headway_time, cfg.accel_max, cfg.decel_max,
-        )
-        self._progress[act], self._speed[act] = idm_step(self._progress[act], self._speed[act], acc, log.dt)
-        self._update_footprints(act)
-        return self._observe(k_next)
-
-    def report(self) -> Dict[str, object]:
-        """:return: IDM agent count, vehicles dropped at start, agents removed for range."""
-        return {
-            "num_idm_agents": int(len(self._rows)),
-            "num_dropped_vehicles": self._num_dropped,
-            "num_removed_out_of_range": self._num_removed,
-        }
-
-    # ------------------------------------------------------------------ internals
     def _plan_route(self, a: int, red: set, green: set) -> bool:
         """Extend agent ``a``'s path over lane successors (nuPlan's ``IDMAgent.plan_route``).
 

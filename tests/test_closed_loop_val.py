@@ -78,3 +78,24 @@ def test_best_weights_by_score_are_exported(tmp_path, monkeypatch):
     restored = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS), tmp_path, config, {})
     restored.load_state_dict(hook.state_dict())
     assert restored.best == 0.9 and len(restored.history) == 3
+
+
+def test_open_loop_metrics_enter_only_when_measured_on_the_same_weights(tmp_path, monkeypatch):
+    """A mid-epoch closed-loop best carries no stale validation metrics; the validation at that step adds them."""
+    monkeypatch.setattr(
+        "betop_planner.training.closed_loop_val.closed_loop_score",
+        lambda model, scenarios, challenge: {"score": 0.7, "num_scenarios": 1.0, "num_failed": 0.0, "seconds": 0.0},
+    )
+    config = model_config_dict(TINY)
+    hook = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS, every_n_train_steps=10), tmp_path, config, {"n": 1})
+    module = _Module(model=_model(1), logged={}, last_val_metrics={"val/ego_minADE": 9.0}, last_val_step=5)
+    hook.on_train_batch_end(SimpleNamespace(global_step=10), module)
+    stored = load_checkpoint(hook.path, betop_model_factory).metrics
+    assert "val/ego_minADE" not in stored and stored[CLOSED_LOOP_METRIC] == pytest.approx(0.7)
+    module.last_val_metrics, module.last_val_step = {"val/ego_minADE": 1.5}, 10
+    hook.on_validation_end(SimpleNamespace(global_step=10, sanity_checking=False), module)
+    stored = load_checkpoint(hook.path, betop_model_factory).metrics
+    assert stored["val/ego_minADE"] == pytest.approx(1.5) and stored[CLOSED_LOOP_METRIC] == pytest.approx(0.7)
+    module.last_val_metrics, module.last_val_step = {"val/ego_minADE": 2.5}, 20
+    hook.on_validation_end(SimpleNamespace(global_step=20, sanity_checking=False), module)  # not the best step
+    assert load_checkpoint(hook.path, betop_model_factory).metrics["val/ego_minADE"] == pytest.approx(1.5)

@@ -110,16 +110,21 @@ class ClosedLoopValidation(Callback):
         self.best: Optional[float] = None
         self.history: List[Dict[str, float]] = []
         self._last_step = -1
+        self._best_step = -1
+        self._best_training: Dict[str, object] = {}
 
     def state_dict(self) -> Dict[str, object]:
         """:return: what a resumed run must remember."""
-        return {"best": self.best, "history": list(self.history), "last_step": self._last_step}
+        return {"best": self.best, "history": list(self.history), "last_step": self._last_step,
+                "best_step": self._best_step, "best_training": dict(self._best_training)}
 
     def load_state_dict(self, state_dict: Dict[str, object]) -> None:
         """:param state_dict: restored on resume."""
         self.best = state_dict.get("best")  # type: ignore[assignment]
         self.history = list(state_dict.get("history", []))  # type: ignore[arg-type]
         self._last_step = int(state_dict.get("last_step", -1))  # type: ignore[arg-type]
+        self._best_step = int(state_dict.get("best_step", -1))  # type: ignore[arg-type]
+        self._best_training = dict(state_dict.get("best_training", {}))  # type: ignore[arg-type]
 
     def _evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule, log: bool = True) -> None:
         step = int(trainer.global_step)
@@ -135,7 +140,7 @@ class ClosedLoopValidation(Callback):
             pl_module.log(CLOSED_LOOP_METRIC, result["score"], on_step=True, on_epoch=False, batch_size=1)
         if self.best is None or result["score"] > self.best:
             self.best = result["score"]
-            metrics = {**getattr(pl_module, "last_val_metrics", {}), CLOSED_LOOP_METRIC: result["score"]}
+            self._best_step = step
             training = {
                 "command": self.command,
                 "global_step": step,
@@ -145,9 +150,24 @@ class ClosedLoopValidation(Callback):
                 "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
                 **self.lineage,
             }
-            save_checkpoint(self.path, pl_module.model, self.model_config, self.data_summary, metrics, training,
-                            FEATURE_SPEC_VERSION)
-            write_model_card(self.path)
+            self._best_training = training
+            self._export(pl_module)
+
+    def _export(self, pl_module: L.LightningModule) -> None:
+        # Open-loop validation metrics go in only when they were measured on these very weights:
+        # the last validation may be an epoch old when the closed loop runs mid-epoch.
+        same = int(getattr(pl_module, "last_val_step", -1)) == self._best_step
+        metrics = {**(getattr(pl_module, "last_val_metrics", {}) if same else {}), CLOSED_LOOP_METRIC: float(self.best)}
+        save_checkpoint(self.path, pl_module.model, self.model_config, self.data_summary, metrics, self._best_training,
+                        FEATURE_SPEC_VERSION)
+        write_model_card(self.path)
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """A validation at the best closed-loop step (an epoch's end) adds its open-loop metrics to that checkpoint."""
+        if getattr(trainer, "sanity_checking", False) or self._best_step != int(trainer.global_step):
+            return
+        if self.path.exists() and int(getattr(pl_module, "last_val_step", -1)) == self._best_step:
+            self._export(pl_module)
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: object) -> None:
         """Evaluate every N optimizer steps."""

@@ -174,6 +174,7 @@ class PlanningModule(L.LightningModule):
         self.grad_terms = grad_terms
         self.val_metrics = MetricAccumulator(fde_step, miss_threshold)
         self.last_val_metrics: Dict[str, float] = {}
+        self.last_val_step = -1  # global step whose weights last_val_metrics describe
         # gradient shares: at the first step ("step0") and at the last batch of the latest epoch ("end")
         self.grad_shares: Dict[str, Dict[str, float]] = {}
 
@@ -238,6 +239,7 @@ class PlanningModule(L.LightningModule):
         """Log exact epoch means of the validation metrics."""
         metrics = self.val_metrics.compute()
         self.last_val_metrics = {f"val/{k}": float(v) for k, v in metrics.items()}
+        self.last_val_step = int(self.global_step)
         finite = {k: v for k, v in self.last_val_metrics.items() if np.isfinite(v)}
         if finite:
             self.log_dict(finite)

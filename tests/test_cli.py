@@ -87,7 +87,7 @@ def test_history_scene_matches_the_log_in_open_loop():
         assert mine.traffic_lights == logged.traffic_lights
 
 
-@pytest.mark.parametrize("name", ["betop_synthetic_small.pt", "betop_synthetic_small_8ep.pt"])
+@pytest.mark.parametrize("name", ["betop_synthetic_small.pt", "betop_synthetic_small_8ep.pt", "betop_synthetic_small_0_6.pt"])
 def test_packaged_checkpoints_load_and_carry_their_card(name):
     """Every checkpoint in the package (the shipped one and the candidate) loads strictly into
     the planner's model and has a model card naming its weights and test metrics."""

@@ -59,8 +59,8 @@ RUN python -m pip install \
 # Hydra search-path plugin (hydra_plugins/) are used from the source tree as they are
 WORKDIR /opt/betop-planner
 COPY . /opt/betop-planner
-RUN test -f betop_planner/checkpoints/betop_synthetic_small.pt \
-        || { echo "betop_planner/checkpoints/betop_synthetic_small.pt is missing from the build context" >&2; exit 1; } \
+RUN test -f betop_planner/checkpoints/betop_synthetic_small_0_6.pt \
+        || { echo "betop_planner/checkpoints/betop_synthetic_small_0_6.pt is missing from the build context" >&2; exit 1; } \
     && python -m pip install --no-deps -e . \
     && python -c "import betop_planner.nuplan, betop_planner.planners.shipped as s; assert s.SHIPPED_CHECKPOINT.is_file(), s.SHIPPED_CHECKPOINT" \
     && python -c "import hydra_plugins.betop_planner_searchpath.betop_planner_searchpath" \

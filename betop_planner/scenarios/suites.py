@@ -2,7 +2,7 @@
 
 Seed ranges are fixed per suite so that the test suite never overlaps what a model was trained
 or validated on: train uses seeds [0, 200), val [200, 220), test [10000, 10020); ``train_large``
-adds seeds [1000, 2000) (5x train's scenarios, for long runs: ``scenarios=train,train_large``,
+adds seeds [1000, 2000) (5x train's scenarios, for long runs: ``"scenarios='train,train_large'"`` quoted for Hydra,
 also disjoint from val, test and the Inter pool); mini is the
 first two test seeds of every type (a quick held-out check for CI). ``inter_pool`` (seeds
 [10000, 10080), held out like test) is what ``betop mine`` searches, and ``inter`` is the list it

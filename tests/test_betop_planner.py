@@ -275,6 +275,7 @@ def test_forced_imminent_collision_brakes_and_says_why(cut_in):
     planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
     report = planner.generate_planner_report()
     assert report["fallback_reasons"]["imminent_collision"] == 1
+    assert report["num_imminent_collision_fallbacks"] == 1 and report["num_exception_fallbacks"] == 0
     assert "imminent_collision" in report["fallbacks"][0]["reason"]
     assert planner.last_step.fallback == "imminent_collision"
     # the same model with the check disabled plans normally

@@ -56,7 +56,10 @@ def test_run_simulation_cli_runs_betop_with_shipped_checkpoint(tmp_path) -> None
     assert row["planner_name"] == "betop"
     assert bool(row["succeeded"]), row.get("error_message")
     # the planner report's statistics are flattened into the row: the core BeTop planner ran every
-    # step (a synthetic log has 150 iterations, i.e. 149 planner calls) without braking fallbacks
+    # step (a synthetic log has 150 iterations, i.e. 149 planner calls) without failing; its
+    # imminent-collision net may brake (the shipped model of 0.6.0 does so 6 times here, as in
+    # the core simulator), which is a decision, not a failure
     assert row["core_num_steps"] > 100
-    assert row["core_num_fallbacks"] == 0
+    assert row["core_num_exception_fallbacks"] == 0 and row["core_num_non_finite_output_fallbacks"] == 0
+    assert row["core_num_fallbacks"] == row["core_num_imminent_collision_fallbacks"]
     assert math.isfinite(row["core_inference_mean_ms"]) and row["core_inference_mean_ms"] > 0

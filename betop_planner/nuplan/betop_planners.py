@@ -47,7 +47,10 @@ logger = logging.getLogger(__name__)
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # .../betop_planner
 NUM_STEPS_KEY = "num_steps"
 #: core report counters summed over segments (every other numeric key ending in "_ms" is a timing)
-COUNT_KEYS = ("num_steps", "num_fallbacks", "num_emergency_brakes", "num_path_builds")
+COUNT_KEYS = (
+    "num_steps", "num_fallbacks", "num_emergency_brakes", "num_path_builds",
+    "num_non_finite_output_fallbacks", "num_imminent_collision_fallbacks", "num_exception_fallbacks",
+)
 SUMMARY_PREFIX = "core_"
 
 

@@ -271,6 +271,9 @@ class BeTopPlanner(GuardedPlanner):
             {
                 "num_fallbacks": int(sum(reasons.values())),
                 "fallback_reasons": reasons,
+                # the same counts as flat numbers, so summaries that keep only numbers (the nuPlan
+                # runner report) can tell the safety net's brakes from failures
+                **{f"num_{reason}_fallbacks": int(n) for reason, n in reasons.items()},
                 "fallbacks": records[:MAX_RECORDED_FALLBACKS],
                 "last_chosen_plan": None if self.last_step is None else int(self.last_step.chosen),
             }

@@ -29,8 +29,8 @@ from betop_planner.nuplan.feature_builder import (  # noqa: E402
     BetopTargetBuilder,
     BetopTargets,
     FeatureBuildError,
-    history_window,
 )
+from betop_planner.nuplan.planner_input import history_window  # noqa: E402
 from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
 from betop_planner.nuplan.scenario_log import scenario_to_log  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402

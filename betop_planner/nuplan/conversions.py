@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from typing import Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Dict, Iterable, List, Optional, Sequence, Tuple, Type
 
 import numpy as np
 
@@ -58,6 +58,17 @@ _DYNAMIC_TYPES = {TrackedObjectType.VEHICLE, TrackedObjectType.PEDESTRIAN, Track
 
 class ConversionError(ValueError):
     """A nuPlan object cannot be expressed in the core's types (or the reverse)."""
+
+
+def check_history_lengths(
+    ego_states: Sequence[EgoState], observations: Sequence[DetectionsTracks], error: Type[ValueError] = ConversionError
+) -> None:
+    """:param ego_states: ego history. :param observations: one DetectionsTracks per ego state.
+    :param error: the exception type to raise (a caller with its own error type, e.g. the feature
+        builder's, names it here instead of translating every ConversionError).
+    :raises error: they differ in number."""
+    if len(ego_states) != len(observations):
+        raise error(f"{len(ego_states)} ego states but {len(observations)} observations in the history")
 
 
 def time_point_of_index(k: int) -> TimePoint:
@@ -303,7 +314,7 @@ def scene_from_nuplan(
     frame_cache: Optional[FrameCache] = None,
 ) -> Scene:
     """A core scene from nuPlan objects: the one conversion planners, feature builders and scenario
-    sources share.
+    sources share (a planner input goes through :func:`betop_planner.nuplan.planner_input.scene_from_planner_input`).
 
     :param ego_states: ego history, oldest first, last = present.
     :param observations: one DetectionsTracks per ego state.
@@ -318,8 +329,7 @@ def scene_from_nuplan(
     :return: the scene.
     :raises ConversionError: the history's ego states and observations differ in number.
     """
-    if len(ego_states) != len(observations):
-        raise ConversionError(f"{len(ego_states)} ego states but {len(observations)} observations in the history")
+    check_history_lengths(ego_states, observations)
     ego = ego_states_to_array(ego_states)  # [H+1, EgoIndex.SIZE]
     goal = ego[-1, :3].copy() if mission_goal is None else np.array([mission_goal.x, mission_goal.y, mission_goal.heading])
     return Scene(

@@ -10,7 +10,7 @@ The feature objects wrap the core's dict of arrays (keys of :mod:`betop_planner.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar, Dict, List, Optional, Sequence, Tuple, Type
+from typing import Any, ClassVar, Dict, List, Optional, Tuple, Type
 
 import numpy as np
 import torch
@@ -18,17 +18,16 @@ import torch
 from betop_planner.common.state import DT
 from betop_planner.features.builder import build_features, build_targets
 from betop_planner.features.spec import FeatureSpec
-from betop_planner.nuplan import conversions
-from betop_planner.nuplan.conversions import ego_states_to_array, observations_to_tracks
+from betop_planner.nuplan.conversions import (
+    check_history_lengths,
+    ego_states_to_array,
+    observations_to_tracks,
+    scene_from_nuplan,
+)
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
-from betop_planner.nuplan.scenario_log import iteration_stride
+from betop_planner.nuplan.planner_input import region_around_present, scene_from_planner_input
 from betop_planner.scene import Scene
-from nuplan.common.actor_state.ego_state import EgoState
-from nuplan.common.actor_state.state_representation import StateSE2
-from nuplan.common.maps.abstract_map import AbstractMap
-from nuplan.common.maps.maps_datatypes import TrafficLightStatusData
 from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
-from nuplan.planning.simulation.observation.observation_type import DetectionsTracks
 from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput
 from nuplan.planning.training.preprocessing.feature_builders.abstract_feature_builder import AbstractFeatureBuilder
 from nuplan.planning.training.preprocessing.features.abstract_model_feature import (
@@ -131,54 +130,6 @@ class BetopTargets(_ArrayDictFeature):
 # ---------------------------------------------------------------------------------------------
 
 
-def history_window(items: Sequence[Any], sample_interval: Optional[float], num_steps: int) -> List[Any]:
-    """The last ``num_steps`` entries of a buffer at the core's 0.1 s step, oldest first.
-
-    :param items: buffer entries, oldest first, spaced ``sample_interval`` apart.
-    :param sample_interval: [s] spacing; None means the core's step.
-    :param num_steps: entries wanted (the present included).
-    :return: at most ``num_steps`` entries ending at the present.
-    """
-    stride = 1 if sample_interval is None else iteration_stride(float(sample_interval), "history buffer")
-    return list(items)[::-1][::stride][:num_steps][::-1]
-
-
-def scene_from_nuplan(
-    ego_states: Sequence[EgoState],
-    observations: Sequence[DetectionsTracks],
-    traffic_light_data: Sequence[TrafficLightStatusData],
-    route_roadblock_ids: Sequence[str],
-    mission_goal: Optional[StateSE2],
-    map_api: AbstractMap,
-    map_cache: RoadMapCache,
-    scenario_id: str,
-    iteration: int,
-    time_s: float,
-) -> Scene:
-    """A core scene from nuPlan objects, its map the cached region around ego's present position.
-
-    :param ego_states: ego history, oldest first, last = present.
-    :param observations: one DetectionsTracks per ego state.
-    :param traffic_light_data: lights at present.
-    :param route_roadblock_ids: route (map object ids).
-    :param mission_goal: goal pose; ego's present pose when None.
-    :param map_api: the map.
-    :param map_cache: region cache.
-    :param scenario_id: id recorded in the scene.
-    :param iteration: nuPlan iteration index.
-    :param time_s: [s] time since iteration 0.
-    :return: the scene (see :func:`betop_planner.nuplan.conversions.scene_from_nuplan`).
-    """
-    if len(ego_states) != len(observations):
-        raise FeatureBuildError(f"{len(ego_states)} ego states but {len(observations)} observations in the history")
-    present = ego_states[-1].rear_axle
-    region = map_cache.region(map_api, np.array([present.x, present.y]), tuple(str(r) for r in route_roadblock_ids))
-    return conversions.scene_from_nuplan(
-        ego_states, observations, traffic_light_data, route_roadblock_ids, mission_goal, region.road_map,
-        scenario_id, iteration, time_s,
-    )
-
-
 def scene_from_scenario(scenario: AbstractScenario, iteration: int, map_cache: RoadMapCache, num_history: int) -> Scene:
     """The scene at a scenario iteration with the logged past (``num_history`` steps of 0.1 s).
 
@@ -193,33 +144,32 @@ def scene_from_scenario(scenario: AbstractScenario, iteration: int, map_cache: R
     objs = list(scenario.get_past_tracked_objects(iteration, horizon, num_history)) if num_history else []
     egos.append(scenario.get_ego_state_at_iteration(iteration))
     objs.append(scenario.get_tracked_objects_at_iteration(iteration))
+    check_history_lengths(egos, objs, FeatureBuildError)
+    route = scenario.get_route_roadblock_ids()
+    region = region_around_present(map_cache, scenario.map_api, egos, route)
     return scene_from_nuplan(
-        egos, objs, list(scenario.get_traffic_light_status_at_iteration(iteration)),
-        scenario.get_route_roadblock_ids(), scenario.get_mission_goal(), scenario.map_api, map_cache,
-        str(scenario.token), iteration, iteration * float(scenario.database_interval),
+        egos, objs, list(scenario.get_traffic_light_status_at_iteration(iteration)), route,
+        scenario.get_mission_goal(), region.road_map, str(scenario.token), iteration,
+        iteration * float(scenario.database_interval),
     )
 
 
 def scene_from_simulation(
     current_input: PlannerInput, initialization: PlannerInitialization, map_cache: RoadMapCache, num_history: int
 ) -> Scene:
-    """The scene a planner sees in nuPlan's simulation.
+    """The scene a learned planner's features are built on in nuPlan's simulation: the same
+    window, clock and map region as a scenario iteration's (see :func:`scene_from_scenario`).
 
     :param current_input: the iteration's planner input (history buffer, lights).
     :param initialization: route, goal and map.
     :param map_cache: region cache.
     :param num_history: past steps before the present.
     :return: the scene.
+    :raises FeatureBuildError: the history's ego states and observations differ in number.
     """
-    buffer = current_input.history
-    interval = buffer.sample_interval
-    egos = history_window(buffer.ego_states, interval, num_history + 1)
-    objs = history_window(buffer.observations, interval, num_history + 1)
-    index = int(current_input.iteration.index)
-    return scene_from_nuplan(
-        egos, objs, list(current_input.traffic_light_data or []), initialization.route_roadblock_ids,
-        initialization.mission_goal, initialization.map_api, map_cache, "simulation", index,
-        index * (DT if interval is None else float(interval)),
+    return scene_from_planner_input(
+        current_input, initialization, "simulation", num_history=num_history, time_base="sample_interval",
+        map_cache=map_cache, filter_route=False, history_error=FeatureBuildError,
     )
 
 
@@ -339,8 +289,6 @@ __all__ = [
     "FEATURE_KEYS",
     "FeatureBuildError",
     "TARGET_KEYS",
-    "history_window",
-    "scene_from_nuplan",
     "scene_from_scenario",
     "scene_from_simulation",
 ]

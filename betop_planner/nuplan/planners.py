@@ -15,13 +15,9 @@ from typing import Any, Dict, List, Mapping, Optional, Type
 import numpy as np
 
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS
-from betop_planner.nuplan.conversions import (
-    FrameCache,
-    ego_state_to_array,
-    scene_from_nuplan,
-    trajectory_to_interpolated,
-)
+from betop_planner.nuplan.conversions import FrameCache, ego_state_to_array, trajectory_to_interpolated
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
+from betop_planner.nuplan.planner_input import route_in_region, scene_from_planner_input
 from betop_planner.planners import interface as core
 from betop_planner.planners.registry import build_planner
 from betop_planner.scene import Scene
@@ -196,8 +192,7 @@ class CorePlannerAdapter(AbstractPlanner):
         route = tuple(self._init.route_roadblock_ids)
         if self._region is None or not self._region.covers(ego[:2], REGION_MARGIN):
             self._region = self._maps.region(self._init.map_api, ego[:2], route)
-        # every route roadblock is in the region, except bridge connectors merged back into their lanes
-        route = tuple(r for r in route if r in self._region.road_map.roadblocks)
+        route = route_in_region(route, self._region)
         if self._region is not self._initialized_region:
             self._initialized_region = self._region
             goal = self._init.mission_goal
@@ -207,10 +202,11 @@ class CorePlannerAdapter(AbstractPlanner):
                 mission_goal=np.array([goal.x, goal.y, goal.heading]) if goal is not None else ego[:3].copy(),
                 scenario_id=self.name(),
             ))
-        return scene_from_nuplan(
-            history.ego_states, list(history.observations), current_input.traffic_light_data or [], route,
-            self._init.mission_goal, self._region.road_map, self.name(), int(current_input.iteration.index),
-            float(current_input.iteration.index * DT), self._frames,
+        # the core simulator's view: the whole buffer on nuPlan's iteration clock, the held region
+        # and the route the core planner was initialised with, so both simulators score one run
+        return scene_from_planner_input(
+            current_input, self._init, self.name(), num_history=None, time_base="iteration",
+            region=self._region, filter_route=True, frame_cache=self._frames,
         )
 
 

@@ -25,7 +25,7 @@ from betop_planner.nuplan.conversions import (
     scene_from_nuplan,
 )
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
-from betop_planner.nuplan.planner_input import region_around_present, scene_from_planner_input
+from betop_planner.nuplan.planner_input import history_window, region_around_present, scene_from_planner_input
 from betop_planner.scene import Scene
 from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
 from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput
@@ -289,6 +289,7 @@ __all__ = [
     "FEATURE_KEYS",
     "FeatureBuildError",
     "TARGET_KEYS",
+    "history_window",  # re-exported from planner_input for callers that import it from here
     "scene_from_scenario",
     "scene_from_simulation",
 ]

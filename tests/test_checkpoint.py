@@ -133,9 +133,11 @@ def test_shipped_checkpoints_without_a_config_digest_are_checked_against_their_c
     from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
     from betop_planner.model.build import betop_model_factory
 
-    path = tmp_path / SHIPPED_CHECKPOINT.name
-    shutil.copy(SHIPPED_CHECKPOINT, path)
-    shutil.copy(model_card_path(SHIPPED_CHECKPOINT), model_card_path(path))
+    # the default of 0.1.0-0.5.0, written before the config digest existed (0.6.0's default has one)
+    old = SHIPPED_CHECKPOINT.parent / "betop_synthetic_small.pt"
+    path = tmp_path / old.name
+    shutil.copy(old, path)
+    shutil.copy(model_card_path(old), model_card_path(path))
     payload = read_checkpoint(path)
     assert "model_config_sha256" not in payload  # written before the digest existed: still loads
     load_checkpoint(path, betop_model_factory)

@@ -4,9 +4,11 @@ Every row trains BeTopNet with the same data, seed, recipe and number of steps, 
 the overrides below, then drives the test suite (CLS-NR, CLS-R, OLS) and scores Synthetic-Inter
 (PDMScore v1.0 at each scenario's start) with the BeTop planner at its defaults:
 
-    python benchmarks/ablation_components.py train --cache cache/train_ab --val-cache cache/val --out ablation
+    python benchmarks/ablation_components.py train --cache cache/train --val-cache cache/val --out ablation
     python benchmarks/ablation_components.py simulate --out ablation --workers 2
     python benchmarks/ablation_components.py table --out ablation
+
+(docs/ablation.md: the caches, the budget, the measured table.)
 
 Each step resumes: a finished row's training is skipped (its ``best_closed_loop.pt`` exists), a
 training run continues from its ``last.ckpt`` (``resume=auto``), and ``betop simulate`` skips
@@ -69,6 +71,8 @@ RECIPE = (
     "optimizer.lr=3e-4", "scheduler.warmup_steps=300", "trainer.num_threads=1", "seed=0", "resume=auto",
 )
 CHALLENGES = ("cls_nr", "cls_r", "ols")
+PDMS_CELL = "pdms"  # Synthetic-Inter PDMScore
+CELLS = (*CHALLENGES, PDMS_CELL)
 PDM_FOLDER = "pdm_score_v1.0"
 CHECKPOINT = "best_closed_loop.pt"
 
@@ -106,15 +110,33 @@ def train(args: argparse.Namespace, failures: List[str]) -> None:
 
 
 def simulate(args: argparse.Namespace, failures: List[str]) -> None:
-    """Drive the test suite in the three challenges and score Synthetic-Inter with every row's model."""
+    """Drive the test suite in the chosen challenges and score Synthetic-Inter with every row's model.
+
+    Cells run in the order ``--cells`` names them, row by row, so a short session can take the
+    main column (CLS-NR) for every row first: ``--cells cls_nr,pdms`` then ``--cells ols,cls_r``.
+    """
+    cells = _cells(args.cells)
     for row in _rows(args.rows):
         checkpoint = args.out / row.name / CHECKPOINT
+        if not checkpoint.exists():
+            failures.append(f"{row.name}: no {checkpoint} (run the train step first)")
+            continue
         common = [f"planner.params.checkpoint={checkpoint}", "planner.params.num_threads=1", f"workers={args.workers}"]
-        for challenge in CHALLENGES:
-            _run([sys.executable, "-m", "betop_planner.app.cli", "simulate", "planner=betop", f"challenge={challenge}",
-                  f"suite={args.suite}", f"output_dir={args.out / row.name / challenge}", *common], failures)
-        _run([sys.executable, "-m", "betop_planner.app.cli", "pdm_score", "planner=betop", "suite=inter",
-              f"output_dir={args.out / row.name / PDM_FOLDER}", *common], failures)
+        for cell in cells:
+            if cell == PDMS_CELL:
+                _run([sys.executable, "-m", "betop_planner.app.cli", "pdm_score", "planner=betop", "suite=inter",
+                      f"output_dir={args.out / row.name / PDM_FOLDER}", *common], failures)
+            else:
+                _run([sys.executable, "-m", "betop_planner.app.cli", "simulate", "planner=betop", f"challenge={cell}",
+                      f"suite={args.suite}", f"output_dir={args.out / row.name / cell}", *common], failures)
+
+
+def _cells(names: str) -> List[str]:
+    cells = [c for c in names.split(",") if c]
+    unknown = [c for c in cells if c not in CELLS]
+    if unknown or not cells:
+        raise SystemExit(f"unknown cells {unknown or names!r}; choose from {list(CELLS)}")
+    return cells
 
 
 def _score(folder: Path) -> Optional[float]:
@@ -142,10 +164,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="one folder per row")
     parser.add_argument("--cache", type=Path, help="training cache (train)")
     parser.add_argument("--val-cache", type=Path, help="validation cache (train)")
-    parser.add_argument("--steps", type=int, default=800, help="optimizer steps of batch 32 per row (train)")
+    parser.add_argument("--steps", type=int, default=1600, help="optimizer steps of batch 32 per row (train)")
     parser.add_argument("--closed-loop-val", default="all:200", help="val scenarios choosing each row's checkpoint")
     parser.add_argument("--suite", default="test", help="suite driven in the three challenges (simulate)")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--cells", default=",".join(CELLS), help=f"cells to run, in order (simulate; default {','.join(CELLS)})")
     parser.add_argument("--rows", default=None, help="comma-separated row names (default all)")
     args = parser.parse_args(argv)
     failures: List[str] = []

@@ -108,3 +108,16 @@ def test_table_reads_finished_rows(tmp_path):
     first = text.splitlines()[2]
     assert first.startswith("| 0 | BeTopNet (full) | 0.500 | – | – | – | 0.876 | 0.902 | 0.857 |")
     assert dataclasses.is_dataclass(ablation.ROWS[0])
+
+
+def test_simulate_runs_the_named_cells_in_order(tmp_path, monkeypatch):
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / ablation.CHECKPOINT).write_bytes(b"")
+    commands = []
+    monkeypatch.setattr(ablation.subprocess, "call", lambda command: commands.append(command) or 0)
+    assert ablation.main(["simulate", "--out", str(tmp_path), "--rows", "full,no_cost_learning", "--cells", "pdms,cls_nr"]) == 1
+    assert [c[3] for c in commands] == ["pdm_score", "simulate"]  # the order asked for; the untrained row is a failure
+    assert f"output_dir={tmp_path / 'full' / ablation.PDM_FOLDER}" in commands[0]
+    assert "challenge=cls_nr" in commands[1]
+    with pytest.raises(SystemExit, match="unknown cells"):
+        ablation.main(["simulate", "--out", str(tmp_path), "--cells", "cls"])

@@ -308,3 +308,11 @@ def test_cache_scenarios_accept_a_quoted_string_or_a_list_of_entries():
     assert scenario_list({"scenarios": [["cut_in", 3]]}) == [("cut_in", 3)]
     composed = compose("training/default", ["data.build.scenarios=[cut_in:3-4,stop_and_go:7]"])
     assert scenario_list(composed.data.build) == text
+
+
+def test_max_time_bounds_a_run_and_still_exports(cache, tmp_path):
+    """trainer.max_time (the bounded device runs): a run stops at the limit, long before its epochs end,
+    and still exports its best checkpoint."""
+    best = fit(_cfg(cache, tmp_path / "timed", "trainer.max_epochs=500", "trainer.max_time=00:00:00:01"), COMPONENTS)
+    steps = load_checkpoint(best, tiny_factory).training["global_step"]
+    assert best.exists() and 0 < steps < 500

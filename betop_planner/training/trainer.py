@@ -553,6 +553,7 @@ def fit(
             logger.warning("TensorBoard logging requested but unavailable (%s); logging to CSV only", exc)
     trainer = L.Trainer(
         max_epochs=int(tr["max_epochs"]),
+        max_time=tr.get("max_time"),  # "DD:HH:MM:SS": bounded runs on a lent accelerator
         accelerator=str(tr["accelerator"]),
         devices=tr["devices"],
         precision=tr["precision"],

@@ -62,6 +62,7 @@ trainer:
   log_every_n_steps: 10
   limit_train_batches: null  # int (batches) or float (fraction); null = all
   limit_val_batches: null
+  max_time: null             # "DD:HH:MM:SS" wall-clock limit (a bounded device run); null: none
   every_n_train_steps: 200   # also write lightning/last.ckpt every n steps (long CPU runs)
 
 metrics:

@@ -1,4 +1,4 @@
-"""The BeTop paper's component ablation ("different components", Table 6) on the synthetic suites.
+"""The BeTop paper's component ablation (its table of "different components") on the synthetic suites.
 
 Every row trains BeTopNet with the same data, seed, recipe and number of steps, differing only in
 the overrides below, then drives the test suite (CLS-NR, CLS-R, OLS) and scores Synthetic-Inter
@@ -46,7 +46,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 @dataclass(frozen=True)
 class Row:
     """:param name: folder and row name. :param title: the paper's row. :param overrides: training overrides.
-    :param paper: the paper's (OLS, CLS-NR, CLS) on nuPlan Test14-Random."""
+    :param paper: the paper's (OLS, CLS-NR, CLS) on nuPlan (its component table does not name the split)."""
 
     name: str
     title: str

@@ -19,13 +19,16 @@
 #   EPOCH_STEPS    steps between validations; best.pt is the best val minADE among them (400)
 #   WORK, OUT      scratch folder (/tmp/betop_device) and where results are copied ($OUT, else outputs/device)
 #   DRY_RUN=1      a few CPU steps of the same pipeline (to check this script without a GPU)
+#   PYTHON         the interpreter (python3: the GPU image's own)
 #
 # Copies back: best.pt + best.md (the model card), metrics.csv (the training log), run.txt (timings,
 # throughput, the commands). The checkpoint is then chosen by closed loop on the CPU machine
 # (betop simulate scenarios=all:201-209 planner.params.checkpoint=...), not here: a closed-loop
 # validation on this machine would spend the GPU's minutes on the CPU simulator.
 set -euo pipefail
+cd "$(dirname "$0")/.."
 
+PYTHON=${PYTHON:-python3}
 VARIANT=${VARIANT:-small}
 INIT=${INIT:-betop_planner/checkpoints/betop_synthetic_small_0_6.pt}
 SCENARIOS=${SCENARIOS:-train}
@@ -49,20 +52,20 @@ fi
 
 mkdir -p "$WORK" "$DEST"
 log() { echo "$*" | tee -a "$DEST/run.txt"; }
-if ! python3 -c "import hydra, shapely" 2>/dev/null; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$WORK/site" .whl/*.whl
+if ! "$PYTHON" -c "import hydra, shapely" 2>/dev/null; then
+  "$PYTHON" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$WORK/site" .whl/*.whl
   export PYTHONPATH="$WORK/site:${PYTHONPATH:-}"
 fi
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
-BETOP=(python3 -m betop_planner.app.cli)
+BETOP=("$PYTHON" -m betop_planner.app.cli)
 log "variant=$VARIANT batch=$BATCH lr=$LR minutes=$TRAIN_MINUTES cores=$CORES accelerator=$ACCELERATOR"
-python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(), torch.cuda.get_device_name(0) if torch.cuda.is_available() else '')" | tee -a "$DEST/run.txt"
+"$PYTHON" -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(), torch.cuda.get_device_name(0) if torch.cuda.is_available() else '')" | tee -a "$DEST/run.txt"
 
 t0=$(date +%s)
 "${BETOP[@]}" cache "data.build.scenarios='$SCENARIOS'" "data.cache_dir=$WORK/cache_train" "data.build.workers=$BUILDERS"
 "${BETOP[@]}" cache "data.build.scenarios='$VAL_SCENARIOS'" "data.cache_dir=$WORK/cache_val" "data.build.workers=$BUILDERS"
 t1=$(date +%s)
-log "cache_s=$((t1 - t0)) samples=$(python3 -c "import json; print(json.load(open('$WORK/cache_train/manifest.json'))['num_samples'])")"
+log "cache_s=$((t1 - t0)) samples=$("$PYTHON" -c "import json; print(json.load(open('$WORK/cache_train/manifest.json'))['num_samples'])")"
 
 if [[ "$VARIANT" == small ]]; then
   MODEL=(+model.d_model=64 +model.num_heads=4 +model.ffn_dim=256 +model.num_encoder_layers=2 +model.num_decoder_layers=2
@@ -82,8 +85,8 @@ TRAIN=("${BETOP[@]}" train "data.cache_dir=$WORK/cache_train" "data.val_cache_di
 log "command: ${TRAIN[*]}"
 "${TRAIN[@]}"
 t2=$(date +%s)
-STEPS=$(python3 -c "import csv; r=[x for x in csv.DictReader(open('$WORK/run/logs/version_0/metrics.csv')) if x.get('step')]; print(max(int(x['step']) for x in r) + 1)")
-log "train_s=$((t2 - t1)) steps=$STEPS samples_per_s=$(python3 -c "print(round($STEPS * $BATCH / max($((t2 - t1)), 1), 1))")"
+STEPS=$("$PYTHON" -c "import csv; r=[x for x in csv.DictReader(open('$WORK/run/logs/version_0/metrics.csv')) if x.get('step')]; print(max(int(x['step']) for x in r) + 1)")
+log "train_s=$((t2 - t1)) steps=$STEPS samples_per_s=$("$PYTHON" -c "print(round($STEPS * $BATCH / max($((t2 - t1)), 1), 1))")"
 cp "$WORK/run/best.pt" "$WORK/run/best.md" "$DEST/"
 cp "$WORK/run/logs/version_0/metrics.csv" "$DEST/metrics.csv"
 log "copied to $DEST: $(ls "$DEST" | tr '\n' ' ')"

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -144,16 +145,28 @@ def _score(folder: Path) -> Optional[float]:
     return float(json.loads(path.read_text())["aggregate"]["score"]) if path.exists() else None
 
 
+def _card_value(card: Path, key: str) -> Optional[str]:
+    """:return: the value of ``key`` in a model card's tables, or None."""
+    if not card.exists():
+        return None
+    match = re.search(rf"^\| {re.escape(key)} \| ([^|]+) \|$", card.read_text(), re.MULTILINE)
+    return match.group(1).strip() if match else None
+
+
 def table(args: argparse.Namespace) -> str:
-    """:return: the markdown table, ours beside the paper's."""
+    """:return: the markdown table, ours beside the paper's, with each row's chosen checkpoint."""
     lines = [
-        "| ID | components | CLS-NR | CLS-R | OLS | Inter PDMS | paper OLS | paper CLS-NR | paper CLS |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| ID | components | CLS-NR | CLS-R | OLS | Inter PDMS | paper OLS | paper CLS-NR | paper CLS | chosen step | val CLS-NR (all:200) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for i, row in enumerate(ROWS):
         ours: Dict[str, Optional[float]] = {c: _score(args.out / row.name / c) for c in (*CHALLENGES, PDM_FOLDER)}
         cells = ["–" if v is None else f"{v:.3f}" for v in (ours["cls_nr"], ours["cls_r"], ours["ols"], ours[PDM_FOLDER])]
-        lines.append(f"| {i} | {row.title} | " + " | ".join(cells) + " | " + " | ".join(f"{p:.3f}" for p in row.paper) + " |")
+        card = (args.out / row.name / CHECKPOINT).with_suffix(".md")
+        step, val = _card_value(card, "global_step"), _card_value(card, "val/closed_loop_score")
+        chosen = ["–" if step is None else step, "–" if val is None else f"{float(val):.3f}"]
+        lines.append(f"| {i} | {row.title} | " + " | ".join(cells) + " | " + " | ".join(f"{p:.3f}" for p in row.paper)
+                     + " | " + " | ".join(chosen) + " |")
     return "\n".join(lines)
 
 

@@ -104,9 +104,11 @@ def test_table_reads_finished_rows(tmp_path):
     folder = tmp_path / "full" / "cls_nr"
     folder.mkdir(parents=True)
     (folder / "metrics_summary.json").write_text(json.dumps({"aggregate": {"score": 0.5}}))
+    (tmp_path / "full" / "best_closed_loop.md").write_text("| global_step | 1600 |\n| val/closed_loop_score | 0.8441 |\n")
     text = ablation.table(type("A", (), {"out": tmp_path})())
-    first = text.splitlines()[2]
-    assert first.startswith("| 0 | BeTopNet (full) | 0.500 | – | – | – | 0.876 | 0.902 | 0.857 |")
+    first, second = text.splitlines()[2:4]
+    assert first == "| 0 | BeTopNet (full) | 0.500 | – | – | – | 0.876 | 0.902 | 0.857 | 1600 | 0.844 |"
+    assert second.startswith("| 1 | No branched plan | – | – | – | – |") and second.endswith("| – | – |")
     assert dataclasses.is_dataclass(ablation.ROWS[0])
 
 

@@ -124,6 +124,9 @@ def simulate(args: argparse.Namespace, failures: List[str]) -> None:
             continue
         common = [f"planner.params.checkpoint={checkpoint}", "planner.params.num_threads=1", f"workers={args.workers}"]
         for cell in cells:
+            if _score(args.out / row.name / (PDM_FOLDER if cell == PDMS_CELL else cell)) is not None:
+                print(f"{row.name}/{cell}: done", flush=True)  # a finished cell (its summary is written last)
+                continue
             if cell == PDMS_CELL:
                 _run([sys.executable, "-m", "betop_planner.app.cli", "pdm_score", "planner=betop", "suite=inter",
                       f"output_dir={args.out / row.name / PDM_FOLDER}", *common], failures)

@@ -121,5 +121,12 @@ def test_simulate_runs_the_named_cells_in_order(tmp_path, monkeypatch):
     assert [c[3] for c in commands] == ["pdm_score", "simulate"]  # the order asked for; the untrained row is a failure
     assert f"output_dir={tmp_path / 'full' / ablation.PDM_FOLDER}" in commands[0]
     assert "challenge=cls_nr" in commands[1]
+    import json
+
+    (tmp_path / "full" / "cls_nr").mkdir()
+    (tmp_path / "full" / "cls_nr" / "metrics_summary.json").write_text(json.dumps({"aggregate": {"score": 0.5}}))
+    commands.clear()
+    assert ablation.main(["simulate", "--out", str(tmp_path), "--rows", "full", "--cells", "cls_nr,ols"]) == 0
+    assert [c[3] for c in commands] == ["simulate"] and "challenge=ols" in commands[0]  # the finished cell is skipped
     with pytest.raises(SystemExit, match="unknown cells"):
         ablation.main(["simulate", "--out", str(tmp_path), "--cells", "cls"])

@@ -69,7 +69,7 @@ ROWS = (
 RECIPE = (
     "+model.d_model=64", "+model.num_heads=4", "+model.ffn_dim=256", "+model.num_encoder_layers=2",
     "+model.num_decoder_layers=2", "+model.velocity_prior=true", "+loss.ade_weight=1.0", "augmentation.enabled=true",
-    "optimizer.lr=3e-4", "scheduler.warmup_steps=300", "trainer.num_threads=1", "seed=0", "resume=auto",
+    "optimizer.lr=3e-4", "scheduler.warmup_steps=300", "trainer.num_threads=1", "resume=auto",
 )
 CHALLENGES = ("cls_nr", "cls_r", "ols")
 PDMS_CELL = "pdms"  # Synthetic-Inter PDMScore
@@ -104,7 +104,7 @@ def train(args: argparse.Namespace, failures: List[str]) -> None:
             continue
         _run([
             sys.executable, "-m", "betop_planner.app.cli", "train", f"data.cache_dir={args.cache}",
-            f"data.val_cache_dir={args.val_cache}", f"output_dir={out}", *RECIPE, *row.overrides,
+            f"data.val_cache_dir={args.val_cache}", f"output_dir={out}", *RECIPE, f"seed={args.seed}", *row.overrides,
             f"trainer.max_epochs={epochs}", f"trainer.limit_train_batches={args.steps // epochs}",
             f"closed_loop_val.scenarios={args.closed_loop_val}", f"closed_loop_val.every_n_train_steps={args.steps // epochs}",
         ], failures)
@@ -181,6 +181,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--cache", type=Path, help="training cache (train)")
     parser.add_argument("--val-cache", type=Path, help="validation cache (train)")
     parser.add_argument("--steps", type=int, default=1600, help="optimizer steps of batch 32 per row (train)")
+    parser.add_argument("--seed", type=int, default=0, help="training seed of every row (train; another seed in another --out"
+                        " measures the seed-to-seed spread)")
     parser.add_argument("--closed-loop-val", default="all:200", help="val scenarios choosing each row's checkpoint")
     parser.add_argument("--suite", default="test", help="suite driven in the three challenges (simulate)")
     parser.add_argument("--workers", type=int, default=2)

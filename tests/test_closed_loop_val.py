@@ -88,10 +88,13 @@ def test_open_loop_metrics_enter_only_when_measured_on_the_same_weights(tmp_path
     )
     config = model_config_dict(TINY)
     hook = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS, every_n_train_steps=10), tmp_path, config, {"n": 1})
-    module = _Module(model=_model(1), logged={}, last_val_metrics={"val/ego_minADE": 9.0}, last_val_step=5)
+    module = _Module(model=_model(1), logged={}, last_val_metrics={"val/ego_minADE": 9.0}, last_val_step=5,
+                     grad_shares={"step0": {"planning/contingency": 0.25}})
     hook.on_train_batch_end(SimpleNamespace(global_step=10), module)
-    stored = load_checkpoint(hook.path, betop_model_factory).metrics
+    loaded = load_checkpoint(hook.path, betop_model_factory)
+    stored = loaded.metrics
     assert "val/ego_minADE" not in stored and stored[CLOSED_LOOP_METRIC] == pytest.approx(0.7)
+    assert loaded.training["grad_share_step0/planning/contingency"] == pytest.approx(0.25)  # the card shows the shares
     module.last_val_metrics, module.last_val_step = {"val/ego_minADE": 1.5}, 10
     hook.on_validation_end(SimpleNamespace(global_step=10, sanity_checking=False), module)
     stored = load_checkpoint(hook.path, betop_model_factory).metrics

@@ -150,6 +150,9 @@ class ClosedLoopValidation(Callback):
                 "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
                 **self.lineage,
             }
+            # the gradient shares measured so far (step 0 and the latest epoch end), as best.pt's card has them
+            for when, shares in sorted((getattr(pl_module, "grad_shares", None) or {}).items()):
+                training.update({f"grad_share_{when}/{k}": round(float(v), 4) for k, v in shares.items()})
             self._best_training = training
             self._export(pl_module)
 

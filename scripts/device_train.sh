@@ -17,7 +17,7 @@
 #   BATCH, LR      batch size and learning rate, constant after the warm-up (128, 6e-4: 4x the CPU
 #                  batch, the rate scaled by its square root; a time-bounded run has no known length)
 #   EPOCH_STEPS    steps between validations; best.pt is the best val minADE among them (400)
-#   WORK, OUT      scratch folder (/tmp/betop_device) and where results are copied ($OUT, else outputs/device)
+#   WORK, OUT      scratch folder (outputs/device_work) and where results are copied ($OUT, else outputs/device)
 #   DRY_RUN=1      a few CPU steps of the same pipeline (to check this script without a GPU)
 #   PYTHON         the interpreter (python3: the GPU image's own)
 #
@@ -37,7 +37,7 @@ TRAIN_MINUTES=${TRAIN_MINUTES:-5}
 BATCH=${BATCH:-128}
 LR=${LR:-6e-4}
 EPOCH_STEPS=${EPOCH_STEPS:-400}
-WORK=${WORK:-/tmp/betop_device}
+WORK=${WORK:-outputs/device_work}
 DEST=${OUT:-outputs/device}
 CORES=$(nproc)
 LOADERS=$(( CORES > 8 ? 6 : 1 ))
@@ -51,6 +51,7 @@ if [[ "${DRY_RUN:-0}" == 1 ]]; then
 fi
 
 mkdir -p "$WORK" "$DEST"
+WORK=$(cd "$WORK" && pwd)  # absolute: the caches and the wheels' site are read from other processes
 log() { echo "$*" | tee -a "$DEST/run.txt"; }
 if ! "$PYTHON" -c "import hydra, shapely" 2>/dev/null; then
   "$PYTHON" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$WORK/site" .whl/*.whl

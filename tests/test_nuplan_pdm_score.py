@@ -214,7 +214,7 @@ def test_argument_parsing() -> None:
     """Own keys, planner fields and nuPlan overrides are told apart; bad arguments are named."""
     options, fields, overrides = parse_arguments([
         "mode=mine", "planner=betop", "planner.checkpoint=/x.pt", "planner.lambda_m=0.25", "version=v1.1",
-        "output_dir=/tmp/o", "workers=2", "scenario_builder=betop_synthetic", "scenario_filter=test14_inter",
+        "output_dir=outputs/o", "workers=2", "scenario_builder=betop_synthetic", "scenario_filter=test14_inter",
     ])
     assert options["mode"] == "mine" and options["workers"] == 2 and options["version"] == "v1.1"
     assert fields == {"checkpoint": "/x.pt", "lambda_m": 0.25}

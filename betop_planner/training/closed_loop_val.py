@@ -24,6 +24,7 @@ from lightning.pytorch.callbacks import Callback
 
 from betop_planner.features.spec import FEATURE_SPEC_VERSION
 from betop_planner.model.checkpoint import save_checkpoint, write_model_card
+from betop_planner.training.grad_shares import card_fields
 
 logger = logging.getLogger(__name__)
 
@@ -151,8 +152,7 @@ class ClosedLoopValidation(Callback):
                 **self.lineage,
             }
             # the gradient shares measured so far (step 0 and the latest epoch end), as best.pt's card has them
-            for when, shares in sorted((getattr(pl_module, "grad_shares", None) or {}).items()):
-                training.update({f"grad_share_{when}/{k}": round(float(v), 4) for k, v in shares.items()})
+            training.update(card_fields(getattr(pl_module, "grad_shares", None) or {}))
             self._best_training = training
             self._export(pl_module)
 

@@ -85,6 +85,16 @@ def gradient_shares(model: nn.Module, terms: Mapping[str, Tensor]) -> GradientSh
     return GradientShares(norms, shares)
 
 
+def card_fields(shares_by_when: Mapping[str, Mapping[str, float]]) -> Dict[str, float]:
+    """Gradient shares as flat model-card fields, one row each in the card's training table.
+
+    :param shares_by_when: when measured ("step0", "end") -> term -> share.
+    :return: ``grad_share_<when>/<term>`` -> share rounded to 4 digits.
+    """
+    return {f"grad_share_{when}/{k}": round(float(v), 4) for when, shares in sorted(shares_by_when.items())
+            for k, v in shares.items()}
+
+
 def weighted_terms(losses: Mapping[str, Tensor], topology_weight: float, contingency_weight: float) -> Dict[str, Tensor]:
     """The three weighted parts of the BeTopNet total.
 

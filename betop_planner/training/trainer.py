@@ -41,6 +41,7 @@ from betop_planner.training.cache import CacheReader
 from betop_planner.model.checkpoint import describe_mismatch, load_checkpoint, save_checkpoint, write_model_card
 from betop_planner.training.closed_loop_val import ClosedLoopValidation, closed_loop_val_config
 from betop_planner.training.dataset import ShardedDataset, ShardGroupedSampler, StatePerturbation, split_shards
+from betop_planner.training.grad_shares import card_fields
 from betop_planner.training.metrics import MetricAccumulator, PredictionBatch
 
 logger = logging.getLogger(__name__)
@@ -345,9 +346,7 @@ class BestCheckpointExporter(Callback):
             training["loss"] = dict(self.loss_summary)
         training.update(self.lineage)
         self._grad_shares.update(getattr(pl_module, "grad_shares", {}) or {})
-        for when, shares in sorted(self._grad_shares.items()):
-            # flat keys: one row each in the model card's training table
-            training.update({f"grad_share_{when}/{k}": round(float(v), 4) for k, v in shares.items()})
+        training.update(card_fields(self._grad_shares))
         save_checkpoint(
             self.path, pl_module.model, self.model_config, self.data_summary, dict(metrics), training, FEATURE_SPEC_VERSION
         )

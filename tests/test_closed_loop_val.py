@@ -102,3 +102,36 @@ def test_open_loop_metrics_enter_only_when_measured_on_the_same_weights(tmp_path
     module.last_val_metrics, module.last_val_step = {"val/ego_minADE": 2.5}, 20
     hook.on_validation_end(SimpleNamespace(global_step=20, sanity_checking=False), module)  # not the best step
     assert load_checkpoint(hook.path, betop_model_factory).metrics["val/ego_minADE"] == pytest.approx(1.5)
+
+
+def test_keep_all_exports_every_evaluated_checkpoint(tmp_path, monkeypatch):
+    """With keep_all each evaluation leaves its own weights and score; without it only the best file exists."""
+    scores = iter([0.5, 0.2, 0.5, 0.2])
+    monkeypatch.setattr(
+        "betop_planner.training.closed_loop_val.closed_loop_score",
+        lambda model, scenarios, challenge: {"score": next(scores), "num_scenarios": 1.0, "num_failed": 0.0,
+                                             "seconds": 0.0},
+    )
+    config = model_config_dict(TINY)
+    assert closed_loop_val_config({"scenarios": "cut_in:200", "keep_all": True}).keep_all
+    models = [_model(1), _model(2)]
+    for keep_all, out in ((True, tmp_path / "all"), (False, tmp_path / "best_only")):
+        hook = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS, every_n_train_steps=10, keep_all=keep_all), out,
+                                    config, {"n": 1})
+        for step, model in zip((10, 20), models):
+            hook.on_train_batch_end(SimpleNamespace(global_step=step), _Module(model=model, logged={}, last_val_metrics={}))
+        assert [p.name for p in sorted(out.glob("closed_loop/*.pt"))] == (["step_10.pt", "step_20.pt"] if keep_all else [])
+    second = load_checkpoint(tmp_path / "all" / "closed_loop" / "step_20.pt", betop_model_factory)
+    assert second.metrics[CLOSED_LOOP_METRIC] == pytest.approx(0.2) and second.training["global_step"] == 20
+    assert "keep_all" in second.training["selected_by"]
+    for key, value in models[1].state_dict().items():
+        assert torch.equal(second.model.state_dict()[key], value), key
+    best = load_checkpoint(hook.path, betop_model_factory)  # the best file still holds the first (higher) weights
+    assert best.metrics[CLOSED_LOOP_METRIC] == pytest.approx(0.5)
+    # a validation at the kept step adds its open-loop metrics to that step's file
+    module = _Module(model=models[1], logged={}, last_val_metrics={"val/ego_minADE": 1.25}, last_val_step=20)
+    kept_hook = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS, keep_all=True), tmp_path / "all", config, {"n": 1})
+    kept_hook.load_state_dict({"last_step": 20, "history": [{"step": 20.0, "score": 0.2}], "best": 0.5, "best_step": 10,
+                               "last_training": dict(second.training)})
+    kept_hook.on_validation_end(SimpleNamespace(global_step=20, sanity_checking=False), module)
+    assert load_checkpoint(tmp_path / "all" / "closed_loop" / "step_20.pt", betop_model_factory).metrics["val/ego_minADE"] == pytest.approx(1.25)

@@ -6,6 +6,10 @@ the weights being trained through the built-in simulator on a small fixed list o
 scenarios every ``every_n_train_steps`` steps (and at the end of training), logs the mean score
 as ``val/closed_loop_score`` (CLS-NR by default), and exports the best weights so far as their own
 checkpoint (``best_closed_loop.pt`` beside ``best.pt``, with its model card).
+
+A few scenarios rank checkpoints noisily (in 0.6.2's runs the hook's best on 11 scenarios was the
+worst of four on 99 others), so with ``keep_all`` every evaluated checkpoint is also kept
+(``closed_loop/step_<N>.pt``) for a choice on a larger held-out val set afterwards.
 """
 
 from __future__ import annotations
@@ -37,12 +41,14 @@ class ClosedLoopValConfig:
     :param every_n_train_steps: steps between evaluations (also once at the end of training).
     :param challenge: challenge name (``cls_nr``, ``cls_r``).
     :param checkpoint_name: file the best weights by this score are exported to.
+    :param keep_all: also export every evaluated checkpoint to ``closed_loop/step_<N>.pt``.
     """
 
     scenarios: Tuple[Tuple[str, int], ...]
     every_n_train_steps: int = 400
     challenge: str = "cls_nr"
     checkpoint_name: str = "best_closed_loop.pt"
+    keep_all: bool = False
 
     def __post_init__(self) -> None:
         if not self.scenarios:
@@ -113,11 +119,13 @@ class ClosedLoopValidation(Callback):
         self._last_step = -1
         self._best_step = -1
         self._best_training: Dict[str, object] = {}
+        self._last_training: Dict[str, object] = {}  # the card facts of the latest keep_all export
 
     def state_dict(self) -> Dict[str, object]:
         """:return: what a resumed run must remember."""
         return {"best": self.best, "history": list(self.history), "last_step": self._last_step,
-                "best_step": self._best_step, "best_training": dict(self._best_training)}
+                "best_step": self._best_step, "best_training": dict(self._best_training),
+                "last_training": dict(self._last_training)}
 
     def load_state_dict(self, state_dict: Dict[str, object]) -> None:
         """:param state_dict: restored on resume."""
@@ -126,6 +134,7 @@ class ClosedLoopValidation(Callback):
         self._last_step = int(state_dict.get("last_step", -1))  # type: ignore[arg-type]
         self._best_step = int(state_dict.get("best_step", -1))  # type: ignore[arg-type]
         self._best_training = dict(state_dict.get("best_training", {}))  # type: ignore[arg-type]
+        self._last_training = dict(state_dict.get("last_training", {}))  # type: ignore[arg-type]
 
     def _evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule, log: bool = True) -> None:
         step = int(trainer.global_step)
@@ -139,38 +148,54 @@ class ClosedLoopValidation(Callback):
                     self.config.challenge, result["score"], int(result["num_scenarios"]), result["seconds"])
         if log:  # Lightning refuses self.log() once training has ended
             pl_module.log(CLOSED_LOOP_METRIC, result["score"], on_step=True, on_epoch=False, batch_size=1)
+        selected = f"{CLOSED_LOOP_METRIC} ({self.config.challenge}, max) over {len(self.config.scenarios)} val scenarios"
+        if self.config.keep_all:
+            self._last_training = self._training(pl_module, step, f"every closed-loop evaluation (keep_all); {selected}")
+            self._export(pl_module, self.step_path(step), step, result["score"], self._last_training)
         if self.best is None or result["score"] > self.best:
             self.best = result["score"]
             self._best_step = step
-            training = {
-                "command": self.command,
-                "global_step": step,
-                "selected_by": f"{CLOSED_LOOP_METRIC} ({self.config.challenge}, max) over "
-                               f"{len(self.config.scenarios)} val scenarios",
-                "closed_loop_scenarios": ",".join(f"{t}:{s}" for t, s in self.config.scenarios),
-                "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
-                **self.lineage,
-            }
-            # the gradient shares measured so far (step 0 and the latest epoch end), as best.pt's card has them
-            training.update(card_fields(getattr(pl_module, "grad_shares", None) or {}))
-            self._best_training = training
-            self._export(pl_module)
+            self._best_training = self._training(pl_module, step, selected)
+            self._export(pl_module, self.path, step, self.best, self._best_training)
 
-    def _export(self, pl_module: L.LightningModule) -> None:
+    def step_path(self, step: int) -> Path:
+        """:param step: a global step the closed loop was evaluated at.
+        :return: where ``keep_all`` exports that step's weights."""
+        return self.path.parent / "closed_loop" / f"step_{int(step)}.pt"
+
+    def _training(self, pl_module: L.LightningModule, step: int, selected_by: str) -> Dict[str, object]:
+        training: Dict[str, object] = {
+            "command": self.command,
+            "global_step": step,
+            "selected_by": selected_by,
+            "closed_loop_scenarios": ",".join(f"{t}:{s}" for t, s in self.config.scenarios),
+            "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+            **self.lineage,
+        }
+        # the gradient shares measured so far (step 0 and the latest epoch end), as best.pt's card has them
+        training.update(card_fields(getattr(pl_module, "grad_shares", None) or {}))
+        return training
+
+    def _export(self, pl_module: L.LightningModule, path: Path, step: int, score: float,
+                training: Mapping[str, object]) -> None:
         # Open-loop validation metrics go in only when they were measured on these very weights:
         # the last validation may be an epoch old when the closed loop runs mid-epoch.
-        same = int(getattr(pl_module, "last_val_step", -1)) == self._best_step
-        metrics = {**(getattr(pl_module, "last_val_metrics", {}) if same else {}), CLOSED_LOOP_METRIC: float(self.best)}
-        save_checkpoint(self.path, pl_module.model, self.model_config, self.data_summary, metrics, self._best_training,
+        same = int(getattr(pl_module, "last_val_step", -1)) == step
+        metrics = {**(getattr(pl_module, "last_val_metrics", {}) if same else {}), CLOSED_LOOP_METRIC: float(score)}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_checkpoint(path, pl_module.model, self.model_config, self.data_summary, metrics, dict(training),
                         FEATURE_SPEC_VERSION)
-        write_model_card(self.path)
+        write_model_card(path)
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        """A validation at the best closed-loop step (an epoch's end) adds its open-loop metrics to that checkpoint."""
-        if getattr(trainer, "sanity_checking", False) or self._best_step != int(trainer.global_step):
+        """A validation at an evaluated step (an epoch's end) adds its open-loop metrics to that step's checkpoints."""
+        step = int(trainer.global_step)
+        if getattr(trainer, "sanity_checking", False) or int(getattr(pl_module, "last_val_step", -1)) != step:
             return
-        if self.path.exists() and int(getattr(pl_module, "last_val_step", -1)) == self._best_step:
-            self._export(pl_module)
+        if self._best_step == step and self.path.exists():
+            self._export(pl_module, self.path, step, float(self.best), self._best_training)
+        if self.config.keep_all and self._last_training and self._last_step == step and self.step_path(step).exists():
+            self._export(pl_module, self.step_path(step), step, float(self.history[-1]["score"]), self._last_training)
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: object) -> None:
         """Evaluate every N optimizer steps."""
@@ -196,6 +221,7 @@ def closed_loop_val_config(node: Optional[Mapping[str, object]]) -> Optional[Clo
         every_n_train_steps=int(node.get("every_n_train_steps", 400)),
         challenge=str(node.get("challenge", "cls_nr")),
         checkpoint_name=str(node.get("checkpoint_name", "best_closed_loop.pt")),
+        keep_all=bool(node.get("keep_all", False)),
     )
 
 

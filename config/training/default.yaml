@@ -73,6 +73,7 @@ closed_loop_val:             # the BeTop planner drives val scenarios with the w
   scenarios: null            # e.g. "all:200" (11 val scenarios); null disables; best -> output_dir/best_closed_loop.pt
   every_n_train_steps: 400
   challenge: cls_nr
+  keep_all: false            # also keep every evaluated checkpoint (closed_loop/step_<N>.pt) to choose on more val scenarios later
 
 checkpoint:
   monitor: val/ego_minADE    # the exported best.pt minimises (or maximises) this

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections import defaultdict
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
@@ -93,10 +92,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print("\n".join(summary(results)))
     if args.out is not None:
         args.out.write_text(json.dumps(results, indent=1, sort_keys=True))
-    worse = defaultdict(int)
-    for key, score in results["betop"].items():
-        worse["oracle below betop"] += int(results["oracle_choice"][key] < score - 1e-9)
-    print(f"scenarios where the oracle choice scores below the scorer's: {worse['oracle below betop']}")
+    below = sum(results["oracle_choice"][key] < score - 1e-9 for key, score in results["betop"].items())
+    print(f"scenarios where the oracle choice scores below the scorer's: {below}")
     return 0
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import json
 import sys
 from pathlib import Path
 
@@ -121,8 +122,6 @@ def test_simulate_runs_the_named_cells_in_order(tmp_path, monkeypatch):
     assert [c[3] for c in commands] == ["pdm_score", "simulate"]  # the order asked for; the untrained row is a failure
     assert f"output_dir={tmp_path / 'full' / ablation.PDM_FOLDER}" in commands[0]
     assert "challenge=cls_nr" in commands[1]
-    import json
-
     (tmp_path / "full" / "cls_nr").mkdir()
     (tmp_path / "full" / "cls_nr" / "metrics_summary.json").write_text(json.dumps({"aggregate": {"score": 0.5}}))
     commands.clear()

@@ -131,7 +131,6 @@ def test_keep_all_exports_every_evaluated_checkpoint(tmp_path, monkeypatch):
     # a validation at the kept step adds its open-loop metrics to that step's file
     module = _Module(model=models[1], logged={}, last_val_metrics={"val/ego_minADE": 1.25}, last_val_step=20)
     kept_hook = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS, keep_all=True), tmp_path / "all", config, {"n": 1})
-    kept_hook.load_state_dict({"last_step": 20, "history": [{"step": 20.0, "score": 0.2}], "best": 0.5, "best_step": 10,
-                               "last_training": dict(second.training)})
+    kept_hook.load_state_dict({"last_step": 20, "history": [{"step": 20.0, "score": 0.2}], "best": 0.5, "best_step": 10})
     kept_hook.on_validation_end(SimpleNamespace(global_step=20, sanity_checking=False), module)
     assert load_checkpoint(tmp_path / "all" / "closed_loop" / "step_20.pt", betop_model_factory).metrics["val/ego_minADE"] == pytest.approx(1.25)

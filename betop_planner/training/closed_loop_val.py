@@ -119,13 +119,11 @@ class ClosedLoopValidation(Callback):
         self._last_step = -1
         self._best_step = -1
         self._best_training: Dict[str, object] = {}
-        self._last_training: Dict[str, object] = {}  # the card facts of the latest keep_all export
 
     def state_dict(self) -> Dict[str, object]:
         """:return: what a resumed run must remember."""
         return {"best": self.best, "history": list(self.history), "last_step": self._last_step,
-                "best_step": self._best_step, "best_training": dict(self._best_training),
-                "last_training": dict(self._last_training)}
+                "best_step": self._best_step, "best_training": dict(self._best_training)}
 
     def load_state_dict(self, state_dict: Dict[str, object]) -> None:
         """:param state_dict: restored on resume."""
@@ -134,7 +132,6 @@ class ClosedLoopValidation(Callback):
         self._last_step = int(state_dict.get("last_step", -1))  # type: ignore[arg-type]
         self._best_step = int(state_dict.get("best_step", -1))  # type: ignore[arg-type]
         self._best_training = dict(state_dict.get("best_training", {}))  # type: ignore[arg-type]
-        self._last_training = dict(state_dict.get("last_training", {}))  # type: ignore[arg-type]
 
     def _evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule, log: bool = True) -> None:
         step = int(trainer.global_step)
@@ -148,20 +145,25 @@ class ClosedLoopValidation(Callback):
                     self.config.challenge, result["score"], int(result["num_scenarios"]), result["seconds"])
         if log:  # Lightning refuses self.log() once training has ended
             pl_module.log(CLOSED_LOOP_METRIC, result["score"], on_step=True, on_epoch=False, batch_size=1)
-        selected = f"{CLOSED_LOOP_METRIC} ({self.config.challenge}, max) over {len(self.config.scenarios)} val scenarios"
         if self.config.keep_all:
-            self._last_training = self._training(pl_module, step, f"every closed-loop evaluation (keep_all); {selected}")
-            self._export(pl_module, self.step_path(step), step, result["score"], self._last_training)
+            self._export_kept(pl_module, step, result["score"])
         if self.best is None or result["score"] > self.best:
             self.best = result["score"]
             self._best_step = step
-            self._best_training = self._training(pl_module, step, selected)
+            self._best_training = self._training(pl_module, step, self._selected_by())
             self._export(pl_module, self.path, step, self.best, self._best_training)
 
     def step_path(self, step: int) -> Path:
         """:param step: a global step the closed loop was evaluated at.
         :return: where ``keep_all`` exports that step's weights."""
         return self.path.parent / "closed_loop" / f"step_{int(step)}.pt"
+
+    def _selected_by(self) -> str:
+        return f"{CLOSED_LOOP_METRIC} ({self.config.challenge}, max) over {len(self.config.scenarios)} val scenarios"
+
+    def _export_kept(self, pl_module: L.LightningModule, step: int, score: float) -> None:
+        training = self._training(pl_module, step, f"every closed-loop evaluation (keep_all); {self._selected_by()}")
+        self._export(pl_module, self.step_path(step), step, score, training)
 
     def _training(self, pl_module: L.LightningModule, step: int, selected_by: str) -> Dict[str, object]:
         training: Dict[str, object] = {
@@ -194,8 +196,8 @@ class ClosedLoopValidation(Callback):
             return
         if self._best_step == step and self.path.exists():
             self._export(pl_module, self.path, step, float(self.best), self._best_training)
-        if self.config.keep_all and self._last_training and self._last_step == step and self.step_path(step).exists():
-            self._export(pl_module, self.step_path(step), step, float(self.history[-1]["score"]), self._last_training)
+        if self.config.keep_all and self._last_step == step and self.step_path(step).exists():
+            self._export_kept(pl_module, step, float(self.history[-1]["score"]))
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: object) -> None:
         """Evaluate every N optimizer steps."""

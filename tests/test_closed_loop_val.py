@@ -36,6 +36,8 @@ def test_config_parsing_and_errors():
     assert cfg.scenarios == (("cut_in", 200), ("cut_in", 201), ("stop_and_go", 200)) and cfg.every_n_train_steps == 50
     with pytest.raises(ValueError, match="every_n_train_steps"):
         ClosedLoopValConfig(SCENARIOS, every_n_train_steps=0)
+    with pytest.raises(ValueError, match="keep_all must be true or false, got 'no'"):
+        closed_loop_val_config({"scenarios": "cut_in:200", "keep_all": "no"})
 
 
 def test_closed_loop_score_drives_the_given_weights():

@@ -55,6 +55,8 @@ class ClosedLoopValConfig:
             raise ValueError("closed_loop_val.scenarios must name at least one scenario")
         if int(self.every_n_train_steps) != self.every_n_train_steps or self.every_n_train_steps < 1:
             raise ValueError(f"closed_loop_val.every_n_train_steps must be a positive integer, got {self.every_n_train_steps!r}")
+        if not isinstance(self.keep_all, bool):
+            raise ValueError(f"closed_loop_val.keep_all must be true or false, got {self.keep_all!r}")
 
 
 def closed_loop_score(model: torch.nn.Module, scenarios: Sequence[Tuple[str, int]], challenge: str = "cls_nr") -> Dict[str, float]:
@@ -223,7 +225,7 @@ def closed_loop_val_config(node: Optional[Mapping[str, object]]) -> Optional[Clo
         every_n_train_steps=int(node.get("every_n_train_steps", 400)),
         challenge=str(node.get("challenge", "cls_nr")),
         checkpoint_name=str(node.get("checkpoint_name", "best_closed_loop.pt")),
-        keep_all=bool(node.get("keep_all", False)),
+        keep_all=node.get("keep_all", False),  # type: ignore[arg-type] - checked in ClosedLoopValConfig
     )
 
 

@@ -25,6 +25,7 @@ from betop_planner.planners.betop_scoring import (  # noqa: E402
     contingency_scores,
     imminent_collision,
     nearest_agent_distance,
+    offroad_fraction,
     plan_confidence,
     plan_costs,
 )
@@ -205,8 +206,10 @@ def test_planner_returns_valid_world_frame_trajectory(cut_in):
     pose = [0, 1, 5]
     cost = plan_costs(raw["trunk"][..., pose], raw["agent_traj"][..., pose], raw["agent_valid"], TINY.num_branches,
                       radius=3.0, agent_size=raw["agent_size"])
-    expected = (raw["plan_log_probs"].exp() - 0.5 * cost)[0].double().numpy()
-    np.testing.assert_allclose(step.scores, expected, rtol=1e-6, atol=1e-9)
+    # + the default drivable_weight x each plan's off-road share when tracked
+    offroad = offroad_fraction(log.map, planner._tracked(scene, planner._plans_world(planner.inference.run(scene)), 40))
+    expected = (raw["plan_log_probs"].exp() - 0.5 * cost)[0].double().numpy() - 0.5 * 2.0 * offroad
+    np.testing.assert_allclose(step.scores, expected, rtol=1e-6, atol=1e-6)
     assert step.chosen == int(np.argmax(expected))
     # states[1:] are the chosen plan's poses taken to the world frame
     plan = planner.inference.run(scene).raw["plan"][0, step.chosen].double().numpy()
@@ -270,7 +273,7 @@ class AgentOnEveryTrunk(torch.nn.Module):
 
 def test_forced_imminent_collision_brakes_and_says_why(cut_in):
     log, scene = cut_in
-    planner = BeTopPlanner(BeTopPlannerConfig(strict=True), model=AgentOnEveryTrunk(tiny_model()))
+    planner = BeTopPlanner(BeTopPlannerConfig(strict=True, imminent_distance=0.5), model=AgentOnEveryTrunk(tiny_model()))
     init(planner, log)
     planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
     report = planner.generate_planner_report()
@@ -278,7 +281,7 @@ def test_forced_imminent_collision_brakes_and_says_why(cut_in):
     assert report["num_imminent_collision_fallbacks"] == 1 and report["num_exception_fallbacks"] == 0
     assert "imminent_collision" in report["fallbacks"][0]["reason"]
     assert planner.last_step.fallback == "imminent_collision"
-    # the same model with the check disabled plans normally
+    # the same model with the check disabled (the default) plans normally
     free = BeTopPlanner(NO_IMMINENT, model=AgentOnEveryTrunk(tiny_model()))
     init(free, log)
     free.compute_planner_trajectory(PlannerInput(10, scene))
@@ -557,3 +560,41 @@ def test_num_decoded_agents_must_be_positive(bad):
         BeTopMotionModelConfig(num_decoded_agents=bad)
     with pytest.raises(PlannerConfigError, match="num_decoded_agents"):
         BeTopInference(tiny_model(), num_decoded_agents=bad)
+
+
+# ------------------------------------------------------------------ drivable area and progress terms
+def _straight_plans(ego: np.ndarray, headings_rad, speed: float = 10.0, steps: int = 40) -> np.ndarray:
+    """:return: [K, steps, 3] straight rear-axle paths from ego at the given headings (world frame)."""
+    t = np.arange(1, steps + 1) * 0.1
+    plans = []
+    for h in headings_rad:
+        heading = ego[EgoIndex.HEADING] + h
+        xy = ego[[EgoIndex.X, EgoIndex.Y]] + speed * t[:, None] * np.array([np.cos(heading), np.sin(heading)])
+        plans.append(np.concatenate([xy, np.full((steps, 1), heading)], 1))
+    return np.stack(plans)
+
+
+def test_offroad_fraction_sees_a_plan_leave_the_road_and_not_one_along_it(cut_in):
+    log, scene = cut_in
+    plans = _straight_plans(scene.ego_state, [0.0, math.pi / 2])  # along the lane; straight across the kerb
+    off = offroad_fraction(log.map, plans)
+    assert off[0] == 0.0 and 0.5 < off[1] <= 1.0
+    with pytest.raises(ScoringError, match="plans must be"):
+        offroad_fraction(log.map, plans[..., :2])
+
+
+def test_drivable_term_moves_the_choice_off_the_kerb(cut_in):
+    """The off-road share of each plan's tracked rollout enters C_k with its weight; made large it decides."""
+    log, scene = cut_in
+    base = BeTopPlanner(dataclasses.replace(NO_IMMINENT, drivable_weight=0.0), model=tiny_model())  # repulsive cost only
+    heavy = BeTopPlanner(dataclasses.replace(NO_IMMINENT, drivable_weight=1e3), model=tiny_model())
+    for planner in (base, heavy):
+        init(planner, log)
+        planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+    world = heavy._plans_world(heavy.inference.run(scene))  # [K, T, 3] the plans the step scored
+    tracked = heavy._tracked(scene, world, 40)  # [K, 40, 3] as the controller would drive them
+    assert tracked.shape == (TINY.num_plans, 40, 3) and not np.allclose(tracked, world[:, :40])
+    off = offroad_fraction(log.map, tracked)
+    assert np.ptp(off) > 0, "the case must hold plans on and off the road"
+    np.testing.assert_allclose(heavy.last_step.scores, base.last_step.scores - 0.5 * 1e3 * off, atol=1e-3)  # float32
+    assert off[heavy.last_step.chosen] == off.min() and off[base.last_step.chosen] > off.min()

@@ -9,16 +9,21 @@ state, then the model's 80 future steps; velocities and accelerations from the p
 Scoring modes (``BeTopPlannerConfig.scoring``):
 
 - ``"contingency"`` (the paper's inference): score_k = confidence_k - lambda_m x C_k, see
-  :mod:`~betop_planner.planners.betop_scoring`.
+  :mod:`~betop_planner.planners.betop_scoring`. C_k is the repulsive potential against the
+  predicted agents plus ``drivable_weight`` x the share of the plan's first ``drivable_steps``
+  that ego's footprint spends off the drivable area when the controller tracks it (the LQR
+  tracker + kinematic bicycle rollout): the paper's C_M cites PDM's short-term score, whose
+  drivable-area term the potential alone lacks (measured: ``docs/results.md``, 0.7.0).
 - ``"pdm"`` (what the authors' released planner does): the ``pdm_top_k`` most confident plans
   are simulated for ``pdm_steps`` with the LQR tracker + kinematic bicycle and scored by
   :class:`~betop_planner.metrics.pdm_scorer.PDMScorer` against BeTopNet's own agent predictions
   (:class:`~betop_planner.planners.pdm.betop_motion_model.BeTopMotionModel`); the rank is
   PDM score + ``pdm_confidence_weight`` x softmax(confidence).
 
-Safety net: a non-finite network output, or every trunk passing within ``imminent_distance`` of
-a predicted agent within ``imminent_steps`` (all plans collide at once), outputs a straight brake
-and is recorded with its reason; any exception in a step is caught by
+Safety net: a non-finite network output, or (when ``imminent_distance`` > 0; off by default since
+0.7.0, as in the paper) every trunk passing within ``imminent_distance`` of a predicted agent
+within ``imminent_steps`` (all plans collide at once), outputs a straight brake and is recorded
+with its reason; any exception in a step is caught by
 :class:`~betop_planner.planners.fallback.FallbackGuard` (unless ``strict``).
 
 The model is loaded once per planner (constructor), on CPU unless ``device`` says otherwise, in
@@ -49,6 +54,7 @@ from betop_planner.planners.betop_scoring import (
     CONFIDENCE_MODES,
     contingency_scores,
     imminent_collision,
+    offroad_fraction,
     pdm_combined_scores,
     plan_confidence,
     plan_costs,
@@ -97,6 +103,9 @@ class BeTopPlannerConfig:
     :param scoring: "contingency" (paper) or "pdm" (authors' released planner).
     :param confidence: "prob" (plan probability, the paper) or "log_prob".
     :param lambda_m: weight of the short-term cost (paper: 0.5).
+    :param drivable_weight: weight of the off-road share (footprint off the drivable area) of each
+        plan's first ``drivable_steps`` steps inside C_k (0 disables it).
+    :param drivable_steps: steps of each plan's tracked rollout checked against the drivable area.
     :param use_branch_cost: add each branch's cost against the joint predictions.
     :param branch_cost_weight: weight of that branch cost inside C_k.
     :param repulsive_radius: [m] cut-off of phi = 1 / (1 + d), the training loss's (the authors' 3 m;
@@ -112,7 +121,8 @@ class BeTopPlannerConfig:
     :param pdm_observation_modes: "most_likely" or "all" (how multi-modal forecasts become occupancy).
     :param imminent_steps: steps of the imminent-collision check (1 s).
     :param imminent_distance: [m] a trunk closer than this to a predicted agent counts as colliding
-        (the footprint clearance, the gap between the two bodies; 0 disables the check).
+        (the footprint clearance, the gap between the two bodies; 0, the default, disables the check:
+        on val it braked beside cyclists and pedestrians more often than it saved a scene).
     :param emergency_decel: [m/s^2] deceleration of the fallback brake.
     :param strict: re-raise step failures instead of braking (debugging / tests).
     :param num_decoded_agents: agents the network decodes, ego and the nearest ones (inference
@@ -125,6 +135,8 @@ class BeTopPlannerConfig:
     scoring: str = SCORING_CONTINGENCY
     confidence: str = "prob"
     lambda_m: float = 0.5
+    drivable_weight: float = 2.0
+    drivable_steps: int = 40
     use_branch_cost: bool = False
     branch_cost_weight: float = 1.0
     repulsive_radius: Optional[float] = 3.0
@@ -136,7 +148,7 @@ class BeTopPlannerConfig:
     pdm_motion_mode: str = "top1"
     pdm_observation_modes: str = MODES_MOST_LIKELY
     imminent_steps: int = 10
-    imminent_distance: float = 0.5
+    imminent_distance: float = 0.0
     emergency_decel: float = 4.05
     strict: bool = False
     num_decoded_agents: Optional[int] = None
@@ -149,11 +161,11 @@ class BeTopPlannerConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise PlannerConfigError(f"BeTop planner '{name}' must be one of {allowed}, got {getattr(self, name)!r}")
-        for name in ("num_interactive", "pdm_top_k", "pdm_steps", "imminent_steps"):
+        for name in ("num_interactive", "pdm_top_k", "pdm_steps", "imminent_steps", "drivable_steps"):
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise PlannerConfigError(f"BeTop planner '{name}' must be a positive integer, got {value!r}")
-        for name in ("lambda_m", "branch_cost_weight", "pdm_confidence_weight", "imminent_distance"):
+        for name in ("lambda_m", "branch_cost_weight", "pdm_confidence_weight", "imminent_distance", "drivable_weight"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise PlannerConfigError(f"BeTop planner '{name}' must be a non-negative number, got {value!r}")
@@ -304,6 +316,7 @@ class BeTopPlanner(GuardedPlanner):
                     f"every trunk passes within {cfg.imminent_distance} m of a predicted agent within {cfg.imminent_steps} steps",
                 )
             confidence = plan_confidence(raw["plan_log_probs"], cfg.confidence)  # [1, K]
+            world = self._plans_world(out)  # [K, T, 3]
             if cfg.scoring == SCORING_CONTINGENCY:
                 cost = plan_costs(
                     trunk_xy, agent_xy, agent_valid, raw["branch"].shape[2], raw["branch"][..., pose],
@@ -311,12 +324,14 @@ class BeTopPlanner(GuardedPlanner):
                     cfg.branch_cost_weight if cfg.use_branch_cost else 0.0, cfg.repulsive_radius,
                     interactive_valid=agent_valid & raw["agent_decoded"], agent_size=size, trunk_clearance=clearance,
                 )
+                if cfg.drivable_weight > 0.0 and self._map is not None:
+                    offroad = offroad_fraction(self._map, self._tracked(scene, world, cfg.drivable_steps), self._vehicle)  # [K]
+                    cost = cost + cfg.drivable_weight * torch.as_tensor(offroad, dtype=cost.dtype)[None]
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()
             else:
                 scores, chosen = self._pdm_rank(scene, out, confidence[0])
                 cost_np = np.full(len(scores), np.nan)
-            world = self._plans_world(out)  # [K, T, 3]
             self._record_step(out, world, confidence[0].double().numpy(), cost_np, scores, chosen, "")
             return self._trajectory(scene, world[chosen])
         finally:
@@ -341,6 +356,19 @@ class BeTopPlanner(GuardedPlanner):
         scores = np.full(k_all, -np.inf)
         scores[top] = combined.numpy()
         return scores, int(top[int(torch.argmax(combined))])
+
+    def _tracked(self, scene: Scene, world: np.ndarray, steps: int) -> np.ndarray:
+        """How ego would drive each plan: the LQR tracker + kinematic bicycle rollout (the simulator's
+        two-stage controller), not the plan's own poses, which a tracker cuts or overshoots in turns.
+
+        :param world: [K, T, 3] plans. :param steps: steps rolled out.
+        :return: [K, steps, 3] rear-axle (x, y, heading) after the present.
+        """
+        ego = scene.ego_state
+        steps = min(steps, world.shape[1])
+        poses = np.concatenate([np.broadcast_to(ego[None, None, : EgoIndex.HEADING + 1], (len(world), 1, 3)), world], 1)
+        states = rollout_lqr_bicycle(np.repeat(ego[None], len(world), 0), poses, DT, steps, DT, self._vehicle)
+        return states[:, 1:, : EgoIndex.HEADING + 1]
 
     def _centreline(self, ego: np.ndarray, reach: float) -> np.ndarray:
         """The route centreline around ego (the PDM scorer's progress reference), rebuilt when ego left it."""

@@ -26,9 +26,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from betop_planner.common.geometry import box_corners
+from betop_planner.common.vehicle import PACIFICA, VehicleParameters, rear_axle_to_center
+from betop_planner.maps.map_model import RoadMap
 from betop_planner.model.costs import branch_joint_cost, clearance_cost, trunk_marginal_clearance
 
 CONFIDENCE_PROB = "prob"
@@ -135,6 +139,24 @@ def contingency_scores(confidence: Tensor, cost: Tensor, lambda_m: float) -> Pla
     return PlanScores(confidence=confidence, cost=cost, score=score, best=score.argmax(dim=-1))
 
 
+def offroad_fraction(road_map: RoadMap, plans: np.ndarray, vehicle: VehicleParameters = PACIFICA) -> np.ndarray:
+    """Share of each plan's steps at which ego's footprint leaves the drivable area.
+
+    PDM's short-term score, which the paper's C_M cites, zeroes a proposal whose footprint leaves
+    the drivable area; the repulsive potential alone cannot see the kerb.
+
+    :param road_map: the map.
+    :param plans: [K, T, 3] rear-axle (x, y, heading) poses, world frame.
+    :param vehicle: ego geometry.
+    :return: [K] in [0, 1] (0: every corner on the drivable area at every step).
+    """
+    if plans.ndim != 3 or plans.shape[-1] != 3:
+        raise ScoringError(f"plans must be [K, T, 3] poses, got shape {plans.shape}")
+    corners = box_corners(rear_axle_to_center(plans, vehicle), vehicle.length, vehicle.width)  # [K, T, 4, 2]
+    off = ~road_map.is_in_drivable_area(corners).all(-1)  # [K, T]
+    return off.mean(-1) if plans.shape[1] else np.zeros(len(plans))
+
+
 def nearest_agent_distance(
     trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, num_steps: int, agent_size: Optional[Tensor] = None,
     trunk_clearance: Optional[Tensor] = None,
@@ -190,5 +212,5 @@ def pdm_combined_scores(pdm_score: Tensor, confidence: Tensor, weight: float) ->
 
 __all__ = [
     "CONFIDENCE_MODES", "PlanScores", "ScoringError", "plan_confidence", "plan_costs", "contingency_scores",
-    "nearest_agent_distance", "imminent_collision", "pdm_combined_scores",
+    "nearest_agent_distance", "imminent_collision", "offroad_fraction", "pdm_combined_scores",
 ]

@@ -10,6 +10,8 @@ params:
   scoring: contingency        # contingency (paper) | pdm (authors' released planner)
   confidence: prob            # prob (paper: probabilities, not raw logits) | log_prob
   lambda_m: 0.5               # score = confidence - lambda_m * short-term cost
+  drivable_weight: 2.0        # C_k += this x off-road share of the plan's tracked rollout (0 = the repulsive cost only)
+  drivable_steps: 40          # steps of each plan's tracked rollout (LQR + bicycle) checked
   use_branch_cost: false      # add each branch's cost against the joint predictions
   branch_cost_weight: 1.0
   repulsive_radius: 3.0       # [m] phi = 1 / (1 + d) cut-off, the training loss's (authors' 3 m); null = none
@@ -21,6 +23,6 @@ params:
   pdm_motion_mode: top1       # top1 | joint
   pdm_observation_modes: most_likely  # most_likely | all
   imminent_steps: 10          # safety net: all trunks within imminent_distance of an agent in 1 s -> brake
-  imminent_distance: 0.5      # [m] footprint gap; 0 disables the check
+  imminent_distance: 0.0      # [m] footprint gap; 0 (default) disables the check (0.6.x: 0.5)
   emergency_decel: 4.05       # [m/s^2]
   strict: false

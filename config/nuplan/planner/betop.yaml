@@ -12,6 +12,8 @@ betop:
   scoring: contingency        # contingency (paper) | pdm (authors' released planner)
   confidence: prob            # prob | log_prob
   lambda_m: 0.5               # score = confidence - lambda_m * short-term cost
+  drivable_weight: 2.0        # C_k += this x off-road share of the plan's tracked rollout
+  drivable_steps: 40
   use_branch_cost: false
   branch_cost_weight: 1.0
   repulsive_radius: 3.0       # [m] the training loss's cut-off
@@ -23,6 +25,6 @@ betop:
   pdm_motion_mode: top1       # top1 | joint
   pdm_observation_modes: most_likely
   imminent_steps: 10
-  imminent_distance: 0.5      # [m] footprint gap; 0 disables the imminent-collision brake
+  imminent_distance: 0.0      # [m] footprint gap; 0 (default) disables the imminent-collision brake
   emergency_decel: 4.05       # [m/s^2]
   strict: false

@@ -344,9 +344,8 @@ class BeTopPlanner(GuardedPlanner):
         top = torch.argsort(confidence, descending=True, stable=True)[: cfg.pdm_top_k].numpy()  # [N]
         ego = scene.ego_state
         world = self._plans_world(out)[top]  # [N, T, 3]
-        poses = np.concatenate([np.broadcast_to(ego[None, None, : EgoIndex.HEADING + 1], (len(top), 1, 3)), world], 1)
-        steps = min(cfg.pdm_steps, poses.shape[1] - 1)
-        simulated = rollout_lqr_bicycle(np.repeat(ego[None], len(top), 0), poses[:, : steps + 1], DT, steps, DT, veh)
+        steps = min(cfg.pdm_steps, world.shape[1])
+        simulated = self._rollout(scene, world[:, :steps], steps)  # [N, steps + 1, EgoIndex.SIZE]
         forecast = forecast_from_outputs(out, scene, steps, DT, cfg.pdm_motion_mode, cfg.num_interactive, out.raw["branch"].shape[2])
         observation = PDMObservation.from_forecast(forecast, ego, tuple(self._collided), cfg.pdm_observation_modes, veh)
         self._collided.update(observation.collided_track_ids)
@@ -357,18 +356,24 @@ class BeTopPlanner(GuardedPlanner):
         scores[top] = combined.numpy()
         return scores, int(top[int(torch.argmax(combined))])
 
-    def _tracked(self, scene: Scene, world: np.ndarray, steps: int) -> np.ndarray:
-        """How ego would drive each plan: the LQR tracker + kinematic bicycle rollout (the simulator's
-        two-stage controller), not the plan's own poses, which a tracker cuts or overshoots in turns.
+    def _rollout(self, scene: Scene, world: np.ndarray, steps: int) -> np.ndarray:
+        """How ego would drive each plan: the LQR tracker + kinematic bicycle (the simulator's
+        two-stage controller) from the present state, the plan as its reference.
 
-        :param world: [K, T, 3] plans. :param steps: steps rolled out.
-        :return: [K, steps, 3] rear-axle (x, y, heading) after the present.
+        :param world: [K, T, 3] plans (the reference after the present pose). :param steps: steps rolled out.
+        :return: [K, steps + 1, EgoIndex.SIZE] states, the present first.
         """
         ego = scene.ego_state
-        steps = min(steps, world.shape[1])
         poses = np.concatenate([np.broadcast_to(ego[None, None, : EgoIndex.HEADING + 1], (len(world), 1, 3)), world], 1)
-        states = rollout_lqr_bicycle(np.repeat(ego[None], len(world), 0), poses, DT, steps, DT, self._vehicle)
-        return states[:, 1:, : EgoIndex.HEADING + 1]
+        return rollout_lqr_bicycle(np.repeat(ego[None], len(world), 0), poses, DT, steps, DT, self._vehicle)
+
+    def _tracked(self, scene: Scene, world: np.ndarray, steps: int) -> np.ndarray:
+        """The poses ego would drive, not the plan's own, which a tracker cuts or overshoots in turns.
+
+        :param world: [K, T, 3] plans. :param steps: steps rolled out (at most T).
+        :return: [K, min(steps, T), 3] rear-axle (x, y, heading) after the present.
+        """
+        return self._rollout(scene, world, min(steps, world.shape[1]))[:, 1:, : EgoIndex.HEADING + 1]
 
     def _centreline(self, ego: np.ndarray, reach: float) -> np.ndarray:
         """The route centreline around ego (the PDM scorer's progress reference), rebuilt when ego left it."""

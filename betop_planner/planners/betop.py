@@ -20,10 +20,9 @@ Scoring modes (``BeTopPlannerConfig.scoring``):
   (:class:`~betop_planner.planners.pdm.betop_motion_model.BeTopMotionModel`); the rank is
   PDM score + ``pdm_confidence_weight`` x softmax(confidence).
 
-Safety net: a non-finite network output, or (when ``imminent_distance`` > 0; off by default since
-0.7.0, as in the paper) every trunk passing within ``imminent_distance`` of a predicted agent
-within ``imminent_steps`` (all plans collide at once), outputs a straight brake and is recorded
-with its reason; any exception in a step is caught by
+Safety net: a non-finite network output, or every trunk passing within ``imminent_distance`` of
+a predicted agent within ``imminent_steps`` (all plans collide at once; 0.2 m since 0.7.0, 0.5 m
+before), outputs a straight brake and is recorded with its reason; any exception in a step is caught by
 :class:`~betop_planner.planners.fallback.FallbackGuard` (unless ``strict``).
 
 The model is loaded once per planner (constructor), on CPU unless ``device`` says otherwise, in
@@ -121,8 +120,9 @@ class BeTopPlannerConfig:
     :param pdm_observation_modes: "most_likely" or "all" (how multi-modal forecasts become occupancy).
     :param imminent_steps: steps of the imminent-collision check (1 s).
     :param imminent_distance: [m] a trunk closer than this to a predicted agent counts as colliding
-        (the footprint clearance, the gap between the two bodies; 0, the default, disables the check:
-        on val it braked beside cyclists and pedestrians more often than it saved a scene).
+        (the footprint clearance, the gap between the two bodies; 0 disables the check). At 0.5 m
+        it braked beside cyclists and pedestrians 10-25 times a scenario; at 0.2 m the shipped model
+        drives val as without it, and a less trained checkpoint keeps its saves (``docs/results.md``).
     :param emergency_decel: [m/s^2] deceleration of the fallback brake.
     :param strict: re-raise step failures instead of braking (debugging / tests).
     :param num_decoded_agents: agents the network decodes, ego and the nearest ones (inference
@@ -148,7 +148,7 @@ class BeTopPlannerConfig:
     pdm_motion_mode: str = "top1"
     pdm_observation_modes: str = MODES_MOST_LIKELY
     imminent_steps: int = 10
-    imminent_distance: float = 0.0
+    imminent_distance: float = 0.2
     emergency_decel: float = 4.05
     strict: bool = False
     num_decoded_agents: Optional[int] = None

@@ -23,6 +23,6 @@ params:
   pdm_motion_mode: top1       # top1 | joint
   pdm_observation_modes: most_likely  # most_likely | all
   imminent_steps: 10          # safety net: all trunks within imminent_distance of an agent in 1 s -> brake
-  imminent_distance: 0.0      # [m] footprint gap; 0 (default) disables the check (0.6.x: 0.5)
+  imminent_distance: 0.2      # [m] footprint gap; 0 disables the check (0.6.x: 0.5)
   emergency_decel: 4.05       # [m/s^2]
   strict: false

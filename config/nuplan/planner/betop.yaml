@@ -25,6 +25,6 @@ betop:
   pdm_motion_mode: top1       # top1 | joint
   pdm_observation_modes: most_likely
   imminent_steps: 10
-  imminent_distance: 0.0      # [m] footprint gap; 0 (default) disables the imminent-collision brake
+  imminent_distance: 0.2      # [m] footprint gap; 0 disables the imminent-collision brake (0.6.x: 0.5)
   emergency_decel: 4.05       # [m/s^2]
   strict: false

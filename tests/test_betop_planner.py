@@ -281,7 +281,7 @@ def test_forced_imminent_collision_brakes_and_says_why(cut_in):
     assert report["num_imminent_collision_fallbacks"] == 1 and report["num_exception_fallbacks"] == 0
     assert "imminent_collision" in report["fallbacks"][0]["reason"]
     assert planner.last_step.fallback == "imminent_collision"
-    # the same model with the check disabled (the default) plans normally
+    # the same model with the check disabled plans normally
     free = BeTopPlanner(NO_IMMINENT, model=AgentOnEveryTrunk(tiny_model()))
     init(free, log)
     free.compute_planner_trajectory(PlannerInput(10, scene))
@@ -562,7 +562,7 @@ def test_num_decoded_agents_must_be_positive(bad):
         BeTopInference(tiny_model(), num_decoded_agents=bad)
 
 
-# ------------------------------------------------------------------ drivable area and progress terms
+# ------------------------------------------------------------------ drivable-area term
 def _straight_plans(ego: np.ndarray, headings_rad, speed: float = 10.0, steps: int = 40) -> np.ndarray:
     """:return: [K, steps, 3] straight rear-axle paths from ego at the given headings (world frame)."""
     t = np.arange(1, steps + 1) * 0.1

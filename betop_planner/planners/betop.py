@@ -330,20 +330,24 @@ class BeTopPlanner(GuardedPlanner):
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()
             else:
-                scores, chosen = self._pdm_rank(scene, out, confidence[0])
+                scores, chosen = self._pdm_rank(scene, out, confidence[0], world)
                 cost_np = np.full(len(scores), np.nan)
             self._record_step(out, world, confidence[0].double().numpy(), cost_np, scores, chosen, "")
             return self._trajectory(scene, world[chosen])
         finally:
             self._scoring_s.append(time.perf_counter() - t0)
 
-    def _pdm_rank(self, scene: Scene, out: BeTopOutputs, confidence: Tensor):
-        """Simulate and PDM-score the most confident plans. :return: ([K] scores, chosen index)."""
+    def _pdm_rank(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, world: np.ndarray):
+        """Simulate and PDM-score the most confident plans.
+
+        :param world: [K, T, 3] every plan in the world frame (the step's own).
+        :return: ([K] scores, chosen index).
+        """
         cfg, veh = self._config, self._vehicle
         k_all = confidence.shape[0]
         top = torch.argsort(confidence, descending=True, stable=True)[: cfg.pdm_top_k].numpy()  # [N]
         ego = scene.ego_state
-        world = self._plans_world(out)[top]  # [N, T, 3]
+        world = world[top]  # [N, T, 3]
         steps = min(cfg.pdm_steps, world.shape[1])
         simulated = self._rollout(scene, world[:, :steps], steps)  # [N, steps + 1, EgoIndex.SIZE]
         forecast = forecast_from_outputs(out, scene, steps, DT, cfg.pdm_motion_mode, cfg.num_interactive, out.raw["branch"].shape[2])

@@ -30,9 +30,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from betop_planner.common.geometry import box_corners
-from betop_planner.common.vehicle import PACIFICA, VehicleParameters, rear_axle_to_center
+from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.maps.map_model import RoadMap
+from betop_planner.metrics.pdm_scorer import ego_footprints
 from betop_planner.model.costs import branch_joint_cost, clearance_cost, trunk_marginal_clearance
 
 CONFIDENCE_PROB = "prob"
@@ -152,7 +152,7 @@ def offroad_fraction(road_map: RoadMap, plans: np.ndarray, vehicle: VehicleParam
     """
     if plans.ndim != 3 or plans.shape[-1] != 3:
         raise ScoringError(f"plans must be [K, T, 3] poses, got shape {plans.shape}")
-    corners = box_corners(rear_axle_to_center(plans, vehicle), vehicle.length, vehicle.width)  # [K, T, 4, 2]
+    _, corners = ego_footprints(plans, vehicle)  # [K, T, 4, 2] (poses are the states' first three fields)
     off = ~road_map.is_in_drivable_area(corners).all(-1)  # [K, T]
     return off.mean(-1) if plans.shape[1] else np.zeros(len(plans))
 

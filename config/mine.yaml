@@ -1,6 +1,7 @@
 # `betop mine [overrides]`: the BeTop paper's Test14-Inter criterion over a scenario pool:
 # PDMScore(constant acceleration) < gamma and PDMScore(log replay) >= 1 - gamma.
-# The shipped Synthetic-Inter list (suite=inter) is `betop mine suite=inter_pool`'s output.
+# The shipped Synthetic-Inter list (suite=inter) is `betop mine suite=inter_pool`'s output; its validation
+# counterpart (suite=val_inter) is `betop mine suite=val_inter_pool`'s.
 version: v1.0              # PDMScore version used for both planners
 gamma: 0.1                 # the paper's threshold
 suite: inter_pool          # the pool searched, ignored when `scenarios` is set

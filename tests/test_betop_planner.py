@@ -206,9 +206,14 @@ def test_planner_returns_valid_world_frame_trajectory(cut_in):
     pose = [0, 1, 5]
     cost = plan_costs(raw["trunk"][..., pose], raw["agent_traj"][..., pose], raw["agent_valid"], TINY.num_branches,
                       radius=3.0, agent_size=raw["agent_size"])
-    # + the default drivable_weight x each plan's off-road share when tracked
-    offroad = offroad_fraction(log.map, planner._tracked(scene, planner._plans_world(planner.inference.run(scene)), 40))
-    expected = (raw["plan_log_probs"].exp() - 0.5 * cost)[0].double().numpy() - 0.5 * 2.0 * offroad
+    # + the default drivable_weight x each plan's off-road share when tracked + pdm_cost_weight x
+    # (1 - its PDM score against the model's forecast)
+    out = planner.inference.run(scene)
+    states = planner._tracked_states(scene, planner._plans_world(out), 40)
+    offroad = offroad_fraction(log.map, states[:, 1:, :3])
+    pdm = planner._pdm_scores(scene, out, states).score
+    assert np.ptp(pdm) > 0, "the case must tell the plans apart by their PDM scores"
+    expected = (raw["plan_log_probs"].exp() - 0.5 * cost)[0].double().numpy() - 0.5 * (2.0 * offroad + 1.0 * (1.0 - pdm))
     np.testing.assert_allclose(step.scores, expected, rtol=1e-6, atol=1e-6)
     assert step.chosen == int(np.argmax(expected))
     # states[1:] are the chosen plan's poses taken to the world frame
@@ -583,18 +588,58 @@ def test_offroad_fraction_sees_a_plan_leave_the_road_and_not_one_along_it(cut_in
         offroad_fraction(log.map, plans[..., :2])
 
 
+class FannedPlans(torch.nn.Module):
+    """Wraps a model and fans its plans out sideways (plan k drifts (k / (K - 1) - 0.5) x 16 m over 4 s)."""
+
+    def __init__(self, model: BeTopNet) -> None:
+        super().__init__()
+        self.model, self.config = model, model.config
+
+    def forward(self, batch, all_layers=False):
+        out = dict(self.model(batch, all_layers=all_layers))
+        plan = out["plan"].clone()  # [B, K, T, 6] ego frame
+        k, t = plan.shape[1], plan.shape[2]
+        side = (torch.arange(k, dtype=plan.dtype) / (k - 1) - 0.5) * 16.0  # [K]
+        ramp = torch.clamp(torch.arange(1, t + 1, dtype=plan.dtype) / 40.0, max=1.0)  # [T]
+        plan[..., 1] = plan[..., 1] + side[:, None] * ramp[None]
+        out["plan"] = plan
+        return out
+
+
 def test_drivable_term_moves_the_choice_off_the_kerb(cut_in):
     """The off-road share of each plan's tracked rollout enters C_k with its weight; made large it decides."""
     log, scene = cut_in
-    base = BeTopPlanner(dataclasses.replace(NO_IMMINENT, drivable_weight=0.0), model=tiny_model())  # repulsive cost only
-    heavy = BeTopPlanner(dataclasses.replace(NO_IMMINENT, drivable_weight=1e3), model=tiny_model())
+    cfg = dataclasses.replace(NO_IMMINENT, pdm_cost_weight=0.0)  # the PDM term sees the kerb too
+    base = BeTopPlanner(dataclasses.replace(cfg, drivable_weight=0.0), model=FannedPlans(tiny_model()))  # term off
+    heavy = BeTopPlanner(dataclasses.replace(cfg, drivable_weight=1e3), model=FannedPlans(tiny_model()))
     for planner in (base, heavy):
         init(planner, log)
         planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
     world = heavy._plans_world(heavy.inference.run(scene))  # [K, T, 3] the plans the step scored
-    tracked = heavy._tracked(scene, world, 40)  # [K, 40, 3] as the controller would drive them
+    tracked = heavy._tracked_states(scene, world, 40)[:, 1:, :3]  # [K, 40, 3] as the controller would drive them
     assert tracked.shape == (TINY.num_plans, 40, 3) and not np.allclose(tracked, world[:, :40])
     off = offroad_fraction(log.map, tracked)
     assert np.ptp(off) > 0, "the case must hold plans on and off the road"
     np.testing.assert_allclose(heavy.last_step.scores, base.last_step.scores - 0.5 * 1e3 * off, atol=1e-3)  # float32
     assert off[heavy.last_step.chosen] == off.min() and off[base.last_step.chosen] > off.min()
+
+
+# ------------------------------------------------------------------------------------------ 0.8.0
+def test_pdm_term_moves_the_choice_to_the_best_pdm_score(cut_in):
+    """(1 - PDM score) of each tracked plan enters C_k with pdm_cost_weight; made large it decides."""
+    log, scene = cut_in
+    base = BeTopPlanner(dataclasses.replace(NO_IMMINENT, pdm_cost_weight=0.0), model=tiny_model())
+    heavy = BeTopPlanner(dataclasses.replace(NO_IMMINENT, pdm_cost_weight=1e3), model=tiny_model())
+    for planner in (base, heavy):
+        init(planner, log)
+        planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+    out = heavy.inference.run(scene)
+    pdm = heavy._pdm_scores(scene, out, heavy._tracked_states(scene, heavy._plans_world(out), 40)).score  # [K]
+    assert np.ptp(pdm) > 0
+    np.testing.assert_allclose(heavy.last_step.scores, base.last_step.scores - 0.5 * 1e3 * (1.0 - pdm), atol=1e-2)
+    assert pdm[heavy.last_step.chosen] == pdm.max() and pdm[base.last_step.chosen] < pdm.max()
+    # without a route the term is off rather than failing the scenario
+    no_route = BeTopPlanner(NO_IMMINENT, model=tiny_model())
+    no_route.initialize(PlannerInitialization(log.map, [], log.mission_goal, log.scenario_id))
+    no_route.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+    assert no_route.generate_planner_report()["pdm_term_off"] == "no route" and heavy.generate_planner_report()["pdm_term_off"] == ""

@@ -278,9 +278,13 @@ def test_suites_sizes_and_disjointness() -> None:
     assert not (test & train) and not (test & val) and not (train & val)
     assert set(suite("mini")) <= test and len(suite("mini")) == 2 * len(SCENARIO_TYPES)
     assert suite("val", ["cut_in"]) == [("cut_in", s) for s in range(200, 220)]
-    large, pool = set(suite("train_large")), set(suite("inter_pool"))
+    large, pool, val_pool = set(suite("train_large")), set(suite("inter_pool")), set(suite("val_inter_pool"))
     assert len(large) == 1000 * len(SCENARIO_TYPES)
     assert not (large & (train | val | test | pool))
+    # the Inter criterion's validation pool may be tuned on: it meets no other suite
+    assert len(val_pool) == 240 * len(SCENARIO_TYPES)
+    assert not (val_pool & (train | large | val | test | pool))
+    assert set(suite("val_inter")) <= val_pool and set(suite("inter")) <= pool
 
 
 def test_parse_scenarios() -> None:

@@ -9,11 +9,15 @@ state, then the model's 80 future steps; velocities and accelerations from the p
 Scoring modes (``BeTopPlannerConfig.scoring``):
 
 - ``"contingency"`` (the paper's inference): score_k = confidence_k - lambda_m x C_k, see
-  :mod:`~betop_planner.planners.betop_scoring`. C_k is the repulsive potential against the
-  predicted agents plus ``drivable_weight`` x the share of the plan's first ``drivable_steps``
-  that ego's footprint spends off the drivable area when the controller tracks it (the LQR
-  tracker + kinematic bicycle rollout): the paper's C_M cites PDM's short-term score, whose
-  drivable-area term the potential alone lacks (measured: ``docs/results.md``, 0.7.0).
+  :mod:`~betop_planner.planners.betop_scoring`. C_k is the repulsive potential of the plan's
+  trunk against the predicted agents (the training loss's C_M), plus two terms on how the
+  controller would drive the plan's first ``drivable_steps`` (the LQR tracker + kinematic bicycle
+  rollout): ``drivable_weight`` x the share of it that ego's footprint spends off the drivable
+  area, and ``pdm_cost_weight`` x (1 - its PDM score) against BeTopNet's own agent forecast
+  (at-fault collisions, drivable area, driving direction, TTC, comfort, progress over 4 s). The
+  paper's C_M cites PDM's short-term score for inference; the trunk's potential alone sees
+  neither the kerb nor what the plan meets after the 3 s trunk (measured: ``docs/results.md``,
+  0.7.0 and 0.8.0).
 - ``"pdm"`` (what the authors' released planner does): the ``pdm_top_k`` most confident plans
   are simulated for ``pdm_steps`` with the LQR tracker + kinematic bicycle and scored by
   :class:`~betop_planner.metrics.pdm_scorer.PDMScorer` against BeTopNet's own agent predictions
@@ -104,7 +108,11 @@ class BeTopPlannerConfig:
     :param lambda_m: weight of the short-term cost (paper: 0.5).
     :param drivable_weight: weight of the off-road share (footprint off the drivable area) of each
         plan's first ``drivable_steps`` steps inside C_k (0 disables it).
-    :param drivable_steps: steps of each plan's tracked rollout checked against the drivable area.
+    :param drivable_steps: steps of each plan's tracked rollout (its first ``drivable_steps`` as the
+        reference) that the drivable and PDM terms check.
+    :param pdm_cost_weight: weight of (1 - PDM score) of each plan's tracked rollout against the
+        model's forecast (``pdm_motion_mode``, ``pdm_observation_modes``) inside C_k (0 disables it;
+        it is also off in a scenario without a route).
     :param use_branch_cost: add each branch's cost against the joint predictions.
     :param branch_cost_weight: weight of that branch cost inside C_k.
     :param repulsive_radius: [m] cut-off of phi = 1 / (1 + d), the training loss's (the authors' 3 m;
@@ -116,7 +124,7 @@ class BeTopPlannerConfig:
     :param pdm_top_k: plans (most confident first) simulated and scored in "pdm" mode.
     :param pdm_confidence_weight: weight of softmax(confidence) added to the PDM score.
     :param pdm_steps: simulated / scored steps in "pdm" mode (4 s).
-    :param pdm_motion_mode: forecast used by the PDM scorer: "top1" or "joint".
+    :param pdm_motion_mode: forecast used by the PDM scorer (both modes): "top1" or "joint".
     :param pdm_observation_modes: "most_likely" or "all" (how multi-modal forecasts become occupancy).
     :param imminent_steps: steps of the imminent-collision check (1 s).
     :param imminent_distance: [m] a trunk closer than this to a predicted agent counts as colliding
@@ -137,6 +145,7 @@ class BeTopPlannerConfig:
     lambda_m: float = 0.5
     drivable_weight: float = 2.0
     drivable_steps: int = 40
+    pdm_cost_weight: float = 1.0
     use_branch_cost: bool = False
     branch_cost_weight: float = 1.0
     repulsive_radius: Optional[float] = 3.0
@@ -165,7 +174,7 @@ class BeTopPlannerConfig:
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise PlannerConfigError(f"BeTop planner '{name}' must be a positive integer, got {value!r}")
-        for name in ("lambda_m", "branch_cost_weight", "pdm_confidence_weight", "imminent_distance", "drivable_weight"):
+        for name in ("lambda_m", "branch_cost_weight", "pdm_confidence_weight", "imminent_distance", "drivable_weight", "pdm_cost_weight"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise PlannerConfigError(f"BeTop planner '{name}' must be a non-negative number, got {value!r}")
@@ -243,6 +252,7 @@ class BeTopPlanner(GuardedPlanner):
         self._scorer: Optional[PDMScorer] = None
         self._paths = None
         self._collided: set = set()
+        self._pdm_term_off = ""
         self.last_step: Optional[BeTopStep] = None
 
     @property
@@ -258,9 +268,19 @@ class BeTopPlanner(GuardedPlanner):
         """Reset per-scenario state (the model stays loaded). :param initialization: map, route, goal."""
         self._map, self._route = initialization.map, tuple(initialization.route_roadblock_ids)
         self._scorer, self._paths, self._collided = None, None, set()
-        if self._config.scoring == SCORING_PDM:
-            if not self._route:
-                raise MapError(f"BeTop planner (pdm scoring) got an empty route for scenario '{initialization.scenario_id}'")
+        if self._config.scoring == SCORING_PDM and not self._route:
+            raise MapError(f"BeTop planner (pdm scoring) got an empty route for scenario '{initialization.scenario_id}'")
+        self._pdm_term_off = ""
+        if self._config.scoring == SCORING_CONTINGENCY and self._config.pdm_cost_weight > 0.0:
+            # without a route on the map (no on-route lanes, no progress reference) the contingency
+            # scorer goes without its PDM term and says so in the report
+            try:
+                if not self._route:
+                    raise MapError("no route")
+                self._scorer = PDMScorer(self._map, self._route, PDMScorerConfig(), self._vehicle)
+            except MapError as error:
+                self._pdm_term_off = str(error)
+        elif self._config.scoring == SCORING_PDM:
             self._scorer = PDMScorer(self._map, self._route, PDMScorerConfig(), self._vehicle)
         self._timer.reset()
         self._guard.reset()
@@ -288,6 +308,7 @@ class BeTopPlanner(GuardedPlanner):
                 **{f"num_{reason}_fallbacks": int(n) for reason, n in reasons.items()},
                 "fallbacks": records[:MAX_RECORDED_FALLBACKS],
                 "last_chosen_plan": None if self.last_step is None else int(self.last_step.chosen),
+                "pdm_term_off": self._pdm_term_off,  # why the contingency scorer ran without its PDM term ("" = it did not)
             }
         )
         return report
@@ -324,9 +345,7 @@ class BeTopPlanner(GuardedPlanner):
                     cfg.branch_cost_weight if cfg.use_branch_cost else 0.0, cfg.repulsive_radius,
                     interactive_valid=agent_valid & raw["agent_decoded"], agent_size=size, trunk_clearance=clearance,
                 )
-                if cfg.drivable_weight > 0.0 and self._map is not None:
-                    offroad = offroad_fraction(self._map, self._tracked(scene, world, cfg.drivable_steps), self._vehicle)  # [K]
-                    cost = cost + cfg.drivable_weight * torch.as_tensor(offroad, dtype=cost.dtype)[None]
+                cost = cost + torch.as_tensor(self._rollout_cost(scene, out, world), dtype=cost.dtype)[None]
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()
             else:
@@ -343,22 +362,28 @@ class BeTopPlanner(GuardedPlanner):
         :param world: [K, T, 3] every plan in the world frame (the step's own).
         :return: ([K] scores, chosen index).
         """
-        cfg, veh = self._config, self._vehicle
+        cfg = self._config
         k_all = confidence.shape[0]
         top = torch.argsort(confidence, descending=True, stable=True)[: cfg.pdm_top_k].numpy()  # [N]
-        ego = scene.ego_state
-        world = world[top]  # [N, T, 3]
-        steps = min(cfg.pdm_steps, world.shape[1])
-        simulated = self._rollout(scene, world[:, :steps], steps)  # [N, steps + 1, EgoIndex.SIZE]
-        forecast = forecast_from_outputs(out, scene, steps, DT, cfg.pdm_motion_mode, cfg.num_interactive, out.raw["branch"].shape[2])
-        observation = PDMObservation.from_forecast(forecast, ego, tuple(self._collided), cfg.pdm_observation_modes, veh)
-        self._collided.update(observation.collided_track_ids)
-        centreline = self._centreline(ego, float(np.abs(simulated[:, -1, :2] - ego[:2]).sum(-1).max()))
-        pdm = self._scorer.score(simulated, observation, centreline, DT)
+        pdm = self._pdm_scores(scene, out, self._tracked_states(scene, world[top], cfg.pdm_steps))  # N plans
         combined = pdm_combined_scores(torch.as_tensor(pdm.score), confidence[top].double(), cfg.pdm_confidence_weight)
         scores = np.full(k_all, -np.inf)
         scores[top] = combined.numpy()
         return scores, int(top[int(torch.argmax(combined))])
+
+    def _pdm_scores(self, scene: Scene, out: BeTopOutputs, simulated: np.ndarray):
+        """PDM's scores of simulated plans against BeTopNet's own agent forecast.
+
+        :param simulated: [N, S + 1, EgoIndex.SIZE] tracked rollouts (the present first).
+        :return: :class:`~betop_planner.metrics.pdm_scorer.PDMScores`.
+        """
+        cfg, ego = self._config, scene.ego_state
+        steps = simulated.shape[1] - 1
+        forecast = forecast_from_outputs(out, scene, steps, DT, cfg.pdm_motion_mode, cfg.num_interactive, out.raw["branch"].shape[2])
+        observation = PDMObservation.from_forecast(forecast, ego, tuple(self._collided), cfg.pdm_observation_modes, self._vehicle)
+        self._collided.update(observation.collided_track_ids)
+        centreline = self._centreline(ego, float(np.abs(simulated[:, -1, :2] - ego[:2]).sum(-1).max()))
+        return self._scorer.score(simulated, observation, centreline, DT)
 
     def _rollout(self, scene: Scene, world: np.ndarray, steps: int) -> np.ndarray:
         """How ego would drive each plan: the LQR tracker + kinematic bicycle (the simulator's
@@ -371,13 +396,37 @@ class BeTopPlanner(GuardedPlanner):
         poses = np.concatenate([np.broadcast_to(ego[None, None, : EgoIndex.HEADING + 1], (len(world), 1, 3)), world], 1)
         return rollout_lqr_bicycle(np.repeat(ego[None], len(world), 0), poses, DT, steps, DT, self._vehicle)
 
-    def _tracked(self, scene: Scene, world: np.ndarray, steps: int) -> np.ndarray:
-        """The poses ego would drive, not the plan's own, which a tracker cuts or overshoots in turns.
+    def _rollout_cost(self, scene: Scene, out: BeTopOutputs, world: np.ndarray) -> np.ndarray:
+        """The short-term terms of C_k on how ego would drive each plan (one tracked rollout):
+        ``drivable_weight`` x its off-road share + ``pdm_cost_weight`` x (1 - its PDM score against
+        BeTopNet's own forecast).
+
+        :param world: [K, T, 3] plans. :return: [K] (zeros when both weights are 0).
+        """
+        cfg = self._config
+        cost = np.zeros(len(world))
+        use_drivable = cfg.drivable_weight > 0.0 and self._map is not None
+        use_pdm = cfg.pdm_cost_weight > 0.0 and self._scorer is not None
+        if not (use_drivable or use_pdm):
+            return cost
+        states = self._tracked_states(scene, world, cfg.drivable_steps)  # [K, S + 1, EgoIndex.SIZE]
+        if use_drivable:
+            cost += cfg.drivable_weight * offroad_fraction(self._map, states[:, 1:, : EgoIndex.HEADING + 1], self._vehicle)
+        if use_pdm:
+            cost += cfg.pdm_cost_weight * (1.0 - self._pdm_scores(scene, out, states).score)
+        return cost
+
+    def _tracked_states(self, scene: Scene, world: np.ndarray, steps: int) -> np.ndarray:
+        """The states ego would drive, not the plan's own poses, which a tracker cuts or overshoots in turns.
+
+        The plan's first ``steps`` are the reference, as PDM tracks its 4 s proposals and PDMScore
+        the planner's trajectory (past the reference's end the tracker holds its last pose).
 
         :param world: [K, T, 3] plans. :param steps: steps rolled out (at most T).
-        :return: [K, min(steps, T), 3] rear-axle (x, y, heading) after the present.
+        :return: [K, min(steps, T) + 1, EgoIndex.SIZE] states, the present first.
         """
-        return self._rollout(scene, world, min(steps, world.shape[1]))[:, 1:, : EgoIndex.HEADING + 1]
+        steps = min(steps, world.shape[1])
+        return self._rollout(scene, world[:, :steps], steps)
 
     def _centreline(self, ego: np.ndarray, reach: float) -> np.ndarray:
         """The route centreline around ego (the PDM scorer's progress reference), rebuilt when ego left it."""

@@ -7,6 +7,9 @@ also disjoint from val, test and the Inter pool); mini is the
 first two test seeds of every type (a quick held-out check for CI). ``inter_pool`` (seeds
 [10000, 10080), held out like test) is what ``betop mine`` searches, and ``inter`` is the list it
 mined with the paper's Test14-Inter criterion, shipped in ``scenarios/data/synthetic_inter.yaml``.
+``val_inter_pool`` (seeds [20000, 20240), disjoint from every other suite) and ``val_inter`` (its
+mined list, ``scenarios/data/synthetic_val_inter.yaml``) are the same criterion on seeds that may
+be tuned on: Synthetic-Inter's validation counterpart.
 """
 
 from __future__ import annotations
@@ -47,9 +50,13 @@ SUITES: Dict[str, SuiteSpec] = {
     "test": SuiteSpec(10000, 20),
     "mini": SuiteSpec(10000, 2),
     "inter_pool": SuiteSpec(10000, 80),
+    "val_inter_pool": SuiteSpec(20000, 240),
 }
 #: suites that are mined lists shipped with the package: name -> file
-MINED_SUITES: Dict[str, Path] = {"inter": Path(__file__).with_name("data") / "synthetic_inter.yaml"}
+MINED_SUITES: Dict[str, Path] = {
+    "inter": Path(__file__).with_name("data") / "synthetic_inter.yaml",
+    "val_inter": Path(__file__).with_name("data") / "synthetic_val_inter.yaml",
+}
 
 
 def mined_suite(name: str) -> List[ScenarioRef]:
@@ -75,8 +82,8 @@ def _check_types(types: Sequence[str]) -> None:
 def suite(name: str, types: Optional[Sequence[str]] = None) -> List[ScenarioRef]:
     """Scenarios of a named suite, type-major and in seed order.
 
-    :param name: one of :data:`SUITES` ('train', 'val', 'test', 'mini', 'inter_pool') or of
-        :data:`MINED_SUITES` ('inter').
+    :param name: one of :data:`SUITES` ('train', 'train_large', 'val', 'test', 'mini', 'inter_pool',
+        'val_inter_pool') or of :data:`MINED_SUITES` ('inter', 'val_inter').
     :param types: restrict to these scenario types (default: all).
     :return: (scenario_type, seed) pairs.
     """

@@ -12,6 +12,7 @@ params:
   lambda_m: 0.5               # score = confidence - lambda_m * short-term cost
   drivable_weight: 2.0        # C_k += this x off-road share of the plan's tracked rollout (0 = the repulsive cost only)
   drivable_steps: 40          # steps of each plan's tracked rollout (LQR + bicycle) checked
+  pdm_cost_weight: 1.0        # C_k += this x (1 - PDM score of the tracked rollout against the model's forecast)
   use_branch_cost: false      # add each branch's cost against the joint predictions
   branch_cost_weight: 1.0
   repulsive_radius: 3.0       # [m] phi = 1 / (1 + d) cut-off, the training loss's (authors' 3 m); null = none
@@ -20,7 +21,7 @@ params:
   pdm_top_k: 10               # pdm scoring: plans simulated and scored
   pdm_confidence_weight: 0.3  # pdm scoring: PDM score + w * softmax(confidence)
   pdm_steps: 40               # pdm scoring: 4 s at 0.1 s
-  pdm_motion_mode: top1       # top1 | joint
+  pdm_motion_mode: top1       # top1 | joint (the forecast of pdm scoring and of pdm_cost_weight's term)
   pdm_observation_modes: most_likely  # most_likely | all
   imminent_steps: 10          # safety net: all trunks within imminent_distance of an agent in 1 s -> brake
   imminent_distance: 0.2      # [m] footprint gap; 0 disables the check (0.6.x: 0.5)

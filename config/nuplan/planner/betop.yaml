@@ -14,6 +14,7 @@ betop:
   lambda_m: 0.5               # score = confidence - lambda_m * short-term cost
   drivable_weight: 2.0        # C_k += this x off-road share of the plan's tracked rollout
   drivable_steps: 40
+  pdm_cost_weight: 1.0        # C_k += this x (1 - PDM score of the tracked rollout against the model's forecast)
   use_branch_cost: false
   branch_cost_weight: 1.0
   repulsive_radius: 3.0       # [m] the training loss's cut-off
@@ -22,7 +23,7 @@ betop:
   pdm_top_k: 10
   pdm_confidence_weight: 0.3
   pdm_steps: 40
-  pdm_motion_mode: top1       # top1 | joint
+  pdm_motion_mode: top1       # top1 | joint (the forecast of pdm scoring and of pdm_cost_weight's term)
   pdm_observation_modes: most_likely
   imminent_steps: 10
   imminent_distance: 0.2      # [m] footprint gap; 0 disables the imminent-collision brake (0.6.x: 0.5)

@@ -137,6 +137,7 @@ class PDMScores:
     :param multiplier: [B] product of the multiplicative metrics.
     :param collision_time_s: [B] [s] first at-fault collision (inf: none).
     :param ttc_time_s: [B] [s] first TTC violation (inf: none).
+    :param offroad_steps: [B, T+1] the footprint leaves the drivable area at that state (DAC's input).
     """
 
     score: np.ndarray
@@ -150,6 +151,7 @@ class PDMScores:
     multiplier: np.ndarray
     collision_time_s: np.ndarray
     ttc_time_s: np.ndarray
+    offroad_steps: np.ndarray
 
     @property
     def best(self) -> int:
@@ -473,7 +475,7 @@ class PDMScorer:
         progress_raw = np.maximum(s_ends[:, 1] - s_ends[:, 0], 0.0)
         comfort = batched_comfort(states, dt, cfg.comfort).astype(np.float64)
 
-        return self._aggregate(no_collision, drivable, direction, progress_raw, ttc, comfort, collision_time, ttc_time)
+        return self._aggregate(no_collision, drivable, direction, progress_raw, ttc, comfort, collision_time, ttc_time, non_drivable)
 
     def _aggregate(
         self,
@@ -485,6 +487,7 @@ class PDMScorer:
         comfort: np.ndarray,
         collision_time: np.ndarray,
         ttc_time: np.ndarray,
+        offroad_steps: np.ndarray,
     ) -> PDMScores:
         cfg = self.config
         multiplier = no_collision * drivable * (direction if cfg.driving_direction_multiplier else 1.0)
@@ -496,7 +499,7 @@ class PDMScorer:
         return PDMScores(
             score=score, no_collision=no_collision, drivable_area=drivable, driving_direction=direction,
             progress=progress, progress_raw=progress_raw, ttc=ttc, comfort=comfort, multiplier=multiplier,
-            collision_time_s=collision_time, ttc_time_s=ttc_time,
+            collision_time_s=collision_time, ttc_time_s=ttc_time, offroad_steps=offroad_steps,
         )
 
 

@@ -268,20 +268,19 @@ class BeTopPlanner(GuardedPlanner):
         """Reset per-scenario state (the model stays loaded). :param initialization: map, route, goal."""
         self._map, self._route = initialization.map, tuple(initialization.route_roadblock_ids)
         self._scorer, self._paths, self._collided = None, None, set()
-        if self._config.scoring == SCORING_PDM and not self._route:
-            raise MapError(f"BeTop planner (pdm scoring) got an empty route for scenario '{initialization.scenario_id}'")
+        pdm_mode = self._config.scoring == SCORING_PDM
         self._pdm_term_off = ""
-        if self._config.scoring == SCORING_CONTINGENCY and self._config.pdm_cost_weight > 0.0:
-            # without a route on the map (no on-route lanes, no progress reference) the contingency
-            # scorer goes without its PDM term and says so in the report
+        if pdm_mode or self._config.pdm_cost_weight > 0.0:
             try:
                 if not self._route:
-                    raise MapError("no route")
+                    raise MapError(f"BeTop planner (pdm scoring) got an empty route for scenario '{initialization.scenario_id}'")
                 self._scorer = PDMScorer(self._map, self._route, PDMScorerConfig(), self._vehicle)
             except MapError as error:
-                self._pdm_term_off = str(error)
-        elif self._config.scoring == SCORING_PDM:
-            self._scorer = PDMScorer(self._map, self._route, PDMScorerConfig(), self._vehicle)
+                if pdm_mode:
+                    raise
+                # without a route on the map (no on-route lanes, no progress reference) the
+                # contingency scorer goes without its PDM term and says so in the report
+                self._pdm_term_off = "no route" if not self._route else str(error)
         self._timer.reset()
         self._guard.reset()
         self.inference.reset_timing()
@@ -385,17 +384,6 @@ class BeTopPlanner(GuardedPlanner):
         centreline = self._centreline(ego, float(np.abs(simulated[:, -1, :2] - ego[:2]).sum(-1).max()))
         return self._scorer.score(simulated, observation, centreline, DT)
 
-    def _rollout(self, scene: Scene, world: np.ndarray, steps: int) -> np.ndarray:
-        """How ego would drive each plan: the LQR tracker + kinematic bicycle (the simulator's
-        two-stage controller) from the present state, the plan as its reference.
-
-        :param world: [K, T, 3] plans (the reference after the present pose). :param steps: steps rolled out.
-        :return: [K, steps + 1, EgoIndex.SIZE] states, the present first.
-        """
-        ego = scene.ego_state
-        poses = np.concatenate([np.broadcast_to(ego[None, None, : EgoIndex.HEADING + 1], (len(world), 1, 3)), world], 1)
-        return rollout_lqr_bicycle(np.repeat(ego[None], len(world), 0), poses, DT, steps, DT, self._vehicle)
-
     def _rollout_cost(self, scene: Scene, out: BeTopOutputs, world: np.ndarray) -> np.ndarray:
         """The short-term terms of C_k on how ego would drive each plan (one tracked rollout):
         ``drivable_weight`` x its off-road share + ``pdm_cost_weight`` x (1 - its PDM score against
@@ -410,14 +398,22 @@ class BeTopPlanner(GuardedPlanner):
         if not (use_drivable or use_pdm):
             return cost
         states = self._tracked_states(scene, world, cfg.drivable_steps)  # [K, S + 1, EgoIndex.SIZE]
+        pdm = self._pdm_scores(scene, out, states) if use_pdm else None
         if use_drivable:
-            cost += cfg.drivable_weight * offroad_fraction(self._map, states[:, 1:, : EgoIndex.HEADING + 1], self._vehicle)
-        if use_pdm:
-            cost += cfg.pdm_cost_weight * (1.0 - self._pdm_scores(scene, out, states).score)
+            # the PDM scorer has tested the same footprints against the drivable area already
+            off = (
+                pdm.offroad_steps[:, 1:].mean(-1) if pdm is not None
+                else offroad_fraction(self._map, states[:, 1:, : EgoIndex.HEADING + 1], self._vehicle)
+            )  # [K], the steps after the present
+            cost += cfg.drivable_weight * off
+        if pdm is not None:
+            cost += cfg.pdm_cost_weight * (1.0 - pdm.score)
         return cost
 
     def _tracked_states(self, scene: Scene, world: np.ndarray, steps: int) -> np.ndarray:
-        """The states ego would drive, not the plan's own poses, which a tracker cuts or overshoots in turns.
+        """How ego would drive each plan: the LQR tracker + kinematic bicycle (the simulator's
+        two-stage controller) from the present state, not the plan's own poses, which a tracker
+        cuts or overshoots in turns.
 
         The plan's first ``steps`` are the reference, as PDM tracks its 4 s proposals and PDMScore
         the planner's trajectory (past the reference's end the tracker holds its last pose).
@@ -426,7 +422,10 @@ class BeTopPlanner(GuardedPlanner):
         :return: [K, min(steps, T) + 1, EgoIndex.SIZE] states, the present first.
         """
         steps = min(steps, world.shape[1])
-        return self._rollout(scene, world[:, :steps], steps)
+        ego = scene.ego_state
+        present = np.broadcast_to(ego[None, None, : EgoIndex.HEADING + 1], (len(world), 1, 3))
+        poses = np.concatenate([present, world[:, :steps]], 1)  # [K, steps + 1, 3]
+        return rollout_lqr_bicycle(np.repeat(ego[None], len(world), 0), poses, DT, steps, DT, self._vehicle)
 
     def _centreline(self, ego: np.ndarray, reach: float) -> np.ndarray:
         """The route centreline around ego (the PDM scorer's progress reference), rebuilt when ego left it."""

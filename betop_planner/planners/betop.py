@@ -51,10 +51,11 @@ from betop_planner.common.state import DT, NUM_FUTURE_STEPS, EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.features.spec import FeatureSpec
 from betop_planner.maps.map_model import MapError, RoadMap
-from betop_planner.model.costs import trunk_marginal_clearance
+from betop_planner.model.costs import clearance_cost, trunk_marginal_clearance
 from betop_planner.planners.baselines import PlannerConfigError, StepTimer, braking_speeds, straight_line_trajectory
 from betop_planner.planners.betop_scoring import (
     CONFIDENCE_MODES,
+    braked_along_path,
     contingency_scores,
     imminent_collision,
     offroad_fraction,
@@ -113,6 +114,10 @@ class BeTopPlannerConfig:
     :param pdm_cost_weight: weight of (1 - PDM score) of each plan's tracked rollout against the
         model's forecast (``pdm_motion_mode``, ``pdm_observation_modes``) inside C_k (0 disables it;
         it is also off in a scenario without a route).
+    :param brake_candidates: the paths of this many most confident plans are also scored at a
+        constant deceleration to a stop (``brake_decel``), beside the 36 plans (0: the model's
+        plans only, the paper's set).
+    :param brake_decel: [m/s^2] deceleration of those candidates.
     :param use_branch_cost: add each branch's cost against the joint predictions.
     :param branch_cost_weight: weight of that branch cost inside C_k.
     :param repulsive_radius: [m] cut-off of phi = 1 / (1 + d), the training loss's (the authors' 3 m;
@@ -146,6 +151,8 @@ class BeTopPlannerConfig:
     drivable_weight: float = 2.0
     drivable_steps: int = 40
     pdm_cost_weight: float = 1.0
+    brake_candidates: int = 0
+    brake_decel: float = 3.0
     use_branch_cost: bool = False
     branch_cost_weight: float = 1.0
     repulsive_radius: Optional[float] = 3.0
@@ -178,6 +185,10 @@ class BeTopPlannerConfig:
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise PlannerConfigError(f"BeTop planner '{name}' must be a non-negative number, got {value!r}")
+        if int(self.brake_candidates) != self.brake_candidates or self.brake_candidates < 0:
+            raise PlannerConfigError(f"BeTop planner 'brake_candidates' must be a non-negative integer, got {self.brake_candidates!r}")
+        if not (np.isfinite(self.brake_decel) and self.brake_decel > 0):
+            raise PlannerConfigError(f"BeTop planner 'brake_decel' must be positive, got {self.brake_decel!r}")
         if not (np.isfinite(self.emergency_decel) and self.emergency_decel > 0):
             raise PlannerConfigError(f"BeTop planner 'emergency_decel' must be positive, got {self.emergency_decel!r}")
         check_num_decoded_agents(self.num_decoded_agents, "BeTop planner")
@@ -344,6 +355,8 @@ class BeTopPlanner(GuardedPlanner):
                     cfg.branch_cost_weight if cfg.use_branch_cost else 0.0, cfg.repulsive_radius,
                     interactive_valid=agent_valid & raw["agent_decoded"], agent_size=size, trunk_clearance=clearance,
                 )
+                if cfg.brake_candidates > 0:
+                    confidence, cost, world = self._with_brake_candidates(scene, out, confidence, cost, world, agent_xy, size)
                 cost = cost + torch.as_tensor(self._rollout_cost(scene, out, world), dtype=cost.dtype)[None]
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()
@@ -354,6 +367,29 @@ class BeTopPlanner(GuardedPlanner):
             return self._trajectory(scene, world[chosen])
         finally:
             self._scoring_s.append(time.perf_counter() - t0)
+
+    def _with_brake_candidates(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, cost: Tensor,
+                               world: np.ndarray, agent_xy: Tensor, size: Optional[Tensor]):
+        """Append the braked paths of the most confident plans (their source's confidence, their
+        own trunk cost against the marginal predictions).
+
+        :param confidence: [1, K]. :param cost: [1, K]. :param world: [K, T, 3].
+        :param agent_xy: [1, A, M, T, 2|3] predictions. :param size: [1, A, 2] or None.
+        :return: ([1, K + E] confidence, [1, K + E] cost, [K + E, T, 3] plans), E = ``brake_candidates``.
+        """
+        cfg, raw = self._config, out.raw
+        top = torch.argsort(confidence[0], descending=True, stable=True)[: cfg.brake_candidates]  # [E]
+        paths = raw["plan"][0, top].double().numpy()[..., [0, 1, 5]]  # [E, T, 3] ego frame
+        braked = braked_along_path(paths, float(scene.ego_state[EgoIndex.VX]), cfg.brake_decel, DT)  # [E, T, 3]
+        trunk = torch.as_tensor(braked[None, :, : raw["trunk"].shape[2]], dtype=agent_xy.dtype)  # [1, E, t_b, 3]
+        if not cfg.footprint:
+            trunk = trunk[..., :2]
+        clearance = trunk_marginal_clearance(trunk, agent_xy, raw["agent_valid"], size)  # [1, E, t_b]
+        extra = clearance_cost(clearance, cfg.repulsive_radius).mean(-1).to(cost.dtype)  # [1, E]
+        return (
+            torch.cat([confidence, confidence[:, top]], 1), torch.cat([cost, extra], 1),
+            np.concatenate([world, to_global_poses(braked, out.ego_pose)], 0),
+        )
 
     def _pdm_rank(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, world: np.ndarray):
         """Simulate and PDM-score the most confident plans.

@@ -157,6 +157,43 @@ def offroad_fraction(road_map: RoadMap, plans: np.ndarray, vehicle: VehicleParam
     return off.mean(-1) if plans.shape[1] else np.zeros(len(plans))
 
 
+def braked_along_path(plans: np.ndarray, speed: float, decel: float, dt: float) -> np.ndarray:
+    """Each plan's path driven with a constant deceleration from the present speed to a stop.
+
+    The model's plans carry its own speed profile; in a junction where every profile meets an
+    agent, the same path at a braking profile is the option PDM-Closed always has (its slowest
+    proposal) and a 36-plan set may lack.
+
+    :param plans: [E, T, 3] (x, y, heading) poses at steps 1..T, in the frame whose origin is the
+        present rear-axle pose (ego frame).
+    :param speed: [m/s] present speed (negative treated as 0).
+    :param decel: [m/s^2] deceleration (> 0).
+    :param dt: [s] step.
+    :return: [E, T, 3] poses at the same steps along each path (the path's end holds past its length).
+    """
+    if plans.ndim != 3 or plans.shape[-1] != 3:
+        raise ScoringError(f"plans must be [E, T, 3] poses, got shape {plans.shape}")
+    if not (np.isfinite(decel) and decel > 0):
+        raise ScoringError(f"decel must be positive, got {decel!r}")
+    num, steps = plans.shape[:2]
+    v0 = max(float(speed), 0.0) if np.isfinite(speed) else 0.0
+    t = np.arange(1, steps + 1) * dt  # [T]
+    t_stop = v0 / decel
+    travelled = np.where(t < t_stop, v0 * t - 0.5 * decel * t**2, 0.5 * v0 * t_stop)  # [T]
+    path = np.concatenate([np.zeros((num, 1, 3)), plans], 1)  # [E, T + 1, 3], the present first
+    heading = np.unwrap(path[..., 2], axis=-1)
+    # strictly increasing arc length (a plan that stands still repeats a point)
+    seg = np.linalg.norm(np.diff(path[..., :2], axis=1), axis=-1) + 1e-9  # [E, T]
+    arc = np.concatenate([np.zeros((num, 1)), np.cumsum(seg, -1)], -1)  # [E, T + 1]
+    out = np.empty_like(plans)
+    for e in range(num):
+        at = np.minimum(travelled, arc[e, -1])
+        out[e, :, 0] = np.interp(at, arc[e], path[e, :, 0])
+        out[e, :, 1] = np.interp(at, arc[e], path[e, :, 1])
+        out[e, :, 2] = np.interp(at, arc[e], heading[e])
+    return out
+
+
 def nearest_agent_distance(
     trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, num_steps: int, agent_size: Optional[Tensor] = None,
     trunk_clearance: Optional[Tensor] = None,
@@ -212,5 +249,5 @@ def pdm_combined_scores(pdm_score: Tensor, confidence: Tensor, weight: float) ->
 
 __all__ = [
     "CONFIDENCE_MODES", "PlanScores", "ScoringError", "plan_confidence", "plan_costs", "contingency_scores",
-    "nearest_agent_distance", "imminent_collision", "offroad_fraction", "pdm_combined_scores",
+    "nearest_agent_distance", "imminent_collision", "braked_along_path", "offroad_fraction", "pdm_combined_scores",
 ]

@@ -22,6 +22,7 @@ from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
 from betop_planner.planners.betop import BeTopInference, BeTopPlanner, BeTopPlannerConfig, BeTopPlannerError  # noqa: E402
 from betop_planner.planners.betop_scoring import (  # noqa: E402
     ScoringError,
+    braked_along_path,
     contingency_scores,
     imminent_collision,
     nearest_agent_distance,
@@ -643,3 +644,79 @@ def test_pdm_term_moves_the_choice_to_the_best_pdm_score(cut_in):
     no_route.initialize(PlannerInitialization(log.map, [], log.mission_goal, log.scenario_id))
     no_route.compute_planner_trajectory(PlannerInput(10, scene)).validate()
     assert no_route.generate_planner_report()["pdm_term_off"] == "no route" and heavy.generate_planner_report()["pdm_term_off"] == ""
+
+
+# ------------------------------------------------------------------------------------------ 0.9.0
+def test_braked_along_path_keeps_the_path_and_stops_at_the_braking_distance():
+    angle = np.arange(1, 81) * 0.02  # a 20 m radius arc, 0.4 m a step, ego frame (origin = present pose)
+    arc = np.stack([20 * np.sin(angle), 20 * (1 - np.cos(angle)), angle], -1)[None]  # [1, 80, 3]
+    braked = braked_along_path(arc, 10.0, 3.0, 0.1)  # stops after 10^2 / (2 x 3) = 16.7 m, at 3.3 s
+    radius = np.hypot(braked[0, :, 0], braked[0, :, 1] - 20.0)
+    np.testing.assert_allclose(radius, 20.0, atol=0.01)  # on the path (chords of a 0.4 m step)
+    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(braked[0, :, :2], axis=0), axis=-1))])
+    step = np.diff(travelled)
+    assert np.all(step[:-1] >= step[1:] - 1e-9), "the speed never rises"
+    assert abs(travelled[-1] + np.hypot(*braked[0, 0, :2]) - 100.0 / 6.0) < 0.05
+    np.testing.assert_allclose(braked[0, 40:], braked[0, -1:].repeat(40, 0))  # stopped after 3.3 s
+    np.testing.assert_allclose(braked[0, :, 2], np.arctan2(braked[0, :, 0], 20.0 - braked[0, :, 1]), atol=0.01)  # tangent
+    assert np.allclose(braked_along_path(arc, 0.0, 3.0, 0.1), 0.0)  # at rest: the present pose
+    with pytest.raises(ScoringError, match="decel"):
+        braked_along_path(arc, 10.0, 0.0, 0.1)
+    with pytest.raises(ScoringError, match="plans must be"):
+        braked_along_path(arc[..., :2], 10.0, 3.0, 0.1)
+
+
+class WallAhead(torch.nn.Module):
+    """Wraps a model: agent slot 1 is predicted to stand still in ego's path ``distance`` m ahead."""
+
+    def __init__(self, model: BeTopNet, distance: float) -> None:
+        super().__init__()
+        self.model, self.config, self.distance = model, model.config, distance
+
+    def forward(self, batch, all_layers=False):
+        out = dict(self.model(batch, all_layers=all_layers))
+        traj = out["agent_traj"].clone()  # [B, A, M, T, 6] ego frame
+        traj[:, 1] = 0.0
+        traj[:, 1, ..., 0] = self.distance
+        out["agent_traj"] = traj
+        return out
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5])
+def test_brake_candidates_must_be_a_count(bad):
+    with pytest.raises(PlannerConfigError, match="brake_candidates"):
+        BeTopPlannerConfig(brake_candidates=bad)
+    with pytest.raises(PlannerConfigError, match="brake_decel"):
+        BeTopPlannerConfig(brake_decel=0.0)
+
+
+def test_brake_candidates_are_scored_and_chosen_when_every_plan_meets_the_agent(cut_in):
+    """With a predicted agent standing in the lane, every model plan (at ego's speed) hits it in the
+    PDM term's 4 s; the braked paths stop short of it and win; without them the choice collides."""
+    log, scene = cut_in
+    speed = float(scene.ego_state[EgoIndex.VX])
+    assert speed > 5.0
+    distance = speed**2 / (2 * 3.0) + 12.0  # the braked paths stop ~8 m behind its rear
+    cfg = dataclasses.replace(NO_IMMINENT, pdm_cost_weight=1e3, drivable_weight=0.0)
+    only_model = BeTopPlanner(cfg, model=WallAhead(tiny_model(), distance))
+    braking = BeTopPlanner(dataclasses.replace(cfg, brake_candidates=3), model=WallAhead(tiny_model(), distance))
+    for planner in (only_model, braking):
+        init(planner, log)
+        planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+    k = TINY.num_plans
+    step = braking.last_step
+    assert len(only_model.last_step.scores) == k and len(step.scores) == k + 3 and step.plans_xy.shape[0] == k + 3
+    top = np.argsort(-step.confidence[:k], kind="stable")[:3]
+    np.testing.assert_allclose(step.confidence[k:], step.confidence[top])  # each keeps its source's confidence
+    np.testing.assert_allclose(step.scores[:k], only_model.last_step.scores, atol=1e-6)  # the model's plans score as before
+    reach = np.linalg.norm(step.plans_xy[k:, -1] - scene.ego_state[[EgoIndex.X, EgoIndex.Y]], axis=-1)
+    assert np.all(reach < speed**2 / 6.0 + 0.1)
+    assert step.chosen >= k, "a braked path is chosen"
+    out = braking.inference.run(scene)
+    world = braking._plans_world(out)  # [K, T, 3]
+    confidence = torch.as_tensor(step.confidence[None, :k])
+    _, _, full = braking._with_brake_candidates(
+        scene, out, confidence, torch.zeros_like(confidence), world, out.raw["agent_traj"][..., [0, 1, 5]], out.raw["agent_size"]
+    )  # [K + 3, T, 3]
+    pdm = braking._pdm_scores(scene, out, braking._tracked_states(scene, full, 40)).score  # [K + 3]
+    assert pdm[only_model.last_step.chosen] == 0.0 and pdm[step.chosen] > 0.3

@@ -715,8 +715,29 @@ def test_brake_candidates_are_scored_and_chosen_when_every_plan_meets_the_agent(
     out = braking.inference.run(scene)
     world = braking._plans_world(out)  # [K, T, 3]
     confidence = torch.as_tensor(step.confidence[None, :k])
-    _, _, full = braking._with_brake_candidates(
+    _, _, full, sources = braking._with_brake_candidates(
         scene, out, confidence, torch.zeros_like(confidence), world, out.raw["agent_traj"][..., [0, 1, 5]], out.raw["agent_size"]
     )  # [K + 3, T, 3]
     pdm = braking._pdm_scores(scene, out, braking._tracked_states(scene, full, 40)).score  # [K + 3]
     assert pdm[only_model.last_step.chosen] == 0.0 and pdm[step.chosen] > 0.3
+    np.testing.assert_array_equal(sources, top)
+
+
+def test_brake_candidates_stay_out_where_their_plans_do_not_collide(cut_in):
+    """A braked path is eligible only where its source plan meets an agent: with the agent far
+    ahead every candidate scores -inf and the step is the model-only step's; without the PDM
+    term (no route) there are none to choose."""
+    log, scene = cut_in
+    cfg = dataclasses.replace(NO_IMMINENT, pdm_cost_weight=1e3, drivable_weight=0.0)
+    k = TINY.num_plans
+    only_model = BeTopPlanner(cfg, model=WallAhead(tiny_model(), 500.0))
+    braking = BeTopPlanner(dataclasses.replace(cfg, brake_candidates=3), model=WallAhead(tiny_model(), 500.0))
+    for planner in (only_model, braking):
+        init(planner, log)
+        planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+    assert np.all(np.isneginf(braking.last_step.scores[k:])) and np.isfinite(braking.last_step.scores[:k]).all()
+    assert braking.last_step.chosen == only_model.last_step.chosen < k
+    no_route = BeTopPlanner(dataclasses.replace(cfg, brake_candidates=3), model=WallAhead(tiny_model(), 20.0))
+    no_route.initialize(PlannerInitialization(log.map, [], log.mission_goal, log.scenario_id))
+    no_route.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+    assert np.all(np.isneginf(no_route.last_step.scores[k:])) and no_route.last_step.chosen < k

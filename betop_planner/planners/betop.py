@@ -17,7 +17,11 @@ Scoring modes (``BeTopPlannerConfig.scoring``):
   (at-fault collisions, drivable area, driving direction, TTC, comfort, progress over 4 s). The
   paper's C_M cites PDM's short-term score for inference; the trunk's potential alone sees
   neither the kerb nor what the plan meets after the 3 s trunk (measured: ``docs/results.md``,
-  0.7.0 and 0.8.0).
+  0.7.0 and 0.8.0). With ``brake_candidates`` E > 0 the paths of the E most confident plans
+  are also scored driven at ``brake_decel`` to a stop (each with its source plan's confidence
+  and its own trunk cost): where every speed profile the network offers meets an agent, the
+  same path braked is the option PDM-Closed's proposal set always holds (``docs/results.md``,
+  0.9.0).
 - ``"pdm"`` (what the authors' released planner does): the ``pdm_top_k`` most confident plans
   are simulated for ``pdm_steps`` with the LQR tracker + kinematic bicycle and scored by
   :class:`~betop_planner.metrics.pdm_scorer.PDMScorer` against BeTopNet's own agent predictions
@@ -115,8 +119,8 @@ class BeTopPlannerConfig:
         model's forecast (``pdm_motion_mode``, ``pdm_observation_modes``) inside C_k (0 disables it;
         it is also off in a scenario without a route).
     :param brake_candidates: the paths of this many most confident plans are also scored at a
-        constant deceleration to a stop (``brake_decel``), beside the 36 plans (0: the model's
-        plans only, the paper's set).
+        constant deceleration to a stop (``brake_decel``), beside the 36 plans, each only where its
+        source plan collides in the PDM term's rollout (0: the model's plans only, the paper's set).
     :param brake_decel: [m/s^2] deceleration of those candidates.
     :param use_branch_cost: add each branch's cost against the joint predictions.
     :param branch_cost_weight: weight of that branch cost inside C_k.
@@ -198,7 +202,8 @@ class BeTopPlannerConfig:
 class BeTopStep:
     """What one step saw and decided (for renders, tests and reports); world frame.
 
-    :param plans_xy: [K, T, 2] rear-axle positions of every full plan.
+    :param plans_xy: [K, T, 2] rear-axle positions of every full plan (contingency mode with
+        ``brake_candidates`` E > 0: K = 36 + E, the braked paths last).
     :param confidence: [K] confidence term of each plan.
     :param cost: [K] short-term cost C_k (contingency mode; NaN in "pdm" mode).
     :param scores: [K] final ranking score (-inf for plans not considered in "pdm" mode).
@@ -355,9 +360,17 @@ class BeTopPlanner(GuardedPlanner):
                     cfg.branch_cost_weight if cfg.use_branch_cost else 0.0, cfg.repulsive_radius,
                     interactive_valid=agent_valid & raw["agent_decoded"], agent_size=size, trunk_clearance=clearance,
                 )
+                sources = np.zeros(0, dtype=np.int64)
                 if cfg.brake_candidates > 0:
-                    confidence, cost, world = self._with_brake_candidates(scene, out, confidence, cost, world, agent_xy, size)
-                cost = cost + torch.as_tensor(self._rollout_cost(scene, out, world), dtype=cost.dtype)[None]
+                    confidence, cost, world, sources = self._with_brake_candidates(scene, out, confidence, cost, world, agent_xy, size)
+                rollout, pdm = self._rollout_cost(scene, out, world)
+                # a braked path is an alternative to a plan that meets an agent, not to one that
+                # leaves the road: eligible only where its source collides in the PDM term's
+                # rollout (no PDM term: no braked candidates)
+                k = len(world) - len(sources)
+                blocked = np.ones(len(sources), dtype=bool) if pdm is None else pdm.no_collision[sources] > 0.0
+                rollout[k:][blocked] = np.inf
+                cost = cost + torch.as_tensor(rollout, dtype=cost.dtype)[None]
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()
             else:
@@ -375,7 +388,8 @@ class BeTopPlanner(GuardedPlanner):
 
         :param confidence: [1, K]. :param cost: [1, K]. :param world: [K, T, 3].
         :param agent_xy: [1, A, M, T, 2|3] predictions. :param size: [1, A, 2] or None.
-        :return: ([1, K + E] confidence, [1, K + E] cost, [K + E, T, 3] plans), E = ``brake_candidates``.
+        :return: ([1, K + E] confidence, [1, K + E] cost, [K + E, T, 3] plans, [E] source plan
+            indices), E = ``brake_candidates``.
         """
         cfg, raw = self._config, out.raw
         top = torch.argsort(confidence[0], descending=True, stable=True)[: cfg.brake_candidates]  # [E]
@@ -388,7 +402,7 @@ class BeTopPlanner(GuardedPlanner):
         extra = clearance_cost(clearance, cfg.repulsive_radius).mean(-1).to(cost.dtype)  # [1, E]
         return (
             torch.cat([confidence, confidence[:, top]], 1), torch.cat([cost, extra], 1),
-            np.concatenate([world, to_global_poses(braked, out.ego_pose)], 0),
+            np.concatenate([world, to_global_poses(braked, out.ego_pose)], 0), top.numpy(),
         )
 
     def _pdm_rank(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, world: np.ndarray):
@@ -420,19 +434,20 @@ class BeTopPlanner(GuardedPlanner):
         centreline = self._centreline(ego, float(np.abs(simulated[:, -1, :2] - ego[:2]).sum(-1).max()))
         return self._scorer.score(simulated, observation, centreline, DT)
 
-    def _rollout_cost(self, scene: Scene, out: BeTopOutputs, world: np.ndarray) -> np.ndarray:
+    def _rollout_cost(self, scene: Scene, out: BeTopOutputs, world: np.ndarray):
         """The short-term terms of C_k on how ego would drive each plan (one tracked rollout):
         ``drivable_weight`` x its off-road share + ``pdm_cost_weight`` x (1 - its PDM score against
         BeTopNet's own forecast).
 
-        :param world: [K, T, 3] plans. :return: [K] (zeros when both weights are 0).
+        :param world: [K, T, 3] plans.
+        :return: ([K] costs, zeros when both weights are 0; the PDM scores, None when that term is off).
         """
         cfg = self._config
         cost = np.zeros(len(world))
         use_drivable = cfg.drivable_weight > 0.0 and self._map is not None
         use_pdm = cfg.pdm_cost_weight > 0.0 and self._scorer is not None
         if not (use_drivable or use_pdm):
-            return cost
+            return cost, None
         states = self._tracked_states(scene, world, cfg.drivable_steps)  # [K, S + 1, EgoIndex.SIZE]
         pdm = self._pdm_scores(scene, out, states) if use_pdm else None
         if use_drivable:
@@ -444,7 +459,7 @@ class BeTopPlanner(GuardedPlanner):
             cost += cfg.drivable_weight * off
         if pdm is not None:
             cost += cfg.pdm_cost_weight * (1.0 - pdm.score)
-        return cost
+        return cost, pdm
 
     def _tracked_states(self, scene: Scene, world: np.ndarray, steps: int) -> np.ndarray:
         """How ego would drive each plan: the LQR tracker + kinematic bicycle (the simulator's

@@ -4,7 +4,8 @@ The model is BeTopNet at the paper's sizes with random weights (the shipped chec
 smaller variant; the cost does not depend on the weights). Both planners step over the same
 logged scenes (open loop over the log); ``betop_no_rollout_terms`` is the same model with the
 scorer's terms on the tracked rollout off (``drivable_weight=0 pdm_cost_weight=0``, 0.6.x's
-scorer) and ``betop_no_pdm_term`` with only the PDM term off (0.7.0's scorer), so their costs
+scorer), ``betop_no_pdm_term`` with only the PDM term off (0.7.0's scorer) and
+``betop_no_brake_candidates`` without the braked candidates (0.8.0's scorer), so their costs
 are measured in the same run. The imminent-collision check is off so every step runs the scorer (random
 predictions would often trigger the brake and skip scoring). Target: BeTop p50 <= 40 ms.
 
@@ -48,16 +49,18 @@ def main() -> None:
     betop = BeTopPlanner(cfg, model=model)
     no_rollout = BeTopPlanner(dataclasses.replace(cfg, drivable_weight=0.0, pdm_cost_weight=0.0), model=model)
     no_pdm = BeTopPlanner(dataclasses.replace(cfg, pdm_cost_weight=0.0), model=model)
+    no_brake = BeTopPlanner(dataclasses.replace(cfg, brake_candidates=0), model=model)
     pdm = PDMClosedPlanner()
     results: Dict[str, np.ndarray] = {}
-    for name, planner in (("pdm_closed", pdm), ("betop_no_rollout_terms", no_rollout), ("betop_no_pdm_term", no_pdm), ("betop", betop)):
+    for name, planner in (("pdm_closed", pdm), ("betop_no_rollout_terms", no_rollout), ("betop_no_pdm_term", no_pdm),
+                          ("betop_no_brake_candidates", no_brake), ("betop", betop)):
         for _ in range(args.repeats):
             results[name] = planner_step_times_ms(planner, logs, args.every)
     report = betop.generate_planner_report()
     print(f"cpus={os.cpu_count()} torch_threads={torch.get_num_threads()} device={args.device} scoring={args.scoring} "
           f"scenarios={[log.scenario_id for log in logs]} steps/planner={len(results['betop'])}")
     for name, t in results.items():
-        print(f"{name:22s} p50 {np.percentile(t, 50):7.1f} ms  p95 {np.percentile(t, 95):7.1f} ms  mean {t.mean():7.1f} ms")
+        print(f"{name:26s} p50 {np.percentile(t, 50):7.1f} ms  p95 {np.percentile(t, 95):7.1f} ms  mean {t.mean():7.1f} ms")
     ratio = np.percentile(results["betop"], 50) / np.percentile(results["pdm_closed"], 50)
     print(f"betop / pdm_closed p50 ratio {ratio:.2f}")
     print("betop stages (last pass): " + ", ".join(

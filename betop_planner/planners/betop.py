@@ -155,8 +155,8 @@ class BeTopPlannerConfig:
     drivable_weight: float = 2.0
     drivable_steps: int = 40
     pdm_cost_weight: float = 1.0
-    brake_candidates: int = 0
-    brake_decel: float = 3.0
+    brake_candidates: int = 6
+    brake_decel: float = 1.5
     use_branch_cost: bool = False
     branch_cost_weight: float = 1.0
     repulsive_radius: Optional[float] = 3.0
@@ -361,15 +361,14 @@ class BeTopPlanner(GuardedPlanner):
                     interactive_valid=agent_valid & raw["agent_decoded"], agent_size=size, trunk_clearance=clearance,
                 )
                 sources = np.zeros(0, dtype=np.int64)
-                if cfg.brake_candidates > 0:
+                if cfg.brake_candidates > 0 and self._pdm_term_on:  # their eligibility needs the PDM term
                     confidence, cost, world, sources = self._with_brake_candidates(scene, out, confidence, cost, world, agent_xy, size)
                 rollout, pdm = self._rollout_cost(scene, out, world)
-                # a braked path is an alternative to a plan that meets an agent, not to one that
-                # leaves the road: eligible only where its source collides in the PDM term's
-                # rollout (no PDM term: no braked candidates)
-                k = len(world) - len(sources)
-                blocked = np.ones(len(sources), dtype=bool) if pdm is None else pdm.no_collision[sources] > 0.0
-                rollout[k:][blocked] = np.inf
+                if len(sources):
+                    # a braked path is an alternative to a plan that meets an agent, not to one
+                    # that leaves the road or lags: eligible only where its source collides in the
+                    # PDM term's rollout (measured on val: otherwise ego stops short in zipper merges)
+                    rollout[len(world) - len(sources):][pdm.no_collision[sources] > 0.0] = np.inf
                 cost = cost + torch.as_tensor(rollout, dtype=cost.dtype)[None]
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()
@@ -445,7 +444,7 @@ class BeTopPlanner(GuardedPlanner):
         cfg = self._config
         cost = np.zeros(len(world))
         use_drivable = cfg.drivable_weight > 0.0 and self._map is not None
-        use_pdm = cfg.pdm_cost_weight > 0.0 and self._scorer is not None
+        use_pdm = self._pdm_term_on
         if not (use_drivable or use_pdm):
             return cost, None
         states = self._tracked_states(scene, world, cfg.drivable_steps)  # [K, S + 1, EgoIndex.SIZE]
@@ -460,6 +459,11 @@ class BeTopPlanner(GuardedPlanner):
         if pdm is not None:
             cost += cfg.pdm_cost_weight * (1.0 - pdm.score)
         return cost, pdm
+
+    @property
+    def _pdm_term_on(self) -> bool:
+        """Whether C_k carries the PDM term this scenario (a positive weight and a route to score on)."""
+        return self._config.pdm_cost_weight > 0.0 and self._scorer is not None
 
     def _tracked_states(self, scene: Scene, world: np.ndarray, steps: int) -> np.ndarray:
         """How ego would drive each plan: the LQR tracker + kinematic bicycle (the simulator's

@@ -19,9 +19,9 @@ Scoring modes (``BeTopPlannerConfig.scoring``):
   neither the kerb nor what the plan meets after the 3 s trunk (measured: ``docs/results.md``,
   0.7.0 and 0.8.0). With ``brake_candidates`` E > 0 the paths of the E most confident plans
   are also scored driven at ``brake_decel`` to a stop (each with its source plan's confidence
-  and its own trunk cost): where every speed profile the network offers meets an agent, the
-  same path braked is the option PDM-Closed's proposal set always holds (``docs/results.md``,
-  0.9.0).
+  and its own trunk cost, and only where its source collides in the PDM term's rollout): where
+  the network's speed profiles meet an agent, the same path braked is the option PDM-Closed's
+  proposal set always holds (``docs/results.md``, 0.9.0).
 - ``"pdm"`` (what the authors' released planner does): the ``pdm_top_k`` most confident plans
   are simulated for ``pdm_steps`` with the LQR tracker + kinematic bicycle and scored by
   :class:`~betop_planner.metrics.pdm_scorer.PDMScorer` against BeTopNet's own agent predictions

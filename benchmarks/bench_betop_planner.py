@@ -5,7 +5,7 @@ smaller variant; the cost does not depend on the weights). Both planners step ov
 logged scenes (open loop over the log); ``betop_no_rollout_terms`` is the same model with the
 scorer's terms on the tracked rollout off (``drivable_weight=0 pdm_cost_weight=0``, 0.6.x's
 scorer), ``betop_no_pdm_term`` with only the PDM term off (0.7.0's scorer) and
-``betop_no_brake_candidates`` without the braked candidates (0.8.0's scorer), so their costs
+``betop_no_brake_candidates`` without the braked candidates (0.8.0's planner), so their costs
 are measured in the same run. The imminent-collision check is off so every step runs the scorer (random
 predictions would often trigger the brake and skip scoring). Target: BeTop p50 <= 40 ms.
 

@@ -42,7 +42,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -84,7 +84,7 @@ from betop_planner.planners.betop_inference import (
 )
 from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
 from betop_planner.planners.pdm.proposals import ProposalConfig, build_proposal_paths
-from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig
+from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, PDMScores
 from betop_planner.scene import Scene
 from betop_planner.planners.shipped import SHIPPED
 from betop_planner.model.build import betop_model_factory
@@ -363,6 +363,8 @@ class BeTopPlanner(GuardedPlanner):
                 sources = np.zeros(0, dtype=np.int64)
                 if cfg.brake_candidates > 0 and self._pdm_term_on:  # their eligibility needs the PDM term
                     confidence, cost, world, sources = self._with_brake_candidates(scene, out, confidence, cost, world, agent_xy, size)
+                # one batched rollout and PDM scoring of the model's plans and the braked paths together
+                # (PDM normalises progress over the whole set), then the ineligible ones are masked
                 rollout, pdm = self._rollout_cost(scene, out, world)
                 if len(sources):
                     # a braked path is an alternative to a plan that meets an agent, not to one
@@ -381,7 +383,8 @@ class BeTopPlanner(GuardedPlanner):
             self._scoring_s.append(time.perf_counter() - t0)
 
     def _with_brake_candidates(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, cost: Tensor,
-                               world: np.ndarray, agent_xy: Tensor, size: Optional[Tensor]):
+                               world: np.ndarray, agent_xy: Tensor, size: Optional[Tensor]
+                               ) -> Tuple[Tensor, Tensor, np.ndarray, np.ndarray]:
         """Append the braked paths of the most confident plans (their source's confidence, their
         own trunk cost against the marginal predictions).
 
@@ -433,7 +436,7 @@ class BeTopPlanner(GuardedPlanner):
         centreline = self._centreline(ego, float(np.abs(simulated[:, -1, :2] - ego[:2]).sum(-1).max()))
         return self._scorer.score(simulated, observation, centreline, DT)
 
-    def _rollout_cost(self, scene: Scene, out: BeTopOutputs, world: np.ndarray):
+    def _rollout_cost(self, scene: Scene, out: BeTopOutputs, world: np.ndarray) -> Tuple[np.ndarray, Optional[PDMScores]]:
         """The short-term terms of C_k on how ego would drive each plan (one tracked rollout):
         ``drivable_weight`` x its off-road share + ``pdm_cost_weight`` x (1 - its PDM score against
         BeTopNet's own forecast).

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from betop_planner.common.geometry import unwrap_heading
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.metrics.pdm_scorer import ego_footprints
@@ -181,7 +182,7 @@ def braked_along_path(plans: np.ndarray, speed: float, decel: float, dt: float) 
     t_stop = v0 / decel
     travelled = np.where(t < t_stop, v0 * t - 0.5 * decel * t**2, 0.5 * v0 * t_stop)  # [T]
     path = np.concatenate([np.zeros((num, 1, 3)), plans], 1)  # [E, T + 1, 3], the present first
-    heading = np.unwrap(path[..., 2], axis=-1)
+    heading = unwrap_heading(path[..., 2])
     # strictly increasing arc length (a plan that stands still repeats a point)
     seg = np.linalg.norm(np.diff(path[..., :2], axis=1), axis=-1) + 1e-9  # [E, T]
     arc = np.concatenate([np.zeros((num, 1)), np.cumsum(seg, -1)], -1)  # [E, T + 1]

@@ -14,7 +14,8 @@ the next ``--horizon`` seconds, each key agent's logged box centres with
 split by what the agent does in the log: ``slows`` (its speed at the horizon at least
 ``SLOW_DROP`` below its present speed: it yields or stops) or ``keeps``. Beside the errors it
 counts the forecasts that slow the agent down (speed at the horizon ``PREDICTED_DROP`` below the
-present). A diagnostic on val seeds, never used by a planner.
+present) and the network's probability on the modes that do. A diagnostic on val seeds, never
+used by a planner.
 
     python benchmarks/forecast_key_agents.py --scenarios zipper_merge:20002+20004 [--checkpoint <ckpt>]
         [--iterations 0,20,40] [--horizon 4] [--out forecast.json]
@@ -78,6 +79,7 @@ def key_agent_rows(log: ScenarioLog, inference: BeTopInference, iterations: Sequ
         n = len(out.agent_index)
         modes = out.raw["agent_traj"][0, 1 : 1 + n].double().numpy()[..., : horizon_steps, :]  # [N, M, T, 6] ego frame
         modes = to_global_poses(modes[..., [0, 1, 5]], out.ego_pose)  # [N, M, T, 3]
+        mode_probs = torch.softmax(out.raw["agent_logits"][0, 1 : 1 + n].double(), -1).numpy()  # [N, M]
         cv = cv_model.predict(scene, horizon_steps, DT)
         top_poses, cv_poses = _single(top.poses), _single(cv.poses)  # [N, T + 1, 3]
         cv_row = {str(i): r for r, i in enumerate(cv.ids)}
@@ -108,6 +110,8 @@ def key_agent_rows(log: ScenarioLog, inference: BeTopInference, iterations: Sequ
                 row[f"{name}_ade"] = float(error[best].mean())
                 row[f"{name}_fde"] = float(error[best, -1])
                 row[f"{name}_slows"] = bool(slows.any())  # top1 / cv: the one forecast; min: any mode
+                if name == "min":
+                    row["p_slows"] = float(mode_probs[slot][slows].sum())  # the modes' probability on slowing it
             rows.append(row)
     return rows
 
@@ -115,8 +119,9 @@ def key_agent_rows(log: ScenarioLog, inference: BeTopInference, iterations: Sequ
 def summary(rows: Sequence[Dict]) -> List[str]:
     """:param rows: from :func:`key_agent_rows`. :return: markdown table lines per logged group, then per scenario type."""
     lines = [
-        "| key agents | n | top-1 ADE / FDE | best mode ADE / FDE | CV ADE / FDE | top-1 slows it | a mode slows it | CV slows it |",
-        "|---|---|---|---|---|---|---|---|",
+        "| key agents | n | top-1 ADE / FDE | best mode ADE / FDE | CV ADE / FDE | top-1 slows it | a mode slows it | CV slows it"
+        " | probability on slowing modes |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     types = sorted({r["scenario"].split("/")[0] for r in rows})
     selections = [(group, None) for group in ("slows", "keeps", "all")]
@@ -132,7 +137,8 @@ def summary(rows: Sequence[Dict]) -> List[str]:
         cells = [f"{np.mean([r[f'{f}_ade'] for r in sel]):.2f} / {np.mean([r[f'{f}_fde'] for r in sel]):.2f}" for f in FORECASTS]
         shares = [f"{np.mean([r[f'{f}_slows'] for r in sel]):.0%}" for f in FORECASTS]
         name = group if scenario_type is None else f"{scenario_type}, {group}"
-        lines.append(f"| {name} | {len(sel)} | " + " | ".join(cells + shares) + " |")
+        p_slows = f"{np.mean([r['p_slows'] for r in sel]):.2f}"
+        lines.append(f"| {name} | {len(sel)} | " + " | ".join(cells + shares + [p_slows]) + " |")
     return lines
 
 

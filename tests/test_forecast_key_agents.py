@@ -54,6 +54,7 @@ def test_rows_cover_the_key_agents_with_the_log_as_reference(rows_and_log):
         error = np.linalg.norm(cv - states[1:, :2], axis=-1)
         assert r["cv_ade"] == pytest.approx(error.mean(), abs=1e-6) and r["cv_fde"] == pytest.approx(error[-1], abs=1e-6)
         assert not r["cv_slows"], "constant velocity never slows an agent down"
+        assert 0.0 <= r["p_slows"] <= 1.0 + 1e-9 and (r["p_slows"] > 0.0) == r["min_slows"]
 
 
 def test_summary_splits_by_what_the_agent_does(rows_and_log):
@@ -61,7 +62,7 @@ def test_summary_splits_by_what_the_agent_does(rows_and_log):
     fake = [dict(rows[0], group="slows", top1_ade=2.0, top1_fde=4.0, top1_slows=False),
             dict(rows[0], group="keeps", top1_ade=1.0, top1_fde=2.0, top1_slows=True)]
     lines = forecast.summary(fake)
-    assert lines[2].startswith("| slows | 1 | 2.00 / 4.00 |") and "| 0% |" in lines[2]
+    assert lines[2].startswith("| slows | 1 | 2.00 / 4.00 |") and "| 0% |" in lines[2] and lines[2].count("|") == lines[0].count("|") == 10
     assert lines[4].startswith("| all | 2 | 1.50 / 3.00 |")
 
 

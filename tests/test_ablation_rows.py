@@ -8,10 +8,7 @@ plans blind to topology noise, one branch per trunk) while the full row keeps it
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
@@ -24,14 +21,10 @@ from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 from betop_planner.training.grad_shares import gradient_shares  # noqa: E402
 from betop_planner.training.components import betop_components  # noqa: E402
+from benchmark_modules import load_benchmark  # noqa: E402
 
 torch.set_num_threads(1)
-_SPEC = importlib.util.spec_from_file_location(
-    "ablation_components", Path(__file__).resolve().parents[1] / "benchmarks" / "ablation_components.py"
-)
-ablation = importlib.util.module_from_spec(_SPEC)
-sys.modules[_SPEC.name] = ablation  # dataclasses look their module up while the class is built
-_SPEC.loader.exec_module(ablation)
+ablation = load_benchmark("ablation_components")
 SMALL = {"d_model": 32, "num_heads": 2, "ffn_dim": 64, "num_encoder_layers": 1, "num_decoder_layers": 2,
          "map_hidden_dim": 16, "topo_hidden_dim": 16, "dropout": 0.0, "velocity_prior": True}
 

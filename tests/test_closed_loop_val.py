@@ -17,17 +17,16 @@ from betop_planner.training.closed_loop_val import (
     closed_loop_val_config,
 )
 from betop_planner.model.build import betop_model_factory, model_config_dict
+from model_fixtures import TINY_MODEL
 
 torch.set_num_threads(1)
 
-TINY = dict(d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1, map_hidden_dim=8,
-            topo_hidden_dim=8, dropout=0.0)
 SCENARIOS = (("cut_in", 200),)
 
 
 def _model(seed: int) -> BeTopNet:
     torch.manual_seed(seed)
-    return BeTopNet(ModelConfig(**TINY))
+    return BeTopNet(ModelConfig(**TINY_MODEL))
 
 
 def test_config_parsing_and_errors():
@@ -62,7 +61,7 @@ def test_best_weights_by_score_are_exported(tmp_path, monkeypatch):
         lambda model, scenarios, challenge: {"score": next(scores), "num_scenarios": 1.0, "num_failed": 0.0,
                                              "seconds": 0.0},
     )
-    config = model_config_dict(TINY)
+    config = model_config_dict(TINY_MODEL)
     hook = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS, every_n_train_steps=10), tmp_path, config, {"n": 1})
     models = [_model(1), _model(2), _model(3)]
     for step, model in zip((10, 20, 30), models):
@@ -88,7 +87,7 @@ def test_open_loop_metrics_enter_only_when_measured_on_the_same_weights(tmp_path
         "betop_planner.training.closed_loop_val.closed_loop_score",
         lambda model, scenarios, challenge: {"score": 0.7, "num_scenarios": 1.0, "num_failed": 0.0, "seconds": 0.0},
     )
-    config = model_config_dict(TINY)
+    config = model_config_dict(TINY_MODEL)
     hook = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS, every_n_train_steps=10), tmp_path, config, {"n": 1})
     module = _Module(model=_model(1), logged={}, last_val_metrics={"val/ego_minADE": 9.0}, last_val_step=5,
                      grad_shares={"step0": {"planning/contingency": 0.25}})
@@ -114,7 +113,7 @@ def test_keep_all_exports_every_evaluated_checkpoint(tmp_path, monkeypatch):
         lambda model, scenarios, challenge: {"score": next(scores), "num_scenarios": 1.0, "num_failed": 0.0,
                                              "seconds": 0.0},
     )
-    config = model_config_dict(TINY)
+    config = model_config_dict(TINY_MODEL)
     assert closed_loop_val_config({"scenarios": "cut_in:200", "keep_all": True}).keep_all
     models = [_model(1), _model(2)]
     for keep_all, out in ((True, tmp_path / "all"), (False, tmp_path / "best_only")):

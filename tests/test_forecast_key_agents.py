@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -16,22 +13,18 @@ from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.planners.betop_inference import BeTopInference  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 
-torch.set_num_threads(1)
-_SPEC = importlib.util.spec_from_file_location(
-    "forecast_key_agents", Path(__file__).resolve().parents[1] / "benchmarks" / "forecast_key_agents.py"
-)
-forecast = importlib.util.module_from_spec(_SPEC)
-_SPEC.loader.exec_module(forecast)
+from benchmark_modules import load_benchmark  # noqa: E402
+from model_fixtures import TINY_MODEL  # noqa: E402
 
-TINY = dict(d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1, map_hidden_dim=8,
-            topo_hidden_dim=8, dropout=0.0)
+torch.set_num_threads(1)
+forecast = load_benchmark("forecast_key_agents")
 
 
 @pytest.fixture(scope="module")
 def rows_and_log():
     torch.manual_seed(0)
     log = generate("zipper_merge", 20064)
-    inference = BeTopInference(BeTopNet(ModelConfig(**TINY)), FeatureSpec(), "cpu", 1)
+    inference = BeTopInference(BeTopNet(ModelConfig(**TINY_MODEL)), FeatureSpec(), "cpu", 1)
     return forecast.key_agent_rows(log, inference, [0, 20, 140], 40), log
 
 

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -15,20 +12,16 @@ from betop_planner.planners.betop import BeTopPlannerConfig  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 from betop_planner.scene import EgoIndex  # noqa: E402
 
-torch.set_num_threads(1)
-_SPEC = importlib.util.spec_from_file_location(
-    "oracle_plan_choice", Path(__file__).resolve().parents[1] / "benchmarks" / "oracle_plan_choice.py"
-)
-oracle = importlib.util.module_from_spec(_SPEC)
-_SPEC.loader.exec_module(oracle)
+from benchmark_modules import load_benchmark  # noqa: E402
+from model_fixtures import TINY_MODEL  # noqa: E402
 
-TINY = dict(d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1, map_hidden_dim=8,
-            topo_hidden_dim=8, dropout=0.0)
+torch.set_num_threads(1)
+oracle = load_benchmark("oracle_plan_choice")
 
 
 def _planner():
     torch.manual_seed(0)
-    return oracle.OracleChoiceBeTop(BeTopPlannerConfig(), model=BeTopNet(ModelConfig(**TINY)))
+    return oracle.OracleChoiceBeTop(BeTopPlannerConfig(), model=BeTopNet(ModelConfig(**TINY_MODEL)))
 
 
 def test_the_plan_nearest_the_expert_future_is_driven():

@@ -52,11 +52,6 @@ def _speed_at_end(poses: np.ndarray, steps: int) -> np.ndarray:
     return np.linalg.norm(poses[..., -1, :2] - poses[..., -1 - steps, :2], axis=-1) / (steps * DT)
 
 
-def _single(poses: np.ndarray) -> np.ndarray:
-    """:param poses: [N, T + 1, 3] or [N, 1, T + 1, 3] (one future). :return: [N, T + 1, 3]."""
-    return poses if poses.ndim == 3 else poses[:, 0]
-
-
 def key_agent_rows(log: ScenarioLog, inference: BeTopInference, iterations: Sequence[int], horizon_steps: int) -> List[Dict]:
     """One row per (iteration, key agent) present now and logged over the whole horizon.
 
@@ -75,13 +70,13 @@ def key_agent_rows(log: ScenarioLog, inference: BeTopInference, iterations: Sequ
         scene = log.scene_at(int(iteration))
         k0 = log.step_index(int(iteration))
         out = inference.run(scene)
-        top = forecast_from_outputs(out, scene, horizon_steps, DT)  # [N, T + 1, 3], feature-slot order
+        top = forecast_from_outputs(out, scene, horizon_steps, DT)  # feature-slot order
         n = len(out.agent_index)
         modes = out.raw["agent_traj"][0, 1 : 1 + n].double().numpy()[..., : horizon_steps, :]  # [N, M, T, 6] ego frame
         modes = to_global_poses(modes[..., [0, 1, 5]], out.ego_pose)  # [N, M, T, 3]
         mode_probs = torch.softmax(out.raw["agent_logits"][0, 1 : 1 + n].double(), -1).numpy()  # [N, M]
         cv = cv_model.predict(scene, horizon_steps, DT)
-        top_poses, cv_poses = _single(top.poses), _single(cv.poses)  # [N, T + 1, 3]
+        top_poses, cv_poses = top.poses[:, 0], cv.poses[:, 0]  # [N, T + 1, 3]: AgentForecast holds [N, K, T + 1, 3], K = 1 here
         cv_row = {str(i): r for r, i in enumerate(cv.ids)}
         for slot, agent in enumerate(out.agent_index):
             agent_id = ids[int(agent)]

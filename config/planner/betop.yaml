@@ -13,7 +13,7 @@ params:
   drivable_weight: 2.0        # C_k += this x off-road share of the plan's tracked rollout (0 = the repulsive cost only)
   drivable_steps: 40          # steps of each plan's tracked rollout (LQR + bicycle) checked
   pdm_cost_weight: 1.0        # C_k += this x (1 - PDM score of the tracked rollout against the model's forecast)
-  brake_candidates: 6         # also score the paths of the 6 most confident plans braked to a stop where they collide (0 = the model's plans only)
+  brake_candidates: 6         # also score the paths of the 6 most confident plans braked to a stop, each where its plan collides (0 = the model's plans only)
   brake_decel: 1.5            # [m/s^2] their deceleration
   use_branch_cost: false      # add each branch's cost against the joint predictions
   branch_cost_weight: 1.0

@@ -15,7 +15,7 @@ betop:
   drivable_weight: 2.0        # C_k += this x off-road share of the plan's tracked rollout
   drivable_steps: 40
   pdm_cost_weight: 1.0        # C_k += this x (1 - PDM score of the tracked rollout against the model's forecast)
-  brake_candidates: 6         # also score the paths of the 6 most confident plans braked to a stop where they collide (0 = the model's plans only)
+  brake_candidates: 6         # also score the paths of the 6 most confident plans braked to a stop, each where its plan collides (0 = the model's plans only)
   brake_decel: 1.5            # [m/s^2] their deceleration
   use_branch_cost: false
   branch_cost_weight: 1.0

@@ -135,6 +135,9 @@ class BeTopPlannerConfig:
     :param pdm_steps: simulated / scored steps in "pdm" mode (4 s).
     :param pdm_motion_mode: forecast used by the PDM scorer (both modes): "top1" or "joint".
     :param pdm_observation_modes: "most_likely" or "all" (how multi-modal forecasts become occupancy).
+    :param pdm_no_reversing: hold vehicles and cyclists where that forecast goes back along their
+        heading (:func:`~betop_planner.planners.betop_inference.hold_reversals`; BeTop-PDM's default,
+        not yet measured with this planner's scorer, so off here).
     :param imminent_steps: steps of the imminent-collision check (1 s).
     :param imminent_distance: [m] a trunk closer than this to a predicted agent counts as colliding
         (the footprint clearance, the gap between the two bodies; 0 disables the check). At 0.5 m
@@ -167,6 +170,7 @@ class BeTopPlannerConfig:
     pdm_steps: int = 40
     pdm_motion_mode: str = "top1"
     pdm_observation_modes: str = MODES_MOST_LIKELY
+    pdm_no_reversing: bool = False
     imminent_steps: int = 10
     imminent_distance: float = 0.2
     emergency_decel: float = 4.05
@@ -430,7 +434,10 @@ class BeTopPlanner(GuardedPlanner):
         """
         cfg, ego = self._config, scene.ego_state
         steps = simulated.shape[1] - 1
-        forecast = forecast_from_outputs(out, scene, steps, DT, cfg.pdm_motion_mode, cfg.num_interactive, out.raw["branch"].shape[2])
+        forecast = forecast_from_outputs(
+            out, scene, steps, DT, cfg.pdm_motion_mode, cfg.num_interactive, out.raw["branch"].shape[2],
+            no_reversing=cfg.pdm_no_reversing,
+        )
         observation = PDMObservation.from_forecast(forecast, ego, tuple(self._collided), cfg.pdm_observation_modes, self._vehicle)
         self._collided.update(observation.collided_track_ids)
         centreline = self._centreline(ego, float(np.abs(simulated[:, -1, :2] - ego[:2]).sum(-1).max()))

@@ -14,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from betop_planner.common.geometry import to_global_poses, to_local_poses, unwrap_heading, wrap_angle
-from betop_planner.common.state import DT, NUM_FUTURE_STEPS, AgentIndex
+from betop_planner.common.state import DT, NUM_FUTURE_STEPS, AgentIndex, AgentType
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.features.builder import build_features, select_agents
 from betop_planner.features.collate import collate_samples
@@ -31,6 +31,8 @@ from betop_planner.topology.joint import recombine_joint, select_interactive_age
 MODE_TOP1 = "top1"
 MODE_JOINT = "joint"
 MOTION_MODES = (MODE_TOP1, MODE_JOINT)
+# Agents that do not drive backwards in traffic: with no_reversing their forecasts never go back along the heading.
+FORWARD_ONLY_TYPES = (int(AgentType.VEHICLE), int(AgentType.BICYCLE))
 
 
 def check_num_decoded_agents(value: Optional[int], what: str) -> None:
@@ -62,9 +64,43 @@ def resample_poses(poses: np.ndarray, source_dt: float, num_steps: int, dt: floa
     return out
 
 
+def hold_reversals(poses: np.ndarray, holds: np.ndarray) -> np.ndarray:
+    """Forecast poses that never fall back behind the farthest point reached along the agent's heading.
+
+    The network's forecast of a stopping or waiting vehicle jitters by decimetres a step and often
+    drifts backwards, by metres over a few seconds (towards a follower, whose TTC check then fails
+    against a leader that stays put). Each step's travel is measured along that step's heading;
+    wherever the distance travelled falls below its running maximum, the pose at that maximum holds.
+    A forecast that only moves forward is returned unchanged.
+
+    :param poses: [N, M, T+1, 3] world poses (x, y, heading), index 0 = present.
+    :param holds: [N] bool, the agents to hold (the others are returned as they are).
+    :return: [N, M, T+1, 3].
+    """
+    holds = np.asarray(holds, dtype=bool)
+    if poses.shape[-2] < 2 or not holds.any():
+        return poses
+    sub = poses[holds]  # [H, M, T+1, 3]
+    step = np.diff(sub[..., :2], axis=-2)  # [H, M, T, 2]
+    heading = sub[..., 1:, 2]
+    along = step[..., 0] * np.cos(heading) + step[..., 1] * np.sin(heading)  # [H, M, T]
+    travelled = np.zeros(sub.shape[:-1])  # [H, M, T+1]
+    np.cumsum(along, axis=-1, out=travelled[..., 1:])
+    farthest = travelled >= np.maximum.accumulate(travelled, axis=-1)
+    back = ~farthest.all(axis=-1)  # [H, M] forecasts that go back somewhere
+    if not back.any():
+        return poses
+    source = np.maximum.accumulate(np.where(farthest[back], np.arange(travelled.shape[-1]), 0), axis=-1)  # [R, T+1]
+    rows = sub[back]  # [R, T+1, 3]
+    sub[back] = rows[np.arange(len(rows))[:, None], source]
+    out = poses.copy()
+    out[holds] = sub
+    return out
+
+
 def forecast_from_outputs(
     outputs: BeTopOutputs, scene: Scene, horizon_steps: int, dt: float, mode: str = MODE_TOP1,
-    num_interactive: int = 4, num_joint: int = 6, radius: Optional[float] = None,
+    num_interactive: int = 4, num_joint: int = 6, radius: Optional[float] = None, no_reversing: bool = False,
 ) -> AgentForecast:
     """World-frame forecast of the scene's selected agents from one BeTopNet step.
 
@@ -76,6 +112,7 @@ def forecast_from_outputs(
     :param num_interactive: K_M for "joint".
     :param num_joint: alternative futures K for "joint".
     :param radius: [m] keep only agents within this distance of ego now (None: all).
+    :param no_reversing: vehicles and cyclists never go back along their heading (:func:`hold_reversals`).
     :return: the forecast (agents in feature-slot order).
     """
     _check_horizon(horizon_steps, dt)
@@ -94,9 +131,10 @@ def forecast_from_outputs(
     m = world.shape[1]
     world = np.concatenate([np.broadcast_to(present[:, None, None], (n, m, 1, 3)), world], axis=2)  # [N, M, F+1, 3]
     world = resample_poses(world, DT, int(horizon_steps), dt)  # [N, M, T+1, 3]
+    forward_only = np.isin(scene.agents.types[sel], FORWARD_ONLY_TYPES) & no_reversing  # [N]
     rows = np.arange(n)
     top = logits.argmax(dim=-1).numpy()  # [N]
-    top_poses = world[rows, top]  # [N, T+1, 3]
+    top_poses = hold_reversals(world[rows, top][:, None], forward_only)[:, 0]  # [N, T+1, 3]
     probabilities = None
     if mode == MODE_TOP1:
         poses = top_poses
@@ -114,7 +152,7 @@ def forecast_from_outputs(
         inter = valid[0].numpy()  # [K_M]
         rows_i = index[0].numpy()[inter] - 1  # [K_v] interactive agents' rows (slot 1 = row 0)
         modes = joint.modes[0].numpy()[:, inter].T  # [K_v, K] mode of each agent in each outcome
-        chosen = world[rows_i[:, None], modes]  # [K_v, K, T+1, 3]
+        chosen = hold_reversals(world[rows_i[:, None], modes], forward_only[rows_i])  # [K_v, K, T+1, 3]
         poses[rows_i] = np.where(outcome_ok[None, :, None, None], chosen, top_poses[rows_i][:, None])
         probabilities = np.broadcast_to(prob[None], (n, k)).copy()
     keep = np.ones(n, dtype=bool)

@@ -12,4 +12,5 @@ params:
   num_interactive: 4    # K_M
   num_joint: 6          # joint outcomes kept as alternative futures
   radius: null          # [m] drop agents farther than this (PDM's constant velocity uses 50)
+  no_reversing: true    # vehicles / cyclists never go back along their heading (false: the raw forecast)
   observation_modes: most_likely  # PDM-Closed: most_likely | all (use all with mode=joint)

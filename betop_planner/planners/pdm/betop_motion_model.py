@@ -10,7 +10,10 @@ Conversion: the model predicts box-centre (x, y, heading) of the agents in featu
 1..F. The forecast prepends each agent's present pose from the scene as index 0 (so index 0 is
 exact by construction; the network's first step is then 0.1 s later), moves everything to the
 world frame, and resamples to the asked step by linear interpolation of (x, y, unwrapped heading).
-Steps past the model's horizon hold its last pose.
+Steps past the model's horizon hold its last pose. With ``no_reversing`` (the default) vehicles
+and cyclists never go back along their heading: where the network sends a waiting or stopping
+vehicle backwards (it does, by metres, towards the follower), its pose holds at the farthest point
+reached (:func:`~betop_planner.planners.betop_inference.hold_reversals`).
 
 Modes:
 
@@ -58,6 +61,8 @@ class BeTopMotionModelConfig:
         axle (PDM's constant-velocity model uses 50 m); None keeps every agent the features hold.
     :param num_decoded_agents: agents BeTopNet decodes (ego and the nearest); the others get a
         constant-velocity forecast. None decodes every feature slot.
+    :param no_reversing: hold vehicles and cyclists where their forecast goes back along their
+        heading (False: the network's poses as they are).
     """
 
     checkpoint: Optional[str] = SHIPPED
@@ -68,6 +73,7 @@ class BeTopMotionModelConfig:
     num_joint: int = 6
     radius: Optional[float] = None
     num_decoded_agents: Optional[int] = None
+    no_reversing: bool = True
 
     def __post_init__(self) -> None:
         if self.radius is not None and not (np.isfinite(self.radius) and self.radius > 0):
@@ -100,7 +106,8 @@ class BeTopMotionModel:
             raise ForecastError(f"BeTopNet output holds non-finite values at iteration {scene.iteration}")
         cfg = self.config
         return forecast_from_outputs(
-            outputs, scene, horizon_steps, dt, cfg.mode, cfg.num_interactive, cfg.num_joint, cfg.radius
+            outputs, scene, horizon_steps, dt, cfg.mode, cfg.num_interactive, cfg.num_joint, cfg.radius,
+            cfg.no_reversing,
         )
 
 

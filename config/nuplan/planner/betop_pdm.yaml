@@ -13,4 +13,5 @@ betop_pdm:
   num_interactive: 4          # K_M
   num_joint: 6
   radius: null                # [m] drop agents farther than this (null: keep all)
+  no_reversing: true          # vehicles / cyclists never go back along their heading (false: the raw forecast)
   observation_modes: most_likely  # PDM-Closed field: most_likely | all (use all with mode=joint)

@@ -137,8 +137,8 @@ class BeTopPlannerConfig:
     :param pdm_observation_modes: "most_likely" or "all" (how multi-modal forecasts become occupancy).
     :param pdm_no_reversing: hold vehicles and cyclists where that forecast goes back along their
         heading (:func:`~betop_planner.planners.betop_inference.hold_reversals`). BeTop-PDM's
-        default; off here, where it did not help (``val_inter``, 0.9.2: 0.808 to 0.806 on 108
-        scenarios; BeTop's signalized intersections already pass).
+        default; off here, where it did not help (``val_inter``, 0.9.2: 0.788 to 0.787; BeTop's
+        signalized intersections already pass).
     :param imminent_steps: steps of the imminent-collision check (1 s).
     :param imminent_distance: [m] a trunk closer than this to a predicted agent counts as colliding
         (the footprint clearance, the gap between the two bodies; 0 disables the check). At 0.5 m

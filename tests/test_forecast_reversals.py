@@ -13,6 +13,8 @@ from betop_planner.common.state import AgentType  # noqa: E402
 from betop_planner.features.builder import select_agents  # noqa: E402
 from betop_planner.features.spec import FeatureSpec  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
+from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
+from betop_planner.planners.betop import BeTopPlannerConfig  # noqa: E402
 from betop_planner.planners.betop_inference import FORWARD_ONLY_TYPES, BeTopInference, hold_reversals  # noqa: E402
 from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
@@ -95,3 +97,11 @@ def test_motion_model_holds_vehicles_and_cyclists_the_network_sends_backwards(sc
         atol=1e-9,
     )
     np.testing.assert_array_equal(held.poses[~forward_only], raw.poses[~forward_only])
+
+
+@pytest.mark.parametrize("bad", ["no", 0, None])
+def test_the_switches_take_only_true_or_false(bad):
+    with pytest.raises(PlannerConfigError, match="no_reversing' must be true or false"):
+        BeTopMotionModelConfig(no_reversing=bad)
+    with pytest.raises(PlannerConfigError, match="pdm_no_reversing' must be true or false"):
+        BeTopPlannerConfig(pdm_no_reversing=bad)

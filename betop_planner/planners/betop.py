@@ -78,6 +78,7 @@ from betop_planner.planners.betop_inference import (
     ModelFactory,
     _stage_report,
     check_model_compatible,
+    check_flag,
     check_num_decoded_agents,
     complete_undecoded_agents,
     forecast_from_outputs,
@@ -201,6 +202,7 @@ class BeTopPlannerConfig:
         if not (np.isfinite(self.emergency_decel) and self.emergency_decel > 0):
             raise PlannerConfigError(f"BeTop planner 'emergency_decel' must be positive, got {self.emergency_decel!r}")
         check_num_decoded_agents(self.num_decoded_agents, "BeTop planner")
+        check_flag(self.pdm_no_reversing, "pdm_no_reversing", "BeTop planner")
 
 
 @dataclass(frozen=True)

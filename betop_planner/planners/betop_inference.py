@@ -43,6 +43,13 @@ def check_num_decoded_agents(value: Optional[int], what: str) -> None:
         raise PlannerConfigError(f"{what} 'num_decoded_agents' must be a positive integer or None, got {value!r}")
 
 
+def check_flag(value: object, name: str, what: str) -> None:
+    """:param value: a boolean option. :param name: its field name. :param what: how to name its owner.
+    :raises PlannerConfigError: when it is not a bool (a string such as "no" would read as true)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise PlannerConfigError(f"{what} '{name}' must be true or false, got {value!r}")
+
+
 def resample_poses(poses: np.ndarray, source_dt: float, num_steps: int, dt: float) -> np.ndarray:
     """Linear resampling of timed poses (index 0 = time 0) onto another step; past the end the last pose holds.
 

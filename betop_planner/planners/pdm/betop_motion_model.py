@@ -37,6 +37,7 @@ from betop_planner.planners.betop_inference import (
     MODE_TOP1,
     MOTION_MODES,
     BeTopInference,
+    check_flag,
     check_num_decoded_agents,
     forecast_from_outputs,
     resample_poses,
@@ -85,6 +86,7 @@ class BeTopMotionModelConfig:
             if int(value) != value or value < 1:
                 raise PlannerConfigError(f"BeTop motion model '{name}' must be a positive integer, got {value!r}")
         check_num_decoded_agents(self.num_decoded_agents, "BeTop motion model")
+        check_flag(self.no_reversing, "no_reversing", "BeTop motion model")
 
 
 class BeTopMotionModel:

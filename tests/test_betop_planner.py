@@ -390,7 +390,9 @@ def test_motion_model_forecasts_the_selected_agents_from_their_present(cut_in):
     inference = BeTopInference(tiny_model())
     sel = select_agents(scene, FeatureSpec())
     for mode in ("top1", "joint"):
-        fc = BeTopMotionModel(inference, BeTopMotionModelConfig(mode=mode, num_joint=3)).predict(scene, 40, 0.1)
+        # every agent's top-1 (the mean of the off-route agents' modes: tests/test_forecast_off_route.py)
+        config = BeTopMotionModelConfig(mode=mode, num_joint=3, mean_off_route=False)
+        fc = BeTopMotionModel(inference, config).predict(scene, 40, 0.1)
         assert fc.ids.tolist() == scene.agents.ids[sel].tolist()
         assert fc.poses.shape == (len(sel), 1 if mode == "top1" else 3, 41, 3)
         present = scene.agents.states[sel, -1, :3]
@@ -463,8 +465,10 @@ def test_network_runs_once_per_scene_for_planner_and_motion_model(cut_in):
 def test_joint_mode_most_likely_is_top1(cut_in):
     log, scene = cut_in
     inference = BeTopInference(tiny_model(3))
-    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mode="top1")).predict(scene, 40, 0.1)
-    joint = BeTopMotionModel(inference, BeTopMotionModelConfig(mode="joint", num_interactive=2, num_joint=4)).predict(scene, 40, 0.1)
+    # (with mean_off_route an off-route interactive agent has the mean in "top1", its modes in "joint")
+    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mode="top1", mean_off_route=False)).predict(scene, 40, 0.1)
+    joint_config = BeTopMotionModelConfig(mode="joint", num_interactive=2, num_joint=4, mean_off_route=False)
+    joint = BeTopMotionModel(inference, joint_config).predict(scene, 40, 0.1)
     np.testing.assert_allclose(joint.most_likely().poses, top1.poses)
     # at most K_M agents have differing alternatives; the others repeat their top-1 future
     varies = ~np.isclose(joint.poses, joint.poses[:, :1]).all(axis=(1, 2, 3))

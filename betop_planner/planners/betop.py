@@ -140,6 +140,9 @@ class BeTopPlannerConfig:
         heading (:func:`~betop_planner.planners.betop_inference.hold_reversals`). BeTop-PDM's
         default; off here, where it did not help (``val_inter``, 0.9.2: 0.788 to 0.787; BeTop's
         signalized intersections already pass).
+    :param pdm_mean_off_route: agents outside ego's route lane get the probability-weighted mean of
+        their modes in that forecast (:func:`~betop_planner.planners.betop_inference.on_route_agents`;
+        BeTop-PDM's default).
     :param imminent_steps: steps of the imminent-collision check (1 s).
     :param imminent_distance: [m] a trunk closer than this to a predicted agent counts as colliding
         (the footprint clearance, the gap between the two bodies; 0 disables the check). At 0.5 m
@@ -173,6 +176,7 @@ class BeTopPlannerConfig:
     pdm_motion_mode: str = "top1"
     pdm_observation_modes: str = MODES_MOST_LIKELY
     pdm_no_reversing: bool = False
+    pdm_mean_off_route: bool = False
     imminent_steps: int = 10
     imminent_distance: float = 0.2
     emergency_decel: float = 4.05
@@ -203,6 +207,7 @@ class BeTopPlannerConfig:
             raise PlannerConfigError(f"BeTop planner 'emergency_decel' must be positive, got {self.emergency_decel!r}")
         check_num_decoded_agents(self.num_decoded_agents, "BeTop planner")
         check_flag(self.pdm_no_reversing, "pdm_no_reversing", "BeTop planner")
+        check_flag(self.pdm_mean_off_route, "pdm_mean_off_route", "BeTop planner")
 
 
 @dataclass(frozen=True)
@@ -439,7 +444,7 @@ class BeTopPlanner(GuardedPlanner):
         steps = simulated.shape[1] - 1
         forecast = forecast_from_outputs(
             out, scene, steps, DT, cfg.pdm_motion_mode, cfg.num_interactive, out.raw["branch"].shape[2],
-            no_reversing=cfg.pdm_no_reversing,
+            no_reversing=cfg.pdm_no_reversing, mean_off_route=cfg.pdm_mean_off_route,
         )
         observation = PDMObservation.from_forecast(forecast, ego, tuple(self._collided), cfg.pdm_observation_modes, self._vehicle)
         self._collided.update(observation.collided_track_ids)

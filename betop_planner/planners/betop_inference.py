@@ -13,12 +13,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from betop_planner.common.geometry import to_global_poses, to_local_poses, unwrap_heading, wrap_angle
+from betop_planner.common.geometry import project_points, to_global_poses, to_local_poses, unwrap_heading, wrap_angle
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS, AgentIndex, AgentType
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.features.builder import build_features, select_agents
 from betop_planner.features.collate import collate_samples
 from betop_planner.features.spec import FeatureSpec
+from betop_planner.maps.map_model import MapError
 from betop_planner.model import ModelConfig
 from betop_planner.model.build import betop_model_factory
 from betop_planner.model.checkpoint import load_checkpoint
@@ -33,6 +34,10 @@ MODE_JOINT = "joint"
 MOTION_MODES = (MODE_TOP1, MODE_JOINT)
 # Agents that do not drive backwards in traffic: with no_reversing their forecasts never go back along the heading.
 FORWARD_ONLY_TYPES = (int(AgentType.VEHICLE), int(AgentType.BICYCLE))
+# An agent is on ego's route lane when its box centre lies within this lateral offset of the route's
+# centreline, heading along it within this angle (half a lane: a car beside ego or on a merging ramp is not).
+ROUTE_LATERAL_M = 1.5
+ROUTE_HEADING_RAD = 0.5
 
 
 def check_num_decoded_agents(value: Optional[int], what: str) -> None:
@@ -105,9 +110,38 @@ def hold_reversals(poses: np.ndarray, holds: np.ndarray) -> np.ndarray:
     return out
 
 
+def mode_mean(poses: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
+    """Probability-weighted mean of each agent's modes: one future that spreads its bets.
+
+    :param poses: [N, M, T+1, 3] world poses (x, y, heading) of M modes.
+    :param probabilities: [N, M] mode probabilities (each row sums to 1).
+    :return: [N, T+1, 3]: weighted mean positions, weighted circular mean headings.
+    """
+    w = probabilities[..., None]  # [N, M, 1]
+    xy = np.einsum("nm,nmtc->ntc", probabilities, poses[..., :2])  # [N, T+1, 2]
+    heading = np.arctan2((w * np.sin(poses[..., 2])).sum(axis=1), (w * np.cos(poses[..., 2])).sum(axis=1))  # [N, T+1]
+    return np.concatenate([xy, heading[..., None]], axis=-1)
+
+
+def on_route_agents(scene: Scene, present: np.ndarray) -> np.ndarray:
+    """Which agents drive in ego's route lane now (ahead or behind): leaders and followers.
+
+    :param scene: the present scene (map, route, ego pose).
+    :param present: [N, 3] the agents' present box-centre poses.
+    :return: [N] bool; every agent counts as on the route where ego is not near a route lane.
+    """
+    try:
+        centreline = scene.map.route_centerline(scene.route_roadblock_ids, scene.ego_state[:3])  # [P, 2]
+    except MapError:
+        return np.ones(len(present), dtype=bool)
+    _, lateral, heading = project_points(centreline, present[:, :2])  # [N] each
+    return (np.abs(lateral) <= ROUTE_LATERAL_M) & (np.abs(wrap_angle(present[:, 2] - heading)) <= ROUTE_HEADING_RAD)
+
+
 def forecast_from_outputs(
     outputs: BeTopOutputs, scene: Scene, horizon_steps: int, dt: float, mode: str = MODE_TOP1,
     num_interactive: int = 4, num_joint: int = 6, radius: Optional[float] = None, no_reversing: bool = False,
+    mean_off_route: bool = False,
 ) -> AgentForecast:
     """World-frame forecast of the scene's selected agents from one BeTopNet step.
 
@@ -120,6 +154,9 @@ def forecast_from_outputs(
     :param num_joint: alternative futures K for "joint".
     :param radius: [m] keep only agents within this distance of ego now (None: all).
     :param no_reversing: vehicles and cyclists never go back along their heading (:func:`hold_reversals`).
+    :param mean_off_route: agents outside ego's route lane (:func:`on_route_agents`) get the
+        probability-weighted mean of their modes (:func:`mode_mean`) as their one future instead of
+        their top-1 mode; leaders and followers keep the top-1.
     :return: the forecast (agents in feature-slot order).
     """
     _check_horizon(horizon_steps, dt)
@@ -141,7 +178,16 @@ def forecast_from_outputs(
     forward_only = np.isin(scene.agents.types[sel], FORWARD_ONLY_TYPES) & no_reversing  # [N]
     rows = np.arange(n)
     top = logits.argmax(dim=-1).numpy()  # [N]
-    top_poses = hold_reversals(world[rows, top][:, None], forward_only)[:, 0]  # [N, T+1, 3]
+    single = world[rows, top]  # [N, T+1, 3] each agent's one future: its top-1 mode ...
+    if mean_off_route:
+        # ... or, off ego's lane, the mean of its modes: the top-1 of a merging or crossing vehicle
+        # commits to one order of passage (it goes first where the log has it yield); a leader's
+        # top-1 is kept because it catches the braking that a mean with its driving-on modes blurs
+        off = ~on_route_agents(scene, present)  # [N]
+        if off.any():
+            probabilities_off = torch.softmax(logits[torch.from_numpy(off)].double(), dim=-1).numpy()  # [O, M]
+            single[off] = mode_mean(world[off], probabilities_off)
+    top_poses = hold_reversals(single[:, None], forward_only)[:, 0]  # [N, T+1, 3]
     probabilities = None
     if mode == MODE_TOP1:
         poses = top_poses

@@ -13,7 +13,10 @@ world frame, and resamples to the asked step by linear interpolation of (x, y, u
 Steps past the model's horizon hold its last pose. With ``no_reversing`` (the default) vehicles
 and cyclists never go back along their heading: where the network sends a waiting or stopping
 vehicle backwards (it does, by metres, towards the follower), its pose holds at the farthest point
-reached (:func:`~betop_planner.planners.betop_inference.hold_reversals`).
+reached (:func:`~betop_planner.planners.betop_inference.hold_reversals`). With ``mean_off_route`` (the
+default) an agent outside ego's route lane (merging, crossing, in the next lane) is forecast by the
+probability-weighted mean of its modes rather than its top-1 mode, which commits to one order of
+passage; leaders and followers in ego's lane keep their top-1, whose braking PDM's TTC check needs.
 
 Modes:
 
@@ -21,8 +24,9 @@ Modes:
 - ``"joint"``: the ``num_joint`` most probable joint outcomes of the K_M interactive agents (ego's
   topology row, ``topology/joint.py``) as K alternative futures with their joint probabilities
   (renormalised over the kept outcomes; outcomes that do not exist get probability 0); every other
-  agent repeats its top-1 future in each of them. The most probable joint outcome is every
-  interactive agent's top-1 mode, so "most_likely" occupancy equals "top1".
+  agent repeats its one future (top-1, or the mean off ego's lane) in each of them. The most
+  probable joint outcome is every interactive agent's top-1 mode, so without ``mean_off_route``
+  "most_likely" occupancy equals "top1".
 """
 
 from __future__ import annotations
@@ -64,6 +68,8 @@ class BeTopMotionModelConfig:
         constant-velocity forecast. None decodes every feature slot.
     :param no_reversing: hold vehicles and cyclists where their forecast goes back along their
         heading (False: the network's poses as they are).
+    :param mean_off_route: agents outside ego's route lane get the probability-weighted mean of their
+        modes as their one future (False: every agent's top-1 mode).
     """
 
     checkpoint: Optional[str] = SHIPPED
@@ -75,6 +81,7 @@ class BeTopMotionModelConfig:
     radius: Optional[float] = None
     num_decoded_agents: Optional[int] = None
     no_reversing: bool = True
+    mean_off_route: bool = True
 
     def __post_init__(self) -> None:
         if self.radius is not None and not (np.isfinite(self.radius) and self.radius > 0):
@@ -87,6 +94,7 @@ class BeTopMotionModelConfig:
                 raise PlannerConfigError(f"BeTop motion model '{name}' must be a positive integer, got {value!r}")
         check_num_decoded_agents(self.num_decoded_agents, "BeTop motion model")
         check_flag(self.no_reversing, "no_reversing", "BeTop motion model")
+        check_flag(self.mean_off_route, "mean_off_route", "BeTop motion model")
 
 
 class BeTopMotionModel:
@@ -109,7 +117,7 @@ class BeTopMotionModel:
         cfg = self.config
         return forecast_from_outputs(
             outputs, scene, horizon_steps, dt, cfg.mode, cfg.num_interactive, cfg.num_joint, cfg.radius,
-            cfg.no_reversing,
+            cfg.no_reversing, cfg.mean_off_route,
         )
 
 

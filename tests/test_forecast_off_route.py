@@ -1,0 +1,108 @@
+"""BeTopNet's forecast of the agents outside ego's route lane: the mean of their modes (``mean_off_route``)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
+from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
+from betop_planner.planners.betop import BeTopPlannerConfig  # noqa: E402
+from betop_planner.planners.betop_inference import BeTopInference, mode_mean, on_route_agents  # noqa: E402
+from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
+from betop_planner.scenarios import generate  # noqa: E402
+
+from model_fixtures import TINY_MODEL  # noqa: E402
+
+# mode m of every agent drives on along its present heading at SPEED_FACTORS[m] x its speed,
+# with the probabilities softmax(LOGITS): the top-1 is the fastest mode
+SPEED_FACTORS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
+LOGITS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.2)
+
+
+def test_mode_mean_weights_positions_and_averages_headings_on_the_circle():
+    poses = np.zeros((1, 2, 2, 3))  # [N, M, T+1, 3]
+    poses[0, 0, 1] = (0.0, 0.0, math.pi - 0.1)
+    poses[0, 1, 1] = (4.0, 8.0, -math.pi + 0.1)  # the same direction as mode 0, across the wrap
+    mean = mode_mean(poses, np.array([[0.25, 0.75]]))
+    np.testing.assert_allclose(mean[0, 1, :2], (3.0, 6.0))
+    # the circular mean lies between the two headings near +-pi, not near 0 as their plain mean would
+    assert abs(abs(mean[0, 1, 2]) - math.pi) < 0.1
+
+
+def test_the_leader_is_on_ego_s_route_lane_and_the_left_lane_is_not():
+    log = generate("zipper_merge", 10000)
+    scene = log.scene_at(0)
+    ids = list(scene.agents.ids)
+    present = scene.agents.states[:, -1, :3]
+    on = on_route_agents(scene, present)
+    assert on[ids.index("ego_lane_lead")]
+    left = [i for i, name in enumerate(ids) if name.startswith("left_")]
+    assert left and not on[left].any()
+
+
+class SpreadNet(torch.nn.Module):
+    """Wraps a model: the modes of every agent spread along its present heading (SPEED_FACTORS, LOGITS)."""
+
+    def __init__(self, model: BeTopNet) -> None:
+        super().__init__()
+        self.model = model
+        self.config = model.config
+
+    def forward(self, batch, all_layers=False, num_decoded_agents=None):
+        out = dict(self.model(batch, all_layers=all_layers))
+        present = batch["agent_history"][:, :, -1].double()  # [B, A, 8]
+        xy, cs, vel = present[..., 0:2], present[..., 2:4], present[..., 4:6]
+        speed = vel.norm(dim=-1, keepdim=True).clamp(min=1.0)  # [B, A, 1]
+        t = 0.1 * torch.arange(1, self.config.num_future + 1, dtype=torch.float64)  # [F]
+        factor = torch.tensor(SPEED_FACTORS, dtype=torch.float64)  # [M]
+        step = (cs * speed)[:, :, None, None] * (factor[:, None] * t[None, :])[None, None, :, :, None]  # [B, A, M, F, 2]
+        traj = out["agent_traj"].double().clone()
+        traj[..., 0:2] = xy[:, :, None, None] + step
+        traj[..., 5] = torch.atan2(cs[..., 1], cs[..., 0])[:, :, None, None]
+        out["agent_traj"] = traj
+        out["agent_logits"] = torch.tensor(LOGITS, dtype=out["agent_logits"].dtype).expand_as(out["agent_logits"]).clone()
+        return out
+
+
+def _travel(poses: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """[N] distance from the present pose to the last forecast pose along the present heading."""
+    d = poses[:, -1, :2] - present[:, :2]
+    return d[:, 0] * np.cos(present[:, 2]) + d[:, 1] * np.sin(present[:, 2])
+
+
+def test_agents_off_ego_s_lane_get_the_mean_of_their_modes_and_its_leader_keeps_the_top_1():
+    log = generate("zipper_merge", 10000)
+    scene = log.scene_at(10)
+    torch.manual_seed(0)
+    net = SpreadNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval())
+    inference = BeTopInference(net)
+    horizon = net.config.num_future
+    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mean_off_route=False)).predict(scene, horizon, 0.1)
+    mixed = BeTopMotionModel(inference, BeTopMotionModelConfig()).predict(scene, horizon, 0.1)
+    sel = [list(scene.agents.ids).index(i) for i in top1.ids]
+    present = scene.agents.states[sel, -1, :3]
+    speed = np.maximum(np.hypot(scene.agents.states[sel, -1, 3], scene.agents.states[sel, -1, 4]), 1.0)
+    on = on_route_agents(scene, present)
+    assert on.any() and (~on).any()
+    horizon_s = 0.1 * horizon
+    p = np.exp(LOGITS) / np.exp(LOGITS).sum()
+    # without the option every agent drives its fastest (top-1) mode
+    np.testing.assert_allclose(_travel(top1.poses[:, 0], present), SPEED_FACTORS[-1] * speed * horizon_s, atol=0.05)
+    # with it the agents in ego's lane still do, the others travel the probability-weighted mean
+    np.testing.assert_array_equal(mixed.poses[on], top1.poses[on])
+    expected = float(np.dot(p, SPEED_FACTORS)) * speed[~on] * horizon_s
+    np.testing.assert_allclose(_travel(mixed.poses[~on, 0], present[~on]), expected, atol=0.05)
+    assert (expected < SPEED_FACTORS[-1] * speed[~on] * horizon_s - 1.0).all()
+
+
+@pytest.mark.parametrize("bad", ["yes", 1, None])
+def test_the_off_route_switches_take_only_true_or_false(bad):
+    with pytest.raises(PlannerConfigError, match="mean_off_route' must be true or false"):
+        BeTopMotionModelConfig(mean_off_route=bad)
+    with pytest.raises(PlannerConfigError, match="pdm_mean_off_route' must be true or false"):
+        BeTopPlannerConfig(pdm_mean_off_route=bad)

@@ -1,4 +1,4 @@
-"""BeTopNet's forecast of the agents outside ego's route lane: the mean of their modes (``mean_off_route``)."""
+"""BeTopNet's forecast of the vehicles outside ego's route lane: the mean of their modes (``mean_off_route``)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from betop_planner.common.state import AgentType  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
 from betop_planner.planners.betop import BeTopPlannerConfig  # noqa: E402
@@ -98,6 +99,27 @@ def test_agents_off_ego_s_lane_get_the_mean_of_their_modes_and_its_leader_keeps_
     expected = float(np.dot(p, SPEED_FACTORS)) * speed[~on] * horizon_s
     np.testing.assert_allclose(_travel(mixed.poses[~on, 0], present[~on]), expected, atol=0.05)
     assert (expected < SPEED_FACTORS[-1] * speed[~on] * horizon_s - 1.0).all()
+
+
+@pytest.mark.parametrize("scenario_type, iteration, kept", [("pedestrian_crossing", 10, AgentType.PEDESTRIAN),
+                                                            ("cyclist_alongside", 80, AgentType.BICYCLE)])
+def test_pedestrians_and_cyclists_off_ego_s_lane_keep_their_top_1(scenario_type, iteration, kept):
+    # the mean of a crossing pedestrian's modes is one that half crosses: only vehicles get the mean
+    log = generate(scenario_type, 10000)
+    scene = log.scene_at(iteration)
+    torch.manual_seed(0)
+    net = SpreadNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval())
+    inference = BeTopInference(net)
+    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mean_off_route=False)).predict(scene, 40, 0.1)
+    mixed = BeTopMotionModel(inference, BeTopMotionModelConfig()).predict(scene, 40, 0.1)
+    sel = [list(scene.agents.ids).index(i) for i in top1.ids]
+    off = ~on_route_agents(scene, scene.agents.states[sel, -1, :3])
+    kind = top1.types == int(kept)
+    assert (off & kind).any()
+    np.testing.assert_array_equal(mixed.poses[kind], top1.poses[kind])
+    vehicles_off = off & (top1.types == int(AgentType.VEHICLE))
+    if vehicles_off.any():  # the mechanism is on: off-route vehicles do move to the mean
+        assert not np.allclose(mixed.poses[vehicles_off], top1.poses[vehicles_off])
 
 
 @pytest.mark.parametrize("bad", ["yes", 1, None])

@@ -140,7 +140,7 @@ class BeTopPlannerConfig:
         heading (:func:`~betop_planner.planners.betop_inference.hold_reversals`). BeTop-PDM's
         default; off here, where it did not help (``val_inter``, 0.9.2: 0.788 to 0.787; BeTop's
         signalized intersections already pass).
-    :param pdm_mean_off_route: agents outside ego's route lane get the probability-weighted mean of
+    :param pdm_mean_off_route: vehicles outside ego's route lane get the probability-weighted mean of
         their modes in that forecast (:func:`~betop_planner.planners.betop_inference.on_route_agents`;
         BeTop-PDM's default).
     :param imminent_steps: steps of the imminent-collision check (1 s).

@@ -38,6 +38,10 @@ FORWARD_ONLY_TYPES = (int(AgentType.VEHICLE), int(AgentType.BICYCLE))
 # centreline, heading along it within this angle (half a lane: a car beside ego or on a merging ramp is not).
 ROUTE_LATERAL_M = 1.5
 ROUTE_HEADING_RAD = 0.5
+# The agents whose forecast off ego's lane is the mean of their modes: vehicles, where the modes differ
+# in who passes first. The mean of a pedestrian's modes is one that half crosses and stops (ego drove
+# into the real one: 0.9.3's first build, test suite pedestrian_crossing 10011); cyclists ride beside ego.
+MEAN_OFF_ROUTE_TYPES = (int(AgentType.VEHICLE),)
 
 
 def check_num_decoded_agents(value: Optional[int], what: str) -> None:
@@ -124,7 +128,7 @@ def mode_mean(poses: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
 
 
 def on_route_agents(scene: Scene, present: np.ndarray) -> np.ndarray:
-    """Which agents drive in ego's route lane now (ahead or behind): leaders and followers.
+    """Which agents drive in ego's route lane now: leaders on the route's lanes ahead, followers in ego's present lane.
 
     :param scene: the present scene (map, route, ego pose).
     :param present: [N, 3] the agents' present box-centre poses.
@@ -154,9 +158,9 @@ def forecast_from_outputs(
     :param num_joint: alternative futures K for "joint".
     :param radius: [m] keep only agents within this distance of ego now (None: all).
     :param no_reversing: vehicles and cyclists never go back along their heading (:func:`hold_reversals`).
-    :param mean_off_route: agents outside ego's route lane (:func:`on_route_agents`) get the
+    :param mean_off_route: vehicles outside ego's route lane (:func:`on_route_agents`) get the
         probability-weighted mean of their modes (:func:`mode_mean`) as their one future instead of
-        their top-1 mode; leaders and followers keep the top-1.
+        their top-1 mode; leaders, followers, pedestrians and cyclists keep the top-1.
     :return: the forecast (agents in feature-slot order).
     """
     _check_horizon(horizon_steps, dt)
@@ -183,7 +187,7 @@ def forecast_from_outputs(
         # ... or, off ego's lane, the mean of its modes: the top-1 of a merging or crossing vehicle
         # commits to one order of passage (it goes first where the log has it yield); a leader's
         # top-1 is kept because it catches the braking that a mean with its driving-on modes blurs
-        off = ~on_route_agents(scene, present)  # [N]
+        off = ~on_route_agents(scene, present) & np.isin(scene.agents.types[sel], MEAN_OFF_ROUTE_TYPES)  # [N]
         if off.any():
             probabilities_off = torch.softmax(logits[torch.from_numpy(off)].double(), dim=-1).numpy()  # [O, M]
             single[off] = mode_mean(world[off], probabilities_off)

@@ -13,5 +13,5 @@ params:
   num_joint: 6          # joint outcomes kept as alternative futures
   radius: null          # [m] drop agents farther than this (PDM's constant velocity uses 50)
   no_reversing: true    # vehicles / cyclists never go back along their heading (false: the raw forecast)
-  mean_off_route: true  # agents off ego's route lane: the mean of their modes (false: every agent's top-1)
+  mean_off_route: true  # vehicles off ego's route lane: the mean of their modes (false: every agent's top-1)
   observation_modes: most_likely  # PDM-Closed: most_likely | all (use all with mode=joint)

@@ -14,9 +14,10 @@ Steps past the model's horizon hold its last pose. With ``no_reversing`` (the de
 and cyclists never go back along their heading: where the network sends a waiting or stopping
 vehicle backwards (it does, by metres, towards the follower), its pose holds at the farthest point
 reached (:func:`~betop_planner.planners.betop_inference.hold_reversals`). With ``mean_off_route`` (the
-default) an agent outside ego's route lane (merging, crossing, in the next lane) is forecast by the
+default) a vehicle outside ego's route lane (merging, crossing, in the next lane) is forecast by the
 probability-weighted mean of its modes rather than its top-1 mode, which commits to one order of
-passage; leaders and followers in ego's lane keep their top-1, whose braking PDM's TTC check needs.
+passage; leaders and followers in ego's lane keep their top-1, whose braking PDM's TTC check needs,
+and so do pedestrians and cyclists.
 
 Modes:
 
@@ -24,7 +25,7 @@ Modes:
 - ``"joint"``: the ``num_joint`` most probable joint outcomes of the K_M interactive agents (ego's
   topology row, ``topology/joint.py``) as K alternative futures with their joint probabilities
   (renormalised over the kept outcomes; outcomes that do not exist get probability 0); every other
-  agent repeats its one future (top-1, or the mean off ego's lane) in each of them. The most
+  agent repeats its one future (top-1, or a vehicle's mean off ego's lane) in each of them. The most
   probable joint outcome is every interactive agent's top-1 mode, so without ``mean_off_route``
   "most_likely" occupancy equals "top1".
 """
@@ -68,7 +69,7 @@ class BeTopMotionModelConfig:
         constant-velocity forecast. None decodes every feature slot.
     :param no_reversing: hold vehicles and cyclists where their forecast goes back along their
         heading (False: the network's poses as they are).
-    :param mean_off_route: agents outside ego's route lane get the probability-weighted mean of their
+    :param mean_off_route: vehicles outside ego's route lane get the probability-weighted mean of their
         modes as their one future (False: every agent's top-1 mode).
     """
 

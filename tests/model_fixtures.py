@@ -165,3 +165,37 @@ def pad_batch(batch: Dict[str, torch.Tensor], extra_agents: int, extra_polylines
                 v = torch.cat([v, fill], dim=axis)
         out[key] = v
     return out
+
+
+class HeadingPathNet(torch.nn.Module):
+    """Wraps a model: mode m of every agent drives along its present heading at ``factors[m]`` x its speed.
+
+    The speed is clamped to at least 1 m/s (a parked agent moves too); a negative factor drives
+    backwards. Ego-frame poses, as the network's own.
+
+    :param model: the wrapped BeTopNet.
+    :param factors: [M] speed factor of each mode.
+    :param logits: [M] mode logits for every agent (None: the model's own).
+    """
+
+    def __init__(self, model: torch.nn.Module, factors, logits=None) -> None:
+        super().__init__()
+        self.model = model
+        self.config = model.config
+        self.factors = torch.as_tensor(factors, dtype=torch.float64)
+        self.logits = None if logits is None else torch.as_tensor(logits)
+
+    def forward(self, batch, all_layers=False, num_decoded_agents=None):
+        out = dict(self.model(batch, all_layers=all_layers))
+        present = batch["agent_history"][:, :, -1].double()  # [B, A, 8]
+        xy, cs, vel = present[..., 0:2], present[..., 2:4], present[..., 4:6]
+        speed = vel.norm(dim=-1, keepdim=True).clamp(min=1.0)  # [B, A, 1]
+        t = 0.1 * torch.arange(1, self.config.num_future + 1, dtype=torch.float64)  # [F]
+        travel = self.factors[:, None] * t[None, :]  # [M, F]
+        traj = out["agent_traj"].double().clone()  # [B, A, M, F, 6]
+        traj[..., 0:2] = xy[:, :, None, None] + (cs * speed)[:, :, None, None] * travel[None, None, :, :, None]
+        traj[..., 5] = torch.atan2(cs[..., 1], cs[..., 0])[:, :, None, None]
+        out["agent_traj"] = traj
+        if self.logits is not None:
+            out["agent_logits"] = self.logits.to(out["agent_logits"].dtype).expand_as(out["agent_logits"]).clone()
+        return out

@@ -17,7 +17,7 @@ from betop_planner.planners.betop_inference import BeTopInference, mode_mean, on
 from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 
-from model_fixtures import TINY_MODEL  # noqa: E402
+from model_fixtures import TINY_MODEL, HeadingPathNet  # noqa: E402
 
 # mode m of every agent drives on along its present heading at SPEED_FACTORS[m] x its speed,
 # with the probabilities softmax(LOGITS): the top-1 is the fastest mode
@@ -46,30 +46,6 @@ def test_the_leader_is_on_ego_s_route_lane_and_the_left_lane_is_not():
     assert left and not on[left].any()
 
 
-class SpreadNet(torch.nn.Module):
-    """Wraps a model: the modes of every agent spread along its present heading (SPEED_FACTORS, LOGITS)."""
-
-    def __init__(self, model: BeTopNet) -> None:
-        super().__init__()
-        self.model = model
-        self.config = model.config
-
-    def forward(self, batch, all_layers=False, num_decoded_agents=None):
-        out = dict(self.model(batch, all_layers=all_layers))
-        present = batch["agent_history"][:, :, -1].double()  # [B, A, 8]
-        xy, cs, vel = present[..., 0:2], present[..., 2:4], present[..., 4:6]
-        speed = vel.norm(dim=-1, keepdim=True).clamp(min=1.0)  # [B, A, 1]
-        t = 0.1 * torch.arange(1, self.config.num_future + 1, dtype=torch.float64)  # [F]
-        factor = torch.tensor(SPEED_FACTORS, dtype=torch.float64)  # [M]
-        step = (cs * speed)[:, :, None, None] * (factor[:, None] * t[None, :])[None, None, :, :, None]  # [B, A, M, F, 2]
-        traj = out["agent_traj"].double().clone()
-        traj[..., 0:2] = xy[:, :, None, None] + step
-        traj[..., 5] = torch.atan2(cs[..., 1], cs[..., 0])[:, :, None, None]
-        out["agent_traj"] = traj
-        out["agent_logits"] = torch.tensor(LOGITS, dtype=out["agent_logits"].dtype).expand_as(out["agent_logits"]).clone()
-        return out
-
-
 def _travel(poses: np.ndarray, present: np.ndarray) -> np.ndarray:
     """[N] distance from the present pose to the last forecast pose along the present heading."""
     d = poses[:, -1, :2] - present[:, :2]
@@ -80,7 +56,7 @@ def test_agents_off_ego_s_lane_get_the_mean_of_their_modes_and_its_leader_keeps_
     log = generate("zipper_merge", 10000)
     scene = log.scene_at(10)
     torch.manual_seed(0)
-    net = SpreadNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval())
+    net = HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS)
     inference = BeTopInference(net)
     horizon = net.config.num_future
     top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mean_off_route=False)).predict(scene, horizon, 0.1)
@@ -108,7 +84,7 @@ def test_pedestrians_and_cyclists_off_ego_s_lane_keep_their_top_1(scenario_type,
     log = generate(scenario_type, 10000)
     scene = log.scene_at(iteration)
     torch.manual_seed(0)
-    net = SpreadNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval())
+    net = HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS)
     inference = BeTopInference(net)
     top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mean_off_route=False)).predict(scene, 40, 0.1)
     mixed = BeTopMotionModel(inference, BeTopMotionModelConfig()).predict(scene, 40, 0.1)

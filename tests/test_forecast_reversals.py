@@ -19,7 +19,7 @@ from betop_planner.planners.betop_inference import FORWARD_ONLY_TYPES, BeTopInfe
 from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 
-from model_fixtures import TINY_MODEL  # noqa: E402
+from model_fixtures import TINY_MODEL, HeadingPathNet  # noqa: E402
 
 
 def _poses_along(stations, heading: float) -> np.ndarray:
@@ -50,28 +50,6 @@ def test_a_vehicle_forecast_to_back_into_its_follower_is_held_at_its_present_pos
     np.testing.assert_allclose(held, np.broadcast_to(poses[:, :, :1], poses.shape))
 
 
-class ReversingNet(torch.nn.Module):
-    """Wraps a model: every agent moves backwards along its present heading at its present speed (ego frame)."""
-
-    def __init__(self, model: BeTopNet) -> None:
-        super().__init__()
-        self.model = model
-        self.config = model.config
-
-    def forward(self, batch, all_layers=False, num_decoded_agents=None):
-        out = dict(self.model(batch, all_layers=all_layers))
-        present = batch["agent_history"][:, :, -1].double()  # [B, A, 8]
-        xy, cs, vel = present[..., 0:2], present[..., 2:4], present[..., 4:6]
-        speed = vel.norm(dim=-1, keepdim=True).clamp(min=1.0)
-        t = 0.1 * torch.arange(1, self.config.num_future + 1, dtype=torch.float64)
-        path = xy[:, :, None] - t[None, None, :, None] * (cs * speed)[:, :, None]  # [B, A, T, 2]
-        traj = out["agent_traj"].double().clone()
-        traj[..., 0:2] = path[:, :, None]
-        traj[..., 5] = torch.atan2(cs[..., 1], cs[..., 0])[:, :, None, None]
-        out["agent_traj"] = traj
-        return out
-
-
 @pytest.mark.parametrize("scenario_type, other", [("pedestrian_crossing", AgentType.PEDESTRIAN),
                                                   ("parked_vehicle_pass", AgentType.STATIC),
                                                   ("cyclist_alongside", None)])
@@ -83,7 +61,8 @@ def test_motion_model_holds_vehicles_and_cyclists_the_network_sends_backwards(sc
     if other is not None:  # the types that may go backwards are left as the network has them
         assert (types == int(other)).any()
     torch.manual_seed(0)
-    inference = BeTopInference(ReversingNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval()))
+    model = BeTopNet(ModelConfig(**TINY_MODEL)).eval()
+    inference = BeTopInference(HeadingPathNet(model, [-1.0] * model.config.num_modes))  # every mode backwards
     raw = BeTopMotionModel(inference, BeTopMotionModelConfig(no_reversing=False)).predict(scene, 40, 0.1)
     held = BeTopMotionModel(inference, BeTopMotionModelConfig()).predict(scene, 40, 0.1)
     present = scene.agents.states[sel, -1, :3]

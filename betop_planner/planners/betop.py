@@ -141,8 +141,8 @@ class BeTopPlannerConfig:
         default; off here, where it did not help (``val_inter``, 0.9.2: 0.788 to 0.787; BeTop's
         signalized intersections already pass).
     :param pdm_mean_off_route: vehicles outside ego's route lane get the probability-weighted mean of
-        their modes in that forecast (:func:`~betop_planner.planners.betop_inference.on_route_agents`;
-        BeTop-PDM's default).
+        their modes in that forecast (:func:`~betop_planner.planners.betop_inference.on_route_agents`).
+        BeTop-PDM's default; off here, where it lost (``val_inter``, 0.9.3: 0.788 to 0.776).
     :param imminent_steps: steps of the imminent-collision check (1 s).
     :param imminent_distance: [m] a trunk closer than this to a predicted agent counts as colliding
         (the footprint clearance, the gap between the two bodies; 0 disables the check). At 0.5 m

@@ -28,7 +28,7 @@ betop:
   pdm_motion_mode: top1       # top1 | joint (the forecast of pdm scoring and of pdm_cost_weight's term)
   pdm_observation_modes: most_likely
   pdm_no_reversing: false     # hold vehicles / cyclists the forecast sends backwards (betop_pdm: true; no gain here)
-  pdm_mean_off_route: false   # vehicles off ego's route lane: mean of their modes in that forecast (betop_pdm: true)
+  pdm_mean_off_route: false   # vehicles off ego's route lane: mean of their modes in that forecast (betop_pdm: true; a loss here)
   imminent_steps: 10
   imminent_distance: 0.2      # [m] footprint gap; 0 disables the imminent-collision brake (0.6.x: 0.5)
   emergency_decel: 4.05       # [m/s^2]

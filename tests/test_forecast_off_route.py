@@ -11,8 +11,6 @@ torch = pytest.importorskip("torch")
 
 from betop_planner.common.state import AgentType  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
-from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
-from betop_planner.planners.betop import BeTopPlannerConfig  # noqa: E402
 from betop_planner.planners.betop_inference import BeTopInference, mode_mean, on_route_agents  # noqa: E402
 from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
@@ -97,10 +95,3 @@ def test_pedestrians_and_cyclists_off_ego_s_lane_keep_their_top_1(scenario_type,
     if vehicles_off.any():  # the mechanism is on: off-route vehicles do move to the mean
         assert not np.allclose(mixed.poses[vehicles_off], top1.poses[vehicles_off])
 
-
-@pytest.mark.parametrize("bad", ["yes", 1, None])
-def test_the_off_route_switches_take_only_true_or_false(bad):
-    with pytest.raises(PlannerConfigError, match="mean_off_route' must be true or false"):
-        BeTopMotionModelConfig(mean_off_route=bad)
-    with pytest.raises(PlannerConfigError, match="pdm_mean_off_route' must be true or false"):
-        BeTopPlannerConfig(pdm_mean_off_route=bad)

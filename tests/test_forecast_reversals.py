@@ -78,9 +78,12 @@ def test_motion_model_holds_vehicles_and_cyclists_the_network_sends_backwards(sc
     np.testing.assert_array_equal(held.poses[~forward_only], raw.poses[~forward_only])
 
 
-@pytest.mark.parametrize("bad", ["no", 0, None])
-def test_the_switches_take_only_true_or_false(bad):
-    with pytest.raises(PlannerConfigError, match="no_reversing' must be true or false"):
-        BeTopMotionModelConfig(no_reversing=bad)
-    with pytest.raises(PlannerConfigError, match="pdm_no_reversing' must be true or false"):
-        BeTopPlannerConfig(pdm_no_reversing=bad)
+@pytest.mark.parametrize("config, field", [(BeTopMotionModelConfig, "no_reversing"),
+                                           (BeTopPlannerConfig, "pdm_no_reversing"),
+                                           (BeTopMotionModelConfig, "mean_off_route"),
+                                           (BeTopPlannerConfig, "pdm_mean_off_route")])
+@pytest.mark.parametrize("bad", ["no", "yes", 0, 1, None])
+def test_the_forecast_switches_take_only_true_or_false(config, field, bad):
+    # (the off-route mean's switches: tests/test_forecast_off_route.py tests what they do)
+    with pytest.raises(PlannerConfigError, match=f"'{field}' must be true or false"):
+        config(**{field: bad})

@@ -179,7 +179,8 @@ def forecast_from_outputs(
     m = world.shape[1]
     world = np.concatenate([np.broadcast_to(present[:, None, None], (n, m, 1, 3)), world], axis=2)  # [N, M, F+1, 3]
     world = resample_poses(world, DT, int(horizon_steps), dt)  # [N, M, T+1, 3]
-    forward_only = np.isin(scene.agents.types[sel], FORWARD_ONLY_TYPES) & no_reversing  # [N]
+    types = scene.agents.types[sel]  # [N]
+    forward_only = np.isin(types, FORWARD_ONLY_TYPES) & no_reversing  # [N]
     rows = np.arange(n)
     top = logits.argmax(dim=-1).numpy()  # [N]
     single = world[rows, top]  # [N, T+1, 3] each agent's one future: its top-1 mode ...
@@ -187,7 +188,9 @@ def forecast_from_outputs(
         # ... or, off ego's lane, the mean of its modes: the top-1 of a merging or crossing vehicle
         # commits to one order of passage (it goes first where the log has it yield); a leader's
         # top-1 is kept because it catches the braking that a mean with its driving-on modes blurs
-        off = ~on_route_agents(scene, present) & np.isin(scene.agents.types[sel], MEAN_OFF_ROUTE_TYPES)  # [N]
+        off = np.isin(types, MEAN_OFF_ROUTE_TYPES)  # [N] only these may get the mean: look up only them
+        if off.any():
+            off[off] = ~on_route_agents(scene, present[off])
         if off.any():
             probabilities_off = torch.softmax(logits[torch.from_numpy(off)].double(), dim=-1).numpy()  # [O, M]
             single[off] = mode_mean(world[off], probabilities_off)
@@ -219,7 +222,7 @@ def forecast_from_outputs(
         return AgentForecast.empty(int(horizon_steps), dt)
     agents = scene.agents
     return AgentForecast(
-        agents.ids[sel[keep]], agents.types[sel[keep]], agents.sizes[sel[keep]], poses[keep],
+        agents.ids[sel[keep]], types[keep], agents.sizes[sel[keep]], poses[keep],
         np.ones((int(keep.sum()), int(horizon_steps) + 1), dtype=bool), dt,
         probabilities=None if probabilities is None else probabilities[keep],
     )

@@ -5,8 +5,9 @@ smaller variant; the cost does not depend on the weights). Both planners step ov
 logged scenes (open loop over the log); ``betop_no_rollout_terms`` is the same model with the
 scorer's terms on the tracked rollout off (``drivable_weight=0 pdm_cost_weight=0``, 0.6.x's
 scorer), ``betop_no_pdm_term`` with only the PDM term off (0.7.0's scorer) and
-``betop_no_brake_candidates`` without the braked candidates (0.8.0's planner), so their costs
-are measured in the same run. The imminent-collision check is off so every step runs the scorer (random
+``betop_no_brake_candidates`` without the braked and centreline candidates (0.8.0's planner) and
+``betop_no_centreline_candidates`` without the centreline candidates (0.9.3's planner), so their
+costs are measured in the same run. The imminent-collision check is off so every step runs the scorer (random
 predictions would often trigger the brake and skip scoring). Target: BeTop p50 <= 40 ms.
 
 Usage::
@@ -49,18 +50,20 @@ def main() -> None:
     betop = BeTopPlanner(cfg, model=model)
     no_rollout = BeTopPlanner(dataclasses.replace(cfg, drivable_weight=0.0, pdm_cost_weight=0.0), model=model)
     no_pdm = BeTopPlanner(dataclasses.replace(cfg, pdm_cost_weight=0.0), model=model)
-    no_brake = BeTopPlanner(dataclasses.replace(cfg, brake_candidates=0), model=model)
+    no_brake = BeTopPlanner(dataclasses.replace(cfg, brake_candidates=0, centreline_candidates=0), model=model)
+    no_line = BeTopPlanner(dataclasses.replace(cfg, centreline_candidates=0), model=model)
     pdm = PDMClosedPlanner()
     results: Dict[str, np.ndarray] = {}
     for name, planner in (("pdm_closed", pdm), ("betop_no_rollout_terms", no_rollout), ("betop_no_pdm_term", no_pdm),
-                          ("betop_no_brake_candidates", no_brake), ("betop", betop)):
+                          ("betop_no_brake_candidates", no_brake), ("betop_no_centreline_candidates", no_line),
+                          ("betop", betop)):
         for _ in range(args.repeats):
             results[name] = planner_step_times_ms(planner, logs, args.every)
     report = betop.generate_planner_report()
     print(f"cpus={os.cpu_count()} torch_threads={torch.get_num_threads()} device={args.device} scoring={args.scoring} "
           f"scenarios={[log.scenario_id for log in logs]} steps/planner={len(results['betop'])}")
     for name, t in results.items():
-        print(f"{name:26s} p50 {np.percentile(t, 50):7.1f} ms  p95 {np.percentile(t, 95):7.1f} ms  mean {t.mean():7.1f} ms")
+        print(f"{name:31s} p50 {np.percentile(t, 50):7.1f} ms  p95 {np.percentile(t, 95):7.1f} ms  mean {t.mean():7.1f} ms")
     ratio = np.percentile(results["betop"], 50) / np.percentile(results["pdm_closed"], 50)
     print(f"betop / pdm_closed p50 ratio {ratio:.2f}")
     print("betop stages (last pass): " + ", ".join(

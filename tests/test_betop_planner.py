@@ -193,7 +193,9 @@ def test_footprint_cost_grows_as_the_bodies_close_in():
 # ------------------------------------------------------------------------------------------ planner
 def test_planner_returns_valid_world_frame_trajectory(cut_in):
     log, scene = cut_in
-    planner = BeTopPlanner(NO_IMMINENT, model=tiny_model())
+    # without the centreline candidates, which can go farther than every plan and so move the
+    # PDM term's progress normaliser (tests/test_centreline_candidates.py)
+    planner = BeTopPlanner(dataclasses.replace(NO_IMMINENT, centreline_candidates=0), model=tiny_model())
     init(planner, log)
     traj = planner.compute_planner_trajectory(PlannerInput(10, scene))
     traj.validate()
@@ -215,8 +217,8 @@ def test_planner_returns_valid_world_frame_trajectory(cut_in):
     pdm = planner._pdm_scores(scene, out, states).score
     assert np.ptp(pdm) > 0, "the case must tell the plans apart by their PDM scores"
     expected = (raw["plan_log_probs"].exp() - 0.5 * cost)[0].double().numpy() - 0.5 * (2.0 * offroad + 1.0 * (1.0 - pdm))
-    # the model's plans first; the default braked candidates after them
-    assert len(step.scores) == TINY.num_plans + planner.config.brake_candidates
+    # the model's plans first; the default braked and centreline candidates after them
+    assert len(step.scores) == TINY.num_plans + planner.config.brake_candidates + planner.config.centreline_candidates
     np.testing.assert_allclose(step.scores[: TINY.num_plans], expected, rtol=1e-6, atol=1e-6)
     assert step.chosen == int(np.argmax(expected)) and step.scores[step.chosen] >= step.scores.max()
     # states[1:] are the chosen plan's poses taken to the world frame
@@ -635,7 +637,7 @@ def test_drivable_term_moves_the_choice_off_the_kerb(cut_in):
 def test_pdm_term_moves_the_choice_to_the_best_pdm_score(cut_in):
     """(1 - PDM score) of each tracked plan enters C_k with pdm_cost_weight; made large it decides."""
     log, scene = cut_in
-    cfg = dataclasses.replace(NO_IMMINENT, brake_candidates=0)  # the model's plans only
+    cfg = dataclasses.replace(NO_IMMINENT, brake_candidates=0, centreline_candidates=0)  # the model's plans only
     base = BeTopPlanner(dataclasses.replace(cfg, pdm_cost_weight=0.0), model=tiny_model())
     heavy = BeTopPlanner(dataclasses.replace(cfg, pdm_cost_weight=1e3), model=tiny_model())
     for planner in (base, heavy):
@@ -704,7 +706,8 @@ def test_brake_candidates_are_scored_and_chosen_when_every_plan_meets_the_agent(
     speed = float(scene.ego_state[EgoIndex.VX])
     assert speed > 5.0
     distance = speed**2 / (2 * 3.0) + 12.0  # the braked paths stop ~8 m behind its rear
-    cfg = dataclasses.replace(NO_IMMINENT, pdm_cost_weight=1e3, drivable_weight=0.0, brake_candidates=0, brake_decel=3.0)
+    cfg = dataclasses.replace(NO_IMMINENT, pdm_cost_weight=1e3, drivable_weight=0.0, brake_candidates=0, brake_decel=3.0,
+                              centreline_candidates=0)
     only_model = BeTopPlanner(cfg, model=WallAhead(tiny_model(), distance))
     braking = BeTopPlanner(dataclasses.replace(cfg, brake_candidates=3), model=WallAhead(tiny_model(), distance))
     for planner in (only_model, braking):
@@ -735,7 +738,7 @@ def test_brake_candidates_stay_out_where_their_plans_do_not_collide(cut_in):
     ahead every candidate scores -inf and the step is the model-only step's; without the PDM
     term (no route) there are none."""
     log, scene = cut_in
-    cfg = dataclasses.replace(NO_IMMINENT, pdm_cost_weight=1e3, drivable_weight=0.0, brake_candidates=0)
+    cfg = dataclasses.replace(NO_IMMINENT, pdm_cost_weight=1e3, drivable_weight=0.0, brake_candidates=0, centreline_candidates=0)
     k = TINY.num_plans
     only_model = BeTopPlanner(cfg, model=WallAhead(tiny_model(), 500.0))
     braking = BeTopPlanner(dataclasses.replace(cfg, brake_candidates=3), model=WallAhead(tiny_model(), 500.0))

@@ -21,7 +21,12 @@ Scoring modes (``BeTopPlannerConfig.scoring``):
   are also scored driven at ``brake_decel`` to a stop (each with its source plan's confidence
   and its own trunk cost, and only where its source collides in the PDM term's rollout): where
   the network's speed profiles meet an agent, the same path braked is the option PDM-Closed's
-  proposal set always holds (``docs/results.md``, 0.9.0).
+  proposal set always holds (``docs/results.md``, 0.9.0). With ``centreline_candidates`` E > 0
+  the speed profiles of the E most confident plans are also scored driven along the route's
+  centreline, each only where its source's rollout leaves the drivable area or the lane's
+  direction (``centreline_when="off_road"``): where the network's path is what fails (a turn
+  cut across the kerb, a drift over the centre line beside a cyclist) its timing is kept on the
+  path PDM-Closed's proposals follow (``docs/results.md``, 0.9.4).
 - ``"pdm"`` (what the authors' released planner does): the ``pdm_top_k`` most confident plans
   are simulated for ``pdm_steps`` with the LQR tracker + kinematic bicycle and scored by
   :class:`~betop_planner.metrics.pdm_scorer.PDMScorer` against BeTopNet's own agent predictions
@@ -49,7 +54,7 @@ import torch
 from torch import Tensor, nn
 
 from betop_planner.control.controller import rollout_lqr_bicycle
-from betop_planner.common.geometry import project_points, to_global_poses
+from betop_planner.common.geometry import project_points, to_global_poses, to_local_poses
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS, EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
@@ -59,6 +64,7 @@ from betop_planner.model.costs import clearance_cost, trunk_marginal_clearance
 from betop_planner.planners.baselines import PlannerConfigError, StepTimer, braking_speeds, straight_line_trajectory
 from betop_planner.planners.betop_scoring import (
     CONFIDENCE_MODES,
+    along_centreline,
     braked_along_path,
     contingency_scores,
     imminent_collision,
@@ -97,6 +103,9 @@ STAGES = ("features", "inference", "scoring")
 REASON_NON_FINITE = "non_finite_output"
 REASON_IMMINENT = "imminent_collision"
 REASON_EXCEPTION = "exception"
+CENTRELINE_OFF_ROAD = "off_road"
+CENTRELINE_ALWAYS = "always"
+CENTRELINE_RULES = (CENTRELINE_OFF_ROAD, CENTRELINE_ALWAYS)
 MAX_RECORDED_FALLBACKS = 20
 REANCHOR_DISTANCE = 3.0  # [m] rebuild the scorer's centreline when ego is farther from it (PDM-Closed's value)
 
@@ -123,6 +132,12 @@ class BeTopPlannerConfig:
         constant deceleration to a stop (``brake_decel``), beside the 36 plans, each only where its
         source plan collides in the PDM term's rollout (0: the model's plans only, the paper's set).
     :param brake_decel: [m/s^2] deceleration of those candidates.
+    :param centreline_candidates: the speed profiles of this many most confident plans are also
+        scored driven along the route's centreline (``betop_scoring.along_centreline``), beside the
+        plans and the braked paths (0: none, 0.9.3's planner).
+    :param centreline_when: when those candidates may be chosen: ``"off_road"``, only where their
+        source plan's PDM-term rollout leaves the drivable area or drives against the lane's
+        direction; ``"always"``, ranked with the rest at every step.
     :param use_branch_cost: add each branch's cost against the joint predictions.
     :param branch_cost_weight: weight of that branch cost inside C_k.
     :param repulsive_radius: [m] cut-off of phi = 1 / (1 + d), the training loss's (the authors' 3 m;
@@ -165,6 +180,8 @@ class BeTopPlannerConfig:
     pdm_cost_weight: float = 1.0
     brake_candidates: int = 6
     brake_decel: float = 1.5
+    centreline_candidates: int = 6
+    centreline_when: str = CENTRELINE_OFF_ROAD
     use_branch_cost: bool = False
     branch_cost_weight: float = 1.0
     repulsive_radius: Optional[float] = 3.0
@@ -201,6 +218,10 @@ class BeTopPlannerConfig:
                 raise PlannerConfigError(f"BeTop planner '{name}' must be a non-negative number, got {value!r}")
         if int(self.brake_candidates) != self.brake_candidates or self.brake_candidates < 0:
             raise PlannerConfigError(f"BeTop planner 'brake_candidates' must be a non-negative integer, got {self.brake_candidates!r}")
+        if int(self.centreline_candidates) != self.centreline_candidates or self.centreline_candidates < 0:
+            raise PlannerConfigError(f"BeTop planner 'centreline_candidates' must be a non-negative integer, got {self.centreline_candidates!r}")
+        if self.centreline_when not in CENTRELINE_RULES:
+            raise PlannerConfigError(f"BeTop planner 'centreline_when' must be one of {CENTRELINE_RULES}, got {self.centreline_when!r}")
         if not (np.isfinite(self.brake_decel) and self.brake_decel > 0):
             raise PlannerConfigError(f"BeTop planner 'brake_decel' must be positive, got {self.brake_decel!r}")
         if not (np.isfinite(self.emergency_decel) and self.emergency_decel > 0):
@@ -373,8 +394,13 @@ class BeTopPlanner(GuardedPlanner):
                     interactive_valid=agent_valid & raw["agent_decoded"], agent_size=size, trunk_clearance=clearance,
                 )
                 sources = np.zeros(0, dtype=np.int64)
+                line_sources = np.zeros(0, dtype=np.int64)
                 if cfg.brake_candidates > 0 and self._pdm_term_on:  # their eligibility needs the PDM term
                     confidence, cost, world, sources = self._with_brake_candidates(scene, out, confidence, cost, world, agent_xy, size)
+                num_model = raw["plan"].shape[1]
+                if cfg.centreline_candidates > 0 and self._pdm_term_on:
+                    confidence, cost, world, line_sources = self._with_centreline_candidates(
+                        scene, out, confidence, cost, world, agent_xy, size, num_model)
                 # one batched rollout and PDM scoring of the model's plans and the braked paths together
                 # (PDM normalises progress over the whole set), then the ineligible ones are masked
                 rollout, pdm = self._rollout_cost(scene, out, world)
@@ -382,7 +408,12 @@ class BeTopPlanner(GuardedPlanner):
                     # a braked path is an alternative to a plan that meets an agent, not to one
                     # that leaves the road or lags: eligible only where its source collides in the
                     # PDM term's rollout (measured on val: otherwise ego stops short in zipper merges)
-                    rollout[len(world) - len(sources):][pdm.no_collision[sources] > 0.0] = np.inf
+                    rollout[num_model : num_model + len(sources)][pdm.no_collision[sources] > 0.0] = np.inf
+                if len(line_sources) and cfg.centreline_when == CENTRELINE_OFF_ROAD:
+                    # an alternative to a path that leaves the road or crosses into the oncoming
+                    # lane, not to one that merely differs from the centreline (a nudge, a pass)
+                    on_road = (pdm.drivable_area[line_sources] > 0.0) & (pdm.driving_direction[line_sources] >= 1.0)
+                    rollout[len(world) - len(line_sources):][on_road] = np.inf
                 cost = cost + torch.as_tensor(rollout, dtype=cost.dtype)[None]
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()
@@ -418,6 +449,38 @@ class BeTopPlanner(GuardedPlanner):
             torch.cat([confidence, confidence[:, top]], 1), torch.cat([cost, extra], 1),
             np.concatenate([world, to_global_poses(braked, out.ego_pose)], 0), top.numpy(),
         )
+
+    def _with_centreline_candidates(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, cost: Tensor,
+                                    world: np.ndarray, agent_xy: Tensor, size: Optional[Tensor], num_model: int
+                                    ) -> Tuple[Tensor, Tensor, np.ndarray, np.ndarray]:
+        """Append the speed profiles of the most confident model plans driven along the route's
+        centreline (their source's confidence, their own trunk cost against the marginal predictions).
+
+        :param confidence: [1, K]. :param cost: [1, K]. :param world: [K, T, 3] (the model's
+        plans first). :param agent_xy: [1, A, M, T, 2|3]. :param size: [1, A, 2] or None.
+        :param num_model: the model's plans among the K.
+        :return: ([1, K + E] confidence, [1, K + E] cost, [K + E, T, 3] plans, [E] source plan
+            indices), E = ``centreline_candidates``.
+        """
+        cfg, raw = self._config, out.raw
+        top = torch.argsort(confidence[0, :num_model], descending=True, stable=True)[: cfg.centreline_candidates]  # [E]
+        lined = self._along_route(scene, world[top.numpy()])  # [E, T, 3] world
+        trunk = torch.as_tensor(to_local_poses(lined, out.ego_pose)[None, :, : raw["trunk"].shape[2]], dtype=agent_xy.dtype)
+        if not cfg.footprint:
+            trunk = trunk[..., :2]  # [1, E, t_b, 2|3]
+        clearance = trunk_marginal_clearance(trunk, agent_xy, raw["agent_valid"], size)  # [1, E, t_b]
+        extra = clearance_cost(clearance, cfg.repulsive_radius).mean(-1).to(cost.dtype)  # [1, E]
+        return (
+            torch.cat([confidence, confidence[:, top]], 1), torch.cat([cost, extra], 1),
+            np.concatenate([world, lined], 0), top.numpy(),
+        )
+
+    def _along_route(self, scene: Scene, plans: np.ndarray) -> np.ndarray:
+        """:param plans: [E, T, 3] world poses. :return: [E, T, 3] their travelled distances along the route's centreline."""
+        ego = scene.ego_state
+        start = np.broadcast_to(ego[None, None, : EgoIndex.Y + 1], (len(plans), 1, 2))
+        lengths = np.linalg.norm(np.diff(np.concatenate([start, plans[..., :2]], 1), axis=1), axis=-1).sum(-1)  # [E]
+        return along_centreline(plans, ego[: EgoIndex.HEADING + 1], self._centreline(ego, float(lengths.max())))
 
     def _pdm_rank(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, world: np.ndarray):
         """Simulate and PDM-score the most confident plans.

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from betop_planner.common.geometry import unwrap_heading
+from betop_planner.common.geometry import interpolate_polyline, project_points, unwrap_heading
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.metrics.pdm_scorer import ego_footprints
@@ -193,6 +193,32 @@ def braked_along_path(plans: np.ndarray, speed: float, decel: float, dt: float) 
         out[e, :, 1] = np.interp(at, arc[e], path[e, :, 1])
         out[e, :, 2] = np.interp(at, arc[e], heading[e])
     return out
+
+
+def along_centreline(plans: np.ndarray, present: np.ndarray, centreline: np.ndarray) -> np.ndarray:
+    """Each plan's distance over time driven along the route's centreline.
+
+    The mirror image of :func:`braked_along_path` (the plan's path at another speed): the plan's
+    own speed profile on the route's path. Where the network's path is what fails (a turn whose
+    tracked rollout leaves the road, a drift across the centre line, a plan from standstill that
+    moves sideways), its timing may still be the right one; PDM-Closed's proposals are always
+    on this path.
+
+    :param plans: [E, T, 3] (x, y, heading) poses at steps 1..T, world frame.
+    :param present: [>= 2] present rear-axle pose (x, y, ...), world frame.
+    :param centreline: [Q, 2] the route's centreline around ego, Q >= 2, world frame.
+    :return: [E, T, 3] poses on the centreline at the plans' travelled distances from ego's
+        projection onto it (clamped to its end).
+    """
+    if plans.ndim != 3 or plans.shape[-1] != 3:
+        raise ScoringError(f"plans must be [E, T, 3] poses, got shape {plans.shape}")
+    if centreline.ndim != 2 or centreline.shape[0] < 2 or centreline.shape[1] != 2:
+        raise ScoringError(f"centreline must be [Q >= 2, 2] points, got shape {centreline.shape}")
+    start = np.broadcast_to(np.asarray(present, dtype=np.float64)[:2], (len(plans), 1, 2))
+    path = np.concatenate([start, plans[..., :2]], 1)  # [E, T + 1, 2], the present first
+    travelled = np.cumsum(np.linalg.norm(np.diff(path, axis=1), axis=-1), -1)  # [E, T], monotone
+    station0, _, _ = project_points(centreline, np.asarray(present, dtype=np.float64)[:2])
+    return interpolate_polyline(centreline, float(station0) + travelled)
 
 
 def nearest_agent_distance(

@@ -1,0 +1,130 @@
+"""BeTop planner: the most confident plans' speed profiles driven along the route's centreline."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from betop_planner.common.state import EgoIndex  # noqa: E402
+from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
+from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
+from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig  # noqa: E402
+from betop_planner.planners.betop_scoring import ScoringError, along_centreline  # noqa: E402
+from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
+from betop_planner.scenarios import generate  # noqa: E402
+
+TINY = ModelConfig(
+    d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1,
+    map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, pos_frequencies=4, dropout=0.0, velocity_prior=True,
+)
+# untrained predictions are arbitrary: the safety net off, the PDM term decisive, no braked paths
+BASE = BeTopPlannerConfig(imminent_distance=0.0, strict=True, pdm_cost_weight=1e3, drivable_weight=0.0, brake_candidates=0,
+                          centreline_candidates=0)
+NUM_CANDIDATES = 3
+
+
+@pytest.fixture(scope="module")
+def cut_in():
+    log = generate("cut_in", 10000)
+    return log, log.scene_at(10)
+
+
+class SidewaysPlans(torch.nn.Module):
+    """Wraps a model; every plan drives at ego's speed along ego's heading and, from 1 s, drifts
+    ``drift`` m sideways per second (0: straight down the lane)."""
+
+    def __init__(self, drift: float, speed: float) -> None:
+        super().__init__()
+        torch.manual_seed(0)
+        self.model = BeTopNet(TINY).eval()
+        self.config, self.drift, self.speed = self.model.config, drift, speed
+
+    def forward(self, batch, all_layers=False):
+        out = dict(self.model(batch, all_layers=all_layers))
+        plan = out["plan"].clone()  # [B, K, T, 6] ego frame
+        t = torch.arange(1, plan.shape[2] + 1, dtype=plan.dtype) * 0.1  # [T]
+        k = torch.arange(plan.shape[1], dtype=plan.dtype)[:, None]  # [K, 1] a little spread per plan
+        plan[..., 0] = self.speed * t * (1.0 + 0.01 * k)
+        plan[..., 1] = self.drift * torch.clamp(t - 1.0, min=0.0) * (1.0 + 0.01 * k)
+        plan[..., 5] = torch.atan2(torch.full_like(t, self.drift) * (t > 1.0), torch.full_like(t, self.speed))
+        out["plan"] = plan
+        return out
+
+
+def _run(cfg: BeTopPlannerConfig, model, log, scene) -> BeTopPlanner:
+    planner = BeTopPlanner(cfg, model=model)
+    planner.initialize(PlannerInitialization(log.map, log.route_roadblock_ids, log.mission_goal, log.scenario_id))
+    planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+    return planner
+
+
+def test_along_centreline_drives_each_plans_distance_on_the_route_path():
+    centreline = np.stack([np.linspace(-10.0, 50.0, 61), np.zeros(61)], -1)  # [Q, 2] along x
+    t = np.arange(1, 81) * 0.1
+    drifting = np.stack([5.0 * t, 0.5 * t**2, np.arctan2(t, 5.0)], -1)  # leaves the line sideways
+    still = np.zeros((80, 3)) + [0.0, 0.3, 0.0]  # stands 0.3 m left of the line
+    plans = np.stack([drifting, still])  # [2, 80, 3] world frame
+    out = along_centreline(plans, np.array([0.0, 0.3, 0.0]), centreline)
+    assert out.shape == (2, 80, 3)
+    np.testing.assert_allclose(out[..., 1], 0.0, atol=1e-9)  # on the route's path
+    np.testing.assert_allclose(out[..., 2], 0.0, atol=1e-9)  # with its heading
+    path = np.concatenate([[[0.0, 0.3]], drifting[:, :2]])
+    travelled = np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=-1))
+    reached = np.minimum(travelled, 50.0)  # from ego's projection (x = 0), clamped at the line's end
+    np.testing.assert_allclose(out[0, :, 0], reached, atol=1e-9)
+    assert travelled[-1] > 50.0 and out[0, -1, 0] == 50.0
+    np.testing.assert_allclose(out[1, :, 0], 0.0, atol=1e-9)  # a plan that stands still stays at ego's station
+    with pytest.raises(ScoringError, match="plans must be"):
+        along_centreline(plans[..., :2], np.zeros(3), centreline)
+    with pytest.raises(ScoringError, match="centreline must be"):
+        along_centreline(plans, np.zeros(3), centreline[:1])
+
+
+def test_centreline_candidates_replace_plans_that_leave_the_road(cut_in):
+    """Plans that drift off the road fail the PDM term's drivable area; their speed profiles on
+    the route's centreline stay on it and are chosen; without the candidates the choice leaves
+    the road."""
+    log, scene = cut_in
+    speed = float(scene.ego_state[EgoIndex.VX])
+    model = SidewaysPlans(drift=4.0, speed=speed)
+    only_model = _run(BASE, model, log, scene)
+    lined = _run(dataclasses.replace(BASE, centreline_candidates=NUM_CANDIDATES), model, log, scene)
+    k = only_model.last_step.scores.shape[0]
+    step = lined.last_step
+    assert step.plans_xy.shape[0] == k + NUM_CANDIDATES and step.chosen >= k, "a centreline candidate is chosen"
+    np.testing.assert_allclose(step.scores[:k], only_model.last_step.scores, atol=1e-6)  # the model's plans as before
+    top = np.argsort(-step.confidence[:k], kind="stable")[:NUM_CANDIDATES]
+    np.testing.assert_allclose(step.confidence[k:], step.confidence[top])  # each keeps its source's confidence
+    out = lined.inference.run(scene)
+    world = lined._plans_world(out)
+    full = np.concatenate([world, lined._along_route(scene, world[top])], 0)  # the step's candidates
+    pdm = lined._pdm_scores(scene, out, lined._tracked_states(scene, full, 40))
+    assert np.all(pdm.drivable_area[top] == 0.0), "the case must have the source plans leave the road"
+    assert pdm.drivable_area[step.chosen] == 1.0 and pdm.drivable_area[only_model.last_step.chosen] == 0.0
+    travelled = np.linalg.norm(step.plans_xy[step.chosen, -1] - scene.ego_state[[EgoIndex.X, EgoIndex.Y]])
+    assert travelled > 0.8 * speed * 8.0, "the candidate keeps its source's speed"
+
+
+@pytest.mark.parametrize("when, eligible", [("off_road", False), ("always", True)])
+def test_centreline_candidates_stay_out_where_their_plans_keep_to_the_road(cut_in, when, eligible):
+    """Plans straight down the lane keep to the road: under ``off_road`` every candidate scores
+    -inf and the step is the model-only step's; under ``always`` they are ranked with the rest."""
+    log, scene = cut_in
+    model = SidewaysPlans(drift=0.0, speed=float(scene.ego_state[EgoIndex.VX]))
+    only_model = _run(BASE, model, log, scene)
+    lined = _run(dataclasses.replace(BASE, centreline_candidates=NUM_CANDIDATES, centreline_when=when), model, log, scene)
+    k = only_model.last_step.scores.shape[0]
+    assert np.isfinite(lined.last_step.scores[:k]).all()
+    assert np.isfinite(lined.last_step.scores[k:]).all() == eligible
+    if not eligible:
+        assert np.all(np.isneginf(lined.last_step.scores[k:])) and lined.last_step.chosen == only_model.last_step.chosen
+
+
+@pytest.mark.parametrize("field, bad", [("centreline_candidates", -1), ("centreline_candidates", 1.5), ("centreline_when", "never")])
+def test_centreline_options_are_checked(field, bad):
+    with pytest.raises(PlannerConfigError, match=field):
+        BeTopPlannerConfig(**{field: bad})

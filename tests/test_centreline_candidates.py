@@ -68,7 +68,7 @@ def test_along_centreline_drives_each_plans_distance_on_the_route_path():
     drifting = np.stack([5.0 * t, 0.5 * t**2, np.arctan2(t, 5.0)], -1)  # leaves the line sideways
     still = np.zeros((80, 3)) + [0.0, 0.3, 0.0]  # stands 0.3 m left of the line
     plans = np.stack([drifting, still])  # [2, 80, 3] world frame
-    out = along_centreline(plans, np.array([0.0, 0.3, 0.0]), centreline)
+    out, fits = along_centreline(plans, np.array([0.0, 0.3, 0.0]), centreline)
     assert out.shape == (2, 80, 3)
     np.testing.assert_allclose(out[..., 1], 0.0, atol=1e-9)  # on the route's path
     np.testing.assert_allclose(out[..., 2], 0.0, atol=1e-9)  # with its heading
@@ -77,6 +77,7 @@ def test_along_centreline_drives_each_plans_distance_on_the_route_path():
     reached = np.minimum(travelled, 50.0)  # from ego's projection (x = 0), clamped at the line's end
     np.testing.assert_allclose(out[0, :, 0], reached, atol=1e-9)
     assert travelled[-1] > 50.0 and out[0, -1, 0] == 50.0
+    np.testing.assert_array_equal(fits, [False, True])  # the drifting plan outruns the line's end
     np.testing.assert_allclose(out[1, :, 0], 0.0, atol=1e-9)  # a plan that stands still stays at ego's station
     with pytest.raises(ScoringError, match="plans must be"):
         along_centreline(plans[..., :2], np.zeros(3), centreline)
@@ -101,7 +102,7 @@ def test_centreline_candidates_replace_plans_that_leave_the_road(cut_in):
     np.testing.assert_allclose(step.confidence[k:], step.confidence[top])  # each keeps its source's confidence
     out = lined.inference.run(scene)
     world = lined._plans_world(out)
-    full = np.concatenate([world, lined._along_route(scene, world[top])], 0)  # the step's candidates
+    full = np.concatenate([world, lined._along_route(scene, world[top])[0]], 0)  # the step's candidates
     pdm = lined._pdm_scores(scene, out, lined._tracked_states(scene, full, 40))
     assert np.all(pdm.drivable_area[top] == 0.0), "the case must have the source plans leave the road"
     assert pdm.drivable_area[step.chosen] == 1.0 and pdm.drivable_area[only_model.last_step.chosen] == 0.0
@@ -109,19 +110,34 @@ def test_centreline_candidates_replace_plans_that_leave_the_road(cut_in):
     assert travelled > 0.8 * speed * 8.0, "the candidate keeps its source's speed"
 
 
-@pytest.mark.parametrize("when, eligible", [("off_road", False), ("always", True)])
-def test_centreline_candidates_stay_out_where_their_plans_keep_to_the_road(cut_in, when, eligible):
+@pytest.mark.parametrize("when, short_route, eligible", [
+    ("off_road", False, False), ("always", False, True), ("always", True, True), ("route_ahead", False, True),
+    ("route_ahead", True, False),
+])
+def test_centreline_candidates_eligibility(cut_in, when, short_route, eligible):
     """Plans straight down the lane keep to the road: under ``off_road`` every candidate scores
-    -inf and the step is the model-only step's; under ``always`` they are ranked with the rest."""
+    -inf and the step is the model-only step's; under ``always`` they are ranked with the rest;
+    under ``route_ahead`` only where the route's path holds their whole 8 s travel (not on a
+    route cut to ego's own roadblock)."""
     log, scene = cut_in
-    model = SidewaysPlans(drift=0.0, speed=float(scene.ego_state[EgoIndex.VX]))
-    only_model = _run(BASE, model, log, scene)
-    lined = _run(dataclasses.replace(BASE, centreline_candidates=NUM_CANDIDATES, centreline_when=when), model, log, scene)
-    k = only_model.last_step.scores.shape[0]
-    assert np.isfinite(lined.last_step.scores[:k]).all()
-    assert np.isfinite(lined.last_step.scores[k:]).all() == eligible
+    speed = float(scene.ego_state[EgoIndex.VX])
+    model = SidewaysPlans(drift=0.0, speed=speed)
+    route = list(log.route_roadblock_ids)[:1] if short_route else list(log.route_roadblock_ids)
+    runs = {}
+    for name, cfg in (("model", BASE), ("lined", dataclasses.replace(BASE, centreline_candidates=NUM_CANDIDATES, centreline_when=when))):
+        planner = BeTopPlanner(cfg, model=model)
+        planner.initialize(PlannerInitialization(log.map, route, log.mission_goal, log.scenario_id))
+        planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+        runs[name] = planner
+    ahead = runs["lined"]._centreline(scene.ego_state, 1e4)  # the route's path to its end, from 10 m behind ego
+    length = float(np.linalg.norm(np.diff(ahead, axis=0), axis=-1).sum()) - 10.0
+    assert (length < speed * 8.0) == short_route, "the case must have the plans outrun only the short route"
+    only_model, lined = runs["model"].last_step, runs["lined"].last_step
+    k = only_model.scores.shape[0]
+    assert np.isfinite(lined.scores[:k]).all()
+    assert np.isfinite(lined.scores[k:]).all() == eligible
     if not eligible:
-        assert np.all(np.isneginf(lined.last_step.scores[k:])) and lined.last_step.chosen == only_model.last_step.chosen
+        assert np.all(np.isneginf(lined.scores[k:])) and lined.chosen == only_model.chosen
 
 
 @pytest.mark.parametrize("field, bad", [("centreline_candidates", -1), ("centreline_candidates", 1.5), ("centreline_when", "never")])

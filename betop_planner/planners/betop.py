@@ -23,10 +23,11 @@ Scoring modes (``BeTopPlannerConfig.scoring``):
   the network's speed profiles meet an agent, the same path braked is the option PDM-Closed's
   proposal set always holds (``docs/results.md``, 0.9.0). With ``centreline_candidates`` E > 0
   the speed profiles of the E most confident plans are also scored driven along the route's
-  centreline, each only where its source's rollout leaves the drivable area or the lane's
-  direction (``centreline_when="off_road"``): where the network's path is what fails (a turn
-  cut across the kerb, a drift over the centre line beside a cyclist) its timing is kept on the
-  path PDM-Closed's proposals follow (``docs/results.md``, 0.9.4).
+  centreline (the PDM term's progress reference), each wherever that path holds its whole 8 s
+  travel (``centreline_when="route_ahead"``): where the network's path is what fails (a turn
+  cut across the kerb, a drift over the centre line beside a cyclist, a merge that overshoots
+  the target lane) its timing is kept on the path PDM-Closed's proposals follow
+  (``docs/results.md``, 0.9.4).
 - ``"pdm"`` (what the authors' released planner does): the ``pdm_top_k`` most confident plans
   are simulated for ``pdm_steps`` with the LQR tracker + kinematic bicycle and scored by
   :class:`~betop_planner.metrics.pdm_scorer.PDMScorer` against BeTopNet's own agent predictions
@@ -105,7 +106,8 @@ REASON_IMMINENT = "imminent_collision"
 REASON_EXCEPTION = "exception"
 CENTRELINE_OFF_ROAD = "off_road"
 CENTRELINE_ALWAYS = "always"
-CENTRELINE_RULES = (CENTRELINE_OFF_ROAD, CENTRELINE_ALWAYS)
+CENTRELINE_ROUTE_AHEAD = "route_ahead"
+CENTRELINE_RULES = (CENTRELINE_OFF_ROAD, CENTRELINE_ALWAYS, CENTRELINE_ROUTE_AHEAD)
 MAX_RECORDED_FALLBACKS = 20
 REANCHOR_DISTANCE = 3.0  # [m] rebuild the scorer's centreline when ego is farther from it (PDM-Closed's value)
 
@@ -135,9 +137,11 @@ class BeTopPlannerConfig:
     :param centreline_candidates: the speed profiles of this many most confident plans are also
         scored driven along the route's centreline (``betop_scoring.along_centreline``), beside the
         plans and the braked paths (0: none, 0.9.3's planner).
-    :param centreline_when: when those candidates may be chosen: ``"off_road"``, only where their
-        source plan's PDM-term rollout leaves the drivable area or drives against the lane's
-        direction; ``"always"``, ranked with the rest at every step.
+    :param centreline_when: when those candidates may be chosen: ``"route_ahead"`` (default),
+        wherever the route's path holds the candidate's whole 8 s travel (not where ego's lane
+        ends and the route goes on in the next one, where a candidate would stop at the lane's
+        end); ``"always"``; ``"off_road"``, only where the source plan's PDM-term rollout leaves
+        the drivable area or drives against the lane's direction (measured: ``docs/results.md``, 0.9.4).
     :param use_branch_cost: add each branch's cost against the joint predictions.
     :param branch_cost_weight: weight of that branch cost inside C_k.
     :param repulsive_radius: [m] cut-off of phi = 1 / (1 + d), the training loss's (the authors' 3 m;
@@ -181,7 +185,7 @@ class BeTopPlannerConfig:
     brake_candidates: int = 6
     brake_decel: float = 1.5
     centreline_candidates: int = 6
-    centreline_when: str = CENTRELINE_OFF_ROAD
+    centreline_when: str = CENTRELINE_ROUTE_AHEAD
     use_branch_cost: bool = False
     branch_cost_weight: float = 1.0
     repulsive_radius: Optional[float] = 3.0
@@ -394,12 +398,12 @@ class BeTopPlanner(GuardedPlanner):
                     interactive_valid=agent_valid & raw["agent_decoded"], agent_size=size, trunk_clearance=clearance,
                 )
                 sources = np.zeros(0, dtype=np.int64)
-                line_sources = np.zeros(0, dtype=np.int64)
+                line_sources, line_fits = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool)
                 if cfg.brake_candidates > 0 and self._pdm_term_on:  # their eligibility needs the PDM term
                     confidence, cost, world, sources = self._with_brake_candidates(scene, out, confidence, cost, world, agent_xy, size)
                 num_model = raw["plan"].shape[1]
                 if cfg.centreline_candidates > 0 and self._pdm_term_on:
-                    confidence, cost, world, line_sources = self._with_centreline_candidates(
+                    confidence, cost, world, line_sources, line_fits = self._with_centreline_candidates(
                         scene, out, confidence, cost, world, agent_xy, size, num_model)
                 # one batched rollout and PDM scoring of the model's plans and the braked paths together
                 # (PDM normalises progress over the whole set), then the ineligible ones are masked
@@ -409,11 +413,8 @@ class BeTopPlanner(GuardedPlanner):
                     # that leaves the road or lags: eligible only where its source collides in the
                     # PDM term's rollout (measured on val: otherwise ego stops short in zipper merges)
                     rollout[num_model : num_model + len(sources)][pdm.no_collision[sources] > 0.0] = np.inf
-                if len(line_sources) and cfg.centreline_when == CENTRELINE_OFF_ROAD:
-                    # an alternative to a path that leaves the road or crosses into the oncoming
-                    # lane, not to one that merely differs from the centreline (a nudge, a pass)
-                    on_road = (pdm.drivable_area[line_sources] > 0.0) & (pdm.driving_direction[line_sources] >= 1.0)
-                    rollout[len(world) - len(line_sources):][on_road] = np.inf
+                if len(line_sources):
+                    rollout[len(world) - len(line_sources):][~self._centreline_eligible(pdm, line_sources, line_fits)] = np.inf
                 cost = cost + torch.as_tensor(rollout, dtype=cost.dtype)[None]
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()
@@ -452,7 +453,7 @@ class BeTopPlanner(GuardedPlanner):
 
     def _with_centreline_candidates(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, cost: Tensor,
                                     world: np.ndarray, agent_xy: Tensor, size: Optional[Tensor], num_model: int
-                                    ) -> Tuple[Tensor, Tensor, np.ndarray, np.ndarray]:
+                                    ) -> Tuple[Tensor, Tensor, np.ndarray, np.ndarray, np.ndarray]:
         """Append the speed profiles of the most confident model plans driven along the route's
         centreline (their source's confidence, their own trunk cost against the marginal predictions).
 
@@ -460,11 +461,11 @@ class BeTopPlanner(GuardedPlanner):
         plans first). :param agent_xy: [1, A, M, T, 2|3]. :param size: [1, A, 2] or None.
         :param num_model: the model's plans among the K.
         :return: ([1, K + E] confidence, [1, K + E] cost, [K + E, T, 3] plans, [E] source plan
-            indices), E = ``centreline_candidates``.
+            indices, [E] whether the route's path holds each one's whole travel), E = ``centreline_candidates``.
         """
         cfg, raw = self._config, out.raw
         top = torch.argsort(confidence[0, :num_model], descending=True, stable=True)[: cfg.centreline_candidates]  # [E]
-        lined = self._along_route(scene, world[top.numpy()])  # [E, T, 3] world
+        lined, fits = self._along_route(scene, world[top.numpy()])  # [E, T, 3] world, [E]
         trunk = torch.as_tensor(to_local_poses(lined, out.ego_pose)[None, :, : raw["trunk"].shape[2]], dtype=agent_xy.dtype)
         if not cfg.footprint:
             trunk = trunk[..., :2]  # [1, E, t_b, 2|3]
@@ -472,15 +473,34 @@ class BeTopPlanner(GuardedPlanner):
         extra = clearance_cost(clearance, cfg.repulsive_radius).mean(-1).to(cost.dtype)  # [1, E]
         return (
             torch.cat([confidence, confidence[:, top]], 1), torch.cat([cost, extra], 1),
-            np.concatenate([world, lined], 0), top.numpy(),
+            np.concatenate([world, lined], 0), top.numpy(), fits,
         )
 
-    def _along_route(self, scene: Scene, plans: np.ndarray) -> np.ndarray:
-        """:param plans: [E, T, 3] world poses. :return: [E, T, 3] their travelled distances along the route's centreline."""
+    def _along_route(self, scene: Scene, plans: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """:param plans: [E, T, 3] world poses.
+        :return: ([E, T, 3] their travelled distances along the route's centreline, [E] whether it holds them)."""
         ego = scene.ego_state
         start = np.broadcast_to(ego[None, None, : EgoIndex.Y + 1], (len(plans), 1, 2))
         lengths = np.linalg.norm(np.diff(np.concatenate([start, plans[..., :2]], 1), axis=1), axis=-1).sum(-1)  # [E]
         return along_centreline(plans, ego[: EgoIndex.HEADING + 1], self._centreline(ego, float(lengths.max())))
+
+    def _centreline_eligible(self, pdm: PDMScores, sources: np.ndarray, fits: np.ndarray) -> np.ndarray:
+        """Which centreline candidates may be chosen (``centreline_when``).
+
+        :param pdm: the PDM term's scores of every candidate. :param sources: [E] their source plans.
+        :param fits: [E] whether the route's path holds each candidate's whole travel.
+        :return: [E] bool.
+        """
+        rule = self._config.centreline_when
+        if rule == CENTRELINE_ALWAYS:
+            return np.ones(len(sources), dtype=bool)
+        if rule == CENTRELINE_ROUTE_AHEAD:
+            # a candidate that must stop where the route's lanes end (ego's lane ends, the route
+            # goes on in the next one) keeps neither the plan's timing nor its lane change
+            return fits
+        # an alternative to a path that leaves the road or crosses into the oncoming lane, not to
+        # one that merely differs from the centreline (a nudge, a pass)
+        return (pdm.drivable_area[sources] == 0.0) | (pdm.driving_direction[sources] < 1.0)
 
     def _pdm_rank(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, world: np.ndarray):
         """Simulate and PDM-score the most confident plans.

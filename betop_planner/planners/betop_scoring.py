@@ -24,13 +24,13 @@ Everything is torch over a leading batch axis so the costs are the loss's own fu
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from betop_planner.common.geometry import interpolate_polyline, project_points, unwrap_heading
+from betop_planner.common.geometry import arc_length, interpolate_polyline, project_points, unwrap_heading
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.metrics.pdm_scorer import ego_footprints
@@ -195,7 +195,7 @@ def braked_along_path(plans: np.ndarray, speed: float, decel: float, dt: float) 
     return out
 
 
-def along_centreline(plans: np.ndarray, present: np.ndarray, centreline: np.ndarray) -> np.ndarray:
+def along_centreline(plans: np.ndarray, present: np.ndarray, centreline: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Each plan's distance over time driven along the route's centreline.
 
     The mirror image of :func:`braked_along_path` (the plan's path at another speed): the plan's
@@ -207,8 +207,9 @@ def along_centreline(plans: np.ndarray, present: np.ndarray, centreline: np.ndar
     :param plans: [E, T, 3] (x, y, heading) poses at steps 1..T, world frame.
     :param present: [>= 2] present rear-axle pose (x, y, ...), world frame.
     :param centreline: [Q, 2] the route's centreline around ego, Q >= 2, world frame.
-    :return: [E, T, 3] poses on the centreline at the plans' travelled distances from ego's
-        projection onto it (clamped to its end).
+    :return: ([E, T, 3] poses on the centreline at the plans' travelled distances from ego's
+        projection onto it, clamped to its end; [E] whether the centreline holds each plan's
+        whole travel, i.e. it was not clamped).
     """
     if plans.ndim != 3 or plans.shape[-1] != 3:
         raise ScoringError(f"plans must be [E, T, 3] poses, got shape {plans.shape}")
@@ -218,7 +219,8 @@ def along_centreline(plans: np.ndarray, present: np.ndarray, centreline: np.ndar
     path = np.concatenate([start, plans[..., :2]], 1)  # [E, T + 1, 2], the present first
     travelled = np.cumsum(np.linalg.norm(np.diff(path, axis=1), axis=-1), -1)  # [E, T], monotone
     station0, _, _ = project_points(centreline, np.asarray(present, dtype=np.float64)[:2])
-    return interpolate_polyline(centreline, float(station0) + travelled)
+    stations = float(station0) + travelled  # [E, T]
+    return interpolate_polyline(centreline, stations), stations[:, -1] <= arc_length(centreline)[-1]
 
 
 def nearest_agent_distance(

@@ -18,7 +18,7 @@ betop:
   brake_candidates: 6         # also score the paths of the 6 most confident plans braked to a stop, each where its plan collides (0 = the model's plans only)
   brake_decel: 1.5            # [m/s^2] their deceleration
   centreline_candidates: 6    # also score the speed profiles of the 6 most confident plans along the route's centreline (0 = none)
-  centreline_when: off_road   # off_road: each only where its plan leaves the road or the lane's direction | always
+  centreline_when: route_ahead  # route_ahead: where the route's path holds the 8 s travel | always | off_road: where the plan leaves the road or the lane's direction
   use_branch_cost: false
   branch_cost_weight: 1.0
   repulsive_radius: 3.0       # [m] the training loss's cut-off

@@ -239,8 +239,9 @@ class BeTopPlannerConfig:
 class BeTopStep:
     """What one step saw and decided (for renders, tests and reports); world frame.
 
-    :param plans_xy: [K, T, 2] rear-axle positions of every full plan (contingency mode with
-        ``brake_candidates`` E > 0: K = 36 + E, the braked paths last).
+    :param plans_xy: [K, T, 2] rear-axle positions of every full plan (contingency mode: K = 36
+        + ``brake_candidates`` + ``centreline_candidates``, the 36 model plans first, then the
+        braked paths, then the centreline candidates).
     :param confidence: [K] confidence term of each plan.
     :param cost: [K] short-term cost C_k (contingency mode; NaN in "pdm" mode).
     :param scores: [K] final ranking score (-inf for plans not considered in "pdm" mode).
@@ -405,8 +406,9 @@ class BeTopPlanner(GuardedPlanner):
                 if cfg.centreline_candidates > 0 and self._pdm_term_on:
                     confidence, cost, world, line_sources, line_fits = self._with_centreline_candidates(
                         scene, out, confidence, cost, world, agent_xy, size, num_model)
-                # one batched rollout and PDM scoring of the model's plans and the braked paths together
-                # (PDM normalises progress over the whole set), then the ineligible ones are masked
+                # one batched rollout and PDM scoring of the model's plans, the braked paths and the
+                # centreline candidates together (PDM normalises progress over the whole set), then
+                # the ineligible ones are masked
                 rollout, pdm = self._rollout_cost(scene, out, world)
                 if len(sources):
                     # a braked path is an alternative to a plan that meets an agent, not to one

@@ -467,7 +467,8 @@ def test_network_runs_once_per_scene_for_planner_and_motion_model(cut_in):
 def test_joint_mode_most_likely_is_top1(cut_in):
     log, scene = cut_in
     inference = BeTopInference(tiny_model(3))
-    # (with mean_off_route an off-route interactive agent has the mean in "top1", its modes in "joint")
+    # (with mean_off_route an off-route interactive agent has the mean in "top1", its modes in "joint";
+    # cap_off_route caps both alike)
     top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mode="top1", mean_off_route=False)).predict(scene, 40, 0.1)
     joint_config = BeTopMotionModelConfig(mode="joint", num_interactive=2, num_joint=4, mean_off_route=False)
     joint = BeTopMotionModel(inference, joint_config).predict(scene, 40, 0.1)

@@ -57,8 +57,8 @@ def test_agents_off_ego_s_lane_get_the_mean_of_their_modes_and_its_leader_keeps_
     net = HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS)
     inference = BeTopInference(net)
     horizon = net.config.num_future
-    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mean_off_route=False)).predict(scene, horizon, 0.1)
-    mixed = BeTopMotionModel(inference, BeTopMotionModelConfig()).predict(scene, horizon, 0.1)
+    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mean_off_route=False, cap_off_route="none")).predict(scene, horizon, 0.1)
+    mixed = BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route="none")).predict(scene, horizon, 0.1)
     sel = [list(scene.agents.ids).index(i) for i in top1.ids]
     present = scene.agents.states[sel, -1, :3]
     speed = np.maximum(np.hypot(scene.agents.states[sel, -1, 3], scene.agents.states[sel, -1, 4]), 1.0)
@@ -84,8 +84,8 @@ def test_pedestrians_and_cyclists_off_ego_s_lane_keep_their_top_1(scenario_type,
     torch.manual_seed(0)
     net = HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS)
     inference = BeTopInference(net)
-    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mean_off_route=False)).predict(scene, 40, 0.1)
-    mixed = BeTopMotionModel(inference, BeTopMotionModelConfig()).predict(scene, 40, 0.1)
+    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mean_off_route=False, cap_off_route="none")).predict(scene, 40, 0.1)
+    mixed = BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route="none")).predict(scene, 40, 0.1)
     sel = [list(scene.agents.ids).index(i) for i in top1.ids]
     off = ~on_route_agents(scene, scene.agents.states[sel, -1, :3])
     kind = top1.types == int(kept)

@@ -63,8 +63,8 @@ def test_motion_model_holds_vehicles_and_cyclists_the_network_sends_backwards(sc
     torch.manual_seed(0)
     model = BeTopNet(ModelConfig(**TINY_MODEL)).eval()
     inference = BeTopInference(HeadingPathNet(model, [-1.0] * model.config.num_modes))  # every mode backwards
-    raw = BeTopMotionModel(inference, BeTopMotionModelConfig(no_reversing=False)).predict(scene, 40, 0.1)
-    held = BeTopMotionModel(inference, BeTopMotionModelConfig()).predict(scene, 40, 0.1)
+    raw = BeTopMotionModel(inference, BeTopMotionModelConfig(no_reversing=False, cap_off_route="none")).predict(scene, 40, 0.1)
+    held = BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route="none")).predict(scene, 40, 0.1)
     present = scene.agents.states[sel, -1, :3]
     forward_only = np.isin(types, FORWARD_ONLY_TYPES)
     # without the hold every agent ends behind where it is now ...

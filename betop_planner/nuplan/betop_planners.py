@@ -331,7 +331,8 @@ class NuPlanBeTopPDMPlanner(_StageReportingAdapter):
     :param checkpoint: BeTopNet checkpoint (None: ``BeTopMotionModelConfig().checkpoint``).
     :param map_radius: [m] map region converted for the core planner.
     :param config_fields: fields of :class:`~betop_planner.planners.pdm.betop_motion_model.BeTopMotionModelConfig`
-        (device, num_threads, mode, num_interactive, num_joint, radius, no_reversing, mean_off_route) and of
+        (device, num_threads, mode, num_interactive, num_joint, radius, no_reversing, mean_off_route,
+        cap_off_route) and of
         :class:`~betop_planner.planners.pdm.pdm_closed.PDMClosedConfig` (``proposal`` / ``scorer`` as mappings).
     """
 

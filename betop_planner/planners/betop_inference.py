@@ -42,6 +42,12 @@ ROUTE_HEADING_RAD = 0.5
 # in who passes first. The mean of a pedestrian's modes is one that half crosses and stops (ego drove
 # into the real one: 0.9.3's first build, test suite pedestrian_crossing 10011); cyclists ride beside ego.
 MEAN_OFF_ROUTE_TYPES = (int(AgentType.VEHICLE),)
+# Which of those vehicles never go faster than now (cap_off_route): none, those whose box centre is
+# ahead of ego's rear axle along ego's heading, or all.
+CAP_NONE = "none"
+CAP_AHEAD = "ahead"
+CAP_ALL = "all"
+CAP_MODES = (CAP_NONE, CAP_AHEAD, CAP_ALL)
 
 
 def check_num_decoded_agents(value: Optional[int], what: str) -> None:
@@ -114,6 +120,32 @@ def hold_reversals(poses: np.ndarray, holds: np.ndarray) -> np.ndarray:
     return out
 
 
+def cap_speed(poses: np.ndarray, speeds: np.ndarray, dt: float) -> np.ndarray:
+    """Forecast poses retimed along their own path so that they never travel faster than the present speed.
+
+    The path is kept; only the time at which each point is reached changes: by time t the agent has
+    covered min(s(t), v0 t) of it, s(t) being the forecast's own arc length. A forecast that never
+    exceeds v0 t is returned unchanged; one that stands still stays still.
+
+    :param poses: [N, T+1, 3] world poses (x, y, heading), index 0 = present, moving forward only.
+    :param speeds: [N] present speeds [m/s].
+    :param dt: [s] step.
+    :return: [N, T+1, 3].
+    """
+    seg = np.linalg.norm(np.diff(poses[..., :2], axis=-2), axis=-1)  # [N, T]
+    s = np.concatenate([np.zeros((len(poses), 1)), np.cumsum(seg, axis=-1)], axis=-1)  # [N, T+1]
+    target = np.minimum(s, np.maximum(speeds, 0.0)[:, None] * dt * np.arange(poses.shape[-2]))  # [N, T+1]
+    out = poses.copy()
+    for n in np.flatnonzero((target < s - 1e-9).any(axis=-1)):
+        # np.interp needs strictly increasing s: repeated points (a held pose) keep their first index
+        keep = np.concatenate([[True], np.diff(s[n]) > 1e-9])
+        heading = unwrap_heading(poses[n, :, 2])
+        out[n, :, 0] = np.interp(target[n], s[n, keep], poses[n, keep, 0])
+        out[n, :, 1] = np.interp(target[n], s[n, keep], poses[n, keep, 1])
+        out[n, :, 2] = wrap_angle(np.interp(target[n], s[n, keep], heading[keep]))
+    return out
+
+
 def mode_mean(poses: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
     """Probability-weighted mean of each agent's modes: one future that spreads its bets.
 
@@ -145,7 +177,7 @@ def on_route_agents(scene: Scene, present: np.ndarray) -> np.ndarray:
 def forecast_from_outputs(
     outputs: BeTopOutputs, scene: Scene, horizon_steps: int, dt: float, mode: str = MODE_TOP1,
     num_interactive: int = 4, num_joint: int = 6, radius: Optional[float] = None, no_reversing: bool = False,
-    mean_off_route: bool = False,
+    mean_off_route: bool = False, cap_off_route: str = CAP_NONE,
 ) -> AgentForecast:
     """World-frame forecast of the scene's selected agents from one BeTopNet step.
 
@@ -161,6 +193,8 @@ def forecast_from_outputs(
     :param mean_off_route: vehicles outside ego's route lane (:func:`on_route_agents`) get the
         probability-weighted mean of their modes (:func:`mode_mean`) as their one future instead of
         their top-1 mode; leaders, followers, pedestrians and cyclists keep the top-1.
+    :param cap_off_route: which of those same vehicles never go faster than their present speed
+        (:func:`cap_speed`): "none", "ahead" (box centre ahead of ego's rear axle) or "all".
     :return: the forecast (agents in feature-slot order).
     """
     _check_horizon(horizon_steps, dt)
@@ -184,17 +218,28 @@ def forecast_from_outputs(
     rows = np.arange(n)
     top = logits.argmax(dim=-1).numpy()  # [N]
     single = world[rows, top]  # [N, T+1, 3] each agent's one future: its top-1 mode ...
-    if mean_off_route:
-        # ... or, off ego's lane, the mean of its modes: the top-1 of a merging or crossing vehicle
-        # commits to one order of passage (it goes first where the log has it yield); a leader's
-        # top-1 is kept because it catches the braking that a mean with its driving-on modes blurs
+    off = np.zeros(n, dtype=bool)
+    if cap_off_route not in CAP_MODES:
+        raise ForecastError(f"cap_off_route must be one of {CAP_MODES}, got {cap_off_route!r}")
+    if mean_off_route or cap_off_route != CAP_NONE:
         off = np.isin(types, MEAN_OFF_ROUTE_TYPES)  # [N] only these may get the mean: look up only them
         if off.any():
             off[off] = ~on_route_agents(scene, present[off])
-        if off.any():
-            probabilities_off = torch.softmax(logits[torch.from_numpy(off)].double(), dim=-1).numpy()  # [O, M]
-            single[off] = mode_mean(world[off], probabilities_off)
+    if mean_off_route and off.any():
+        # ... or, off ego's lane, the mean of its modes: the top-1 of a merging or crossing vehicle
+        # commits to one order of passage (it goes first where the log has it yield); a leader's
+        # top-1 is kept because it catches the braking that a mean with its driving-on modes blurs
+        probabilities_off = torch.softmax(logits[torch.from_numpy(off)].double(), dim=-1).numpy()  # [O, M]
+        single[off] = mode_mean(world[off], probabilities_off)
     top_poses = hold_reversals(single[:, None], forward_only)[:, 0]  # [N, T+1, 3]
+    capped = off.copy() if cap_off_route != CAP_NONE else np.zeros(n, dtype=bool)
+    if cap_off_route == CAP_AHEAD:
+        ego = scene.ego_state
+        ahead = (present[:, 0] - ego[0]) * np.cos(ego[2]) + (present[:, 1] - ego[1]) * np.sin(ego[2])  # [N]
+        capped &= ahead > 0.0
+    speed_of = np.hypot(*scene.agents.states[sel, -1, AgentIndex.VX : AgentIndex.VY + 1].T)  # [N] present speeds
+    if capped.any():
+        top_poses[capped] = cap_speed(top_poses[capped], speed_of[capped], dt)
     probabilities = None
     if mode == MODE_TOP1:
         poses = top_poses
@@ -213,6 +258,8 @@ def forecast_from_outputs(
         rows_i = index[0].numpy()[inter] - 1  # [K_v] interactive agents' rows (slot 1 = row 0)
         modes = joint.modes[0].numpy()[:, inter].T  # [K_v, K] mode of each agent in each outcome
         chosen = hold_reversals(world[rows_i[:, None], modes], forward_only[rows_i])  # [K_v, K, T+1, 3]
+        for r in np.flatnonzero(capped[rows_i]):  # each outcome of a capped agent is capped as its one future is
+            chosen[r] = cap_speed(chosen[r], np.full(k, speed_of[rows_i[r]]), dt)
         poses[rows_i] = np.where(outcome_ok[None, :, None, None], chosen, top_poses[rows_i][:, None])
         probabilities = np.broadcast_to(prob[None], (n, k)).copy()
     keep = np.ones(n, dtype=bool)

@@ -14,4 +14,5 @@ params:
   radius: null          # [m] drop agents farther than this (PDM's constant velocity uses 50)
   no_reversing: true    # vehicles / cyclists never go back along their heading (false: the raw forecast)
   mean_off_route: true  # vehicles off ego's route lane: the mean of their modes (false: every agent's top-1)
+  cap_off_route: all    # which of those vehicles never go faster than now: all | ahead (of ego's rear axle) | none
   observation_modes: most_likely  # PDM-Closed: most_likely | all (use all with mode=joint)

@@ -17,7 +17,11 @@ reached (:func:`~betop_planner.planners.betop_inference.hold_reversals`). With `
 default) a vehicle outside ego's route lane (merging, crossing, in the next lane) is forecast by the
 probability-weighted mean of its modes rather than its top-1 mode, which commits to one order of
 passage; leaders and followers in ego's lane keep their top-1, whose braking PDM's TTC check needs,
-and so do pedestrians and cyclists.
+and so do pedestrians and cyclists. With ``cap_off_route`` (the default, "all") those same
+vehicles never go faster than their present speed: their forecast path is kept and retimed
+(:func:`~betop_planner.planners.betop_inference.cap_speed`), because where every mode of a vehicle
+that ego is about to merge or turn in front of speeds up, PDM's proposals yield to it, and in the
+log it yields to ego.
 
 Modes:
 
@@ -39,6 +43,8 @@ import numpy as np
 
 from betop_planner.planners.baselines import PlannerConfigError
 from betop_planner.planners.betop_inference import (
+    CAP_ALL,
+    CAP_MODES,
     MODE_TOP1,
     MOTION_MODES,
     BeTopInference,
@@ -71,6 +77,9 @@ class BeTopMotionModelConfig:
         heading (False: the network's poses as they are).
     :param mean_off_route: vehicles outside ego's route lane get the probability-weighted mean of their
         modes as their one future (False: every agent's top-1 mode).
+    :param cap_off_route: which of those vehicles never go faster than their present speed (their
+        forecast retimed along its own path): "all" (default), "ahead" (box centre ahead of ego's
+        rear axle) or "none".
     """
 
     checkpoint: Optional[str] = SHIPPED
@@ -83,6 +92,7 @@ class BeTopMotionModelConfig:
     num_decoded_agents: Optional[int] = None
     no_reversing: bool = True
     mean_off_route: bool = True
+    cap_off_route: str = CAP_ALL
 
     def __post_init__(self) -> None:
         if self.radius is not None and not (np.isfinite(self.radius) and self.radius > 0):
@@ -96,6 +106,10 @@ class BeTopMotionModelConfig:
         check_num_decoded_agents(self.num_decoded_agents, "BeTop motion model")
         check_flag(self.no_reversing, "no_reversing", "BeTop motion model")
         check_flag(self.mean_off_route, "mean_off_route", "BeTop motion model")
+        if self.cap_off_route not in CAP_MODES:
+            raise PlannerConfigError(
+                f"BeTop motion model 'cap_off_route' must be one of {CAP_MODES}, got {self.cap_off_route!r}"
+            )
 
 
 class BeTopMotionModel:
@@ -118,7 +132,7 @@ class BeTopMotionModel:
         cfg = self.config
         return forecast_from_outputs(
             outputs, scene, horizon_steps, dt, cfg.mode, cfg.num_interactive, cfg.num_joint, cfg.radius,
-            cfg.no_reversing, cfg.mean_off_route,
+            cfg.no_reversing, cfg.mean_off_route, cfg.cap_off_route,
         )
 
 

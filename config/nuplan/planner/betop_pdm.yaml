@@ -15,4 +15,5 @@ betop_pdm:
   radius: null                # [m] drop agents farther than this (null: keep all)
   no_reversing: true          # vehicles / cyclists never go back along their heading (false: the raw forecast)
   mean_off_route: true        # vehicles off ego's route lane: the mean of their modes (false: every agent's top-1)
+  cap_off_route: all          # which of those vehicles never go faster than now: all | ahead (of ego's rear axle) | none
   observation_modes: most_likely  # PDM-Closed field: most_likely | all (use all with mode=joint)

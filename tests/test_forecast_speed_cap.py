@@ -55,15 +55,18 @@ def test_cap_speed_holds_a_vehicle_that_stands_still_now():
     np.testing.assert_allclose(cap_speed(starting, np.array([0.0]), 0.1), 0.0)
 
 
-def test_vehicles_off_ego_s_lane_go_no_faster_than_now_and_the_lane_keeps_its_forecast():
-    log = generate("zipper_merge", 10000)
-    scene = log.scene_at(10)
+def _forecasts(horizon: int, *caps: str):
+    """The zipper-merge scene and its forecast under each ``cap_off_route`` (modes at SPEED_FACTORS x speed)."""
+    scene = generate("zipper_merge", 10000).scene_at(10)
     torch.manual_seed(0)
-    net = HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS)
-    inference = BeTopInference(net)
-    horizon = net.config.num_future
-    plain = BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route="none")).predict(scene, horizon, 0.1)
-    capped = BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route="all")).predict(scene, horizon, 0.1)
+    inference = BeTopInference(HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS))
+    return scene, [BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route=c)).predict(scene, horizon, 0.1)
+                   for c in caps]
+
+
+def test_vehicles_off_ego_s_lane_go_no_faster_than_now_and_the_lane_keeps_its_forecast():
+    horizon = ModelConfig(**TINY_MODEL).num_future
+    scene, (plain, capped) = _forecasts(horizon, "none", "all")
     sel = [list(scene.agents.ids).index(i) for i in plain.ids]
     on = on_route_agents(scene, scene.agents.states[sel, -1, :3])
     speed = np.hypot(scene.agents.states[sel, -1, 3], scene.agents.states[sel, -1, 4])  # [N]
@@ -78,14 +81,7 @@ def test_vehicles_off_ego_s_lane_go_no_faster_than_now_and_the_lane_keeps_its_fo
 
 
 def test_ahead_caps_only_the_vehicles_ahead_of_ego_and_keeps_those_behind():
-    log = generate("zipper_merge", 10000)
-    scene = log.scene_at(10)
-    torch.manual_seed(0)
-    net = HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS)
-    inference = BeTopInference(net)
-    plain = BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route="none")).predict(scene, 40, 0.1)
-    every = BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route="all")).predict(scene, 40, 0.1)
-    ahead = BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route="ahead")).predict(scene, 40, 0.1)
+    scene, (plain, every, ahead) = _forecasts(40, "none", "all", "ahead")
     sel = [list(scene.agents.ids).index(i) for i in plain.ids]
     present = scene.agents.states[sel, -1, :3]
     ego = scene.ego_state

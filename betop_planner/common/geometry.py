@@ -149,6 +149,34 @@ def arc_length(polyline: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(seg)])
 
 
+def path_stations(path: np.ndarray) -> np.ndarray:
+    """Arc length along each of a batch of timed paths, strictly increasing.
+
+    :param path: [N, P, 3] poses (x, y, heading).
+    :return: [N, P] station of each pose, from 0; each segment counts 1e-9 m more than its length, so
+        a path that stands still (a repeated point) still has increasing stations for ``np.interp``.
+    """
+    seg = np.linalg.norm(np.diff(path[..., :2], axis=-2), axis=-1) + 1e-9  # [N, P-1]
+    return np.concatenate([np.zeros(seg.shape[:-1] + (1,)), np.cumsum(seg, axis=-1)], axis=-1)
+
+
+def poses_at_stations(path: np.ndarray, stations: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Poses of each path at given arc lengths: the path kept, the timing changed.
+
+    :param path: [N, P, 3] poses (x, y, heading).
+    :param stations: [N, P] their arc lengths (:func:`path_stations`).
+    :param at: [N, T] arc lengths wanted (clamped to each path's ends).
+    :return: [N, T, 3], linear in x, y and the unwrapped heading.
+    """
+    heading = unwrap_heading(path[..., 2], axis=-1)  # [N, P]
+    out = np.empty(at.shape + (3,))
+    for n in range(len(path)):
+        out[n, :, 0] = np.interp(at[n], stations[n], path[n, :, 0])
+        out[n, :, 1] = np.interp(at[n], stations[n], path[n, :, 1])
+        out[n, :, 2] = np.interp(at[n], stations[n], heading[n])
+    return out
+
+
 def polyline_headings(polyline: np.ndarray) -> np.ndarray:
     """Heading of a polyline at each of its points (forward difference, last repeats).
 

@@ -13,7 +13,15 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from betop_planner.common.geometry import project_points, to_global_poses, to_local_poses, unwrap_heading, wrap_angle
+from betop_planner.common.geometry import (
+    path_stations,
+    poses_at_stations,
+    project_points,
+    to_global_poses,
+    to_local_poses,
+    unwrap_heading,
+    wrap_angle,
+)
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS, AgentIndex, AgentType
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.features.builder import build_features, select_agents
@@ -132,17 +140,13 @@ def cap_speed(poses: np.ndarray, speeds: np.ndarray, dt: float) -> np.ndarray:
     :param dt: [s] step.
     :return: [N, T+1, 3].
     """
-    seg = np.linalg.norm(np.diff(poses[..., :2], axis=-2), axis=-1)  # [N, T]
-    s = np.concatenate([np.zeros((len(poses), 1)), np.cumsum(seg, axis=-1)], axis=-1)  # [N, T+1]
+    s = path_stations(poses)  # [N, T+1]
     target = np.minimum(s, np.maximum(speeds, 0.0)[:, None] * dt * np.arange(poses.shape[-2]))  # [N, T+1]
     out = poses.copy()
-    for n in np.flatnonzero((target < s - 1e-9).any(axis=-1)):
-        # np.interp needs strictly increasing s: repeated points (a held pose) keep their first index
-        keep = np.concatenate([[True], np.diff(s[n]) > 1e-9])
-        heading = unwrap_heading(poses[n, :, 2])
-        out[n, :, 0] = np.interp(target[n], s[n, keep], poses[n, keep, 0])
-        out[n, :, 1] = np.interp(target[n], s[n, keep], poses[n, keep, 1])
-        out[n, :, 2] = wrap_angle(np.interp(target[n], s[n, keep], heading[keep]))
+    faster = np.flatnonzero((target < s - 1e-9).any(axis=-1))  # the forecasts that ever go faster than now
+    if len(faster):
+        out[faster] = poses_at_stations(poses[faster], s[faster], target[faster])
+        out[faster, :, 2] = wrap_angle(out[faster, :, 2])
     return out
 
 
@@ -200,6 +204,8 @@ def forecast_from_outputs(
     _check_horizon(horizon_steps, dt)
     if mode not in MOTION_MODES:
         raise ForecastError(f"BeTop motion model mode must be one of {MOTION_MODES}, got {mode!r}")
+    if cap_off_route not in CAP_MODES:
+        raise ForecastError(f"cap_off_route must be one of {CAP_MODES}, got {cap_off_route!r}")
     sel = outputs.agent_index  # [N] indices into scene.agents, slots 1..N
     n = len(sel)
     if n == 0:
@@ -219,8 +225,6 @@ def forecast_from_outputs(
     top = logits.argmax(dim=-1).numpy()  # [N]
     single = world[rows, top]  # [N, T+1, 3] each agent's one future: its top-1 mode ...
     off = np.zeros(n, dtype=bool)
-    if cap_off_route not in CAP_MODES:
-        raise ForecastError(f"cap_off_route must be one of {CAP_MODES}, got {cap_off_route!r}")
     if mean_off_route or cap_off_route != CAP_NONE:
         off = np.isin(types, MEAN_OFF_ROUTE_TYPES)  # [N] only these may get the mean: look up only them
         if off.any():
@@ -234,9 +238,7 @@ def forecast_from_outputs(
     top_poses = hold_reversals(single[:, None], forward_only)[:, 0]  # [N, T+1, 3]
     capped = off.copy() if cap_off_route != CAP_NONE else np.zeros(n, dtype=bool)
     if cap_off_route == CAP_AHEAD:
-        ego = scene.ego_state
-        ahead = (present[:, 0] - ego[0]) * np.cos(ego[2]) + (present[:, 1] - ego[1]) * np.sin(ego[2])  # [N]
-        capped &= ahead > 0.0
+        capped &= to_local_poses(present, scene.ego_state[:3])[:, 0] > 0.0  # box centre ahead of the rear axle
     speed_of = np.hypot(*scene.agents.states[sel, -1, AgentIndex.VX : AgentIndex.VY + 1].T)  # [N] present speeds
     if capped.any():
         top_poses[capped] = cap_speed(top_poses[capped], speed_of[capped], dt)

@@ -30,7 +30,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from betop_planner.common.geometry import arc_length, interpolate_polyline, project_points, unwrap_heading
+from betop_planner.common.geometry import (
+    arc_length,
+    interpolate_polyline,
+    path_stations,
+    poses_at_stations,
+    project_points,
+)
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.metrics.pdm_scorer import ego_footprints
@@ -182,17 +188,7 @@ def braked_along_path(plans: np.ndarray, speed: float, decel: float, dt: float) 
     t_stop = v0 / decel
     travelled = np.where(t < t_stop, v0 * t - 0.5 * decel * t**2, 0.5 * v0 * t_stop)  # [T]
     path = np.concatenate([np.zeros((num, 1, 3)), plans], 1)  # [E, T + 1, 3], the present first
-    heading = unwrap_heading(path[..., 2])
-    # strictly increasing arc length (a plan that stands still repeats a point)
-    seg = np.linalg.norm(np.diff(path[..., :2], axis=1), axis=-1) + 1e-9  # [E, T]
-    arc = np.concatenate([np.zeros((num, 1)), np.cumsum(seg, -1)], -1)  # [E, T + 1]
-    out = np.empty_like(plans)
-    for e in range(num):
-        at = np.minimum(travelled, arc[e, -1])
-        out[e, :, 0] = np.interp(at, arc[e], path[e, :, 0])
-        out[e, :, 1] = np.interp(at, arc[e], path[e, :, 1])
-        out[e, :, 2] = np.interp(at, arc[e], heading[e])
-    return out
+    return poses_at_stations(path, path_stations(path), np.broadcast_to(travelled, (num, steps)))
 
 
 def along_centreline(plans: np.ndarray, present: np.ndarray, centreline: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:

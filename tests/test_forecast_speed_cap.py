@@ -11,6 +11,9 @@ torch = pytest.importorskip("torch")
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.planners.betop_inference import BeTopInference, cap_speed, on_route_agents  # noqa: E402
 from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
+from betop_planner.planners import betop as betop_module  # noqa: E402
+from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig  # noqa: E402
+from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 
@@ -95,3 +98,41 @@ def test_ahead_caps_only_the_vehicles_ahead_of_ego_and_keeps_those_behind():
 def test_cap_off_route_must_name_a_mode():
     with pytest.raises(PlannerConfigError, match="cap_off_route"):
         BeTopMotionModelConfig(cap_off_route="yes")
+
+
+def test_the_betop_planner_s_pdm_term_scores_against_the_capped_forecast(monkeypatch):
+    # the BeTop planner's PDM term (C_k) reads the same forecast: with pdm_cap_off_route="all"
+    # the off-route vehicles it scores against go no faster than now, with "none" they go 1.6 x
+    log = generate("zipper_merge", 10000)
+    scene = log.scene_at(10)
+    seen = {}
+    real = betop_module.forecast_from_outputs
+
+    def recording(*args, **kwargs):
+        forecast = real(*args, **kwargs)
+        seen[kwargs["cap_off_route"]] = forecast
+        return forecast
+
+    monkeypatch.setattr(betop_module, "forecast_from_outputs", recording)
+    torch.manual_seed(0)
+    inference = BeTopInference(HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS))
+    for cap in ("none", "all"):
+        planner = BeTopPlanner(BeTopPlannerConfig(pdm_cap_off_route=cap, pdm_mean_off_route=True, imminent_distance=0.0),
+                               inference=inference)
+        planner.initialize(PlannerInitialization(log.map, log.route_roadblock_ids, log.mission_goal, log.scenario_id))
+        planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+    plain, capped = seen["none"], seen["all"]
+    sel = [list(scene.agents.ids).index(i) for i in plain.ids]
+    on = on_route_agents(scene, scene.agents.states[sel, -1, :3])
+    speed = np.hypot(scene.agents.states[sel, -1, 3], scene.agents.states[sel, -1, 4])
+    horizon_s = 0.1 * (plain.poses.shape[2] - 1)
+    moving = ~on & (speed > 1.0)
+    assert moving.any()
+    np.testing.assert_array_equal(capped.poses[on], plain.poses[on])
+    np.testing.assert_allclose(_arc(capped.poses[moving, 0])[:, -1], speed[moving] * horizon_s, rtol=0.02)
+    assert (_arc(plain.poses[moving, 0])[:, -1] > 1.3 * speed[moving] * horizon_s).all()
+
+
+def test_the_betop_planner_s_cap_must_name_a_mode():
+    with pytest.raises(PlannerConfigError, match="pdm_cap_off_route"):
+        BeTopPlannerConfig(pdm_cap_off_route="yes")

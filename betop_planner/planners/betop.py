@@ -78,6 +78,8 @@ from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
 from betop_planner.planners.interface import PlannerInitialization
 from betop_planner.trajectory import Trajectory
 from betop_planner.planners.betop_inference import (
+    CAP_MODES,
+    CAP_NONE,
     MOTION_MODES,
     BeTopInference,
     BeTopOutputs,
@@ -162,6 +164,9 @@ class BeTopPlannerConfig:
     :param pdm_mean_off_route: vehicles outside ego's route lane get the probability-weighted mean of
         their modes in that forecast (:func:`~betop_planner.planners.betop_inference.on_route_agents`).
         BeTop-PDM's default; off here, where it lost (``val_inter``, 0.9.3: 0.788 to 0.776).
+    :param pdm_cap_off_route: which vehicles outside ego's route lane never go faster than their
+        present speed in that forecast (:func:`~betop_planner.planners.betop_inference.cap_speed`):
+        "none", "ahead" or "all". BeTop-PDM's default is "all"; "none" here.
     :param imminent_steps: steps of the imminent-collision check (1 s).
     :param imminent_distance: [m] a trunk closer than this to a predicted agent counts as colliding
         (the footprint clearance, the gap between the two bodies; 0 disables the check). At 0.5 m
@@ -198,6 +203,7 @@ class BeTopPlannerConfig:
     pdm_observation_modes: str = MODES_MOST_LIKELY
     pdm_no_reversing: bool = False
     pdm_mean_off_route: bool = False
+    pdm_cap_off_route: str = CAP_NONE
     imminent_steps: int = 10
     imminent_distance: float = 0.2
     emergency_decel: float = 4.05
@@ -207,7 +213,7 @@ class BeTopPlannerConfig:
     def __post_init__(self) -> None:
         choices = {
             "scoring": SCORING_MODES, "confidence": CONFIDENCE_MODES, "pdm_motion_mode": MOTION_MODES,
-            "pdm_observation_modes": (MODES_MOST_LIKELY, MODES_ALL),
+            "pdm_observation_modes": (MODES_MOST_LIKELY, MODES_ALL), "pdm_cap_off_route": CAP_MODES,
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -529,7 +535,7 @@ class BeTopPlanner(GuardedPlanner):
         steps = simulated.shape[1] - 1
         forecast = forecast_from_outputs(
             out, scene, steps, DT, cfg.pdm_motion_mode, cfg.num_interactive, out.raw["branch"].shape[2],
-            no_reversing=cfg.pdm_no_reversing, mean_off_route=cfg.pdm_mean_off_route,
+            no_reversing=cfg.pdm_no_reversing, mean_off_route=cfg.pdm_mean_off_route, cap_off_route=cfg.pdm_cap_off_route,
         )
         observation = PDMObservation.from_forecast(forecast, ego, tuple(self._collided), cfg.pdm_observation_modes, self._vehicle)
         self._collided.update(observation.collided_track_ids)

@@ -9,7 +9,8 @@ from betop_planner.common.state import AgentType, EgoIndex
 from betop_planner.evaluation.pdm_score import scorer_config
 from betop_planner.planners.pdm.motion_models import AgentForecast
 from betop_planner.planners.pdm.observation import PDMObservation
-from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, aggregate_progress, batched_comfort
+from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, aggregate_progress, batched_comfort, ego_areas
+from betop_planner.scenarios import generate
 from metrics_fixtures import ego_from_xy, straight_map
 
 DT = 0.1
@@ -155,3 +156,38 @@ def test_bad_inputs(road):
         PDMScorer(road, ())
     with pytest.raises(ValueError, match="non-negative"):
         PDMScorerConfig(progress_weight=-1.0)
+
+
+def test_ego_areas_box_prefilter_gives_the_polygon_test_s_answer():
+    # the bounding-box prefilter must answer exactly as testing every point against every lane,
+    # also for points on and beyond the boxes' edges and in curved connectors
+    import shapely
+
+    log = generate("unprotected_left_turn", 10000)
+    ego = log.ego[log.num_history]
+    lanes = log.map.lanes_in_radius(ego[:2], 60.0)
+    lane_ids = [ln.id for ln in lanes]
+    on_route = np.array([i % 2 == 0 for i in range(len(lane_ids))])
+    rng = np.random.default_rng(0)
+    centers = ego[:2] + rng.uniform(-70.0, 70.0, size=(30, 41, 2))  # [B, T, 2]
+    bounds = np.array([ln.polygon.bounds for ln in lanes])  # points exactly on box edges
+    centers[0, : len(lanes)] = bounds[: 41, :2]
+    corners = centers[..., None, :] + rng.normal(0.0, 2.0, size=(30, 41, 4, 2))
+    rear = centers + rng.normal(0.0, 1.5, size=(30, 41, 2))
+    got = ego_areas(log.map, lane_ids, on_route, corners, centers, rear)
+
+    pts = np.concatenate([corners, centers[..., None, :], rear[..., None, :]], axis=-2)
+    inside = np.stack([shapely.contains_xy(ln.polygon, pts[..., 0], pts[..., 1]) for ln in lanes])  # [L, B, T, 6]
+    assert inside.any() and (~inside).any()
+    corners_in, center_in = inside[..., :4], inside[..., 4]
+    connector = np.array([ln.is_connector for ln in lanes])
+    assert connector.any()
+    want = (
+        (corners_in.any(-1).sum(0) > 1) & ~corners_in.all(-1).any(0),
+        ~log.map.is_in_drivable_area(corners).all(-1),
+        ~center_in[on_route].any(0),
+        inside[connector, ..., 5].any(0),
+    )
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
+    assert all(w.any() for w in want)

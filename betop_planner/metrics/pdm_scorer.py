@@ -230,10 +230,17 @@ def ego_areas(
     pts = np.concatenate([corners, centers[..., None, :], rear_axles[..., None, :]], axis=-2)  # [..., 6, 2]
     inside = np.zeros((len(lane_ids),) + shape + (6,), dtype=bool)  # [L, ..., 6]
     connector = np.zeros(len(lane_ids), dtype=bool)
+    px, py = pts[..., 0], pts[..., 1]
     for i, lid in enumerate(lane_ids):
         lane = road_map.lane(lid)
         shapely.prepare(lane.polygon)  # caches an index inside the geometry; the polygon is unchanged
-        inside[i] = shapely.contains_xy(lane.polygon, pts[..., 0], pts[..., 1])
+        # a point outside the lane's bounding box is outside the lane: the box test is four
+        # comparisons, the polygon test a query per point, and most lanes near ego hold only a
+        # few of the candidates' points (this halves the scorer's area tests)
+        x0, y0, x1, y1 = lane.polygon.bounds
+        box = (px >= x0) & (px <= x1) & (py >= y0) & (py <= y1)  # [..., 6]
+        if box.any():
+            inside[i][box] = shapely.contains_xy(lane.polygon, px[box], py[box])
         connector[i] = lane.is_connector
     corners_in, center_in = inside[..., :4], inside[..., 4]
     rear_in_connector = inside[connector, ..., 5].any(0) if connector.any() else np.zeros(shape, dtype=bool)

@@ -226,7 +226,7 @@ def forecast_from_outputs(
     single = world[rows, top]  # [N, T+1, 3] each agent's one future: its top-1 mode ...
     off = np.zeros(n, dtype=bool)
     if mean_off_route or cap_off_route != CAP_NONE:
-        off = np.isin(types, MEAN_OFF_ROUTE_TYPES)  # [N] only these may get the mean: look up only them
+        off = np.isin(types, MEAN_OFF_ROUTE_TYPES)  # [N] only these may get the mean or the cap: look up only them
         if off.any():
             off[off] = ~on_route_agents(scene, present[off])
     if mean_off_route and off.any():
@@ -239,8 +239,9 @@ def forecast_from_outputs(
     capped = off.copy() if cap_off_route != CAP_NONE else np.zeros(n, dtype=bool)
     if cap_off_route == CAP_AHEAD:
         capped &= to_local_poses(present, scene.ego_state[:3])[:, 0] > 0.0  # box centre ahead of the rear axle
-    speed_of = np.hypot(*scene.agents.states[sel, -1, AgentIndex.VX : AgentIndex.VY + 1].T)  # [N] present speeds
+    speed_of = np.zeros(n)  # [N] present speeds, needed only for the capped agents
     if capped.any():
+        speed_of[capped] = np.hypot(*scene.agents.states[sel[capped], -1, AgentIndex.VX : AgentIndex.VY + 1].T)
         top_poses[capped] = cap_speed(top_poses[capped], speed_of[capped], dt)
     probabilities = None
     if mode == MODE_TOP1:

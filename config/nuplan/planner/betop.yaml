@@ -31,7 +31,7 @@ betop:
   pdm_observation_modes: most_likely
   pdm_no_reversing: false     # hold vehicles / cyclists the forecast sends backwards (betop_pdm: true; no gain here)
   pdm_mean_off_route: false   # vehicles off ego's route lane: mean of their modes in that forecast (betop_pdm: true; a loss here)
-  pdm_cap_off_route: none    # vehicles off ego's route lane never faster than now in that forecast: none | ahead | all (betop_pdm: all)
+  pdm_cap_off_route: none     # vehicles off ego's route lane never faster than now in that forecast: none | ahead | all (betop_pdm: all)
   imminent_steps: 10
   imminent_distance: 0.2      # [m] footprint gap; 0 disables the imminent-collision brake (0.6.x: 0.5)
   emergency_decel: 4.05       # [m/s^2]

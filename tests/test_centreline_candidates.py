@@ -144,3 +144,30 @@ def test_centreline_candidates_eligibility(cut_in, when, short_route, eligible):
 def test_centreline_options_are_checked(field, bad):
     with pytest.raises(PlannerConfigError, match=field):
         BeTopPlannerConfig(**{field: bad})
+
+
+def test_route_window_follows_ego_and_rebuilds_once_ego_leaves_the_path(cut_in):
+    """The step's route window is a fresh planner's for the same pose: asked twice from one pose,
+    from a pose further on, and from one beside the path, where the path is rebuilt."""
+    from betop_planner.planners.betop import REANCHOR_DISTANCE
+
+    log, scene = cut_in
+
+    def planner():
+        p = BeTopPlanner(BASE, model=SidewaysPlans(drift=0.0, speed=5.0))
+        p.initialize(PlannerInitialization(log.map, log.route_roadblock_ids, log.mission_goal, log.scenario_id))
+        return p
+
+    kept = planner()
+    ego = scene.ego_state.copy()
+    first = kept._centreline(ego, 30.0)
+    paths = kept._paths
+    assert np.array_equal(kept._centreline(ego, 50.0)[: len(first)], first)
+    heading = ego[EgoIndex.HEADING]
+    ahead, beside = ego.copy(), ego.copy()
+    ahead[[EgoIndex.X, EgoIndex.Y]] += 6.0 * np.array([np.cos(heading), np.sin(heading)])
+    beside[[EgoIndex.X, EgoIndex.Y]] += (REANCHOR_DISTANCE + 2.0) * np.array([-np.sin(heading), np.cos(heading)])
+    for pose, rebuilt in ((ahead, False), (beside, True)):
+        window = kept._centreline(pose, 30.0)
+        assert (kept._paths is not paths) == rebuilt
+        assert np.array_equal(window, planner()._centreline(pose, 30.0))

@@ -84,23 +84,30 @@ def footprint_clearance(
 ) -> Tensor:
     """Gap between the ego's and the agents' disc covers.
 
-    :param ego: [..., 3] ego rear-axle poses (x, y, heading).
-    :param agents: [..., 3] agent box-centre poses, broadcastable against ``ego``.
+    :param ego: [..., L, 3] ego rear-axle poses (x, y, heading) along a sequence axis L (time).
+    :param agents: [..., L, 3] agent box-centre poses, broadcastable against ``ego``.
     :param agent_size: [..., 2] agent (length, width), broadcastable against ``agents[..., 0]``.
     :param vehicle: ego geometry.
-    :return: [...] clearance [m], >= 0.
+    :return: [..., L] clearance [m], >= 0.
     """
+    if ego.dim() < 2 or agents.dim() < 2:
+        raise ValueError(f"ego and agent poses need a sequence axis ([..., L, 3]), got {tuple(ego.shape)} and {tuple(agents.shape)}")
     e_off, e_rad = ego_disc_cover(vehicle, ego)
-    a_off, a_rad = disc_cover(agent_size[..., 0], agent_size[..., 1])  # [..., n], [...]
-    # disc centres per coordinate ([..., n]); the pair axes are [..., ne, na]
-    e_x = ego[..., 0:1] + e_off * torch.cos(ego[..., 2:3])
-    e_y = ego[..., 1:2] + e_off * torch.sin(ego[..., 2:3])
-    a_x = agents[..., 0:1] + a_off * torch.cos(agents[..., 2:3])
-    a_y = agents[..., 1:2] + a_off * torch.sin(agents[..., 2:3])
-    dx = e_x.unsqueeze(-1) - a_x.unsqueeze(-2)
-    dy = e_y.unsqueeze(-1) - a_y.unsqueeze(-2)
+    if agent_size.dim() == 1:
+        agent_size = agent_size[None]
+    a_off, a_rad = disc_cover(agent_size[..., 0], agent_size[..., 1])  # [..., L', n], [..., L']
+    # disc centres per coordinate with the disc axis before the sequence axis ([..., n, L]), so that
+    # the pair arithmetic ([..., ne, na, L]) runs along whole sequences: with the disc axes last
+    # each broadcast kernel ran over rows of 3 and took most of the step's clearance time
+    e_x = ego[..., 0].unsqueeze(-2) + e_off[:, None] * torch.cos(ego[..., 2]).unsqueeze(-2)
+    e_y = ego[..., 1].unsqueeze(-2) + e_off[:, None] * torch.sin(ego[..., 2]).unsqueeze(-2)
+    a_off = a_off.movedim(-1, -2)  # [..., n, L']
+    a_x = agents[..., 0].unsqueeze(-2) + a_off * torch.cos(agents[..., 2]).unsqueeze(-2)
+    a_y = agents[..., 1].unsqueeze(-2) + a_off * torch.sin(agents[..., 2]).unsqueeze(-2)
+    dx = e_x.unsqueeze(-2) - a_x.unsqueeze(-3)
+    dy = e_y.unsqueeze(-2) - a_y.unsqueeze(-3)
     # sqrt is monotonic: take it once, after the minimum over the disc pairs
-    centre = torch.sqrt((dx * dx + dy * dy).flatten(-2).amin(-1) + _EPS2)  # [...]
+    centre = torch.sqrt((dx * dx + dy * dy).amin(dim=(-3, -2)) + _EPS2)  # [..., L]
     return (centre - e_rad - a_rad).clamp(min=0.0)
 
 

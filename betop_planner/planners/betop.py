@@ -311,6 +311,7 @@ class BeTopPlanner(GuardedPlanner):
         self._route: tuple = ()
         self._scorer: Optional[PDMScorer] = None
         self._paths = None
+        self._station_memo: Optional[tuple] = None
         self._collided: set = set()
         self._pdm_term_off = ""
         self.last_step: Optional[BeTopStep] = None
@@ -328,6 +329,7 @@ class BeTopPlanner(GuardedPlanner):
         """Reset per-scenario state (the model stays loaded). :param initialization: map, route, goal."""
         self._map, self._route = initialization.map, tuple(initialization.route_roadblock_ids)
         self._scorer, self._paths, self._collided = None, None, set()
+        self._station_memo = None
         pdm_mode = self._config.scoring == SCORING_PDM
         self._pdm_term_off = ""
         if pdm_mode or self._config.pdm_cost_weight > 0.0:
@@ -594,15 +596,31 @@ class BeTopPlanner(GuardedPlanner):
     def _centreline(self, ego: np.ndarray, reach: float) -> np.ndarray:
         """The route centreline around ego (the PDM scorer's progress reference), rebuilt when ego left it."""
         pose = ego[: EgoIndex.HEADING + 1]
-        if self._paths is not None:
-            _, d, _ = project_points(self._paths.route.polyline, pose[:2])
-            if abs(float(d)) > REANCHOR_DISTANCE:
-                self._paths = None
-        if self._paths is None:
-            self._paths = build_proposal_paths(self._map, self._route, pose, ProposalConfig())
-        s_ego, _, _ = project_points(self._paths.route.polyline, pose[:2])
-        centreline, _ = self._paths.route.window(float(s_ego) - 10.0, float(s_ego) + reach + 10.0)
+        s_ego = self._route_station(pose, REANCHOR_DISTANCE)
+        if s_ego is None:
+            self._paths, self._station_memo = build_proposal_paths(self._map, self._route, pose, ProposalConfig()), None
+            s_ego = self._route_station(pose, np.inf)
+        centreline, _ = self._paths.route.window(s_ego - 10.0, s_ego + reach + 10.0)
         return centreline
+
+    def _route_station(self, pose: np.ndarray, max_offset: float) -> Optional[float]:
+        """Ego's station along the current route path, None when there is none or ego lies more
+        than ``max_offset`` [m] from it (the path is then dropped).
+
+        The projection onto the whole route is the costliest part of a window and a step asks for
+        two windows from the same pose: the last answer is kept per pose (and forgotten with the path).
+        """
+        if self._paths is None:
+            return None
+        key = pose.tobytes()
+        if self._station_memo is None or self._station_memo[0] != key:
+            s, d, _ = project_points(self._paths.route.polyline, pose[:2])
+            self._station_memo = (key, float(s), abs(float(d)))
+        _, s_ego, offset = self._station_memo
+        if offset > max_offset:
+            self._paths, self._station_memo = None, None
+            return None
+        return s_ego
 
     def _plans_world(self, out: BeTopOutputs) -> np.ndarray:
         """:return: [K, T, 3] every plan's rear-axle (x, y, heading) in the world frame."""

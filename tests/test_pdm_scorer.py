@@ -158,6 +158,26 @@ def test_bad_inputs(road):
         PDMScorerConfig(progress_weight=-1.0)
 
 
+def test_ego_areas_trust_a_lane_for_the_drivable_area_only_where_the_lane_lies_inside_it():
+    # a roadblock whose outline covers only the first 60 m of its 100 m lane (as a map's own
+    # outlines may): points in the rest of the lane are in the lane but off the drivable area
+    from shapely.geometry import box
+
+    from betop_planner.maps.map_model import Roadblock, RoadMap
+    from metrics_fixtures import LANE_WIDTH, _lane
+
+    half = LANE_WIDTH / 2
+    road = RoadMap("partial", [_lane("a", "rba", 0.0, 100.0, 0.0, 15.0), _lane("b", "rbb", 0.0, 100.0, LANE_WIDTH, 15.0)],
+                   [Roadblock("rba", ("a",), polygon=box(0.0, -half, 60.0, half)), Roadblock("rbb", ("b",))])
+    assert not road.lane_in_drivable_interior("a") and road.lane_in_drivable_interior("b")
+    xs = np.array([10.0, 59.0, 61.0, 90.0])  # footprints centred in lane a, a 1 m square each
+    centers = np.stack([xs, np.zeros_like(xs)], -1)[:, None]  # [B, 1, 2]
+    corners = centers[..., None, :] + np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])  # [B, 1, 4, 2]
+    got = ego_areas(road, ["a", "b"], np.array([True, True]), corners, centers, centers)[1]
+    np.testing.assert_array_equal(got[:, 0], [False, False, True, True])
+    np.testing.assert_array_equal(got, ~road.is_in_drivable_area(corners).all(-1))
+
+
 def test_ego_areas_box_prefilter_gives_the_polygon_test_s_answer():
     # the bounding-box prefilter must answer exactly as testing every point against every lane,
     # also for points on and beyond the boxes' edges and in curved connectors

@@ -297,6 +297,22 @@ class RoadMap:
         pts = np.asarray(points, dtype=np.float64)
         return shapely.contains_xy(self.drivable_area, pts[..., 0], pts[..., 1])
 
+    def lane_in_drivable_interior(self, lane_id: str) -> bool:
+        """Whether a lane's polygon lies in the drivable area's interior, touching none of its
+        boundary (GEOS ``contains_properly``): every point inside the lane is then on the drivable
+        area, and area tests that know the lane already can skip the drivable one. Computed once
+        per lane, on first use.
+
+        :param lane_id: lane or connector id.
+        :return: the answer.
+        """
+        # filled on demand; set here, not in __init__, so that maps pickled by older versions work too
+        answers: Dict[str, bool] = self.__dict__.setdefault("_lane_in_drivable_interior", {})
+        known = answers.get(lane_id)
+        if known is None:
+            known = answers[lane_id] = bool(shapely.contains_properly(self.drivable_area, self.lane(lane_id).polygon))
+        return known
+
     def polygons_in_drivable_area(self, polygons: Sequence[Polygon]) -> np.ndarray:
         """:param polygons: shapely polygons (e.g. ego footprints). :return: [N] bool, fully inside."""
         return shapely.within(np.asarray(polygons, dtype=object), self.drivable_area)

@@ -230,6 +230,7 @@ def ego_areas(
     pts = np.concatenate([corners, centers[..., None, :], rear_axles[..., None, :]], axis=-2)  # [..., 6, 2]
     inside = np.zeros((len(lane_ids),) + shape + (6,), dtype=bool)  # [L, ..., 6]
     connector = np.zeros(len(lane_ids), dtype=bool)
+    interior = np.zeros(len(lane_ids), dtype=bool)  # lanes inside the drivable area's interior
     px, py = pts[..., 0], pts[..., 1]
     for i, lid in enumerate(lane_ids):
         lane = road_map.lane(lid)
@@ -242,11 +243,18 @@ def ego_areas(
         if box.any():
             inside[i][box] = shapely.contains_xy(lane.polygon, px[box], py[box])
         connector[i] = lane.is_connector
+        interior[i] = road_map.lane_in_drivable_interior(lid)
     corners_in, center_in = inside[..., :4], inside[..., 4]
     rear_in_connector = inside[connector, ..., 5].any(0) if connector.any() else np.zeros(shape, dtype=bool)
     any_corner = corners_in.any(-1)  # [L, ...]
     multiple = (any_corner.sum(0) > 1) & ~(corners_in.all(-1).any(0))
-    non_drivable = ~road_map.is_in_drivable_area(corners).all(-1)
+    # a corner inside a lane that lies in the drivable area's interior is on the drivable area:
+    # only the other corners need the (large) drivable polygon's test; the answers are the same
+    drivable = corners_in[interior].any(0) if interior.any() else np.zeros(shape + (4,), dtype=bool)  # [..., 4]
+    rest = ~drivable
+    if rest.any():
+        drivable[rest] = road_map.is_in_drivable_area(corners[rest])
+    non_drivable = ~drivable.all(-1)
     oncoming = ~center_in[np.asarray(on_route, dtype=bool)].any(0) if len(lane_ids) else np.ones(shape, dtype=bool)
     return multiple, non_drivable, oncoming, rear_in_connector
 

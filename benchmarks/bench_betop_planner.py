@@ -1,8 +1,13 @@
 """Step latency of the BeTop planner (features + BeTopNet + scoring), p50 / p95, with PDM-Closed in the same run.
 
-The model is BeTopNet at the paper's sizes with random weights (the shipped checkpoint is a
-smaller variant; the cost does not depend on the weights). Both planners step over the same
-logged scenes (open loop over the log); ``betop_no_rollout_terms`` is the same model with the
+The model is BeTopNet at the paper's sizes with random weights (``--model paper``, the default;
+the cost does not depend on the weights) or the shipped checkpoint (``--model shipped``, the
+planner of the README's main job). Every planner steps over the same logged scenes (open loop
+over the log), interleaved: each pass drives every scenario with every planner in turn before
+the next scenario, so that the machine's drift over a run (its speed moved by 10-20% within an
+hour on 2026-12-22) falls on all planners alike. The first pass warms up and is not reported
+(unless it is the only one). Besides the pooled p50, the ratio BeTop / PDM-Closed is given per
+(pass, scenario) pair, as its median and quartiles; ``betop_no_rollout_terms`` is the same model with the
 scorer's terms on the tracked rollout off (``drivable_weight=0 pdm_cost_weight=0``, 0.6.x's
 scorer), ``betop_no_pdm_term`` with only the PDM term off (0.7.0's scorer) and
 ``betop_no_brake_candidates`` without the braked and centreline candidates (0.8.0's planner) and
@@ -13,6 +18,7 @@ predictions would often trigger the brake and skip scoring). Target: BeTop p50 <
 Usage::
 
     python benchmarks/bench_betop_planner.py --threads 2 --types cut_in stop_and_go unprotected_left_turn --every 10
+    python benchmarks/bench_betop_planner.py --model shipped --threads 1 --repeats 4
 """
 
 from __future__ import annotations
@@ -20,13 +26,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-from typing import Dict
+from typing import Dict, List
 
 import numpy as np
 import torch
 
+from betop_planner.features.spec import FeatureSpec
 from betop_planner.model import BeTopNet, ModelConfig
 from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig
+from betop_planner.planners.betop_inference import BeTopInference
 from betop_planner.planners.pdm import PDMClosedPlanner
 from betop_planner.scenarios.generator import generate
 from timing import planner_step_times_ms
@@ -38,7 +46,8 @@ def main() -> None:
     parser.add_argument("--types", nargs="+", default=["cut_in", "stop_and_go", "unprotected_left_turn"])
     parser.add_argument("--seed", type=int, default=10000)
     parser.add_argument("--every", type=int, default=10, help="plan every n-th iteration")
-    parser.add_argument("--repeats", type=int, default=2, help="passes over the scenes (the last is reported)")
+    parser.add_argument("--repeats", type=int, default=2, help="passes over the scenes (the first is a warm-up when there are several)")
+    parser.add_argument("--model", default="paper", choices=["paper", "shipped"], help="paper-size random weights, or the shipped checkpoint")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--scoring", default="contingency", choices=["contingency", "pdm"])
     parser.add_argument("--device", default="cpu")
@@ -46,27 +55,41 @@ def main() -> None:
     torch.manual_seed(0)
     logs = [generate(t, args.seed) for t in args.types]
     cfg = BeTopPlannerConfig(scoring=args.scoring, num_threads=args.threads, device=args.device, imminent_distance=0.0)
-    model = BeTopNet(ModelConfig())
-    betop = BeTopPlanner(cfg, model=model)
-    no_rollout = BeTopPlanner(dataclasses.replace(cfg, drivable_weight=0.0, pdm_cost_weight=0.0), model=model)
-    no_pdm = BeTopPlanner(dataclasses.replace(cfg, pdm_cost_weight=0.0), model=model)
-    no_brake = BeTopPlanner(dataclasses.replace(cfg, brake_candidates=0, centreline_candidates=0), model=model)
-    no_line = BeTopPlanner(dataclasses.replace(cfg, centreline_candidates=0), model=model)
-    pdm = PDMClosedPlanner()
-    results: Dict[str, np.ndarray] = {}
-    for name, planner in (("pdm_closed", pdm), ("betop_no_rollout_terms", no_rollout), ("betop_no_pdm_term", no_pdm),
-                          ("betop_no_brake_candidates", no_brake), ("betop_no_centreline_candidates", no_line),
-                          ("betop", betop)):
-        for _ in range(args.repeats):
-            results[name] = planner_step_times_ms(planner, logs, args.every)
+    if args.model == "shipped":
+        model = BeTopInference.from_checkpoint("shipped", FeatureSpec(), args.device, args.threads).model
+    else:
+        model = BeTopNet(ModelConfig())
+    variants = {
+        "betop_no_rollout_terms": dict(drivable_weight=0.0, pdm_cost_weight=0.0),
+        "betop_no_pdm_term": dict(pdm_cost_weight=0.0),
+        "betop_no_brake_candidates": dict(brake_candidates=0, centreline_candidates=0),
+        "betop_no_centreline_candidates": dict(centreline_candidates=0),
+        "betop": {},
+    }
+    # one model runner per planner (each caches its last scene's outputs), all on the same weights
+    planners = {"pdm_closed": PDMClosedPlanner()}
+    planners.update({name: BeTopPlanner(dataclasses.replace(cfg, **kw), model=model) for name, kw in variants.items()})
+    betop = planners["betop"]
+    samples: Dict[str, List[np.ndarray]] = {name: [] for name in planners}
+    paired: List[float] = []  # BeTop / PDM-Closed p50 per (pass, scenario)
+    for rep in range(args.repeats):
+        for log in logs:
+            times = {name: planner_step_times_ms(planner, [log], args.every) for name, planner in planners.items()}
+            if rep == 0 and args.repeats > 1:
+                continue  # warm-up
+            for name, t in times.items():
+                samples[name].append(t)
+            paired.append(float(np.median(times["betop"]) / np.median(times["pdm_closed"])))
+    results = {name: np.concatenate(t) for name, t in samples.items()}
     report = betop.generate_planner_report()
     print(f"cpus={os.cpu_count()} torch_threads={torch.get_num_threads()} device={args.device} scoring={args.scoring} "
-          f"scenarios={[log.scenario_id for log in logs]} steps/planner={len(results['betop'])}")
+          f"model={args.model} scenarios={[log.scenario_id for log in logs]} steps/planner={len(results['betop'])}")
     for name, t in results.items():
         print(f"{name:31s} p50 {np.percentile(t, 50):7.1f} ms  p95 {np.percentile(t, 95):7.1f} ms  mean {t.mean():7.1f} ms")
     ratio = np.percentile(results["betop"], 50) / np.percentile(results["pdm_closed"], 50)
-    print(f"betop / pdm_closed p50 ratio {ratio:.2f}")
-    print("betop stages (last pass): " + ", ".join(
+    q1, med, q3 = np.percentile(paired, [25, 50, 75])
+    print(f"betop / pdm_closed p50 ratio {ratio:.2f} pooled; per (pass, scenario) median {med:.2f} (IQR {q1:.2f}-{q3:.2f}, n={len(paired)})")
+    print("betop stages (last scenario): " + ", ".join(
         f"{s} mean {report[f'{s}_mean_ms']:.1f} / p95 {report[f'{s}_p95_ms']:.1f} ms" for s in ("features", "inference", "scoring")
     ))
     print(f"betop p50 target 40 ms: {'met' if np.percentile(results['betop'], 50) <= 40.0 else 'NOT met'}")

@@ -242,8 +242,9 @@ def ego_areas(
         box = (px >= x0) & (px <= x1) & (py >= y0) & (py <= y1)  # [..., 6]
         if box.any():
             inside[i][box] = shapely.contains_xy(lane.polygon, px[box], py[box])
+            # asked only of lanes that hold points: the first answer per lane costs a polygon test
+            interior[i] = road_map.lane_in_drivable_interior(lid)
         connector[i] = lane.is_connector
-        interior[i] = road_map.lane_in_drivable_interior(lid)
     corners_in, center_in = inside[..., :4], inside[..., 4]
     rear_in_connector = inside[connector, ..., 5].any(0) if connector.any() else np.zeros(shape, dtype=bool)
     any_corner = corners_in.any(-1)  # [L, ...]

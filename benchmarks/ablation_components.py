@@ -145,7 +145,11 @@ def _cells(names: str) -> List[str]:
 
 def _score(folder: Path) -> Optional[float]:
     path = folder / "metrics_summary.json"
-    return float(json.loads(path.read_text())["aggregate"]["score"]) if path.exists() else None
+    if not path.exists():
+        return None
+    summary = json.loads(path.read_text())
+    # a run stopped by Ctrl-C writes a summary of what finished, marked partial: not a finished cell
+    return None if summary.get("partial") else float(summary["aggregate"]["score"])
 
 
 def _card_value(card: Path, key: str) -> Optional[str]:

@@ -27,18 +27,22 @@ import numpy as np
 
 from betop_planner.metrics.closed_loop import closed_loop_metrics
 from betop_planner.nuplan.scenario import SyntheticScenario
-from betop_planner.app.cli import TABLE_COLUMNS
+from betop_planner.app.cli import NETWORK_SHARE, TABLE_COLUMNS
 from betop_planner.nuplan.simulation_setup import run_in_nuplan
 from betop_planner.planners.registry import build_planner
 from betop_planner.scenarios import SCENARIO_TYPES, generate
 from betop_planner.sim.engine import simulate
 
 #: the closed-loop sub-metrics, by nuPlan's metric names, with the short names `betop simulate` prints
-METRICS = {k: v for k, v in TABLE_COLUMNS["closed_loop"].items() if k not in ("score", "latency_p50_ms")}
+METRICS = {k: v for k, v in TABLE_COLUMNS["closed_loop"].items() if k not in ("score", "latency_p50_ms", NETWORK_SHARE)}
 #: core planner name -> the nuPlan planner config that wraps it
 NUPLAN_PLANNER = {"idm": "betop_core_idm", "constant_velocity": "betop_core_constant_velocity",
-                  "pdm_closed": "pdm_closed", "betop": "betop", "betop_pdm": "betop_pdm"}
-CHALLENGES = {"closed_loop_nonreactive_agents": "cls_nr", "closed_loop_reactive_agents": "cls_r"}
+                  "pdm_closed": "pdm_closed", "betop": "betop", "betop_network": "betop_network", "betop_pdm": "betop_pdm"}
+CHALLENGES = {"closed_loop_nonreactive_agents": "cls_nr", "closed_loop_reactive_agents": "cls_r",
+              "closed_loop_interactive_agents": "cls_i"}
+#: challenge -> the nuPlan experiment that runs it and its overrides (the interactive closed loop
+#: is CLS-R's experiment with our observation in place of the IDM agents)
+NUPLAN_EXPERIMENT = {"closed_loop_interactive_agents": ("closed_loop_reactive_agents", ("observation=betop_interactive_agents",))}
 
 
 def parse_seeds(text: str) -> List[int]:
@@ -73,7 +77,8 @@ def compare_one(planner: str, challenge: str, scenario_type: str, seed: int, out
     :return: a row: both metric dicts, the largest ego deviation [m] and mean step times [ms].
     """
     log = generate(scenario_type, seed)
-    run = run_in_nuplan(SyntheticScenario(log), challenge, NUPLAN_PLANNER[planner], out)
+    experiment, overrides = NUPLAN_EXPERIMENT.get(challenge, (challenge, ()))
+    run = run_in_nuplan(SyntheticScenario(log), experiment, NUPLAN_PLANNER[planner], out, overrides)
     theirs = run.scores()
     history = simulate(log, build_planner(planner), CHALLENGES[challenge])
     ours = closed_loop_metrics(history)

@@ -18,11 +18,14 @@ class Challenge(str, Enum):
     OPEN_LOOP = "open_loop_boxes"
     CLOSED_LOOP_NONREACTIVE = "closed_loop_nonreactive_agents"
     CLOSED_LOOP_REACTIVE = "closed_loop_reactive_agents"
+    #: not nuPlan's: the scenario's own driver moves the actors with the simulated ego among them
+    CLOSED_LOOP_INTERACTIVE = "closed_loop_interactive_agents"
 
     @classmethod
     def parse(cls, value: str) -> "Challenge":
-        """:param value: a challenge name or its short form (ols, cls_nr, cls_r). :return: the challenge."""
-        short = {"ols": cls.OPEN_LOOP, "cls_nr": cls.CLOSED_LOOP_NONREACTIVE, "cls_r": cls.CLOSED_LOOP_REACTIVE}
+        """:param value: a challenge name or its short form (ols, cls_nr, cls_r, cls_i). :return: the challenge."""
+        short = {"ols": cls.OPEN_LOOP, "cls_nr": cls.CLOSED_LOOP_NONREACTIVE, "cls_r": cls.CLOSED_LOOP_REACTIVE,
+                 "cls_i": cls.CLOSED_LOOP_INTERACTIVE}
         if value in short:
             return short[value]
         try:

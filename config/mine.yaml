@@ -8,5 +8,6 @@ suite: inter_pool          # the pool searched, ignored when `scenarios` is set
 scenarios: null
 workers: 2
 resume: true
+overwrite: false           # replace the rows of another configuration (e.g. another version) in output_dir
 output_dir: results/mining/${suite}                 # per-planner PDMScore rows
 out: ${output_dir}/synthetic_inter.yaml            # the mined list (.yaml or .json)

@@ -10,5 +10,7 @@ version: v1.0              # v1.0 (navsim v1.0: DDC multiplier, 0.1 m progress t
 suite: test                # a named suite, ignored when `scenarios` is set
 scenarios: null            # explicit list, as in `betop simulate`
 workers: 2
-resume: true               # reuse per-scenario rows already in output_dir
-output_dir: results/${planner.name}/pdm_score_${version}/${suite}
+resume: true               # reuse per-scenario rows already in output_dir (true / false / yes / no)
+overwrite: false           # replace the rows of another configuration in output_dir instead of refusing the folder
+# a suite's folder is named after the suite, an explicit `scenarios` list's after the list (custom_<hash>)
+output_dir: results/${planner.name}/pdm_score_${version}/${betop_scenario_set:${suite},${scenarios}}

@@ -9,5 +9,7 @@ suite: test                # a named suite (see `betop scenarios`), ignored when
 scenarios: null            # explicit list / ranges, e.g. "cut_in:0-9,stop_and_go:3"
 controller: two_stage      # two_stage (LQR + kinematic bicycle, nuPlan's default) or perfect_tracking
 workers: 2                 # processes; the planner is built once per worker
-resume: true               # reuse per-scenario results already in output_dir
-output_dir: results/${planner.name}/${challenge}/${suite}
+resume: true               # reuse per-scenario results already in output_dir (true / false / yes / no)
+overwrite: false           # replace the rows of another configuration in output_dir instead of refusing the folder
+# a suite's folder is named after the suite, an explicit `scenarios` list's after the list (custom_<hash>)
+output_dir: results/${planner.name}/${challenge}/${betop_scenario_set:${suite},${scenarios}}

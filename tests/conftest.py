@@ -36,3 +36,9 @@ def pytest_report_header(config):
     if HAS_TORCH:
         return None
     return f"torch is not installed: left out {', '.join(TORCH_TEST_FILES)}"
+
+
+def pytest_addoption(parser):
+    """``--fuzz-seeds N``: how many seeds the bounded fuzz of ``tests/test_planner_guard.py`` runs
+    (default: ``BETOP_FUZZ_SEEDS``, else CI's budget of one seed)."""
+    parser.addoption("--fuzz-seeds", action="store", default=None, help="seeds of the planner fuzz (env BETOP_FUZZ_SEEDS; default 1)")

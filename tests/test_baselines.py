@@ -306,10 +306,16 @@ def test_idm_lateral_offset_converges_to_the_centreline():
 
 def test_idm_initialize_validates_the_route():
     m = straight_road_map()
+    # strict: the route's problem is raised (debugging); otherwise every step brakes with it (tests/test_planner_guard.py)
     with pytest.raises(MapError, match="nowhere"):
-        _init(IDMPlanner(), m, route=("rb0", "nowhere"))
+        _init(_strict_idm(), m, route=("rb0", "nowhere"))
     with pytest.raises(MapError, match="empty route"):
-        _init(IDMPlanner(), m, route=())
+        _init(_strict_idm(), m, route=())
+    planner = IDMPlanner()
+    _init(planner, m, route=())
+    plan = planner.compute_planner_trajectory(PlannerInput(0, make_scene(m, ego_history(10, 0, 0, 5))))
+    assert plan.states[-1, EgoIndex.VX] == pytest.approx(0.0)
+    assert "empty route" in planner.generate_planner_report()["initialize_failure"]
     with pytest.raises(RuntimeError, match="initialize"):
         IDMPlanner().compute_planner_trajectory(PlannerInput(0, make_scene(m, ego_history(10, 0, 0, 5))))
 

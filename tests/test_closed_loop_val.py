@@ -58,7 +58,7 @@ def test_best_weights_by_score_are_exported(tmp_path, monkeypatch):
     scores = iter([0.5, 0.2, 0.9])
     monkeypatch.setattr(
         "betop_planner.training.closed_loop_val.closed_loop_score",
-        lambda model, scenarios, challenge: {"score": next(scores), "num_scenarios": 1.0, "num_failed": 0.0,
+        lambda model, scenarios, challenge, planner: {"score": next(scores), "num_scenarios": 1.0, "num_failed": 0.0,
                                              "seconds": 0.0},
     )
     config = model_config_dict(TINY_MODEL)
@@ -85,7 +85,7 @@ def test_open_loop_metrics_enter_only_when_measured_on_the_same_weights(tmp_path
     """A mid-epoch closed-loop best carries no stale validation metrics; the validation at that step adds them."""
     monkeypatch.setattr(
         "betop_planner.training.closed_loop_val.closed_loop_score",
-        lambda model, scenarios, challenge: {"score": 0.7, "num_scenarios": 1.0, "num_failed": 0.0, "seconds": 0.0},
+        lambda model, scenarios, challenge, planner: {"score": 0.7, "num_scenarios": 1.0, "num_failed": 0.0, "seconds": 0.0},
     )
     config = model_config_dict(TINY_MODEL)
     hook = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS, every_n_train_steps=10), tmp_path, config, {"n": 1})
@@ -110,7 +110,7 @@ def test_keep_all_exports_every_evaluated_checkpoint(tmp_path, monkeypatch):
     scores = iter([0.5, 0.2, 0.5, 0.2])
     monkeypatch.setattr(
         "betop_planner.training.closed_loop_val.closed_loop_score",
-        lambda model, scenarios, challenge: {"score": next(scores), "num_scenarios": 1.0, "num_failed": 0.0,
+        lambda model, scenarios, challenge, planner: {"score": next(scores), "num_scenarios": 1.0, "num_failed": 0.0,
                                              "seconds": 0.0},
     )
     config = model_config_dict(TINY_MODEL)
@@ -135,3 +135,36 @@ def test_keep_all_exports_every_evaluated_checkpoint(tmp_path, monkeypatch):
     kept_hook.load_state_dict({"last_step": 20, "history": [{"step": 20.0, "score": 0.2}], "best": 0.5, "best_step": 10})
     kept_hook.on_validation_end(SimpleNamespace(global_step=20, sanity_checking=False), module)
     assert load_checkpoint(tmp_path / "all" / "closed_loop" / "step_20.pt", betop_model_factory).metrics["val/ego_minADE"] == pytest.approx(1.25)
+
+
+def test_the_preset_that_drives_is_configurable(tmp_path, monkeypatch):
+    """``closed_loop_val.planner`` reaches the scorer and the card; an unknown preset is named."""
+    seen = []
+    monkeypatch.setattr(
+        "betop_planner.training.closed_loop_val.closed_loop_score",
+        lambda model, scenarios, challenge, planner: seen.append(planner) or {"score": 0.5, "num_scenarios": 1.0,
+                                                                              "num_failed": 0.0, "seconds": 0.0},
+    )
+    cfg = closed_loop_val_config({"scenarios": "cut_in:200", "planner": "betop_network"})
+    assert cfg.planner == "betop_network" and closed_loop_val_config({"scenarios": "cut_in:200"}).planner == "betop"
+    hook = ClosedLoopValidation(cfg, tmp_path, model_config_dict(TINY_MODEL), {"n": 1})
+    hook.on_train_batch_end(SimpleNamespace(global_step=cfg.every_n_train_steps), _Module(model=_model(1), logged={}, last_val_metrics={}))
+    assert seen == ["betop_network"] and "betop_network" in hook._best_training["selected_by"]
+    with pytest.raises(ValueError, match="closed_loop_val.planner must be one of"):
+        closed_loop_val_config({"scenarios": "cut_in:200", "planner": "pdm_closed"})
+
+
+def test_closed_loop_score_drives_the_network_preset(monkeypatch):
+    """The network preset's planner is the one that drives (its name and its options)."""
+    built = []
+    from betop_planner.planners import betop as betop_module
+
+    original = betop_module.BeTopPlanner.__init__
+
+    def spy(self, config=None, *args, **kwargs):
+        built.append((kwargs.get("name"), config))
+        original(self, config, *args, **kwargs)
+
+    monkeypatch.setattr(betop_module.BeTopPlanner, "__init__", spy)
+    closed_loop_score(_model(0), SCENARIOS, planner="betop_network")
+    assert built[0][0] == "betop_network" and built[0][1].centreline_candidates == 0 and built[0][1].brake_candidates == 0

@@ -84,7 +84,7 @@ def test_exit_status_says_some_scenarios_failed(tmp_path, capsys):
 @pytest.mark.parametrize(
     "override, expected",
     [
-        ("planner=nosuch", "unknown planner 'nosuch'; choose one of ['betop', 'betop_pdm'"),
+        ("planner=nosuch", "unknown planner 'nosuch'; choose one of ['betop', 'betop_network', 'betop_pdm'"),
         ("chalenge=cls_r", "unknown key 'chalenge' (did you mean 'challenge'?)"),
         ("+suit=mini", "unknown key '+suit' (did you mean 'suite'?)"),
         ("scenarios=cut_in:0-99999999999", "at most 100,000"),

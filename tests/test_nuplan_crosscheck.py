@@ -50,3 +50,19 @@ def test_crosscheck_rejects_unknown_names_clearly() -> None:
                          (["--scenarios", "roundabout:1"], "unknown scenario type 'roundabout'")):
         proc = _crosscheck(*args)
         assert proc.returncode != 0 and needle in proc.stderr, (args, proc.stderr[-500:])
+
+
+@pytest.mark.slow
+def test_interactive_agents_agree_inside_nuplan(tmp_path) -> None:
+    """The interactive closed loop in nuPlan's simulator (``observation=betop_interactive_agents``)
+    drives the same actors as the core's ``cls_i``: IDM deviates from the expert at a left turn,
+    the actors react, and every sub-metric agrees at 1e-6."""
+    proc = _crosscheck("--planners", "idm", "--scenarios", "unprotected_left_turn:10001",
+                       "--challenges", "closed_loop_interactive_agents", "--json", str(tmp_path / "rows.json"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "| idm | cls_i | 8 | 8 | 0 |" in proc.stdout, proc.stdout[-2000:]
+    import json
+
+    row = json.loads((tmp_path / "rows.json").read_text())[0]
+    # the reacting actors make this run lose its time-to-collision bound; with the log's actors (cls_nr) it holds
+    assert row["nuplan"]["time_to_collision_within_bound"] == row["ours"]["time_to_collision_within_bound"] == 0.0

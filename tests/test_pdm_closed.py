@@ -80,13 +80,19 @@ def test_no_brake_above_max_speed():
     assert not planner.last_step.emergency_brake  # tuplan_garage brakes only at <= 5 m/s
 
 
-def test_bad_route_raises_at_initialize():
+def test_bad_route_raises_at_initialize_when_strict_and_brakes_otherwise():
     road = straight_map()
-    planner = PDMClosedPlanner()
+    planner = PDMClosedPlanner(PDMClosedConfig(strict=True))
     with pytest.raises(MapError, match="empty route"):
         planner.initialize(PlannerInitialization(road, (), np.zeros(3), "x"))
     with pytest.raises(MapError, match="nope"):
         planner.initialize(PlannerInitialization(road, ("rb0", "nope"), np.zeros(3), "x"))
+    log, scene = scene_with(agent_x=80.0, agent_speed=10.0)
+    planner = PDMClosedPlanner()
+    planner.initialize(PlannerInitialization(log.map, ("rb0", "nope"), log.mission_goal, "x"))
+    traj = planner.compute_planner_trajectory(PlannerInput(0, scene))
+    assert traj.states[-1, EgoIndex.VX] == pytest.approx(0.0)
+    assert "no roadblock 'nope'" in planner.generate_planner_report()["initialize_failure"]
     with pytest.raises(RuntimeError, match="initialize"):
         PDMClosedPlanner().compute_planner_trajectory(None)
 

@@ -86,3 +86,22 @@ def test_planner_yaml_map_radius_is_the_adapter_default() -> None:
         for name, node in yaml.safe_load(path.read_text()).items():
             if "map_radius" in node:
                 assert node["map_radius"] == radius, f"{path.name}: {name}.map_radius={node['map_radius']!r}, DEFAULT_RADIUS {radius!r}"
+
+
+def test_betop_network_yamls_are_the_preset() -> None:
+    """Both ``betop_network`` YAMLs (core and nuPlan) write the core preset's values, and only
+    fields of the BeTop config: the preset lives in one place (``PRESETS``), the YAMLs show it."""
+    from betop_planner.planners.betop import PRESETS
+
+    expected = {**_defaults([BeTopPlannerConfig]), **PRESETS["betop_network"]}
+    core = yaml.safe_load((CORE_PLANNER_CONFIGS / "betop_network.yaml").read_text())
+    nuplan = yaml.safe_load((PLANNER_CONFIGS / "betop_network.yaml").read_text())["betop_network"]
+    assert core["name"] == "betop_network"
+    assert nuplan["_target_"] == "betop_planner.nuplan.betop_planners.NuPlanBeTopNetworkPlanner"
+    for where, params in (("core", core["params"]), ("nuplan", nuplan)):
+        fields = {k: v for k, v in params.items() if k not in ("_target_", "_convert_", "checkpoint", "map_radius")}
+        for key in PRESETS["betop_network"]:
+            assert key in fields, f"{where} betop_network.yaml does not show the preset's '{key}'"
+        for key, value in fields.items():
+            assert key in expected, f"{where} betop_network.yaml: '{key}' is no core config field"
+            assert value == expected[key], f"{where} betop_network.yaml: {key}={value!r}, preset {expected[key]!r}"

@@ -38,7 +38,9 @@ def log():
 # ------------------------------------------------------------------ stepping
 
 
-@pytest.mark.parametrize("challenge", list(Challenge))
+# the interactive closed loop re-drives synthetic scenarios only (this log is hand-made); its
+# stepping is tested in tests/test_interactive_agents.py
+@pytest.mark.parametrize("challenge", [c for c in Challenge if c != Challenge.CLOSED_LOOP_INTERACTIVE])
 def test_stepping_counts_and_history_buffer(log, challenge):
     planner = sf.SpeedPlanner(8.0)
     history = run(log, planner, challenge)
@@ -355,7 +357,7 @@ def test_generated_scenarios_run_in_every_challenge(generated_log, challenge):
     assert len(history.trajectories) == log.num_iterations - 1
     assert np.isfinite(history.ego).all()
     assert np.isfinite(history.agents.states[history.agents.valid]).all()
-    if challenge != Challenge.CLOSED_LOOP_REACTIVE:
+    if challenge in (Challenge.OPEN_LOOP, Challenge.CLOSED_LOOP_NONREACTIVE):  # the others' agents react to ego
         np.testing.assert_array_equal(history.agents.states, log.agents.states[:, H : H + log.num_iterations])
 
 

@@ -8,7 +8,9 @@ import pytest
 
 import sim_fixtures as sf
 from betop_planner.history import Challenge
-from betop_planner.sim.results_store import ResultsStore, ResultsStoreWarning, json_safe, run_config_hash, row_filename
+from betop_planner.sim.results_store import (
+    LOCK_FILE, OWNER_FILE, FolderOwnedError, ResultsStore, ResultsStoreWarning, json_safe, run_config_hash, row_filename,
+)
 from betop_planner.sim.runner import RunnerError, ScenarioSpec, run_scenarios, strip_timings
 
 SPECS = [("cruise", 0), ("cruise", 1), ("stopper", 2), ("crasher", 3), ("broken", 4)]
@@ -75,14 +77,18 @@ def test_resume_recomputes_only_missing_rows_and_gives_identical_rows(tmp_path):
     assert sorted(factory.built) == ["broken/0004", "stopper/0002"]
     assert [strip_timings(r) for r in second] == [strip_timings(r) for r in first]
     assert store.path("cruise/0000").read_text() == untouched
-    assert not list(tmp_path.glob("*.tmp")) and not list(tmp_path.glob(".*"))
+    # no temporary leftovers: the only hidden files are the folder's owner record and lock
+    assert not list(tmp_path.glob("*.tmp")) and {p.name for p in tmp_path.glob(".*")} <= {OWNER_FILE, LOCK_FILE}
 
 
-def test_changed_configuration_or_no_resume_recomputes_everything(tmp_path):
+def test_changed_configuration_is_refused_and_overwrite_or_no_resume_recomputes_everything(tmp_path):
     factory = CountingLogFactory()
     _run(tmp_path, log_factory=factory)
     factory.built.clear()
-    _run(tmp_path, log_factory=factory, run_config={"checkpoint": "v2"})
+    with pytest.raises(FolderOwnedError, match=r"differ in checkpoint \('v2' here, absent there\).*overwrite=true"):
+        _run(tmp_path, log_factory=factory, run_config={"checkpoint": "v2"})
+    assert factory.built == []  # refused before any scenario
+    _run(tmp_path, log_factory=factory, run_config={"checkpoint": "v2"}, overwrite=True)
     assert len(factory.built) == len(SPECS)
     factory.built.clear()
     _run(tmp_path, log_factory=factory, run_config={"checkpoint": "v2"}, resume=False)

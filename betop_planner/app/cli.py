@@ -17,25 +17,36 @@ Overrides follow Hydra's syntax against the YAML files in ``config/`` (for examp
 ``betop simulate planner=constant_velocity challenge=cls_r suite=mini workers=1``);
 ``betop <command> --cfg`` prints the composed config.
 
-Exit status (``simulate``, ``pdm_score``; the others exit 0 or 2)
-  0  every scenario ran (fallbacks inside a planner are counted in the table, not failures)
-  1  the run finished but some scenarios failed (a row with status ``error`` or ``planner_failure``)
-  2  nothing ran: a bad override, a planner that cannot be built, an output folder that cannot be
-     written; one line on stderr names the cause and no summary is written
+Exit status (``simulate``, ``pdm_score``; the others exit 0 or 2, ``mine`` also 130 / 143)
+  0    every scenario ran (fallbacks inside a planner are counted in the table, not failures)
+  1    the run finished but some scenarios failed (a row with status ``error`` or ``planner_failure``)
+  2    nothing ran: a bad override, a planner that cannot be built, an output folder that cannot be
+       written, holds another configuration's rows (``overwrite=true`` replaces them) or is being
+       written by another live run; one line on stderr names the cause and no summary is written
+  130  stopped by Ctrl-C (SIGINT), 143 by SIGTERM: the workers are stopped, every finished row is
+       kept, the CSV and summary of what finished are written (``"partial": true`` in
+       ``metrics_summary.json``) and one line on stderr says how to resume (the same command;
+       resume is the default). A second Ctrl-C exits at once (rows stay, no summary).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
+import shlex
 import sys
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 
 from omegaconf import DictConfig, OmegaConf
 
 from betop_planner.app.compose import ConfigError, compose
+from betop_planner.planners.plan_sources import network_share
+from betop_planner.common import interrupts
+from betop_planner.common.interrupts import RunInterrupted
 
 #: exit statuses (see the module docstring)
 EXIT_OK, EXIT_SCENARIOS_FAILED, EXIT_USAGE = 0, 1, 2
@@ -50,14 +61,46 @@ def positive_int(value: object, name: str) -> int:
     return int(value)
 
 
-def check_output_dir(path: Path, what: str = "output_dir") -> Path:
+#: the words a true / false option accepts (case-insensitive); Hydra parses true / false itself but
+#: leaves ``no`` a string, which ``bool()`` would read as true
+TRUE_WORDS, FALSE_WORDS = ("true", "yes"), ("false", "no")
+
+
+def strict_bool(value: object, name: str) -> bool:
+    """:param value: a config value. :param name: its key (for the message). :return: the value as a bool.
+
+    Accepts booleans and the words true / false / yes / no; refuses anything else (``0``, ``1``,
+    ``maybe``, null), so ``resume=no`` cannot mean resume."""
+    if isinstance(value, bool):
+        return value
+    word = value.strip().lower() if isinstance(value, str) else None
+    if word in TRUE_WORDS:
+        return True
+    if word in FALSE_WORDS:
+        return False
+    raise ConfigError(f"{name} must be true or false (or yes / no), got {value!r}")
+
+
+def capped_workers(requested: int) -> int:
+    """:param requested: ``workers`` as given. :return: it capped by the usable cores and memory (a note says so)."""
+    from betop_planner.common.resources import cap_workers
+
+    workers, note = cap_workers(requested)
+    if note:
+        print(f"note: {note}")
+    return workers
+
+
+def check_output_dir(path: Path, what: str = "output_dir", files: Sequence[str] = ()) -> Path:
     """Make sure results can be written to a folder before anything runs.
 
     A folder that is a file, cannot be created, is read-only or is full would otherwise fail at
-    the first result, after the planner was built and a scenario simulated.
+    the first result, after the planner was built and a scenario simulated; so would a result
+    file name taken by a folder.
 
     :param path: the folder (created when missing).
     :param what: the option that names it (for the message).
+    :param files: names of the result files the run writes in it at the end.
     :return: the path.
     """
     from betop_planner.common.io import atomic_write_text
@@ -65,6 +108,10 @@ def check_output_dir(path: Path, what: str = "output_dir") -> Path:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise ConfigError(f"{what} '{path}' exists and is not a folder")
+    for name in files:
+        if (path / name).exists() and not (path / name).is_file():
+            raise ConfigError(f"{what} holds '{path / name}' as a folder, not a file: the results cannot be written there; "
+                              "remove or rename it")
     probe = path / ".betop_write_probe"
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -96,7 +143,7 @@ def _one_line(text: object) -> str:
 
 #: config keys that say where or how fast a run happens, not what it computes: left out of the
 #: result rows' config hash, so that moving a results folder or changing workers reuses it
-RUNTIME_KEYS = ("output_dir", "resume", "workers")
+RUNTIME_KEYS = ("output_dir", "resume", "workers", "overwrite")
 
 
 def result_config(cfg: DictConfig) -> Dict[str, object]:
@@ -124,12 +171,23 @@ def quote_list_override(override: str) -> str:
     return override
 
 
+#: repeated scenarios named in the note about them
+_NAMED_REPEATS = 5
+
+
 def scenario_specs(cfg: DictConfig) -> Tuple[str, List[Tuple[str, int]]]:
-    """:param cfg: a config with `scenarios` or `suite`. :return: (label, [(type, seed), ...])."""
-    from betop_planner.scenarios.suites import parse_scenarios, suite
+    """:param cfg: a config with `scenarios` or `suite`. :return: (label, [(type, seed), ...]).
+
+    A list that names a scenario twice (``cut_in:1,cut_in:1-2``, or a suite and one of its
+    scenarios) runs it once; a note names the repeats."""
+    from betop_planner.scenarios.suites import parse_scenario_list, suite
 
     if cfg.get("scenarios"):
-        return "custom", parse_scenarios(str(cfg.scenarios))
+        specs, repeated = parse_scenario_list(str(cfg.scenarios))
+        if repeated:
+            named = ", ".join(f"{t}:{s}" for t, s in repeated[:_NAMED_REPEATS]) + (", ..." if len(repeated) > _NAMED_REPEATS else "")
+            print(f"note: scenarios names {len(repeated)} scenarios more than once ({named}); each runs once")
+        return "custom", specs
     return str(cfg.suite), suite(str(cfg.suite))
 
 
@@ -184,6 +242,9 @@ def format_table(rows: List[Dict[str, object]], columns: Dict[str, str]) -> str:
     return "\n".join(out)
 
 
+#: the flat rows' column of the share of executed steps driven by the network's own plans
+NETWORK_SHARE = "network_plan_share"
+
 #: runner row keys carried into the results files besides the metrics
 KEPT_RUN_FIELDS = ("seed", "status", "failure", "error", "planner_fallbacks", "latency_p50_ms", "latency_p95_ms")
 
@@ -204,10 +265,33 @@ def flatten_rows(rows: List[Dict[str, object]]) -> List[Dict[str, object]]:
         }
         out.update({k: r.get(k) for k in KEPT_RUN_FIELDS})
         out.update(r.get("metrics") or {})
+        if isinstance(r.get("plan_sources"), dict):  # BeTop planners: the share of steps the network's plans drove
+            out[NETWORK_SHARE] = network_share(r["plan_sources"])
         if r.get("status") == "error":
             out["score"] = 0.0
         flat.append(out)
     return flat
+
+
+def summary_fields(rows: List[Dict[str, object]]) -> Dict[str, object]:
+    """Top-level fields of a run's summary besides the aggregate.
+
+    :param rows: runner rows.
+    :return: ``plan_sources`` (the share of executed steps by source over the whole run) where
+        the planner reports them; in the interactive closed loop ``ego_passed_first`` (the share
+        of scenarios with a conflict zone shared with a key agent where ego's front reached it
+        first) and ``ego_passed_first_scenarios`` (how many such scenarios).
+    """
+    from betop_planner.metrics.report import plan_source_shares
+
+    out: Dict[str, object] = {}
+    shares = plan_source_shares([r["plan_sources"] for r in rows if isinstance(r.get("plan_sources"), dict)])
+    if shares is not None:
+        out["plan_sources"] = shares
+    first = [float(r["ego_passed_first"]) for r in rows if r.get("ego_passed_first") is not None]
+    if first:
+        out.update(ego_passed_first=sum(first) / len(first), ego_passed_first_scenarios=len(first))
+    return out
 
 
 def cmd_simulate(overrides: Sequence[str]) -> int:
@@ -218,29 +302,34 @@ def cmd_simulate(overrides: Sequence[str]) -> int:
 
     cfg = compose("simulate", overrides)
     challenge = Challenge.parse(str(cfg.challenge))
-    workers = positive_int(cfg.workers, "workers")
+    resume, overwrite = strict_bool(cfg.resume, "resume"), strict_bool(cfg.overwrite, "overwrite")
+    workers = capped_workers(positive_int(cfg.workers, "workers"))
     label, specs = scenario_specs(cfg)
-    out_dir = check_output_dir(Path(str(cfg.output_dir)))
+    out_dir = check_output_dir(Path(str(cfg.output_dir)), files=_result_files())
     controller = controller_factory(str(cfg.controller))
     planner = build_planner_or_fail(cfg)
-    print(
-        f"betop simulate: planner={cfg.planner.name} challenge={challenge.value} "
-        f"scenarios={label} ({len(specs)}) workers={workers} -> {out_dir}"
-    )
-    rows = run_scenarios(
-        specs,
-        planner_factory=planner_factory(cfg),
-        challenge=challenge,
-        out_dir=out_dir,
-        workers=workers,
-        resume=bool(cfg.resume),
-        controller_factory=controller,
-        run_config=result_config(cfg),
-        planner=planner if workers == 1 else None,
-    )
-    del planner  # the pool workers hold their own
-    flat = flatten_rows(rows)
-    csv_path, json_path = write_results(flat, out_dir)
+    run = f"planner={cfg.planner.name} challenge={challenge.value}"
+    print(f"betop simulate: {run} scenarios={label} ({len(specs)}) workers={workers} -> {out_dir}")
+    with _own_folder(out_dir, f"betop simulate {run}", overwrite):
+        try:
+            rows = run_scenarios(
+                specs,
+                planner_factory=planner_factory(cfg),
+                challenge=challenge,
+                out_dir=out_dir,
+                workers=workers,
+                resume=resume,
+                overwrite=overwrite,
+                controller_factory=controller,
+                run_config=result_config(cfg),
+                planner=planner if workers == 1 else None,
+            )
+        except RunInterrupted as stop:
+            stop.note = _write_partial(stop, out_dir)
+            raise
+        del planner  # the pool workers hold their own
+        flat = flatten_rows(rows)
+        csv_path, json_path = write_results(flat, out_dir, extra=summary_fields(rows))
     summary = aggregate(flat)
     kind = "open_loop" if challenge == Challenge.OPEN_LOOP else "closed_loop"
     columns = {k: v for k, v in TABLE_COLUMNS[kind].items() if any(k in r for r in flat)}
@@ -254,6 +343,79 @@ def cmd_simulate(overrides: Sequence[str]) -> int:
         print(f"  error in {r['scenario']}: {_one_line(r.get('error'))}")
     print(f"overall score {summary['score']:.4f} over {len(flat)} scenarios; results: {csv_path} , {json_path}")
     return _exit_status("simulate", flat)
+
+
+def _result_files() -> Tuple[str, str]:
+    """:return: the names of the CSV and the summary a run writes in its folder at the end."""
+    from betop_planner.metrics.report import RESULTS_CSV, RESULTS_JSON
+
+    return RESULTS_CSV, RESULTS_JSON
+
+
+@contextlib.contextmanager
+def _own_folder(out_dir: Path, label: str, overwrite: bool) -> Iterator[None]:
+    """Hold the output folder's lock for the whole command (the run and the summary after it).
+
+    :param out_dir: the folder.
+    :param label: this command (for the message another run gets).
+    :param overwrite: the old summary goes too (it described the rows being replaced).
+    """
+    from betop_planner.sim.results_store import folder_lock
+
+    with folder_lock(out_dir, label):
+        if overwrite:
+            for name in _result_files():
+                (out_dir / name).unlink(missing_ok=True)
+        yield
+
+
+def _write_partial(stop: RunInterrupted, out_dir: Path) -> str:
+    """Write the CSV and summary of the rows a stopped run finished, marked partial.
+
+    :param stop: the interrupt, carrying the finished rows.
+    :param out_dir: the run's folder.
+    :return: what was written, for the message.
+    """
+    from betop_planner.metrics import write_results
+
+    if not stop.rows:
+        return "no summary written"
+    try:
+        rows = [dict(r) for r in stop.rows]
+        csv_path, json_path = write_results(flatten_rows(rows), out_dir, num_planned=stop.planned, extra=summary_fields(rows))
+    except (OSError, ValueError) as error:  # the stop is what gets reported; the rows are stored anyway
+        return f"the partial summary could not be written ({_one_line_error(error)})"
+    return f"partial results: {csv_path} , {json_path}"
+
+
+#: keys left out of the resume hint: given again, they would start the run over
+_RESTARTING_KEYS = ("resume", "overwrite")
+
+
+def resume_command(command: str, overrides: Sequence[str]) -> str:
+    """The command that resumes a stopped run: the same overrides, less those that start it over.
+
+    :param command: e.g. ``simulate``.
+    :param overrides: the overrides as given (list values possibly quoted by :func:`quote_list_override`).
+    :return: a shell command line.
+    """
+    words = ["betop", command]
+    for override in overrides:
+        key, sep, value = override.partition("=")
+        if sep and key.lstrip("+~") in _RESTARTING_KEYS:
+            continue
+        if sep and len(value) >= 2 and value[0] == value[-1] and value[0] in "'\"":
+            value = value[1:-1]  # the quotes Hydra needed; shlex adds what the shell needs
+        words.append(shlex.quote(f"{key}{sep}{value}"))
+    return " ".join(words)
+
+
+def _stop_line(command: str, stop: RunInterrupted, overrides: Sequence[str]) -> str:
+    """:return: the one line a stopped command prints: what finished, what was written, how to resume."""
+    done = f"after {len(stop.rows)} of {stop.planned} scenarios (their rows are kept)" if stop.planned else "before any scenario ran"
+    note = f"; {stop.note}" if stop.note else ""
+    hint = resume_command(command, overrides)
+    return f"betop {command}: stopped by {stop.signal_name} {done}{note}; to resume, run the same command again: {hint}"
 
 
 def _exit_status(command: str, flat: List[Dict[str, object]]) -> int:
@@ -279,6 +441,7 @@ TABLE_COLUMNS = {
         "time_to_collision_within_bound": "TTC",
         "speed_limit_compliance": "SLC",
         "ego_is_comfortable": "C",
+        NETWORK_SHARE: "net",
         "latency_p50_ms": "p50_ms",
     },
     "open_loop": {
@@ -347,13 +510,36 @@ def cmd_scenarios(overrides: Sequence[str]) -> int:
     return 0
 
 
-def _evaluate_pdm_scores(cfg: DictConfig, planner_cfg: DictConfig, specs, out_dir: Path) -> List[Dict[str, object]]:
+@dataclass(frozen=True)
+class _RunOptions:
+    """How a PDMScore run goes (checked once per command, before anything runs).
+
+    :param workers: processes (capped).
+    :param resume: reuse stored rows.
+    :param overwrite: replace another configuration's rows.
+    """
+
+    workers: int
+    resume: bool
+    overwrite: bool
+
+    @staticmethod
+    def of(cfg: DictConfig) -> "_RunOptions":
+        """:param cfg: config with ``workers``, ``resume`` and ``overwrite``. :return: the checked options."""
+        resume, overwrite = strict_bool(cfg.resume, "resume"), strict_bool(cfg.get("overwrite", False), "overwrite")
+        return _RunOptions(capped_workers(positive_int(cfg.workers, "workers")), resume, overwrite)
+
+
+def _evaluate_pdm_scores(
+    cfg: DictConfig, planner_cfg: DictConfig, specs, out_dir: Path, options: _RunOptions
+) -> List[Dict[str, object]]:
     """PDMScore rows of one planner through the scenario runner (process pool, resumable rows).
 
-    :param cfg: config with ``version``, ``workers``, ``resume``.
+    :param cfg: config with ``version``.
     :param planner_cfg: a planner node (name, params).
     :param specs: (type, seed) pairs.
     :param out_dir: folder of the per-scenario rows and the CSV.
+    :param options: workers, resume, overwrite.
     :return: flat rows (sub-scores as columns).
     """
     from betop_planner.metrics import write_results
@@ -361,24 +547,30 @@ def _evaluate_pdm_scores(cfg: DictConfig, planner_cfg: DictConfig, specs, out_di
     from betop_planner.sim.runner import run_scenarios
 
     version = PDMScoreVersion.parse(str(cfg.version))
-    workers = positive_int(cfg.workers, "workers")
-    check_output_dir(out_dir)
+    workers = options.workers
+    check_output_dir(out_dir, files=_result_files())
     planner_cfg_node = OmegaConf.create({"planner": planner_cfg})
     planner = build_planner_or_fail(planner_cfg_node)
-    rows = run_scenarios(
-        specs,
-        planner_factory=planner_factory(planner_cfg_node),
-        planner=planner if workers == 1 else None,
-        challenge="cls_nr",  # unused by the evaluation; kept for the row layout
-        out_dir=out_dir,
-        workers=workers,
-        resume=bool(cfg.resume),
-        evaluate_fn=functools.partial(pdm_score_log, version=version),
-        task=f"pdm_score_{version.value}",
-        run_config={"planner": OmegaConf.to_container(planner_cfg, resolve=True), "version": version.value},
-    )
-    flat = flatten_rows(rows)
-    write_results(flat, out_dir)
+    with _own_folder(out_dir, f"betop pdm_score planner={planner_cfg.name} version={version.value}", options.overwrite):
+        try:
+            rows = run_scenarios(
+                specs,
+                planner_factory=planner_factory(planner_cfg_node),
+                planner=planner if workers == 1 else None,
+                challenge="cls_nr",  # unused by the evaluation; kept for the row layout
+                out_dir=out_dir,
+                workers=workers,
+                resume=options.resume,
+                overwrite=options.overwrite,
+                evaluate_fn=functools.partial(pdm_score_log, version=version),
+                task=f"pdm_score_{version.value}",
+                run_config={"planner": OmegaConf.to_container(planner_cfg, resolve=True), "version": version.value},
+            )
+        except RunInterrupted as stop:
+            stop.note = _write_partial(stop, out_dir)
+            raise
+        flat = flatten_rows(rows)
+        write_results(flat, out_dir)
     return flat
 
 
@@ -387,10 +579,11 @@ def cmd_pdm_score(overrides: Sequence[str]) -> int:
     from betop_planner.metrics import aggregate
 
     cfg = compose("pdm_score", overrides)
+    options = _RunOptions.of(cfg)
     label, specs = scenario_specs(cfg)
     out_dir = Path(str(cfg.output_dir))
     print(f"betop pdm_score: planner={cfg.planner.name} version={cfg.version} scenarios={label} ({len(specs)}) -> {out_dir}")
-    flat = _evaluate_pdm_scores(cfg, cfg.planner, specs, out_dir)
+    flat = _evaluate_pdm_scores(cfg, cfg.planner, specs, out_dir, options)
     print(format_table(flat, PDM_SCORE_COLUMNS))
     errors = [r for r in flat if r.get("status") == "error"]
     for r in errors[:5]:
@@ -404,6 +597,7 @@ def cmd_mine(overrides: Sequence[str]) -> int:
     from betop_planner.evaluation.inter_mining import select_inter, write_mined
 
     cfg = compose("mine", overrides)
+    options = _RunOptions.of(cfg)
     label, specs = scenario_specs(cfg)
     out_dir = Path(str(cfg.output_dir))
     print(f"betop mine: scenarios={label} ({len(specs)}) version={cfg.version} gamma={cfg.gamma} -> {cfg.out}")
@@ -411,7 +605,7 @@ def cmd_mine(overrides: Sequence[str]) -> int:
     scores = {}
     candidates = list(specs)
     for role, name in (("cav", "constant_acceleration"), ("expert", "log_replay")):
-        flat = _evaluate_pdm_scores(cfg, OmegaConf.create({"name": name, "params": {}}), candidates, out_dir / name)
+        flat = _evaluate_pdm_scores(cfg, OmegaConf.create({"name": name, "params": {}}), candidates, out_dir / name, options)
         bad = [r["scenario"] for r in flat if r.get("status") == "error"]
         if bad:
             raise ValueError(f"PDMScore of {name} failed on {len(bad)} scenarios, e.g. {bad[0]}; see {out_dir / name}")
@@ -508,6 +702,9 @@ def cmd_train(overrides: Sequence[str]) -> int:
 #: PDMScore table columns (pdm_score_log's sub-scores)
 PDM_SCORE_COLUMNS = {"score": "PDMS", "nc": "NC", "dac": "DAC", "ddc": "DDC", "ttc": "TTC", "c": "C", "ep": "EP"}
 
+#: the commands that run scenarios through the runner: a stop signal keeps their rows (exit 130 / 143)
+INTERRUPTIBLE_COMMANDS = ("simulate", "pdm_score", "mine")
+
 COMMANDS = {
     "simulate": cmd_simulate,
     "pdm_score": cmd_pdm_score,
@@ -535,16 +732,22 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     previous_format = warnings.formatwarning
     # one line per warning (e.g. a result row that is recomputed because it was edited)
     warnings.formatwarning = _format_warning
+    # the commands that run scenarios stop cleanly on the first Ctrl-C / SIGTERM and at once on a second
+    stops = interrupts.stop_on_signals() if args.command in INTERRUPTIBLE_COMMANDS and not args.cfg else contextlib.nullcontext()
     try:
-        try:
-            if args.cfg and args.command in ("simulate", "render", "pdm_score", "mine", "evaluate", "cache", "train"):
-                name = "training/default" if args.command in ("cache", "train") else args.command
-                print(OmegaConf.to_yaml(compose(name, args.overrides)))
-                return EXIT_OK
-            return COMMANDS[args.command](args.overrides)
-        except (ValueError, KeyError, OSError) as exc:
-            print(f"betop {args.command}: error: {_one_line_error(exc)}", file=sys.stderr)
-            return EXIT_USAGE
+        with stops:
+            try:
+                if args.cfg and args.command in ("simulate", "render", "pdm_score", "mine", "evaluate", "cache", "train"):
+                    name = "training/default" if args.command in ("cache", "train") else args.command
+                    print(OmegaConf.to_yaml(compose(name, args.overrides)))
+                    return EXIT_OK
+                return COMMANDS[args.command](args.overrides)
+            except (ValueError, KeyError, OSError) as exc:
+                print(f"betop {args.command}: error: {_one_line_error(exc)}", file=sys.stderr)
+                return EXIT_USAGE
+            except RunInterrupted as stop:
+                print(_stop_line(args.command, stop, args.overrides), file=sys.stderr)
+                return stop.exit_status
     finally:
         warnings.formatwarning = previous_format
 

@@ -4,6 +4,7 @@ nuPlan's scripts and a bad one is a one-line :class:`ConfigError` naming the cho
 from __future__ import annotations
 
 import difflib
+import hashlib
 import re
 from pathlib import Path
 from typing import List, Sequence
@@ -14,8 +15,36 @@ CONFIG_MODULE = "betop_planner.config"
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 
 
+#: the resolver that names a run's scenarios in default output folders: ``${betop_scenario_set:${suite},${scenarios}}``
+SCENARIO_SET_RESOLVER = "betop_scenario_set"
+#: hex digits of an explicit list's hash in its folder name
+_LIST_HASH_CHARS = 8
+
+
 class ConfigError(ValueError):
     """A command cannot start as asked; the one-line message names the override or file and the choices."""
+
+
+def scenario_set_name(suite: object, scenarios: object) -> str:
+    """Name a run's scenarios for its default output folder.
+
+    An explicit list gets a folder of its own, ``custom_<hash of the list>``: the rows' config hash
+    holds the list, so a shared folder (the suite's) would refuse the second of two lists, and a
+    list run must not land among the suite's rows.
+
+    :param suite: the ``suite`` key.
+    :param scenarios: the ``scenarios`` key (None or empty: the suite runs).
+    :return: the suite's name, or ``custom_<8 hex digits>``.
+    """
+    if scenarios is None or not str(scenarios).strip():
+        return str(suite)
+    digest = hashlib.sha256(str(scenarios).strip().encode("utf-8")).hexdigest()
+    return f"custom_{digest[:_LIST_HASH_CHARS]}"
+
+
+def _register_resolvers() -> None:
+    if not OmegaConf.has_resolver(SCENARIO_SET_RESOLVER):
+        OmegaConf.register_new_resolver(SCENARIO_SET_RESOLVER, scenario_set_name)
 
 
 def _hydra_compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
@@ -85,6 +114,7 @@ def compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
     """
     from hydra.errors import HydraException
 
+    _register_resolvers()
     try:
         cfg = _hydra_compose(config_name, overrides)
     except HydraException as error:

@@ -16,7 +16,7 @@ import io
 import json
 from collections import defaultdict
 from pathlib import Path
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -100,11 +100,32 @@ def _finite_or_none(values: Dict[str, object]) -> Dict[str, object]:
     return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in values.items()}
 
 
-def write_results(rows: List[Dict[str, object]], out_dir: Path) -> Tuple[Path, Path]:
+def plan_source_shares(counts: Sequence[Mapping[str, int]]) -> Optional[Dict[str, float]]:
+    """The share of executed steps by plan source, over every step of every scenario.
+
+    :param counts: per scenario, source -> executed steps (the rows of a planner that reports them).
+    :return: source -> share (summing to 1), None when no step was counted.
+    """
+    totals: Dict[str, int] = defaultdict(int)
+    for c in counts:
+        for source, n in c.items():
+            totals[str(source)] += int(n)
+    steps = sum(totals.values())
+    return {k: v / steps for k, v in totals.items()} if steps else None
+
+
+def write_results(rows: List[Dict[str, object]], out_dir: Path, num_planned: Optional[int] = None,
+                  extra: Optional[Mapping[str, object]] = None) -> Tuple[Path, Path]:
     """Write per-scenario rows (CSV) and rows + aggregate (JSON), each atomically.
+
+    The JSON says whether the rows are the whole run: ``partial`` (true when fewer rows than
+    planned, e.g. a run stopped by Ctrl-C), ``num_scenarios_finished`` and
+    ``num_scenarios_planned``; the aggregate is over the finished rows only.
 
     :param rows: per-scenario rows.
     :param out_dir: output folder (created).
+    :param num_planned: how many scenarios the run had (default: ``len(rows)``, a complete run).
+    :param extra: more top-level fields of the JSON (e.g. ``plan_sources``).
     :return: (csv path, json path).
     """
     out_dir = Path(out_dir)
@@ -118,6 +139,14 @@ def write_results(rows: List[Dict[str, object]], out_dir: Path) -> Tuple[Path, P
         writer.writerow({c: r.get(c, "") for c in cols})
     csv_path, json_path = out_dir / RESULTS_CSV, out_dir / RESULTS_JSON
     atomic_write_text(csv_path, buf.getvalue())
-    payload = {"aggregate": _finite_or_none(summary), "scenarios": [_finite_or_none(r) for r in rows]}
+    planned = len(rows) if num_planned is None else int(num_planned)
+    payload = {
+        "partial": len(rows) < planned,
+        "num_scenarios_finished": len(rows),
+        "num_scenarios_planned": planned,
+        **dict(extra or {}),
+        "aggregate": _finite_or_none(summary),
+        "scenarios": [_finite_or_none(r) for r in rows],
+    }
     atomic_write_text(json_path, json.dumps(payload, indent=2, default=float, allow_nan=False) + "\n")
     return csv_path, json_path

@@ -34,9 +34,11 @@ from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Type
 
 from betop_planner.common.io import sha256_file
+from betop_planner.common.overrides import WiringError, coerce_fields
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS
 from betop_planner.nuplan.planners import CorePlannerAdapter, CorePlannerReport
 from betop_planner.planners.baselines import PlannerConfigError
+from betop_planner.planners.plan_sources import PLAN_SOURCES, step_count_key
 from betop_planner.planners.shipped import SHIPPED, SHIPPED_CHECKPOINT, CheckpointNotFoundError
 from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput
 from nuplan.planning.simulation.planner.planner_report import PlannerReport
@@ -50,6 +52,7 @@ NUM_STEPS_KEY = "num_steps"
 COUNT_KEYS = (
     "num_steps", "num_fallbacks", "num_emergency_brakes", "num_path_builds",
     "num_non_finite_output_fallbacks", "num_imminent_collision_fallbacks", "num_exception_fallbacks",
+    *(step_count_key(source) for source in PLAN_SOURCES),  # where the executed steps' plans came from
 )
 SUMMARY_PREFIX = "core_"
 
@@ -155,14 +158,22 @@ def coerce_nested_configs(config_cls: type, options: Mapping[str, Any]) -> Dict[
     return out
 
 
-def _check_fields(planner: str, options: Mapping[str, Any], config_classes: Sequence[type]) -> None:
-    """Name unknown options before the core builds (and loads) anything."""
+def _check_fields(planner: str, options: Mapping[str, Any], config_classes: Sequence[type]) -> Dict[str, Any]:
+    """Name unknown options, and options of the wrong type (``planner.<planner>.<field>: expected
+    ...``), before the core builds (and loads) anything.
+
+    :return: the options, coerced by their fields' declared types.
+    """
     known = set()
     for cls in config_classes:
         known |= {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(options) - known)
     if unknown:
         raise PlannerConfigError(f"nuPlan planner '{planner}' has no option(s) {unknown}; known: {sorted(known)}")
+    try:
+        return coerce_fields(config_classes, options, f"planner.{planner}")
+    except WiringError as error:  # a nested field's name or any value's type
+        raise PlannerConfigError(str(error)) from None
 
 
 # ------------------------------------------------------------------------------------- reports
@@ -306,23 +317,33 @@ class NuPlanBeTopPlanner(_StageReportingAdapter):
     """
 
     lazy_core = True
+    #: the core preset (``betop_planner.planners.betop.PRESETS``) and the name in nuPlan's results
+    preset = "betop"
 
     def __init__(self, checkpoint: Optional[str] = None, map_radius: float = DEFAULT_RADIUS, **config_fields: Any) -> None:
         from betop_planner.planners.betop import BeTopPlannerConfig
 
-        _check_fields("betop", config_fields, [BeTopPlannerConfig])
-        path = resolve_nuplan_checkpoint(checkpoint, BeTopPlannerConfig().checkpoint, "betop")
-        super().__init__("betop", {**config_fields, "checkpoint": str(path)}, map_radius, "betop")
+        config_fields = _check_fields(self.preset, config_fields, [BeTopPlannerConfig])
+        path = resolve_nuplan_checkpoint(checkpoint, BeTopPlannerConfig().checkpoint, self.preset)
+        super().__init__(self.preset, {**config_fields, "checkpoint": str(path)}, map_radius, self.preset)
         self.checkpoint = path
 
     def _build_core(self):  # type: ignore[no-untyped-def]
         """:return: the core BeTop planner around this process's cached model."""
-        from betop_planner.planners.betop import BeTopInference, BeTopPlanner, BeTopPlannerConfig
+        from betop_planner.planners.betop import BeTopInference, BeTopPlanner, preset_config
 
-        cfg = BeTopPlannerConfig(**self._params)
+        cfg = preset_config(self.preset, **self._params)
         model = cached_model(self.checkpoint, cfg.device, cfg.num_threads)
         inference = BeTopInference(model, device=cfg.device, num_threads=cfg.num_threads, num_decoded_agents=cfg.num_decoded_agents)
-        return BeTopPlanner(cfg, inference=inference)
+        return BeTopPlanner(cfg, inference=inference, name=self.preset)
+
+
+class NuPlanBeTopNetworkPlanner(NuPlanBeTopPlanner):
+    """BeTop over the network's own plans only inside nuPlan (``planner=betop_network``): the
+    core ``betop_network`` preset (no braked paths, no centreline candidates, no separate
+    drivable-area term), any other BeTop field as for ``planner=betop``."""
+
+    preset = "betop_network"
 
 
 class NuPlanBeTopPDMPlanner(_StageReportingAdapter):
@@ -342,7 +363,7 @@ class NuPlanBeTopPDMPlanner(_StageReportingAdapter):
         from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModelConfig
         from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig
 
-        _check_fields("betop_pdm", config_fields, [BeTopMotionModelConfig, PDMClosedConfig])
+        config_fields = _check_fields("betop_pdm", config_fields, [BeTopMotionModelConfig, PDMClosedConfig])
         path = resolve_nuplan_checkpoint(checkpoint, BeTopMotionModelConfig().checkpoint, "betop_pdm")
         options = coerce_nested_configs(PDMClosedConfig, config_fields)
         super().__init__("betop_pdm", {**options, "checkpoint": str(path)}, map_radius, "betop_pdm")
@@ -375,18 +396,19 @@ class NuPlanPDMClosedPlanner(_StageReportingAdapter):
     def __init__(self, map_radius: float = DEFAULT_RADIUS, **config_fields: Any) -> None:
         from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig
 
-        _check_fields("pdm_closed", config_fields, [PDMClosedConfig])
+        config_fields = _check_fields("pdm_closed", config_fields, [PDMClosedConfig])
         super().__init__("pdm_closed", coerce_nested_configs(PDMClosedConfig, config_fields), map_radius, "pdm_closed")
 
 
 NUPLAN_PLANNERS: Dict[str, Type[_StageReportingAdapter]] = {
     "betop": NuPlanBeTopPlanner,
+    "betop_network": NuPlanBeTopNetworkPlanner,
     "betop_pdm": NuPlanBeTopPDMPlanner,
     "pdm_closed": NuPlanPDMClosedPlanner,
 }
 
 __all__ = [
-    "CheckpointPathError", "CoreStageReport", "MODEL_LOADS", "NUPLAN_PLANNERS", "NuPlanBeTopPDMPlanner", "NuPlanBeTopPlanner",
-    "NuPlanPDMClosedPlanner", "cached_model", "checkpoint_digest", "coerce_nested_configs", "resolve_nuplan_checkpoint",
-    "summarize_stage_segments",
+    "CheckpointPathError", "CoreStageReport", "MODEL_LOADS", "NUPLAN_PLANNERS", "NuPlanBeTopNetworkPlanner",
+    "NuPlanBeTopPDMPlanner", "NuPlanBeTopPlanner", "NuPlanPDMClosedPlanner", "cached_model", "checkpoint_digest",
+    "coerce_nested_configs", "resolve_nuplan_checkpoint", "summarize_stage_segments",
 ]

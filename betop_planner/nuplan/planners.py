@@ -19,7 +19,7 @@ from betop_planner.nuplan.conversions import FrameCache, ego_state_to_array, tra
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
 from betop_planner.nuplan.planner_input import route_in_region, scene_from_planner_input
 from betop_planner.planners import interface as core
-from betop_planner.planners.registry import build_planner
+from betop_planner.planners.registry import build_planner_from
 from betop_planner.scene import Scene
 from betop_planner.sim.engine import emergency_brake_trajectory
 from nuplan.planning.simulation.observation.observation_type import DetectionsTracks, Observation
@@ -84,7 +84,8 @@ class CorePlannerAdapter(AbstractPlanner):
 
     def _build_core(self) -> core.AbstractPlanner:
         """:return: a fresh core planner from the registry name and options."""
-        planner = build_planner(self._planner_name, **self._params)
+        # a mistyped option is named where nuPlan's config holds it
+        planner = build_planner_from(self._planner_name, self._params, f"planner.{self.name()}.planner_params")
         if getattr(planner, "requires_scenario", False):
             raise ValueError(f"core planner '{self._planner_name}' reads the scenario log; it cannot run behind nuPlan's planner API")
         return planner

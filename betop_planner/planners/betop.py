@@ -75,7 +75,7 @@ from betop_planner.planners.betop_scoring import (
     plan_costs,
 )
 from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
-from betop_planner.planners.interface import PlannerInitialization
+from betop_planner.planners.interface import PlannerInitialization, PlannerInput
 from betop_planner.trajectory import Trajectory
 from betop_planner.planners.betop_inference import (
     CAP_MODES,
@@ -91,6 +91,18 @@ from betop_planner.planners.betop_inference import (
     check_num_decoded_agents,
     complete_undecoded_agents,
     forecast_from_outputs,
+)
+from betop_planner.planners.plan_sources import (
+    NETWORK_SOURCES,
+    PLAN_SOURCES,
+    SOURCE_BRAKED,
+    SOURCE_CENTRELINE,
+    SOURCE_FALLBACK,
+    SOURCE_NETWORK_OTHER,
+    SOURCE_NETWORK_TOP1,
+    SOURCE_SAFETY_BRAKE,
+    source_counts,
+    step_count_key,
 )
 from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
 from betop_planner.planners.pdm.proposals import ProposalConfig, build_proposal_paths
@@ -111,6 +123,16 @@ CENTRELINE_ALWAYS = "always"
 CENTRELINE_ROUTE_AHEAD = "route_ahead"
 CENTRELINE_RULES = (CENTRELINE_OFF_ROAD, CENTRELINE_ALWAYS, CENTRELINE_ROUTE_AHEAD)
 MAX_RECORDED_FALLBACKS = 20
+#: named presets of the BeTop planner: config fields that differ from :class:`BeTopPlannerConfig`'s
+#: defaults. ``betop_network`` is the paper's inference over the network's own plans: the 36
+#: plans only (no braked paths, no centreline candidates), ranked by confidence - lambda_m x C_k with
+#: C_k = the trunk's repulsive cost C_M + (1 - PDM's short-term score of the plan's tracked rollout),
+#: the short-term evaluation the paper cites; no separate drivable-area term (PDM's score holds
+#: drivable-area compliance as a multiplier already)
+PRESETS: Dict[str, Dict[str, object]] = {
+    "betop": {},
+    "betop_network": {"brake_candidates": 0, "centreline_candidates": 0, "drivable_weight": 0.0},
+}
 REANCHOR_DISTANCE = 3.0  # [m] rebuild the scorer's centreline when ego is farther from it (PDM-Closed's value)
 
 # ------------------------------------------------------------------------------------------ planner
@@ -257,6 +279,7 @@ class BeTopStep:
     :param prediction_agent_index: [N] indices into ``scene.agents``.
     :param topology_scores: [N] ego -> agent topology probability (max over ego's modes).
     :param fallback: why the step braked ("" when it did not).
+    :param source: where the output plan came from (one of :data:`PLAN_SOURCES`).
     """
 
     plans_xy: np.ndarray
@@ -269,6 +292,7 @@ class BeTopStep:
     prediction_agent_index: np.ndarray
     topology_scores: np.ndarray
     fallback: str = ""
+    source: str = ""
 
 
 class BeTopPlanner(GuardedPlanner):
@@ -280,6 +304,7 @@ class BeTopPlanner(GuardedPlanner):
     :param spec: feature sizes.
     :param model_factory: config dict -> fresh model, used to load the checkpoint.
     :param vehicle: ego geometry.
+    :param name: the planner's name in results (a key of :data:`PRESETS`).
     """
 
     def __init__(
@@ -290,7 +315,11 @@ class BeTopPlanner(GuardedPlanner):
         spec: FeatureSpec = FeatureSpec(),
         model_factory: ModelFactory = betop_model_factory,
         vehicle: VehicleParameters = PACIFICA,
+        name: str = "betop",
     ) -> None:
+        if name not in PRESETS:
+            raise PlannerConfigError(f"BeTop planner name must be one of {sorted(PRESETS)}, got {name!r}")
+        self._name = name
         self._config = config or BeTopPlannerConfig()
         cfg = self._config
         if inference is None:
@@ -314,6 +343,8 @@ class BeTopPlanner(GuardedPlanner):
         self._station_memo: Optional[tuple] = None
         self._collided: set = set()
         self._pdm_term_off = ""
+        self._step_source = SOURCE_FALLBACK
+        self._sources: List[str] = []  # the source of every executed step of this scenario
         self.last_step: Optional[BeTopStep] = None
 
     @property
@@ -322,11 +353,19 @@ class BeTopPlanner(GuardedPlanner):
         return self._config
 
     def name(self) -> str:
-        """:return: planner name."""
-        return "betop"
+        """:return: planner name (``betop``, or the preset's)."""
+        return self._name
 
     def initialize(self, initialization: PlannerInitialization) -> None:
-        """Reset per-scenario state (the model stays loaded). :param initialization: map, route, goal."""
+        """Reset per-scenario state (the model stays loaded).
+
+        Without a route (empty, or not on the map) BeTop still plans: the network does not read the
+        route, so the contingency scorer goes without its PDM term (``pdm_term_off`` says why) and
+        the report counts the steps (``no_route_steps``). Only ``scoring="pdm"``, which ranks by
+        progress along the route, fails here; the guard then brakes at every step with the reason.
+
+        :param initialization: map, route, goal.
+        """
         self._map, self._route = initialization.map, tuple(initialization.route_roadblock_ids)
         self._scorer, self._paths, self._collided = None, None, set()
         self._station_memo = None
@@ -348,7 +387,17 @@ class BeTopPlanner(GuardedPlanner):
         self.inference.reset_timing()
         self._scoring_s, self._records = [], []
         self._reasons = {k: 0 for k in self._reasons}
+        self._sources = []
         self.last_step = None
+
+    def compute_planner_trajectory(self, current_input: PlannerInput) -> Trajectory:
+        """:param current_input: the scene. :return: the plan (or a brake); its source is recorded."""
+        before = self._guard.count
+        self._step_source = SOURCE_FALLBACK  # unless _plan gets to choose
+        trajectory = super().compute_planner_trajectory(current_input)
+        # a step the guard replaced (it raised, was refused, or planned blind) executes the guard's brake
+        self._sources.append(SOURCE_FALLBACK if self._guard.count != before else self._step_source)
+        return trajectory
 
     def generate_planner_report(self) -> Dict[str, object]:
         """:return: step / stage timings (mean, p95 in ms), fallback counts and reasons, last chosen plan."""
@@ -360,6 +409,7 @@ class BeTopPlanner(GuardedPlanner):
         reasons = dict(self._reasons)
         reasons[REASON_EXCEPTION] = int(guard["num_fallbacks"])
         records = sorted(list(guard["fallbacks"]) + self._records, key=lambda r: int(r["iteration"]))
+        counts = source_counts(tuple(self._sources))
         report.update(
             {
                 "num_fallbacks": int(sum(reasons.values())),
@@ -370,6 +420,10 @@ class BeTopPlanner(GuardedPlanner):
                 "fallbacks": records[:MAX_RECORDED_FALLBACKS],
                 "last_chosen_plan": None if self.last_step is None else int(self.last_step.chosen),
                 "pdm_term_off": self._pdm_term_off,  # why the contingency scorer ran without its PDM term ("" = it did not)
+                # where each executed step's plan came from, in step order, and the counts
+                "plan_source_steps": list(self._sources),
+                "plan_sources": counts,
+                **{step_count_key(source): n for source, n in counts.items()},  # flat, for the nuPlan summary
             }
         )
         return report
@@ -428,10 +482,13 @@ class BeTopPlanner(GuardedPlanner):
                 cost = cost + torch.as_tensor(rollout, dtype=cost.dtype)[None]
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()
+                source = _plan_source(chosen, confidence[0], num_model, len(sources))
             else:
                 scores, chosen = self._pdm_rank(scene, out, confidence[0], world)
                 cost_np = np.full(len(scores), np.nan)
-            self._record_step(out, world, confidence[0].double().numpy(), cost_np, scores, chosen, "")
+                source = _plan_source(chosen, confidence[0], len(world), 0)
+            self._step_source = source
+            self._record_step(out, world, confidence[0].double().numpy(), cost_np, scores, chosen, "", source)
             return self._trajectory(scene, world[chosen])
         finally:
             self._scoring_s.append(time.perf_counter() - t0)
@@ -636,7 +693,7 @@ class BeTopPlanner(GuardedPlanner):
         return Trajectory(states, scene.time_s, DT)
 
     def _record_step(self, out: BeTopOutputs, world: np.ndarray, confidence: np.ndarray, cost: np.ndarray,
-                     scores: np.ndarray, chosen: int, fallback: str) -> None:
+                     scores: np.ndarray, chosen: int, fallback: str, source: str = SOURCE_SAFETY_BRAKE) -> None:
         raw = out.raw
         n = len(out.agent_index)
         traj = raw["agent_traj"][0, 1 : 1 + n].double().numpy()  # [N, M, T, 6]
@@ -646,10 +703,11 @@ class BeTopPlanner(GuardedPlanner):
         self.last_step = BeTopStep(
             plans_xy=world[..., :2], confidence=confidence, cost=cost, scores=scores, chosen=int(chosen),
             predictions=pred, prediction_probs=probs, prediction_agent_index=out.agent_index.copy(),
-            topology_scores=topo, fallback=fallback,
+            topology_scores=topo, fallback=fallback, source=source,
         )
 
     def _explicit_fallback(self, scene: Scene, out: BeTopOutputs, reason: str, detail: str) -> Trajectory:
+        self._step_source = SOURCE_SAFETY_BRAKE
         self._reasons[reason] += 1
         if len(self._records) < MAX_RECORDED_FALLBACKS:
             self._records.append({"iteration": int(scene.iteration), "reason": f"{reason}: {detail}"})
@@ -658,7 +716,7 @@ class BeTopPlanner(GuardedPlanner):
         if reason == REASON_NON_FINITE:
             self.last_step = BeTopStep(
                 np.zeros((0, 0, 2)), nan, nan, nan, -1, np.zeros((0, 0, 0, 2)), np.zeros((0, 0)),
-                out.agent_index.copy(), np.zeros(0), reason,
+                out.agent_index.copy(), np.zeros(0), reason, SOURCE_SAFETY_BRAKE,
             )
         else:
             self._record_step(out, self._plans_world(out), nan, nan, nan, -1, reason)
@@ -671,21 +729,58 @@ class BeTopPlanner(GuardedPlanner):
         return straight_line_trajectory(ego, speeds, scene.time_s, DT)
 
 
+def _plan_source(chosen: int, confidence: Tensor, num_model: int, num_braked: int) -> str:
+    """Where the chosen candidate came from.
+
+    :param chosen: index of the chosen candidate (the model's plans first, then the braked paths,
+        then the centreline candidates).
+    :param confidence: [K] confidence of every candidate (the model's plans first).
+    :param num_model: the model's plans among the K. :param num_braked: the braked paths.
+    :return: one of :data:`PLAN_SOURCES`.
+    """
+    if chosen < num_model:
+        top1 = int(torch.argsort(confidence[:num_model], descending=True, stable=True)[0])
+        return SOURCE_NETWORK_TOP1 if chosen == top1 else SOURCE_NETWORK_OTHER
+    return SOURCE_BRAKED if chosen < num_model + num_braked else SOURCE_CENTRELINE
+
+
+def preset_config(name: str, **options: Any) -> BeTopPlannerConfig:
+    """The configuration of a named preset with the caller's options on top.
+
+    :param name: a key of :data:`PRESETS` (``betop``, ``betop_network``).
+    :param options: config fields (they win over the preset's).
+    :return: the configuration.
+    """
+    if name not in PRESETS:
+        raise PlannerConfigError(f"unknown BeTop preset {name!r}; choose one of {sorted(PRESETS)}")
+    known = {f.name for f in dataclasses.fields(BeTopPlannerConfig)}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise PlannerConfigError(f"planner '{name}' has no option(s) {unknown}; known: {sorted(known)}")
+    return BeTopPlannerConfig(**{**PRESETS[name], **options})
+
+
 def build_betop_planner(**options: Any) -> BeTopPlanner:
     """Registry factory of ``betop``: keyword fields of :class:`BeTopPlannerConfig`.
 
     :param options: config fields.
     :return: the planner (model loaded here, once).
     """
-    known = {f.name for f in dataclasses.fields(BeTopPlannerConfig)}
-    unknown = sorted(set(options) - known)
-    if unknown:
-        raise PlannerConfigError(f"planner 'betop' has no option(s) {unknown}; known: {sorted(known)}")
-    return BeTopPlanner(BeTopPlannerConfig(**options))
+    return BeTopPlanner(preset_config("betop", **options))
+
+
+def build_betop_network_planner(**options: Any) -> BeTopPlanner:
+    """Registry factory of ``betop_network``: the network's own plans only (:data:`PRESETS`).
+
+    :param options: config fields (on top of the preset).
+    :return: the planner.
+    """
+    return BeTopPlanner(preset_config("betop_network", **options), name="betop_network")
 
 
 # The inference names are re-exported: the planner's constructor takes a BeTopInference.
 __all__ = [
     "BeTopInference", "BeTopOutputs", "BeTopPlanner", "BeTopPlannerConfig", "BeTopPlannerError", "BeTopStep",
-    "build_betop_planner", "check_model_compatible", "complete_undecoded_agents",
+    "NETWORK_SOURCES", "PLAN_SOURCES", "PRESETS", "build_betop_network_planner", "build_betop_planner",
+    "check_model_compatible", "complete_undecoded_agents", "preset_config",
 ]

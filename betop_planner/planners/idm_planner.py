@@ -27,11 +27,13 @@ Where it differs from nuPlan, and why:
 - agents are found by interval tests on their corners projected to the path (exact for a straight
   path, a close approximation on curves) instead of an STRtree of polygons, to stay fast.
 
-Failure handling: :meth:`IDMPlanner.initialize` raises :class:`~betop_planner.maps.map_model.MapError`
-when the route is empty, names unknown roadblocks or holds no lane. At a step, a failure (e.g. no
-route lane within ``max_route_distance`` of ego) never escapes unless ``strict``: the planner
-returns a straight braking trajectory at ``decel_max`` and records the iteration and reason in
-``generate_planner_report()["fallbacks"]``.
+Failure handling: when the route is empty, names unknown roadblocks or holds no lane (an empty
+map), :meth:`IDMPlanner.initialize` fails with a :class:`~betop_planner.maps.map_model.MapError`;
+the guard (:class:`~betop_planner.planners.fallback.GuardedPlanner`) keeps it and every step of the
+scenario brakes with the reason (``initialize_failed: ...``) unless ``strict``, which raises it.
+At a step, a failure (e.g. no route lane within ``max_route_distance`` of ego) never escapes unless
+``strict``: the planner returns a straight braking trajectory at ``decel_max`` and records the
+iteration and reason in ``generate_planner_report()["fallbacks"]``.
 """
 
 from __future__ import annotations
@@ -205,19 +207,22 @@ class IDMPlanner(GuardedPlanner):
         return "idm"
 
     def initialize(self, initialization: PlannerInitialization) -> None:
-        """Validate the route against the map and reset state.
+        """Reset state and validate the route against the map (a bad route: every step brakes, see
+        the module docstring).
 
         :param initialization: map, route, goal.
         """
-        road_map = initialization.map
-        route = road_map.validate_route(
-            initialization.route_roadblock_ids, f"IDM planner, scenario '{initialization.scenario_id}'"
-        )
-        self._map, self._route, self._path = road_map, route, None
+        # statistics first: a route that fails validation must not leave the last scenario's behind
         self._timer.reset()
         self._num_path_builds = 0
         self._guard.reset()
         self._lead_counts = {k: 0 for k in (LEAD_NONE, LEAD_AGENT, LEAD_RED_LIGHT, LEAD_ROUTE_END)}
+        self._path = None
+        road_map = initialization.map
+        route = road_map.validate_route(
+            initialization.route_roadblock_ids, f"IDM planner, scenario '{initialization.scenario_id}'"
+        )
+        self._map, self._route = road_map, route
 
     def generate_planner_report(self) -> Dict[str, object]:
         """:return: step count, compute time statistics, path builds, fallbacks and first-step leader kinds."""

@@ -31,7 +31,16 @@ import numpy as np
 from betop_planner.common.idm import idm_acceleration, idm_step
 from betop_planner.common.state import DT
 from betop_planner.scenarios.actors import ActorSpec, SimulationResult
-from betop_planner.scenarios.driver_params import HARD_DECEL, OCCUPANCY_MARGIN, SIGNAL_DISTANCE
+from betop_planner.scenarios.driver_params import (
+    EXTERNAL_WAIT_DISTANCE,
+    EXTERNAL_WAIT_SPEED,
+    HARD_DECEL,
+    OCCUPANCY_MARGIN,
+    SIGNAL_DISTANCE,
+    WINDOW_AHEAD,
+    WINDOW_BEHIND,
+)
+from betop_planner.scenarios.paths import project_onto_samples
 from betop_planner.scenarios.lane_changes import LateralManeuvers
 from betop_planner.scenarios.right_of_way import RightOfWayRules
 
@@ -42,40 +51,116 @@ class _Simulation(RightOfWayRules, LateralManeuvers):
 
     # --------------------------------------------------------------- main loop
     def run(self) -> SimulationResult:
-        n, t = self.n, self.t
-        poses_out = np.zeros((n, t, 3))
-        vel_out = np.zeros((n, t, 2))
-        speed_out = np.zeros((n, t))
-        station_out = np.zeros((n, t))
-        offset_out = np.zeros((n, t))
-        valid_out = np.zeros((n, t), dtype=bool)
-        for step in range(t):
-            self._spawn(step)
-            poses = self.poses()
-            rows = np.arange(n)
-            off, _ = self.offset_at(rows, self.s)
-            act = self.active
-            poses_out[act, step] = poses[act]
-            vel_out[act, step] = self.v[act, None] * np.stack([np.cos(poses[act, 2]), np.sin(poses[act, 2])], -1)
-            speed_out[act, step], station_out[act, step], offset_out[act, step] = self.v[act], self.s[act], off[act]
-            valid_out[act, step] = True
-            if step == t - 1:
+        self._begin()
+        for step in range(self.t):
+            self._enter(step)
+            if step == self.t - 1:
                 break
-            self._advance(step, poses)
+            self._leave()
+        return self.result()
+
+    def _begin(self) -> None:
+        """Allocate the recorded trajectories (before the first step)."""
+        n, t = self.n, self.t
+        self.poses_out = np.zeros((n, t, 3))
+        self.vel_out = np.zeros((n, t, 2))
+        self.speed_out = np.zeros((n, t))
+        self.station_out = np.zeros((n, t))
+        self.offset_out = np.zeros((n, t))
+        self.valid_out = np.zeros((n, t), dtype=bool)
+        self.step_now = -1
+        # the actor whose motion comes from outside (the simulated ego in closed loop), none by default
+        self.external: Optional[int] = None
+
+    def _enter(self, step: int) -> None:
+        """Arrive at ``step``: spawn the actors due and record everyone's state."""
+        self._spawn(step)
+        poses = self.poses()
+        rows = np.arange(self.n)
+        off, _ = self.offset_at(rows, self.s)
+        act = self.active
+        self.poses_out[act, step] = poses[act]
+        self.vel_out[act, step] = self.v[act, None] * np.stack([np.cos(poses[act, 2]), np.sin(poses[act, 2])], -1)
+        self.speed_out[act, step], self.station_out[act, step], self.offset_out[act, step] = self.v[act], self.s[act], off[act]
+        self.valid_out[act, step] = True
+        self.step_now, self.poses_now = step, poses
+
+    def _leave(self) -> None:
+        """Advance every actor from the present step to the next (rules, then IDM)."""
+        self._advance(self.step_now, self.poses_now)
+
+    def result(self) -> SimulationResult:
+        """:return: the recorded trajectories and interaction records so far."""
         return SimulationResult(
             ids=[s.id for s in self.specs],
-            poses=poses_out,
-            velocities=vel_out,
-            speeds=speed_out,
-            stations=station_out,
-            offsets=offset_out,
-            valid=valid_out,
+            poses=self.poses_out,
+            velocities=self.vel_out,
+            speeds=self.speed_out,
+            stations=self.station_out,
+            offsets=self.offset_out,
+            valid=self.valid_out,
             zones=self.zones,
             yielded=self.yielded,
             cooperated=self.cooperated,
             maneuver_step=self.maneuver_step,
             light_stop_steps=self.light_stop_steps,
         )
+
+    def _external_intent(self, step: int) -> None:
+        """What the others read of the externally driven actor's intent comes from how it moves
+        (its own rules are not run): it waits for a partner at a conflict zone when it is nearly
+        stopped (below ``EXTERNAL_WAIT_SPEED``) within ``EXTERNAL_WAIT_DISTANCE`` before that zone,
+        and goes otherwise; it never signals a lane change (it has no indicator), so nobody opens
+        a gap for it. The others read these the way they read any actor's: ``going`` now,
+        ``yielding_to`` and ``held_station`` one step later."""
+        e = int(self.external)  # type: ignore[arg-type] - called only when set
+        front, rear = float(self.s[e] + self.length[e] / 2.0), float(self.s[e] - self.length[e] / 2.0)
+        waiting = bool(self.v[e] < EXTERNAL_WAIT_SPEED)
+        self.signalling[e] = False
+        for j in self.partners[e]:
+            for k, z in enumerate(self.zones[(e, j)]):
+                distance = z.start_a - front
+                if rear > z.end_a:
+                    continue  # behind it: the zone is cleared
+                held = waiting and 0.0 < distance < EXTERNAL_WAIT_DISTANCE
+                self.going[(e, j, k)] = not held
+                if held:
+                    self.yielding_to[e, j] = True
+                    self.held_station[e] = min(self.held_station[e], z.start_a)
+
+    def drive_externally(self, index: int, centre_pose: np.ndarray, speed: float) -> None:
+        """Put actor ``index`` where something outside the driver moved it, for the coming step.
+
+        Its station and lateral offset come from projecting its box centre onto its reference
+        path near its present station (no lane-change blend left: its offset is wherever it is),
+        its speed is the given one; its recorded state at the present step is replaced, and the
+        others see its true pose. From now on its own rules are not run (see :meth:`_external_intent`).
+
+        :param index: the actor's row (the ego expert's, in closed loop).
+        :param centre_pose: [3] its box-centre pose (x, y, heading).
+        :param speed: [m/s] its speed along its heading.
+        """
+        step, i = self.step_now, int(index)
+        if step < 0:
+            raise ValueError("drive_externally needs a present step: enter one first")
+        pose = np.asarray(centre_pose, dtype=np.float64).reshape(3)
+        k0 = int(np.clip(np.floor(self.s[i]) - WINDOW_BEHIND, 0, self.pts.shape[1] - (WINDOW_AHEAD + WINDOW_BEHIND)))
+        win = slice(k0, k0 + WINDOW_AHEAD + WINDOW_BEHIND)
+        station, lateral, _, _ = project_onto_samples(
+            self.pts[i : i + 1, win], self.hdg[i : i + 1, win], self.sta[i : i + 1, win], pose[None, None, :2]
+        )
+        self.external = i
+        s, v = self.s.copy(), self.v.copy()  # new arrays: the sample-index cache is keyed on identity
+        s[i], v[i] = float(station[0, 0]), max(float(speed), 0.0)
+        self.s, self.v = s, v
+        self.start_offset[i] = float(lateral[0, 0])
+        self.blend_dd[i] = 0.0
+        poses = self.poses()
+        poses[i] = pose
+        self.poses_now = poses
+        self.poses_out[i, step] = pose
+        self.vel_out[i, step] = v[i] * np.array([np.cos(pose[2]), np.sin(pose[2])])
+        self.speed_out[i, step], self.station_out[i, step], self.offset_out[i, step] = v[i], s[i], lateral[0, 0]
 
     def _spawn(self, step: int) -> None:
         poses = None
@@ -118,7 +203,9 @@ class _Simulation(RightOfWayRules, LateralManeuvers):
         self.yielding_to[:] = False
         self.held_station[:] = np.inf
         for i in range(n):
-            if not self.active[i] or self.static[i]:
+            # the externally driven actor's own rules are not run: its motion comes from outside,
+            # and what the others read of its intent comes from that motion (_external_intent)
+            if not self.active[i] or self.static[i] or i == self.external:
                 continue
             if np.isfinite(gap_occ[i, lead[i]]):
                 j = lead[i]
@@ -132,6 +219,8 @@ class _Simulation(RightOfWayRules, LateralManeuvers):
             self._stop_rules(i, step, add)
             self._conflict_rules(i, step, add)
             self._maneuver(i, step, proj, add)
+        if self.external is not None:
+            self._external_intent(step)
         # polite followers open a gap for signalling neighbours ahead of them
         for i in np.flatnonzero(self.signalling):
             for j in self.signal_followers.get(int(i), []):
@@ -178,6 +267,60 @@ class _Simulation(RightOfWayRules, LateralManeuvers):
                 self.active[i], self.done[i] = False, True
 
 
+class SteppedDriver:
+    """The driver one step at a time, with one actor (the simulated ego) optionally moved from outside.
+
+    Without :meth:`drive_externally` it reproduces :func:`simulate_actors` exactly: the same
+    arithmetic in the same order. With it, the other actors react to that actor's true state by
+    the same rules and personalities that made the log.
+
+    :param specs: the actors (at least one).
+    :param num_steps: T, steps that can be recorded.
+    :param light_status: lane connector id -> [T] TrafficLightStatus values.
+    """
+
+    def __init__(self, specs: Sequence[ActorSpec], num_steps: int, light_status: Optional[Dict[str, np.ndarray]] = None) -> None:
+        _check_simulation(specs, num_steps, light_status)
+        self._sim = _Simulation(specs, num_steps, dict(light_status or {}))
+        self._sim._begin()
+        self._sim._enter(0)
+
+    @property
+    def step(self) -> int:
+        """:return: the present step."""
+        return self._sim.step_now
+
+    def index(self, actor_id: str) -> int:
+        """:param actor_id: an actor's id. :return: its row."""
+        return self._sim.id_index[actor_id]
+
+    def drive_externally(self, index: int, centre_pose: np.ndarray, speed: float) -> None:
+        """:param index: actor row. :param centre_pose: [3] its box-centre pose now.
+        :param speed: [m/s] its speed now. See :meth:`_Simulation.drive_externally`."""
+        self._sim.drive_externally(index, centre_pose, speed)
+
+    def advance(self) -> None:
+        """Move everyone to the next step and record it."""
+        if self._sim.step_now >= self._sim.t - 1:
+            raise ValueError(f"the driver was built for {self._sim.t} steps; it cannot go past the last")
+        self._sim._leave()
+        self._sim._enter(self._sim.step_now + 1)
+
+    def result(self) -> SimulationResult:
+        """:return: the trajectories recorded so far (later steps invalid) and the interaction records."""
+        return self._sim.result()
+
+
+def _check_simulation(specs: Sequence[ActorSpec], num_steps: int, light_status: Optional[Dict[str, np.ndarray]]) -> None:
+    if not specs:
+        raise ValueError("simulate needs at least one actor")
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+    for lid, status in (light_status or {}).items():
+        if len(status) < num_steps:
+            raise ValueError(f"traffic light status of '{lid}' spans {len(status)} steps, need {num_steps}")
+
+
 def simulate_actors(specs: Sequence[ActorSpec], num_steps: int, light_status: Optional[Dict[str, np.ndarray]] = None) -> SimulationResult:
     """Simulate actors jointly.
 
@@ -186,11 +329,5 @@ def simulate_actors(specs: Sequence[ActorSpec], num_steps: int, light_status: Op
     :param light_status: lane connector id -> [T] TrafficLightStatus values.
     :return: trajectories and interaction records.
     """
-    if not specs:
-        raise ValueError("simulate needs at least one actor")
-    if num_steps < 1:
-        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
-    for lid, status in (light_status or {}).items():
-        if len(status) < num_steps:
-            raise ValueError(f"traffic light status of '{lid}' spans {len(status)} steps, need {num_steps}")
+    _check_simulation(specs, num_steps, light_status)
     return _Simulation(specs, num_steps, dict(light_status or {})).run()

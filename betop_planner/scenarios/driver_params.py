@@ -17,3 +17,5 @@ SIGNAL_DISTANCE = 40.0  # [m] polite followers react to a signalling actor this 
 PREDICTION_STEP = 0.5  # [s] time grid of the gap checks
 IMPATIENCE_TIME = 12.0  # [s] waiting this long shrinks the accepted lane-change gap to its floor
 IMPATIENCE_FLOOR = 0.4
+EXTERNAL_WAIT_SPEED = 1.0  # [m/s] an externally driven actor (the simulated ego) slower than this before a zone waits there
+EXTERNAL_WAIT_DISTANCE = 15.0  # [m] ... when its front is at most this far before the zone

@@ -131,11 +131,21 @@ def parse_scenarios(spec: str) -> List[ScenarioRef]:
 
     Items are comma separated: ``type:seeds`` where seeds is ``N``, ``N-M`` (inclusive) or
     several joined by ``+``; ``all:seeds`` expands to every type; a bare suite name expands to
-    that suite. Duplicates are dropped, first occurrence kept.
+    that suite. Duplicates are dropped, first occurrence kept (:func:`parse_scenario_list` also
+    names them). A list that names no scenario (``",,,"``) is an error.
     Example: ``"cut_in:0-9,stop_and_go:3,all:7+9,mini"``.
 
     :param spec: the list.
     :return: (scenario_type, seed) pairs.
+    """
+    return parse_scenario_list(spec)[0]
+
+
+def parse_scenario_list(spec: str) -> Tuple[List[ScenarioRef], List[ScenarioRef]]:
+    """Parse an explicit scenario list (see :func:`parse_scenarios`) and say which scenarios it repeats.
+
+    :param spec: the list.
+    :return: (the scenarios, first occurrence kept; those named more than once, in first-seen order).
     """
     if not spec or not spec.strip():
         raise SuiteError("empty scenario list")
@@ -155,10 +165,9 @@ def parse_scenarios(spec: str) -> List[ScenarioRef]:
         if len(out) + len(types) * len(seeds) > MAX_LISTED_SCENARIOS:
             raise SuiteError(f"'{spec[:80]}' names more than {MAX_LISTED_SCENARIOS:,} scenarios")
         out.extend((t, s) for t in types for s in seeds)
-    seen = set()
-    unique = []
+    if not out:  # only separators, e.g. ",,,": refused before a run makes a folder for nothing
+        raise SuiteError(f"scenario list '{spec[:80]}' names no scenarios; use e.g. 'cut_in:0-9,stop_and_go:3'")
+    counts: Dict[ScenarioRef, int] = {}
     for ref in out:
-        if ref not in seen:
-            seen.add(ref)
-            unique.append(ref)
-    return unique
+        counts[ref] = counts.get(ref, 0) + 1  # dicts keep first-seen order
+    return list(counts), [ref for ref, n in counts.items() if n > 1]

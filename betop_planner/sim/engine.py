@@ -16,6 +16,8 @@ Challenges (nuPlan's ``open_loop_boxes`` / ``closed_loop_nonreactive_agents`` /
 - CLOSED_LOOP_NONREACTIVE: the controller (nuPlan's two-stage LQR + kinematic bicycle by default)
   tracks the planner's trajectory; agents replay the log.
 - CLOSED_LOOP_REACTIVE: as above, with vehicles as IDM agents (:class:`~betop_planner.sim.idm_agents.IDMAgents`).
+- CLOSED_LOOP_INTERACTIVE (not nuPlan's): the synthetic scenario's own driver moves every actor,
+  the simulated ego among them (:class:`~betop_planner.sim.interactive_agents.InteractiveAgents`).
 
 Oracle planners (``requires_scenario = True``, e.g. log replay) receive the log through
 ``planner.initialize_with_log(log)``, called right before ``planner.initialize``; any other planner
@@ -184,6 +186,10 @@ class Simulator:
             return self._agent_policy_factory()
         if self._config.challenge == Challenge.CLOSED_LOOP_REACTIVE:
             return IDMAgents(self._config.idm)
+        if self._config.challenge == Challenge.CLOSED_LOOP_INTERACTIVE:
+            from betop_planner.sim.interactive_agents import InteractiveAgents  # lazy: it rebuilds scenarios
+
+            return InteractiveAgents()
         return LogReplayAgents()
 
     @property

@@ -21,6 +21,16 @@ A row: ``scenario_id, scenario_type, seed, planner, challenge, status`` (``ok`` 
 ``sim_overhead_s``, ``wall_s``, ``config_hash``, ``row_sha256`` (written by the store). The
 timings and the digest are the only fields expected to change between two runs of the same
 configuration.
+
+A run owns its folder (:meth:`ResultsStore.claim`): it refuses a folder another live run writes or
+one holding another configuration's rows, unless ``overwrite=True`` (which removes the old rows).
+
+Ctrl-C / SIGTERM (:mod:`betop_planner.common.interrupts`): the first signal stops the run within a
+few seconds: pool workers ignore SIGINT themselves (a terminal sends it to the whole process
+group), the parent cancels what has not started, terminates the workers (kills the ones that do
+not exit) and raises :class:`RunInterrupted` carrying every finished row, each already stored. A
+scenario cut short gets no row, never an error row, so a rerun (resume) computes it. A second
+signal exits at once.
 """
 
 from __future__ import annotations
@@ -29,6 +39,7 @@ import collections
 import concurrent.futures as cf
 import dataclasses
 import multiprocessing
+import signal
 import sys
 import time
 import traceback
@@ -39,12 +50,14 @@ from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Uni
 import numpy as np
 from tqdm import tqdm
 
+from betop_planner.common import interrupts
+from betop_planner.common.interrupts import RunInterrupted
 from betop_planner.common.parent_watch import exit_with_parent
 from betop_planner.planners.interface import AbstractPlanner
 from betop_planner.scene import ScenarioLog
 from betop_planner.sim.engine import EgoController, Simulator, SimulatorConfig, planner_display_name
 from betop_planner.history import Challenge, SimulationHistory
-from betop_planner.sim.results_store import ROW_DIGEST_KEY, ResultsStore, run_config_hash
+from betop_planner.sim.results_store import ROW_DIGEST_KEY, ResultsStore, RunOwner, run_config_hash
 
 #: bump when a change to the simulator changes results, so stored rows are recomputed
 SIM_VERSION = "1"
@@ -52,6 +65,12 @@ SIM_VERSION = "1"
 TIMING_FIELDS = ("latency_p50_ms", "latency_p95_ms", "sim_overhead_s", "wall_s")
 _MS_PER_S = 1000.0
 _ERROR_TAIL_CHARS = 2000
+#: [s] how often the parent looks for a stop signal while it waits for the pool's rows
+STOP_POLL_S = 0.1
+#: [s] how long stopped workers get to exit after SIGTERM before they are killed
+STOP_GRACE_S = 1.0
+#: [s] how long a killed worker is waited for
+KILL_WAIT_S = 1.0
 
 ScoreFn = Callable[[SimulationHistory], Mapping[str, float]]
 #: (log, planner) -> metrics: an evaluation that replaces the closed-loop run (e.g. PDMScore at the start)
@@ -180,14 +199,44 @@ class _Worker:
             row["sim_overhead_s"] = float(history.report.get("sim_overhead_s", float("nan")))
             row["failure"] = history.failure
             # a planner's own safety net (brake instead of a crash) is not a simulator failure: count it
-            fallbacks = history.report.get("planner_report", {}).get("num_fallbacks")
+            planner_report = history.report.get("planner_report", {})
+            fallbacks = planner_report.get("num_fallbacks")
             row["planner_fallbacks"] = int(fallbacks) if isinstance(fallbacks, (int, float)) else None
+            row.update(_plan_source_fields(planner_report))
+            row.update(_interaction_fields(history.report.get("agents_report", {})))
             row["metrics"] = {str(k): float(v) for k, v in dict(self.setup.score_fn(history)).items()}
             row["status"] = "planner_failure" if history.failure else "ok"
         except Exception:  # noqa: BLE001 - one broken scenario must not stop the others
             row.update(status="error", error=_tail(traceback.format_exc()), metrics={})
         row["wall_s"] = time.perf_counter() - start
         return row
+
+
+def _plan_source_fields(planner_report: Mapping[str, object]) -> Dict[str, object]:
+    """The row fields that say where each executed step's plan came from, for planners that say it.
+
+    :param planner_report: the planner's report at the end of the run.
+    :return: ``plan_sources`` (source -> executed steps) and ``plan_source_steps`` (the source of
+        every step, in order), or nothing when the planner does not report them.
+    """
+    counts, steps = planner_report.get("plan_sources"), planner_report.get("plan_source_steps")
+    if not isinstance(counts, Mapping) or not isinstance(steps, (list, tuple)):
+        return {}
+    return {"plan_sources": {str(k): int(v) for k, v in counts.items()}, "plan_source_steps": [str(x) for x in steps]}
+
+
+def _interaction_fields(agents_report: Mapping[str, object]) -> Dict[str, object]:
+    """The row fields of the interactive closed loop, for agent policies that report them.
+
+    :param agents_report: the agent policy's report at the end of the run.
+    :return: ``ego_passed_first`` (1 / 0 / None: no conflict with a key agent) and
+        ``agents_see_ego_from`` (the iteration from which the actors saw the simulated ego; None:
+        never, they saw the expert), or nothing.
+    """
+    if "ego_passed_first" not in agents_report:
+        return {}
+    return {"ego_passed_first": agents_report["ego_passed_first"],
+            "agents_see_ego_from": agents_report.get("sees_simulated_ego_from_iteration")}
 
 
 def _tail(text: str) -> str:
@@ -222,6 +271,7 @@ _PROCESS_WORKER: Optional[_Worker] = None
 
 def _init_process(setup: _WorkerSetup, threads_per_worker: Optional[int]) -> None:
     global _PROCESS_WORKER
+    interrupts.ignore_sigint()  # the parent decides what a Ctrl-C means (it reaches the whole process group)
     exit_with_parent()  # first, so a parent killed while the planner loads leaves no orphan either
     _PROCESS_WORKER = _Worker(setup)
     torch = sys.modules.get("torch")  # only when the planner brought it in: importing torch costs seconds
@@ -263,6 +313,7 @@ def run_scenarios(
     evaluate_fn: Optional[EvaluateFn] = None,
     task: Optional[str] = None,
     planner: Optional[AbstractPlanner] = None,
+    overwrite: bool = False,
 ) -> List[Dict[str, object]]:
     """Simulate a planner over scenarios and return one result row per scenario, in ``specs`` order.
 
@@ -287,7 +338,12 @@ def run_scenarios(
     :param planner: a planner the caller already built with ``planner_factory`` (e.g. to check that
         it can be built before any scenario runs); used instead of building another one when
         ``workers == 1``. The config hash is still taken from ``planner_factory``.
+    :param overwrite: remove the rows already in ``out_dir`` (of any configuration) and compute every
+        scenario, instead of refusing a folder that holds another configuration's rows.
     :return: rows (see the module docstring).
+    :raises RunInterrupted: SIGINT / SIGTERM stopped the run; it carries the finished rows (stored).
+    :raises FolderBusyError: another live run writes ``out_dir``.
+    :raises FolderOwnedError: ``out_dir`` holds another configuration's rows (and not ``overwrite``).
     """
     specs = [ScenarioSpec.coerce(s) for s in specs]
     ids = [s.scenario_id for s in specs]
@@ -322,39 +378,127 @@ def run_scenarios(
         shared["evaluate_fn"] = _describe(evaluate_fn)
     hashes = {s.scenario_id: run_config_hash({**shared, "scenario_id": s.scenario_id}) for s in specs}
 
+    kind = "task" if evaluate_fn is not None else "challenge"
+    owner = RunOwner(f"planner={_planner_name(planner_factory)} {kind}={setup.task or challenge.value}", shared)
     rows: Dict[str, Dict[str, object]] = {}
-    todo: List[ScenarioSpec] = []
-    for spec in specs:
-        stored = store.read(spec.scenario_id, hashes[spec.scenario_id]) if resume else None
-        if stored is not None and stored.get("status") != "error":  # errors are retried
-            rows[spec.scenario_id] = stored
-        else:
-            todo.append(spec)
-
-    desc = f"{'evaluate' if evaluate_fn else 'simulate'} {setup.task or challenge.value}"
-    with tqdm(total=len(specs), initial=len(specs) - len(todo), desc=desc, disable=not progress) as bar:
-        if todo and workers == 1:
-            worker = _Worker(setup, planner)
-            for spec in todo:
-                rows[spec.scenario_id] = _finish(store, worker.run(spec, hashes[spec.scenario_id]), bar)
-        elif todo:
-            context = multiprocessing.get_context("spawn")
-            with cf.ProcessPoolExecutor(
-                max_workers=min(int(workers), len(todo)),
-                mp_context=context,
-                initializer=_init_process,
-                initargs=(setup, threads_per_worker),
-            ) as pool:
-                futures = {pool.submit(_run_in_process, spec, hashes[spec.scenario_id]): spec for spec in todo}
-                for future in cf.as_completed(futures):
-                    spec = futures[future]
-                    try:
-                        row = future.result()
-                    except Exception:  # noqa: BLE001 - a dead worker process is this scenario's error
-                        row = _empty_row(spec, setup.task or challenge.value, hashes[spec.scenario_id])
-                        row.update(status="error", error=_tail(traceback.format_exc()))
-                    rows[spec.scenario_id] = _finish(store, row, bar)
+    with interrupts.stop_on_signals(), store.claim(owner, hashes, overwrite=overwrite):
+        try:
+            todo: List[ScenarioSpec] = []
+            for spec in specs:
+                stored = store.read(spec.scenario_id, hashes[spec.scenario_id]) if resume and not overwrite else None
+                if stored is not None and stored.get("status") != "error":  # errors are retried
+                    rows[spec.scenario_id] = stored
+                else:
+                    todo.append(spec)
+            desc = f"{'evaluate' if evaluate_fn else 'simulate'} {setup.task or challenge.value}"
+            with tqdm(total=len(specs), initial=len(specs) - len(todo), desc=desc, disable=not progress) as bar:
+                if todo and workers == 1:
+                    worker = _Worker(setup, planner)
+                    for spec in todo:
+                        row = worker.run(spec, hashes[spec.scenario_id])  # an interrupt here leaves this scenario rowless
+                        with interrupts.deferred():  # a row that is known is stored whole
+                            rows[spec.scenario_id] = _finish(store, row, bar)
+                elif todo:
+                    _run_pool(setup, todo, hashes, min(int(workers), len(todo)), threads_per_worker, store, bar, rows)
+        except KeyboardInterrupt as stop:  # RunInterrupted from the handler, or a plain Ctrl-C
+            signum = stop.signum if isinstance(stop, RunInterrupted) else signal.SIGINT
+            raise RunInterrupted(signum, rows=[rows[i] for i in ids if i in rows], planned=len(specs)) from None
     return [rows[i] for i in ids]
+
+
+def _planner_name(factory: Callable[[], AbstractPlanner]) -> str:
+    """:return: the registry name a factory builds (``partial(build_planner, "idm")``), else the factory's name."""
+    args = getattr(factory, "args", None) or ()
+    if args and isinstance(args[0], str):
+        return args[0]
+    base = getattr(factory, "func", factory)
+    return str(getattr(base, "__qualname__", type(base).__name__))
+
+
+def _run_pool(
+    setup: _WorkerSetup,
+    todo: Sequence[ScenarioSpec],
+    hashes: Mapping[str, str],
+    workers: int,
+    threads_per_worker: Optional[int],
+    store: ResultsStore,
+    bar: object,
+    rows: Dict[str, Dict[str, object]],
+) -> None:
+    """Run ``todo`` on a spawn pool, storing each row into ``rows`` as it arrives.
+
+    On any exception (a stop signal above all) the pool is stopped at once rather than drained,
+    and the rows that finished meanwhile are kept before the exception goes on.
+    """
+    pool = cf.ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_init_process,
+        initargs=(setup, threads_per_worker),
+    )
+    futures: Dict[cf.Future, ScenarioSpec] = {}
+    try:
+        # a stop signal is only recorded in here and raised when the block ends: raised inside the
+        # executor's own locks (submit, wait) it could leave one held and the cleanup below would hang
+        with interrupts.deferred():
+            with interrupts.children_ignore_sigint():  # the workers are started by these submits
+                for spec in todo:
+                    futures[pool.submit(_run_in_process, spec, hashes[spec.scenario_id])] = spec
+            remaining = set(futures)
+            while remaining and not interrupts.stop_pending():
+                done, remaining = cf.wait(remaining, timeout=STOP_POLL_S, return_when=cf.FIRST_COMPLETED)
+                for future in done:
+                    spec = futures[future]
+                    rows[spec.scenario_id] = _finish(store, _pool_row(future, spec, setup, hashes[spec.scenario_id]), bar)
+        pool.shutdown(wait=True)
+    except BaseException:
+        with interrupts.deferred():
+            _stop_pool(pool)
+            _keep_finished(futures, store, bar, rows)
+        raise
+
+
+def _pool_row(future: cf.Future, spec: ScenarioSpec, setup: _WorkerSetup, chash: str) -> Dict[str, object]:
+    """:return: a finished future's row; a dead worker process is this scenario's error row.
+
+    :raises RunInterrupted: the worker was interrupted: the run stops, the scenario gets no row.
+    """
+    try:
+        return future.result()
+    except KeyboardInterrupt as stop:
+        raise stop if isinstance(stop, RunInterrupted) else RunInterrupted(signal.SIGINT) from None
+    except Exception:  # noqa: BLE001 - a dead worker process is this scenario's error
+        row = _empty_row(spec, setup.task or setup.simulator_config.challenge.value, chash)
+        row.update(status="error", error=_tail(traceback.format_exc()))
+        return row
+
+
+def _stop_pool(pool: cf.ProcessPoolExecutor) -> None:
+    """Stop a pool now: cancel what has not started, terminate the workers, kill those that linger."""
+    # the executor has no public way to stop running tasks; its process table is the only handle
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    deadline = time.monotonic() + STOP_GRACE_S
+    for process in processes:
+        process.join(max(deadline - time.monotonic(), 0.0))
+        if process.is_alive():
+            process.kill()
+            process.join(KILL_WAIT_S)
+
+
+def _keep_finished(
+    futures: Mapping[cf.Future, ScenarioSpec], store: ResultsStore, bar: object, rows: Dict[str, Dict[str, object]]
+) -> None:
+    """Store the rows that had arrived but were not stored yet when the run stopped (not the failed or cancelled ones)."""
+    for future, spec in futures.items():
+        if spec.scenario_id in rows or not future.done() or future.cancelled() or future.exception() is not None:
+            continue
+        row = future.result()
+        if isinstance(row, dict):
+            rows[spec.scenario_id] = _finish(store, row, bar)
 
 
 def _finish(store: ResultsStore, row: Dict[str, object], bar: object) -> Dict[str, object]:

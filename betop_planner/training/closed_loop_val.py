@@ -42,6 +42,8 @@ class ClosedLoopValConfig:
     :param challenge: challenge name (``cls_nr``, ``cls_r``).
     :param checkpoint_name: file the best weights by this score are exported to.
     :param keep_all: also export every evaluated checkpoint to ``closed_loop/step_<N>.pt``.
+    :param planner: the BeTop preset that drives (``betop``, or ``betop_network``: the network's
+        own plans only, the choice that measures the network rather than the scorer's extras).
     """
 
     scenarios: Tuple[Tuple[str, int], ...]
@@ -49,6 +51,7 @@ class ClosedLoopValConfig:
     challenge: str = "cls_nr"
     checkpoint_name: str = "best_closed_loop.pt"
     keep_all: bool = False
+    planner: str = "betop"
 
     def __post_init__(self) -> None:
         if not self.scenarios:
@@ -57,28 +60,34 @@ class ClosedLoopValConfig:
             raise ValueError(f"closed_loop_val.every_n_train_steps must be a positive integer, got {self.every_n_train_steps!r}")
         if not isinstance(self.keep_all, bool):
             raise ValueError(f"closed_loop_val.keep_all must be true or false, got {self.keep_all!r}")
+        from betop_planner.planners.betop import PRESETS  # lazy: torch
+
+        if self.planner not in PRESETS:
+            raise ValueError(f"closed_loop_val.planner must be one of {sorted(PRESETS)}, got {self.planner!r}")
 
 
-def closed_loop_score(model: torch.nn.Module, scenarios: Sequence[Tuple[str, int]], challenge: str = "cls_nr") -> Dict[str, float]:
+def closed_loop_score(model: torch.nn.Module, scenarios: Sequence[Tuple[str, int]], challenge: str = "cls_nr",
+                      planner: str = "betop") -> Dict[str, float]:
     """Mean closed-loop score of the BeTop planner driven by ``model`` on ``scenarios``.
 
     :param model: a BeTopNet (a copy is put in eval mode; the caller's model is not touched).
     :param scenarios: (type, seed) pairs.
     :param challenge: challenge name.
+    :param planner: the BeTop preset (``betop_planner.planners.betop.PRESETS``).
     :return: ``score`` (mean), ``num_scenarios``, ``num_failed`` and ``seconds``.
     """
     # lazy: training does not need the simulator unless this hook is on
     from betop_planner.metrics import score_history
-    from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig
+    from betop_planner.planners.betop import BeTopPlanner, preset_config
     from betop_planner.scenarios.generator import generate
     from betop_planner.sim.engine import simulate
 
     start = time.perf_counter()
-    planner = BeTopPlanner(BeTopPlannerConfig(), model=copy.deepcopy(model).cpu().eval())
+    driver = BeTopPlanner(preset_config(planner), model=copy.deepcopy(model).cpu().eval(), name=planner)
     scores: List[float] = []
     failed = 0
     for scenario_type, seed in scenarios:
-        history = simulate(generate(scenario_type, int(seed)), planner, challenge)
+        history = simulate(generate(scenario_type, int(seed)), driver, challenge)
         if history.failure:
             failed += 1
         scores.append(float(score_history(history)["score"]))
@@ -140,7 +149,7 @@ class ClosedLoopValidation(Callback):
         if step == self._last_step:
             return
         self._last_step = step
-        result = closed_loop_score(pl_module.model, self.config.scenarios, self.config.challenge)
+        result = closed_loop_score(pl_module.model, self.config.scenarios, self.config.challenge, self.config.planner)
         result["step"] = float(step)
         self.history.append(result)
         logger.info("closed-loop validation at step %d: %s %.4f over %d scenarios (%.0f s)", step,
@@ -161,7 +170,8 @@ class ClosedLoopValidation(Callback):
         return self.path.parent / "closed_loop" / f"step_{int(step)}.pt"
 
     def _selected_by(self) -> str:
-        return f"{CLOSED_LOOP_METRIC} ({self.config.challenge}, max) over {len(self.config.scenarios)} val scenarios"
+        return (f"{CLOSED_LOOP_METRIC} ({self.config.planner}, {self.config.challenge}, max) "
+                f"over {len(self.config.scenarios)} val scenarios")
 
     def _export_kept(self, pl_module: L.LightningModule, step: int, score: float) -> None:
         training = self._training(pl_module, step, f"every closed-loop evaluation (keep_all); {self._selected_by()}")
@@ -226,6 +236,7 @@ def closed_loop_val_config(node: Optional[Mapping[str, object]]) -> Optional[Clo
         challenge=str(node.get("challenge", "cls_nr")),
         checkpoint_name=str(node.get("checkpoint_name", "best_closed_loop.pt")),
         keep_all=node.get("keep_all", False),  # type: ignore[arg-type] - checked in ClosedLoopValConfig
+        planner=str(node.get("planner", "betop")),
     )
 
 

@@ -74,6 +74,7 @@ closed_loop_val:             # the BeTop planner drives val scenarios with the w
   every_n_train_steps: 400
   challenge: cls_nr
   keep_all: false            # also keep every evaluated checkpoint (closed_loop/step_<N>.pt) to choose on more val scenarios later
+  planner: betop             # the BeTop preset that drives: betop | betop_network (the network's own plans only)
 
 checkpoint:
   monitor: val/ego_minADE    # the exported best.pt minimises (or maximises) this

@@ -21,11 +21,12 @@ a P-controlled crawl speed, which the tracker turns into a hard brake); the lead
 TTC/collision checks use box arithmetic instead of shapely queries (see the proposal and scorer
 modules).
 
-Failure handling: :meth:`PDMClosedPlanner.initialize` raises
-:class:`~betop_planner.maps.map_model.MapError` for an empty route, unknown roadblocks or a route
-without lanes. At a step, any failure (ego off the map, no route lane near ego, a motion model
-error) returns a straight braking trajectory and is recorded in the report's ``fallbacks``
-unless ``strict``.
+Failure handling: for an empty route, unknown roadblocks or a route without lanes (an empty map),
+:meth:`PDMClosedPlanner.initialize` fails with a :class:`~betop_planner.maps.map_model.MapError`;
+the guard (:class:`~betop_planner.planners.fallback.GuardedPlanner`) keeps it and every step of the
+scenario brakes with the reason (``initialize_failed: ...``) unless ``strict``, which raises it. At
+a step, any failure (ego off the map, no route lane near ego, a motion model error) returns a
+straight braking trajectory and is recorded in the report's ``fallbacks`` unless ``strict``.
 """
 
 from __future__ import annotations
@@ -173,22 +174,24 @@ class PDMClosedPlanner(GuardedPlanner):
         return "pdm_closed"
 
     def initialize(self, initialization: PlannerInitialization) -> None:
-        """Validate the route against the map and reset per-scenario state.
+        """Reset per-scenario state and validate the route against the map (a bad route: every
+        step brakes, see the module docstring).
 
         :param initialization: map, route, goal.
         """
-        road_map = initialization.map
-        route = road_map.validate_route(
-            initialization.route_roadblock_ids, f"PDM-Closed, scenario '{initialization.scenario_id}'"
-        )
-        self._map, self._route, self._paths = road_map, route, None
-        self._scorer = PDMScorer(road_map, route, self._config.scorer, self._vehicle)
-        self._collided = set()
+        # statistics first: a route that fails validation must not leave the last scenario's behind
+        self._paths, self._collided = None, set()
         self._timer.reset()
         self._stage_s = {k: [] for k in STAGES}
         self._num_brakes, self._num_path_builds = 0, 0
         self._guard.reset()
         self.last_step = None
+        road_map = initialization.map
+        route = road_map.validate_route(
+            initialization.route_roadblock_ids, f"PDM-Closed, scenario '{initialization.scenario_id}'"
+        )
+        self._map, self._route = road_map, route
+        self._scorer = PDMScorer(road_map, route, self._config.scorer, self._vehicle)
 
     def generate_planner_report(self) -> Dict[str, object]:
         """:return: step timings (total and per stage, ms), brakes, path builds and fallbacks."""

@@ -2,7 +2,7 @@
 
 Prints the median time of ``build_features`` / ``build_targets`` per scene (on generated
 scenarios when the scenario generator is installed, else on a hand-built road), of the braid
-labels for a batch of 32 scenes x 33 agents x 80 steps (numpy and torch, one thread), of the
+labels for a batch of 32 scenes x 33 agents x 80 steps (numpy, one thread), of the
 agent-map labels for the same batch against 256 polylines x 20 points, and of the joint
 recombination (K_M = 4 agents, M = 6 modes, batch 32).
 
@@ -20,7 +20,7 @@ import torch
 from betop_planner.features.builder import build_features, build_targets
 from betop_planner.features.spec import FeatureSpec
 from betop_planner.scene import ScenarioLog
-from betop_planner.topology import agent_map_labels, braid_labels, braid_labels_torch, recombine_joint
+from betop_planner.topology import agent_map_labels, braid_labels, recombine_joint
 from timing import median_ms
 
 BATCH, AGENTS, STEPS = 32, 33, 80
@@ -118,11 +118,7 @@ def main() -> None:
         pose = np.stack([last[..., 0], last[..., 1], np.arctan2(last[..., 3], last[..., 2])], -1)
         batches["generated scenarios"] = (fut, val, pose)
     for label, (futures, valid, poses) in batches.items():
-        tf_, tv_, tp_ = torch.from_numpy(futures), torch.from_numpy(valid), torch.from_numpy(poses)
-        t_np = median_ms(lambda: braid_labels(futures, valid, poses), runs)
-        t_torch = median_ms(lambda: braid_labels_torch(tf_, tv_, tp_), runs)
-        same = np.array_equal(braid_labels(futures, valid, poses), braid_labels_torch(tf_, tv_, tp_).numpy())
-        print(f"  {label:22s} numpy {fmt(t_np)}   torch {fmt(t_torch)}   identical: {same}")
+        print(f"  {label:22s} {fmt(median_ms(lambda: braid_labels(futures, valid, poses), runs))}")
 
     print(f"agent-map labels, batch of {BATCH} (median of {runs}):")
     if len(samples) >= BATCH:

@@ -1,15 +1,16 @@
 """A/B of trained BeTopNet checkpoints: does the plan scorer learn, and does every loss term pull?
 
-Usage: python benchmarks/mechanisms_ab.py --cache <val cache> --run before=<ckpt>:before_0_5
-       --run after=<ckpt> [--run ...] [--share-batches 4] [--threads 1]
+Usage: python benchmarks/mechanisms_ab.py --cache <val cache> --run a=<ckpt>
+       --run b=<ckpt> [--run ...] [--share-batches 4] [--threads 1]
 
-For each ``label=checkpoint[:loss]`` (loss: ``default`` = today's LossConfig, ``before_0_5`` = the
-loss checkpoints before 0.5.0 were trained with) it prints, over the whole cache:
+For each ``label=checkpoint[:loss]`` (loss: ``default`` = today's LossConfig, the only one since
+the loss of the checkpoints before 0.5.0 was retired in 0.10.0; it is at commit 6098569) it
+prints, over the whole cache:
 the ego plan classification loss (cross-entropy of the best of the M x M_J plans, ln 36 = 3.58
 for uniform scores), ego minADE / top-1 ADE and their ratio, ego top-1-trunk minADE, agent
 minADE, topology AUC (on the authors' pairs: movers' rows), and each weighted loss term's share
 of the gradient norm on the planning heads and on the shared encoder (mean over the first
-``--share-batches`` batches, each checkpoint under its own training loss, dropout off).
+``--share-batches`` batches, each checkpoint under the named training loss, dropout off).
 Every checkpoint is read with the same code and the same cache, so the labels are today's.
 Results also go to ``--out`` as JSON.
 """
@@ -35,11 +36,11 @@ from betop_planner.training.cache import CacheReader  # noqa: E402
 from betop_planner.model.checkpoint import load_checkpoint  # noqa: E402
 from betop_planner.training.dataset import ShardedDataset, ShardGroupedSampler  # noqa: E402
 from betop_planner.training.grad_shares import gradient_shares, weighted_terms  # noqa: E402
-from betop_planner.training.losses import LOSS_BEFORE_0_5, LossConfig, betop_loss  # noqa: E402
+from betop_planner.training.losses import LossConfig, betop_loss  # noqa: E402
 from betop_planner.training.metrics import MetricAccumulator  # noqa: E402
 from betop_planner.training.components import betop_components  # noqa: E402
 
-LOSSES = {"default": LossConfig(), "before_0_5": LOSS_BEFORE_0_5}
+LOSSES = {"default": LossConfig()}
 COLUMNS = (
     ("ego_cls", "ego plan cls loss"), ("ego_minADE", "ego minADE"), ("ego_top1_ADE", "ego top-1 ADE"),
     ("top1_over_min", "top-1 / minADE"), ("ego_top1_trunk_minADE", "top-1 trunk minADE"),
@@ -92,7 +93,7 @@ def measure(checkpoint: Path, cache: Path, loss: LossConfig, share_batches: int,
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cache", type=Path, required=True, help="validation cache (labels of today's code)")
-    parser.add_argument("--run", action="append", required=True, help="label=checkpoint[:default|before_0_5]")
+    parser.add_argument("--run", action="append", required=True, help="label=checkpoint[:default]")
     parser.add_argument("--share-batches", type=int, default=4)
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--threads", type=int, default=1)

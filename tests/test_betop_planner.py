@@ -118,34 +118,17 @@ def test_higher_cost_ranks_lower_monotonic():
     assert torch.equal(torch.argsort(score, descending=True), torch.argsort(cost[0]))
 
 
-def test_probability_and_log_probability_confidence():
+def test_confidence_is_the_plan_probability():
     log_p = torch.log(torch.tensor([[0.6, 0.4]], dtype=torch.float64))
-    assert torch.allclose(plan_confidence(log_p, "prob"), torch.tensor([[0.6, 0.4]], dtype=torch.float64))
-    assert torch.equal(plan_confidence(log_p, "log_prob"), log_p)
+    assert torch.allclose(plan_confidence(log_p), torch.tensor([[0.6, 0.4]], dtype=torch.float64))
     cost = torch.tensor([[0.5, 0.0]], dtype=torch.float64)
-    # prob: 0.6 - 0.25 < 0.4 ; log_prob: log 0.6 - 0.25 = -0.76 > log 0.4 = -0.92
-    assert int(contingency_scores(plan_confidence(log_p, "prob"), cost, 0.5).best[0]) == 1
-    assert int(contingency_scores(plan_confidence(log_p, "log_prob"), cost, 0.5).best[0]) == 0
-    with pytest.raises(ScoringError, match="confidence"):
-        plan_confidence(log_p, "logits")
+    assert int(contingency_scores(plan_confidence(log_p), cost, 0.5).best[0]) == 1  # 0.6 - 0.25 < 0.4
 
 
-def test_branch_cost_penalises_the_branch_facing_its_joint_mode():
-    # one trunk far from everything, two branches: branch 1 drives onto the agent's mode 1
-    tb, t = 30, 80
-    trunk = line(-50.0, tb)[None, None]  # [1, 1, tb, 2]
-    branch = torch.stack([line(-50.0, t)[tb:], line(20.0, t)[tb:]])[None, None]  # [1, 1, 2, T-tb, 2]
-    agent_modes = torch.stack([line(-200.0, t), line(20.0, t)])  # mode 0 far away, mode 1 on branch 1
-    agent_xy = torch.cat([torch.zeros(1, 2, t, 2, dtype=torch.float64), agent_modes[None]], 0)[None]  # [1, 2, 2, T, 2]
-    logits = torch.tensor([[[0.0, 0.0], [2.0, 0.0]]], dtype=torch.float64)  # agent: mode 0 more likely
-    topo = torch.zeros(1, 1, 2, dtype=torch.float64)
-    valid = torch.tensor([[True, True]])
-    base = plan_costs(trunk, agent_xy, valid, 2)
-    assert torch.equal(base[0, 0], base[0, 1])
-    with_branch = plan_costs(trunk, agent_xy, valid, 2, branch, logits, topo, num_interactive=1, branch_weight=1.0)
-    assert with_branch[0, 1] > with_branch[0, 0] + 0.5
-    with pytest.raises(ScoringError, match="branch"):
-        plan_costs(trunk, agent_xy, valid, 2, branch_weight=1.0)
+def test_every_branch_of_a_trunk_shares_its_trunk_cost():
+    trunk, agent_xy, valid = two_trunk_case()
+    cost = plan_costs(trunk, agent_xy, valid, num_branches=3)  # [1, 2 trunks x 3 branches]
+    torch.testing.assert_close(cost, plan_costs(trunk, agent_xy, valid, num_branches=1).repeat_interleave(3, dim=1))
 
 
 def test_imminent_collision_needs_every_trunk():
@@ -536,7 +519,7 @@ def test_planner_plans_with_subset_decoding_in_both_scoring_modes(cut_in):
     log, scene = cut_in
     n = len(select_agents(scene, FeatureSpec()))
     for scoring in ("contingency", "pdm"):
-        cfg = dataclasses.replace(NO_IMMINENT, scoring=scoring, num_decoded_agents=2, use_branch_cost=True)
+        cfg = dataclasses.replace(NO_IMMINENT, scoring=scoring, num_decoded_agents=2)
         planner = BeTopPlanner(cfg, model=tiny_model())
         assert planner.inference.num_decoded_agents == 2
         init(planner, log)
@@ -549,22 +532,6 @@ def test_planner_plans_with_subset_decoding_in_both_scoring_modes(cut_in):
     # only slot 1 is decoded: it is the one interactive agent whose futures may differ
     varies = ~np.isclose(fc.poses, fc.poses[:, :1]).all(axis=(1, 2, 3))
     assert varies.sum() <= 1 and not varies[1:].any()
-
-
-def test_branch_cost_chooses_interactive_agents_among_the_eligible():
-    tb, t = 30, 80
-    trunk = line(-50.0, tb)[None, None]  # [1, 1, tb, 2]
-    branch = torch.stack([line(-50.0, t)[tb:], line(20.0, t)[tb:]])[None, None]  # [1, 1, 2, T-tb, 2]
-    agent_modes = torch.stack([line(-200.0, t), line(20.0, t)])  # mode 1 on branch 1
-    agent_xy = torch.cat([torch.zeros(1, 2, t, 2, dtype=torch.float64), agent_modes[None]], 0)[None]  # [1, 2, 2, T, 2]
-    logits = torch.tensor([[[0.0, 0.0], [2.0, 0.0]]], dtype=torch.float64)
-    topo = torch.zeros(1, 1, 2, dtype=torch.float64)
-    valid = torch.tensor([[True, True]])
-    args = (trunk, agent_xy, valid, 2, branch, logits, topo)
-    eligible = plan_costs(*args, num_interactive=1, branch_weight=1.0, interactive_valid=torch.tensor([[True, True]]))
-    excluded = plan_costs(*args, num_interactive=1, branch_weight=1.0, interactive_valid=torch.tensor([[True, False]]))
-    assert eligible[0, 1] > eligible[0, 0] + 0.5
-    torch.testing.assert_close(excluded, plan_costs(trunk, agent_xy, valid, 2))  # no interactive agent: trunk cost only
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True])

@@ -110,21 +110,17 @@ def test_centreline_candidates_replace_plans_that_leave_the_road(cut_in):
     assert travelled > 0.8 * speed * 8.0, "the candidate keeps its source's speed"
 
 
-@pytest.mark.parametrize("when, short_route, eligible", [
-    ("off_road", False, False), ("always", False, True), ("always", True, True), ("route_ahead", False, True),
-    ("route_ahead", True, False),
-])
-def test_centreline_candidates_eligibility(cut_in, when, short_route, eligible):
-    """Plans straight down the lane keep to the road: under ``off_road`` every candidate scores
-    -inf and the step is the model-only step's; under ``always`` they are ranked with the rest;
-    under ``route_ahead`` only where the route's path holds their whole 8 s travel (not on a
-    route cut to ego's own roadblock)."""
+@pytest.mark.parametrize("short_route, eligible", [(False, True), (True, False)])
+def test_centreline_candidates_eligibility(cut_in, short_route, eligible):
+    """Plans straight down the lane keep to the road: the candidates are ranked with the rest
+    only where the route's path holds their whole 8 s travel; on a route cut to ego's own
+    roadblock every candidate scores -inf and the step is the model-only step's."""
     log, scene = cut_in
     speed = float(scene.ego_state[EgoIndex.VX])
     model = SidewaysPlans(drift=0.0, speed=speed)
     route = list(log.route_roadblock_ids)[:1] if short_route else list(log.route_roadblock_ids)
     runs = {}
-    for name, cfg in (("model", BASE), ("lined", dataclasses.replace(BASE, centreline_candidates=NUM_CANDIDATES, centreline_when=when))):
+    for name, cfg in (("model", BASE), ("lined", dataclasses.replace(BASE, centreline_candidates=NUM_CANDIDATES))):
         planner = BeTopPlanner(cfg, model=model)
         planner.initialize(PlannerInitialization(log.map, route, log.mission_goal, log.scenario_id))
         planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
@@ -140,7 +136,7 @@ def test_centreline_candidates_eligibility(cut_in, when, short_route, eligible):
         assert np.all(np.isneginf(lined.scores[k:])) and lined.chosen == only_model.chosen
 
 
-@pytest.mark.parametrize("field, bad", [("centreline_candidates", -1), ("centreline_candidates", 1.5), ("centreline_when", "never")])
+@pytest.mark.parametrize("field, bad", [("centreline_candidates", -1), ("centreline_candidates", 1.5)])
 def test_centreline_options_are_checked(field, bad):
     with pytest.raises(PlannerConfigError, match=field):
         BeTopPlannerConfig(**{field: bad})

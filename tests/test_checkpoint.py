@@ -127,24 +127,18 @@ def test_an_edited_model_config_is_refused(tmp_path):
         load_checkpoint(path, tiny_factory)
 
 
-def test_shipped_checkpoints_without_a_config_digest_are_checked_against_their_card(tmp_path):
-    import shutil
-
-    from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
-    from betop_planner.model.build import betop_model_factory
-
-    # the default of 0.1.0-0.5.0, written before the config digest existed (0.6.0's default has one)
-    old = SHIPPED_CHECKPOINT.parent / "betop_synthetic_small.pt"
-    path = tmp_path / old.name
-    shutil.copy(old, path)
-    shutil.copy(model_card_path(old), model_card_path(path))
+def test_a_checkpoint_without_a_config_digest_is_checked_against_its_card(tmp_path):
+    """Checkpoints written before the config digest existed (the default of 0.1.0-0.5.0 was one)
+    still load; their model card's config is what an edited config is caught against."""
+    _, path = _saved(tmp_path)
+    write_model_card(path)
+    _rewrite(path, lambda p: p.pop("model_config_sha256"))  # as written before the digest existed
     payload = read_checkpoint(path)
-    assert "model_config_sha256" not in payload  # written before the digest existed: still loads
-    load_checkpoint(path, betop_model_factory)
-    flipped = not payload["model_config"].get("velocity_prior", False)
-    _rewrite(path, lambda p: p["model_config"].update(velocity_prior=flipped))
+    assert "model_config_sha256" not in payload
+    load_checkpoint(path, tiny_factory)
+    _rewrite(path, lambda p: p["model_config"].update(velocity_prior=True))
     with pytest.raises(CheckpointError, match=r"differs from its model card .*'velocity_prior'"):
-        load_checkpoint(path, betop_model_factory)
+        load_checkpoint(path, tiny_factory)
 
 
 def test_a_card_recording_other_weights_is_refused(tmp_path):

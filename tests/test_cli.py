@@ -2,6 +2,7 @@
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,10 +88,28 @@ def test_history_scene_matches_the_log_in_open_loop():
         assert mine.traffic_lights == logged.traffic_lights
 
 
-@pytest.mark.parametrize("name", ["betop_synthetic_small.pt", "betop_synthetic_small_8ep.pt", "betop_synthetic_small_0_6.pt"])
+def _packaged_checkpoints() -> list:
+    """:return: the names of the checkpoints shipped in the package (``betop_planner/checkpoints/*.pt``)."""
+    import betop_planner
+
+    return sorted(p.name for p in (Path(betop_planner.__file__).parent / "checkpoints").glob("*.pt"))
+
+
+def test_every_packaged_model_card_has_its_checkpoint():
+    """A card whose checkpoint was removed (as the legacy ones were in 0.10.0) is removed with it;
+    the shipped default is among the checkpoints."""
+    import betop_planner
+    from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
+
+    cards = sorted(p.stem for p in (Path(betop_planner.__file__).parent / "checkpoints").glob("*.md"))
+    assert cards == [Path(name).stem for name in _packaged_checkpoints()]
+    assert SHIPPED_CHECKPOINT.name in _packaged_checkpoints()
+
+
+@pytest.mark.parametrize("name", _packaged_checkpoints())
 def test_packaged_checkpoints_load_and_carry_their_card(name):
-    """Every checkpoint in the package (the shipped one and the candidate) loads strictly into
-    the planner's model and has a model card naming its weights and test metrics."""
+    """Every checkpoint in the package loads strictly into the planner's model and has a model card
+    naming its weights and test metrics."""
     pytest.importorskip("torch")
     from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
     from betop_planner.model.checkpoint import load_checkpoint, model_card_path

@@ -14,7 +14,6 @@ from betop_planner.features.builder import select_agents  # noqa: E402
 from betop_planner.features.spec import FeatureSpec  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
-from betop_planner.planners.betop import BeTopPlannerConfig  # noqa: E402
 from betop_planner.planners.betop_inference import FORWARD_ONLY_TYPES, BeTopInference, hold_reversals  # noqa: E402
 from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
@@ -79,9 +78,7 @@ def test_motion_model_holds_vehicles_and_cyclists_the_network_sends_backwards(sc
 
 
 @pytest.mark.parametrize("config, field", [(BeTopMotionModelConfig, "no_reversing"),
-                                           (BeTopPlannerConfig, "pdm_no_reversing"),
-                                           (BeTopMotionModelConfig, "mean_off_route"),
-                                           (BeTopPlannerConfig, "pdm_mean_off_route")])
+                                           (BeTopMotionModelConfig, "mean_off_route")])
 @pytest.mark.parametrize("bad", ["no", "yes", 0, 1, None])
 def test_the_forecast_switches_take_only_true_or_false(config, field, bad):
     # (the off-route mean's switches: tests/test_forecast_off_route.py tests what they do)

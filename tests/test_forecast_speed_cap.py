@@ -100,39 +100,33 @@ def test_cap_off_route_must_name_a_mode():
         BeTopMotionModelConfig(cap_off_route="yes")
 
 
-def test_the_betop_planner_s_pdm_term_scores_against_the_capped_forecast(monkeypatch):
-    # the BeTop planner's PDM term (C_k) reads the same forecast: with pdm_cap_off_route="all"
-    # the off-route vehicles it scores against go no faster than now, with "none" they go 1.6 x
+def test_the_betop_planner_s_pdm_term_scores_against_the_network_s_own_forecast(monkeypatch):
+    # the BeTop planner's PDM term (C_k) reads the network's top-1 forecast as it is: no cap, no
+    # off-route mean, no reversal hold (each lost there: docs/results.md, "Retired in 0.10.0"),
+    # so the off-route vehicles it scores against keep their 1.6 x speed-up
     log = generate("zipper_merge", 10000)
     scene = log.scene_at(10)
-    seen = {}
+    seen = []
     real = betop_module.forecast_from_outputs
 
     def recording(*args, **kwargs):
         forecast = real(*args, **kwargs)
-        seen[kwargs["cap_off_route"]] = forecast
+        seen.append(forecast)
         return forecast
 
     monkeypatch.setattr(betop_module, "forecast_from_outputs", recording)
     torch.manual_seed(0)
     inference = BeTopInference(HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS))
-    for cap in ("none", "all"):
-        planner = BeTopPlanner(BeTopPlannerConfig(pdm_cap_off_route=cap, pdm_mean_off_route=True, imminent_distance=0.0),
-                               inference=inference)
-        planner.initialize(PlannerInitialization(log.map, log.route_roadblock_ids, log.mission_goal, log.scenario_id))
-        planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
-    plain, capped = seen["none"], seen["all"]
-    sel = [list(scene.agents.ids).index(i) for i in plain.ids]
+    planner = BeTopPlanner(BeTopPlannerConfig(imminent_distance=0.0), inference=inference)
+    planner.initialize(PlannerInitialization(log.map, log.route_roadblock_ids, log.mission_goal, log.scenario_id))
+    planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
+    (scored,) = seen
+    horizon = scored.poses.shape[2] - 1
+    plain = BeTopMotionModel(inference, BeTopMotionModelConfig(no_reversing=False, mean_off_route=False, cap_off_route="none"))
+    np.testing.assert_array_equal(scored.poses, plain.predict(scene, horizon, 0.1).poses)
+    sel = [list(scene.agents.ids).index(i) for i in scored.ids]
     on = on_route_agents(scene, scene.agents.states[sel, -1, :3])
     speed = np.hypot(scene.agents.states[sel, -1, 3], scene.agents.states[sel, -1, 4])
-    horizon_s = 0.1 * (plain.poses.shape[2] - 1)
     moving = ~on & (speed > 1.0)
     assert moving.any()
-    np.testing.assert_array_equal(capped.poses[on], plain.poses[on])
-    np.testing.assert_allclose(_arc(capped.poses[moving, 0])[:, -1], speed[moving] * horizon_s, rtol=0.02)
-    assert (_arc(plain.poses[moving, 0])[:, -1] > 1.3 * speed[moving] * horizon_s).all()
-
-
-def test_the_betop_planner_s_cap_must_name_a_mode():
-    with pytest.raises(PlannerConfigError, match="pdm_cap_off_route"):
-        BeTopPlannerConfig(pdm_cap_off_route="yes")
+    assert (_arc(scored.poses[moving, 0])[:, -1] > 1.3 * speed[moving] * 0.1 * horizon).all()

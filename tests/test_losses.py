@@ -10,7 +10,6 @@ import torch
 
 from betop_planner.model import BeTopNet, ModelConfig
 from betop_planner.training.losses import (
-    LOSS_BEFORE_0_5,
     LossConfig,
     LossInputError,
     average_displacement,
@@ -31,7 +30,8 @@ SMALL = ModelConfig(
 )
 
 
-LEGACY = LOSS_BEFORE_0_5
+# phi without a cut-off, averaged over every step and trunk: the hand-computed values below
+MEAN_NO_CUTOFF = LossConfig(repulsive_radius=None, contingency_reduction="mean")
 
 
 def _traj(xy: torch.Tensor, log_sigma: float = 0.0, rho: float = 0.0) -> torch.Tensor:
@@ -93,11 +93,11 @@ def _toy_layer() -> dict:
 def test_contingency_cost_known_values() -> None:
     layer = _toy_layer()
     valid = torch.tensor([[True, True]])
-    marginal, joint = contingency_cost(layer, valid, LEGACY)
+    marginal, joint = contingency_cost(layer, valid, MEAN_NO_CUTOFF)
     assert marginal.item() == pytest.approx(1.0 / (1.0 + 3.0))  # worst case: the 3 m mode
     # Branch j faces joint mode j: 0.75 * phi(3) + 0.25 * phi(9).
     assert joint.item() == pytest.approx(0.75 * 0.25 + 0.25 * 0.1)
-    marginal, joint = contingency_cost(layer, valid, dataclasses.replace(LEGACY, repulsive_radius=5.0))
+    marginal, joint = contingency_cost(layer, valid, dataclasses.replace(MEAN_NO_CUTOFF, repulsive_radius=5.0))
     assert joint.item() == pytest.approx(0.75 * 0.25)
     # Per trunk (what the inference scorer uses): a trunk 2 m closer to the agent costs more.
     trunk = layer["trunk"][..., 0:2].clone()
@@ -153,7 +153,7 @@ def test_joint_cost_follows_the_ego_topology() -> None:
         "agent_traj": _traj(agent_xy), "agent_logits": torch.zeros(1, 3, 1), "topo_agent_logits": topo,
     }
     valid = torch.ones(1, 3, dtype=torch.bool)
-    config = dataclasses.replace(LEGACY, num_interactive=1)
+    config = dataclasses.replace(MEAN_NO_CUTOFF, num_interactive=1)
     marginal, joint = contingency_cost(layer, valid, config)
     assert marginal.item() == pytest.approx(0.25)  # the marginal cost still sees every agent
     assert joint.item() == pytest.approx(0.1)  # a single joint outcome: agent 2 at 9 m

@@ -19,7 +19,7 @@ from betop_planner.model import BeTopNet, ModelConfig
 from betop_planner.model.decoder import TopoDecoder
 from betop_planner.scenarios import generate
 from betop_planner.training.grad_shares import gradient_shares, weighted_terms
-from betop_planner.training.losses import LOSS_BEFORE_0_5, LossConfig, betop_loss
+from betop_planner.training.losses import LossConfig, betop_loss
 
 torch.set_num_threads(1)
 
@@ -32,6 +32,13 @@ TINY = ModelConfig(
 # defaults give at initialisation (~12% contingency on the planning heads, ~57% topology on the
 # encoder), so the floor fails on a regression to the old reductions, not on noise.
 SHARE_FLOOR = 0.05
+# The floor's negative control: the reductions checkpoints before 0.5.0 were trained with (plain
+# BCE summed per row, phi without a cut-off averaged over every step and trunk, the NLL summed over
+# the steps), under which the contingency term is inert.
+INERT_REDUCTIONS = LossConfig(
+    focal_gamma=0.0, focal_alpha=None, repulsive_radius=None, topology_reduction="sum", mask_non_movers=False,
+    contingency_reduction="mean", regression_reduction="sum",
+)
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +127,7 @@ def test_every_loss_term_has_a_real_share_of_the_gradient(scenes):
     assert shares["encoder/topology"] > SHARE_FLOOR and shares["encoder/imitation"] > SHARE_FLOOR
     assert shares["planning/topology"] == 0.0  # the topology head is not part of the planning heads
     # The reductions before 0.5.0 leave the contingency term inert: the floor tells them apart.
-    old = _shares(_model(), scenes, dataclasses.replace(LOSS_BEFORE_0_5, ade_weight=1.0)).shares
+    old = _shares(_model(), scenes, dataclasses.replace(INERT_REDUCTIONS, ade_weight=1.0)).shares
     assert old["planning/contingency"] < 0.01
 
 
@@ -136,17 +143,16 @@ def test_gradient_shares_keep_the_graph_for_the_total(scenes):
     assert model.heads[-1].planning.trunk[-1].weight.grad is not None
 
 
-@pytest.mark.parametrize("name", ["betop_synthetic_small.pt", "betop_synthetic_small_8ep.pt"])
-def test_checkpoints_before_0_5_keep_their_decoder(name):
-    """Their stored configs predate the new fields: the factory fills in what they were trained with
-    (pooled relations, self among the top-K, K = 32), not today's defaults."""
-    from pathlib import Path
-
-    import betop_planner
-    from betop_planner.model.checkpoint import load_checkpoint
+def test_a_stored_config_without_the_newer_fields_keeps_the_old_decoder(tmp_path):
+    """Checkpoints written before 0.5.0 store configs without ``relation_per_mode`` and
+    ``topo_attend_self``: the factory fills in what they were trained with (pooled relations, self
+    among the top-K; ``LEGACY_FIELD_VALUES``), not today's defaults, and the weights load strictly."""
     from betop_planner.model.build import betop_model_factory
+    from betop_planner.model.checkpoint import load_checkpoint, save_checkpoint
 
-    path = Path(betop_planner.__file__).parent / "checkpoints" / name
+    old = dataclasses.replace(TINY, relation_per_mode=False, topo_attend_self=True, topo_top_k=32)
+    stored = {k: v for k, v in dataclasses.asdict(old).items() if k not in ("relation_per_mode", "topo_attend_self")}
+    path = save_checkpoint(tmp_path / "before_0_5.pt", _model(old), stored, {"cache": "in-test"})
     loaded = load_checkpoint(path, betop_model_factory)
     assert "relation_per_mode" not in loaded.model_config and "topo_attend_self" not in loaded.model_config
     cfg = loaded.model.config

@@ -264,3 +264,25 @@ def test_model_loads_once_per_process_and_stays_out_of_pickles(checkpoint, cut_i
     shutil.copy(checkpoint, copy)
     _initialize(NuPlanBeTopPlanner(checkpoint=str(copy)), cut_in)  # same bytes, same key
     assert len(betop_planners.MODEL_LOADS) == 2
+
+
+def test_hydra_composes_the_network_preset_and_counts_its_plan_sources(checkpoint, cut_in) -> None:
+    """planner=betop_network builds the core preset under its own name; the runner report sums
+    where the executed steps' plans came from (the core's flat counters)."""
+    from betop_planner.nuplan.betop_planners import NuPlanBeTopNetworkPlanner
+    from betop_planner.planners.betop import preset_config
+
+    cfg = _compose(["planner=betop_network", f"planner.betop_network.checkpoint={checkpoint}",
+                    "+planner.betop_network.imminent_distance=0.0"])
+    planner = instantiate(cfg.planner.betop_network)
+    assert isinstance(planner, NuPlanBeTopNetworkPlanner) and planner.name() == "betop_network"
+    _initialize(planner, cut_in)
+    core = planner.core_planner
+    assert core.name() == "betop_network"
+    assert core.config == preset_config("betop_network", checkpoint=str(checkpoint), imminent_distance=0.0)
+    for iteration in (0, 1):
+        planner.compute_trajectory(_planner_input(cut_in, iteration))
+    stats = planner.generate_planner_report().compute_summary_statistics()
+    network = stats["core_num_network_top1_steps"] + stats["core_num_network_other_steps"]
+    assert network + stats["core_num_safety_brake_steps"] + stats["core_num_fallback_steps"] == 2
+    assert stats["core_num_centreline_steps"] == 0 and stats["core_num_braked_steps"] == 0

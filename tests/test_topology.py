@@ -11,7 +11,6 @@ import torch
 from betop_planner.topology import (
     agent_map_labels,
     braid_labels,
-    braid_labels_torch,
     gather_joint_trajectories,
     recombine_joint,
     select_interactive_agents,
@@ -30,10 +29,7 @@ def labels(futures, present, valid=None, **kw):
     futures = np.asarray(futures, dtype=np.float64)[None]
     present = np.asarray(present, dtype=np.float64)[None]
     valid = np.ones(futures.shape[:3], bool) if valid is None else np.asarray(valid)[None]
-    out = braid_labels(futures, valid, present, **kw)[0]
-    out_t = braid_labels_torch(torch.from_numpy(futures), torch.from_numpy(valid), torch.from_numpy(present), **kw)[0]
-    np.testing.assert_array_equal(out, out_t.numpy())
-    return out
+    return braid_labels(futures, valid, present, **kw)[0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -206,9 +202,6 @@ def test_vectorised_labels_match_the_plain_definition():
     for gate, travel in (("both", "displacement"), ("both", "path"), ("start", "displacement")):
         ref_v = _reference_braids(fut, valid, poses, gate=gate, travel=travel)
         np.testing.assert_array_equal(braid_labels(fut, valid, poses, proximity_gate=gate, travel=travel), ref_v)
-        e_t = braid_labels_torch(torch.from_numpy(fut), torch.from_numpy(valid), torch.from_numpy(poses),
-                                 proximity_gate=gate, travel=travel)
-        np.testing.assert_array_equal(e_t.numpy(), ref_v)
 
 
 def test_proximity_is_gated_on_the_interval_start():
@@ -223,7 +216,6 @@ def test_proximity_is_gated_on_the_interval_start():
     poses = np.array([[[0.0, 0.0, 0.0], [19.0, -1.5, np.pi / 2]]])
     assert braid_labels(fut, valid, poses)[0, 0, 1]
     assert not braid_labels(fut, valid, poses, proximity_gate="both")[0, 0, 1]
-    assert bool(braid_labels_torch(torch.from_numpy(fut), torch.from_numpy(valid), torch.from_numpy(poses))[0, 0, 1])
 
 
 def test_travel_is_path_length():
@@ -237,14 +229,11 @@ def test_travel_is_path_length():
     assert not labels([i, j], present, travel="displacement")[0, 1]
 
 
-def test_numpy_and_torch_agree_on_random_batches():
+def test_random_batches_hold_some_braids_but_not_everywhere():
     rng = np.random.default_rng(0)
     for _ in range(3):
         fut, valid, poses = _random_scenes(rng)
-        e_np = braid_labels(fut, valid, poses)
-        e_t = braid_labels_torch(torch.from_numpy(fut), torch.from_numpy(valid), torch.from_numpy(poses))
-        np.testing.assert_array_equal(e_np, e_t.numpy())
-        assert 0 < e_np.mean() < 0.5
+        assert 0 < braid_labels(fut, valid, poses).mean() < 0.5
 
 
 def test_a_scene_labels_do_not_depend_on_its_batch():
@@ -282,8 +271,6 @@ def test_invariant_to_rotation_and_translation(theta, shift):
 def test_degenerate_sizes():
     assert braid_labels(np.zeros((0, 3, 5, 2)), np.zeros((0, 3, 5), bool), np.zeros((0, 3, 3))).shape == (0, 3, 3)
     assert not braid_labels(np.zeros((2, 1, 5, 2)), np.ones((2, 1, 5), bool), np.zeros((2, 1, 3))).any()
-    out = braid_labels_torch(torch.zeros(0, 3, 5, 2), torch.zeros(0, 3, 5, dtype=torch.bool), torch.zeros(0, 3, 3))
-    assert out.shape == (0, 3, 3)
 
 
 def test_braid_bad_input():

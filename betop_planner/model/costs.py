@@ -6,13 +6,14 @@ poses being rear-axle poses; an agent's from its present length and width, its p
 centres), and the clearance is the gap between the two covers (0 when they overlap). The cover
 is a little wider than the box (by ~0.3 m for the Pacifica), so it errs on the safe side. Without
 sizes (``agent_size=None``) the distance is the plain distance of the given points (the ego's
-rear axle to the agents' box centres: what checkpoints before 0.5.0 were trained and scored with).
+rear axle to the agents' box centres: the training loss's, the authors'; the planner's scorer
+always passes sizes).
 
 The repulsive potential is phi(d) = 1 / (1 + d), cut off to 0 beyond ``radius`` (the authors'
 code: 3 m). Both ``C_M`` (each trunk against every other agent's marginal modes, worst case per
 step) and ``C_J`` (branch j against joint mode j of the K_M interactive agents) are built from
-the per-step nearest clearances returned here; the loss and the scorer only reduce them
-differently (``training/losses.py``, ``planners/betop_scoring.py``).
+the per-step nearest clearances returned here; the loss uses both, the planner's scorer ``C_M``
+(``training/losses.py``, ``planners/betop_scoring.py``).
 """
 
 from __future__ import annotations

@@ -24,10 +24,10 @@ Scoring modes (``BeTopPlannerConfig.scoring``):
   proposal set always holds (``docs/results.md``, 0.9.0). With ``centreline_candidates`` E > 0
   the speed profiles of the E most confident plans are also scored driven along the route's
   centreline (the PDM term's progress reference), each wherever that path holds its whole 8 s
-  travel (``centreline_when="route_ahead"``): where the network's path is what fails (a turn
-  cut across the kerb, a drift over the centre line beside a cyclist, a merge that overshoots
-  the target lane) its timing is kept on the path PDM-Closed's proposals follow
-  (``docs/results.md``, 0.9.4).
+  travel (not where ego's lane ends and the route goes on in the next): where the network's path
+  is what fails (a turn cut across the kerb, a drift over the centre line beside a cyclist, a
+  merge that overshoots the target lane) its timing is kept on the path PDM-Closed's proposals
+  follow (``docs/results.md``, 0.9.4).
 - ``"pdm"`` (what the authors' released planner does): the ``pdm_top_k`` most confident plans
   are simulated for ``pdm_steps`` with the LQR tracker + kinematic bicycle and scored by
   :class:`~betop_planner.metrics.pdm_scorer.PDMScorer` against BeTopNet's own agent predictions
@@ -64,7 +64,6 @@ from betop_planner.maps.map_model import MapError, RoadMap
 from betop_planner.model.costs import clearance_cost, trunk_marginal_clearance
 from betop_planner.planners.baselines import PlannerConfigError, StepTimer, braking_speeds, straight_line_trajectory
 from betop_planner.planners.betop_scoring import (
-    CONFIDENCE_MODES,
     along_centreline,
     braked_along_path,
     contingency_scores,
@@ -78,7 +77,6 @@ from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
 from betop_planner.planners.interface import PlannerInitialization, PlannerInput
 from betop_planner.trajectory import Trajectory
 from betop_planner.planners.betop_inference import (
-    CAP_MODES,
     CAP_NONE,
     MOTION_MODES,
     BeTopInference,
@@ -87,7 +85,6 @@ from betop_planner.planners.betop_inference import (
     ModelFactory,
     _stage_report,
     check_model_compatible,
-    check_flag,
     check_num_decoded_agents,
     complete_undecoded_agents,
     forecast_from_outputs,
@@ -118,10 +115,6 @@ STAGES = ("features", "inference", "scoring")
 REASON_NON_FINITE = "non_finite_output"
 REASON_IMMINENT = "imminent_collision"
 REASON_EXCEPTION = "exception"
-CENTRELINE_OFF_ROAD = "off_road"
-CENTRELINE_ALWAYS = "always"
-CENTRELINE_ROUTE_AHEAD = "route_ahead"
-CENTRELINE_RULES = (CENTRELINE_OFF_ROAD, CENTRELINE_ALWAYS, CENTRELINE_ROUTE_AHEAD)
 MAX_RECORDED_FALLBACKS = 20
 #: named presets of the BeTop planner: config fields that differ from :class:`BeTopPlannerConfig`'s
 #: defaults. ``betop_network`` is the paper's inference over the network's own plans: the 36
@@ -145,7 +138,6 @@ class BeTopPlannerConfig:
     :param device: torch device ("cpu" or "cuda").
     :param num_threads: torch CPU threads (None: leave torch's setting).
     :param scoring: "contingency" (paper) or "pdm" (authors' released planner).
-    :param confidence: "prob" (plan probability, the paper) or "log_prob".
     :param lambda_m: weight of the short-term cost (paper: 0.5).
     :param drivable_weight: weight of the off-road share (footprint off the drivable area) of each
         plan's first ``drivable_steps`` steps inside C_k (0 disables it).
@@ -160,35 +152,21 @@ class BeTopPlannerConfig:
     :param brake_decel: [m/s^2] deceleration of those candidates.
     :param centreline_candidates: the speed profiles of this many most confident plans are also
         scored driven along the route's centreline (``betop_scoring.along_centreline``), beside the
-        plans and the braked paths (0: none, 0.9.3's planner).
-    :param centreline_when: when those candidates may be chosen: ``"route_ahead"`` (default),
-        wherever the route's path holds the candidate's whole 8 s travel (not where ego's lane
-        ends and the route goes on in the next one, where a candidate would stop at the lane's
-        end); ``"always"``; ``"off_road"``, only where the source plan's PDM-term rollout leaves
-        the drivable area or drives against the lane's direction (measured: ``docs/results.md``, 0.9.4).
-    :param use_branch_cost: add each branch's cost against the joint predictions.
-    :param branch_cost_weight: weight of that branch cost inside C_k.
+        plans and the braked paths (0: none, 0.9.3's planner), each only where the route's path
+        holds the candidate's whole 8 s travel (not where ego's lane ends and the route goes on in
+        the next one, where a candidate would stop at the lane's end; ``docs/results.md``, 0.9.4).
     :param repulsive_radius: [m] cut-off of phi = 1 / (1 + d), the training loss's (the authors' 3 m;
-        None: phi everywhere).
-    :param footprint: costs and the safety net on the footprint clearance between the ego's box
-        and each predicted agent's box (False: rear axle to box centre, before 0.5.0).
-    :param num_interactive: K_M, interactive agents for the branch cost and the "joint" forecast
-        (chosen among the decoded agents).
+        None: phi everywhere). The costs and the safety net are on the footprint clearance between
+        the ego's box and each predicted agent's box.
+    :param num_interactive: K_M, interactive agents of the "joint" forecast (chosen among the
+        decoded agents).
     :param pdm_top_k: plans (most confident first) simulated and scored in "pdm" mode.
     :param pdm_confidence_weight: weight of softmax(confidence) added to the PDM score.
     :param pdm_steps: simulated / scored steps in "pdm" mode (4 s).
-    :param pdm_motion_mode: forecast used by the PDM scorer (both modes): "top1" or "joint".
+    :param pdm_motion_mode: forecast used by the PDM scorer (both modes): "top1" or "joint", the
+        network's own (BeTop-PDM's reversal hold, off-route mean and speed cap each lost here:
+        ``docs/results.md``, "Retired in 0.10.0").
     :param pdm_observation_modes: "most_likely" or "all" (how multi-modal forecasts become occupancy).
-    :param pdm_no_reversing: hold vehicles and cyclists where that forecast goes back along their
-        heading (:func:`~betop_planner.planners.betop_inference.hold_reversals`). BeTop-PDM's
-        default; off here, where it did not help (``val_inter``, 0.9.2: 0.788 to 0.787; BeTop's
-        signalized intersections already pass).
-    :param pdm_mean_off_route: vehicles outside ego's route lane get the probability-weighted mean of
-        their modes in that forecast (:func:`~betop_planner.planners.betop_inference.on_route_agents`).
-        BeTop-PDM's default; off here, where it lost (``val_inter``, 0.9.3: 0.788 to 0.776).
-    :param pdm_cap_off_route: which vehicles outside ego's route lane never go faster than their
-        present speed in that forecast (:func:`~betop_planner.planners.betop_inference.cap_speed`):
-        "none", "ahead" or "all". BeTop-PDM's default is "all"; "none" here.
     :param imminent_steps: steps of the imminent-collision check (1 s).
     :param imminent_distance: [m] a trunk closer than this to a predicted agent counts as colliding
         (the footprint clearance, the gap between the two bodies; 0 disables the check). At 0.5 m
@@ -204,7 +182,6 @@ class BeTopPlannerConfig:
     device: str = "cpu"
     num_threads: Optional[int] = None
     scoring: str = SCORING_CONTINGENCY
-    confidence: str = "prob"
     lambda_m: float = 0.5
     drivable_weight: float = 2.0
     drivable_steps: int = 40
@@ -212,20 +189,13 @@ class BeTopPlannerConfig:
     brake_candidates: int = 6
     brake_decel: float = 1.5
     centreline_candidates: int = 6
-    centreline_when: str = CENTRELINE_ROUTE_AHEAD
-    use_branch_cost: bool = False
-    branch_cost_weight: float = 1.0
     repulsive_radius: Optional[float] = 3.0
-    footprint: bool = True
     num_interactive: int = 4
     pdm_top_k: int = 10
     pdm_confidence_weight: float = 0.3
     pdm_steps: int = 40
     pdm_motion_mode: str = "top1"
     pdm_observation_modes: str = MODES_MOST_LIKELY
-    pdm_no_reversing: bool = False
-    pdm_mean_off_route: bool = False
-    pdm_cap_off_route: str = CAP_NONE
     imminent_steps: int = 10
     imminent_distance: float = 0.2
     emergency_decel: float = 4.05
@@ -234,8 +204,7 @@ class BeTopPlannerConfig:
 
     def __post_init__(self) -> None:
         choices = {
-            "scoring": SCORING_MODES, "confidence": CONFIDENCE_MODES, "pdm_motion_mode": MOTION_MODES,
-            "pdm_observation_modes": (MODES_MOST_LIKELY, MODES_ALL), "pdm_cap_off_route": CAP_MODES,
+            "scoring": SCORING_MODES, "pdm_motion_mode": MOTION_MODES, "pdm_observation_modes": (MODES_MOST_LIKELY, MODES_ALL),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -244,7 +213,7 @@ class BeTopPlannerConfig:
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise PlannerConfigError(f"BeTop planner '{name}' must be a positive integer, got {value!r}")
-        for name in ("lambda_m", "branch_cost_weight", "pdm_confidence_weight", "imminent_distance", "drivable_weight", "pdm_cost_weight"):
+        for name in ("lambda_m", "pdm_confidence_weight", "imminent_distance", "drivable_weight", "pdm_cost_weight"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise PlannerConfigError(f"BeTop planner '{name}' must be a non-negative number, got {value!r}")
@@ -252,15 +221,11 @@ class BeTopPlannerConfig:
             raise PlannerConfigError(f"BeTop planner 'brake_candidates' must be a non-negative integer, got {self.brake_candidates!r}")
         if int(self.centreline_candidates) != self.centreline_candidates or self.centreline_candidates < 0:
             raise PlannerConfigError(f"BeTop planner 'centreline_candidates' must be a non-negative integer, got {self.centreline_candidates!r}")
-        if self.centreline_when not in CENTRELINE_RULES:
-            raise PlannerConfigError(f"BeTop planner 'centreline_when' must be one of {CENTRELINE_RULES}, got {self.centreline_when!r}")
         if not (np.isfinite(self.brake_decel) and self.brake_decel > 0):
             raise PlannerConfigError(f"BeTop planner 'brake_decel' must be positive, got {self.brake_decel!r}")
         if not (np.isfinite(self.emergency_decel) and self.emergency_decel > 0):
             raise PlannerConfigError(f"BeTop planner 'emergency_decel' must be positive, got {self.emergency_decel!r}")
         check_num_decoded_agents(self.num_decoded_agents, "BeTop planner")
-        check_flag(self.pdm_no_reversing, "pdm_no_reversing", "BeTop planner")
-        check_flag(self.pdm_mean_off_route, "pdm_mean_off_route", "BeTop planner")
 
 
 @dataclass(frozen=True)
@@ -437,10 +402,11 @@ class BeTopPlanner(GuardedPlanner):
             if not out.is_finite():
                 return self._explicit_fallback(scene, out, REASON_NON_FINITE, "network output holds non-finite values")
             raw = out.raw
-            pose = [0, 1, 5] if cfg.footprint else [0, 1]  # x, y (, heading)
-            size = raw["agent_size"] if cfg.footprint else None  # [1, A, 2]
-            trunk_xy = raw["trunk"][..., pose]  # [1, M, t_b, 2|3]
-            agent_xy = raw["agent_traj"][..., pose]  # [1, A, M, T, 2|3]
+            # footprint clearances: the boxes need each pose's heading and each agent's size
+            pose = [0, 1, 5]  # x, y, heading
+            size = raw["agent_size"]  # [1, A, 2]
+            trunk_xy = raw["trunk"][..., pose]  # [1, M, t_b, 3]
+            agent_xy = raw["agent_traj"][..., pose]  # [1, A, M, T, 3]
             agent_valid = raw["agent_valid"]
             # one clearance computation serves the safety net and the trunk cost
             clearance = trunk_marginal_clearance(trunk_xy, agent_xy, agent_valid, size)  # [1, M, t_b]
@@ -451,14 +417,12 @@ class BeTopPlanner(GuardedPlanner):
                     scene, out, REASON_IMMINENT,
                     f"every trunk passes within {cfg.imminent_distance} m of a predicted agent within {cfg.imminent_steps} steps",
                 )
-            confidence = plan_confidence(raw["plan_log_probs"], cfg.confidence)  # [1, K]
+            confidence = plan_confidence(raw["plan_log_probs"])  # [1, K]
             world = self._plans_world(out)  # [K, T, 3]
             if cfg.scoring == SCORING_CONTINGENCY:
                 cost = plan_costs(
-                    trunk_xy, agent_xy, agent_valid, raw["branch"].shape[2], raw["branch"][..., pose],
-                    raw["agent_logits"], raw["topo_agent_logits"][:, 0], cfg.num_interactive,
-                    cfg.branch_cost_weight if cfg.use_branch_cost else 0.0, cfg.repulsive_radius,
-                    interactive_valid=agent_valid & raw["agent_decoded"], agent_size=size, trunk_clearance=clearance,
+                    trunk_xy, agent_xy, agent_valid, raw["branch"].shape[2], cfg.repulsive_radius,
+                    agent_size=size, trunk_clearance=clearance,
                 )
                 sources = np.zeros(0, dtype=np.int64)
                 line_sources, line_fits = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool)
@@ -478,7 +442,9 @@ class BeTopPlanner(GuardedPlanner):
                     # PDM term's rollout (measured on val: otherwise ego stops short in zipper merges)
                     rollout[num_model : num_model + len(sources)][pdm.no_collision[sources] > 0.0] = np.inf
                 if len(line_sources):
-                    rollout[len(world) - len(line_sources):][~self._centreline_eligible(pdm, line_sources, line_fits)] = np.inf
+                    # a candidate that must stop where the route's lanes end (ego's lane ends, the
+                    # route goes on in the next one) keeps neither the plan's timing nor its lane change
+                    rollout[len(world) - len(line_sources):][~line_fits] = np.inf
                 cost = cost + torch.as_tensor(rollout, dtype=cost.dtype)[None]
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()
@@ -494,13 +460,13 @@ class BeTopPlanner(GuardedPlanner):
             self._scoring_s.append(time.perf_counter() - t0)
 
     def _with_brake_candidates(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, cost: Tensor,
-                               world: np.ndarray, agent_xy: Tensor, size: Optional[Tensor]
+                               world: np.ndarray, agent_xy: Tensor, size: Tensor
                                ) -> Tuple[Tensor, Tensor, np.ndarray, np.ndarray]:
         """Append the braked paths of the most confident plans (their source's confidence, their
         own trunk cost against the marginal predictions).
 
         :param confidence: [1, K]. :param cost: [1, K]. :param world: [K, T, 3].
-        :param agent_xy: [1, A, M, T, 2|3] predictions. :param size: [1, A, 2] or None.
+        :param agent_xy: [1, A, M, T, 3] predictions. :param size: [1, A, 2] agent sizes.
         :return: ([1, K + E] confidence, [1, K + E] cost, [K + E, T, 3] plans, [E] source plan
             indices), E = ``brake_candidates``.
         """
@@ -509,8 +475,6 @@ class BeTopPlanner(GuardedPlanner):
         paths = raw["plan"][0, top].double().numpy()[..., [0, 1, 5]]  # [E, T, 3] ego frame
         braked = braked_along_path(paths, float(scene.ego_state[EgoIndex.VX]), cfg.brake_decel, DT)  # [E, T, 3]
         trunk = torch.as_tensor(braked[None, :, : raw["trunk"].shape[2]], dtype=agent_xy.dtype)  # [1, E, t_b, 3]
-        if not cfg.footprint:
-            trunk = trunk[..., :2]
         clearance = trunk_marginal_clearance(trunk, agent_xy, raw["agent_valid"], size)  # [1, E, t_b]
         extra = clearance_cost(clearance, cfg.repulsive_radius).mean(-1).to(cost.dtype)  # [1, E]
         return (
@@ -519,13 +483,13 @@ class BeTopPlanner(GuardedPlanner):
         )
 
     def _with_centreline_candidates(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, cost: Tensor,
-                                    world: np.ndarray, agent_xy: Tensor, size: Optional[Tensor], num_model: int
+                                    world: np.ndarray, agent_xy: Tensor, size: Tensor, num_model: int
                                     ) -> Tuple[Tensor, Tensor, np.ndarray, np.ndarray, np.ndarray]:
         """Append the speed profiles of the most confident model plans driven along the route's
         centreline (their source's confidence, their own trunk cost against the marginal predictions).
 
         :param confidence: [1, K]. :param cost: [1, K]. :param world: [K, T, 3] (the model's
-        plans first). :param agent_xy: [1, A, M, T, 2|3]. :param size: [1, A, 2] or None.
+        plans first). :param agent_xy: [1, A, M, T, 3]. :param size: [1, A, 2].
         :param num_model: the model's plans among the K.
         :return: ([1, K + E] confidence, [1, K + E] cost, [K + E, T, 3] plans, [E] source plan
             indices, [E] whether the route's path holds each one's whole travel), E = ``centreline_candidates``.
@@ -533,9 +497,7 @@ class BeTopPlanner(GuardedPlanner):
         cfg, raw = self._config, out.raw
         top = torch.argsort(confidence[0, :num_model], descending=True, stable=True)[: cfg.centreline_candidates]  # [E]
         lined, fits = self._along_route(scene, world[top.numpy()])  # [E, T, 3] world, [E]
-        trunk = torch.as_tensor(to_local_poses(lined, out.ego_pose)[None, :, : raw["trunk"].shape[2]], dtype=agent_xy.dtype)
-        if not cfg.footprint:
-            trunk = trunk[..., :2]  # [1, E, t_b, 2|3]
+        trunk = torch.as_tensor(to_local_poses(lined, out.ego_pose)[None, :, : raw["trunk"].shape[2]], dtype=agent_xy.dtype)  # [1, E, t_b, 3]
         clearance = trunk_marginal_clearance(trunk, agent_xy, raw["agent_valid"], size)  # [1, E, t_b]
         extra = clearance_cost(clearance, cfg.repulsive_radius).mean(-1).to(cost.dtype)  # [1, E]
         return (
@@ -550,24 +512,6 @@ class BeTopPlanner(GuardedPlanner):
         start = np.broadcast_to(ego[None, None, : EgoIndex.Y + 1], (len(plans), 1, 2))
         lengths = np.linalg.norm(np.diff(np.concatenate([start, plans[..., :2]], 1), axis=1), axis=-1).sum(-1)  # [E]
         return along_centreline(plans, ego[: EgoIndex.HEADING + 1], self._centreline(ego, float(lengths.max())))
-
-    def _centreline_eligible(self, pdm: PDMScores, sources: np.ndarray, fits: np.ndarray) -> np.ndarray:
-        """Which centreline candidates may be chosen (``centreline_when``).
-
-        :param pdm: the PDM term's scores of every candidate. :param sources: [E] their source plans.
-        :param fits: [E] whether the route's path holds each candidate's whole travel.
-        :return: [E] bool.
-        """
-        rule = self._config.centreline_when
-        if rule == CENTRELINE_ALWAYS:
-            return np.ones(len(sources), dtype=bool)
-        if rule == CENTRELINE_ROUTE_AHEAD:
-            # a candidate that must stop where the route's lanes end (ego's lane ends, the route
-            # goes on in the next one) keeps neither the plan's timing nor its lane change
-            return fits
-        # an alternative to a path that leaves the road or crosses into the oncoming lane, not to
-        # one that merely differs from the centreline (a nudge, a pass)
-        return (pdm.drivable_area[sources] == 0.0) | (pdm.driving_direction[sources] < 1.0)
 
     def _pdm_rank(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, world: np.ndarray):
         """Simulate and PDM-score the most confident plans.
@@ -592,9 +536,11 @@ class BeTopPlanner(GuardedPlanner):
         """
         cfg, ego = self._config, scene.ego_state
         steps = simulated.shape[1] - 1
+        # the network's own forecast: BeTop-PDM's reversal hold, off-route mean and speed cap each
+        # lost in this planner's PDM term (docs/results.md, "Retired in 0.10.0")
         forecast = forecast_from_outputs(
             out, scene, steps, DT, cfg.pdm_motion_mode, cfg.num_interactive, out.raw["branch"].shape[2],
-            no_reversing=cfg.pdm_no_reversing, mean_off_route=cfg.pdm_mean_off_route, cap_off_route=cfg.pdm_cap_off_route,
+            no_reversing=False, mean_off_route=False, cap_off_route=CAP_NONE,
         )
         observation = PDMObservation.from_forecast(forecast, ego, tuple(self._collided), cfg.pdm_observation_modes, self._vehicle)
         self._collided.update(observation.collided_track_ids)

@@ -6,14 +6,12 @@ highest
 
     score_k = confidence_k - lambda_m * C_k
 
-where ``confidence_k`` is the plan's probability (the paper: "probabilities, not raw logits") or
-its log-probability, and ``C_k`` is the short-term cost of its trunk: the repulsive potential
-phi = 1 / (1 + d) at the nearest marginal prediction of any other agent, averaged over the
-trunk's steps (t <= t_b) — the same ``C_M`` the training loss uses, on the same distances
-(:mod:`~betop_planner.model.costs`): with agent sizes, the footprint clearance between the
-ego's box and each agent's box, cut off beyond the loss's 3 m. Optionally the branch cost
-``C_J`` of branch j against joint mode j of the K_M interactive agents is added with its own
-weight. The imminent-collision safety net reads the same clearances.
+where ``confidence_k`` is the plan's probability (the paper: "probabilities, not raw logits"),
+and ``C_k`` is the short-term cost of its trunk: the repulsive potential phi = 1 / (1 + d) at
+the nearest marginal prediction of any other agent, averaged over the trunk's steps (t <= t_b)
+— the same ``C_M`` the training loss uses (:mod:`~betop_planner.model.costs`): with agent
+sizes (the planner's), the footprint clearance between the ego's box and each agent's box, cut
+off beyond the loss's 3 m. The imminent-collision safety net reads the same clearances.
 
 The paper writes the combination as ``p + lambda_m C_M``; a cost that is added would reward
 proximity, so the cost enters with a minus sign here (higher cost ranks lower).
@@ -40,15 +38,11 @@ from betop_planner.common.geometry import (
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.metrics.pdm_scorer import ego_footprints
-from betop_planner.model.costs import branch_joint_cost, clearance_cost, trunk_marginal_clearance
-
-CONFIDENCE_PROB = "prob"
-CONFIDENCE_LOG_PROB = "log_prob"
-CONFIDENCE_MODES = (CONFIDENCE_PROB, CONFIDENCE_LOG_PROB)
+from betop_planner.model.costs import clearance_cost, trunk_marginal_clearance
 
 
 class ScoringError(ValueError):
-    """Scorer inputs have inconsistent shapes or an unknown option."""
+    """Scorer inputs have inconsistent shapes or invalid values."""
 
 
 @dataclass(frozen=True)
@@ -56,7 +50,7 @@ class PlanScores:
     """Scores of the K = M x M_J plans of each sample.
 
     :param confidence: [B, K] confidence term.
-    :param cost: [B, K] short-term (+ optional branch) cost C_k.
+    :param cost: [B, K] short-term cost C_k.
     :param score: [B, K] confidence - lambda_m * cost.
     :param best: [B] index of the highest score (first on ties).
     """
@@ -67,18 +61,13 @@ class PlanScores:
     best: Tensor
 
 
-def plan_confidence(plan_log_probs: Tensor, mode: str = CONFIDENCE_PROB) -> Tensor:
-    """Confidence of each plan.
+def plan_confidence(plan_log_probs: Tensor) -> Tensor:
+    """Confidence of each plan: its probability (the paper's "probabilities, not raw logits").
 
     :param plan_log_probs: [B, K] log p(m) + log p(j | m).
-    :param mode: "prob" (exp of the log-probability, in [0, 1]) or "log_prob" (the log-probability).
-    :return: [B, K] confidence.
+    :return: [B, K] confidence in [0, 1].
     """
-    if mode == CONFIDENCE_PROB:
-        return plan_log_probs.exp()
-    if mode == CONFIDENCE_LOG_PROB:
-        return plan_log_probs
-    raise ScoringError(f"confidence must be one of {CONFIDENCE_MODES}, got {mode!r}")
+    return plan_log_probs.exp()
 
 
 def plan_costs(
@@ -86,32 +75,20 @@ def plan_costs(
     agent_xy: Tensor,
     agent_valid: Tensor,
     num_branches: int,
-    branch_xy: Optional[Tensor] = None,
-    agent_logits: Optional[Tensor] = None,
-    ego_topology: Optional[Tensor] = None,
-    num_interactive: int = 4,
-    branch_weight: float = 0.0,
     radius: Optional[float] = None,
-    interactive_valid: Optional[Tensor] = None,
     agent_size: Optional[Tensor] = None,
     trunk_clearance: Optional[Tensor] = None,
 ) -> Tensor:
-    """Cost C_k of each full plan: its trunk's worst-case marginal cost, plus optionally its branch's joint cost.
+    """Cost C_k of each full plan: its trunk's worst-case marginal cost (every branch of a trunk shares it).
 
     :param trunk_xy: [B, M, t_b, 2] ego trunks; [B, M, t_b, 3] (x, y, heading) with ``agent_size``.
     :param agent_xy: [B, A, Mp, T, 2] marginal predictions (slot 0 = ego, ignored); with
         ``agent_size`` [B, A, Mp, T, 3].
     :param agent_valid: [B, A] bool.
     :param num_branches: M_J.
-    :param branch_xy: [B, M, M_J, T - t_b, 2] branches (needed when ``branch_weight`` > 0).
-    :param agent_logits: [B, A, Mp] marginal mode logits (needed when ``branch_weight`` > 0).
-    :param ego_topology: [B, M, A] ego's topology logits (needed when ``branch_weight`` > 0).
-    :param num_interactive: K_M.
-    :param branch_weight: weight of C_J (0 = trunk cost only).
     :param radius: optional phi cut-off [m].
-    :param interactive_valid: [B, A] bool, agents that may be interactive for the branch cost (the
-        ones with the network's own multi-modal predictions); None: ``agent_valid``.
-    :param agent_size: [B, A, 2] (length, width): footprint clearances; None: point distances.
+    :param agent_size: [B, A, 2] (length, width): footprint clearances (the planner's); None: point
+        distances (the loss's, kept for hand-computed cases).
     :param trunk_clearance: [B, M, t_b] the trunks' per-step nearest distances when already
         computed (:func:`trunk_marginal_clearance` of the same inputs; the planner's safety net reads
         them too), else computed here.
@@ -120,16 +97,7 @@ def plan_costs(
     if trunk_clearance is None:
         trunk_clearance = trunk_marginal_clearance(trunk_xy, agent_xy, agent_valid, agent_size)
     marginal = clearance_cost(trunk_clearance, radius).mean(-1)  # [B, M]
-    cost = marginal.repeat_interleave(num_branches, dim=1)  # [B, M * M_J]
-    if branch_weight > 0.0:
-        if branch_xy is None or agent_logits is None or ego_topology is None:
-            raise ScoringError("the branch cost needs branch_xy, agent_logits and ego_topology")
-        eligible = agent_valid if interactive_valid is None else agent_valid & interactive_valid
-        joint, _ = branch_joint_cost(
-            branch_xy, agent_xy, agent_logits, eligible, ego_topology, num_interactive, radius, agent_size
-        )
-        cost = cost + branch_weight * joint.flatten(1)  # [B, M, M_J] -> [B, K]
-    return cost
+    return marginal.repeat_interleave(num_branches, dim=1)  # [B, M * M_J]
 
 
 def contingency_scores(confidence: Tensor, cost: Tensor, lambda_m: float) -> PlanScores:
@@ -273,6 +241,6 @@ def pdm_combined_scores(pdm_score: Tensor, confidence: Tensor, weight: float) ->
 
 
 __all__ = [
-    "CONFIDENCE_MODES", "PlanScores", "ScoringError", "plan_confidence", "plan_costs", "contingency_scores",
+    "PlanScores", "ScoringError", "plan_confidence", "plan_costs", "contingency_scores", "along_centreline",
     "nearest_agent_distance", "imminent_collision", "braked_along_path", "offroad_fraction", "pdm_combined_scores",
 ]

@@ -36,8 +36,9 @@ authors' label code. The present position of ``i`` is used for the travel test o
 Numerics: coordinates are shifted (in float64) to the scene's first valid future sample, after
 which the pairwise work runs in float32 (about 1e-5 m of error at 100 m, far inside the touch
 band), one scene at a time on the block (moving rows) x (observed columns) only, so the working
-set stays in cache and padded slots cost nothing. The torch twin performs the same operations in
-the same order and precision, so both return the same labels.
+set stays in cache and padded slots cost nothing. The feature builder (``features/builder.py``)
+builds the labels with this one implementation (its torch twin, which nothing else used, was
+retired in 0.10.0).
 """
 
 from __future__ import annotations
@@ -110,7 +111,7 @@ def _prepare_numpy(
         np.copyto(disp2, -1.0, where=invalid)  # a NaN present pose stays NaN: its comparison is False
         moving = disp2.max(-1, initial=-1.0) > min_travel * min_travel  # [B, A]
     # float32 is exact enough once coordinates are relative to a point of the scene: its first
-    # valid future sample (a plain copy, so numpy and torch subtract the very same numbers)
+    # valid future sample (a plain copy, so every agent is shifted by the very same numbers)
     t = fx.shape[-1]
     first = np.argmax(valid.reshape(len(valid), -1), axis=-1)  # [B] first True (0 if none)
     batch = np.arange(len(fx))
@@ -296,101 +297,4 @@ def braid_labels(
         out[scene_u, i_u, j_u] = _runs_with_both_sides_numpy(
             np.concatenate(left_u), np.concatenate(right_u), np.concatenate(gate_u)
         )
-    return out
-
-
-def braid_labels_torch(
-    futures: torch.Tensor,
-    valid: torch.Tensor,
-    present_poses: torch.Tensor,
-    proximity: float = DEFAULT_PROXIMITY,
-    min_travel: float = DEFAULT_MIN_TRAVEL,
-    touch_tolerance: float = DEFAULT_TOUCH_TOLERANCE,
-    proximity_gate: str = GATE_START,
-    travel: str = TRAVEL_PATH,
-) -> torch.Tensor:
-    """Torch twin of :func:`braid_labels`: the same operations in the same order and precision,
-    so both give the same labels; runs on the input's device, without gradients.
-
-    :param futures: [B, A, T, 2] future positions.
-    :param valid: [B, A, T] bool.
-    :param present_poses: [B, A, 3] present (x, y, heading).
-    :param proximity: [m] pair-distance bound.
-    :param min_travel: [m] minimum travel of agent i.
-    :param touch_tolerance: [m] dead band for touches.
-    :param proximity_gate: "start" or "both" (see :func:`braid_labels`).
-    :param travel: "path" or "displacement".
-    :return: [B, A, A] bool tensor.
-    """
-    _check_shapes(tuple(futures.shape), tuple(valid.shape), tuple(present_poses.shape))
-    _check_params(proximity, min_travel, touch_tolerance, proximity_gate, travel)
-    device = futures.device
-    b, a, t, _ = futures.shape
-    out = torch.zeros((b, a, a), dtype=torch.bool, device=device)
-    if b == 0 or t < 2 or a < 2:
-        return out
-    with torch.no_grad():
-        futures = futures.detach().to(torch.float64)
-        poses = present_poses.detach().to(device=device, dtype=torch.float64)
-        valid = valid.detach().to(device=device, dtype=torch.bool)
-        zero = torch.zeros((), dtype=torch.float64, device=device)
-
-        fx, fy = futures[..., 0], futures[..., 1]
-        valid = valid & torch.isfinite(fx) & torch.isfinite(fy)
-        heading = torch.where(torch.isfinite(poses[..., 2]), poses[..., 2], zero)
-        if travel == TRAVEL_PATH:
-            both = valid[..., 1:] & valid[..., :-1]
-            seg = torch.hypot(torch.diff(fx, dim=-1), torch.diff(fy, dim=-1))
-            moving = torch.where(both, seg, zero).sum(-1) > min_travel
-        else:
-            ex = torch.where(valid, fx - poses[:, :, None, 0], zero)
-            ey = torch.where(valid, fy - poses[:, :, None, 1], zero)
-            disp2 = torch.where(valid, ex * ex + ey * ey, torch.full_like(ex, -1.0))
-            moving = disp2.max(-1).values > min_travel * min_travel
-        first = torch.argmax(valid.reshape(b, -1).to(torch.uint8), dim=-1)  # first True (0 if none)
-        batch = torch.arange(b, device=device)
-        ref_x = torch.nan_to_num(fx.reshape(b, -1)[batch, first], nan=0.0, posinf=0.0, neginf=0.0)
-        ref_y = torch.nan_to_num(fy.reshape(b, -1)[batch, first], nan=0.0, posinf=0.0, neginf=0.0)
-        nan = torch.full((), float("nan"), dtype=torch.float64, device=device)
-        fx = torch.where(valid, fx - ref_x[:, None, None], nan).to(torch.float32)
-        fy = torch.where(valid, fy - ref_y[:, None, None], nan).to(torch.float32)
-        cos = torch.cos(heading).to(torch.float32)
-        sin = torch.sin(heading).to(torch.float32)
-
-        prox2 = torch.tensor(proximity * proximity, dtype=torch.float32, device=device)
-        tol = torch.tensor(touch_tolerance, dtype=torch.float32, device=device)
-        steps = torch.arange(t, dtype=torch.int32, device=device)
-        observed = valid.any(-1)
-        for k in range(b):
-            rows = torch.nonzero(moving[k] & observed[k]).flatten()
-            cols = torch.nonzero(observed[k]).flatten()
-            if len(rows) == 0 or len(cols) < 2:
-                continue
-            xr, yr = fx[k, rows], fy[k, rows]
-            xc, yc = fx[k, cols], fy[k, cols]
-            dx = xc[None, :, :] - xr[:, None, :]
-            dy = yc[None, :, :] - yr[:, None, :]
-            lateral = dy * cos[k, rows][:, None, None]
-            lateral -= dx * sin[k, rows][:, None, None]
-            dist2 = dx * dx
-            dist2 += dy * dy
-            near = dist2 <= prox2
-            side = ~torch.isnan(dist2) if proximity_gate == GATE_START else near
-            left = (lateral > tol) & side
-            right = (lateral < -tol) & side
-            flip = ((left[:, :, :-1] & right[:, :, 1:]) | (right[:, :, :-1] & left[:, :, 1:])) & near[:, :, :-1]
-            # sum > 0 rather than any(): torch's CPU any() over a short last axis is several times slower
-            crossed = flip.sum(-1, dtype=torch.int32) > 0
-            undecided = ~crossed & (left.sum(-1, dtype=torch.int32) > 0) & (right.sum(-1, dtype=torch.int32) > 0)
-            if bool(undecided.any()):
-                left_u, right_u = left[undecided], right[undecided]
-                side_u = side[undecided]
-                gate_u = near[undecided][:, :-1] & side_u[:, 1:] & side_u[:, :-1]
-                st = steps.expand_as(left_u)
-                minus_one = torch.full_like(st, -1)
-                last_break = torch.cummax(torch.where(gate_u, minus_one[:, :-1], st[:, :-1]), dim=-1).values
-                last_left = torch.cummax(torch.where(left_u, st, minus_one), dim=-1).values[:, 1:]
-                last_right = torch.cummax(torch.where(right_u, st, minus_one), dim=-1).values[:, 1:]
-                crossed[undecided] = (gate_u & (torch.minimum(last_left, last_right) > last_break)).any(-1)
-            out[k, rows[:, None], cols[None, :]] = crossed
     return out

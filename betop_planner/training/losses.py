@@ -137,15 +137,6 @@ class LossConfig:
             raise ValueError(f"LossConfig.repulsive_radius must be positive or None, got {self.repulsive_radius}")
 
 
-# The loss every checkpoint before 0.5.0 was trained with: plain BCE summed per row over every row
-# with a future, phi without a cut-off averaged over every step and trunk on rear-axle-to-centre
-# distances, and the NLL summed over the steps (for A/B comparisons and reproducing old runs).
-LOSS_BEFORE_0_5 = LossConfig(
-    focal_gamma=0.0, focal_alpha=None, repulsive_radius=None, topology_reduction="sum", mask_non_movers=False,
-    contingency_reduction="mean", footprint=False, regression_reduction="sum",
-)
-
-
 def _wrap(angle: Tensor) -> Tensor:
     return torch.atan2(torch.sin(angle), torch.cos(angle))
 
@@ -432,7 +423,7 @@ def betop_loss(
 
 
 __all__ = [
-    "LossConfig", "LossInputError", "LOSS_BEFORE_0_5", "betop_loss", "layer_losses", "contingency_cost", "movers",
+    "LossConfig", "LossInputError", "betop_loss", "layer_losses", "contingency_cost", "movers",
     "trunk_marginal_cost", "branch_joint_cost", "FAR_DISTANCE",
     "gaussian_nll", "average_displacement", "topology_bce", "repulsive_cost",
 ]

@@ -9,6 +9,7 @@ betop_pdm:
   map_radius: 200.0           # [m]
   device: cpu
   num_threads: null
+  num_decoded_agents: null    # decode ego + the nearest k-1 agents only (others: constant velocity); null = all
   mode: top1                  # top1 | joint (K_M interactive agents' joint modes)
   num_interactive: 4          # K_M
   num_joint: 6

@@ -13,4 +13,5 @@ pdm_closed:
   emergency_decel: 4.05
   observation_modes: most_likely
   reanchor_distance: 3.0
+  reanchor_heading: 1.0471975511965976  # [rad] pi / 3: rebuild the centreline when ego's heading differs more
   strict: false

@@ -21,17 +21,14 @@ setup(
     # for the repository root (its "src-layout-ish" case) instead of an import hook: Hydra finds its
     # plugins by listing the hydra_plugins namespace with pkgutil, which cannot see through the hook.
     package_dir={"": "."},
-    packages=find_packages(include=["betop_planner", "betop_planner.*"])
-    + find_namespace_packages(include=["hydra_plugins.*"]),
+    packages=find_packages(include=["betop_planner", "betop_planner.*"]) + find_namespace_packages(include=["hydra_plugins.*"]),
     include_package_data=True,
     # config/ (Hydra configs) and sim_configs/ (nuPlan simulation presets) live at the top level and
     # reach the package through relative symlinks (betop_planner/config -> config/, and
     # config/nuplan/{betop_benchmark,scenario_filter} -> sim_configs/), so they install as
     # betop_planner/config/... for pkg:// search paths. A package_dir mapping would do the same for
     # wheels but turns the default editable install into an import hook that hides the Hydra plugin.
-    package_data={
-        "betop_planner": ["config/*.yaml", "config/**/*.yaml", "scenarios/data/*.yaml", "checkpoints/*"]
-    },
+    package_data={"betop_planner": ["config/*.yaml", "config/**/*.yaml", "scenarios/data/*.yaml", "checkpoints/*"]},
     install_requires=[
         "numpy>=1.23",
         "scipy>=1.9",

@@ -62,14 +62,22 @@ ROWS = (
     Row("no_cost_learning", "No cost learning", ("+loss.contingency_weight=0",), (0.882, 0.888, 0.807)),
     Row("betop_only", "BeTop (supervision) only", (DENSE, "+loss.contingency_weight=0"), (0.877, 0.876, 0.804)),
     Row("no_local_attention", "No local attention", (DENSE,), (0.871, 0.852, 0.804)),
-    Row("encoders_only", "Encoders only", (DENSE, "+loss.contingency_weight=0", "+loss.topology_weight=0"),
-        (0.867, 0.827, 0.784)),
+    Row("encoders_only", "Encoders only", (DENSE, "+loss.contingency_weight=0", "+loss.topology_weight=0"), (0.867, 0.827, 0.784)),
 )
 # the small CPU variant of the shipped models, the same for every row
 RECIPE = (
-    "+model.d_model=64", "+model.num_heads=4", "+model.ffn_dim=256", "+model.num_encoder_layers=2",
-    "+model.num_decoder_layers=2", "+model.velocity_prior=true", "+loss.ade_weight=1.0", "augmentation.enabled=true",
-    "optimizer.lr=3e-4", "scheduler.warmup_steps=300", "trainer.num_threads=1", "resume=auto",
+    "+model.d_model=64",
+    "+model.num_heads=4",
+    "+model.ffn_dim=256",
+    "+model.num_encoder_layers=2",
+    "+model.num_decoder_layers=2",
+    "+model.velocity_prior=true",
+    "+loss.ade_weight=1.0",
+    "augmentation.enabled=true",
+    "optimizer.lr=3e-4",
+    "scheduler.warmup_steps=300",
+    "trainer.num_threads=1",
+    "resume=auto",
 )
 CHALLENGES = ("cls_nr", "cls_r", "ols")
 PDMS_CELL = "pdms"  # Synthetic-Inter PDMScore
@@ -102,12 +110,25 @@ def train(args: argparse.Namespace, failures: List[str]) -> None:
         if (out / CHECKPOINT).exists() and (out / "best.pt").exists():
             print(f"{row.name}: trained", flush=True)
             continue
-        _run([
-            sys.executable, "-m", "betop_planner.app.cli", "train", f"data.cache_dir={args.cache}",
-            f"data.val_cache_dir={args.val_cache}", f"output_dir={out}", *RECIPE, f"seed={args.seed}", *row.overrides,
-            f"trainer.max_epochs={epochs}", f"trainer.limit_train_batches={args.steps // epochs}",
-            f"closed_loop_val.scenarios={args.closed_loop_val}", f"closed_loop_val.every_n_train_steps={args.steps // epochs}",
-        ], failures)
+        _run(
+            [
+                sys.executable,
+                "-m",
+                "betop_planner.app.cli",
+                "train",
+                f"data.cache_dir={args.cache}",
+                f"data.val_cache_dir={args.val_cache}",
+                f"output_dir={out}",
+                *RECIPE,
+                f"seed={args.seed}",
+                *row.overrides,
+                f"trainer.max_epochs={epochs}",
+                f"trainer.limit_train_batches={args.steps // epochs}",
+                f"closed_loop_val.scenarios={args.closed_loop_val}",
+                f"closed_loop_val.every_n_train_steps={args.steps // epochs}",
+            ],
+            failures,
+        )
 
 
 def simulate(args: argparse.Namespace, failures: List[str]) -> None:
@@ -128,11 +149,34 @@ def simulate(args: argparse.Namespace, failures: List[str]) -> None:
                 print(f"{row.name}/{cell}: done", flush=True)  # a finished cell (its summary is written last)
                 continue
             if cell == PDMS_CELL:
-                _run([sys.executable, "-m", "betop_planner.app.cli", "pdm_score", "planner=betop", "suite=inter",
-                      f"output_dir={args.out / row.name / PDM_FOLDER}", *common], failures)
+                _run(
+                    [
+                        sys.executable,
+                        "-m",
+                        "betop_planner.app.cli",
+                        "pdm_score",
+                        "planner=betop",
+                        "suite=inter",
+                        f"output_dir={args.out / row.name / PDM_FOLDER}",
+                        *common,
+                    ],
+                    failures,
+                )
             else:
-                _run([sys.executable, "-m", "betop_planner.app.cli", "simulate", "planner=betop", f"challenge={cell}",
-                      f"suite={args.suite}", f"output_dir={args.out / row.name / cell}", *common], failures)
+                _run(
+                    [
+                        sys.executable,
+                        "-m",
+                        "betop_planner.app.cli",
+                        "simulate",
+                        "planner=betop",
+                        f"challenge={cell}",
+                        f"suite={args.suite}",
+                        f"output_dir={args.out / row.name / cell}",
+                        *common,
+                    ],
+                    failures,
+                )
 
 
 def _cells(names: str) -> List[str]:
@@ -172,8 +216,9 @@ def table(args: argparse.Namespace) -> str:
         card = (args.out / row.name / CHECKPOINT).with_suffix(".md")
         step, val = _card_value(card, "global_step"), _card_value(card, "val/closed_loop_score")
         chosen = ["–" if step is None else step, "–" if val is None else f"{float(val):.3f}"]
-        lines.append(f"| {i} | {row.title} | " + " | ".join(cells) + " | " + " | ".join(f"{p:.3f}" for p in row.paper)
-                     + " | " + " | ".join(chosen) + " |")
+        lines.append(
+            f"| {i} | {row.title} | " + " | ".join(cells) + " | " + " | ".join(f"{p:.3f}" for p in row.paper) + " | " + " | ".join(chosen) + " |"
+        )
     return "\n".join(lines)
 
 
@@ -185,8 +230,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--cache", type=Path, help="training cache (train)")
     parser.add_argument("--val-cache", type=Path, help="validation cache (train)")
     parser.add_argument("--steps", type=int, default=1600, help="optimizer steps of batch 32 per row (train)")
-    parser.add_argument("--seed", type=int, default=0, help="training seed of every row (train; another seed in another --out"
-                        " measures the seed-to-seed spread)")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="training seed of every row (train; another seed in another --out measures the seed-to-seed spread)"
+    )
     parser.add_argument("--closed-loop-val", default="all:200", help="val scenarios choosing each row's checkpoint")
     parser.add_argument("--suite", default="test", help="suite driven in the three challenges (simulate)")
     parser.add_argument("--workers", type=int, default=2)

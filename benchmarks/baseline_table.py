@@ -75,21 +75,27 @@ def main() -> None:
     parser.add_argument("--root", type=Path, required=True)
     parser.add_argument("--planners", default=DEFAULT_PLANNERS)
     args = parser.parse_args()
-    header = (["planner"] + list(CHALLENGES) + ["ego first (CLS-I)", "net"] + ["PDMS"] + [f"PDMS {k}" for k in PDM_SUB_SCORES]
-              + ["step p50 ms", "step p95 ms", "scenarios"])
+    header = (
+        ["planner"]
+        + list(CHALLENGES)
+        + ["ego first (CLS-I)", "net"]
+        + ["PDMS"]
+        + [f"PDMS {k}" for k in PDM_SUB_SCORES]
+        + ["step p50 ms", "step p95 ms", "scenarios"]
+    )
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
     for planner in args.planners.split(","):
         summaries = {
-            name: next((s for f in folders if (s := _summary(args.root / planner / f)) is not None), None)
-            for name, folders in CHALLENGES.items()
+            name: next((s for f in folders if (s := _summary(args.root / planner / f)) is not None), None) for name, folders in CHALLENGES.items()
         }
         pdm = _summary(args.root / planner / PDM_FOLDER)
         if pdm is None and all(s is None for s in summaries.values()):
             continue
         row = [planner] + [_fmt(s["score"]) if s else "–" for s in summaries.values()]
-        folder_of = {name: next((args.root / planner / f for f in folders if (args.root / planner / f).exists()), None)
-                     for name, folders in CHALLENGES.items()}
+        folder_of = {
+            name: next((args.root / planner / f for f in folders if (args.root / planner / f).exists()), None) for name, folders in CHALLENGES.items()
+        }
         row.append(_fmt(ego_first_share(folder_of["CLS-I"])) if folder_of["CLS-I"] else "–")
         row.append(_fmt(network_share(folder_of["CLS-NR"])) if folder_of["CLS-NR"] else "–")
         row.append(_fmt(pdm["score"]) if pdm else "–")

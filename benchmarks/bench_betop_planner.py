@@ -30,6 +30,7 @@ from typing import Dict, List
 
 import numpy as np
 import torch
+from timing import planner_step_times_ms
 
 from betop_planner.features.spec import FeatureSpec
 from betop_planner.model import BeTopNet, ModelConfig
@@ -37,7 +38,6 @@ from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig
 from betop_planner.planners.betop_inference import BeTopInference
 from betop_planner.planners.pdm import PDMClosedPlanner
 from betop_planner.scenarios.generator import generate
-from timing import planner_step_times_ms
 
 
 def main() -> None:
@@ -82,16 +82,19 @@ def main() -> None:
             paired.append(float(np.median(times["betop"]) / np.median(times["pdm_closed"])))
     results = {name: np.concatenate(t) for name, t in samples.items()}
     report = betop.generate_planner_report()
-    print(f"cpus={os.cpu_count()} torch_threads={torch.get_num_threads()} device={args.device} scoring={args.scoring} "
-          f"model={args.model} scenarios={[log.scenario_id for log in logs]} steps/planner={len(results['betop'])}")
+    print(
+        f"cpus={os.cpu_count()} torch_threads={torch.get_num_threads()} device={args.device} scoring={args.scoring} "
+        f"model={args.model} scenarios={[log.scenario_id for log in logs]} steps/planner={len(results['betop'])}"
+    )
     for name, t in results.items():
         print(f"{name:31s} p50 {np.percentile(t, 50):7.1f} ms  p95 {np.percentile(t, 95):7.1f} ms  mean {t.mean():7.1f} ms")
     ratio = np.percentile(results["betop"], 50) / np.percentile(results["pdm_closed"], 50)
     q1, med, q3 = np.percentile(paired, [25, 50, 75])
     print(f"betop / pdm_closed p50 ratio {ratio:.2f} pooled; per (pass, scenario) median {med:.2f} (IQR {q1:.2f}-{q3:.2f}, n={len(paired)})")
-    print("betop stages (last scenario): " + ", ".join(
-        f"{s} mean {report[f'{s}_mean_ms']:.1f} / p95 {report[f'{s}_p95_ms']:.1f} ms" for s in ("features", "inference", "scoring")
-    ))
+    print(
+        "betop stages (last scenario): "
+        + ", ".join(f"{s} mean {report[f'{s}_mean_ms']:.1f} / p95 {report[f'{s}_p95_ms']:.1f} ms" for s in ("features", "inference", "scoring"))
+    )
     print(f"betop p50 target 40 ms: {'met' if np.percentile(results['betop'], 50) <= 40.0 else 'NOT met'}")
 
 

@@ -23,9 +23,9 @@ from typing import Dict, List
 import numpy as np
 import torch
 
+from betop_planner.app import wiring
 from betop_planner.features.spec import FeatureSpec
 from betop_planner.scenarios.catalog import SCENARIO_TYPES
-from betop_planner.app import wiring
 from betop_planner.training import components as training_components
 from betop_planner.training.cache import CacheConfig, CacheReader, build_cache
 from betop_planner.training.dataset import ShardedDataset, ShardGroupedSampler
@@ -53,8 +53,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--codec", choices=("deflate", "lzma"), default="deflate")
     parser.add_argument("--steps", type=int, default=3, help="training steps timed (after one warm-up step)")
-    parser.add_argument("--model", choices=("paper", "small"), default="paper",
-                        help="paper: ModelConfig defaults; small: D=64, 2+2 layers")
+    parser.add_argument("--model", choices=("paper", "small"), default="paper", help="paper: ModelConfig defaults; small: D=64, 2+2 layers")
     parser.add_argument("--out", type=Path, default=None, help="work directory (default: a temp dir, removed)")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -66,15 +65,15 @@ def main() -> None:
     shutil.rmtree(cache_dir, ignore_errors=True)
 
     # 1. cache build (generation + feature building + encoding), parallel over shards
-    config = CacheConfig(sample_every=args.sample_every, scenarios_per_shard=args.scenarios_per_shard,
-                         codec=args.codec, builder_id=wiring.BUILDER_ID)
+    config = CacheConfig(sample_every=args.sample_every, scenarios_per_shard=args.scenarios_per_shard, codec=args.codec, builder_id=wiring.BUILDER_ID)
     t0 = time.perf_counter()
-    manifest = build_cache(cache_dir, scenarios, wiring.log_factory, wiring.sample_builder(spec), config, spec,
-                           workers=args.workers)
+    manifest = build_cache(cache_dir, scenarios, wiring.log_factory, wiring.sample_builder(spec), config, spec, workers=args.workers)
     build_s = time.perf_counter() - t0
     n = int(manifest["num_samples"])
-    print(f"cache build: {n} samples ({manifest['num_failed']} failed) from {len(scenarios)} scenarios "
-          f"in {build_s:.1f} s with {args.workers} workers, {args.codec} -> {n / build_s:.1f} samples/s")
+    print(
+        f"cache build: {n} samples ({manifest['num_failed']} failed) from {len(scenarios)} scenarios "
+        f"in {build_s:.1f} s with {args.workers} workers, {args.codec} -> {n / build_s:.1f} samples/s"
+    )
 
     # 2. read rate (sha256 check + decode + pad), shard-grouped shuffled order
     reader = CacheReader(cache_dir)
@@ -99,20 +98,22 @@ def main() -> None:
     scale = TARGET_SAMPLES / n
     print("disk use                       measured ({:d} samples)       extrapolated to {:d}".format(n, TARGET_SAMPLES))
     for name, d in (("sharded cache", sharded), ("one .npz per sample", single)):
-        print(f"  {name:22s} {d['files']:6d} files {_mib(d['bytes'])} ({_mib(d['allocated'])} allocated)"
-              f"   {int(np.ceil(d['files'] * scale))} files {_mib(d['bytes'] * scale)}")
-    print(f"  ratio sharded / per-sample: {sharded['bytes'] / single['bytes']:.2f} (bytes), "
-          f"{sharded['allocated'] / single['allocated']:.2f} (allocated); per-sample write {n / per_sample_s:.0f} samples/s")
+        print(
+            f"  {name:22s} {d['files']:6d} files {_mib(d['bytes'])} ({_mib(d['allocated'])} allocated)"
+            f"   {int(np.ceil(d['files'] * scale))} files {_mib(d['bytes'] * scale)}"
+        )
+    print(
+        f"  ratio sharded / per-sample: {sharded['bytes'] / single['bytes']:.2f} (bytes), "
+        f"{sharded['allocated'] / single['allocated']:.2f} (allocated); per-sample write {n / per_sample_s:.0f} samples/s"
+    )
 
     # 4. training throughput, batch 32, from the cache through the real collate
-    overrides = {} if args.model == "paper" else {"d_model": 64, "num_encoder_layers": 2, "num_decoder_layers": 2,
-                                                  "ffn_dim": 256}
+    overrides = {} if args.model == "paper" else {"d_model": 64, "num_encoder_layers": 2, "num_decoder_layers": 2, "ffn_dim": 256}
     components = training_components.betop_components({"model": overrides})
     model = components.model_factory(components.model_config)
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.01)
-    batches = [components.collate([samples[int(j) % n] for j in range(k * BATCH_SIZE, (k + 1) * BATCH_SIZE)])
-               for k in range(args.steps + 1)]
+    batches = [components.collate([samples[int(j) % n] for j in range(k * BATCH_SIZE, (k + 1) * BATCH_SIZE)]) for k in range(args.steps + 1)]
     times = []
     for k, batch in enumerate(batches):
         t0 = time.perf_counter()
@@ -125,9 +126,11 @@ def main() -> None:
             times.append(time.perf_counter() - t0)
     step_s = float(np.mean(times))
     polylines = int(batches[0]["map_points"].shape[1])
-    print(f"training ({args.model} model, {sum(p.numel() for p in model.parameters()):,} params, 1 thread, "
-          f"batch {BATCH_SIZE}, {polylines} polylines after trimming): {step_s:.2f} s/step -> "
-          f"{BATCH_SIZE / step_s:.1f} samples/s (mean of {len(times)} steps)")
+    print(
+        f"training ({args.model} model, {sum(p.numel() for p in model.parameters()):,} params, 1 thread, "
+        f"batch {BATCH_SIZE}, {polylines} polylines after trimming): {step_s:.2f} s/step -> "
+        f"{BATCH_SIZE / step_s:.1f} samples/s (mean of {len(times)} steps)"
+    )
     print(f"machine: {os.cpu_count()} CPUs, torch {torch.__version__}")
     if args.out is None:
         shutil.rmtree(work, ignore_errors=True)

@@ -16,12 +16,12 @@ from typing import List, Tuple
 
 import numpy as np
 import torch
+from timing import median_ms
 
 from betop_planner.features.builder import build_features, build_targets
 from betop_planner.features.spec import FeatureSpec
 from betop_planner.scene import ScenarioLog
 from betop_planner.topology import agent_map_labels, braid_labels, recombine_joint
-from timing import median_ms
 
 BATCH, AGENTS, STEPS = 32, 33, 80
 POLYLINES, POINTS = 256, 20
@@ -100,9 +100,7 @@ def main() -> None:
         )
         for k in range(0, log.num_iterations, max(1, log.num_iterations // 3)):
             sample = build_features(log.scene_at(k), spec)
-            sample.update(build_targets(
-                log.scene_at(k), log.future_ego(k, spec.num_future), log.future_agents(k, spec.num_future), sample, spec
-            ))
+            sample.update(build_targets(log.scene_at(k), log.future_ego(k, spec.num_future), log.future_agents(k, spec.num_future), sample, spec))
             samples.append(sample)
     feat_med = tuple(np.median(np.array(feat_times), axis=0))
     target_med = tuple(np.median(np.array(target_times), axis=0))
@@ -127,12 +125,16 @@ def main() -> None:
         val = np.stack([s["agent_future_mask"] for s in real])
         pts = np.stack([s["map_points"][..., :2] for s in real]).astype(np.float64)
         pmask = np.stack([s["map_points_mask"] & s["map_mask"][:, None] for s in real])
-        print(f"  generated scenarios ({AGENTS} agent slots, {pts.shape[1]} polyline slots): "
-              f"{fmt(median_ms(lambda: agent_map_labels(fut, val, pts, pmask), runs))}")
+        print(
+            f"  generated scenarios ({AGENTS} agent slots, {pts.shape[1]} polyline slots): "
+            f"{fmt(median_ms(lambda: agent_map_labels(fut, val, pts, pmask), runs))}"
+        )
     futures, valid, _ = batches["random dense traffic"]
     lines, line_mask = random_polylines(np.random.default_rng(args.seed + 1))
-    print(f"  random dense worst case ({POLYLINES} random 20 m polylines within 100 m): "
-          f"{fmt(median_ms(lambda: agent_map_labels(futures, valid, lines, line_mask), max(3, runs // 10)))}")
+    print(
+        f"  random dense worst case ({POLYLINES} random 20 m polylines within 100 m): "
+        f"{fmt(median_ms(lambda: agent_map_labels(futures, valid, lines, line_mask), max(3, runs // 10)))}"
+    )
 
     scores = torch.randn(BATCH, 4, 6, generator=torch.Generator().manual_seed(args.seed))
     t_joint = median_ms(lambda: recombine_joint(scores), runs)

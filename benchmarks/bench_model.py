@@ -35,15 +35,17 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))  # the spec-following random batches live with the tests
 
-from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
-from betop_planner.training.losses import betop_loss  # noqa: E402
 from model_fixtures import random_batch  # noqa: E402
 from timing import interleaved_median_ms, median_ms  # noqa: E402
+
+from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
+from betop_planner.training.losses import betop_loss  # noqa: E402
 
 
 def parameter_counts(model: BeTopNet) -> Dict[str, int]:
     """:param model: the network.
     :return: parameters per component (decoder parts summed over layers)."""
+
     def count(modules: List[nn.Module]) -> int:
         return sum(p.numel() for m in modules for p in m.parameters())
 
@@ -63,9 +65,7 @@ def parameter_counts(model: BeTopNet) -> Dict[str, int]:
     }
 
 
-def planner_forward_ms(
-    model: BeTopNet, batch: Dict[str, torch.Tensor], decoded: List[int], runs: int
-) -> Dict[str, Dict[str, float]]:
+def planner_forward_ms(model: BeTopNet, batch: Dict[str, torch.Tensor], decoded: List[int], runs: int) -> Dict[str, Dict[str, float]]:
     """Planner-style forward (``all_layers=False``): every agent decoded vs only the first k slots.
 
     :param model: eval-mode network.
@@ -82,9 +82,7 @@ def planner_forward_ms(
         return interleaved_median_ms(fns, runs)
 
 
-def component_times(
-    model: BeTopNet, batch: Dict[str, torch.Tensor], runs: int, **forward_kwargs: object
-) -> Dict[str, float]:
+def component_times(model: BeTopNet, batch: Dict[str, torch.Tensor], runs: int, **forward_kwargs: object) -> Dict[str, float]:
     """Median time per component and forward, via forward hooks.
 
     :param model: eval-mode network.
@@ -109,6 +107,7 @@ def component_times(
     handles = []
     for name, modules in parts.items():
         for module in modules:
+
             def pre(_m, _i, name=name) -> None:
                 acc[name] = acc.get(name, 0.0) - time.perf_counter()
 
@@ -144,8 +143,12 @@ def forward_gflop(model: BeTopNet, batch: Dict[str, torch.Tensor], **forward_kwa
 
 # The kernels that do the network's products: matrix multiplies and fused attention.
 PRODUCT_KERNELS = (
-    "aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm",
-    "aten::_scaled_dot_product_flash_attention_for_cpu", "aten::_scaled_dot_product_attention_math",
+    "aten::addmm",
+    "aten::mm",
+    "aten::bmm",
+    "aten::baddbmm",
+    "aten::_scaled_dot_product_flash_attention_for_cpu",
+    "aten::_scaled_dot_product_attention_math",
 )
 
 
@@ -195,12 +198,14 @@ def main() -> None:
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 32])
     parser.add_argument("--polylines", type=int, nargs="+", default=[64, 256])
     parser.add_argument("--agents", type=int, default=33)
-    parser.add_argument("--valid-polylines", type=int, default=None,
-                        help="valid polylines per sample (default: every slot; a planner's scene fills fewer)")
+    parser.add_argument(
+        "--valid-polylines", type=int, default=None, help="valid polylines per sample (default: every slot; a planner's scene fills fewer)"
+    )
     parser.add_argument("--ffn-dim", type=int, default=None, help="override ModelConfig.ffn_dim")
     parser.add_argument("--d-model", type=int, default=None, help="override ModelConfig.d_model")
-    parser.add_argument("--decoded-agents", type=int, nargs="*", default=[8],
-                        help="k values of num_decoded_agents timed against decoding every agent (batch 1)")
+    parser.add_argument(
+        "--decoded-agents", type=int, nargs="*", default=[8], help="k values of num_decoded_agents timed against decoding every agent (batch 1)"
+    )
     parser.add_argument("--train-step", action="store_true", help="also time forward+loss+backward")
     args = parser.parse_args()
 
@@ -214,21 +219,38 @@ def main() -> None:
     config = ModelConfig(**overrides)
     model = BeTopNet(config).eval()
     report: Dict[str, object] = {
-        "threads": args.threads, "runs": args.runs, "agents": args.agents, "valid_polylines": args.valid_polylines,
+        "threads": args.threads,
+        "runs": args.runs,
+        "agents": args.agents,
+        "valid_polylines": args.valid_polylines,
         "torch": torch.__version__,
-        "config": {k: getattr(config, k) for k in ("d_model", "ffn_dim", "num_encoder_layers", "num_decoder_layers",
-                                                   "num_modes", "num_branches", "topo_top_k")},
+        "config": {
+            k: getattr(config, k)
+            for k in ("d_model", "ffn_dim", "num_encoder_layers", "num_decoder_layers", "num_modes", "num_branches", "topo_top_k")
+        },
         "parameters": parameter_counts(model),
-        "forward_ms": {}, "forward_gflop": {}, "planner_forward_ms_batch1": {}, "planner_forward_gflop_batch1": {},
-        "matmul_gflops": {}, "planner_compute_floor_ms_batch1": {}, "planner_product_kernels_ms_batch1": {},
-        "components_ms_batch1": {}, "train_step_ms": {},
+        "forward_ms": {},
+        "forward_gflop": {},
+        "planner_forward_ms_batch1": {},
+        "planner_forward_gflop_batch1": {},
+        "matmul_gflops": {},
+        "planner_compute_floor_ms_batch1": {},
+        "planner_product_kernels_ms_batch1": {},
+        "components_ms_batch1": {},
+        "train_step_ms": {},
     }
     if hasattr(os, "getloadavg"):
         report["load_average_1min_before"] = round(os.getloadavg()[0], 2)
     for p in args.polylines:
         for b in args.batch_sizes:
-            batch = random_batch(b, args.agents, p, seed=1, valid_agents=args.agents,
-                                 valid_polylines=p if args.valid_polylines is None else min(args.valid_polylines, p))
+            batch = random_batch(
+                b,
+                args.agents,
+                p,
+                seed=1,
+                valid_agents=args.agents,
+                valid_polylines=p if args.valid_polylines is None else min(args.valid_polylines, p),
+            )
             with torch.inference_mode():
                 ms = median_ms(lambda: model(batch), args.runs, warmup=3)[0]
             report["forward_ms"][f"B={b},P={p}"] = round(ms, 2)
@@ -245,13 +267,17 @@ def main() -> None:
                 report["train_step_ms"][f"B={b},P={p}"] = round(ms, 1)
                 print(f"train step B={b} P={p}: {ms:.0f} ms", file=sys.stderr, flush=True)
                 model.eval()
-        batch = random_batch(1, args.agents, p, seed=1, valid_agents=args.agents,
-                                 valid_polylines=p if args.valid_polylines is None else min(args.valid_polylines, p))
+        batch = random_batch(
+            1, args.agents, p, seed=1, valid_agents=args.agents, valid_polylines=p if args.valid_polylines is None else min(args.valid_polylines, p)
+        )
         planner = planner_forward_ms(model, batch, args.decoded_agents, args.runs)
         report["planner_forward_ms_batch1"][f"P={p}"] = planner
-        print(f"planner forward B=1 P={p} (wall; main-thread CPU): " + ", ".join(
-            f"{k} {v:.1f}; {planner['main_thread_cpu'][k]:.1f} ms" for k, v in planner["wall"].items()
-        ), file=sys.stderr, flush=True)
+        print(
+            f"planner forward B=1 P={p} (wall; main-thread CPU): "
+            + ", ".join(f"{k} {v:.1f}; {planner['main_thread_cpu'][k]:.1f} ms" for k, v in planner["wall"].items()),
+            file=sys.stderr,
+            flush=True,
+        )
         # Floor = FLOP / the best matmul rate: no implementation of this network runs faster here.
         gflop = {"all": forward_gflop(model, batch, all_layers=False)}
         for k in args.decoded_agents:
@@ -267,9 +293,7 @@ def main() -> None:
         report["planner_product_kernels_ms_batch1"][f"P={p}"] = {k: round(v, 1) for k, v in kernels.items()}
         report["components_ms_batch1"][f"P={p}"] = component_times(model, batch, args.runs)
         for k in args.decoded_agents:
-            report["components_ms_batch1"][f"P={p},k={k}"] = component_times(
-                model, batch, args.runs, all_layers=False, num_decoded_agents=k
-            )
+            report["components_ms_batch1"][f"P={p},k={k}"] = component_times(model, batch, args.runs, all_layers=False, num_decoded_agents=k)
     if hasattr(os, "getloadavg"):
         report["load_average_1min_after"] = round(os.getloadavg()[0], 2)
     print(json.dumps(report, indent=2))

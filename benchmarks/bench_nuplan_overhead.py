@@ -93,10 +93,16 @@ def _compose_nuplan_config(threads: int, output_dir: Path):  # type: ignore[no-u
     GlobalHydra.instance().clear()
     initialize_config_module("nuplan.planning.script.config.simulation", version_base=None)
     try:
-        return compose("default_simulation", overrides=[
-            f"+simulation={NUPLAN_EXPERIMENT}", "planner=betop", f"planner.betop.num_threads={threads}",
-            "worker=sequential", f"output_dir={output_dir}",
-        ])
+        return compose(
+            "default_simulation",
+            overrides=[
+                f"+simulation={NUPLAN_EXPERIMENT}",
+                "planner=betop",
+                f"planner.betop.num_threads={threads}",
+                "worker=sequential",
+                f"output_dir={output_dir}",
+            ],
+        )
     finally:
         GlobalHydra.instance().clear()
 
@@ -111,10 +117,10 @@ def run_nuplan(scenario_type: str, seed: int, threads: int, output_dir: Path) ->
     :return: the run's step and conversion times.
     """
     from hydra.utils import instantiate
+    from nuplan.planning.simulation.runner.simulations_runner import SimulationRunner
 
     from betop_planner.nuplan.scenario import SyntheticScenario
     from betop_planner.nuplan.simulation_setup import simulation_from_config
-    from nuplan.planning.simulation.runner.simulations_runner import SimulationRunner
 
     cfg = _compose_nuplan_config(threads, output_dir)
     scenario = SyntheticScenario.from_reference(scenario_type, seed)
@@ -151,8 +157,7 @@ def run_core(scenario_type: str, seed: int, threads: int) -> RunTimes:
     t0 = time.perf_counter()
     history = simulate(log, planner, CORE_CHALLENGE)
     wall = time.perf_counter() - t0
-    return RunTimes(step_ms=np.asarray(history.step_times_s, dtype=float) * MS_PER_S,
-                    conversion_ms=np.zeros(0), wrapped_ms=np.zeros(0), wall_s=wall)
+    return RunTimes(step_ms=np.asarray(history.step_times_s, dtype=float) * MS_PER_S, conversion_ms=np.zeros(0), wrapped_ms=np.zeros(0), wall_s=wall)
 
 
 def summarize(runs: Sequence[RunTimes]) -> Dict[str, float]:
@@ -209,16 +214,21 @@ def main(argv: Sequence[str] = ()) -> None:
             core_runs.append(run_core(scenario_type, seed, args.threads))
             nuplan_runs.append(run_nuplan(scenario_type, seed, args.threads, Path(tmp)))
     nuplan, core = summarize(nuplan_runs), summarize(core_runs)
-    print(f"scenario={scenario_type}:{seed} challenge=CLS-NR runs={args.runs} torch_threads={torch.get_num_threads()} "
-          f"cpus={os.cpu_count()} checkpoint=shipped (medians over runs)")
+    print(
+        f"scenario={scenario_type}:{seed} challenge=CLS-NR runs={args.runs} torch_threads={torch.get_num_threads()} "
+        f"cpus={os.cpu_count()} checkpoint=shipped (medians over runs)"
+    )
     for name, s in (("nuplan", nuplan), ("core", core)):
-        print(f"{name:7s} steps {int(s['steps']):4d}  step p50 {s['step_p50_ms']:7.1f} ms  p95 {s['step_p95_ms']:7.1f} ms"
-              f"  sim wall {s['wall_s']:6.1f} s")
+        print(
+            f"{name:7s} steps {int(s['steps']):4d}  step p50 {s['step_p50_ms']:7.1f} ms  p95 {s['step_p95_ms']:7.1f} ms"
+            f"  sim wall {s['wall_s']:6.1f} s"
+        )
     print(f"nuplan conversion per step: p50 {nuplan['conversion_p50_ms']:6.2f} ms  p95 {nuplan['conversion_p95_ms']:6.2f} ms")
-    print(f"nuplan wrapped core planner call per step: p50 {nuplan['wrapped_p50_ms']:6.2f} ms  "
-          f"p95 {nuplan['wrapped_p95_ms']:6.2f} ms")
-    print(f"overhead ratio nuplan-step / core-step: p50 {nuplan['step_p50_ms'] / core['step_p50_ms']:.3f}"
-          f"  p95 {nuplan['step_p95_ms'] / core['step_p95_ms']:.3f}")
+    print(f"nuplan wrapped core planner call per step: p50 {nuplan['wrapped_p50_ms']:6.2f} ms  p95 {nuplan['wrapped_p95_ms']:6.2f} ms")
+    print(
+        f"overhead ratio nuplan-step / core-step: p50 {nuplan['step_p50_ms'] / core['step_p50_ms']:.3f}"
+        f"  p95 {nuplan['step_p95_ms'] / core['step_p95_ms']:.3f}"
+    )
 
 
 if __name__ == "__main__":

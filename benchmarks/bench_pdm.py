@@ -16,11 +16,11 @@ import os
 from typing import Dict
 
 import numpy as np
+from timing import planner_step_times_ms
 
 from betop_planner.planners.idm_planner import IDMPlanner
 from betop_planner.planners.pdm import PDMClosedPlanner
 from betop_planner.scenarios.generator import generate
-from timing import planner_step_times_ms
 
 
 def main() -> None:

@@ -15,10 +15,10 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 
 import numpy as np  # noqa: E402
-
-from betop_planner.control.controller import rollout_lqr_bicycle  # noqa: E402
-from betop_planner.common.state import DT, EgoIndex  # noqa: E402
 from timing import median_ms  # noqa: E402
+
+from betop_planner.common.state import DT, EgoIndex  # noqa: E402
+from betop_planner.control.controller import rollout_lqr_bicycle  # noqa: E402
 
 
 def make_proposals(num: int, steps: int, seed: int = 0) -> np.ndarray:
@@ -62,21 +62,13 @@ def main() -> None:
     overhead_us = 1e3 * median_ms(lambda: [tiny + tiny for _ in range(1000)], args.runs)[1] / 1000.0
     batched = median_ms(lambda: rollout_lqr_bicycle(starts, references, DT, args.steps), args.runs)
     looped = median_ms(
-        lambda: [
-            rollout_lqr_bicycle(starts[b : b + 1], references[b : b + 1], DT, args.steps) for b in range(args.proposals)
-        ],
+        lambda: [rollout_lqr_bicycle(starts[b : b + 1], references[b : b + 1], DT, args.steps) for b in range(args.proposals)],
         args.runs,
     )
-    print(
-        f"rollout_lqr_bicycle: {args.proposals} proposals x {args.steps} steps, "
-        f"median of {args.runs} runs, 1 BLAS thread"
-    )
+    print(f"rollout_lqr_bicycle: {args.proposals} proposals x {args.steps} steps, median of {args.runs} runs, 1 BLAS thread")
     print(f"  numpy call overhead: {overhead_us:.2f} us per small add (cpu)")
     print(f"  batched:             wall {batched[0]:8.2f} ms   cpu {batched[1]:8.2f} ms")
-    print(
-        f"  loop over proposals: wall {looped[0]:8.2f} ms   cpu {looped[1]:8.2f} ms"
-        f"   ({looped[1] / batched[1]:.1f}x the batched call, cpu)"
-    )
+    print(f"  loop over proposals: wall {looped[0]:8.2f} ms   cpu {looped[1]:8.2f} ms   ({looped[1] / batched[1]:.1f}x the batched call, cpu)")
 
 
 if __name__ == "__main__":

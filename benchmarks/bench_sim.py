@@ -46,10 +46,7 @@ def main() -> None:
                     c.append(time.process_time() - start_cpu)
             wall[name], cpu[name] = float(np.median(w)), float(np.median(c))
         cv, idm = "constant_velocity", "idm"
-        print(
-            f"{challenge:<32} {wall[cv]:>8.3f} / {cpu[cv]:<7.3f} {wall[idm]:>6.3f} / {cpu[idm]:<6.3f} "
-            f"{cpu[idm] / cpu[cv]:>10.2f}"
-        )
+        print(f"{challenge:<32} {wall[cv]:>8.3f} / {cpu[cv]:<7.3f} {wall[idm]:>6.3f} / {cpu[idm]:<6.3f} {cpu[idm] / cpu[cv]:>10.2f}")
 
 
 if __name__ == "__main__":

@@ -72,7 +72,7 @@ def key_agent_rows(log: ScenarioLog, inference: BeTopInference, iterations: Sequ
         out = inference.run(scene)
         top = forecast_from_outputs(out, scene, horizon_steps, DT)  # feature-slot order
         n = len(out.agent_index)
-        modes = out.raw["agent_traj"][0, 1 : 1 + n].double().numpy()[..., : horizon_steps, :]  # [N, M, T, 6] ego frame
+        modes = out.raw["agent_traj"][0, 1 : 1 + n].double().numpy()[..., :horizon_steps, :]  # [N, M, T, 6] ego frame
         modes = to_global_poses(modes[..., [0, 1, 5]], out.ego_pose)  # [N, M, T, 3]
         mode_probs = torch.softmax(out.raw["agent_logits"][0, 1 : 1 + n].double(), -1).numpy()  # [N, M]
         cv = cv_model.predict(scene, horizon_steps, DT)
@@ -95,8 +95,12 @@ def key_agent_rows(log: ScenarioLog, inference: BeTopInference, iterations: Sequ
                 "min": modes[slot, :, :, :2],  # [M, T, 2]
                 "cv": cv_poses[cv_row[agent_id], 1:, :2][None],
             }
-            row = {"scenario": log.scenario_id, "iteration": int(iteration), "agent": agent_id,
-                   "group": "slows" if speed_end <= speed_now - SLOW_DROP else "keeps"}
+            row = {
+                "scenario": log.scenario_id,
+                "iteration": int(iteration),
+                "agent": agent_id,
+                "group": "slows" if speed_end <= speed_now - SLOW_DROP else "keeps",
+            }
             for name, paths in candidates.items():
                 error = np.linalg.norm(paths - future[None], axis=-1)  # [K, T]
                 best = int(np.argmin(error.mean(-1)))
@@ -123,10 +127,7 @@ def summary(rows: Sequence[Dict]) -> List[str]:
     if len(types) > 1:
         selections += [(group, t) for t in types for group in ("slows", "keeps")]
     for group, scenario_type in selections:
-        sel = [
-            r for r in rows
-            if (group == "all" or r["group"] == group) and (scenario_type is None or r["scenario"].split("/")[0] == scenario_type)
-        ]
+        sel = [r for r in rows if (group == "all" or r["group"] == group) and (scenario_type is None or r["scenario"].split("/")[0] == scenario_type)]
         if not sel:
             continue
         cells = [f"{np.mean([r[f'{f}_ade'] for r in sel]):.2f} / {np.mean([r[f'{f}_fde'] for r in sel]):.2f}" for f in FORECASTS]

@@ -32,21 +32,27 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from betop_planner.features.spec import FEATURE_SPEC_VERSION  # noqa: E402
-from betop_planner.training.cache import CacheReader  # noqa: E402
 from betop_planner.model.checkpoint import load_checkpoint  # noqa: E402
+from betop_planner.training.cache import CacheReader  # noqa: E402
+from betop_planner.training.components import betop_components  # noqa: E402
 from betop_planner.training.dataset import ShardedDataset, ShardGroupedSampler  # noqa: E402
 from betop_planner.training.grad_shares import gradient_shares, weighted_terms  # noqa: E402
 from betop_planner.training.losses import LossConfig, betop_loss  # noqa: E402
 from betop_planner.training.metrics import MetricAccumulator  # noqa: E402
-from betop_planner.training.components import betop_components  # noqa: E402
 
 LOSSES = {"default": LossConfig()}
 COLUMNS = (
-    ("ego_cls", "ego plan cls loss"), ("ego_minADE", "ego minADE"), ("ego_top1_ADE", "ego top-1 ADE"),
-    ("top1_over_min", "top-1 / minADE"), ("ego_top1_trunk_minADE", "top-1 trunk minADE"),
-    ("agent_minADE", "agent minADE"), ("topo_auc", "topology AUC"),
-    ("planning/imitation", "plan grad: imitation"), ("planning/contingency", "plan grad: contingency"),
-    ("encoder/imitation", "enc grad: imitation"), ("encoder/topology", "enc grad: topology"),
+    ("ego_cls", "ego plan cls loss"),
+    ("ego_minADE", "ego minADE"),
+    ("ego_top1_ADE", "ego top-1 ADE"),
+    ("top1_over_min", "top-1 / minADE"),
+    ("ego_top1_trunk_minADE", "top-1 trunk minADE"),
+    ("agent_minADE", "agent minADE"),
+    ("topo_auc", "topology AUC"),
+    ("planning/imitation", "plan grad: imitation"),
+    ("planning/contingency", "plan grad: contingency"),
+    ("encoder/imitation", "enc grad: imitation"),
+    ("encoder/topology", "enc grad: topology"),
     ("encoder/contingency", "enc grad: contingency"),
 )
 

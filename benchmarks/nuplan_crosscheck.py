@@ -25,9 +25,9 @@ from typing import Dict, List, Tuple
 
 import numpy as np
 
+from betop_planner.app.cli import NETWORK_SHARE, TABLE_COLUMNS
 from betop_planner.metrics.closed_loop import closed_loop_metrics
 from betop_planner.nuplan.scenario import SyntheticScenario
-from betop_planner.app.cli import NETWORK_SHARE, TABLE_COLUMNS
 from betop_planner.nuplan.simulation_setup import run_in_nuplan
 from betop_planner.planners.registry import build_planner
 from betop_planner.scenarios import SCENARIO_TYPES, generate
@@ -36,10 +36,15 @@ from betop_planner.sim.engine import simulate
 #: the closed-loop sub-metrics, by nuPlan's metric names, with the short names `betop simulate` prints
 METRICS = {k: v for k, v in TABLE_COLUMNS["closed_loop"].items() if k not in ("score", "latency_p50_ms", NETWORK_SHARE)}
 #: core planner name -> the nuPlan planner config that wraps it
-NUPLAN_PLANNER = {"idm": "betop_core_idm", "constant_velocity": "betop_core_constant_velocity",
-                  "pdm_closed": "pdm_closed", "betop": "betop", "betop_network": "betop_network", "betop_pdm": "betop_pdm"}
-CHALLENGES = {"closed_loop_nonreactive_agents": "cls_nr", "closed_loop_reactive_agents": "cls_r",
-              "closed_loop_interactive_agents": "cls_i"}
+NUPLAN_PLANNER = {
+    "idm": "betop_core_idm",
+    "constant_velocity": "betop_core_constant_velocity",
+    "pdm_closed": "pdm_closed",
+    "betop": "betop",
+    "betop_network": "betop_network",
+    "betop_pdm": "betop_pdm",
+}
+CHALLENGES = {"closed_loop_nonreactive_agents": "cls_nr", "closed_loop_reactive_agents": "cls_r", "closed_loop_interactive_agents": "cls_i"}
 #: challenge -> the nuPlan experiment that runs it and its overrides (the interactive closed loop
 #: is CLS-R's experiment with our observation in place of the IDM agents)
 NUPLAN_EXPERIMENT = {"closed_loop_interactive_agents": ("closed_loop_reactive_agents", ("observation=betop_interactive_agents",))}
@@ -85,8 +90,11 @@ def compare_one(planner: str, challenge: str, scenario_type: str, seed: int, out
     xy = np.array([[s.ego_state.rear_axle.x, s.ego_state.rear_axle.y] for s in run.history.data])
     dev = float(np.linalg.norm(xy - history.ego[: len(xy), :2], axis=1).max())
     return {
-        "planner": planner, "challenge": challenge, "scenario": f"{scenario_type}:{seed}",
-        "nuplan": {k: theirs.get(k, float("nan")) for k in METRICS}, "ours": {k: float(ours[k]) for k in METRICS},
+        "planner": planner,
+        "challenge": challenge,
+        "scenario": f"{scenario_type}:{seed}",
+        "nuplan": {k: theirs.get(k, float("nan")) for k in METRICS},
+        "ours": {k: float(ours[k]) for k in METRICS},
         "max_ego_dev_m": dev,
         "step_ms_nuplan": float(np.mean(run.report.planner_report.compute_trajectory_runtimes) * 1e3),
         "step_ms_ours": float(np.nanmean(history.step_times_s) * 1e3),
@@ -122,8 +130,11 @@ def main() -> None:
                     row = compare_one(planner, challenge, scenario_type, seed, Path(out))
                     rows.append(row)
                     bad = [k for k in METRICS if not abs(row["nuplan"][k] - row["ours"][k]) <= args.tol]
-                    print(f"  {planner} {CHALLENGES[challenge]} {row['scenario']}: dev {row['max_ego_dev_m']:.1e} m, "
-                          f"{'agree' if not bad else 'differ: ' + ' '.join(METRICS[k] for k in bad)}", flush=True)
+                    print(
+                        f"  {planner} {CHALLENGES[challenge]} {row['scenario']}: dev {row['max_ego_dev_m']:.1e} m, "
+                        f"{'agree' if not bad else 'differ: ' + ' '.join(METRICS[k] for k in bad)}",
+                        flush=True,
+                    )
                     if args.json is not None:  # after every row, so a run cut short keeps what it measured
                         args.json.write_text(json.dumps(rows, indent=1))
 
@@ -144,8 +155,10 @@ def main() -> None:
         print("\n| planner | challenge | scenario | metric | nuPlan | ours | max ego dev [m] |")
         print("|---|---|---|---|---|---|---|")
         for r, k in diffs:
-            print(f"| {r['planner']} | {CHALLENGES[r['challenge']]} | {r['scenario']} | {METRICS[k]} | "
-                  f"{r['nuplan'][k]:.6g} | {r['ours'][k]:.6g} | {r['max_ego_dev_m']:.2g} |")
+            print(
+                f"| {r['planner']} | {CHALLENGES[r['challenge']]} | {r['scenario']} | {METRICS[k]} | "
+                f"{r['nuplan'][k]:.6g} | {r['ours'][k]:.6g} | {r['max_ego_dev_m']:.2g} |"
+            )
     else:
         print("\nevery sub-metric value agrees")
 

@@ -27,7 +27,7 @@ from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig
 from betop_planner.planners.shipped import SHIPPED
 from betop_planner.scenarios.generator import generate
 from betop_planner.scenarios.suites import parse_scenarios
-from betop_planner.scene import EgoIndex, Scene, ScenarioLog
+from betop_planner.scene import EgoIndex, ScenarioLog, Scene
 from betop_planner.sim.engine import simulate
 from betop_planner.trajectory import Trajectory
 

@@ -33,9 +33,7 @@ def median_ms(fn: Callable[[], object], runs: int, warmup: int = 1) -> Tuple[flo
     return 1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu))
 
 
-def interleaved_median_ms(
-    fns: Dict[str, Callable[[], object]], runs: int, warmup: int = 3
-) -> Dict[str, Dict[str, float]]:
+def interleaved_median_ms(fns: Dict[str, Callable[[], object]], runs: int, warmup: int = 3) -> Dict[str, Dict[str, float]]:
     """Time several calls in turn, run by run, so that a changing machine load hits each alike.
 
     :param fns: name -> call.
@@ -57,8 +55,7 @@ def interleaved_median_ms(
             wall[name].append(time.perf_counter() - start)
             cpu[name].append(time.thread_time() - start_cpu)
     return {
-        kind: {name: round(1e3 * statistics.median(v), 2) for name, v in times.items()}
-        for kind, times in (("wall", wall), ("main_thread_cpu", cpu))
+        kind: {name: round(1e3 * statistics.median(v), 2) for name, v in times.items()} for kind, times in (("wall", wall), ("main_thread_cpu", cpu))
     }
 
 

@@ -8,8 +8,8 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from betop_planner.trajectory import Trajectory
 from betop_planner.scene import AgentTracks, ScenarioLog, Scene
+from betop_planner.trajectory import Trajectory
 
 
 class Challenge(str, Enum):
@@ -24,8 +24,7 @@ class Challenge(str, Enum):
     @classmethod
     def parse(cls, value: str) -> "Challenge":
         """:param value: a challenge name or its short form (ols, cls_nr, cls_r, cls_i). :return: the challenge."""
-        short = {"ols": cls.OPEN_LOOP, "cls_nr": cls.CLOSED_LOOP_NONREACTIVE, "cls_r": cls.CLOSED_LOOP_REACTIVE,
-                 "cls_i": cls.CLOSED_LOOP_INTERACTIVE}
+        short = {"ols": cls.OPEN_LOOP, "cls_nr": cls.CLOSED_LOOP_NONREACTIVE, "cls_r": cls.CLOSED_LOOP_REACTIVE, "cls_i": cls.CLOSED_LOOP_INTERACTIVE}
         if value in short:
             return short[value]
         try:

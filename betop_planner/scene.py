@@ -164,10 +164,7 @@ class ScenarioLog:
             raise SceneError(f"scenario '{self.scenario_id}': ego states hold non-finite values")
         t = ego.shape[0]
         if t < self.num_history + self.num_iterations:
-            raise SceneError(
-                f"scenario '{self.scenario_id}': {t} steps cannot hold {self.num_history} history + "
-                f"{self.num_iterations} iterations"
-            )
+            raise SceneError(f"scenario '{self.scenario_id}': {t} steps cannot hold {self.num_history} history + {self.num_iterations} iterations")
         if self.agents.num_steps != t:
             raise SceneError(f"agent tracks span {self.agents.num_steps} steps, ego spans {t}")
         if self.traffic_lights.status.shape[0] != t:

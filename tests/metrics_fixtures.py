@@ -14,10 +14,10 @@ import numpy as np
 from betop_planner.common.geometry import offset_polyline
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS, NUM_HISTORY_STEPS, NUM_ITERATIONS, AgentIndex, EgoIndex
-from betop_planner.maps.map_model import Lane, Roadblock, RoadMap
-from betop_planner.trajectory import Trajectory
-from betop_planner.scene import AgentTracks, ScenarioLog, TrafficLights
 from betop_planner.history import Challenge, SimulationHistory
+from betop_planner.maps.map_model import Lane, Roadblock, RoadMap
+from betop_planner.scene import AgentTracks, ScenarioLog, TrafficLights
+from betop_planner.trajectory import Trajectory
 
 SEGMENT = 100.0
 LANE_WIDTH = 4.0
@@ -48,14 +48,20 @@ def straight_map(speed_limit: Optional[float] = 15.0) -> RoadMap:
         for name, y in (("a", 0.0), ("b", 4.0)):
             lanes.append(
                 _lane(
-                    f"{name}{k}", f"rb{k}", x0, x1, y, speed_limit,
+                    f"{name}{k}",
+                    f"rb{k}",
+                    x0,
+                    x1,
+                    y,
+                    speed_limit,
                     predecessors=(f"{name}{k - 1}",) if k > 0 else (),
                     successors=(f"{name}{k + 1}",) if k < 2 else (),
                 )
             )
         blocks.append(
             Roadblock(
-                f"rb{k}", (f"b{k}", f"a{k}"),
+                f"rb{k}",
+                (f"b{k}", f"a{k}"),
                 predecessors=(f"rb{k - 1}",) if k > 0 else (),
                 successors=(f"rb{k + 1}",) if k < 2 else (),
             )
@@ -178,9 +184,7 @@ def moving_track(x0: float, y: float, speed: float, heading: float = 0.0, num_st
     """:param x0: centre x at step t0. :param y: centre y at step t0. :param speed: [m/s]. :param heading: [rad].
     :param num_steps: T. :param t0: reference step. :return: [T, AgentIndex.SIZE] constant-velocity track."""
     t = (np.arange(num_steps) - t0) * DT
-    poses = np.stack(
-        [x0 + speed * np.cos(heading) * t, y + speed * np.sin(heading) * t, np.full(num_steps, heading)], -1
-    )
+    poses = np.stack([x0 + speed * np.cos(heading) * t, y + speed * np.sin(heading) * t, np.full(num_steps, heading)], -1)
     return track(poses, np.full(num_steps, speed))
 
 

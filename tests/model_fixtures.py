@@ -11,8 +11,7 @@ from betop_planner.common.state import TrafficLightStatus
 from betop_planner.features.spec import AgentCategory, PolylineType
 
 #: the smallest BeTopNet the tests build (ModelConfig fields)
-TINY_MODEL = dict(d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1, map_hidden_dim=8,
-                  topo_hidden_dim=8, dropout=0.0)
+TINY_MODEL = dict(d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1, map_hidden_dim=8, topo_hidden_dim=8, dropout=0.0)
 
 
 def random_batch(
@@ -81,7 +80,7 @@ def random_batch(
     history = history * hist_mask[..., None]
 
     fut_mask = agent_mask[..., None] & np.ones((b, a, f), dtype=bool)
-    fut_mask[:, :, f - rng.integers(0, 20):] &= rng.uniform(size=(b, a, 1)) > 0.5  # some truncated futures
+    fut_mask[:, :, f - rng.integers(0, 20) :] &= rng.uniform(size=(b, a, 1)) > 0.5  # some truncated futures
     future = np.concatenate([fut_xy, np.broadcast_to(heading[..., None, None], (b, a, f, 1))], -1) * fut_mask[..., None]
 
     agent_type = rng.integers(0, AgentCategory.STATIC + 1, size=(b, a))
@@ -147,10 +146,27 @@ def pad_batch(batch: Dict[str, torch.Tensor], extra_agents: int, extra_polylines
     out = {}
     for key, value in batch.items():
         v = value
-        agent_axes = {"agent_history": [1], "agent_history_mask": [1], "agent_type": [1], "agent_mask": [1],
-                      "agent_future": [1], "agent_future_mask": [1], "topo_agent": [1, 2], "topo_map": [1]}
-        map_axes = {"map_points": [1], "map_points_mask": [1], "map_mask": [1], "map_type": [1], "map_on_route": [1],
-                    "map_traffic_light": [1], "map_speed_limit": [1], "map_has_speed_limit": [1], "topo_map": [2]}
+        agent_axes = {
+            "agent_history": [1],
+            "agent_history_mask": [1],
+            "agent_type": [1],
+            "agent_mask": [1],
+            "agent_future": [1],
+            "agent_future_mask": [1],
+            "topo_agent": [1, 2],
+            "topo_map": [1],
+        }
+        map_axes = {
+            "map_points": [1],
+            "map_points_mask": [1],
+            "map_mask": [1],
+            "map_type": [1],
+            "map_on_route": [1],
+            "map_traffic_light": [1],
+            "map_speed_limit": [1],
+            "map_has_speed_limit": [1],
+            "topo_map": [2],
+        }
         for axes, extra in ((agent_axes.get(key, []), extra_agents), (map_axes.get(key, []), extra_polylines)):
             for axis in axes:
                 shape = list(v.shape)

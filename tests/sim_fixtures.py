@@ -17,11 +17,11 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from betop_planner.common.state import AgentIndex, AgentType, EgoIndex, TrafficLightStatus
-from betop_planner.maps.map_model import Lane, RoadMap, Roadblock, StopLine
-from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
-from betop_planner.trajectory import Trajectory
-from betop_planner.scene import AgentTracks, ScenarioLog, TrafficLights
 from betop_planner.history import SimulationHistory
+from betop_planner.maps.map_model import Lane, Roadblock, RoadMap, StopLine
+from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
+from betop_planner.scene import AgentTracks, ScenarioLog, TrafficLights
+from betop_planner.trajectory import Trajectory
 
 LANE_WIDTH = 3.5
 LANE_Y = {"r": 0.0, "l": LANE_WIDTH}
@@ -40,8 +40,15 @@ def _lane(lane_id: str, rb: str, side: str, x0: float, x1: float, connector: boo
         return np.stack([xs, np.full_like(xs, y + dy)], -1)
 
     return Lane(
-        lane_id, rb, line(0.0), line(LANE_WIDTH / 2), line(-LANE_WIDTH / 2),
-        speed_limit=15.0, is_connector=connector, has_traffic_light=connector, **links
+        lane_id,
+        rb,
+        line(0.0),
+        line(LANE_WIDTH / 2),
+        line(-LANE_WIDTH / 2),
+        speed_limit=15.0,
+        is_connector=connector,
+        has_traffic_light=connector,
+        **links,
     )
 
 
@@ -52,8 +59,14 @@ def straight_road() -> RoadMap:
         lanes += [
             _lane(f"a_{side}", "rb_a", side, -150.0, STOP_LINE_X, successors=(f"c_{side}",)),
             _lane(
-                f"c_{side}", "rbc", side, STOP_LINE_X, CONNECTOR_END_X, True,
-                predecessors=(f"a_{side}",), successors=(f"b_{side}",),
+                f"c_{side}",
+                "rbc",
+                side,
+                STOP_LINE_X,
+                CONNECTOR_END_X,
+                True,
+                predecessors=(f"a_{side}",),
+                successors=(f"b_{side}",),
             ),
             _lane(f"b_{side}", "rb_b", side, CONNECTOR_END_X, 400.0, predecessors=(f"c_{side}",)),
         ]
@@ -65,8 +78,7 @@ def straight_road() -> RoadMap:
     stop_lines = [
         StopLine(
             f"stop_{side}",
-            np.array([[STOP_LINE_X, -1.0], [STOP_LINE_X + 0.5, -1.0], [STOP_LINE_X + 0.5, 1.0], [STOP_LINE_X, 1.0]])
-            * np.array([1.0, LANE_WIDTH / 2])
+            np.array([[STOP_LINE_X, -1.0], [STOP_LINE_X + 0.5, -1.0], [STOP_LINE_X + 0.5, 1.0], [STOP_LINE_X, 1.0]]) * np.array([1.0, LANE_WIDTH / 2])
             + np.array([0.0, y]),
             f"c_{side}",
         )

@@ -14,19 +14,29 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from benchmark_modules import load_benchmark  # noqa: E402
+
 from betop_planner.app.compose import compose  # noqa: E402
 from betop_planner.features.builder import build_sample  # noqa: E402
 from betop_planner.features.collate import collate_samples  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
-from betop_planner.training.grad_shares import gradient_shares  # noqa: E402
 from betop_planner.training.components import betop_components  # noqa: E402
-from benchmark_modules import load_benchmark  # noqa: E402
+from betop_planner.training.grad_shares import gradient_shares  # noqa: E402
 
 torch.set_num_threads(1)
 ablation = load_benchmark("ablation_components")
-SMALL = {"d_model": 32, "num_heads": 2, "ffn_dim": 64, "num_encoder_layers": 1, "num_decoder_layers": 2,
-         "map_hidden_dim": 16, "topo_hidden_dim": 16, "dropout": 0.0, "velocity_prior": True}
+SMALL = {
+    "d_model": 32,
+    "num_heads": 2,
+    "ffn_dim": 64,
+    "num_encoder_layers": 1,
+    "num_decoder_layers": 2,
+    "map_hidden_dim": 16,
+    "topo_hidden_dim": 16,
+    "dropout": 0.0,
+    "velocity_prior": True,
+}
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +63,11 @@ def _topology_noise_moves_plans(model, batch) -> bool:
     model.eval()
     with torch.no_grad():
         clean = model(batch)["plan"]
-        handles = [layer.register_forward_hook(lambda m, i, o: o + 5.0 * torch.randn_like(o))
-                   for layer in model.modules() if type(layer).__name__ == "TopoHead"]
+        handles = [
+            layer.register_forward_hook(lambda m, i, o: o + 5.0 * torch.randn_like(o))
+            for layer in model.modules()
+            if type(layer).__name__ == "TopoHead"
+        ]
         noisy = model(batch)["plan"]
         for handle in handles:
             handle.remove()
@@ -62,8 +75,7 @@ def _topology_noise_moves_plans(model, batch) -> bool:
 
 
 def test_rows_are_the_paper_table(scenes):
-    assert [r.name for r in ablation.ROWS] == ["full", "no_branched_plan", "no_cost_learning", "betop_only",
-                                               "no_local_attention", "encoders_only"]
+    assert [r.name for r in ablation.ROWS] == ["full", "no_branched_plan", "no_cost_learning", "betop_only", "no_local_attention", "encoders_only"]
     assert len({r.overrides for r in ablation.ROWS}) == len(ablation.ROWS)
 
 

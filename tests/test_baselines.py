@@ -10,7 +10,7 @@ import pytest
 from betop_planner.common.geometry import project_points
 from betop_planner.common.state import AgentIndex, AgentType, EgoIndex, TrafficLightStatus
 from betop_planner.common.vehicle import PACIFICA
-from betop_planner.maps.map_model import Lane, MapError, RoadMap, Roadblock, StopLine
+from betop_planner.maps.map_model import Lane, MapError, Roadblock, RoadMap, StopLine
 from betop_planner.planners.baselines import (
     ConstantVelocityPlanner,
     LogReplayConfig,
@@ -38,10 +38,21 @@ def straight_road_map(speed_limit: float = 10.0, with_stop_line: bool = False, r
     lanes = [
         _lane("l0", "rb0", 0, 100, 0.0, speed_limit=speed_limit, successors=("c0",), left_neighbor="l1"),
         _lane("l1", "rb0", 0, 100, LANE_WIDTH, speed_limit=speed_limit, successors=("c1",), right_neighbor="l0"),
-        _lane("c0", "rbc", 100, 120, 0.0, speed_limit=speed_limit, predecessors=("l0",), successors=("m0",),
-              is_connector=True, has_traffic_light=True),
-        _lane("c1", "rbc", 100, 120, LANE_WIDTH, speed_limit=speed_limit, predecessors=("l1",), successors=("m1",),
-              is_connector=True, has_traffic_light=True),
+        _lane(
+            "c0", "rbc", 100, 120, 0.0, speed_limit=speed_limit, predecessors=("l0",), successors=("m0",), is_connector=True, has_traffic_light=True
+        ),
+        _lane(
+            "c1",
+            "rbc",
+            100,
+            120,
+            LANE_WIDTH,
+            speed_limit=speed_limit,
+            predecessors=("l1",),
+            successors=("m1",),
+            is_connector=True,
+            has_traffic_light=True,
+        ),
         _lane("m0", "rb1", 120, road_end, 0.0, speed_limit=speed_limit, predecessors=("c0",), left_neighbor="m1"),
         _lane("m1", "rb1", 120, road_end, LANE_WIDTH, speed_limit=speed_limit, predecessors=("c1",), right_neighbor="m0"),
     ]
@@ -87,12 +98,26 @@ def agent_tracks(agents: Sequence[Dict[str, float]], num: int = 21, dt: float = 
     )
 
 
-def make_scene(road_map: RoadMap, ego: np.ndarray, agents: Optional[AgentTracks] = None,
-               lights: Optional[Dict[str, TrafficLightStatus]] = None, iteration: int = 0,
-               route: Sequence[str] = ROUTE) -> Scene:
+def make_scene(
+    road_map: RoadMap,
+    ego: np.ndarray,
+    agents: Optional[AgentTracks] = None,
+    lights: Optional[Dict[str, TrafficLightStatus]] = None,
+    iteration: int = 0,
+    route: Sequence[str] = ROUTE,
+) -> Scene:
     """A scene on the given map."""
-    return Scene("test/0", iteration, 0.1 * iteration, road_map, tuple(route), np.array([290.0, 0.0, 0.0]), ego,
-                 agents if agents is not None else AgentTracks.empty(len(ego)), dict(lights or {}))
+    return Scene(
+        "test/0",
+        iteration,
+        0.1 * iteration,
+        road_map,
+        tuple(route),
+        np.array([290.0, 0.0, 0.0]),
+        ego,
+        agents if agents is not None else AgentTracks.empty(len(ego)),
+        dict(lights or {}),
+    )
 
 
 def _init(planner, road_map: RoadMap, route: Sequence[str] = ROUTE) -> None:
@@ -155,7 +180,7 @@ def test_braking_speeds_reach_zero_and_reject_bad_decel():
 def _log(road_map: RoadMap, total_steps: int) -> ScenarioLog:
     t = 0.1 * np.arange(total_steps)
     ego = np.zeros((total_steps, EgoIndex.SIZE))
-    ego[:, EgoIndex.X] = 5.0 + 4.0 * t + 0.1 * t ** 2  # accelerating, so steps are distinguishable
+    ego[:, EgoIndex.X] = 5.0 + 4.0 * t + 0.1 * t**2  # accelerating, so steps are distinguishable
     ego[:, EgoIndex.VX] = 4.0 + 0.2 * t
     lights = TrafficLights(("c0",), np.zeros((total_steps, 1)))
     return ScenarioLog("test/0", "test", road_map, ROUTE, np.array([290.0, 0, 0]), ego, AgentTracks.empty(total_steps), lights)
@@ -262,10 +287,12 @@ def test_idm_keeps_a_gap_to_a_slower_moving_car():
 def test_idm_ignores_agents_in_the_adjacent_lane_and_behind():
     m = straight_road_map()
     ego = ego_history(20.0, 0.0, 0.0, 8.0)
-    others = agent_tracks([
-        {"x": 30.0, "y": LANE_WIDTH, "id": "left"},  # stopped in the neighbour lane
-        {"x": 12.0, "y": 0.0, "id": "behind"},  # stopped behind ego
-    ])
+    others = agent_tracks(
+        [
+            {"x": 30.0, "y": LANE_WIDTH, "id": "left"},  # stopped in the neighbour lane
+            {"x": 12.0, "y": 0.0, "id": "behind"},  # stopped behind ego
+        ]
+    )
     p_empty = _init_and_return(_strict_idm(), m).compute_planner_trajectory(PlannerInput(0, make_scene(m, ego)))
     p_others = _init_and_return(_strict_idm(), m).compute_planner_trajectory(PlannerInput(0, make_scene(m, ego, others)))
     np.testing.assert_allclose(p_others.states, p_empty.states)
@@ -378,7 +405,6 @@ def test_registry_builds_each_baseline_with_keyword_config():
         build_planner("idm", tarket_velocity=3.0)
 
 
-
 def _lane_from_centerline(lane_id: str, rb: str, c: np.ndarray, **kw) -> Lane:
     d = np.gradient(c, axis=0)
     n = np.stack([-d[:, 1], d[:, 0]], -1) / np.linalg.norm(d, axis=-1, keepdims=True) * LANE_WIDTH / 2
@@ -392,11 +418,13 @@ def test_idm_follows_a_curved_route_and_stops_for_a_car_after_the_turn():
     lanes = [
         _lane_from_centerline("a", "rba", np.stack([np.linspace(0, 50, 11), np.zeros(11)], -1), speed_limit=8.0, successors=("t",)),
         _lane_from_centerline("t", "rbt", turn, speed_limit=8.0, predecessors=("a",), successors=("b",), is_connector=True),
-        _lane_from_centerline("b", "rbb", np.stack([np.full(11, 70.0), np.linspace(20, 120, 11)], -1), speed_limit=8.0,
-                              predecessors=("t",)),
+        _lane_from_centerline("b", "rbb", np.stack([np.full(11, 70.0), np.linspace(20, 120, 11)], -1), speed_limit=8.0, predecessors=("t",)),
     ]
-    rbs = [Roadblock("rba", ("a",), successors=("rbt",)), Roadblock("rbt", ("t",), is_connector=True, predecessors=("rba",),
-           successors=("rbb",)), Roadblock("rbb", ("b",), predecessors=("rbt",))]
+    rbs = [
+        Roadblock("rba", ("a",), successors=("rbt",)),
+        Roadblock("rbt", ("t",), is_connector=True, predecessors=("rba",), successors=("rbb",)),
+        Roadblock("rbb", ("b",), predecessors=("rbt",)),
+    ]
     m = RoadMap("curve", lanes, rbs)
     route = ("rba", "rbt", "rbb")
     planner = _strict_idm()
@@ -414,5 +442,6 @@ def test_idm_follows_a_curved_route_and_stops_for_a_car_after_the_turn():
     _init(planner2, m, route)
     plan_car = planner2.compute_planner_trajectory(PlannerInput(0, make_scene(m, ego, car, route=route)))
     front = plan_car.states[-1, :2] + PACIFICA.front_length * np.array(
-        [np.cos(plan_car.states[-1, EgoIndex.HEADING]), np.sin(plan_car.states[-1, EgoIndex.HEADING])])
+        [np.cos(plan_car.states[-1, EgoIndex.HEADING]), np.sin(plan_car.states[-1, EgoIndex.HEADING])]
+    )
     assert 30.0 - 2.25 - 3.0 < front[1] < 30.0 - 2.25 and plan_car.states[-1, EgoIndex.VX] < 1.0  # closing in at a crawl

@@ -18,6 +18,8 @@ from betop_planner.common.state import EgoIndex  # noqa: E402
 from betop_planner.features.builder import select_agents  # noqa: E402
 from betop_planner.features.spec import FeatureSpec  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
+from betop_planner.model.build import betop_model_factory  # noqa: E402
+from betop_planner.model.checkpoint import CheckpointError, save_checkpoint  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
 from betop_planner.planners.betop import BeTopInference, BeTopPlanner, BeTopPlannerConfig, BeTopPlannerError  # noqa: E402
 from betop_planner.planners.betop_scoring import (  # noqa: E402
@@ -31,7 +33,6 @@ from betop_planner.planners.betop_scoring import (  # noqa: E402
     plan_costs,
 )
 from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
-from betop_planner.planners.shipped import CheckpointNotFoundError  # noqa: E402
 from betop_planner.planners.pdm import ConstantVelocityMotionModel, PDMClosedConfig, PDMClosedPlanner  # noqa: E402
 from betop_planner.planners.pdm.betop_motion_model import (  # noqa: E402
     BeTopMotionModel,
@@ -40,15 +41,23 @@ from betop_planner.planners.pdm.betop_motion_model import (  # noqa: E402
     resample_poses,
 )
 from betop_planner.planners.registry import build_planner  # noqa: E402
+from betop_planner.planners.shipped import CheckpointNotFoundError  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
-from betop_planner.model.checkpoint import CheckpointError, save_checkpoint  # noqa: E402
-from betop_planner.model.build import betop_model_factory  # noqa: E402
 
 # velocity prior: the untrained plans start at ego's speed (a random first step can imply an
 # acceleration the planner guard refuses)
 TINY = ModelConfig(
-    d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1,
-    map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, pos_frequencies=4, dropout=0.0, velocity_prior=True,
+    d_model=16,
+    num_heads=2,
+    ffn_dim=32,
+    num_encoder_layers=1,
+    num_decoder_layers=1,
+    map_hidden_dim=16,
+    topo_hidden_dim=16,
+    topo_top_k=4,
+    pos_frequencies=4,
+    dropout=0.0,
+    velocity_prior=True,
 )
 # the random-init model's predictions are arbitrary; the normal path is tested with the check off
 NO_IMMINENT = BeTopPlannerConfig(imminent_distance=0.0, strict=True)
@@ -190,8 +199,9 @@ def test_planner_returns_valid_world_frame_trajectory(cut_in):
     # with the footprint costs, and the chosen plan is their argmax
     raw = planner.inference.run(scene).raw
     pose = [0, 1, 5]
-    cost = plan_costs(raw["trunk"][..., pose], raw["agent_traj"][..., pose], raw["agent_valid"], TINY.num_branches,
-                      radius=3.0, agent_size=raw["agent_size"])
+    cost = plan_costs(
+        raw["trunk"][..., pose], raw["agent_traj"][..., pose], raw["agent_valid"], TINY.num_branches, radius=3.0, agent_size=raw["agent_size"]
+    )
     # + the default drivable_weight x each plan's off-road share when tracked + pdm_cost_weight x
     # (1 - its PDM score against the model's forecast)
     out = planner.inference.run(scene)
@@ -674,8 +684,7 @@ def test_brake_candidates_are_scored_and_chosen_when_every_plan_meets_the_agent(
     speed = float(scene.ego_state[EgoIndex.VX])
     assert speed > 5.0
     distance = speed**2 / (2 * 3.0) + 12.0  # the braked paths stop ~8 m behind its rear
-    cfg = dataclasses.replace(NO_IMMINENT, pdm_cost_weight=1e3, drivable_weight=0.0, brake_candidates=0, brake_decel=3.0,
-                              centreline_candidates=0)
+    cfg = dataclasses.replace(NO_IMMINENT, pdm_cost_weight=1e3, drivable_weight=0.0, brake_candidates=0, brake_decel=3.0, centreline_candidates=0)
     only_model = BeTopPlanner(cfg, model=WallAhead(tiny_model(), distance))
     braking = BeTopPlanner(dataclasses.replace(cfg, brake_candidates=3), model=WallAhead(tiny_model(), distance))
     for planner in (only_model, braking):

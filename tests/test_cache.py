@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from training_fixtures import A, FUT, DyingBuilder, FakeBuilder, fake_log_factory
+from training_fixtures import FUT, A, DyingBuilder, FakeBuilder, fake_log_factory
 
 from betop_planner.common.geometry import to_global_poses, to_local_poses
 from betop_planner.features.spec import FeatureSpec

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import torch
 import pytest
+import torch
 from training_fixtures import TINY_CONFIG, TinyPlanner, tiny_factory
 
 from betop_planner.model.checkpoint import (
@@ -113,8 +113,15 @@ def test_model_card_lists_command_data_duration_hardware_metrics(tmp_path):
     card = write_model_card(path)
     assert card == model_card_path(path) == tmp_path / "best.md"
     text = card.read_text()
-    for needle in (TRAINING["command"], "| num_samples | 120 |", "| duration_s | 12.5000 |", "| hardware | 2 CPUs |",
-                   "| val/ego_minADE | 0.7500 |", read_checkpoint(path)["weights_sha256"], '"num_modes": 3'):
+    for needle in (
+        TRAINING["command"],
+        "| num_samples | 120 |",
+        "| duration_s | 12.5000 |",
+        "| hardware | 2 CPUs |",
+        "| val/ego_minADE | 0.7500 |",
+        read_checkpoint(path)["weights_sha256"],
+        '"num_modes": 3',
+    ):
         assert needle in text
 
 

@@ -111,9 +111,9 @@ def test_packaged_checkpoints_load_and_carry_their_card(name):
     """Every checkpoint in the package loads strictly into the planner's model and has a model card
     naming its weights and test metrics."""
     pytest.importorskip("torch")
-    from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
-    from betop_planner.model.checkpoint import load_checkpoint, model_card_path
     from betop_planner.model.build import betop_model_factory
+    from betop_planner.model.checkpoint import load_checkpoint, model_card_path
+    from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
 
     path = SHIPPED_CHECKPOINT.parent / name
     assert path.is_file() and path.stat().st_size <= 25 * 2**20
@@ -125,8 +125,8 @@ def test_packaged_checkpoints_load_and_carry_their_card(name):
 def test_main_job_runs_the_shipped_betop_planner(tmp_path, capsys):
     """`betop simulate` defaults to the BeTop planner with the checkpoint shipped in the package."""
     pytest.importorskip("torch")
-    from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
     from betop_planner.model.checkpoint import model_card_path, read_checkpoint
+    from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
 
     assert SHIPPED_CHECKPOINT.is_file() and SHIPPED_CHECKPOINT.stat().st_size <= 25 * 2**20
     payload = read_checkpoint(SHIPPED_CHECKPOINT)  # verifies the weights' sha256

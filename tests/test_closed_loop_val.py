@@ -6,8 +6,10 @@ from types import SimpleNamespace
 
 import pytest
 import torch
+from model_fixtures import TINY_MODEL
 
 from betop_planner.model import BeTopNet, ModelConfig
+from betop_planner.model.build import betop_model_factory, model_config_dict
 from betop_planner.model.checkpoint import load_checkpoint
 from betop_planner.training.closed_loop_val import (
     CLOSED_LOOP_METRIC,
@@ -16,8 +18,6 @@ from betop_planner.training.closed_loop_val import (
     closed_loop_score,
     closed_loop_val_config,
 )
-from betop_planner.model.build import betop_model_factory, model_config_dict
-from model_fixtures import TINY_MODEL
 
 torch.set_num_threads(1)
 
@@ -58,8 +58,7 @@ def test_best_weights_by_score_are_exported(tmp_path, monkeypatch):
     scores = iter([0.5, 0.2, 0.9])
     monkeypatch.setattr(
         "betop_planner.training.closed_loop_val.closed_loop_score",
-        lambda model, scenarios, challenge, planner: {"score": next(scores), "num_scenarios": 1.0, "num_failed": 0.0,
-                                             "seconds": 0.0},
+        lambda model, scenarios, challenge, planner: {"score": next(scores), "num_scenarios": 1.0, "num_failed": 0.0, "seconds": 0.0},
     )
     config = model_config_dict(TINY_MODEL)
     hook = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS, every_n_train_steps=10), tmp_path, config, {"n": 1})
@@ -89,8 +88,9 @@ def test_open_loop_metrics_enter_only_when_measured_on_the_same_weights(tmp_path
     )
     config = model_config_dict(TINY_MODEL)
     hook = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS, every_n_train_steps=10), tmp_path, config, {"n": 1})
-    module = _Module(model=_model(1), logged={}, last_val_metrics={"val/ego_minADE": 9.0}, last_val_step=5,
-                     grad_shares={"step0": {"planning/contingency": 0.25}})
+    module = _Module(
+        model=_model(1), logged={}, last_val_metrics={"val/ego_minADE": 9.0}, last_val_step=5, grad_shares={"step0": {"planning/contingency": 0.25}}
+    )
     hook.on_train_batch_end(SimpleNamespace(global_step=10), module)
     loaded = load_checkpoint(hook.path, betop_model_factory)
     stored = loaded.metrics
@@ -110,15 +110,13 @@ def test_keep_all_exports_every_evaluated_checkpoint(tmp_path, monkeypatch):
     scores = iter([0.5, 0.2, 0.5, 0.2])
     monkeypatch.setattr(
         "betop_planner.training.closed_loop_val.closed_loop_score",
-        lambda model, scenarios, challenge, planner: {"score": next(scores), "num_scenarios": 1.0, "num_failed": 0.0,
-                                             "seconds": 0.0},
+        lambda model, scenarios, challenge, planner: {"score": next(scores), "num_scenarios": 1.0, "num_failed": 0.0, "seconds": 0.0},
     )
     config = model_config_dict(TINY_MODEL)
     assert closed_loop_val_config({"scenarios": "cut_in:200", "keep_all": True}).keep_all
     models = [_model(1), _model(2)]
     for keep_all, out in ((True, tmp_path / "all"), (False, tmp_path / "best_only")):
-        hook = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS, every_n_train_steps=10, keep_all=keep_all), out,
-                                    config, {"n": 1})
+        hook = ClosedLoopValidation(ClosedLoopValConfig(SCENARIOS, every_n_train_steps=10, keep_all=keep_all), out, config, {"n": 1})
         for step, model in zip((10, 20), models):
             hook.on_train_batch_end(SimpleNamespace(global_step=step), _Module(model=model, logged={}, last_val_metrics={}))
         assert [p.name for p in sorted(out.glob("closed_loop/*.pt"))] == (["step_10.pt", "step_20.pt"] if keep_all else [])
@@ -142,8 +140,7 @@ def test_the_preset_that_drives_is_configurable(tmp_path, monkeypatch):
     seen = []
     monkeypatch.setattr(
         "betop_planner.training.closed_loop_val.closed_loop_score",
-        lambda model, scenarios, challenge, planner: seen.append(planner) or {"score": 0.5, "num_scenarios": 1.0,
-                                                                              "num_failed": 0.0, "seconds": 0.0},
+        lambda model, scenarios, challenge, planner: seen.append(planner) or {"score": 0.5, "num_scenarios": 1.0, "num_failed": 0.0, "seconds": 0.0},
     )
     cfg = closed_loop_val_config({"scenarios": "cut_in:200", "planner": "betop_network"})
     assert cfg.planner == "betop_network" and closed_loop_val_config({"scenarios": "cut_in:200"}).planner == "betop"

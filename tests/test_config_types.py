@@ -30,43 +30,60 @@ TORCH_PLANNERS = ("betop", "betop_network", "betop_pdm")
 
 
 # ------------------------------------------------------------------ one value at a time
-@pytest.mark.parametrize("annotation, value, expected", [
-    (int, 4, 4), (int, "40", 40), (int, " -3 ", -3), (int, 40.0, 40),
-    (float, 2, 2.0), (float, "1e-3", 1e-3), (float, 0.5, 0.5),
-    (bool, True, True), (bool, "no", False), (bool, "YES", True), (bool, "False", False),
-    (str, "cpu", "cpu"),
-    (Optional[int], None, None), (Optional[int], "null", None), (Optional[int], "8", 8),
-    (Optional[str], "none", "none"),  # a string field keeps the word: it may be a name
-    (Literal["a", "b"], "b", "b"),
-    (Tuple[float, ...], [1, "2.5"], (1.0, 2.5)), (Tuple[int, str], (1, "x"), (1, "x")),
-    (List[int], (1, 2), [1, 2]),
-    (Any, object, object),
-])
+@pytest.mark.parametrize(
+    "annotation, value, expected",
+    [
+        (int, 4, 4),
+        (int, "40", 40),
+        (int, " -3 ", -3),
+        (int, 40.0, 40),
+        (float, 2, 2.0),
+        (float, "1e-3", 1e-3),
+        (float, 0.5, 0.5),
+        (bool, True, True),
+        (bool, "no", False),
+        (bool, "YES", True),
+        (bool, "False", False),
+        (str, "cpu", "cpu"),
+        (Optional[int], None, None),
+        (Optional[int], "null", None),
+        (Optional[int], "8", 8),
+        (Optional[str], "none", "none"),  # a string field keeps the word: it may be a name
+        (Literal["a", "b"], "b", "b"),
+        (Tuple[float, ...], [1, "2.5"], (1.0, 2.5)),
+        (Tuple[int, str], (1, "x"), (1, "x")),
+        (List[int], (1, 2), [1, 2]),
+        (Any, object, object),
+    ],
+)
 def test_a_value_of_the_declared_type_is_taken_without_loss(annotation, value, expected):
     out = coerce_value(value, annotation, "k")
     assert out == expected and type(out) is type(expected)
 
 
-@pytest.mark.parametrize("annotation, value, problem", [
-    (int, "abc", "expected an integer, got 'abc'"),
-    (int, 4.5, "expected an integer, got 4.5"),
-    (int, "4.0", "expected an integer, got '4.0'"),
-    (int, True, "expected an integer, got True"),
-    (float, "fast", "expected a number, got 'fast'"),
-    (float, False, "expected a number, got False"),
-    (bool, 1, "expected true or false (or yes / no), got 1"),
-    (bool, 0, "expected true or false (or yes / no), got 0"),
-    (bool, "1", "expected true or false (or yes / no), got '1'"),
-    (bool, "maybe", "expected true or false (or yes / no), got 'maybe'"),
-    (bool, None, "expected true or false (or yes / no), got None"),
-    (str, 3, "expected a string, got 3"),
-    (Optional[int], "abc", "expected an integer or null, got 'abc'"),
-    (Literal["a", "b"], "c", "expected one of ['a', 'b'], got 'c'"),
-    (Literal[1, 2], True, "expected one of [1, 2], got True"),
-    (Tuple[float, ...], "1,2", "expected a list, got '1,2'"),
-    (Tuple[int, str], [1], "expected a list of 2 values, got [1]"),
-    (ProposalConfig, 3, "expected a mapping of ProposalConfig fields, got 3"),
-])
+@pytest.mark.parametrize(
+    "annotation, value, problem",
+    [
+        (int, "abc", "expected an integer, got 'abc'"),
+        (int, 4.5, "expected an integer, got 4.5"),
+        (int, "4.0", "expected an integer, got '4.0'"),
+        (int, True, "expected an integer, got True"),
+        (float, "fast", "expected a number, got 'fast'"),
+        (float, False, "expected a number, got False"),
+        (bool, 1, "expected true or false (or yes / no), got 1"),
+        (bool, 0, "expected true or false (or yes / no), got 0"),
+        (bool, "1", "expected true or false (or yes / no), got '1'"),
+        (bool, "maybe", "expected true or false (or yes / no), got 'maybe'"),
+        (bool, None, "expected true or false (or yes / no), got None"),
+        (str, 3, "expected a string, got 3"),
+        (Optional[int], "abc", "expected an integer or null, got 'abc'"),
+        (Literal["a", "b"], "c", "expected one of ['a', 'b'], got 'c'"),
+        (Literal[1, 2], True, "expected one of [1, 2], got True"),
+        (Tuple[float, ...], "1,2", "expected a list, got '1,2'"),
+        (Tuple[int, str], [1], "expected a list of 2 values, got [1]"),
+        (ProposalConfig, 3, "expected a mapping of ProposalConfig fields, got 3"),
+    ],
+)
 def test_a_value_of_another_type_is_refused_in_one_line_naming_its_key(annotation, value, problem):
     with pytest.raises(FieldTypeError) as caught:
         coerce_value(value, annotation, "planner.params.x")

@@ -5,11 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from betop_planner.control.controller import (
-    PerfectTrackingController,
-    TwoStageController,
-    rollout_lqr_bicycle,
-)
 from betop_planner.common.kinematic_bicycle import BicycleParameters, propagate_bicycle
 from betop_planner.common.lqr import (
     LQRParameters,
@@ -17,14 +12,19 @@ from betop_planner.common.lqr import (
     fit_reference_profiles,
     fit_velocity_profile,
     horizon_model,
-    lateral_horizon_model,
     horizon_weights,
+    lateral_horizon_model,
     lqr_commands,
     speed_monomials,
     speed_monomials_in_ego_speed,
 )
 from betop_planner.common.state import EgoIndex
 from betop_planner.common.vehicle import PACIFICA
+from betop_planner.control.controller import (
+    PerfectTrackingController,
+    TwoStageController,
+    rollout_lqr_bicycle,
+)
 from betop_planner.trajectory import Trajectory, TrajectoryError
 
 DT = 0.1
@@ -273,9 +273,7 @@ def test_commands_match_the_one_step_lqr_written_out(params):
     commands = lqr_commands(states, references, DT, params)
     profiles = fit_reference_profiles(references, DT, params)
     for b in range(8):
-        expected = _one_step_lqr_written_out(
-            states[b], profiles.velocity[b], profiles.curvature[b], references[b, 0], params
-        )
+        expected = _one_step_lqr_written_out(states[b], profiles.velocity[b], profiles.curvature[b], references[b, 0], params)
         np.testing.assert_allclose(commands[b], expected, rtol=1e-9, atol=1e-12)
     assert commands[2, 1] == 0.0  # the standing one took the stopping branch
 

@@ -21,10 +21,16 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.slow
 def test_device_script_dry_run(tmp_path):
     out = tmp_path / "out"
-    env = {**os.environ, "DRY_RUN": "1", "PYTHON": sys.executable, "WORK": str(tmp_path / "work"), "OUT": str(out),
-           "OMP_NUM_THREADS": "1", "DRY_SCENARIOS": "cut_in:0"}
-    done = subprocess.run(["bash", str(ROOT / "scripts" / "device_train.sh")], env=env, capture_output=True, text=True,
-                          timeout=600)
+    env = {
+        **os.environ,
+        "DRY_RUN": "1",
+        "PYTHON": sys.executable,
+        "WORK": str(tmp_path / "work"),
+        "OUT": str(out),
+        "OMP_NUM_THREADS": "1",
+        "DRY_SCENARIOS": "cut_in:0",
+    }
+    done = subprocess.run(["bash", str(ROOT / "scripts" / "device_train.sh")], env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     assert sorted(p.name for p in out.iterdir()) == ["best.md", "best.pt", "metrics.csv", "run.txt"]
     run = (out / "run.txt").read_text()

@@ -99,9 +99,7 @@ def missing_paths(text: str) -> List[Tuple[str, str]]:
 
 def test_architecture_names_only_paths_that_exist() -> None:
     missing = missing_paths(ARCHITECTURE.read_text(encoding="utf-8"))
-    assert not missing, "docs/ARCHITECTURE.md names paths that do not exist: " + "; ".join(
-        f"`{token}` (in: {where})" for token, where in missing
-    )
+    assert not missing, "docs/ARCHITECTURE.md names paths that do not exist: " + "; ".join(f"`{token}` (in: {where})" for token, where in missing)
 
 
 def test_the_check_reads_enough_of_the_file() -> None:

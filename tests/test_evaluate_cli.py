@@ -11,8 +11,18 @@ from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.model.checkpoint import model_card_path, save_checkpoint, write_model_card  # noqa: E402
 from betop_planner.training.trainer import constant_velocity_metrics, evaluate  # noqa: E402
 
-TINY = ModelConfig(d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1,
-                   map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, pos_frequencies=4, dropout=0.0)
+TINY = ModelConfig(
+    d_model=16,
+    num_heads=2,
+    ffn_dim=32,
+    num_encoder_layers=1,
+    num_decoder_layers=1,
+    map_hidden_dim=16,
+    topo_hidden_dim=16,
+    topo_top_k=4,
+    pos_frequencies=4,
+    dropout=0.0,
+)
 SPEC = {"num_agents": 9, "num_polylines": 48}
 
 
@@ -27,8 +37,7 @@ def tiny_checkpoint(tmp_path_factory):
 
 def test_evaluate_prints_model_and_baseline_and_records_them_in_the_card(tiny_checkpoint, tmp_path, capsys):
     cache = tmp_path / "cache"
-    args = ["evaluate", f"checkpoint={tiny_checkpoint}", "scenarios=cut_in:10000", "sample_every=50",
-            "workers=1", f"cache_dir={cache}", "card=true"]
+    args = ["evaluate", f"checkpoint={tiny_checkpoint}", "scenarios=cut_in:10000", "sample_every=50", "workers=1", f"cache_dir={cache}", "card=true"]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "ego_minADE" in out and "const. vel." in out

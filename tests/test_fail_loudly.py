@@ -4,18 +4,17 @@ its exit status says whether every scenario ran, and resume trusts only intact r
 from __future__ import annotations
 
 import errno
+import importlib.util
 import json
 import os
 import shutil
 
-import importlib.util
-
 import pytest
-
 import sim_fixtures as sf
+
 from betop_planner.app.cli import main
-from betop_planner.planners.registry import register_planner
 from betop_planner.history import Challenge
+from betop_planner.planners.registry import register_planner
 from betop_planner.sim.results_store import ROW_DIGEST_KEY, ResultsStore, ResultsStoreWarning
 from betop_planner.sim.runner import run_scenarios
 
@@ -56,8 +55,7 @@ def test_a_planner_that_cannot_be_built_stops_the_run_before_any_scenario(tmp_pa
 @needs_torch
 def test_pdm_score_with_an_unbuildable_planner_exits_nonzero(tmp_path, capsys):
     out = tmp_path / "out"
-    assert main(["pdm_score", "planner=betop", f"planner.params.checkpoint={tmp_path}/missing.pt", ONE,
-                 "workers=1", f"output_dir={out}"]) == 2
+    assert main(["pdm_score", "planner=betop", f"planner.params.checkpoint={tmp_path}/missing.pt", ONE, "workers=1", f"output_dir={out}"]) == 2
     assert "missing.pt does not exist" in _error_line(capsys)
     assert not list(out.glob("*.json"))
 
@@ -73,8 +71,7 @@ def test_exit_status_says_some_scenarios_failed(tmp_path, capsys):
     register_planner("_test_fails_mid_run", lambda **kw: _FailsMidRun(10.0), overwrite=True)
     out = tmp_path / "out"
     assert main(["simulate", "planner=constant_velocity", ONE, "workers=1", f"output_dir={out}"]) == 0
-    code = main(["simulate", "planner=constant_velocity", "planner.name=_test_fails_mid_run", ONE, "workers=1",
-                 f"output_dir={tmp_path / 'failing'}"])
+    code = main(["simulate", "planner=constant_velocity", "planner.name=_test_fails_mid_run", ONE, "workers=1", f"output_dir={tmp_path / 'failing'}"])
     assert code == 1
     assert "1 of 1 scenarios failed (planner_failure)" in capsys.readouterr().err
     assert (tmp_path / "failing" / "metrics_summary.json").exists()  # the run itself finished and is scored
@@ -141,8 +138,15 @@ SPECS = [("cruise", 0), ("cruise", 1)]
 def _run(out_dir, log_factory=None):
     log_factory = log_factory or _Counting()  # the same factory kind every run: it is part of the config hash
     return run_scenarios(
-        SPECS, sf.make_planner, Challenge.CLOSED_LOOP_NONREACTIVE, out_dir, workers=1, log_factory=log_factory,
-        score_fn=sf.score, controller_factory=sf.make_controller, progress=False,
+        SPECS,
+        sf.make_planner,
+        Challenge.CLOSED_LOOP_NONREACTIVE,
+        out_dir,
+        workers=1,
+        log_factory=log_factory,
+        score_fn=sf.score,
+        controller_factory=sf.make_controller,
+        progress=False,
     )
 
 
@@ -179,8 +183,9 @@ def test_an_edited_row_is_recomputed_with_a_warning_naming_its_file(tmp_path, ed
     assert again[1]["metrics"] == first[1]["metrics"]
 
 
-@pytest.mark.parametrize("field, value, reason", [("status", None, "status None"), ("metrics", {}, "with no metrics"),
-                                                  ("metrics", {"score": "high"}, "not numbers")])
+@pytest.mark.parametrize(
+    "field, value, reason", [("status", None, "status None"), ("metrics", {}, "with no metrics"), ("metrics", {"score": "high"}, "not numbers")]
+)
 def test_a_row_with_a_valid_digest_but_a_bad_schema_is_recomputed(tmp_path, field, value, reason):
     _run(tmp_path)
     store = ResultsStore(tmp_path)

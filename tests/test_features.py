@@ -28,7 +28,7 @@ from betop_planner.features.spec import (
     FeatureSpec,
     PolylineType,
 )
-from betop_planner.maps.map_model import Crosswalk, Lane, RoadMap, Roadblock
+from betop_planner.maps.map_model import Crosswalk, Lane, Roadblock, RoadMap
 from betop_planner.scene import AgentTracks, ScenarioLog, TrafficLights
 
 HISTORY = 20  # steps before the present
@@ -66,8 +66,9 @@ def make_map(tf, lane_order: Sequence[int] = (0, 1, 2, 3), with_crosswalk: bool 
     lanes = [
         _lane("L0", "RB0", np.stack([xs, np.zeros_like(xs)], -1), tf, speed_limit=15.0, successors=("C0",)),
         _lane("L1", "RB0", np.stack([xs, np.full_like(xs, 3.5)], -1), tf),
-        _lane("C0", "RC0", np.array([[150.0, 0.0], [160.0, 5.0], [170.0, 10.0]]), tf, is_connector=True,
-              has_traffic_light=True, predecessors=("L0",)),
+        _lane(
+            "C0", "RC0", np.array([[150.0, 0.0], [160.0, 5.0], [170.0, 10.0]]), tf, is_connector=True, has_traffic_light=True, predecessors=("L0",)
+        ),
         _lane("L2", "RB1", np.array([[-150.0, -40.0], [150.0, -40.0]]), tf),
     ]
     lanes = [lanes[i] for i in lane_order]
@@ -255,7 +256,7 @@ def test_map_polylines_attributes_and_order():
     # L0 pieces (y = 0): on route, speed limit 15; L1 (y = 3.5): on route, unknown speed limit
     on_l0 = (np.abs(pts[..., 1]).max(-1) < 1e-6) & ~is_cw
     on_l1 = (np.abs(pts[..., 1] - 3.5).max(-1) < 1e-6) & ~is_cw
-    on_l2 = (np.abs(pts[..., 1] + 40.0).max(-1) < 1e-6)
+    on_l2 = np.abs(pts[..., 1] + 40.0).max(-1) < 1e-6
     assert on_l0.sum() > 0 and on_l1.sum() > 0 and on_l2.sum() > 0
     assert np.all(s["map_on_route"][:n][on_l0 | on_l1]) and not np.any(s["map_on_route"][:n][on_l2 | is_cw])
     np.testing.assert_allclose(s["map_speed_limit"][:n][on_l0], 15.0)
@@ -271,8 +272,7 @@ def test_connector_type_and_traffic_light():
     scene = log.scene_at(0)
     ego = scene.ego_history.copy()
     ego[:, EgoIndex.X] += 150.0  # ego near the connector
-    moved = type(scene)(scene.scenario_id, 0, 0.0, scene.map, scene.route_roadblock_ids, scene.mission_goal, ego,
-                        scene.agents, scene.traffic_lights)
+    moved = type(scene)(scene.scenario_id, 0, 0.0, scene.map, scene.route_roadblock_ids, scene.mission_goal, ego, scene.agents, scene.traffic_lights)
     s = build_features(moved, SPEC)
     conn = s["map_type"] == PolylineType.LANE_CONNECTOR
     assert conn.sum() == 2  # 22.4 m long: two equal pieces of 11.2 m
@@ -357,8 +357,9 @@ def test_all_invalid_track_and_bad_size_are_dropped():
     sizes = tr.sizes.copy()
     sizes[list(tr.ids).index("car_a")] = [np.inf, 2.0]
     bad = AgentTracks(tr.ids, tr.types, sizes, tr.states, tr.valid)
-    scene = type(scene)(scene.scenario_id, 0, 0.0, scene.map, scene.route_roadblock_ids, scene.mission_goal,
-                        scene.ego_history, bad, scene.traffic_lights)
+    scene = type(scene)(
+        scene.scenario_id, 0, 0.0, scene.map, scene.route_roadblock_ids, scene.mission_goal, scene.ego_history, bad, scene.traffic_lights
+    )
     s_bad = build_features(scene, SPEC)
     assert s_bad["agent_mask"].sum() == s_ref["agent_mask"].sum() - 1
     assert np.isfinite(s_bad["agent_history"]).all()
@@ -368,16 +369,24 @@ def test_non_finite_ego_raises_naming_the_field():
     scene = make_log().scene_at(0)
     ego = scene.ego_history.copy()
     ego[-1, EgoIndex.HEADING] = np.nan
-    scene = type(scene)(scene.scenario_id, 0, 0.0, scene.map, scene.route_roadblock_ids, scene.mission_goal, ego,
-                        scene.agents, scene.traffic_lights)
+    scene = type(scene)(scene.scenario_id, 0, 0.0, scene.map, scene.route_roadblock_ids, scene.mission_goal, ego, scene.agents, scene.traffic_lights)
     with pytest.raises(FeatureError, match="ego_history"):
         build_features(scene, SPEC)
 
 
 def test_short_history_is_front_padded():
     scene = make_log().scene_at(0)
-    short = type(scene)(scene.scenario_id, 0, 0.0, scene.map, scene.route_roadblock_ids, scene.mission_goal,
-                        scene.ego_history[-5:], scene.agents.slice_time(HISTORY - 4, HISTORY + 1), scene.traffic_lights)
+    short = type(scene)(
+        scene.scenario_id,
+        0,
+        0.0,
+        scene.map,
+        scene.route_roadblock_ids,
+        scene.mission_goal,
+        scene.ego_history[-5:],
+        scene.agents.slice_time(HISTORY - 4, HISTORY + 1),
+        scene.traffic_lights,
+    )
     s = build_features(short, SPEC)
     full = build_features(scene, SPEC)
     assert not s["agent_history_mask"][1:, :-5].any()

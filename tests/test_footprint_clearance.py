@@ -20,6 +20,7 @@ from betop_planner.model.costs import (
 def _loop_clearance(ego: np.ndarray, agent: np.ndarray, size: np.ndarray) -> float:
     """One ego pose against one agent pose: the minimum gap over the 3 x 3 disc pairs, written
     out pair by pair (float64)."""
+
     def discs(x, y, heading, length, width, shift):
         piece = length / NUM_DISCS
         radius = np.hypot(width / 2.0, piece / 2.0)
@@ -48,7 +49,8 @@ def test_trunk_clearance_is_the_nearest_disc_pair_gap_of_every_valid_agent(seed:
     for m, t in itertools.product(range(trunk.shape[1]), range(trunk.shape[2])):
         want = min(
             _loop_clearance(trunk[0, m, t].numpy(), preds[0, a, k, t].numpy(), size[0, a].numpy())
-            for a in (1, 3) for k in range(preds.shape[2])  # slot 0 is the ego, slot 2 invalid
+            for a in (1, 3)
+            for k in range(preds.shape[2])  # slot 0 is the ego, slot 2 invalid
         )
         assert got[0, m, t] == pytest.approx(want, abs=1e-9)
     # the invalid agent, moved onto the trunk, changes nothing; made valid, it is the nearest

@@ -7,14 +7,14 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from benchmark_modules import load_benchmark  # noqa: E402
+from model_fixtures import TINY_MODEL  # noqa: E402
+
 from betop_planner.common.state import AgentIndex  # noqa: E402
 from betop_planner.features.spec import FeatureSpec  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.planners.betop_inference import BeTopInference  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
-
-from benchmark_modules import load_benchmark  # noqa: E402
-from model_fixtures import TINY_MODEL  # noqa: E402
 
 torch.set_num_threads(1)
 forecast = load_benchmark("forecast_key_agents")
@@ -52,8 +52,10 @@ def test_rows_cover_the_key_agents_with_the_log_as_reference(rows_and_log):
 
 def test_summary_splits_by_what_the_agent_does(rows_and_log):
     rows, _ = rows_and_log
-    fake = [dict(rows[0], group="slows", top1_ade=2.0, top1_fde=4.0, top1_slows=False),
-            dict(rows[0], group="keeps", top1_ade=1.0, top1_fde=2.0, top1_slows=True)]
+    fake = [
+        dict(rows[0], group="slows", top1_ade=2.0, top1_fde=4.0, top1_slows=False),
+        dict(rows[0], group="keeps", top1_ade=1.0, top1_fde=2.0, top1_slows=True),
+    ]
     lines = forecast.summary(fake)
     assert lines[2].startswith("| slows | 1 | 2.00 / 4.00 |") and "| 0% |" in lines[2] and lines[2].count("|") == lines[0].count("|") == 10
     assert lines[4].startswith("| all | 2 | 1.50 / 3.00 |")

@@ -9,13 +9,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from model_fixtures import TINY_MODEL, HeadingPathNet  # noqa: E402
+
 from betop_planner.common.state import AgentType  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.planners.betop_inference import BeTopInference, mode_mean, on_route_agents  # noqa: E402
 from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
-
-from model_fixtures import TINY_MODEL, HeadingPathNet  # noqa: E402
 
 # mode m of every agent drives on along its present heading at SPEED_FACTORS[m] x its speed,
 # with the probabilities softmax(LOGITS): the top-1 is the fastest mode
@@ -75,8 +75,9 @@ def test_agents_off_ego_s_lane_get_the_mean_of_their_modes_and_its_leader_keeps_
     assert (expected < SPEED_FACTORS[-1] * speed[~on] * horizon_s - 1.0).all()
 
 
-@pytest.mark.parametrize("scenario_type, iteration, kept", [("pedestrian_crossing", 10, AgentType.PEDESTRIAN),
-                                                            ("cyclist_alongside", 80, AgentType.BICYCLE)])
+@pytest.mark.parametrize(
+    "scenario_type, iteration, kept", [("pedestrian_crossing", 10, AgentType.PEDESTRIAN), ("cyclist_alongside", 80, AgentType.BICYCLE)]
+)
 def test_pedestrians_and_cyclists_off_ego_s_lane_keep_their_top_1(scenario_type, iteration, kept):
     # the mean of a crossing pedestrian's modes is one that half crosses: only vehicles get the mean
     log = generate(scenario_type, 10000)
@@ -94,4 +95,3 @@ def test_pedestrians_and_cyclists_off_ego_s_lane_keep_their_top_1(scenario_type,
     vehicles_off = off & (top1.types == int(AgentType.VEHICLE))
     if vehicles_off.any():  # the mechanism is on: off-route vehicles do move to the mean
         assert not np.allclose(mixed.poses[vehicles_off], top1.poses[vehicles_off])
-

@@ -9,6 +9,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from model_fixtures import TINY_MODEL, HeadingPathNet  # noqa: E402
+
 from betop_planner.common.state import AgentType  # noqa: E402
 from betop_planner.features.builder import select_agents  # noqa: E402
 from betop_planner.features.spec import FeatureSpec  # noqa: E402
@@ -17,8 +19,6 @@ from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
 from betop_planner.planners.betop_inference import FORWARD_ONLY_TYPES, BeTopInference, hold_reversals  # noqa: E402
 from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
-
-from model_fixtures import TINY_MODEL, HeadingPathNet  # noqa: E402
 
 
 def _poses_along(stations, heading: float) -> np.ndarray:
@@ -49,9 +49,9 @@ def test_a_vehicle_forecast_to_back_into_its_follower_is_held_at_its_present_pos
     np.testing.assert_allclose(held, np.broadcast_to(poses[:, :, :1], poses.shape))
 
 
-@pytest.mark.parametrize("scenario_type, other", [("pedestrian_crossing", AgentType.PEDESTRIAN),
-                                                  ("parked_vehicle_pass", AgentType.STATIC),
-                                                  ("cyclist_alongside", None)])
+@pytest.mark.parametrize(
+    "scenario_type, other", [("pedestrian_crossing", AgentType.PEDESTRIAN), ("parked_vehicle_pass", AgentType.STATIC), ("cyclist_alongside", None)]
+)
 def test_motion_model_holds_vehicles_and_cyclists_the_network_sends_backwards(scenario_type, other):
     log = generate(scenario_type, 10000)
     scene = log.scene_at(10)
@@ -71,14 +71,14 @@ def test_motion_model_holds_vehicles_and_cyclists_the_network_sends_backwards(sc
     assert (back[:, 0] * np.cos(present[:, 2]) + back[:, 1] * np.sin(present[:, 2]) < -1.0).all()
     # ... with it vehicles and cyclists stay put, pedestrians and other objects keep the network's poses
     np.testing.assert_allclose(
-        held.poses[forward_only, 0], np.broadcast_to(present[forward_only, None], held.poses[forward_only, 0].shape),
+        held.poses[forward_only, 0],
+        np.broadcast_to(present[forward_only, None], held.poses[forward_only, 0].shape),
         atol=1e-9,
     )
     np.testing.assert_array_equal(held.poses[~forward_only], raw.poses[~forward_only])
 
 
-@pytest.mark.parametrize("config, field", [(BeTopMotionModelConfig, "no_reversing"),
-                                           (BeTopMotionModelConfig, "mean_off_route")])
+@pytest.mark.parametrize("config, field", [(BeTopMotionModelConfig, "no_reversing"), (BeTopMotionModelConfig, "mean_off_route")])
 @pytest.mark.parametrize("bad", ["no", "yes", 0, 1, None])
 def test_the_forecast_switches_take_only_true_or_false(config, field, bad):
     # (the off-route mean's switches: tests/test_forecast_off_route.py tests what they do)

@@ -2,22 +2,21 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
-from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
-from betop_planner.planners.betop_inference import BeTopInference, cap_speed, on_route_agents  # noqa: E402
-from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
-from betop_planner.planners import betop as betop_module  # noqa: E402
-from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig  # noqa: E402
-from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
-from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
-from betop_planner.scenarios import generate  # noqa: E402
-
 from model_fixtures import TINY_MODEL, HeadingPathNet  # noqa: E402
+
+from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
+from betop_planner.planners import betop as betop_module  # noqa: E402
+from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
+from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig  # noqa: E402
+from betop_planner.planners.betop_inference import BeTopInference, cap_speed, on_route_agents  # noqa: E402
+from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
+from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
+from betop_planner.scenarios import generate  # noqa: E402
 
 SPEED_FACTORS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
 LOGITS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.2)
@@ -63,8 +62,7 @@ def _forecasts(horizon: int, *caps: str):
     scene = generate("zipper_merge", 10000).scene_at(10)
     torch.manual_seed(0)
     inference = BeTopInference(HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS))
-    return scene, [BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route=c)).predict(scene, horizon, 0.1)
-                   for c in caps]
+    return scene, [BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route=c)).predict(scene, horizon, 0.1) for c in caps]
 
 
 def test_vehicles_off_ego_s_lane_go_no_faster_than_now_and_the_lane_keeps_its_forecast():

@@ -6,13 +6,13 @@ import json
 
 import numpy as np
 import pytest
+from test_pdm_score_metric import free_road_log, stopped_car_log
 
 from betop_planner.common.state import EgoIndex
+from betop_planner.evaluation.inter_mining import MiningError, is_inter, mine_inter, read_mined, select_inter, write_mined
 from betop_planner.planners.constant_acceleration import ConstantAccelerationPlanner, constant_acceleration_speeds
 from betop_planner.planners.interface import PlannerInput
 from betop_planner.planners.registry import build_planner
-from betop_planner.evaluation.inter_mining import MiningError, is_inter, mine_inter, read_mined, select_inter, write_mined
-from test_pdm_score_metric import free_road_log, stopped_car_log
 
 
 def test_criterion_on_hand_made_tables():
@@ -48,7 +48,8 @@ def test_mine_inter_keeps_what_the_expert_solves_and_cav_does_not(tmp_path):
         "free": free_road_log,
     }
     mined = mine_inter(
-        [("late_brake", 0), ("free", 0)], "v1.0",
+        [("late_brake", 0), ("free", 0)],
+        "v1.0",
         log_factory=lambda spec: logs[spec.scenario_type](f"{spec.scenario_type}/{spec.seed}"),
         out_path=tmp_path / "inter.json",
     )

@@ -44,8 +44,7 @@ def test_the_stepped_driver_is_the_driver(scenario_type, seed):
         driver.advance()
 
 
-@pytest.mark.parametrize("scenario_type, seed", [("unsignalized_intersection", 10000), ("cut_in", 10001),
-                                                 ("pedestrian_crossing", 10000)])
+@pytest.mark.parametrize("scenario_type, seed", [("unsignalized_intersection", 10000), ("cut_in", 10001), ("pedestrian_crossing", 10000)])
 def test_log_replay_meets_exactly_the_logged_actors(scenario_type, seed):
     """The expert's own trajectory, tracked by the LQR (off the log by up to ~1.6 m), stays in the
     corridor: every actor is its log and every metric is the non-reactive challenge's."""
@@ -135,8 +134,7 @@ def test_the_cli_runs_the_challenge(tmp_path, capsys):
     from betop_planner.app.cli import main
 
     out = tmp_path / "run"
-    assert main(["simulate", "planner=log_replay", "challenge=cls_i", "scenarios=t_junction_left_turn:10000", "workers=1",
-                 f"output_dir={out}"]) == 0
+    assert main(["simulate", "planner=log_replay", "challenge=cls_i", "scenarios=t_junction_left_turn:10000", "workers=1", f"output_dir={out}"]) == 0
     summary = json.loads((out / "metrics_summary.json").read_text())
     assert summary["scenarios"][0]["challenge"] == "closed_loop_interactive_agents"
     row = json.loads(next(p for p in out.glob("*.json") if p.name != "metrics_summary.json").read_text())

@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+from model_fixtures import random_batch
 
 from betop_planner.model import BeTopNet, ModelConfig
 from betop_planner.training.losses import (
@@ -20,13 +21,19 @@ from betop_planner.training.losses import (
     topology_bce,
     trunk_marginal_cost,
 )
-from model_fixtures import random_batch
 
 torch.set_num_threads(1)
 
 SMALL = ModelConfig(
-    d_model=32, num_heads=2, ffn_dim=64, num_encoder_layers=1, num_decoder_layers=2,
-    map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, dropout=0.0,
+    d_model=32,
+    num_heads=2,
+    ffn_dim=64,
+    num_encoder_layers=1,
+    num_decoder_layers=2,
+    map_hidden_dim=16,
+    topo_hidden_dim=16,
+    topo_top_k=4,
+    dropout=0.0,
 )
 
 
@@ -149,8 +156,11 @@ def test_joint_cost_follows_the_ego_topology() -> None:
     topo = torch.zeros(1, 3, m, 3)
     topo[0, 0, 1, 2] = 4.0  # one ego mode finds agent 2 interactive (max over modes counts)
     layer = {
-        "trunk": _traj(torch.zeros(1, m, tb, 2)), "branch": _traj(torch.zeros(1, m, mj, t - tb, 2)),
-        "agent_traj": _traj(agent_xy), "agent_logits": torch.zeros(1, 3, 1), "topo_agent_logits": topo,
+        "trunk": _traj(torch.zeros(1, m, tb, 2)),
+        "branch": _traj(torch.zeros(1, m, mj, t - tb, 2)),
+        "agent_traj": _traj(agent_xy),
+        "agent_logits": torch.zeros(1, 3, 1),
+        "topo_agent_logits": topo,
     }
     valid = torch.ones(1, 3, dtype=torch.bool)
     config = dataclasses.replace(MEAN_NO_CUTOFF, num_interactive=1)
@@ -190,8 +200,12 @@ def test_losses_finite_and_differentiable(num_agents: int, num_polylines: int) -
     losses["total"].backward()
     grads = {n: p.grad for n, p in model.named_parameters()}
     assert all(g is None or torch.isfinite(g).all() for g in grads.values())
-    needed = ["layers.1.trans_decoder.topo_attn.kv.weight", "heads.1.planning.branch.2.weight",
-              "heads.1.planning.trunk.4.weight", "encoder.layers.0.qkv.weight"]
+    needed = [
+        "layers.1.trans_decoder.topo_attn.kv.weight",
+        "heads.1.planning.branch.2.weight",
+        "heads.1.planning.trunk.4.weight",
+        "encoder.layers.0.qkv.weight",
+    ]
     if num_agents > 1:
         needed += ["layers.1.topo_head.query.2.weight"]
     if num_agents > 2:
@@ -251,8 +265,14 @@ def test_missing_targets_raise() -> None:
 def test_tiny_batch_overfits() -> None:
     torch.manual_seed(0)
     cfg = ModelConfig(
-        d_model=32, num_heads=2, ffn_dim=64, num_encoder_layers=1, num_decoder_layers=2,
-        map_hidden_dim=16, topo_hidden_dim=16, dropout=0.0,
+        d_model=32,
+        num_heads=2,
+        ffn_dim=64,
+        num_encoder_layers=1,
+        num_decoder_layers=2,
+        map_hidden_dim=16,
+        topo_hidden_dim=16,
+        dropout=0.0,
     )
     model = BeTopNet(cfg).train()
     batch = random_batch(2, 5, 6, seed=3)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from betop_planner.common.state import AgentIndex, AgentType, EgoIndex, TrafficLightStatus
-from betop_planner.maps import Lane, RoadMap, Roadblock, StopLine
+from betop_planner.maps import Lane, Roadblock, RoadMap, StopLine
 from betop_planner.maps.map_model import MapError
 from betop_planner.scene import AgentTracks, ScenarioLog, SceneError, TrafficLights
 
@@ -18,8 +18,7 @@ def _fork_map():
     """rb_a -> (connector straight | connector to a side road) -> rb_b / rb_c."""
     lanes = [
         _lane("a", "rb_a", (0, 0), (50, 0), speed_limit=15.0, successors=("ab", "ac")),
-        _lane("ab", "rbc_ab", (50, 0), (60, 0), speed_limit=15.0, predecessors=("a",), successors=("b",), is_connector=True,
-              has_traffic_light=True),
+        _lane("ab", "rbc_ab", (50, 0), (60, 0), speed_limit=15.0, predecessors=("a",), successors=("b",), is_connector=True, has_traffic_light=True),
         _lane("ac", "rbc_ac", (50, 0), (60, 10), speed_limit=10.0, predecessors=("a",), successors=("c",), is_connector=True),
         _lane("b", "rb_b", (60, 0), (120, 0), speed_limit=15.0, predecessors=("ab",)),
         _lane("c", "rb_c", (60, 10), (60, 70), speed_limit=15.0, predecessors=("ac",)),

@@ -24,8 +24,15 @@ from betop_planner.training.losses import LossConfig, betop_loss
 torch.set_num_threads(1)
 
 TINY = ModelConfig(
-    d_model=32, num_heads=2, ffn_dim=64, num_encoder_layers=1, num_decoder_layers=2,
-    map_hidden_dim=16, topo_hidden_dim=16, dropout=0.0, velocity_prior=True,
+    d_model=32,
+    num_heads=2,
+    ffn_dim=64,
+    num_encoder_layers=1,
+    num_decoder_layers=2,
+    map_hidden_dim=16,
+    topo_hidden_dim=16,
+    dropout=0.0,
+    velocity_prior=True,
 )
 # A term below ~1% of a group's gradient is inert (the contingency term of checkpoints before
 # 0.5.0 had 0.04% of the planning heads'); 5% is far above that and far below the shares the
@@ -36,8 +43,13 @@ SHARE_FLOOR = 0.05
 # BCE summed per row, phi without a cut-off averaged over every step and trunk, the NLL summed over
 # the steps), under which the contingency term is inert.
 INERT_REDUCTIONS = LossConfig(
-    focal_gamma=0.0, focal_alpha=None, repulsive_radius=None, topology_reduction="sum", mask_non_movers=False,
-    contingency_reduction="mean", regression_reduction="sum",
+    focal_gamma=0.0,
+    focal_alpha=None,
+    repulsive_radius=None,
+    topology_reduction="sum",
+    mask_non_movers=False,
+    contingency_reduction="mean",
+    regression_reduction="sum",
 )
 
 
@@ -82,9 +94,7 @@ def test_topology_noise_changes_the_plans_at_the_default_k(scenes):
     assert (noisy - clean).abs().max() > 1e-3  # [m]; an untrained model: its agent tokens are alike
     # Dense attention (K >= every agent): the topology selects nothing, so the noise changes no plan.
     dense = _model(dataclasses.replace(TINY, topo_top_k=64))
-    torch.testing.assert_close(
-        _plans_with_topology_noise(dense, scenes, 100.0), _plans_with_topology_noise(dense, scenes, 0.0)
-    )
+    torch.testing.assert_close(_plans_with_topology_noise(dense, scenes, 100.0), _plans_with_topology_noise(dense, scenes, 0.0))
 
 
 def test_relations_and_attended_agents_differ_between_modes(scenes):
@@ -137,8 +147,7 @@ def test_gradient_shares_keep_the_graph_for_the_total(scenes):
     config = LossConfig()
     losses = betop_loss(model(scenes), scenes, config)
     result = gradient_shares(model, weighted_terms(losses, config.topology_weight, config.contingency_weight))
-    assert all(abs(sum(v for k, v in result.shares.items() if k.startswith(g)) - 1.0) < 1e-6
-               for g in ("planning/", "encoder/"))
+    assert all(abs(sum(v for k, v in result.shares.items() if k.startswith(g)) - 1.0) < 1e-6 for g in ("planning/", "encoder/"))
     losses["total"].backward()  # the diagnostic kept the graph
     assert model.heads[-1].planning.trunk[-1].weight.grad is not None
 

@@ -56,8 +56,15 @@ def _collisions(history):
 # ------------------------------------------------------------------------------------ collisions
 def test_expert_replay_scores_like_nuplan(log):
     m = closed_loop_metrics(make_history(log, _expert_run(log)))
-    for name in ("no_ego_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
-                 "ego_is_making_progress", "time_to_collision_within_bound", "speed_limit_compliance", "ego_is_comfortable"):
+    for name in (
+        "no_ego_at_fault_collisions",
+        "drivable_area_compliance",
+        "driving_direction_compliance",
+        "ego_is_making_progress",
+        "time_to_collision_within_bound",
+        "speed_limit_compliance",
+        "ego_is_comfortable",
+    ):
         assert m[name] == 1.0, name
     # ego is scored over the 149 planner calls, the expert over all 150 states: 148 / 149 steps
     assert m["ego_progress_along_expert_route"] == pytest.approx((S - 1) / (I - 1), abs=1e-9)
@@ -270,8 +277,12 @@ def test_closing_on_a_leader_violates_ttc(log):
     q = map_queries(log.map)
     es, ags = ego_samples(ego[:S], DT), agent_samples(history.agents, S)
     ttc = time_to_collision(
-        es, ags, q.in_common_or_connected(q.corners_route(es.corners)), q.in_intersection(es.rear_axle[:, :2]),
-        np.full(1, 10**9), np.zeros(0, dtype=np.int64),
+        es,
+        ags,
+        q.in_common_or_connected(q.corners_route(es.corners)),
+        q.in_intersection(es.rear_axle[:, :2]),
+        np.full(1, 10**9),
+        np.zeros(0, dtype=np.int64),
     )
     # at 10 m/s the last sample before the switch sees the 5 m/s leader (0.5 s of closing) ~0.7 s away
     assert 0.2 < ttc.min() < 0.95
@@ -313,8 +324,12 @@ def test_cls_formula_multipliers_times_weighted_mean():
 def test_closed_loop_score_matches_formula_on_a_run(log):
     m = closed_loop_metrics(_drift(log, 6.0 + 0.2 - PACIFICA.half_width))
     mult = m["no_ego_at_fault_collisions"] * m["drivable_area_compliance"] * m["ego_is_making_progress"] * m["driving_direction_compliance"]
-    avg = (5 * m["ego_progress_along_expert_route"] + 5 * m["time_to_collision_within_bound"]
-           + 4 * m["speed_limit_compliance"] + 2 * m["ego_is_comfortable"]) / 16
+    avg = (
+        5 * m["ego_progress_along_expert_route"]
+        + 5 * m["time_to_collision_within_bound"]
+        + 4 * m["speed_limit_compliance"]
+        + 2 * m["ego_is_comfortable"]
+    ) / 16
     assert m["score"] == pytest.approx(mult * avg)
     assert all(0.0 <= v <= 1.0 for v in m.values())
 

@@ -8,10 +8,10 @@ from metrics_fixtures import NUM_HISTORY_STEPS, NUM_ITERATIONS, constant_speed_e
 
 from betop_planner.common.state import NUM_FUTURE_STEPS
 from betop_planner.common.vehicle import PACIFICA
+from betop_planner.history import Challenge
 from betop_planner.metrics import MetricInputError, open_loop_metrics, score_history
 from betop_planner.metrics.open_loop import open_loop_errors
 from betop_planner.trajectory import Trajectory
-from betop_planner.history import Challenge
 
 H, I = NUM_HISTORY_STEPS, NUM_ITERATIONS
 STEPS = np.arange(NUM_FUTURE_STEPS + 1)  # plan state index; 10 per second

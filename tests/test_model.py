@@ -7,17 +7,24 @@ import math
 
 import pytest
 import torch
+from model_fixtures import pad_batch, random_batch
 
 from betop_planner.model import BeTopNet, InputError, ModelConfig, ModelConfigError
 from betop_planner.model.decoder import TopoAttention, feedback_steps, relative_attributes
 from betop_planner.model.encoder import PointNetEncoder, masked_max, pack_valid_tokens
-from model_fixtures import pad_batch, random_batch
 
 torch.set_num_threads(1)
 
 SMALL = ModelConfig(
-    d_model=32, num_heads=2, ffn_dim=64, num_encoder_layers=1, num_decoder_layers=2,
-    map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, dropout=0.0,
+    d_model=32,
+    num_heads=2,
+    ffn_dim=64,
+    num_encoder_layers=1,
+    num_decoder_layers=2,
+    map_hidden_dim=16,
+    topo_hidden_dim=16,
+    topo_top_k=4,
+    dropout=0.0,
 )
 
 
@@ -36,10 +43,17 @@ def test_output_shapes_paper_config(batch_size: int) -> None:
         out = model(batch, all_layers=True)
     b, m, mj, t, tb = batch_size, cfg.num_modes, cfg.num_branches, cfg.num_future, cfg.branch_steps
     expected = {
-        "agent_traj": (b, a, m, t, 6), "agent_logits": (b, a, m), "topo_agent_logits": (b, a, m, a),
-        "topo_map_logits": (b, a, m, p), "topo_index": (b, a, m, min(cfg.topo_top_k, a)),
-        "trunk": (b, m, tb, 6), "branch": (b, m, mj, t - tb, 6), "plan": (b, m * mj, t, 6),
-        "trunk_logits": (b, m), "branch_logits": (b, m, mj), "plan_log_probs": (b, m * mj),
+        "agent_traj": (b, a, m, t, 6),
+        "agent_logits": (b, a, m),
+        "topo_agent_logits": (b, a, m, a),
+        "topo_map_logits": (b, a, m, p),
+        "topo_index": (b, a, m, min(cfg.topo_top_k, a)),
+        "trunk": (b, m, tb, 6),
+        "branch": (b, m, mj, t - tb, 6),
+        "plan": (b, m * mj, t, 6),
+        "trunk_logits": (b, m),
+        "branch_logits": (b, m, mj),
+        "plan_log_probs": (b, m * mj),
     }
     assert len(out["layers"]) == cfg.num_decoder_layers
     for layer in out["layers"] + [out]:
@@ -71,13 +85,17 @@ def test_padding_changes_no_output() -> None:
         torch.testing.assert_close(o["agent_logits"][:, :a][av], r["agent_logits"][av], atol=1e-5, rtol=1e-5)
         pair = av[:, :, None, None] & av[:, None, None, :]
         torch.testing.assert_close(
-            o["topo_agent_logits"][:, :a, :, :a].masked_select(pair), r["topo_agent_logits"].masked_select(pair),
-            atol=1e-5, rtol=1e-5,
+            o["topo_agent_logits"][:, :a, :, :a].masked_select(pair),
+            r["topo_agent_logits"].masked_select(pair),
+            atol=1e-5,
+            rtol=1e-5,
         )
         amap = av[:, :, None, None] & mv[:, None, None, :]
         torch.testing.assert_close(
-            o["topo_map_logits"][:, :a, :, :p].masked_select(amap), r["topo_map_logits"].masked_select(amap),
-            atol=1e-5, rtol=1e-5,
+            o["topo_map_logits"][:, :a, :, :p].masked_select(amap),
+            r["topo_map_logits"].masked_select(amap),
+            atol=1e-5,
+            rtol=1e-5,
         )
 
 
@@ -219,8 +237,7 @@ def test_relative_attributes_known_case_and_invariance() -> None:
     c, s = math.cos(theta), math.sin(theta)
     xy2 = torch.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1) + shift
     make = lambda p, hh: torch.cat([p, hh.cos().unsqueeze(-1), hh.sin().unsqueeze(-1)], -1)  # noqa: E731
-    torch.testing.assert_close(relative_attributes(make(xy2, h + theta)), relative_attributes(make(xy, h)),
-                               atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(relative_attributes(make(xy2, h + theta)), relative_attributes(make(xy, h)), atol=1e-4, rtol=1e-4)
 
 
 def test_pointnet_masking_and_permutation() -> None:
@@ -311,8 +328,11 @@ def test_subset_decoding_gives_the_decoded_agents_the_full_outputs(all_layers: b
     cfg = SMALL
     m, t = cfg.num_modes, cfg.num_future
     expected = {
-        "agent_traj": (b, k, m, t, 6), "agent_logits": (b, k, m), "topo_agent_logits": (b, k, m, a),
-        "topo_map_logits": (b, k, m, p), "topo_index": (b, k, m, min(cfg.topo_top_k, a)),
+        "agent_traj": (b, k, m, t, 6),
+        "agent_logits": (b, k, m),
+        "topo_agent_logits": (b, k, m, a),
+        "topo_map_logits": (b, k, m, p),
+        "topo_index": (b, k, m, min(cfg.topo_top_k, a)),
     }
     assert sub["decoded_agents"] == k
     assert tuple(sub["agent_valid"].shape) == (b, a)  # every agent is still described

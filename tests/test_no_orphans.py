@@ -28,7 +28,8 @@ class Sleepy:
 """
 SCRIPTS = {
     # `betop simulate ... workers=2`: the scenario runner's spawn pool
-    "runner": HEADER + textwrap.dedent(
+    "runner": HEADER
+    + textwrap.dedent(
         """
         import sim_fixtures as sf
         from betop_planner.sim.runner import run_scenarios
@@ -39,7 +40,8 @@ SCRIPTS = {
         """
     ),
     # `betop cache ... data.build.workers=2`: the cache builder's pool
-    "cache": HEADER + textwrap.dedent(
+    "cache": HEADER
+    + textwrap.dedent(
         """
         from betop_planner.training.cache import CacheConfig, build_cache
 
@@ -49,7 +51,8 @@ SCRIPTS = {
         """
     ),
     # `python -m betop_planner.nuplan.pdm_score ... workers=2`: the nuPlan PDM-score table's spawn pool
-    "pdm_score": HEADER + textwrap.dedent(
+    "pdm_score": HEADER
+    + textwrap.dedent(
         """
         import betop_planner.nuplan.pdm_score as pdm_score
 

@@ -21,6 +21,12 @@ pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies miss
 
 import shapely  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
+from nuplan.common.actor_state.state_representation import Point2D, TimePoint  # noqa: E402
+from nuplan.common.maps.maps_datatypes import SemanticMapLayer  # noqa: E402
+from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer  # noqa: E402
+from nuplan.planning.simulation.observation.observation_type import DetectionsTracks  # noqa: E402
+from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput  # noqa: E402
+from nuplan.planning.simulation.simulation_time_controller.simulation_iteration import SimulationIteration  # noqa: E402
 
 from betop_planner.common.state import EgoIndex  # noqa: E402
 from betop_planner.nuplan.conversions import (  # noqa: E402
@@ -31,10 +37,10 @@ from betop_planner.nuplan.conversions import (  # noqa: E402
 )
 from betop_planner.nuplan.map_api import RoadMapCache, build_road_map  # noqa: E402
 from betop_planner.nuplan.maps_db import (  # noqa: E402
+    REQUIRED_LAYERS,
     InMemoryMapsDB,
     MapLayers,
     MapsDBError,
-    REQUIRED_LAYERS,
     build_map_layers,
     nuplan_map_from_road_map,
 )
@@ -46,12 +52,6 @@ from betop_planner.planners.interface import AbstractPlanner as CoreAbstractPlan
 from betop_planner.planners.interface import Trajectory  # noqa: E402
 from betop_planner.planners.registry import available_planners, build_planner, register_planner  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
-from nuplan.common.actor_state.state_representation import Point2D, TimePoint  # noqa: E402
-from nuplan.common.maps.maps_datatypes import SemanticMapLayer  # noqa: E402
-from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer  # noqa: E402
-from nuplan.planning.simulation.observation.observation_type import DetectionsTracks  # noqa: E402
-from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput  # noqa: E402
-from nuplan.planning.simulation.simulation_time_controller.simulation_iteration import SimulationIteration  # noqa: E402
 
 pytestmark = pytest.mark.nuplan
 
@@ -172,9 +172,10 @@ def test_expert_route_crosses_every_bridge(ref) -> None:
     """nuPlan's route extraction, fed the expert's 0.1 s samples, passes through each bridge
     connector: no sample jumps from a lane straight into the next roadblock's lane (a skipped
     connector costs its length in nuPlan's progress metric)."""
-    from betop_planner.nuplan.maps_db import BRIDGE_SUFFIX
     from nuplan.common.maps.abstract_map_objects import LaneConnector
     from nuplan.planning.metrics.utils.route_extractor import get_route
+
+    from betop_planner.nuplan.maps_db import BRIDGE_SUFFIX
 
     log = generate(*ref)
     nmap, layers = nuplan_map_from_road_map(log.map)
@@ -194,7 +195,10 @@ def test_expert_route_crosses_every_bridge(ref) -> None:
             # a lane change stays in its roadblock; lane -> lane across roadblocks skipped a connector
             lanes = not isinstance(objs[a], LaneConnector) and not isinstance(objs[b], LaneConnector)
             assert not lanes or objs[a].get_roadblock_id() == objs[b].get_roadblock_id(), (
-                phase, scenario.map_layers.core_id_of[a], scenario.map_layers.core_id_of[b])
+                phase,
+                scenario.map_layers.core_id_of[a],
+                scenario.map_layers.core_id_of[b],
+            )
 
 
 @pytest.mark.parametrize("stop", [60, 140])
@@ -207,11 +211,12 @@ def test_progress_along_the_expert_route_counts_bridges_as_nuplan_does(stop) -> 
     import dataclasses
     from types import SimpleNamespace
 
-    from betop_planner.metrics.closed_loop import closed_loop_metrics
-    from betop_planner.sim.engine import simulate
     from nuplan.planning.metrics.evaluation_metrics.common.ego_progress_along_expert_route import (
         EgoProgressAlongExpertRouteStatistics,
     )
+
+    from betop_planner.metrics.closed_loop import closed_loop_metrics
+    from betop_planner.sim.engine import simulate
 
     log = generate("parked_vehicle_pass", 42000)
     scenario = SyntheticScenario(log)
@@ -272,8 +277,10 @@ def test_ego_states_carry_the_steering_yaw_rate(logs) -> None:
     from nuplan.common.actor_state.state_representation import StateVector2D
 
     command = DynamicCarState.build_from_rear_axle(
-        held.car_footprint.rear_axle_to_center_dist, held.dynamic_car_state.rear_axle_velocity_2d,
-        StateVector2D(0.0, 0.0), tire_steering_rate=0.0,
+        held.car_footprint.rear_axle_to_center_dist,
+        held.dynamic_car_state.rear_axle_velocity_2d,
+        StateVector2D(0.0, 0.0),
+        tire_steering_rate=0.0,
     )
     model = KinematicBicycleModel(scenario.ego_vehicle_parameters)
     nxt = model.propagate_state(held, command, TimePoint(int(log.dt * 1e6)))
@@ -402,9 +409,15 @@ def test_wrapped_idm_runs_in_nuplan_simulation(logs, experiment, tmp_path) -> No
     assert len(report.planner_report.compute_trajectory_runtimes) == log.num_iterations - 1
     assert report.planner_report.fallback_reasons == []
     scores = {name: stats[0].metric_score for name, stats in metrics.items() if stats and stats[0].metric_score is not None}
-    for name in ("no_ego_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
-                 "ego_is_making_progress", "time_to_collision_within_bound", "speed_limit_compliance",
-                 "ego_progress_along_expert_route"):
+    for name in (
+        "no_ego_at_fault_collisions",
+        "drivable_area_compliance",
+        "driving_direction_compliance",
+        "ego_is_making_progress",
+        "time_to_collision_within_bound",
+        "speed_limit_compliance",
+        "ego_progress_along_expert_route",
+    ):
         assert name in scores, name
         assert np.isfinite(scores[name])
     # an IDM following its lane on a straight road stays on the road and keeps moving
@@ -481,17 +494,22 @@ def test_frame_cache_converts_each_frame_once_and_changes_nothing(logs, monkeypa
 
 def test_static_objects_and_types_survive_conversion() -> None:
     """Static obstacles become nuPlan StaticObjects and come back as STATIC; boxes keep their size."""
+    from nuplan.common.actor_state.static_object import StaticObject
+
     from betop_planner.common.state import AgentType
     from betop_planner.nuplan.conversions import observations_to_tracks, tracks_to_tracked_objects
     from betop_planner.scene import AgentTracks
-    from nuplan.common.actor_state.static_object import StaticObject
 
     states = np.zeros((3, 2, 5))
     states[:, :, 0] = [[0.0, 1.0], [10.0, 10.0], [5.0, 5.0]]
     states[0, :, 3] = 10.0
-    tracks = AgentTracks(np.array(["car", "cone", "ped"], dtype=object),
-                         np.array([int(AgentType.VEHICLE), int(AgentType.STATIC), int(AgentType.PEDESTRIAN)]),
-                         np.array([[4.5, 2.0], [0.5, 0.5], [0.6, 0.6]]), states, np.array([[True, True], [True, True], [False, True]]))
+    tracks = AgentTracks(
+        np.array(["car", "cone", "ped"], dtype=object),
+        np.array([int(AgentType.VEHICLE), int(AgentType.STATIC), int(AgentType.PEDESTRIAN)]),
+        np.array([[4.5, 2.0], [0.5, 0.5], [0.6, 0.6]]),
+        states,
+        np.array([[True, True], [True, True], [False, True]]),
+    )
     frames = [DetectionsTracks(tracks_to_tracked_objects(tracks, t, time_point_of_index(t))) for t in range(2)]
     assert isinstance(frames[0].tracked_objects.tracked_objects[1], StaticObject)
     back = observations_to_tracks(frames)
@@ -505,8 +523,13 @@ def test_static_objects_and_types_survive_conversion() -> None:
 @pytest.mark.slow
 def test_scenario_builder_filters_and_rejects_unknown_tokens() -> None:
     """The builder honours scenario_types / tokens / per-type / limit and names unknown tokens."""
-    cfg = _compose(["scenario_builder=betop_synthetic", "scenario_filter=betop_synthetic_all",
-                    "scenario_builder.scenarios='cut_in:10000-10002,stop_and_go:10000'"])
+    cfg = _compose(
+        [
+            "scenario_builder=betop_synthetic",
+            "scenario_filter=betop_synthetic_all",
+            "scenario_builder.scenarios='cut_in:10000-10002,stop_and_go:10000'",
+        ]
+    )
     builder = instantiate(cfg.scenario_builder)
     assert isinstance(builder, SyntheticScenarioBuilder)
     from nuplan.planning.script.builders.scenario_filter_builder import build_scenario_filter
@@ -571,16 +594,23 @@ def test_run_simulation_cli_writes_metrics_and_a_final_score(tmp_path) -> None:
     """The devkit's run_simulation.py, as a subprocess with no PYTHONPATH (the installed plugin finds
     our configs), runs our planner on a synthetic scenario and its aggregator writes a final score
     into an output folder named by the challenge, as docs/nuplan.md says."""
-    import pandas as pd
-
     import nuplan.planning.script.run_simulation as run_simulation
+    import pandas as pd
 
     out = tmp_path / "closed_loop_nonreactive_agents"
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env["NUPLAN_SIMULATION_ALLOW_ANY_BUILDER"] = "1"
-    cmd = [sys.executable, run_simulation.__file__, "+simulation=closed_loop_nonreactive_agents",
-           "planner=betop_core_idm", "scenario_builder=betop_synthetic", "scenario_filter=betop_synthetic_all",
-           "scenario_builder.scenarios='cut_in:10000'", "worker=sequential", f"output_dir={out}"]
+    cmd = [
+        sys.executable,
+        run_simulation.__file__,
+        "+simulation=closed_loop_nonreactive_agents",
+        "planner=betop_core_idm",
+        "scenario_builder=betop_synthetic",
+        "scenario_filter=betop_synthetic_all",
+        "scenario_builder.scenarios='cut_in:10000'",
+        "worker=sequential",
+        f"output_dir={out}",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert list((out / "metrics").glob("*.parquet")), f"no metric files under {out / 'metrics'}"
@@ -600,11 +630,11 @@ def test_reactive_agent_parameters_match_nuplan_except_bicycles() -> None:
 
     theirs = _compose(["+simulation=closed_loop_reactive_agents"]).observation
     ours = IDMAgentsConfig()
-    for name in ("target_velocity", "min_gap_to_lead_agent", "headway_time", "accel_max", "decel_max",
-                 "minimum_path_length", "radius"):
+    for name in ("target_velocity", "min_gap_to_lead_agent", "headway_time", "accel_max", "decel_max", "minimum_path_length", "radius"):
         assert getattr(ours, name) == pytest.approx(float(theirs[name])), name
-    from betop_planner.nuplan.conversions import NUPLAN_TO_CORE_TYPE
     from nuplan.common.actor_state.tracked_objects_types import TrackedObjectType
+
+    from betop_planner.nuplan.conversions import NUPLAN_TO_CORE_TYPE
 
     their_types = {NUPLAN_TO_CORE_TYPE[TrackedObjectType[t]] for t in theirs.open_loop_detections_types}
     assert set(ours.open_loop_types) - their_types == {int(AgentType.BICYCLE)}

@@ -36,11 +36,23 @@ def test_run_simulation_cli_runs_betop_with_shipped_checkpoint(tmp_path) -> None
 
     assert SHIPPED_CHECKPOINT.is_file(), f"shipped checkpoint missing: {SHIPPED_CHECKPOINT}"
     output_dir = tmp_path / EXPERIMENT
-    env = dict(os.environ, NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1",
-               PYTHONPATH=os.pathsep.join(p for p in [str(REPO_ROOT), os.environ.get("PYTHONPATH", "")] if p))
-    cmd = [sys.executable, run_simulation.__file__, f"+simulation={EXPERIMENT}", "planner=betop",
-           "planner.betop.num_threads=1", "scenario_builder=betop_synthetic", "scenario_filter=betop_synthetic_all",
-           f"scenario_builder.scenarios='{SCENARIO}'", "worker=sequential", f"output_dir={output_dir}"]
+    env = dict(
+        os.environ,
+        NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1",
+        PYTHONPATH=os.pathsep.join(p for p in [str(REPO_ROOT), os.environ.get("PYTHONPATH", "")] if p),
+    )
+    cmd = [
+        sys.executable,
+        run_simulation.__file__,
+        f"+simulation={EXPERIMENT}",
+        "planner=betop",
+        "planner.betop.num_threads=1",
+        "scenario_builder=betop_synthetic",
+        "scenario_filter=betop_synthetic_all",
+        f"scenario_builder.scenarios='{SCENARIO}'",
+        "worker=sequential",
+        f"output_dir={output_dir}",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
 

@@ -16,7 +16,9 @@ import pytest
 pytest.importorskip("nuplan", reason="nuPlan devkit not installed (see docs/nuplan.md); nuPlan cache-source tests need it")
 pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies missing (see docs/nuplan.md)")
 
+from betop_planner.app.wiring import log_factory as core_log_factory  # noqa: E402
 from betop_planner.features.builder import build_sample  # noqa: E402
+from betop_planner.features.factory import sample_builder  # noqa: E402
 from betop_planner.features.spec import FeatureSpec  # noqa: E402
 from betop_planner.nuplan.cache_source import (  # noqa: E402
     NuPlanSourceError,
@@ -31,8 +33,6 @@ from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
 from betop_planner.nuplan.scenario_log import scenario_to_log  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 from betop_planner.training.cache import CacheConfig, CacheError, CacheReader, build_cache  # noqa: E402
-from betop_planner.app.wiring import log_factory as core_log_factory  # noqa: E402
-from betop_planner.features.factory import sample_builder  # noqa: E402
 
 pytestmark = pytest.mark.nuplan
 
@@ -40,8 +40,17 @@ SCENARIOS = "cut_in:10000,stop_and_go:10000"
 OVERRIDES = ["scenario_builder=betop_synthetic", "scenario_filter=betop_synthetic_all", f"scenario_builder.scenarios='{SCENARIOS}'"]
 REFS = [("cut_in", 10000), ("stop_and_go", 10000)]
 SAMPLE_EVERY = 60
-MAP_KEYS = ("map_points", "map_points_mask", "map_mask", "map_type", "map_on_route", "map_traffic_light",
-            "map_speed_limit", "map_has_speed_limit", "topo_map")
+MAP_KEYS = (
+    "map_points",
+    "map_points_mask",
+    "map_mask",
+    "map_type",
+    "map_on_route",
+    "map_traffic_light",
+    "map_speed_limit",
+    "map_has_speed_limit",
+    "topo_map",
+)
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +100,7 @@ def test_nuplan_cache_equals_the_core_cache(configs, tmp_path) -> None:
     build_cache(tmp_path / "core", REFS, core_log_factory, sample_builder(spec), config, spec)
     got, want = _samples(tmp_path / "nuplan"), _samples(tmp_path / "core")
     assert len(got) == len(want) == 2 * len(range(0, 150, SAMPLE_EVERY))
-    for (scenario_type, seed) in REFS:
+    for scenario_type, seed in REFS:
         converted = scenario_to_log(SyntheticScenario(generate(scenario_type, seed)))
         for it in range(0, 150, SAMPLE_EVERY):
             mine = got[(f"{scenario_type}-{seed}", it)]
@@ -108,9 +117,19 @@ def test_training_config_hook_and_resume(tmp_path) -> None:
     """data.build.nuplan.overrides (as the composed training config holds it) drives the build; a rerun resumes."""
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.create({"data": {"cache_dir": str(tmp_path / "c"), "build": {
-        "sample_every": 100, "scenarios_per_shard": 4, "workers": 1,
-        "nuplan": {"overrides": OVERRIDES[:2] + ["scenario_builder.scenarios='cut_in:10000'"], "log": {"max_iterations": 101}}}}})
+    cfg = OmegaConf.create(
+        {
+            "data": {
+                "cache_dir": str(tmp_path / "c"),
+                "build": {
+                    "sample_every": 100,
+                    "scenarios_per_shard": 4,
+                    "workers": 1,
+                    "nuplan": {"overrides": OVERRIDES[:2] + ["scenario_builder.scenarios='cut_in:10000'"], "log": {"max_iterations": 101}},
+                },
+            }
+        }
+    )
     first = build_cache_from_nuplan_config(cfg)
     assert first["num_samples"] == 2 and first["num_scenarios"] == 1
     again = build_cache_from_nuplan_config(cfg)

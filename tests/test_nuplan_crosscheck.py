@@ -32,8 +32,16 @@ def test_pdm_closed_turn_agrees_on_every_sub_metric(tmp_path) -> None:
     """A left turn whose first simulated step turns the wheels from straight: nuPlan's comfort
     reads the initial state's yaw acceleration, ours the same backward difference, and every
     sub-metric agrees at 1e-6 (the comfort value used to differ on identical ego paths)."""
-    proc = _crosscheck("--planners", "pdm_closed", "--scenarios", "t_junction_left_turn:31000",
-                       "--challenges", "closed_loop_nonreactive_agents", "--json", str(tmp_path / "rows.json"))
+    proc = _crosscheck(
+        "--planners",
+        "pdm_closed",
+        "--scenarios",
+        "t_junction_left_turn:31000",
+        "--challenges",
+        "closed_loop_nonreactive_agents",
+        "--json",
+        str(tmp_path / "rows.json"),
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "| pdm_closed | cls_nr | 8 | 8 | 0 |" in proc.stdout, proc.stdout[-2000:]
     assert "every sub-metric value agrees" in proc.stdout
@@ -45,9 +53,11 @@ def test_pdm_closed_turn_agrees_on_every_sub_metric(tmp_path) -> None:
 
 def test_crosscheck_rejects_unknown_names_clearly() -> None:
     """Unknown planners, challenges and scenario types fail in one line naming the known ones."""
-    for args, needle in ((["--planners", "nope"], "unknown planner 'nope'"),
-                         (["--challenges", "open_loop"], "unknown challenge 'open_loop'"),
-                         (["--scenarios", "roundabout:1"], "unknown scenario type 'roundabout'")):
+    for args, needle in (
+        (["--planners", "nope"], "unknown planner 'nope'"),
+        (["--challenges", "open_loop"], "unknown challenge 'open_loop'"),
+        (["--scenarios", "roundabout:1"], "unknown scenario type 'roundabout'"),
+    ):
         proc = _crosscheck(*args)
         assert proc.returncode != 0 and needle in proc.stderr, (args, proc.stderr[-500:])
 
@@ -57,8 +67,16 @@ def test_interactive_agents_agree_inside_nuplan(tmp_path) -> None:
     """The interactive closed loop in nuPlan's simulator (``observation=betop_interactive_agents``)
     drives the same actors as the core's ``cls_i``: IDM deviates from the expert at a left turn,
     the actors react, and every sub-metric agrees at 1e-6."""
-    proc = _crosscheck("--planners", "idm", "--scenarios", "unprotected_left_turn:10001",
-                       "--challenges", "closed_loop_interactive_agents", "--json", str(tmp_path / "rows.json"))
+    proc = _crosscheck(
+        "--planners",
+        "idm",
+        "--scenarios",
+        "unprotected_left_turn:10001",
+        "--challenges",
+        "closed_loop_interactive_agents",
+        "--json",
+        str(tmp_path / "rows.json"),
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "| idm | cls_i | 8 | 8 | 0 |" in proc.stdout, proc.stdout[-2000:]
     import json

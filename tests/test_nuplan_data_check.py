@@ -56,34 +56,43 @@ def test_the_readme_command_with_the_data_goes_on():
     assert "NUPLAN_MAPS_ROOT" in nuplan_data_problem(README_RUN + roots[:1], BARE_ENV, _no_folders)
 
 
-@pytest.mark.parametrize("extra", [
-    ["scenario_builder=betop_synthetic"],
-    ["scenario_builder='betop_synthetic'"],
-    ["+scenario_builder=betop_synthetic"],
-    ["scenario_builder=nuplan_mini", "scenario_builder=betop_synthetic"],  # the last one wins, as in Hydra
-])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["scenario_builder=betop_synthetic"],
+        ["scenario_builder='betop_synthetic'"],
+        ["+scenario_builder=betop_synthetic"],
+        ["scenario_builder=nuplan_mini", "scenario_builder=betop_synthetic"],  # the last one wins, as in Hydra
+    ],
+)
 def test_our_synthetic_builder_runs_without_any_data(extra):
     assert nuplan_data_problem(README_RUN + extra, BARE_ENV, _no_folders) is None
     assert nuplan_data_problem([SCRIPT, "+simulation=closed_loop_nonreactive_agents"] + extra, {}, _no_folders) is None
 
 
-@pytest.mark.parametrize("argv", [
-    README_RUN + ["scenario_builder=betop_synthetic,nuplan_mini", "-m"],  # a sweep with one nuPlan builder
-    README_RUN + ["scenario_builder=betop_synthetic", "scenario_builder=nuplan"],
-    [SCRIPT, "+simulation=closed_loop_nonreactive_agents", "planner=betop"],  # the devkit's default builder
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        README_RUN + ["scenario_builder=betop_synthetic,nuplan_mini", "-m"],  # a sweep with one nuPlan builder
+        README_RUN + ["scenario_builder=betop_synthetic", "scenario_builder=nuplan"],
+        [SCRIPT, "+simulation=closed_loop_nonreactive_agents", "planner=betop"],  # the devkit's default builder
+    ],
+)
 def test_any_nuplan_builder_needs_the_data(argv):
     assert nuplan_data_problem(argv, BARE_ENV, _no_folders) is not None
 
 
-@pytest.mark.parametrize("argv", [
-    ["/opt/nuplan-devkit/nuplan/planning/script/run_nuboard.py", "simulation_path=/x"],  # not a simulation
-    ["/usr/bin/pytest", "tests"],  # compose() inside a test or a tool: its overrides are not on sys.argv
-    README_RUN + ["--cfg", "job"],
-    README_RUN + ["--help"],
-    README_RUN + ["--info=searchpath"],
-    [],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["/opt/nuplan-devkit/nuplan/planning/script/run_nuboard.py", "simulation_path=/x"],  # not a simulation
+        ["/usr/bin/pytest", "tests"],  # compose() inside a test or a tool: its overrides are not on sys.argv
+        README_RUN + ["--cfg", "job"],
+        README_RUN + ["--help"],
+        README_RUN + ["--info=searchpath"],
+        [],
+    ],
+)
 def test_commands_that_read_no_scenario_are_never_stopped(argv):
     assert nuplan_data_problem(argv, {}, _no_folders) is None
 

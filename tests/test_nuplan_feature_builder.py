@@ -18,6 +18,9 @@ pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies miss
 
 import shapely  # noqa: E402
 import torch  # noqa: E402
+from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer  # noqa: E402
+from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput  # noqa: E402
+from nuplan.planning.simulation.simulation_time_controller.simulation_iteration import SimulationIteration  # noqa: E402
 
 from betop_planner.features.builder import build_features, build_sample  # noqa: E402
 from betop_planner.features.spec import FeatureSpec  # noqa: E402
@@ -34,9 +37,6 @@ from betop_planner.nuplan.planner_input import history_window  # noqa: E402
 from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
 from betop_planner.nuplan.scenario_log import scenario_to_log  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
-from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer  # noqa: E402
-from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput  # noqa: E402
-from nuplan.planning.simulation.simulation_time_controller.simulation_iteration import SimulationIteration  # noqa: E402
 
 pytestmark = pytest.mark.nuplan
 

@@ -27,8 +27,7 @@ import pytest
 REPO_ROOT = Path(__file__).resolve().parents[1]
 HAS_NUPLAN = importlib.util.find_spec("nuplan") is not None
 CHALLENGE_OF_PRESET = {"cls_nr": "closed_loop_nonreactive_agents", "cls_r": "closed_loop_reactive_agents", "ols": "open_loop_boxes"}
-DOCS_WITH_COMMANDS = ["docs/nuplan.md", "docs/user_guide.md", "docs/nuplan_benchmarks.md", "docs/nuboard.md",
-                      "sim_configs/README.md", "README.md"]
+DOCS_WITH_COMMANDS = ["docs/nuplan.md", "docs/user_guide.md", "docs/nuplan_benchmarks.md", "docs/nuboard.md", "sim_configs/README.md", "README.md"]
 
 
 def _clean_env() -> dict:
@@ -54,13 +53,11 @@ def test_hydra_lists_our_plugin_in_a_clean_subprocess(tmp_path) -> None:
     setuptools' default editable install maps packages through an import hook that pkgutil cannot
     list; the package declares its root directory so that the editable install is a plain path."""
     _require_installed(tmp_path)
-    code = ("import json, pkgutil, hydra_plugins; "
-            "print(json.dumps([m.name for m in pkgutil.iter_modules(hydra_plugins.__path__)]))")
+    code = "import json, pkgutil, hydra_plugins; print(json.dumps([m.name for m in pkgutil.iter_modules(hydra_plugins.__path__)]))"
     proc = _run_clean(code, tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
     names = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert "betop_planner_searchpath" in names, (
-        f"Hydra cannot list the plugin (hydra_plugins path entries: {names}); reinstall with pip install -e .")
+    assert "betop_planner_searchpath" in names, f"Hydra cannot list the plugin (hydra_plugins path entries: {names}); reinstall with pip install -e ."
 
 
 @pytest.mark.nuplan
@@ -125,19 +122,29 @@ def test_documented_commands_write_where_the_aggregator_looks() -> None:
     assert checked >= 20  # the preset table alone has 18
 
 
-@pytest.mark.parametrize("preset,challenge", [("cls_nr_test14_hard", "closed_loop_nonreactive_agents"),
-                                              ("cls_r_test14_random", "closed_loop_reactive_agents"),
-                                              ("ols_test14_inter", "open_loop_boxes")])
+@pytest.mark.parametrize(
+    "preset,challenge",
+    [
+        ("cls_nr_test14_hard", "closed_loop_nonreactive_agents"),
+        ("cls_r_test14_random", "closed_loop_reactive_agents"),
+        ("ols_test14_inter", "open_loop_boxes"),
+    ],
+)
 def test_run_benchmark_script_names_the_challenge(tmp_path, preset, challenge) -> None:
     """sim_configs/run_benchmark.sh hands run_simulation.py an output_dir that names the challenge."""
     script = tmp_path / "nuplan" / "planning" / "script" / "run_simulation.py"
     script.parent.mkdir(parents=True)
     script.write_text("import json, sys\nprint(json.dumps(sys.argv[1:]))\n")  # stands in for the devkit
-    env = dict(os.environ, NUPLAN_DEVKIT_ROOT=str(tmp_path), BETOP_OUT=str(tmp_path / "out"),
-               PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
+    env = dict(
+        os.environ,
+        NUPLAN_DEVKIT_ROOT=str(tmp_path),
+        BETOP_OUT=str(tmp_path / "out"),
+        PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
+    )
     env.pop("BETOP_CKPT", None)
-    proc = subprocess.run(["bash", str(REPO_ROOT / "sim_configs" / "run_benchmark.sh"), preset, "betop"],
-                          env=env, capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        ["bash", str(REPO_ROOT / "sim_configs" / "run_benchmark.sh"), preset, "betop"], env=env, capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 0, proc.stderr
     args = json.loads(proc.stdout)
     assert f"+betop_benchmark={preset}" in args
@@ -163,17 +170,24 @@ def test_ray_worker_scores_like_sequential_and_loads_the_model_once_per_process(
     if not HAS_NUPLAN or importlib.util.find_spec("ray") is None:
         pytest.skip("nuPlan devkit or ray not installed (see docs/nuplan.md)")
     _require_installed(tmp_path)
-    import pandas as pd
-
     import nuplan.planning.script.run_simulation as run_simulation
+    import pandas as pd
 
     env = dict(_clean_env(), NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1")
     results = {}
     for worker in (["worker=sequential"], ["worker=ray_distributed", "worker.threads_per_node=2"]):
         out = tmp_path / worker[0].split("=")[1] / "closed_loop_nonreactive_agents"
-        cmd = [sys.executable, run_simulation.__file__, "+simulation=closed_loop_nonreactive_agents", "planner=betop",
-               "scenario_builder=betop_synthetic", "scenario_filter=betop_synthetic_all",
-               "scenario_builder.scenarios='cut_in:10000-10001,stop_and_go:10000'", *worker, f"output_dir={out}"]
+        cmd = [
+            sys.executable,
+            run_simulation.__file__,
+            "+simulation=closed_loop_nonreactive_agents",
+            "planner=betop",
+            "scenario_builder=betop_synthetic",
+            "scenario_filter=betop_synthetic_all",
+            "scenario_builder.scenarios='cut_in:10000-10001,stop_and_go:10000'",
+            *worker,
+            f"output_dir={out}",
+        ]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, cwd=tmp_path)
         assert proc.returncode == 0, proc.stderr[-3000:]
         table = pd.read_parquet(next((out / "aggregator_metric").glob("*.parquet")))
@@ -197,14 +211,20 @@ def test_wheel_ships_the_plugin_and_the_nuplan_configs(tmp_path) -> None:
         pytest.skip("setuptools not installed: cannot build the wheel without network")
     if importlib.util.find_spec("wheel") is None and importlib.util.find_spec("setuptools.command.bdist_wheel") is None:
         pytest.skip("neither wheel nor a setuptools with bdist_wheel: cannot build the wheel without network")
-    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                           str(REPO_ROOT), "-w", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", str(REPO_ROOT), "-w", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     names = zipfile.ZipFile(next(tmp_path.glob("*.whl"))).namelist()
     assert "hydra_plugins/betop_planner_searchpath/betop_planner_searchpath.py" in names
     assert not any(n.startswith("hydra_plugins/__init__") for n in names)  # a namespace, shared with other plugins
     # config/nuplan/ and the presets of sim_configs/ install as betop_planner/config/nuplan/
-    configs = [("betop_planner/", REPO_ROOT, REPO_ROOT / "config" / "nuplan"),
-               ("betop_planner/config/nuplan/", REPO_ROOT / "sim_configs", REPO_ROOT / "sim_configs")]
+    configs = [
+        ("betop_planner/", REPO_ROOT, REPO_ROOT / "config" / "nuplan"),
+        ("betop_planner/config/nuplan/", REPO_ROOT / "sim_configs", REPO_ROOT / "sim_configs"),
+    ]
     shipped = sorted(prefix + p.relative_to(base).as_posix() for prefix, base, folder in configs for p in folder.rglob("*.yaml"))
     assert shipped and set(shipped) <= set(names)

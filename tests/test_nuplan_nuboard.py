@@ -92,12 +92,15 @@ def _compose_nuboard(simulation_dir: Path) -> DictConfig:
     GlobalHydra.instance().clear()
     initialize_config_module("nuplan.planning.script.config.nuboard", version_base=None)
     try:
-        return compose("default_nuboard", overrides=[
-            "scenario_builder=betop_synthetic",
-            f"scenario_builder.scenarios='{SCENARIO_TYPE}:{SEED}'",
-            f"simulation_path=[{simulation_dir}]",
-            "async_scenario_rendering=false",  # render in this thread: no race with the assertions
-        ])
+        return compose(
+            "default_nuboard",
+            overrides=[
+                "scenario_builder=betop_synthetic",
+                f"scenario_builder.scenarios='{SCENARIO_TYPE}:{SEED}'",
+                f"simulation_path=[{simulation_dir}]",
+                "async_scenario_rendering=false",  # render in this thread: no race with the assertions
+            ],
+        )
     finally:
         GlobalHydra.instance().clear()
 
@@ -133,13 +136,25 @@ def simulation_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     import nuplan.planning.script.run_simulation as run_simulation
 
     out = tmp_path_factory.mktemp("nuboard") / CHALLENGE
-    env = dict(os.environ, NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1", OMP_NUM_THREADS="1",
-               PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
-    cmd = [sys.executable, run_simulation.__file__, f"+simulation={CHALLENGE}", f"planner={PLANNER}",
-           "scenario_builder=betop_synthetic", "scenario_filter=betop_synthetic_all",
-           f"scenario_builder.scenarios='{SCENARIO_TYPE}:{SEED}'", "worker=sequential", f"output_dir={out}",
-           # the PDF summary is not read by nuBoard and costs ~10 s
-           "main_callback=[time_callback,metric_file_callback,metric_aggregator_callback]"]
+    env = dict(
+        os.environ,
+        NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1",
+        OMP_NUM_THREADS="1",
+        PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]),
+    )
+    cmd = [
+        sys.executable,
+        run_simulation.__file__,
+        f"+simulation={CHALLENGE}",
+        f"planner={PLANNER}",
+        "scenario_builder=betop_synthetic",
+        "scenario_filter=betop_synthetic_all",
+        f"scenario_builder.scenarios='{SCENARIO_TYPE}:{SEED}'",
+        "worker=sequential",
+        f"output_dir={out}",
+        # the PDF summary is not read by nuBoard and costs ~10 s
+        "main_callback=[time_callback,metric_file_callback,metric_aggregator_callback]",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out
@@ -238,16 +253,15 @@ def test_histogram_tab_shows_metric_values_of_the_run(experiment_file_data, simu
 
 def test_scenario_tab_renders_the_synthetic_map_and_ego(nuboard_cfg, experiment_file_data, aggregator_scores) -> None:
     """Scenario tab: selecting our scenario draws its lanes, route, expert path and ego, and its scores."""
+    from hydra.utils import instantiate
     from nuplan.common.actor_state.vehicle_parameters import VehicleParameters
     from nuplan.planning.nuboard.tabs.scenario_tab import ScenarioTab
     from nuplan.planning.script.builders.scenario_building_builder import build_scenario_builder
-    from hydra.utils import instantiate
 
     builder = build_scenario_builder(nuboard_cfg)
     vehicle: VehicleParameters = instantiate(nuboard_cfg.scenario_builder.vehicle_parameters)
     doc = Document()
-    tab = ScenarioTab(doc=doc, experiment_file_data=experiment_file_data, vehicle_parameters=vehicle,
-                      scenario_builder=builder, async_rendering=False)
+    tab = ScenarioTab(doc=doc, experiment_file_data=experiment_file_data, vehicle_parameters=vehicle, scenario_builder=builder, async_rendering=False)
     tab.file_paths_on_change(experiment_file_data=experiment_file_data, experiment_file_active_index=[0])
     assert tab.scalar_scenario_type_select.options == ["", SCENARIO_TYPE]
     tab.scalar_scenario_type_select.value = SCENARIO_TYPE
@@ -286,8 +300,7 @@ def test_scenario_tab_renders_the_synthetic_map_and_ego(nuboard_cfg, experiment_
 
     # map: lanes near the ego as the core map has them; the route highlight covers the ego's start
     polys: Dict[str, List[shapely.Polygon]] = {
-        layer: _polygons(plot.data_source.data["xs"], plot.data_source.data["ys"])
-        for layer, plot in figure.map_polygon_plots.items()
+        layer: _polygons(plot.data_source.data["xs"], plot.data_source.data["ys"]) for layer, plot in figure.map_polygon_plots.items()
     }
     road_map = scenario.log.map
     center = np.array([start.center.x, start.center.y])

@@ -15,7 +15,11 @@ import pytest
 pytest.importorskip("nuplan", reason="nuPlan devkit not installed (see docs/nuplan.md); nuPlan PDMScore tests need it")
 pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies missing (see docs/nuplan.md)")
 
+from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter  # noqa: E402
+from nuplan.planning.utils.multithreading.worker_sequential import Sequential  # noqa: E402
+
 from betop_planner.common.state import NUM_FUTURE_STEPS, NUM_HISTORY_STEPS  # noqa: E402
+from betop_planner.evaluation.inter_mining import is_inter  # noqa: E402
 from betop_planner.evaluation.pdm_score import SUB_SCORES, pdm_score_log  # noqa: E402
 from betop_planner.nuplan.conversions import ego_state_to_array  # noqa: E402
 from betop_planner.nuplan.map_api import RoadMapCache  # noqa: E402
@@ -37,9 +41,6 @@ from betop_planner.nuplan.scenario_log import scenario_to_log  # noqa: E402
 from betop_planner.planners.interface import AbstractPlanner as CoreAbstractPlanner  # noqa: E402
 from betop_planner.planners.registry import build_planner, register_planner  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
-from betop_planner.evaluation.inter_mining import is_inter  # noqa: E402
-from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter  # noqa: E402
-from nuplan.planning.utils.multithreading.worker_sequential import Sequential  # noqa: E402
 
 pytestmark = pytest.mark.nuplan
 
@@ -52,9 +53,17 @@ TOKENS = [f"{t}-{s:04d}" for t, s in REFS]
 def _filter(**changes) -> ScenarioFilter:
     """:return: a nuPlan filter selecting every candidate, with ``changes`` applied."""
     base = dict(
-        scenario_types=None, scenario_tokens=None, log_names=None, map_names=None, num_scenarios_per_type=None,
-        limit_total_scenarios=None, timestamp_threshold_s=None, ego_displacement_minimum_m=None,
-        expand_scenarios=False, remove_invalid_goals=False, shuffle=False,
+        scenario_types=None,
+        scenario_tokens=None,
+        log_names=None,
+        map_names=None,
+        num_scenarios_per_type=None,
+        limit_total_scenarios=None,
+        timestamp_threshold_s=None,
+        ego_displacement_minimum_m=None,
+        expand_scenarios=False,
+        remove_invalid_goals=False,
+        shuffle=False,
     )
     base.update(changes)
     return ScenarioFilter(**base)
@@ -102,7 +111,7 @@ def test_scenario_becomes_a_short_core_log(scenarios, logs) -> None:
     assert log.scenario_id == scenario.token and log.num_iterations == 1 and log.num_history == NUM_HISTORY_STEPS
     assert log.num_steps == NUM_HISTORY_STEPS + 1 + NUM_FUTURE_STEPS
     k = core.step_index(0)
-    assert abs(log.ego - core.ego[k - NUM_HISTORY_STEPS: k + NUM_FUTURE_STEPS + 1]).max() < 1e-9
+    assert abs(log.ego - core.ego[k - NUM_HISTORY_STEPS : k + NUM_FUTURE_STEPS + 1]).max() < 1e-9
     assert abs(log.ego[NUM_HISTORY_STEPS] - ego_state_to_array(scenario.get_ego_state_at_iteration(0))).max() < 1e-12
     assert scenario.map_layers.core_route(list(log.route_roadblock_ids)) == list(core.route_roadblock_ids)
     # every agent the core log holds inside the window is there, with the same states
@@ -184,15 +193,22 @@ def test_failures_become_rows_and_bad_arguments_raise(scenarios, tmp_path) -> No
 def test_mined_filter_matches_the_criterion_and_composes(scenarios, logs, tmp_path) -> None:
     """Mining keeps exactly the scenarios the core criterion keeps; the YAML loads as a scenario_filter."""
     mined, path = mine_scenarios(scenarios, tmp_path, "v1.0", filter_name="inter_test")
-    expected = [tok for tok in TOKENS if is_inter(_core_row(logs[tok], "constant_acceleration", "v1.0")["score"],
-                                                   _core_row(logs[tok], "log_replay", "v1.0")["score"])]
+    expected = [
+        tok
+        for tok in TOKENS
+        if is_inter(_core_row(logs[tok], "constant_acceleration", "v1.0")["score"], _core_row(logs[tok], "log_replay", "v1.0")["score"])
+    ]
     assert mined == expected and mined  # the candidates hold at least one interactive scenario
     assert path == tmp_path / "scenario_filter" / "inter_test.yaml"
     assert (tmp_path / "pdm_score_log_replay_v1.0.csv").is_file()
-    loaded = build_nuplan_scenarios([
-        f"hydra.searchpath=[pkg://nuplan.planning.script.config.common,pkg://nuplan.planning.script.experiments,file://{tmp_path}]",
-        "scenario_builder=betop_synthetic", f"scenario_builder.scenarios='{CANDIDATES}'", "scenario_filter=inter_test",
-    ])
+    loaded = build_nuplan_scenarios(
+        [
+            f"hydra.searchpath=[pkg://nuplan.planning.script.config.common,pkg://nuplan.planning.script.experiments,file://{tmp_path}]",
+            "scenario_builder=betop_synthetic",
+            f"scenario_builder.scenarios='{CANDIDATES}'",
+            "scenario_filter=inter_test",
+        ]
+    )
     assert [s.token for s in loaded] == mined
     with pytest.raises(ValueError, match="gamma"):
         mine_scenarios(scenarios, tmp_path, gamma=0.7)
@@ -212,16 +228,29 @@ def test_unknown_tokens_are_clear_errors(scenarios) -> None:
 
 def test_argument_parsing() -> None:
     """Own keys, planner fields and nuPlan overrides are told apart; bad arguments are named."""
-    options, fields, overrides = parse_arguments([
-        "mode=mine", "planner=betop", "planner.checkpoint=/x.pt", "planner.lambda_m=0.25", "version=v1.1",
-        "output_dir=outputs/o", "workers=2", "scenario_builder=betop_synthetic", "scenario_filter=test14_inter",
-    ])
+    options, fields, overrides = parse_arguments(
+        [
+            "mode=mine",
+            "planner=betop",
+            "planner.checkpoint=/x.pt",
+            "planner.lambda_m=0.25",
+            "version=v1.1",
+            "output_dir=outputs/o",
+            "workers=2",
+            "scenario_builder=betop_synthetic",
+            "scenario_filter=test14_inter",
+        ]
+    )
     assert options["mode"] == "mine" and options["workers"] == 2 and options["version"] == "v1.1"
     assert fields == {"checkpoint": "/x.pt", "lambda_m": 0.25}
     assert overrides == ["scenario_builder=betop_synthetic", "scenario_filter=test14_inter"]
-    for bad, match in ((["output_dir=/o"], "scenario_builder"), (["scenario_builder=x"], "output_dir"),
-                       (["mode=fly", "output_dir=/o", "scenario_builder=x"], "mode"),
-                       (["output_dir=/o", "scenario_builder=x", "version=v9"], "v9"), (["oops"], "oops")):
+    for bad, match in (
+        (["output_dir=/o"], "scenario_builder"),
+        (["scenario_builder=x"], "output_dir"),
+        (["mode=fly", "output_dir=/o", "scenario_builder=x"], "mode"),
+        (["output_dir=/o", "scenario_builder=x", "version=v9"], "v9"),
+        (["oops"], "oops"),
+    ):
         with pytest.raises(ValueError, match=match):
             parse_arguments(bad)
     # betop's configs join any search path given on the command line
@@ -233,9 +262,15 @@ def test_argument_parsing() -> None:
 @pytest.mark.slow
 def test_command_line_scores_a_filter(logs, tmp_path) -> None:
     """``python -m betop_planner.nuplan.pdm_score`` end to end: the filter's token list selects one scenario."""
-    args = ["planner=pdm_closed", "version=v1.1", f"output_dir={tmp_path}", "scenario_builder=betop_synthetic",
-            f"scenario_builder.scenarios='{CANDIDATES}'", "scenario_filter=betop_synthetic_all",
-            "scenario_filter.scenario_tokens=[cut_in-10000]"]
+    args = [
+        "planner=pdm_closed",
+        "version=v1.1",
+        f"output_dir={tmp_path}",
+        "scenario_builder=betop_synthetic",
+        f"scenario_builder.scenarios='{CANDIDATES}'",
+        "scenario_filter=betop_synthetic_all",
+        "scenario_filter.scenario_tokens=[cut_in-10000]",
+    ]
     assert main(args) == 0
     rows = read_rows(csv_path(tmp_path, "pdm_closed", "v1.1"))
     assert [r["token"] for r in rows] == ["cut_in-10000"]
@@ -248,8 +283,18 @@ def test_learned_planner_scores_like_the_core_path(scenarios, logs, tmp_path) ->
     from betop_planner.model import BeTopNet, ModelConfig
     from betop_planner.model.checkpoint import save_checkpoint
 
-    tiny = ModelConfig(d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1,
-                       map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, pos_frequencies=4, dropout=0.0)
+    tiny = ModelConfig(
+        d_model=16,
+        num_heads=2,
+        ffn_dim=32,
+        num_encoder_layers=1,
+        num_decoder_layers=1,
+        map_hidden_dim=16,
+        topo_hidden_dim=16,
+        topo_top_k=4,
+        pos_frequencies=4,
+        dropout=0.0,
+    )
     torch.manual_seed(0)
     ckpt = save_checkpoint(tmp_path / "tiny.pt", BeTopNet(tiny).eval(), dataclasses.asdict(tiny), {"note": "test"})
     params = {"checkpoint": str(ckpt), "imminent_distance": 0.0, "strict": True}

@@ -12,6 +12,10 @@ import pytest
 pytest.importorskip("nuplan", reason="nuPlan devkit not installed (see docs/nuplan.md); planner-input tests need it")
 pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies missing (see docs/nuplan.md)")
 
+from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer  # noqa: E402
+from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput  # noqa: E402
+from nuplan.planning.simulation.simulation_time_controller.simulation_iteration import SimulationIteration  # noqa: E402
+
 from betop_planner.common.state import DT  # noqa: E402
 from betop_planner.nuplan.conversions import ConversionError  # noqa: E402
 from betop_planner.nuplan.feature_builder import FeatureBuildError, scene_from_simulation  # noqa: E402
@@ -19,11 +23,8 @@ from betop_planner.nuplan.map_api import RoadMapCache  # noqa: E402
 from betop_planner.nuplan.planner_input import region_around_present, route_in_region, scene_from_planner_input  # noqa: E402
 from betop_planner.nuplan.planners import CorePlannerAdapter  # noqa: E402
 from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
-from betop_planner.scene import Scene  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
-from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer  # noqa: E402
-from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput  # noqa: E402
-from nuplan.planning.simulation.simulation_time_controller.simulation_iteration import SimulationIteration  # noqa: E402
+from betop_planner.scene import Scene  # noqa: E402
 
 pytestmark = pytest.mark.nuplan
 
@@ -47,7 +48,10 @@ def _planner_input(scenario: SyntheticScenario, buffer_size: int, sample_interva
     egos = list(scenario.get_ego_past_trajectory(ITERATION, past * DT, past)) + [scenario.get_ego_state_at_iteration(ITERATION)]
     observations = list(scenario.get_past_tracked_objects(ITERATION, past * DT, past)) + [scenario.get_tracked_objects_at_iteration(ITERATION)]
     buffer = SimulationHistoryBuffer.initialize_from_list(
-        buffer_size=buffer_size, ego_states=egos, observations=observations, sample_interval=sample_interval,
+        buffer_size=buffer_size,
+        ego_states=egos,
+        observations=observations,
+        sample_interval=sample_interval,
     )
     if drop_observation:  # the buffer refuses unequal lists, so shorten it after the check
         buffer._observations_buffer.popleft()
@@ -119,7 +123,15 @@ def test_both_callers_are_the_one_conversion(scenario) -> None:
     _assert_same_scene(ours, scene_from_planner_input(current, init, adapter.name(), region=region, filter_route=True))
     cache = RoadMapCache()
     built = scene_from_simulation(current, init, cache, 20)
-    _assert_same_scene(built, scene_from_planner_input(
-        current, init, "simulation", num_history=20, time_base="sample_interval", map_cache=cache,
-    ))
+    _assert_same_scene(
+        built,
+        scene_from_planner_input(
+            current,
+            init,
+            "simulation",
+            num_history=20,
+            time_base="sample_interval",
+            map_cache=cache,
+        ),
+    )
     assert len(ours.ego_history) == 22 and len(built.ego_history) == 21

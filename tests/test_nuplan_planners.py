@@ -18,13 +18,16 @@ pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies miss
 torch = pytest.importorskip("torch")
 
 from hydra.utils import instantiate  # noqa: E402
+from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization  # noqa: E402
+from test_nuplan_adapter import _compose, _planner_input  # noqa: E402
 
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
+from betop_planner.model.checkpoint import save_checkpoint  # noqa: E402
 from betop_planner.nuplan.betop_planners import (  # noqa: E402
-    NuPlanBeTopPDMPlanner,
-    NuPlanBeTopPlanner,
     CheckpointPathError,
     CoreStageReport,
+    NuPlanBeTopPDMPlanner,
+    NuPlanBeTopPlanner,
     NuPlanPDMClosedPlanner,
     resolve_nuplan_checkpoint,
     summarize_stage_segments,
@@ -34,9 +37,6 @@ from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
 from betop_planner.planners.betop import BeTopPlannerConfig  # noqa: E402
 from betop_planner.planners.shipped import SHIPPED, SHIPPED_CHECKPOINT  # noqa: E402
-from betop_planner.model.checkpoint import save_checkpoint  # noqa: E402
-from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization  # noqa: E402
-from test_nuplan_adapter import _compose, _planner_input  # noqa: E402
 
 pytestmark = pytest.mark.nuplan
 
@@ -45,8 +45,16 @@ PLANNER_CONFIGS = REPO_ROOT / "betop_planner" / "config" / "nuplan" / "planner"
 SIM_CONFIGS = REPO_ROOT / "sim_configs"
 PRESETS = REPO_ROOT / "betop_planner" / "config" / "nuplan" / "betop_benchmark"
 TINY = ModelConfig(
-    d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1,
-    map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, pos_frequencies=4, dropout=0.0,
+    d_model=16,
+    num_heads=2,
+    ffn_dim=32,
+    num_encoder_layers=1,
+    num_decoder_layers=1,
+    map_hidden_dim=16,
+    topo_hidden_dim=16,
+    topo_top_k=4,
+    pos_frequencies=4,
+    dropout=0.0,
 )
 STAGE_KEYS = ("core_features_mean_ms", "core_inference_mean_ms", "core_scoring_mean_ms")
 
@@ -73,13 +81,22 @@ def _initialize(planner, scenario: SyntheticScenario) -> None:
 @pytest.mark.parametrize("experiment", ["closed_loop_nonreactive_agents", "closed_loop_reactive_agents"])
 def test_betop_planner_runs_all_steps_in_nuplan_simulation(checkpoint, cut_in, experiment, tmp_path) -> None:
     """149 steps of nuPlan's Simulation with planner=betop; the report carries the core's stage times."""
-    from betop_planner.nuplan.simulation_setup import simulation_from_config
     from nuplan.planning.simulation.runner.simulations_runner import SimulationRunner
 
+    from betop_planner.nuplan.simulation_setup import simulation_from_config
+
     # the random model's predictions are arbitrary: the imminent-collision brake is switched off
-    cfg = _compose([f"+simulation={experiment}", "planner=betop", f"planner.betop.checkpoint={checkpoint}",
-                    "planner.betop.imminent_distance=0.0", "planner.betop.num_threads=1", "worker=sequential",
-                    f"output_dir={tmp_path}"])
+    cfg = _compose(
+        [
+            f"+simulation={experiment}",
+            "planner=betop",
+            f"planner.betop.checkpoint={checkpoint}",
+            "planner.betop.imminent_distance=0.0",
+            "planner.betop.num_threads=1",
+            "worker=sequential",
+            f"output_dir={tmp_path}",
+        ]
+    )
     planner = instantiate(cfg.planner.betop)
     assert isinstance(planner, NuPlanBeTopPlanner) and planner.name() == "betop" and planner.checkpoint == checkpoint
     simulation = simulation_from_config(cfg, cut_in)
@@ -107,15 +124,20 @@ def test_betop_planner_runs_all_steps_in_nuplan_simulation(checkpoint, cut_in, e
 @pytest.mark.slow
 def test_hydra_composes_and_instantiates_betop_pdm_and_pdm_closed(checkpoint, cut_in) -> None:
     """planner=betop_pdm / planner=pdm_closed resolve, instantiate (nested options included) and plan."""
-    cfg = _compose(["planner=betop_pdm", f"planner.betop_pdm.checkpoint={checkpoint}", "planner.betop_pdm.mode=joint",
-                    "+planner.betop_pdm.proposal.lateral_offsets=[-0.5,0.0,0.5]"])
+    cfg = _compose(
+        [
+            "planner=betop_pdm",
+            f"planner.betop_pdm.checkpoint={checkpoint}",
+            "planner.betop_pdm.mode=joint",
+            "+planner.betop_pdm.proposal.lateral_offsets=[-0.5,0.0,0.5]",
+        ]
+    )
     betop_pdm = instantiate(cfg.planner.betop_pdm)
     assert isinstance(betop_pdm, NuPlanBeTopPDMPlanner) and betop_pdm.name() == "betop_pdm"
     assert betop_pdm.core_planner.name() == "betop_pdm"
     assert betop_pdm.core_planner.motion_model.config.mode == "joint"
     assert betop_pdm.core_planner.config.proposal.lateral_offsets == (-0.5, 0.0, 0.5)
-    cfg = _compose(["planner=pdm_closed", "+planner.pdm_closed.proposal.headway_time=1.0",
-                    "+planner.pdm_closed.scorer.progress_weight=3.0"])
+    cfg = _compose(["planner=pdm_closed", "+planner.pdm_closed.proposal.headway_time=1.0", "+planner.pdm_closed.scorer.progress_weight=3.0"])
     pdm = instantiate(cfg.planner.pdm_closed)
     assert isinstance(pdm, NuPlanPDMClosedPlanner) and isinstance(pdm, CorePlannerAdapter)
     assert pdm.core_planner.config.proposal.headway_time == 1.0
@@ -139,14 +161,16 @@ def test_sim_config_presets_compose_with_the_devkit() -> None:
     """Every preset composes with planner=betop, with no search-path override (the plugin finds it),
     and picks its challenge, data and split."""
     expected_tokens = {"test14_hard": 272, "test14_random": 249, "test14_inter": 1364}
-    challenges = {"cls_nr": ("closed_loop_nonreactive_agents", "TracksObservation"),
-                  "cls_r": ("closed_loop_reactive_agents", "IDMAgents"),
-                  "ols": ("open_loop_boxes", "TracksObservation")}
+    challenges = {
+        "cls_nr": ("closed_loop_nonreactive_agents", "TracksObservation"),
+        "cls_r": ("closed_loop_reactive_agents", "IDMAgents"),
+        "ols": ("open_loop_boxes", "TracksObservation"),
+    }
     presets = sorted(p.stem for p in PRESETS.glob("*.yaml"))
     assert presets == sorted(f"{c}_{s}" for c in challenges for s in expected_tokens)
     for preset in presets:
         challenge = next(c for c in challenges if preset.startswith(c + "_"))
-        split = preset[len(challenge) + 1:]
+        split = preset[len(challenge) + 1 :]
         cfg = _compose([f"+betop_benchmark={preset}", "planner=betop"])
         assert cfg.job_name == challenges[challenge][0], preset
         assert cfg.observation._target_.endswith(challenges[challenge][1]), preset
@@ -242,8 +266,11 @@ def test_model_loads_once_per_process_and_stays_out_of_pickles(checkpoint, cut_i
 
     monkeypatch.setattr(betop_planners, "_MODELS", {})
     monkeypatch.setattr(betop_planners, "MODEL_LOADS", [])
-    planners = [NuPlanBeTopPlanner(checkpoint=str(checkpoint)), NuPlanBeTopPDMPlanner(checkpoint=str(checkpoint)),
-                NuPlanBeTopPlanner(checkpoint=str(checkpoint))]
+    planners = [
+        NuPlanBeTopPlanner(checkpoint=str(checkpoint)),
+        NuPlanBeTopPDMPlanner(checkpoint=str(checkpoint)),
+        NuPlanBeTopPlanner(checkpoint=str(checkpoint)),
+    ]
     assert betop_planners.MODEL_LOADS == []
     shipped = [pickle.loads(pickle.dumps(p)) for p in planners]  # what a worker receives
     assert all(len(pickle.dumps(p)) < checkpoint.stat().st_size for p in planners)
@@ -272,8 +299,7 @@ def test_hydra_composes_the_network_preset_and_counts_its_plan_sources(checkpoin
     from betop_planner.nuplan.betop_planners import NuPlanBeTopNetworkPlanner
     from betop_planner.planners.betop import preset_config
 
-    cfg = _compose(["planner=betop_network", f"planner.betop_network.checkpoint={checkpoint}",
-                    "+planner.betop_network.imminent_distance=0.0"])
+    cfg = _compose(["planner=betop_network", f"planner.betop_network.checkpoint={checkpoint}", "+planner.betop_network.imminent_distance=0.0"])
     planner = instantiate(cfg.planner.betop_network)
     assert isinstance(planner, NuPlanBeTopNetworkPlanner) and planner.name() == "betop_network"
     _initialize(planner, cut_in)

@@ -7,13 +7,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from benchmark_modules import load_benchmark  # noqa: E402
+from model_fixtures import TINY_MODEL  # noqa: E402
+
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.planners.betop import BeTopPlannerConfig  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 from betop_planner.scene import EgoIndex  # noqa: E402
-
-from benchmark_modules import load_benchmark  # noqa: E402
-from model_fixtures import TINY_MODEL  # noqa: E402
 
 torch.set_num_threads(1)
 oracle = load_benchmark("oracle_plan_choice")

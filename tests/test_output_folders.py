@@ -11,8 +11,8 @@ import textwrap
 from pathlib import Path
 
 import pytest
-
 import sim_fixtures as sf
+
 from betop_planner.app.cli import RUNTIME_KEYS, main, strict_bool
 from betop_planner.app.compose import ConfigError, compose
 from betop_planner.common.resources import available_memory_bytes, cap_workers
@@ -32,8 +32,17 @@ def _error_line(capsys) -> str:
 
 
 def _run(out_dir, specs=SPECS, **kwargs):
-    return run_scenarios(specs, sf.make_planner, Challenge.CLOSED_LOOP_NONREACTIVE, out_dir, log_factory=sf.log_from_spec,
-                         score_fn=sf.score, controller_factory=sf.make_controller, progress=False, **kwargs)
+    return run_scenarios(
+        specs,
+        sf.make_planner,
+        Challenge.CLOSED_LOOP_NONREACTIVE,
+        out_dir,
+        log_factory=sf.log_from_spec,
+        score_fn=sf.score,
+        controller_factory=sf.make_controller,
+        progress=False,
+        **kwargs,
+    )
 
 
 # ------------------------------------------------------------------ one owner per folder

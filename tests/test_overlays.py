@@ -15,8 +15,18 @@ from betop_planner.sim.engine import simulate  # noqa: E402
 from betop_planner.viz.overlays import OverlayRecorder, overlays_from_step  # noqa: E402
 from betop_planner.viz.render import render_history_gif, render_scene  # noqa: E402
 
-TINY = ModelConfig(d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1,
-                   map_hidden_dim=16, topo_hidden_dim=16, topo_top_k=4, pos_frequencies=4, dropout=0.0)
+TINY = ModelConfig(
+    d_model=16,
+    num_heads=2,
+    ffn_dim=32,
+    num_encoder_layers=1,
+    num_decoder_layers=1,
+    map_hidden_dim=16,
+    topo_hidden_dim=16,
+    topo_top_k=4,
+    pos_frequencies=4,
+    dropout=0.0,
+)
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +69,18 @@ def test_a_braking_step_is_titled_and_an_empty_one_draws_nothing(recorded):
     braked = dataclasses.replace(step, scores=np.full_like(step.scores, np.nan), chosen=-1, fallback="imminent_collision")
     ov = overlays_from_step(braked, 10, title="t=1.0s")
     assert ov.title == "t=1.0s  fallback: imminent_collision" and np.all(ov.ego_plan_scores == 0)
-    empty = BeTopStep(np.zeros((0, 0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), -1, np.zeros((0, 0, 0, 2)),
-                      np.zeros((0, 0)), np.zeros(0, dtype=int), np.zeros(0), "non_finite_output")
+    empty = BeTopStep(
+        np.zeros((0, 0, 2)),
+        np.zeros(0),
+        np.zeros(0),
+        np.zeros(0),
+        -1,
+        np.zeros((0, 0, 0, 2)),
+        np.zeros((0, 0)),
+        np.zeros(0, dtype=int),
+        np.zeros(0),
+        "non_finite_output",
+    )
     assert overlays_from_step(empty, 10) is None
 
 

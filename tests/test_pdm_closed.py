@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from metrics_fixtures import TOTAL_STEPS, constant_speed_ego, make_log, moving_track, straight_map, tracks
 
 from betop_planner.common.state import NUM_HISTORY_STEPS, AgentType, EgoIndex
 from betop_planner.maps.map_model import MapError
 from betop_planner.planners.interface import PlannerInitialization, PlannerInput
 from betop_planner.planners.pdm import AgentForecast, ConstantVelocityMotionModel, PDMClosedConfig, PDMClosedPlanner
 from betop_planner.planners.registry import build_planner
-from metrics_fixtures import TOTAL_STEPS, constant_speed_ego, make_log, moving_track, straight_map, tracks
 
 DT = 0.1
 

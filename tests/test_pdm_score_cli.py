@@ -6,10 +6,10 @@ import pytest
 import yaml
 
 from betop_planner.app.cli import main
+from betop_planner.evaluation.inter_mining import is_inter
 from betop_planner.evaluation.pdm_score import pdm_score_scenarios
 from betop_planner.planners.constant_acceleration import ConstantAccelerationPlanner
 from betop_planner.scenarios import suites
-from betop_planner.evaluation.inter_mining import is_inter
 
 SCENARIOS = "zipper_merge:10000,stop_and_go:10003"
 
@@ -40,8 +40,9 @@ def test_pdm_score_command_matches_the_in_process_scores_and_resumes(tmp_path, c
 
 def test_pdm_score_versions_are_separate_runs(tmp_path, capsys):
     for version in ("v1.0", "v1.1"):
-        assert main(["pdm_score", "planner=idm", "scenarios=cut_in:10000", f"version={version}", "workers=1",
-                     f"output_dir={tmp_path / version}"]) == 0
+        assert (
+            main(["pdm_score", "planner=idm", "scenarios=cut_in:10000", f"version={version}", "workers=1", f"output_dir={tmp_path / version}"]) == 0
+        )
     v10, v11 = (_read_csv(tmp_path / v / "scenario_metrics.csv")[0] for v in ("v1.0", "v1.1"))
     assert v10["challenge"] == "pdm_score_v1.0" and v11["challenge"] == "pdm_score_v1.1"
     assert main(["pdm_score", "planner=idm", "scenarios=cut_in:10000", "version=v9", f"output_dir={tmp_path / 'bad'}"]) == 2
@@ -64,8 +65,7 @@ def test_mine_writes_a_list_that_meets_the_criterion(tmp_path, capsys):
 
 def test_mined_suite_reads_the_shipped_list_and_names_a_missing_one(tmp_path, monkeypatch):
     listed = tmp_path / "list.yaml"
-    listed.write_text(yaml.safe_dump({"scenarios": [{"scenario_type": "cut_in", "seed": 10003},
-                                                    {"scenario_type": "stop_and_go", "seed": 10001}]}))
+    listed.write_text(yaml.safe_dump({"scenarios": [{"scenario_type": "cut_in", "seed": 10003}, {"scenario_type": "stop_and_go", "seed": 10001}]}))
     monkeypatch.setitem(suites.MINED_SUITES, "inter", listed)
     assert suites.suite("inter") == [("cut_in", 10003), ("stop_and_go", 10001)]
     assert suites.suite("inter", types=["stop_and_go"]) == [("stop_and_go", 10001)]

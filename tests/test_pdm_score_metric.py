@@ -6,11 +6,11 @@ import csv
 
 import numpy as np
 import pytest
+from metrics_fixtures import DT, TOTAL_STEPS, constant_speed_ego, ego_from_xy, make_log, moving_track, straight_map, tracks
 
 from betop_planner.common.state import NUM_HISTORY_STEPS, AgentType, EgoIndex
 from betop_planner.evaluation.pdm_score import PDMScoreVersion, pdm_score_log, pdm_score_scenarios, scorer_config
 from betop_planner.planners.baselines import ConstantVelocityPlanner, LogReplayPlanner, straight_line_trajectory
-from metrics_fixtures import DT, TOTAL_STEPS, constant_speed_ego, ego_from_xy, make_log, moving_track, straight_map, tracks
 
 
 def braking_expert(x0: float = 50.0, speed: float = 10.0, brake_at_s: float = 0.0, decel: float = 2.5) -> np.ndarray:
@@ -77,9 +77,7 @@ def test_same_run_differs_between_versions_only_in_the_defined_ways():
     assert v10["ep"] < 0.5 and v11["ep"] == 1.0  # (the tracker still rolls a little while it brakes)
     assert v10["score"] == pytest.approx((5 * v10["ep"] + 5 * v10["ttc"] + 2 * v10["c"]) / 12)
     assert v11["score"] == pytest.approx((5 + 5 * v11["ttc"] + 2 * v11["c"]) / 12) and v11["score"] > v10["score"] + 0.2
-    assert {k: v for k, v in v10.items() if k not in ("ep", "score")} == {
-        k: v for k, v in v11.items() if k not in ("ep", "score")
-    }
+    assert {k: v for k, v in v10.items() if k not in ("ep", "score")} == {k: v for k, v in v11.items() if k not in ("ep", "score")}
 
 
 @pytest.mark.slow
@@ -93,7 +91,10 @@ def test_csv_rows_written_atomically(tmp_path):
     logs = {"stopped_car": stopped_car_log, "free": free_road_log}
     out = tmp_path / "pdm.csv"
     rows = pdm_score_scenarios(
-        [("stopped_car", 0), ("free", 0)], ConstantVelocityPlanner, "v1.1", out,
+        [("stopped_car", 0), ("free", 0)],
+        ConstantVelocityPlanner,
+        "v1.1",
+        out,
         log_factory=lambda spec: logs[spec.scenario_type](f"{spec.scenario_type}/{spec.seed}"),
     )
     with open(out) as f:

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from metrics_fixtures import ego_from_xy, straight_map
 
 from betop_planner.common.state import AgentType, EgoIndex
 from betop_planner.evaluation.pdm_score import scorer_config
+from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, aggregate_progress, batched_comfort, ego_areas
 from betop_planner.planners.pdm.motion_models import AgentForecast
 from betop_planner.planners.pdm.observation import PDMObservation
-from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, aggregate_progress, batched_comfort, ego_areas
 from betop_planner.scenarios import generate
-from metrics_fixtures import ego_from_xy, straight_map
 
 DT = 0.1
 T = 40
@@ -40,8 +40,13 @@ def observation(agents, ego_state: np.ndarray, steps: int = T + 10) -> PDMObserv
         poses[i, :, 2] = h
         vel[i] = [v * np.cos(h), v * np.sin(h)]
     fc = AgentForecast(
-        np.array([f"a{i}" for i in range(n)], dtype=object), [a[4] for a in agents], np.tile([4.5, 2.0], (n, 1)),
-        poses, np.ones((n, steps + 1), bool), DT, velocities=vel,
+        np.array([f"a{i}" for i in range(n)], dtype=object),
+        [a[4] for a in agents],
+        np.tile([4.5, 2.0], (n, 1)),
+        poses,
+        np.ones((n, steps + 1), bool),
+        DT,
+        velocities=vel,
     )
     return PDMObservation.from_forecast(fc, ego_state)
 
@@ -161,14 +166,17 @@ def test_bad_inputs(road):
 def test_ego_areas_trust_a_lane_for_the_drivable_area_only_where_the_lane_lies_inside_it():
     # a roadblock whose outline covers only the first 60 m of its 100 m lane (as a map's own
     # outlines may): points in the rest of the lane are in the lane but off the drivable area
+    from metrics_fixtures import LANE_WIDTH, _lane
     from shapely.geometry import box
 
     from betop_planner.maps.map_model import Roadblock, RoadMap
-    from metrics_fixtures import LANE_WIDTH, _lane
 
     half = LANE_WIDTH / 2
-    road = RoadMap("partial", [_lane("a", "rba", 0.0, 100.0, 0.0, 15.0), _lane("b", "rbb", 0.0, 100.0, LANE_WIDTH, 15.0)],
-                   [Roadblock("rba", ("a",), polygon=box(0.0, -half, 60.0, half)), Roadblock("rbb", ("b",))])
+    road = RoadMap(
+        "partial",
+        [_lane("a", "rba", 0.0, 100.0, 0.0, 15.0), _lane("b", "rbb", 0.0, 100.0, LANE_WIDTH, 15.0)],
+        [Roadblock("rba", ("a",), polygon=box(0.0, -half, 60.0, half)), Roadblock("rbb", ("b",))],
+    )
     assert not road.lane_in_drivable_interior("a") and road.lane_in_drivable_interior("b")
     xs = np.array([10.0, 59.0, 61.0, 90.0])  # footprints centred in lane a, a 1 m square each
     centers = np.stack([xs, np.zeros_like(xs)], -1)[:, None]  # [B, 1, 2]
@@ -191,7 +199,7 @@ def test_ego_areas_box_prefilter_gives_the_polygon_test_s_answer():
     rng = np.random.default_rng(0)
     centers = ego[:2] + rng.uniform(-70.0, 70.0, size=(30, 41, 2))  # [B, T, 2]
     bounds = np.array([ln.polygon.bounds for ln in lanes])  # points exactly on box edges
-    centers[0, : len(lanes)] = bounds[: 41, :2]
+    centers[0, : len(lanes)] = bounds[:41, :2]
     corners = centers[..., None, :] + rng.normal(0.0, 2.0, size=(30, 41, 4, 2))
     rear = centers + rng.normal(0.0, 1.5, size=(30, 41, 2))
     got = ego_areas(log.map, lane_ids, on_route, corners, centers, rear)

@@ -9,6 +9,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from test_centreline_candidates import BASE, SidewaysPlans  # noqa: E402
+
 from betop_planner.common.state import EgoIndex  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
 from betop_planner.planners.betop import PRESETS, BeTopPlanner, BeTopPlannerConfig, preset_config  # noqa: E402
@@ -17,8 +19,6 @@ from betop_planner.planners.plan_sources import PLAN_SOURCES, network_share, sou
 from betop_planner.planners.registry import build_planner  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 from betop_planner.sim.runner import _plan_source_fields  # noqa: E402
-
-from test_centreline_candidates import BASE, SidewaysPlans  # noqa: E402
 
 NUM_CANDIDATES = 3
 
@@ -87,10 +87,10 @@ def test_a_raised_step_is_the_guards_and_the_safety_net_its_own(cut_in):
 
 def test_runner_row_fields_and_shares():
     assert _plan_source_fields({"num_fallbacks": 0}) == {}  # planners that do not say where plans came from
-    fields = _plan_source_fields({"plan_sources": {"network_top1": 1, "centreline": 2},
-                                  "plan_source_steps": ["centreline", "network_top1", "centreline"]})
-    assert fields == {"plan_sources": {"network_top1": 1, "centreline": 2},
-                      "plan_source_steps": ["centreline", "network_top1", "centreline"]}
+    fields = _plan_source_fields(
+        {"plan_sources": {"network_top1": 1, "centreline": 2}, "plan_source_steps": ["centreline", "network_top1", "centreline"]}
+    )
+    assert fields == {"plan_sources": {"network_top1": 1, "centreline": 2}, "plan_source_steps": ["centreline", "network_top1", "centreline"]}
     counts = source_counts(("network_top1", "network_other", "braked", "network_top1"))
     assert counts["network_top1"] == 2 and sum(counts.values()) == 4
     assert network_share(counts) == pytest.approx(0.75)
@@ -121,11 +121,21 @@ def test_the_summary_and_the_table_carry_the_sources(tmp_path):
     from betop_planner.metrics import write_results
 
     def row(name, sources):
-        return {"scenario_id": name, "scenario_type": "cut_in", "planner": "betop", "challenge": "cls_nr", "status": "ok",
-                "metrics": {"score": 1.0}, "plan_sources": sources}
+        return {
+            "scenario_id": name,
+            "scenario_type": "cut_in",
+            "planner": "betop",
+            "challenge": "cls_nr",
+            "status": "ok",
+            "metrics": {"score": 1.0},
+            "plan_sources": sources,
+        }
 
-    rows = [row("cut_in/0001", {"network_top1": 3, "centreline": 1}), row("cut_in/0002", {"network_other": 1, "braked": 3}),
-            {**row("cut_in/0003", {}), "plan_sources": None}]
+    rows = [
+        row("cut_in/0001", {"network_top1": 3, "centreline": 1}),
+        row("cut_in/0002", {"network_other": 1, "braked": 3}),
+        {**row("cut_in/0003", {}), "plan_sources": None},
+    ]
     flat = flatten_rows(rows)
     assert [r.get(NETWORK_SHARE) for r in flat] == [0.75, 0.25, None]
     _, path = write_results(flat, tmp_path, extra=summary_fields(rows))

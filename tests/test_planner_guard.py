@@ -20,10 +20,10 @@ from betop_planner.maps.map_model import RoadMap
 from betop_planner.planners.baselines import braking_speeds, straight_line_trajectory
 from betop_planner.planners.fallback import REASON_INITIALIZE, FallbackGuard, PlanLimits, plan_problem
 from betop_planner.planners.interface import PlannerInitialization, PlannerInput
-from betop_planner.trajectory import Trajectory
 from betop_planner.planners.registry import build_planner
 from betop_planner.scenarios import SCENARIO_TYPES, generate
 from betop_planner.sim.engine import simulate
+from betop_planner.trajectory import Trajectory
 
 EMPTY_MAP = RoadMap("empty", [], [])
 FUZZ_SEEDS_ENV = "BETOP_FUZZ_SEEDS"
@@ -54,8 +54,9 @@ def _scene(kind: str = "cut_in", iteration: int = 10):
 
 
 def _init(planner, log, road_map=None, route=None):
-    planner.initialize(PlannerInitialization(road_map or log.map, log.route_roadblock_ids if route is None else route,
-                                             log.mission_goal, log.scenario_id))
+    planner.initialize(
+        PlannerInitialization(road_map or log.map, log.route_roadblock_ids if route is None else route, log.mission_goal, log.scenario_id)
+    )
     return planner
 
 
@@ -235,10 +236,13 @@ def _broken_log(log, **fields):
 
 
 @pytest.mark.parametrize("name", ["idm", "pdm_closed", "betop_pdm"])
-@pytest.mark.parametrize("defect, cause", [
-    ({"route_roadblock_ids": ()}, "empty route"),
-    ({"map": EMPTY_MAP}, "no roadblock"),
-])
+@pytest.mark.parametrize(
+    "defect, cause",
+    [
+        ({"route_roadblock_ids": ()}, "empty route"),
+        ({"map": EMPTY_MAP}, "no roadblock"),
+    ],
+)
 def test_a_route_or_map_initialize_cannot_use_brakes_every_step_with_the_reason(name, defect, cause):
     planner = _built(name)
     log = _log()
@@ -319,9 +323,15 @@ def _mutations(scene, rng):
     n = agents.num_agents
 
     def agents_with(states=None, valid=None, sizes=None):
-        return dataclasses.replace(scene, agents=dataclasses.replace(
-            agents, states=agents.states if states is None else states, valid=agents.valid if valid is None else valid,
-            sizes=agents.sizes if sizes is None else sizes))
+        return dataclasses.replace(
+            scene,
+            agents=dataclasses.replace(
+                agents,
+                states=agents.states if states is None else states,
+                valid=agents.valid if valid is None else valid,
+                sizes=agents.sizes if sizes is None else sizes,
+            ),
+        )
 
     def poisoned(value):
         states = agents.states.copy()
@@ -336,10 +346,11 @@ def _mutations(scene, rng):
     far = scene.ego_history.copy()
     far[:, EgoIndex.X] += rng.uniform(2000.0, 8000.0)
     one_step = dataclasses.replace(
-        scene, ego_history=scene.ego_history[-1:],
-        agents=dataclasses.replace(agents, states=agents.states[:, -1:], valid=agents.valid[:, -1:]))
-    empty_tracks = dataclasses.replace(agents, ids=agents.ids[:0], types=agents.types[:0], sizes=agents.sizes[:0],
-                                       states=agents.states[:0], valid=agents.valid[:0])
+        scene, ego_history=scene.ego_history[-1:], agents=dataclasses.replace(agents, states=agents.states[:, -1:], valid=agents.valid[:, -1:])
+    )
+    empty_tracks = dataclasses.replace(
+        agents, ids=agents.ids[:0], types=agents.types[:0], sizes=agents.sizes[:0], states=agents.states[:0], valid=agents.valid[:0]
+    )
     return {
         "nan_agents": poisoned(np.nan) if n else scene,
         "inf_agents": poisoned(np.inf if rng.random() < 0.5 else -np.inf) if n else scene,

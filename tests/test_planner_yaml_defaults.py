@@ -54,10 +54,12 @@ NOT_WRITTEN: Dict[str, Dict[str, str]] = {
     "nuplan/betop_pdm": _pdm_closed_fields_but("observation_modes"),
     # like idm.yaml, the core PDM-Closed YAML writes no option: its run hash (the planner factory's
     # arguments) then stays that of every PDM-Closed results folder written so far
-    "core/pdm_closed": {f.name: "the core YAML writes none (params: {}); nuplan/planner/pdm_closed.yaml shows them"
-                        for f in dataclasses.fields(PDMClosedConfig)},
+    "core/pdm_closed": {
+        f.name: "the core YAML writes none (params: {}); nuplan/planner/pdm_closed.yaml shows them" for f in dataclasses.fields(PDMClosedConfig)
+    },
     "nuplan/pdm_closed": {
-        "proposal": _NESTED, "scorer": _NESTED,
+        "proposal": _NESTED,
+        "scorer": _NESTED,
         "dt": "the step of proposals, forecast and output: nuPlan's 0.1 s log step (common/state.py DT), not a tuning option",
     },
 }

@@ -10,18 +10,17 @@ import numpy as np
 import pytest
 from matplotlib.colors import to_rgb
 from PIL import Image
+from test_baselines import ROUTE, agent_tracks, ego_history, make_scene, straight_road_map
 
 from betop_planner.common.state import AgentType, EgoIndex, TrafficLightStatus
 from betop_planner.common.vehicle import PACIFICA
+from betop_planner.history import Challenge, SimulationHistory
 from betop_planner.maps.map_model import Crosswalk, RoadMap
 from betop_planner.planners.baselines import ConstantVelocityPlanner
 from betop_planner.planners.interface import PlannerInitialization, PlannerInput
 from betop_planner.scene import ScenarioLog, TrafficLights
-from betop_planner.history import Challenge, SimulationHistory
 from betop_planner.viz import EGO_COLOR, RenderConfig, RenderError, RenderOverlays, render_history_gif, render_scene
 from betop_planner.viz.render import AGENT_COLORS, LIGHT_COLORS
-
-from test_baselines import ROUTE, agent_tracks, ego_history, make_scene, straight_road_map
 
 SIZE_PX, RADIUS = 400, 25.0
 PX_PER_M = SIZE_PX / (2 * RADIUS)
@@ -37,10 +36,12 @@ def _map_with_crosswalk() -> RoadMap:
 
 def _scene(lights=None):
     m = _map_with_crosswalk()
-    agents = agent_tracks([
-        {"x": 95.0, "y": 0.0, "vx": 5.0, "id": "car"},
-        {"x": 90.0, "y": 3.5, "vx": 2.0, "id": "bike", "type": int(AgentType.BICYCLE), "length": 1.8, "width": 0.7},
-    ])
+    agents = agent_tracks(
+        [
+            {"x": 95.0, "y": 0.0, "vx": 5.0, "id": "car"},
+            {"x": 90.0, "y": 3.5, "vx": 2.0, "id": "bike", "type": int(AgentType.BICYCLE), "length": 1.8, "width": 0.7},
+        ]
+    )
     return make_scene(m, ego_history(EGO_X, 0.0, 0.0, 6.0), agents, lights)
 
 
@@ -62,7 +63,7 @@ def test_png_is_written_and_shows_ego_where_it_is(tmp_path):
     img = mpimg.imread(out)
     assert img.shape[:2] == (SIZE_PX, SIZE_PX)
     ego = _mask_of(img, EGO_COLOR)
-    area_m2 = ego.sum() / PX_PER_M ** 2
+    area_m2 = ego.sum() / PX_PER_M**2
     assert 0.5 * PACIFICA.length * PACIFICA.width < area_m2 < 1.5 * PACIFICA.length * PACIFICA.width
     rows, cols = np.nonzero(ego)
     er, ec = _pixel(EGO_X + PACIFICA.rear_axle_to_center, 0.0, EGO_X, 0.0)  # box centre, ahead of the rear axle
@@ -104,14 +105,20 @@ def test_plan_and_overlays_are_drawn_and_checked():
     with_plan = render_scene(scene, plan, config=CONFIG)
     assert np.any(plain != with_plan)
     t = np.linspace(0, 8, 17)
-    preds = np.stack([  # [A=2, M=2, T, 2] in ego frame: straight and drifting left
-        np.stack([np.stack([20 + 5 * t, 0 * t], -1), np.stack([20 + 5 * t, 0.3 * t], -1)]),
-        np.stack([np.stack([10 + 2 * t, 3.5 + 0 * t], -1), np.stack([10 + 2 * t, 3.5 - 0.2 * t], -1)]),
-    ])
+    preds = np.stack(
+        [  # [A=2, M=2, T, 2] in ego frame: straight and drifting left
+            np.stack([np.stack([20 + 5 * t, 0 * t], -1), np.stack([20 + 5 * t, 0.3 * t], -1)]),
+            np.stack([np.stack([10 + 2 * t, 3.5 + 0 * t], -1), np.stack([10 + 2 * t, 3.5 - 0.2 * t], -1)]),
+        ]
+    )
     branches = np.stack([np.stack([6 * t, k * 0.2 * t], -1) for k in range(-1, 2)])  # [K=3, T, 2]
     overlays = RenderOverlays(
-        predictions=preds, prediction_probs=np.array([[0.8, 0.2], [0.5, 0.5]]), ego_plans=branches,
-        ego_plan_scores=np.array([0.1, 0.7, 0.2]), topology_scores=np.array([0.9, 0.0]), in_ego_frame=True,
+        predictions=preds,
+        prediction_probs=np.array([[0.8, 0.2], [0.5, 0.5]]),
+        ego_plans=branches,
+        ego_plan_scores=np.array([0.1, 0.7, 0.2]),
+        topology_scores=np.array([0.9, 0.0]),
+        in_ego_frame=True,
         title="overlays",
     )
     with_overlays = render_scene(scene, plan, overlays, config=CONFIG)
@@ -119,8 +126,13 @@ def test_plan_and_overlays_are_drawn_and_checked():
     with pytest.raises(RenderError, match="predictions"):
         render_scene(scene, extra=RenderOverlays(predictions=np.zeros((2, 8, 2))), config=CONFIG)
     # a step where the planner predicted no agent ([0, M, T, 2]) draws the plans alone
-    no_agents = RenderOverlays(predictions=np.zeros((0, 6, 17, 2)), prediction_probs=np.zeros((0, 6)),
-                               prediction_agent_index=np.zeros(0, dtype=int), ego_plans=branches, in_ego_frame=True)
+    no_agents = RenderOverlays(
+        predictions=np.zeros((0, 6, 17, 2)),
+        prediction_probs=np.zeros((0, 6)),
+        prediction_agent_index=np.zeros(0, dtype=int),
+        ego_plans=branches,
+        in_ego_frame=True,
+    )
     only_plans = RenderOverlays(ego_plans=branches, in_ego_frame=True)
     assert np.array_equal(render_scene(scene, plan, no_agents, config=CONFIG), render_scene(scene, plan, only_plans, config=CONFIG))
     with pytest.raises(RenderError, match="topology_scores"):
@@ -143,8 +155,15 @@ def _history(num_iterations: int) -> SimulationHistory:
     planner.initialize(PlannerInitialization(m, ROUTE, log.mission_goal, log.scenario_id))
     plans = [planner.compute_planner_trajectory(PlannerInput(i, log.scene_at(i))) for i in range(num_iterations - 1)]
     k = log.num_history
-    return SimulationHistory(log, Challenge.OPEN_LOOP, ego[k : k + num_iterations], agents.slice_time(k, k + num_iterations),
-                             plans, "constant_velocity", np.zeros(num_iterations - 1))
+    return SimulationHistory(
+        log,
+        Challenge.OPEN_LOOP,
+        ego[k : k + num_iterations],
+        agents.slice_time(k, k + num_iterations),
+        plans,
+        "constant_velocity",
+        np.zeros(num_iterations - 1),
+    )
 
 
 @pytest.mark.parametrize("every", [1, 3])

@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import Dict, List, Optional, Set
 
 import pytest
-
 import sim_fixtures as sf
+
 from betop_planner.app.cli import main, resume_command
 from betop_planner.history import Challenge
 from betop_planner.metrics import write_results
@@ -36,8 +36,16 @@ POLL_S = 0.02
 
 
 def _command(out: Path, command: str = "simulate") -> List[str]:
-    return [sys.executable, "-m", "betop_planner.app.cli", command, "planner=constant_velocity",
-            f"scenarios={SCENARIOS}", "workers=2", f"output_dir={out}"]
+    return [
+        sys.executable,
+        "-m",
+        "betop_planner.app.cli",
+        command,
+        "planner=constant_velocity",
+        f"scenarios={SCENARIOS}",
+        "workers=2",
+        f"output_dir={out}",
+    ]
 
 
 def _env() -> dict:
@@ -230,9 +238,17 @@ class InterruptingLogFactory:
 def test_a_keyboard_interrupt_inside_a_scenario_stops_the_run_and_is_no_error_row(tmp_path, workers):
     specs = [("cruise", 0), ("cruise", 1), ("cruise", 2)]
     with pytest.raises(RunInterrupted) as stopped:
-        run_scenarios(specs, sf.make_planner, Challenge.CLOSED_LOOP_NONREACTIVE, tmp_path, workers=workers,
-                      log_factory=InterruptingLogFactory("cruise/0001"), score_fn=sf.score,
-                      controller_factory=sf.make_controller, progress=False)
+        run_scenarios(
+            specs,
+            sf.make_planner,
+            Challenge.CLOSED_LOOP_NONREACTIVE,
+            tmp_path,
+            workers=workers,
+            log_factory=InterruptingLogFactory("cruise/0001"),
+            score_fn=sf.score,
+            controller_factory=sf.make_controller,
+            progress=False,
+        )
     stop = stopped.value
     assert stop.signum == signal.SIGINT and stop.exit_status == 130 and stop.planned == 3
     assert not ResultsStore(tmp_path).path("cruise/0001").exists()  # cut short: no row, so a rerun computes it

@@ -19,16 +19,35 @@ SPLITS = {
 
 # the fields of nuplan.planning.scenario_builder.scenario_filter.ScenarioFilter the sources set
 DEVKIT_KEYS = {
-    "scenario_types", "scenario_tokens", "log_names", "map_names", "num_scenarios_per_type",
-    "limit_total_scenarios", "timestamp_threshold_s", "ego_displacement_minimum_m",
-    "ego_start_speed_threshold", "ego_stop_speed_threshold", "speed_noise_tolerance",
-    "expand_scenarios", "remove_invalid_goals", "shuffle",
+    "scenario_types",
+    "scenario_tokens",
+    "log_names",
+    "map_names",
+    "num_scenarios_per_type",
+    "limit_total_scenarios",
+    "timestamp_threshold_s",
+    "ego_displacement_minimum_m",
+    "ego_start_speed_threshold",
+    "ego_stop_speed_threshold",
+    "speed_noise_tolerance",
+    "expand_scenarios",
+    "remove_invalid_goals",
+    "shuffle",
 }
 TEST14_TYPES = {
-    "behind_long_vehicle", "changing_lane", "following_lane_with_lead", "high_lateral_acceleration",
-    "high_magnitude_speed", "low_magnitude_speed", "near_multiple_vehicles", "starting_left_turn",
-    "starting_right_turn", "starting_straight_traffic_light_intersection_traversal",
-    "stationary_in_traffic", "stopping_with_lead", "traversing_pickup_dropoff",
+    "behind_long_vehicle",
+    "changing_lane",
+    "following_lane_with_lead",
+    "high_lateral_acceleration",
+    "high_magnitude_speed",
+    "low_magnitude_speed",
+    "near_multiple_vehicles",
+    "starting_left_turn",
+    "starting_right_turn",
+    "starting_straight_traffic_light_intersection_traversal",
+    "stationary_in_traffic",
+    "stopping_with_lead",
+    "traversing_pickup_dropoff",
     "waiting_for_pedestrian_to_cross",
 }
 TOKEN = re.compile(r"[0-9a-f]{16}")

@@ -13,15 +13,15 @@ import shapely
 from betop_planner.common.geometry import box_corners
 from betop_planner.common.state import NUM_FUTURE_STEPS, NUM_HISTORY_STEPS, NUM_ITERATIONS, AgentIndex, AgentType, EgoIndex, TrafficLightStatus
 from betop_planner.common.vehicle import PACIFICA, rear_axle_to_center
-from betop_planner.scene import ScenarioLog
 from betop_planner.scenarios import maps as M
-from betop_planner.scenarios.catalog import EGO_ID, SCENARIO_TYPES
 from betop_planner.scenarios.actors import ActorSpec, Maneuver, Personality, SimulationResult
+from betop_planner.scenarios.catalog import EGO_ID, SCENARIO_TYPES
 from betop_planner.scenarios.driver import simulate_actors
 from betop_planner.scenarios.driver_params import IMPATIENCE_FLOOR
 from betop_planner.scenarios.generator import ScenarioGenerationError, generate, generate_with_result
 from betop_planner.scenarios.paths import build_path
 from betop_planner.scenarios.suites import SUITES, SuiteError, parse_scenarios, suite
+from betop_planner.scene import ScenarioLog
 
 T = NUM_HISTORY_STEPS + NUM_ITERATIONS + NUM_FUTURE_STEPS
 SEED = SUITES["mini"].first_seed  # any seed must pass; this one is the CI suite's first

@@ -4,15 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 import sim_fixtures as sf
+
 from betop_planner.common.geometry import arc_length, interpolate_polyline
 from betop_planner.common.state import AgentIndex, AgentType, EgoIndex, TrafficLightStatus
 from betop_planner.common.vehicle import PACIFICA
-from betop_planner.trajectory import Trajectory
+from betop_planner.history import Challenge
 from betop_planner.sim.agents import AgentPolicyError
-from betop_planner.sim.idm_agents import IDMAgents, IDMAgentsConfig
-from betop_planner.sim.lane_rails import interpolate_padded_polylines
 from betop_planner.sim.engine import (
     EMERGENCY_DECELERATION,
     SimulationError,
@@ -20,7 +18,9 @@ from betop_planner.sim.engine import (
     SimulatorConfig,
     emergency_brake_trajectory,
 )
-from betop_planner.history import Challenge
+from betop_planner.sim.idm_agents import IDMAgents, IDMAgentsConfig
+from betop_planner.sim.lane_rails import interpolate_padded_polylines
+from betop_planner.trajectory import Trajectory
 
 H = sf.H
 
@@ -68,7 +68,7 @@ def test_history_buffer_holds_the_simulated_past_not_the_log():
         scene = planner.scenes[i]
         assert scene.iteration == i and scene.time_s == pytest.approx(i * 0.1)
         past_start = i - H
-        expected = np.concatenate([log.ego[i : H], history.ego[: i + 1]]) if past_start < 0 else history.ego[past_start : i + 1]
+        expected = np.concatenate([log.ego[i:H], history.ego[: i + 1]]) if past_start < 0 else history.ego[past_start : i + 1]
         np.testing.assert_array_equal(scene.ego_history, expected)
     # the first simulated step already differs from the log's 8 m/s
     assert planner.scenes[1].ego_state[EgoIndex.X] == pytest.approx(0.3)

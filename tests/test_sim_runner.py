@@ -5,11 +5,18 @@ from __future__ import annotations
 import json
 
 import pytest
-
 import sim_fixtures as sf
+
 from betop_planner.history import Challenge
 from betop_planner.sim.results_store import (
-    LOCK_FILE, OWNER_FILE, FolderOwnedError, ResultsStore, ResultsStoreWarning, json_safe, run_config_hash, row_filename,
+    LOCK_FILE,
+    OWNER_FILE,
+    FolderOwnedError,
+    ResultsStore,
+    ResultsStoreWarning,
+    json_safe,
+    row_filename,
+    run_config_hash,
 )
 from betop_planner.sim.runner import RunnerError, ScenarioSpec, run_scenarios, strip_timings
 
@@ -102,9 +109,7 @@ def test_two_workers_give_the_same_rows_as_one(tmp_path):
 
 
 def test_a_planner_that_cannot_be_built_fails_every_row_without_crashing(tmp_path):
-    rows = run_scenarios(
-        SPECS[:2], _broken_planner_factory, "cls_nr", tmp_path, log_factory=sf.log_from_spec, score_fn=sf.score, progress=False
-    )
+    rows = run_scenarios(SPECS[:2], _broken_planner_factory, "cls_nr", tmp_path, log_factory=sf.log_from_spec, score_fn=sf.score, progress=False)
     assert [r["status"] for r in rows] == ["error", "error"]
     assert all("building the planner" in r["error"] and "no weights" in r["error"] for r in rows)
 
@@ -172,8 +177,14 @@ def _off_road_idm_planner():
 
 def test_rows_count_the_planners_own_fallbacks(tmp_path):
     rows = run_scenarios(
-        SPECS[:1], _off_road_idm_planner, Challenge.CLOSED_LOOP_NONREACTIVE, tmp_path,
-        log_factory=sf.log_from_spec, score_fn=sf.score, controller_factory=sf.make_controller, progress=False,
+        SPECS[:1],
+        _off_road_idm_planner,
+        Challenge.CLOSED_LOOP_NONREACTIVE,
+        tmp_path,
+        log_factory=sf.log_from_spec,
+        score_fn=sf.score,
+        controller_factory=sf.make_controller,
+        progress=False,
     )
     assert rows[0]["status"] == "ok" and rows[0]["planner_fallbacks"] == rows[0]["num_planner_calls"] > 0
     normal = _run(tmp_path / "normal")

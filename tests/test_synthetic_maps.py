@@ -146,8 +146,7 @@ def test_bridged_map_cuts_direct_links_as_the_maps_db_does() -> None:
     bridged = bridged_map(road)
     assert bridged_map(road) is bridged  # cached
     bridges = [ln for ln in bridged.lanes.values() if BRIDGE_SUFFIX in ln.id]
-    direct = [(a.id, s) for a in road.lanes.values() for s in a.successors
-              if road.lanes[s].is_connector == a.is_connector]
+    direct = [(a.id, s) for a in road.lanes.values() for s in a.successors if road.lanes[s].is_connector == a.is_connector]
     assert direct and len(bridges) == len(direct)
     for b in bridges:
         src, dst = b.predecessors[0], b.successors[0]

@@ -254,9 +254,7 @@ def test_a_scene_labels_do_not_depend_on_its_batch():
     assert batch[0].any() and batch[1].any() and not batch[2].any()
 
 
-@pytest.mark.parametrize(
-    "theta, shift", [(1.1, (300.0, -50.0)), (-2.9, (-1e4, 2e4)), (np.pi / 2, (0.0, 0.0)), (0.4, (6e5, 4.2e6))]
-)
+@pytest.mark.parametrize("theta, shift", [(1.1, (300.0, -50.0)), (-2.9, (-1e4, 2e4)), (np.pi / 2, (0.0, 0.0)), (0.4, (6e5, 4.2e6))])
 def test_invariant_to_rotation_and_translation(theta, shift):
     rng = np.random.default_rng(1)
     fut, valid, poses = _random_scenes(rng)

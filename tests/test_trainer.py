@@ -13,8 +13,8 @@ from lightning.pytorch.callbacks import Callback
 from training_fixtures import TINY_CONFIG, FakeBuilder, fake_log_factory, tiny_extractor, tiny_factory, tiny_loss
 
 from betop_planner.app.compose import compose
-from betop_planner.training.cache import CacheConfig, build_cache
 from betop_planner.model.checkpoint import load_checkpoint, model_card_path
+from betop_planner.training.cache import CacheConfig, build_cache
 from betop_planner.training.dataset import stack_collate
 from betop_planner.training.trainer import (
     OptimConfig,
@@ -77,8 +77,7 @@ def test_lr_schedule_warmup_then_decay():
 
 
 def test_without_validation_the_final_weights_are_exported(cache, tmp_path):
-    best = fit(_cfg(cache, tmp_path / "noval", "data.val_fraction=0.0", "trainer.max_epochs=1",
-                    "trainer.limit_train_batches=2"), COMPONENTS)
+    best = fit(_cfg(cache, tmp_path / "noval", "data.val_fraction=0.0", "trainer.max_epochs=1", "trainer.limit_train_batches=2"), COMPONENTS)
     loaded = load_checkpoint(best, tiny_factory)
     assert loaded.metrics == {} and loaded.training["epochs"] == 1 and loaded.training["global_step"] == 2
     assert "val_samples_used" not in loaded.data_summary
@@ -145,10 +144,19 @@ def test_interrupted_run_resumes_to_the_same_weights_and_seed_matters(cache, ful
 
 
 TINY_BETOP = [
-    "+model.d_model=32", "+model.num_heads=2", "+model.ffn_dim=64", "+model.num_encoder_layers=1",
-    "+model.num_decoder_layers=1", "+model.num_modes=3", "+model.num_branches=2", "+model.topo_top_k=4",
-    "+model.num_interactive=2", "+model.map_hidden_dim=16", "+model.topo_hidden_dim=16",
-    "+model.pos_frequencies=4", "+model.dropout=0.0",
+    "+model.d_model=32",
+    "+model.num_heads=2",
+    "+model.ffn_dim=64",
+    "+model.num_encoder_layers=1",
+    "+model.num_decoder_layers=1",
+    "+model.num_modes=3",
+    "+model.num_branches=2",
+    "+model.topo_top_k=4",
+    "+model.num_interactive=2",
+    "+model.map_hidden_dim=16",
+    "+model.topo_hidden_dim=16",
+    "+model.pos_frequencies=4",
+    "+model.dropout=0.0",
 ]
 # scenes where ego yields or turns, so that a constant-velocity rollout is a beatable baseline
 E2E_TYPES = ("pedestrian_crossing", "unsignalized_intersection", "unprotected_left_turn")
@@ -185,18 +193,29 @@ def test_end_to_end_beats_constant_velocity(tmp_path):
     wiring = pytest.importorskip("betop_planner.training.components")
     if not wiring.real_modules_available():
         pytest.skip(f"real pipeline modules missing: {wiring.missing_modules()}")
+    from betop_planner.app.train import main
     from betop_planner.training.cache import CacheReader
     from betop_planner.training.dataset import ShardedDataset
-    from betop_planner.app.train import main
     from betop_planner.training.trainer import constant_velocity_metrics
 
     cache_dir = tmp_path / "cache"
     scenarios = ",".join(f"{t}:0-1" for t in E2E_TYPES)
     overrides = [
-        f"data.cache_dir={cache_dir}", f"output_dir={tmp_path / 'run'}", f"data.build.scenarios='{scenarios}'",
-        "data.build.scenarios_per_shard=1", "data.val_fraction=0.2", "+spec.num_agents=9", "+spec.num_polylines=48",
-        "trainer.max_epochs=15", "trainer.batch_size=8", "trainer.num_threads=1", "trainer.grad_clip=1.0",
-        "optimizer.lr=5e-3", "scheduler.warmup_steps=10", "+loss.ade_weight=1.0", *TINY_BETOP,
+        f"data.cache_dir={cache_dir}",
+        f"output_dir={tmp_path / 'run'}",
+        f"data.build.scenarios='{scenarios}'",
+        "data.build.scenarios_per_shard=1",
+        "data.val_fraction=0.2",
+        "+spec.num_agents=9",
+        "+spec.num_polylines=48",
+        "trainer.max_epochs=15",
+        "trainer.batch_size=8",
+        "trainer.num_threads=1",
+        "trainer.grad_clip=1.0",
+        "optimizer.lr=5e-3",
+        "scheduler.warmup_steps=10",
+        "+loss.ade_weight=1.0",
+        *TINY_BETOP,
     ]
     best = main(overrides)  # builds the cache with the real generator + builder, then fits BeTopNet + its losses
     assert CacheReader(cache_dir).manifest["feature_spec"]["num_agents"] == 9
@@ -229,8 +248,19 @@ def test_validation_loss_works_with_a_deep_decoder(tmp_path):
     from betop_planner.model import BeTopNet, ModelConfig
     from betop_planner.training.losses import betop_loss
 
-    model = BeTopNet(ModelConfig(d_model=32, num_heads=2, ffn_dim=64, num_encoder_layers=1, num_decoder_layers=2,
-                                 num_modes=3, num_branches=2, topo_top_k=4, num_interactive=2)).eval()
+    model = BeTopNet(
+        ModelConfig(
+            d_model=32,
+            num_heads=2,
+            ffn_dim=64,
+            num_encoder_layers=1,
+            num_decoder_layers=2,
+            num_modes=3,
+            num_branches=2,
+            topo_top_k=4,
+            num_interactive=2,
+        )
+    ).eval()
     batch = random_batch(2, 5, 6, seed=1)
     with torch.no_grad():
         losses = betop_loss(model(batch), batch)
@@ -239,8 +269,14 @@ def test_validation_loss_works_with_a_deep_decoder(tmp_path):
 
 # The paper-size recipe of docs/nuplan_training.md section 6, less what needs GPUs and nuPlan data.
 PAPER_RECIPE = [
-    "trainer.max_epochs=25", "optimizer.lr=1e-4", "optimizer.weight_decay=0.01", "scheduler.name=step",
-    "scheduler.step_size=1000", "scheduler.gamma=0.5", "scheduler.warmup_steps=500", "trainer.every_n_train_steps=1000",
+    "trainer.max_epochs=25",
+    "optimizer.lr=1e-4",
+    "optimizer.weight_decay=0.01",
+    "scheduler.name=step",
+    "scheduler.step_size=1000",
+    "scheduler.gamma=0.5",
+    "scheduler.warmup_steps=500",
+    "trainer.every_n_train_steps=1000",
     "resume=auto",
 ]
 
@@ -254,11 +290,19 @@ def test_paper_recipe_dry_run(tmp_path):
     from betop_planner.app.train import main
 
     overrides = [
-        f"data.cache_dir={tmp_path / 'cache'}", f"output_dir={tmp_path / 'run'}", "data.build.scenarios=cut_in:0-1",
-        "data.build.sample_every=50", "data.build.scenarios_per_shard=1", "data.val_fraction=0.5",
-        "+spec.num_polylines=64", *PAPER_RECIPE,
+        f"data.cache_dir={tmp_path / 'cache'}",
+        f"output_dir={tmp_path / 'run'}",
+        "data.build.scenarios=cut_in:0-1",
+        "data.build.sample_every=50",
+        "data.build.scenarios_per_shard=1",
+        "data.val_fraction=0.5",
+        "+spec.num_polylines=64",
+        *PAPER_RECIPE,
         # CPU dry run: two steps at batch 2 instead of 25 epochs of 4 x 32 on GPUs
-        "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.limit_val_batches=1", "trainer.batch_size=2",
+        "trainer.max_epochs=1",
+        "trainer.limit_train_batches=2",
+        "trainer.limit_val_batches=1",
+        "trainer.batch_size=2",
         "trainer.num_threads=1",
     ]
     best = main(overrides)
@@ -281,17 +325,18 @@ def test_warm_start_copies_the_parent_weights_and_records_the_lineage(cache, ful
             if trainer.global_step == 0:
                 seen.update({k: v.detach().clone() for k, v in pl_module.model.state_dict().items()})
 
-    child = fit(_cfg(cache, tmp_path / "warm", f"init_from={parent}", "trainer.max_epochs=1",
-                     "trainer.limit_train_batches=2"), COMPONENTS, callbacks=[_FirstBatch()])
+    child = fit(
+        _cfg(cache, tmp_path / "warm", f"init_from={parent}", "trainer.max_epochs=1", "trainer.limit_train_batches=2"),
+        COMPONENTS,
+        callbacks=[_FirstBatch()],
+    )
     assert all(torch.equal(seen[k], v) for k, v in parent_state.items())
-    cold = fit(_cfg(cache, tmp_path / "cold", "seed=5", "trainer.max_epochs=1", "trainer.limit_train_batches=2"),
-               COMPONENTS)
+    cold = fit(_cfg(cache, tmp_path / "cold", "seed=5", "trainer.max_epochs=1", "trainer.limit_train_batches=2"), COMPONENTS)
     training = load_checkpoint(child, tiny_factory).training
     assert training["init_from"] == str(parent) and training["lineage"].startswith(f"{parent} (weights ")
     assert training["init_from_config_changes"] == "none"
     assert "| lineage |" in model_card_path(child).read_text()
-    grandchild = fit(_cfg(cache, tmp_path / "warm2", f"init_from={child}", "trainer.max_epochs=1",
-                          "trainer.limit_train_batches=1"), COMPONENTS)
+    grandchild = fit(_cfg(cache, tmp_path / "warm2", f"init_from={child}", "trainer.max_epochs=1", "trainer.limit_train_batches=1"), COMPONENTS)
     assert load_checkpoint(grandchild, tiny_factory).training["lineage"].endswith(training["lineage"])
     wider = TrainingComponents(tiny_factory, {**TINY_CONFIG, "hidden": 32}, tiny_loss, tiny_extractor, stack_collate)
     with pytest.raises(TrainingConfigError, match="does not fit the model being trained"):

@@ -128,8 +128,11 @@ def test_agent_top1_uses_the_highest_scored_mode():
     ego = _line(1.0)[None]
     for scores, top1 in (([[[2.0, 1.0]]], 0.0), ([[[1.0, 2.0]]], 3.0)):
         acc = MetricAccumulator()
-        acc.update(PredictionBatch(ego[:, None], ego, mask[:, 0], agent_preds=preds, agent_target=target,
-                                   agent_target_mask=mask, agent_scores=np.array(scores)))
+        acc.update(
+            PredictionBatch(
+                ego[:, None], ego, mask[:, 0], agent_preds=preds, agent_target=target, agent_target_mask=mask, agent_scores=np.array(scores)
+            )
+        )
         out = acc.compute()
         assert out["agent_minADE"] == pytest.approx(0.0) and out["agent_top1_ADE"] == pytest.approx(top1)
 
@@ -138,10 +141,14 @@ def test_trunk_choice_errors_split_the_top1_gap():
     """2 trunks x 2 branches: the single most probable plan is in trunk 0, but trunk 1 holds more
     probability in total, and its better branch is the truth; trunk 0's plans are 1 and 2 m off."""
     target = _line(1.0)[None]  # [1, 4, 2]
-    plans = np.stack([
-        _line(1.0, lateral=1.0), _line(1.0, lateral=2.0),  # trunk 0
-        _line(1.0, lateral=5.0), _line(1.0),  # trunk 1: its second branch is exact
-    ])[None]  # [1, 4, 4, 2]
+    plans = np.stack(
+        [
+            _line(1.0, lateral=1.0),
+            _line(1.0, lateral=2.0),  # trunk 0
+            _line(1.0, lateral=5.0),
+            _line(1.0),  # trunk 1: its second branch is exact
+        ]
+    )[None]  # [1, 4, 4, 2]
     log_probs = np.log(np.array([[0.40, 0.05, 0.30, 0.25]]))  # p(trunk 0) = 0.45 < p(trunk 1) = 0.55
     acc = MetricAccumulator()
     acc.update(PredictionBatch(plans, target, np.ones((1, 4), bool), ego_plan_scores=log_probs, ego_num_branches=2))

@@ -44,9 +44,9 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 from omegaconf import DictConfig, OmegaConf
 
 from betop_planner.app.compose import ConfigError, compose
-from betop_planner.planners.plan_sources import network_share
 from betop_planner.common import interrupts
 from betop_planner.common.interrupts import RunInterrupted
+from betop_planner.planners.plan_sources import network_share
 
 #: exit statuses (see the module docstring)
 EXIT_OK, EXIT_SCENARIOS_FAILED, EXIT_USAGE = 0, 1, 2
@@ -110,8 +110,7 @@ def check_output_dir(path: Path, what: str = "output_dir", files: Sequence[str] 
         raise ConfigError(f"{what} '{path}' exists and is not a folder")
     for name in files:
         if (path / name).exists() and not (path / name).is_file():
-            raise ConfigError(f"{what} holds '{path / name}' as a folder, not a file: the results cannot be written there; "
-                              "remove or rename it")
+            raise ConfigError(f"{what} holds '{path / name}' as a folder, not a file: the results cannot be written there; remove or rename it")
     probe = path / ".betop_write_probe"
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -296,8 +295,8 @@ def summary_fields(rows: List[Dict[str, object]]) -> Dict[str, object]:
 
 def cmd_simulate(overrides: Sequence[str]) -> int:
     """:param overrides: Hydra overrides for simulate.yaml. :return: exit code."""
-    from betop_planner.metrics import aggregate, write_results
     from betop_planner.history import Challenge
+    from betop_planner.metrics import aggregate, write_results
     from betop_planner.sim.runner import run_scenarios
 
     cfg = compose("simulate", overrides)
@@ -424,8 +423,7 @@ def _exit_status(command: str, flat: List[Dict[str, object]]) -> int:
     if not failed:
         return EXIT_OK
     kinds = sorted({str(r.get("status")) for r in failed})
-    print(f"betop {command}: {len(failed)} of {len(flat)} scenarios failed ({', '.join(kinds)}), e.g. {failed[0]['scenario']}",
-          file=sys.stderr)
+    print(f"betop {command}: {len(failed)} of {len(flat)} scenarios failed ({', '.join(kinds)}), e.g. {failed[0]['scenario']}", file=sys.stderr)
     return EXIT_SCENARIOS_FAILED
 
 
@@ -458,10 +456,10 @@ TABLE_COLUMNS = {
 
 def cmd_render(overrides: Sequence[str]) -> int:
     """:param overrides: Hydra overrides for render.yaml. :return: exit code."""
+    from betop_planner.history import Challenge
     from betop_planner.scenarios.generator import generate
     from betop_planner.scenarios.suites import parse_scenarios
     from betop_planner.sim.engine import simulate
-    from betop_planner.history import Challenge
     from betop_planner.viz.overlays import OverlayRecorder
     from betop_planner.viz.render import render_history_gif, render_scene
 
@@ -530,9 +528,7 @@ class _RunOptions:
         return _RunOptions(capped_workers(positive_int(cfg.workers, "workers")), resume, overwrite)
 
 
-def _evaluate_pdm_scores(
-    cfg: DictConfig, planner_cfg: DictConfig, specs, out_dir: Path, options: _RunOptions
-) -> List[Dict[str, object]]:
+def _evaluate_pdm_scores(cfg: DictConfig, planner_cfg: DictConfig, specs, out_dir: Path, options: _RunOptions) -> List[Dict[str, object]]:
     """PDMScore rows of one planner through the scenario runner (process pool, resumable rows).
 
     :param cfg: config with ``version``.
@@ -542,8 +538,8 @@ def _evaluate_pdm_scores(
     :param options: workers, resume, overwrite.
     :return: flat rows (sub-scores as columns).
     """
-    from betop_planner.metrics import write_results
     from betop_planner.evaluation.pdm_score import PDMScoreVersion, pdm_score_log
+    from betop_planner.metrics import write_results
     from betop_planner.sim.runner import run_scenarios
 
     version = PDMScoreVersion.parse(str(cfg.version))
@@ -640,10 +636,7 @@ def cmd_cache(overrides: Sequence[str]) -> int:
         positive_int(build["workers"], "data.build.workers")
     manifest = build_cache_from_config(cfg)
     failed = manifest.get("num_failed", 0)
-    print(
-        f"cache {cfg['data']['cache_dir']}: {manifest.get('num_samples')} samples in "
-        f"{manifest.get('num_shards')} shards, {failed} failed samples"
-    )
+    print(f"cache {cfg['data']['cache_dir']}: {manifest.get('num_samples')} samples in {manifest.get('num_shards')} shards, {failed} failed samples")
     return 0
 
 
@@ -651,10 +644,10 @@ def cmd_evaluate(overrides: Sequence[str]) -> int:
     """:param overrides: Hydra overrides for evaluate.yaml. :return: exit code."""
     import torch
 
-    from betop_planner.planners.shipped import resolve_checkpoint
-    from betop_planner.model.checkpoint import read_checkpoint, write_model_card
-    from betop_planner.training.trainer import constant_velocity_metrics, evaluate
     from betop_planner.app.wiring import build_cache_from_config
+    from betop_planner.model.checkpoint import read_checkpoint, write_model_card
+    from betop_planner.planners.shipped import resolve_checkpoint
+    from betop_planner.training.trainer import constant_velocity_metrics, evaluate
 
     cfg = compose("evaluate", overrides)
     checkpoint = resolve_checkpoint(str(cfg.checkpoint))
@@ -664,14 +657,20 @@ def cmd_evaluate(overrides: Sequence[str]) -> int:
     # the sizes the model was trained with (the cache summary in its data summary), paper sizes otherwise
     spec = dict(dict(read_checkpoint(checkpoint).get("data_summary", {})).get("train_feature_spec", {}) or {})
     spec.pop("version", None)
-    build = {"scenarios": specs, "sample_every": int(cfg.sample_every),
-             "scenarios_per_shard": int(cfg.scenarios_per_shard), "workers": int(cfg.workers)}
+    build = {
+        "scenarios": specs,
+        "sample_every": int(cfg.sample_every),
+        "scenarios_per_shard": int(cfg.scenarios_per_shard),
+        "workers": int(cfg.workers),
+    }
     manifest = build_cache_from_config({"data": {"cache_dir": str(cfg.cache_dir), "build": build}, "spec": spec})
     kwargs = {"fde_step": int(cfg.fde_step), "miss_threshold": float(cfg.miss_threshold)}
     model = evaluate(checkpoint, Path(str(cfg.cache_dir)), batch_size=int(cfg.batch_size), **kwargs)
     baseline = constant_velocity_metrics(Path(str(cfg.cache_dir)), **kwargs)
-    print(f"betop evaluate: {checkpoint} on {label} ({len(specs)} scenarios, {int(model['num_samples'])} samples, "
-          f"{manifest.get('num_failed', 0)} failed)")
+    print(
+        f"betop evaluate: {checkpoint} on {label} ({len(specs)} scenarios, {int(model['num_samples'])} samples, "
+        f"{manifest.get('num_failed', 0)} failed)"
+    )
     print(f"  {'metric':<24} {'model':>9} {'const. vel.':>11}")
     for key in sorted(model):
         if key != "num_samples":

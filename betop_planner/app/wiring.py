@@ -84,5 +84,3 @@ def build_cache_from_config(cfg: Mapping[str, Any]) -> Dict[str, object]:
         spec,
         workers=int(build.get("workers", 1)),
     )
-
-

@@ -44,9 +44,7 @@ class BicycleParameters:
             if not (np.isfinite(value) and value >= 0.0):
                 raise ValueError(f"BicycleParameters.{name} must be finite and >= 0, got {value}")
         if not (np.isfinite(self.max_steering_angle) and 0.0 < self.max_steering_angle < np.pi / 2.0):
-            raise ValueError(
-                f"BicycleParameters.max_steering_angle must lie in (0, pi/2), got {self.max_steering_angle}"
-            )
+            raise ValueError(f"BicycleParameters.max_steering_angle must lie in (0, pi/2), got {self.max_steering_angle}")
 
 
 def _check_batch(states: np.ndarray, commands: np.ndarray, dt: float) -> None:

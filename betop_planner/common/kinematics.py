@@ -20,9 +20,7 @@ def _gradient(x: np.ndarray, dt: float) -> np.ndarray:
     return np.gradient(x, dt, axis=-2)
 
 
-def ego_states_from_poses(
-    poses: np.ndarray, dt: float = DT, vehicle: VehicleParameters = PACIFICA
-) -> np.ndarray:
+def ego_states_from_poses(poses: np.ndarray, dt: float = DT, vehicle: VehicleParameters = PACIFICA) -> np.ndarray:
     """Full ego states along timed rear-axle poses.
 
     Velocity and acceleration are expressed in the body frame of each pose; steering follows the

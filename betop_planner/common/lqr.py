@@ -249,9 +249,7 @@ def fit_curvature_profile(
     return solveh_banded(bands, rhs, check_finite=False).reshape(batch, num)
 
 
-def fit_reference_profiles(
-    reference_poses: np.ndarray, reference_dt: float, params: LQRParameters = LQRParameters()
-) -> ReferenceProfiles:
+def fit_reference_profiles(reference_poses: np.ndarray, reference_dt: float, params: LQRParameters = LQRParameters()) -> ReferenceProfiles:
     """Validate a batch of references and fit their velocity and curvature (once per reference).
 
     :param reference_poses: [B, R, 3] rear-axle (x, y, heading) at ``reference_dt``, time 0 first.
@@ -267,21 +265,14 @@ def fit_reference_profiles(
     bad = ~np.isfinite(poses)
     if bad.any():
         items, steps = np.nonzero(bad.any(-1))
-        raise ValueError(
-            f"reference_poses hold non-finite values (item, step): {list(zip(items[:5].tolist(), steps[:5].tolist()))}"
-        )
+        raise ValueError(f"reference_poses hold non-finite values (item, step): {list(zip(items[:5].tolist(), steps[:5].tolist()))}")
     dt = params.discretization_time
     fitted = resample_reference_poses(poses, float(reference_dt), dt)
     if fitted.shape[1] < 2:
-        raise ValueError(
-            f"reference covers {(poses.shape[1] - 1) * reference_dt:.3f} s; the fit needs at least one "
-            f"discretization step of {dt} s"
-        )
+        raise ValueError(f"reference covers {(poses.shape[1] - 1) * reference_dt:.3f} s; the fit needs at least one discretization step of {dt} s")
     velocity = fit_velocity_profile(fitted, dt, params.jerk_penalty)
     curvature = fit_curvature_profile(fitted, velocity, dt, params.curvature_rate_penalty)
-    return ReferenceProfiles(
-        poses=poses, poses_dt=float(reference_dt), velocity=velocity, curvature=curvature, fit_dt=dt
-    )
+    return ReferenceProfiles(poses=poses, poses_dt=float(reference_dt), velocity=velocity, curvature=curvature, fit_dt=dt)
 
 
 def longitudinal_gain(params: LQRParameters) -> float:
@@ -393,9 +384,7 @@ def speed_monomials_in_ego_speed(ref_velocity: np.ndarray, gain: float, dt: floa
     return z
 
 
-def lateral_horizon_model(
-    monomials: np.ndarray, curvature_moments: np.ndarray, constants: HorizonModel
-) -> Tuple[np.ndarray, np.ndarray]:
+def lateral_horizon_model(monomials: np.ndarray, curvature_moments: np.ndarray, constants: HorizonModel) -> Tuple[np.ndarray, np.ndarray]:
     """Lateral error dynamics composed over the horizon: ``x_H = A x_0 + b u + g``.
 
     Step j of nuPlan's discretised model is ``I + a_j E01 + c_j E12`` on (lateral error, heading
@@ -467,10 +456,7 @@ def tracking_targets(
     """
     times_s = np.atleast_1d(np.asarray(times_s, dtype=np.float64))
     if not np.isfinite(times_s).all() or times_s.min() < -_TIME_EPS or times_s.max() > profiles.duration_s + _TIME_EPS:
-        raise ValueError(
-            f"tracking times {times_s.min():.3f}..{times_s.max():.3f} s lie outside the reference "
-            f"(0..{profiles.duration_s:.3f} s)"
-        )
+        raise ValueError(f"tracking times {times_s.min():.3f}..{times_s.max():.3f} s lie outside the reference (0..{profiles.duration_s:.3f} s)")
     dt, horizon = params.discretization_time, params.tracking_horizon
     pose = _interp_poses(profiles.poses, profiles.poses_dt, times_s)  # [B, K, 3]
     lateral_axis = np.stack([-np.sin(pose[..., 2]), np.cos(pose[..., 2])], -1)  # [B, K, 2]
@@ -506,9 +492,7 @@ def _wrap_if_needed(angle: np.ndarray) -> np.ndarray:
     return angle
 
 
-def lqr_step(
-    state: BicycleState, targets: TrackingTargets, index: int, params: LQRParameters
-) -> Tuple[np.ndarray, np.ndarray]:
+def lqr_step(state: BicycleState, targets: TrackingTargets, index: int, params: LQRParameters) -> Tuple[np.ndarray, np.ndarray]:
     """Unchecked tracker core: commands for state columns against the targets' query ``index``.
 
     :param state: current ego columns, each [B].
@@ -560,9 +544,7 @@ def check_states(states: np.ndarray, batch: int) -> np.ndarray:
     """
     states = np.asarray(states, dtype=np.float64)
     if states.shape != (batch, EgoIndex.SIZE):
-        raise ValueError(
-            f"states must be [B={batch}, {int(EgoIndex.SIZE)}] to match the references, got {states.shape}"
-        )
+        raise ValueError(f"states must be [B={batch}, {int(EgoIndex.SIZE)}] to match the references, got {states.shape}")
     if not np.isfinite(states).all():
         rows = np.unique(np.nonzero(~np.isfinite(states))[0])
         raise ValueError(f"states hold non-finite values in rows {rows[:5].tolist()}")

@@ -74,9 +74,7 @@ def needs_nuplan_data(argv: Sequence[str]) -> bool:
     return any(name not in DATA_FREE_BUILDERS for name in scenario_builders(argv))
 
 
-def missing_variables(
-    argv: Sequence[str], environ: Mapping[str, str], is_dir: Callable[[str], bool] = os.path.isdir
-) -> List[str]:
+def missing_variables(argv: Sequence[str], environ: Mapping[str, str], is_dir: Callable[[str], bool] = os.path.isdir) -> List[str]:
     """What a data-reading run lacks: each variable that is unset, or names no folder.
 
     :param argv: the command line after the script.
@@ -99,9 +97,7 @@ def missing_variables(
     return problems
 
 
-def nuplan_data_problem(
-    argv: Sequence[str], environ: Mapping[str, str], is_dir: Callable[[str], bool] = os.path.isdir
-) -> Optional[str]:
+def nuplan_data_problem(argv: Sequence[str], environ: Mapping[str, str], is_dir: Callable[[str], bool] = os.path.isdir) -> Optional[str]:
     """The one line to print before exiting, or None when the command may go on.
 
     :param argv: the whole command line (``sys.argv``: the script first).

@@ -224,4 +224,3 @@ def dataclass_from(cls: type, overrides: Mapping[str, Any], what: str) -> Any:
     if unknown:
         raise WiringError(f"{what}: unknown field(s) {unknown}; valid fields: {sorted(names)}")
     return cls(**coerce_fields((cls,), overrides, what))
-

@@ -150,9 +150,7 @@ def rollout_lqr_bicycle(
     columns = np.empty((len(BicycleState._fields), num_steps, states.shape[0]))  # [7, K, B]
     for k in range(num_steps):
         accel, steering_rate = lqr_step(state, targets, k, lqr)
-        state = bicycle_step(
-            state, accel, steering_rate, float(dt), vehicle.wheel_base, bicycle, out=BicycleState(*columns[:, k])
-        )
+        state = bicycle_step(state, accel, steering_rate, float(dt), vehicle.wheel_base, bicycle, out=BicycleState(*columns[:, k]))
     out = np.empty((states.shape[0], num_steps + 1, EgoIndex.SIZE))  # [B, K + 1, 9]
     out[:, 0] = states
     BicycleState(*columns.transpose(0, 2, 1)).write(out[:, 1:])

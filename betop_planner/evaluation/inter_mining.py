@@ -36,9 +36,7 @@ def is_inter(cav_score: float, expert_score: float, gamma: float = GAMMA) -> boo
     return bool(cav_score < gamma and expert_score >= 1.0 - gamma)
 
 
-def select_inter(
-    cav_scores: Mapping[ScenarioKey, float], expert_scores: Mapping[ScenarioKey, float], gamma: float = GAMMA
-) -> List[ScenarioKey]:
+def select_inter(cav_scores: Mapping[ScenarioKey, float], expert_scores: Mapping[ScenarioKey, float], gamma: float = GAMMA) -> List[ScenarioKey]:
     """Apply the criterion to score tables.
 
     :param cav_scores: (type, seed) -> PDMScore of the constant-acceleration planner.

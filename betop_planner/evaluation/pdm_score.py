@@ -35,17 +35,17 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from betop_planner.common.io import atomic_write_text
-from betop_planner.control.controller import rollout_lqr_bicycle
 from betop_planner.common.state import EgoIndex
+from betop_planner.control.controller import rollout_lqr_bicycle
+from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig
 from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
-from betop_planner.trajectory import Trajectory
 from betop_planner.planners.pdm.motion_models import LogReplayMotionModel
 from betop_planner.planners.pdm.observation import PDMObservation
 from betop_planner.planners.pdm.pdm_closed import PDMClosedPlanner
 from betop_planner.planners.pdm.proposals import ProposalConfig, build_proposal_paths
-from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig
 from betop_planner.scene import ScenarioLog
 from betop_planner.sim.runner import ScenarioSpec, default_log_factory
+from betop_planner.trajectory import Trajectory
 
 HORIZON_STEPS = 40  # 4 s at 0.1 s (navsim's proposal sampling)
 DRIVING_DIRECTION_HORIZON_S = 1.0  # navsim's driving_direction_horizon
@@ -195,8 +195,12 @@ def pdm_score_scenarios(
         log = make_log(spec)
         planner = planner_factory()
         row: Dict[str, object] = {
-            "scenario_id": log.scenario_id, "scenario_type": spec.scenario_type, "seed": spec.seed,
-            "planner": planner.name(), "version": version.value, "error": "",
+            "scenario_id": log.scenario_id,
+            "scenario_type": spec.scenario_type,
+            "seed": spec.seed,
+            "planner": planner.name(),
+            "version": version.value,
+            "error": "",
         }
         try:
             row.update(pdm_score_log(log, planner, version, reference_factory() if reference_factory else None))

@@ -226,9 +226,7 @@ class MapSegmentCache:
 
     def __init__(self, max_maps: int = 16) -> None:
         self._max_maps = max_maps
-        self._store: "weakref.WeakKeyDictionary[RoadMap, Dict[Tuple[float, int], MapSegments]]" = (
-            weakref.WeakKeyDictionary()
-        )
+        self._store: "weakref.WeakKeyDictionary[RoadMap, Dict[Tuple[float, int], MapSegments]]" = weakref.WeakKeyDictionary()
 
     def get(self, road_map: RoadMap, polyline_length: float, num_points: int) -> MapSegments:
         """:param road_map: map. :param polyline_length: [m]. :param num_points: Q. :return: its (cached) segmentation."""
@@ -310,9 +308,7 @@ def _time_window(num_steps: int, wanted: int) -> Tuple[int, int]:
 # ---------------------------------------------------------------------------------------------
 
 
-def _agent_features(
-    scene: Scene, spec: FeatureSpec, origin: np.ndarray, vehicle: VehicleParameters
-) -> Dict[str, np.ndarray]:
+def _agent_features(scene: Scene, spec: FeatureSpec, origin: np.ndarray, vehicle: VehicleParameters) -> Dict[str, np.ndarray]:
     a, h = spec.num_agents, spec.num_history
     history = np.zeros((a, h, AGENT_FEATURES), dtype=np.float32)
     history_mask = np.zeros((a, h), dtype=bool)
@@ -337,9 +333,7 @@ def _agent_features(
         rel_heading = states[..., AgentIndex.HEADING] - origin[2]
         vel = rotate_vectors(states[..., [AgentIndex.VX, AgentIndex.VY]], -origin[2])
         size = np.broadcast_to(tracks.sizes[sel][:, None, :], states.shape[:2] + (2,))
-        feat = np.concatenate(
-            [xy, np.cos(rel_heading)[..., None], np.sin(rel_heading)[..., None], vel, size], -1
-        )  # [K, H', 8]
+        feat = np.concatenate([xy, np.cos(rel_heading)[..., None], np.sin(rel_heading)[..., None], vel, size], -1)  # [K, H', 8]
         history[1 : 1 + k, dst:] = np.where(usable[..., None], feat, 0.0)
         history_mask[1 : 1 + k, dst:] = usable
         agent_type[1 : 1 + k] = [_CATEGORY_OF_TYPE[int(t)] for t in tracks.types[sel]]
@@ -352,9 +346,7 @@ def _agent_features(
     }
 
 
-def _map_features(
-    scene: Scene, spec: FeatureSpec, origin: np.ndarray, cache: MapSegmentCache
-) -> Dict[str, np.ndarray]:
+def _map_features(scene: Scene, spec: FeatureSpec, origin: np.ndarray, cache: MapSegmentCache) -> Dict[str, np.ndarray]:
     p, q = spec.num_polylines, spec.points_per_polyline
     out = {
         "map_points": np.zeros((p, q, MAP_POINT_FEATURES), dtype=np.float32),
@@ -383,9 +375,7 @@ def _map_features(
     n = len(chosen)
 
     rel_heading = seg.headings[chosen] - origin[2]  # [P', Q]
-    out["map_points"][:n] = np.concatenate(
-        [local[order], np.cos(rel_heading)[..., None], np.sin(rel_heading)[..., None]], -1
-    )
+    out["map_points"][:n] = np.concatenate([local[order], np.cos(rel_heading)[..., None], np.sin(rel_heading)[..., None]], -1)
     out["map_points_mask"][:n] = True
     out["map_mask"][:n] = True
     out["map_type"][:n] = seg.kind[chosen]
@@ -475,8 +465,7 @@ def build_targets(
         present_xy = to_local_points(scene.agents.states[sel, -1, :2], origin)  # [K, 2]
         if not np.allclose(present_xy, features["agent_history"][1 : 1 + len(sel), -1, :2], atol=1e-3):
             raise FeatureError(
-                f"features.agent_history does not match the agents of scene '{scene.scenario_id}': "
-                "features were built from another scene or spec"
+                f"features.agent_history does not match the agents of scene '{scene.scenario_id}': features were built from another scene or spec"
             )
     future_ego = np.asarray(future_ego, dtype=np.float64)
     if future_ego.ndim != 2 or future_ego.shape[1] != EgoIndex.SIZE:
@@ -509,9 +498,7 @@ def build_targets(
     present[0] = rear_axle_to_center(np.zeros(3), vehicle)
     present_ok = features["agent_history_mask"][:, -1]
     label_mask = mask & present_ok[:, None]
-    topo_agent = braid_labels(
-        centres[None, ..., :2], label_mask[None], present[None], proximity=proximity, min_travel=min_travel
-    )[0]
+    topo_agent = braid_labels(centres[None, ..., :2], label_mask[None], present[None], proximity=proximity, min_travel=min_travel)[0]
     map_mask = features["map_points_mask"] & features["map_mask"][:, None]
     topo_map = agent_map_labels(
         centres[None, ..., :2],
@@ -538,9 +525,7 @@ def build_sample(log: ScenarioLog, iteration: int, spec: FeatureSpec = FeatureSp
     """
     scene = log.scene_at(iteration)
     features = build_features(scene, spec)
-    targets = build_targets(
-        scene, log.future_ego(iteration, spec.num_future), log.future_agents(iteration, spec.num_future), features, spec
-    )
+    targets = build_targets(scene, log.future_ego(iteration, spec.num_future), log.future_agents(iteration, spec.num_future), features, spec)
     features.update(targets)
     return features
 

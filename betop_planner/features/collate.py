@@ -89,4 +89,3 @@ def collate_samples(samples: List[Mapping[str, np.ndarray]]) -> Dict[str, torch.
             value = value[:, :, : (p_keep if p_keep is not None else value.shape[2])]
         out[key] = _to_tensor(key, value)
     return out
-

@@ -21,7 +21,7 @@ import numpy as np
 from shapely.geometry import LineString, Point
 from shapely.ops import substring
 
-from betop_planner.maps.map_model import Lane, MapError, RoadMap, Roadblock
+from betop_planner.maps.map_model import Lane, MapError, Roadblock, RoadMap
 
 # [m] tail of a lane turned into a bridge connector (capped at half the lane). It must be longer than
 # one 0.1 s step of travel (5 m: up to 50 m/s): nuPlan's route extraction follows ego lane by lane
@@ -75,18 +75,24 @@ def split_direct_links(road_map: RoadMap) -> DirectLinkSplit:
         if not direct:
             continue
         if lane.is_connector:
-            raise MapError(
-                f"lane connector '{lane.id}' links directly to connector(s) {direct}: nuPlan's schema "
-                "has no connector-to-connector edges"
-            )
+            raise MapError(f"lane connector '{lane.id}' links directly to connector(s) {direct}: nuPlan's schema has no connector-to-connector edges")
         cut_s = lane.length - min(BRIDGE_LENGTH, lane.length / 2.0)
         cut = np.asarray(LineString(lane.centerline).interpolate(cut_s).coords[0])
         head_c, tail_c = split_line(lane.centerline, cut)
         head_l, tail_l = split_line(lane.left_boundary, cut)
         head_r, tail_r = split_line(lane.right_boundary, cut)
         lanes[lane.id] = Lane(
-            lane.id, lane.roadblock_id, head_c, head_l, head_r, lane.speed_limit, lane.predecessors,
-            tuple(s for s in lane.successors if s not in direct), False, lane.left_neighbor, lane.right_neighbor,
+            lane.id,
+            lane.roadblock_id,
+            head_c,
+            head_l,
+            head_r,
+            lane.speed_limit,
+            lane.predecessors,
+            tuple(s for s in lane.successors if s not in direct),
+            False,
+            lane.left_neighbor,
+            lane.right_neighbor,
         )
         for succ in direct:
             rb_pair = (lane.roadblock_id, road_map.lanes[succ].roadblock_id)
@@ -109,29 +115,44 @@ def _bridged(road_map: RoadMap) -> RoadMap:
         succ_of[src].append(bid)
         pred_of[dst] = [bid if p == src else p for p in pred_of[dst]]
     lanes = [
-        Lane(ln.id, ln.roadblock_id, ln.centerline, ln.left_boundary, ln.right_boundary, ln.speed_limit,
-             tuple(pred_of[ln.id]), tuple(succ_of[ln.id]), ln.is_connector, ln.left_neighbor, ln.right_neighbor,
-             ln.has_traffic_light)
+        Lane(
+            ln.id,
+            ln.roadblock_id,
+            ln.centerline,
+            ln.left_boundary,
+            ln.right_boundary,
+            ln.speed_limit,
+            tuple(pred_of[ln.id]),
+            tuple(succ_of[ln.id]),
+            ln.is_connector,
+            ln.left_neighbor,
+            ln.right_neighbor,
+            ln.has_traffic_light,
+        )
         for ln in split.lanes.values()
     ]
     lanes += [
-        Lane(b.id, b.roadblock_id, b.centerline, b.left_boundary, b.right_boundary, b.speed_limit,
-             (split.bridge_links[b.id][0],), (split.bridge_links[b.id][1],), True)
+        Lane(
+            b.id,
+            b.roadblock_id,
+            b.centerline,
+            b.left_boundary,
+            b.right_boundary,
+            b.speed_limit,
+            (split.bridge_links[b.id][0],),
+            (split.bridge_links[b.id][1],),
+            True,
+        )
         for b in split.bridge_lanes.values()
     ]
     cut_rbs = {split.lanes[src].roadblock_id for src, _ in split.bridge_links.values()}
     # a cut roadblock's outline is the union of its cut lanes (None), as the maps DB's lane groups are
     roadblocks = [
-        Roadblock(rb.id, rb.lane_ids, rb.is_connector, rb.predecessors, rb.successors,
-                  None if rb.id in cut_rbs else rb.polygon)
+        Roadblock(rb.id, rb.lane_ids, rb.is_connector, rb.predecessors, rb.successors, None if rb.id in cut_rbs else rb.polygon)
         for rb in road_map.roadblocks.values()
     ]
-    roadblocks += [
-        Roadblock(rbc_id, tuple(split.bridge_members[rbc_id]), True, (a,), (b,))
-        for (a, b), rbc_id in split.bridges.items()
-    ]
-    return RoadMap(road_map.name, lanes, roadblocks, road_map.crosswalks.values(), road_map.stop_lines.values(),
-                   drivable_buffer=0.0)
+    roadblocks += [Roadblock(rbc_id, tuple(split.bridge_members[rbc_id]), True, (a,), (b,)) for (a, b), rbc_id in split.bridges.items()]
+    return RoadMap(road_map.name, lanes, roadblocks, road_map.crosswalks.values(), road_map.stop_lines.values(), drivable_buffer=0.0)
 
 
 _CACHE: "weakref.WeakKeyDictionary[RoadMap, Optional[RoadMap]]" = weakref.WeakKeyDictionary()

@@ -82,9 +82,7 @@ class Lane:
         ring = np.concatenate([self.left_boundary, self.right_boundary[::-1]])
         poly = shapely.make_valid(Polygon(ring))
         if poly.geom_type != "Polygon":  # make_valid may split a self-touching ring; keep the area
-            poly = shapely.convex_hull(poly) if poly.area == 0 else max(
-                getattr(poly, "geoms", [poly]), key=lambda g: g.area
-            )
+            poly = shapely.convex_hull(poly) if poly.area == 0 else max(getattr(poly, "geoms", [poly]), key=lambda g: g.area)
         object.__setattr__(self, "polygon", poly)
         object.__setattr__(self, "length", float(arc_length(self.centerline)[-1]))
 
@@ -272,11 +270,7 @@ class RoadMap:
         :param max_distance: [m] ignore lanes farther than this.
         :return: the best lane, or None when none is within max_distance.
         """
-        lanes = (
-            [self.lane(i) for i in candidates]
-            if candidates is not None
-            else self.lanes_in_radius(pose[:2], max_distance)
-        )
+        lanes = [self.lane(i) for i in candidates] if candidates is not None else self.lanes_in_radius(pose[:2], max_distance)
         best, best_cost = None, np.inf
         for lane in lanes:
             station, lateral, seg_heading = project_points(lane.centerline, np.asarray(pose[:2], dtype=np.float64))

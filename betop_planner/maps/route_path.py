@@ -72,9 +72,7 @@ def build_route_path(road_map: RoadMap, route_roadblock_ids: Tuple[str, ...], po
     route_lanes = [lid for rb in route_roadblock_ids for lid in road_map.roadblock(rb).lane_ids]
     lane = road_map.nearest_lane(pose, candidates=route_lanes, max_distance=config.max_route_distance)
     if lane is None:
-        raise MapError(
-            f"no route lane within {config.max_route_distance} m of ego pose {tuple(np.round(pose, 2))} on map '{road_map.name}'"
-        )
+        raise MapError(f"no route lane within {config.max_route_distance} m of ego pose {tuple(np.round(pose, 2))} on map '{road_map.name}'")
     lane_ids = tuple(road_map.route_lane_path(route_roadblock_ids, lane.id))
     polyline = road_map.lane_path_centerline(lane_ids)
     lanes = [road_map.lane(i) for i in lane_ids]
@@ -82,9 +80,7 @@ def build_route_path(road_map: RoadMap, route_roadblock_ids: Tuple[str, ...], po
     for prev, nxt in zip(lanes[:-1], lanes[1:]):
         gap = float(np.linalg.norm(nxt.centerline[0] - prev.centerline[-1]))
         starts.append(starts[-1] + prev.length + (gap if gap >= _JUNCTION_TOLERANCE else 0.0))
-    limits = np.array(
-        [ln.speed_limit if (config.use_speed_limit and ln.speed_limit is not None) else config.target_velocity for ln in lanes]
-    )
+    limits = np.array([ln.speed_limit if (config.use_speed_limit and ln.speed_limit is not None) else config.target_velocity for ln in lanes])
     stop_lines: Dict[str, List[np.ndarray]] = {}
     for line in road_map.stop_lines.values():
         stop_lines.setdefault(line.lane_id, []).append(line.polygon)

@@ -22,6 +22,7 @@ from typing import Dict, Mapping, Tuple
 
 import numpy as np
 
+from betop_planner.history import SimulationHistory
 from betop_planner.maps.bridges import bridged_map
 from betop_planner.metrics.collisions import CollisionConfig, find_collisions
 from betop_planner.metrics.comfort import ComfortConfig, ego_is_comfortable
@@ -37,7 +38,6 @@ from betop_planner.metrics.samples import (
 )
 from betop_planner.metrics.speed_limit import SpeedLimitConfig, speed_limit_compliance
 from betop_planner.metrics.ttc import TTCConfig, time_to_collision, ttc_score
-from betop_planner.history import SimulationHistory
 
 MULTIPLIER_METRICS: Tuple[str, ...] = (
     "no_ego_at_fault_collisions",
@@ -119,8 +119,13 @@ def closed_loop_metrics(history: SimulationHistory, config: ClosedLoopConfig = C
     for c in collisions.collisions:
         collision_sample[c.agent] = c.sample
     ttc = time_to_collision(
-        ego, agents, in_lanes, queries.in_intersection(ego.rear_axle[:, :2]),
-        collision_sample, collisions.at_fault_samples, config.ttc,
+        ego,
+        agents,
+        in_lanes,
+        queries.in_intersection(ego.rear_axle[:, :2]),
+        collision_sample,
+        collisions.at_fault_samples,
+        config.ttc,
     )
     # nuPlan compares against the whole expert trajectory of the scenario, however long the run was
     k = history.log.num_history
@@ -133,16 +138,12 @@ def closed_loop_metrics(history: SimulationHistory, config: ClosedLoopConfig = C
     out: Dict[str, float] = {
         "no_ego_at_fault_collisions": collisions.score,
         "drivable_area_compliance": drivable_area_compliance(queries, ego.corners, corners_route, center_route, config.drivable_area),
-        "driving_direction_compliance": driving_direction_compliance(
-            queries, center_xy, center_route, ego.timestamps_us, config.driving_direction
-        ),
+        "driving_direction_compliance": driving_direction_compliance(queries, center_xy, center_route, ego.timestamps_us, config.driving_direction),
         "ego_is_making_progress": is_making_progress(ratio, config.progress),
         "ego_progress_along_expert_route": ratio,
         "time_to_collision_within_bound": ttc_score(ttc, config.ttc),
         "speed_limit_compliance": speed_limit_compliance(queries, ego.speed, center_route, ego.timestamps_us, config.speed_limit),
-        "ego_is_comfortable": ego_is_comfortable(
-            ego.states, ego.timestamps_us, dt, config.comfort, history.log.ego[k - 1] if k > 0 else None
-        ),
+        "ego_is_comfortable": ego_is_comfortable(ego.states, ego.timestamps_us, dt, config.comfort, history.log.ego[k - 1] if k > 0 else None),
     }
     out["score"] = weighted_score(out)
     return out

@@ -112,9 +112,7 @@ class CollisionResult:
 
 def overlaps(ego: EgoSamples, agents: AgentSamples) -> np.ndarray:
     """:param ego: ego samples. :param agents: track samples. :return: [N, S] footprint intersects track box (observed only)."""
-    hit = boxes_intersect(
-        ego.center[None], ego.length, ego.width, agents.poses, agents.sizes[:, None, 0], agents.sizes[:, None, 1]
-    )  # [N, S]
+    hit = boxes_intersect(ego.center[None], ego.length, ego.width, agents.poses, agents.sizes[:, None, 0], agents.sizes[:, None, 1])  # [N, S]
     return hit & agents.valid
 
 
@@ -166,9 +164,7 @@ def find_collisions(
             ctype == CollisionType.ACTIVE_LATERAL_COLLISION and not bool(in_common_or_connected[t])
         )
         agent_type = int(agents.types[n])
-        collisions.append(
-            Collision(t, n, str(agents.ids[n]), agent_type, ctype, _delta_v(ego, agents, t, n), bool(at_fault))
-        )
+        collisions.append(Collision(t, n, str(agents.ids[n]), agent_type, ctype, _delta_v(ego, agents, t, n), bool(at_fault)))
         if at_fault:
             if agent_type in (AgentType.PEDESTRIAN, AgentType.BICYCLE):
                 counts["vru"] += 1

@@ -75,7 +75,10 @@ def _phase_unwrap(headings: np.ndarray) -> np.ndarray:
 
 
 def comfort_signals(
-    states: np.ndarray, timestamps_us: np.ndarray, dt: float, vehicle: VehicleParameters = PACIFICA,
+    states: np.ndarray,
+    timestamps_us: np.ndarray,
+    dt: float,
+    vehicle: VehicleParameters = PACIFICA,
     previous_state: Optional[np.ndarray] = None,
 ) -> Dict[str, np.ndarray]:
     """The six filtered signals nuPlan bounds.
@@ -123,7 +126,10 @@ def comfort_within_bounds(signals: Dict[str, np.ndarray], config: ComfortConfig 
 
 
 def ego_is_comfortable(
-    states: np.ndarray, timestamps_us: np.ndarray, dt: float, config: ComfortConfig = ComfortConfig(),
+    states: np.ndarray,
+    timestamps_us: np.ndarray,
+    dt: float,
+    config: ComfortConfig = ComfortConfig(),
     previous_state: Optional[np.ndarray] = None,
 ) -> float:
     """:param states: [S, EgoIndex.SIZE]. :param timestamps_us: [S]. :param dt: [s]. :param config: bounds.

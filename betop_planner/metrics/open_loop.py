@@ -29,10 +29,10 @@ import numpy as np
 from betop_planner.common.geometry import wrap_angle
 from betop_planner.common.state import EgoIndex
 from betop_planner.common.vehicle import PACIFICA, rear_axle_to_center
+from betop_planner.history import SimulationHistory
 from betop_planner.metrics.closed_loop import weighted_score
 from betop_planner.metrics.samples import MetricInputError, num_metric_samples
 from betop_planner.trajectory import Trajectory
-from betop_planner.history import SimulationHistory
 
 OPEN_LOOP_MULTIPLIERS: Tuple[str, ...] = ("planner_miss_rate_within_bound",)
 OPEN_LOOP_WEIGHTS: Dict[str, float] = {
@@ -109,9 +109,7 @@ def open_loop_errors(history: SimulationHistory, config: OpenLoopConfig = OpenLo
     exp_iter = np.concatenate([scen_idx, fut_idx])  # [E] iterations
     log_idx = log.num_history + exp_iter
     if log_idx[-1] >= log.num_steps:
-        raise MetricInputError(
-            f"scenario '{log.scenario_id}': the log ends at step {log.num_steps - 1}, the expert is needed until {log_idx[-1]}"
-        )
+        raise MetricInputError(f"scenario '{log.scenario_id}': the log ends at step {log.num_steps - 1}, the expert is needed until {log_idx[-1]}")
     exp_rear = log.ego[log_idx][:, [EgoIndex.X, EgoIndex.Y, EgoIndex.HEADING]]
     exp_center = rear_axle_to_center(exp_rear, PACIFICA)
     exp_t = exp_iter * log.dt  # [E]
@@ -127,17 +125,14 @@ def open_loop_errors(history: SimulationHistory, config: OpenLoopConfig = OpenLo
         if len(plan) < n_future + 1:
             # plan shorter than the horizon: its last state is compared with the expert at the plan's end
             plan = np.concatenate([plan, traj.states[-1:, :3]])
-            expert = np.concatenate(
-                [exp_center[f + 1 : f + n_future], rear_axle_to_center(_interp_expert(exp_t, exp_rear, end_s), PACIFICA)[None]]
-            )
+            expert = np.concatenate([exp_center[f + 1 : f + n_future], rear_axle_to_center(_interp_expert(exp_t, exp_rear, end_s), PACIFICA)[None]])
         else:
             expert = exp_center[f + 1 : f + n_future + 1]
         plan_c = rear_axle_to_center(plan, PACIFICA)[1:]  # [<=8, 3]
         m = min(len(plan_c), len(expert))
         if m < n_future:
             raise MetricInputError(
-                f"scenario '{log.scenario_id}': the plan at iteration {int(frame)} covers {traj.duration_s:.2f} s, "
-                f"{h_max} s are compared"
+                f"scenario '{log.scenario_id}': the plan at iteration {int(frame)} covers {traj.duration_s:.2f} s, {h_max} s are compared"
             )
         disp = np.hypot(*(plan_c[:m, :2] - expert[:m, :2]).T)
         head = np.abs(wrap_angle(plan_c[:m, 2] - expert[:m, 2]))
@@ -159,18 +154,12 @@ def open_loop_metrics(history: SimulationHistory, config: OpenLoopConfig = OpenL
     :return: metric name -> score, plus ``score``.
     """
     err = open_loop_errors(history, config)
-    miss_rates = np.array(
-        [np.mean(err["max_de"][i] > config.max_displacement_threshold[i]) for i in range(len(config.comparison_horizon))]
-    )
+    miss_rates = np.array([np.mean(err["max_de"][i] > config.max_displacement_threshold[i]) for i in range(len(config.comparison_horizon))])
     out: Dict[str, float] = {
         "planner_expert_average_l2_error_within_bound": max(0.0, 1.0 - err["ade"].mean() / config.max_average_l2_error_threshold),
         "planner_expert_final_l2_error_within_bound": max(0.0, 1.0 - err["fde"].mean() / config.max_final_l2_error_threshold),
-        "planner_expert_average_heading_error_within_bound": max(
-            0.0, 1.0 - err["ahe"].mean() / config.max_average_heading_error_threshold
-        ),
-        "planner_expert_final_heading_error_within_bound": max(
-            0.0, 1.0 - err["fhe"].mean() / config.max_final_heading_error_threshold
-        ),
+        "planner_expert_average_heading_error_within_bound": max(0.0, 1.0 - err["ahe"].mean() / config.max_average_heading_error_threshold),
+        "planner_expert_final_heading_error_within_bound": max(0.0, 1.0 - err["fhe"].mean() / config.max_final_heading_error_threshold),
         "planner_miss_rate_within_bound": float(np.all(miss_rates <= config.max_miss_rate_threshold)),
     }
     out = {k: float(v) for k, v in out.items()}

@@ -305,9 +305,7 @@ def batched_comfort(states: np.ndarray, dt: float, config: ComfortConfig = Comfo
     return np.all(np.stack([c.all(-1) for c in checks], 0), axis=0)
 
 
-def direction_compliance(
-    oncoming_progress: np.ndarray, oncoming: np.ndarray, dt: float, config: PDMScorerConfig
-) -> np.ndarray:
+def direction_compliance(oncoming_progress: np.ndarray, oncoming: np.ndarray, dt: float, config: PDMScorerConfig) -> np.ndarray:
     """Driving direction compliance from per-step progress in oncoming lanes.
 
     :param oncoming_progress: [B, T] distance the centre moved during each step (0 at step 0).
@@ -421,9 +419,7 @@ class PDMScorer:
         lanes = self._map.lanes_in_radius(center[0, 0, :2], min(reach, cfg.lane_search_radius))
         lane_ids = [ln.id for ln in lanes]
         on_route = np.array([lid in self._route_lanes for lid in lane_ids], dtype=bool)
-        multiple, non_drivable, oncoming, in_junction = ego_areas(
-            self._map, lane_ids, on_route, corners, center[..., :2], states[..., :2]
-        )
+        multiple, non_drivable, oncoming, in_junction = ego_areas(self._map, lane_ids, on_route, corners, center[..., :2], states[..., :2])
         lane_or_offroad = multiple | non_drivable  # [B, T]
 
         # occupancy over the horizon (+ TTC look-ahead), holding the last forecast step
@@ -438,14 +434,24 @@ class PDMScorer:
         collision_time = np.full(b, np.inf)
         if m:
             hit = boxes_hit(
-                center[:, :, None], veh.length, veh.width,
-                obj_poses[:, :t1].transpose(1, 0, 2)[None], size_l, size_w, active[:, :t1].T[None],
+                center[:, :, None],
+                veh.length,
+                veh.width,
+                obj_poses[:, :t1].transpose(1, 0, 2)[None],
+                size_l,
+                size_w,
+                active[:, :t1].T[None],
             )  # [B, T, M]
             pb, pt, pm = _first_hits(hit)
             if len(pb):
                 ctype = classify_collisions(
-                    states[pb, pt], center[pb, pt], obj_poses[pm, pt], observation.sizes[pm],
-                    observation.speeds[pm, steps[pt]], observation.is_static[pm], veh,
+                    states[pb, pt],
+                    center[pb, pt],
+                    obj_poses[pm, pt],
+                    observation.sizes[pm],
+                    observation.speeds[pm, steps[pt]],
+                    observation.is_static[pm],
+                    veh,
                 )
                 at_fault = np.isin(ctype, (int(CollisionType.ACTIVE_FRONT_COLLISION), int(CollisionType.STOPPED_TRACK_COLLISION)))
                 at_fault |= (ctype == int(CollisionType.ACTIVE_LATERAL_COLLISION)) & lane_or_offroad[pb, pt]
@@ -473,8 +479,13 @@ class PDMScorer:
             future = np.arange(t1)[:, None] + offsets[None]  # [T, K]
             valid = active[:, future].transpose(1, 2, 0)[None] & (speed >= cfg.ttc_stopped_speed)[:, :, None, None]
             hit = boxes_hit(
-                proj[:, :, :, None], veh.length, veh.width,
-                obj_poses[:, future].transpose(1, 2, 0, 3)[None], size_l, size_w, valid,
+                proj[:, :, :, None],
+                veh.length,
+                veh.width,
+                obj_poses[:, future].transpose(1, 2, 0, 3)[None],
+                size_l,
+                size_w,
+                valid,
             )  # [B, T, K, M]
             pb, pf, pm = _first_hits(hit.reshape(b, t1 * len(offsets), m))
             if len(pb):
@@ -513,9 +524,18 @@ class PDMScorer:
             weighted = weighted + cfg.driving_direction_weight * direction
         score = multiplier * weighted / cfg.weight_sum
         return PDMScores(
-            score=score, no_collision=no_collision, drivable_area=drivable, driving_direction=direction,
-            progress=progress, progress_raw=progress_raw, ttc=ttc, comfort=comfort, multiplier=multiplier,
-            collision_time_s=collision_time, ttc_time_s=ttc_time, offroad_steps=offroad_steps,
+            score=score,
+            no_collision=no_collision,
+            drivable_area=drivable,
+            driving_direction=direction,
+            progress=progress,
+            progress_raw=progress_raw,
+            ttc=ttc,
+            comfort=comfort,
+            multiplier=multiplier,
+            collision_time_s=collision_time,
+            ttc_time_s=ttc_time,
+            offroad_steps=offroad_steps,
         )
 
 

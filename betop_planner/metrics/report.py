@@ -21,12 +21,19 @@ from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from betop_planner.common.io import atomic_write_text
+from betop_planner.history import Challenge, SimulationHistory
 from betop_planner.metrics.closed_loop import closed_loop_metrics
 from betop_planner.metrics.open_loop import open_loop_metrics
-from betop_planner.history import Challenge, SimulationHistory
 
 ID_COLUMNS: Tuple[str, ...] = (
-    "scenario", "scenario_type", "seed", "planner_name", "challenge", "status", "failure", "error",
+    "scenario",
+    "scenario_type",
+    "seed",
+    "planner_name",
+    "challenge",
+    "status",
+    "failure",
+    "error",
 )
 RESULTS_CSV = "scenario_metrics.csv"
 RESULTS_JSON = "metrics_summary.json"
@@ -114,8 +121,9 @@ def plan_source_shares(counts: Sequence[Mapping[str, int]]) -> Optional[Dict[str
     return {k: v / steps for k, v in totals.items()} if steps else None
 
 
-def write_results(rows: List[Dict[str, object]], out_dir: Path, num_planned: Optional[int] = None,
-                  extra: Optional[Mapping[str, object]] = None) -> Tuple[Path, Path]:
+def write_results(
+    rows: List[Dict[str, object]], out_dir: Path, num_planned: Optional[int] = None, extra: Optional[Mapping[str, object]] = None
+) -> Tuple[Path, Path]:
     """Write per-scenario rows (CSV) and rows + aggregate (JSON), each atomically.
 
     The JSON says whether the rows are the whole run: ``partial`` (true when fewer rows than

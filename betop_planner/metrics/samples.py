@@ -27,8 +27,8 @@ import numpy as np
 from betop_planner.common.geometry import box_corners
 from betop_planner.common.state import AgentIndex, AgentType, EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters, rear_axle_to_center
-from betop_planner.scene import AgentTracks
 from betop_planner.history import SimulationHistory
+from betop_planner.scene import AgentTracks
 
 MICROSECONDS_PER_SECOND = 1_000_000
 
@@ -102,9 +102,7 @@ def num_metric_samples(history: SimulationHistory) -> int:
     calls = len(history.trajectories)
     count = min(calls, history.num_iterations) if calls > 0 else history.num_iterations
     if count < 2:
-        raise MetricInputError(
-            f"scenario '{history.log.scenario_id}': {count} metric samples; at least 2 are needed"
-        )
+        raise MetricInputError(f"scenario '{history.log.scenario_id}': {count} metric samples; at least 2 are needed")
     return count
 
 

@@ -95,8 +95,12 @@ def time_to_collision(
         tr_long = tr_pose.copy()
         tr_long[:, :2] += half_span * tr_d
         relevant = boxes_intersect(
-            ego_long, ego.length + np.hypot(*(span * ego_d).T), ego.width,
-            tr_long, length + np.hypot(*(span * tr_d).T), width,
+            ego_long,
+            ego.length + np.hypot(*(span * ego_d).T),
+            ego.width,
+            tr_long,
+            length + np.hypot(*(span * tr_d).T),
+            width,
         )  # [P]
         r = np.nonzero(relevant)[0]
         if len(r):

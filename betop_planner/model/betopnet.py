@@ -59,9 +59,16 @@ def validate_batch(batch: Dict[str, Tensor], config: ModelConfig) -> None:
     if g != config.map_point_features:
         raise InputError(f"batch['map_points'] has {g} features, expected {config.map_point_features}")
     expect = {
-        "agent_history_mask": (b, a, h), "agent_type": (b, a), "agent_mask": (b, a),
-        "map_points": (b, p, q, g), "map_points_mask": (b, p, q), "map_mask": (b, p), "map_type": (b, p),
-        "map_on_route": (b, p), "map_traffic_light": (b, p), "map_speed_limit": (b, p),
+        "agent_history_mask": (b, a, h),
+        "agent_type": (b, a),
+        "agent_mask": (b, a),
+        "map_points": (b, p, q, g),
+        "map_points_mask": (b, p, q),
+        "map_mask": (b, p),
+        "map_type": (b, p),
+        "map_on_route": (b, p),
+        "map_traffic_light": (b, p),
+        "map_speed_limit": (b, p),
         "map_has_speed_limit": (b, p),
     }
     for key, shape in expect.items():
@@ -125,15 +132,11 @@ class BeTopNet(nn.Module):
         self.mode_queries = nn.Parameter(torch.randn(2, cfg.num_modes, d) * cfg.mode_query_init_std)
         self.query_proj = nn.Linear(d, d)
         self.relation_init = RelationInit(cfg)
-        self.layers = nn.ModuleList(
-            [SynergisticDecoderLayer(cfg, first=(i == 0)) for i in range(cfg.num_decoder_layers)]
-        )
+        self.layers = nn.ModuleList([SynergisticDecoderLayer(cfg, first=(i == 0)) for i in range(cfg.num_decoder_layers)])
         self.heads = nn.ModuleList([IPPHeads(cfg) for _ in range(cfg.num_decoder_layers)])
         self.map_topo_heads = nn.ModuleList([MapTopoHead(cfg) for _ in range(cfg.num_decoder_layers)])
 
-    def forward(
-        self, batch: Dict[str, Tensor], all_layers: bool = True, num_decoded_agents: Optional[int] = None
-    ) -> Dict[str, Any]:
+    def forward(self, batch: Dict[str, Tensor], all_layers: bool = True, num_decoded_agents: Optional[int] = None) -> Dict[str, Any]:
         """:param batch: feature batch with a leading B (see ``features/spec.py``); A >= 1, P >= 0.
         :param all_layers: give every layer the full set of outputs (deep supervision; training and
             validation losses need it). A planner passes False: the intermediate layers then carry
@@ -157,9 +160,7 @@ class BeTopNet(nn.Module):
         is_other[:, 0] = 0
         return self.mode_queries[is_other] + self.query_proj(agent_tokens[:, :num_decoded]).unsqueeze(2)
 
-    def decode(
-        self, scene: Dict[str, Tensor], all_layers: bool = True, num_decoded_agents: Optional[int] = None
-    ) -> Dict[str, Any]:
+    def decode(self, scene: Dict[str, Tensor], all_layers: bool = True, num_decoded_agents: Optional[int] = None) -> Dict[str, Any]:
         """The synergistic decoder and the heads on the encoder's outputs.
 
         :param scene: :class:`SceneEncoder` outputs.
@@ -182,9 +183,7 @@ class BeTopNet(nn.Module):
         feedback_xy: Optional[Tensor] = None
         last = len(self.layers) - 1
         for i, (layer, heads, map_head) in enumerate(zip(self.layers, self.heads, self.map_topo_heads)):
-            queries, relation, topo_logits, index = layer(
-                queries, relation, agent_tokens, map_tokens, agent_valid, map_valid, feedback_xy
-            )
+            queries, relation, topo_logits, index = layer(queries, relation, agent_tokens, map_tokens, agent_valid, map_valid, feedback_xy)
             out: Dict[str, Tensor] = {"topo_agent_logits": topo_logits, "topo_index": index}
             if all_layers or i == last:
                 out.update(heads(queries, pose, step_prior))

@@ -40,8 +40,8 @@ from typing import Callable, Dict, List, Mapping, Optional
 import torch
 from torch import nn
 
-from betop_planner.features.spec import FEATURE_SPEC_VERSION
 from betop_planner.common.io import atomic_write_bytes
+from betop_planner.features.spec import FEATURE_SPEC_VERSION
 
 CHECKPOINT_FORMAT = "betop-checkpoint-v1"
 _ZIP_MAGIC = b"PK\x03\x04"  # torch.save's (zip) format; anything else is not one of our checkpoints
@@ -180,9 +180,7 @@ def read_checkpoint(path: Path) -> Dict[str, object]:
             f"and is not loaded (only files written by save_checkpoint are)"
         ) from None
     except Exception as exc:  # torch raises several types for damaged / foreign files
-        raise CheckpointError(
-            f"checkpoint {path} cannot be read as a torch checkpoint (damaged or truncated: {type(exc).__name__})"
-        ) from None
+        raise CheckpointError(f"checkpoint {path} cannot be read as a torch checkpoint (damaged or truncated: {type(exc).__name__})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(f"checkpoint {path}: format '{found}' is not '{CHECKPOINT_FORMAT}'")
@@ -196,9 +194,7 @@ def read_checkpoint(path: Path) -> Dict[str, object]:
         )
     recorded = payload.get("model_config_sha256")
     if recorded is not None and recorded != model_config_sha256(payload.get("model_config", {})):
-        raise CheckpointError(
-            f"checkpoint {path}: model config does not match its recorded sha256 {str(recorded)[:16]}... (config edited)"
-        )
+        raise CheckpointError(f"checkpoint {path}: model config does not match its recorded sha256 {str(recorded)[:16]}... (config edited)")
     return payload
 
 
@@ -249,9 +245,7 @@ def verify_model_card(path: Path, payload: Mapping[str, object]) -> None:
         stored = _plain(dict(payload.get("model_config", {})))
         diffs = sorted(k for k in set(card_config) | set(stored) if card_config.get(k, "<absent>") != stored.get(k, "<absent>"))
         if diffs:
-            raise CheckpointError(
-                f"checkpoint {path}: model config differs from its model card {card.name} in {diffs[:_MAX_LISTED]} (config edited)"
-            )
+            raise CheckpointError(f"checkpoint {path}: model config differs from its model card {card.name} in {diffs[:_MAX_LISTED]} (config edited)")
 
 
 def load_checkpoint(
@@ -273,9 +267,7 @@ def load_checkpoint(
     verify_model_card(path, payload)
     version = payload.get("feature_spec_version")
     if version != expected_spec_version:
-        raise CheckpointError(
-            f"checkpoint {path}: trained on feature spec '{version}', this code builds '{expected_spec_version}'"
-        )
+        raise CheckpointError(f"checkpoint {path}: trained on feature spec '{version}', this code builds '{expected_spec_version}'")
     config = dict(payload["model_config"])
     if expected_model_config is not None:
         expected = dict(expected_model_config)

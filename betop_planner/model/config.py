@@ -97,22 +97,29 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         positive = (
-            "d_model", "num_heads", "ffn_dim", "num_encoder_layers", "num_decoder_layers",
-            "num_modes", "num_branches", "branch_steps", "num_future", "num_history",
-            "topo_top_k", "num_interactive", "map_hidden_dim", "topo_hidden_dim",
+            "d_model",
+            "num_heads",
+            "ffn_dim",
+            "num_encoder_layers",
+            "num_decoder_layers",
+            "num_modes",
+            "num_branches",
+            "branch_steps",
+            "num_future",
+            "num_history",
+            "topo_top_k",
+            "num_interactive",
+            "map_hidden_dim",
+            "topo_hidden_dim",
             "pos_frequencies",
         )
         for name in positive:
             if getattr(self, name) < 1:
                 raise ModelConfigError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.d_model % self.num_heads != 0:
-            raise ModelConfigError(
-                f"ModelConfig.d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})"
-            )
+            raise ModelConfigError(f"ModelConfig.d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})")
         if not 0 < self.branch_steps < self.num_future:
-            raise ModelConfigError(
-                f"ModelConfig.branch_steps must lie in (0, num_future={self.num_future}), got {self.branch_steps}"
-            )
+            raise ModelConfigError(f"ModelConfig.branch_steps must lie in (0, num_future={self.num_future}), got {self.branch_steps}")
         if not self.mode_query_init_std > 0:
             raise ModelConfigError(f"ModelConfig.mode_query_init_std must be positive, got {self.mode_query_init_std}")
         if not 0.0 <= self.dropout < 1.0:

@@ -80,9 +80,7 @@ def ego_disc_cover(vehicle: VehicleParameters, like: Tensor) -> Tuple[Tensor, fl
     return offsets + vehicle.rear_axle_to_center, float(radius)
 
 
-def footprint_clearance(
-    ego: Tensor, agents: Tensor, agent_size: Tensor, vehicle: VehicleParameters = PACIFICA
-) -> Tensor:
+def footprint_clearance(ego: Tensor, agents: Tensor, agent_size: Tensor, vehicle: VehicleParameters = PACIFICA) -> Tensor:
     """Gap between the ego's and the agents' disc covers.
 
     :param ego: [..., L, 3] ego rear-axle poses (x, y, heading) along a sequence axis L (time).
@@ -205,7 +203,7 @@ def branch_joint_clearance(
     # The kept joint modes' probabilities, renormalised so that the cost's scale does not shrink
     # with the number of interactive agents; slots without a joint outcome weigh 0.
     joint_prob = joint.prob / joint.prob.sum(-1, keepdim=True).clamp(min=1e-12)
-    joint_tail = joint_traj[:, :, :, steps - tail:]  # [B, J, K, T-tb, C]
+    joint_tail = joint_traj[:, :, :, steps - tail :]  # [B, J, K, T-tb, C]
     size = None
     if agent_size is not None:
         size = agent_size.gather(1, index[..., None].expand(-1, -1, 2))[:, None, None, :, None]  # [B, 1, 1, K, 1, 2]
@@ -238,13 +236,20 @@ def branch_joint_cost(
     :param vehicle: ego geometry.
     :return: (cost [B, M, M_J], joint-mode probabilities [B, M_J]); zeros with no other agent.
     """
-    nearest, joint_prob = branch_joint_clearance(
-        branch, agents, agent_logits, agent_valid, ego_topology, num_interactive, agent_size, vehicle
-    )
+    nearest, joint_prob = branch_joint_clearance(branch, agents, agent_logits, agent_valid, ego_topology, num_interactive, agent_size, vehicle)
     return clearance_cost(nearest, radius).mean(-1), joint_prob
 
 
 __all__ = [
-    "FAR_DISTANCE", "NUM_DISCS", "repulsive_cost", "clearance_cost", "disc_cover", "ego_disc_cover", "footprint_clearance",
-    "trunk_marginal_clearance", "trunk_marginal_cost", "branch_joint_clearance", "branch_joint_cost",
+    "FAR_DISTANCE",
+    "NUM_DISCS",
+    "repulsive_cost",
+    "clearance_cost",
+    "disc_cover",
+    "ego_disc_cover",
+    "footprint_clearance",
+    "trunk_marginal_clearance",
+    "trunk_marginal_cost",
+    "branch_joint_clearance",
+    "branch_joint_cost",
 ]

@@ -76,8 +76,10 @@ class RelationInit(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.mlp = nn.Sequential(
-            nn.Linear(config.relation_features, config.d_model), nn.ReLU(inplace=True),
-            nn.Linear(config.d_model, config.d_model), nn.LayerNorm(config.d_model),
+            nn.Linear(config.relation_features, config.d_model),
+            nn.ReLU(inplace=True),
+            nn.Linear(config.d_model, config.d_model),
+            nn.LayerNorm(config.d_model),
         )
 
     def forward(self, pose: Tensor, num_rows: Optional[int] = None) -> Tensor:
@@ -141,7 +143,7 @@ class TopoHead(nn.Module):
         self.rel = nn.Sequential(nn.Linear(d, h), nn.ReLU(inplace=True), nn.Linear(h, h))
         self.query = nn.Sequential(nn.Linear(d, h), nn.ReLU(inplace=True), nn.Linear(h, h))
         self.bias = nn.Linear(h, 1)
-        self.scale = h ** -0.5
+        self.scale = h**-0.5
 
     def forward(self, relation: Tensor, queries: Tensor) -> Tensor:
         """:param relation: Q_R^l, [B, Aq, M, A, D] per mode or [B, Aq, A, D] pooled.
@@ -165,7 +167,7 @@ class MapTopoHead(nn.Module):
         h = config.topo_hidden_dim
         self.query = nn.Linear(config.d_model, h)
         self.key = nn.Linear(config.d_model, h)
-        self.scale = h ** -0.5
+        self.scale = h**-0.5
 
     def forward(self, queries: Tensor, map_tokens: Tensor) -> Tensor:
         """:param queries: [B, Aq, M, D].
@@ -200,9 +202,7 @@ class MaskedAttention(nn.Module):
         q = self.q(query).reshape(n, lq, h, dh).transpose(1, 2)
         k, v = self.kv(key).reshape(n, lk, 2, h, dh).permute(2, 0, 3, 1, 4)
         mask = None if key_valid is None else key_valid[:, None, None, :]
-        out = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
-        )
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
         return self.out(out.transpose(1, 2).reshape(n, lq, d))
 
 
@@ -232,9 +232,7 @@ class TopoAttention(nn.Module):
         self.out = nn.Linear(d, d)
         self.dropout = nn.Dropout(config.dropout)
 
-    def forward(
-        self, queries: Tensor, agent_tokens: Tensor, relation: Tensor, topo_logits: Tensor, agent_valid: Tensor
-    ) -> Tuple[Tensor, Tensor]:
+    def forward(self, queries: Tensor, agent_tokens: Tensor, relation: Tensor, topo_logits: Tensor, agent_valid: Tensor) -> Tuple[Tensor, Tensor]:
         """:param queries: [B, Aq, M, D] mode queries of the decoded agents (Aq <= A).
         :param agent_tokens: [B, A, D] S_A (every agent is a key).
         :param relation: Q_R^l, [B, Aq, M, A, D] per mode or [B, Aq, A, D] pooled.
@@ -318,13 +316,19 @@ class TransDecoder(nn.Module):
         self.topo_attn = TopoAttention(config)
         self.map_attn = MapAttention(config)
         self.fuse = nn.Sequential(
-            nn.Linear(3 * d, d), nn.ReLU(inplace=True), nn.Dropout(config.dropout), nn.Linear(d, d),
+            nn.Linear(3 * d, d),
+            nn.ReLU(inplace=True),
+            nn.Dropout(config.dropout),
+            nn.Linear(d, d),
             nn.Dropout(config.dropout),
         )
         self.norm_fuse = nn.LayerNorm(d)
         self.ffn = nn.Sequential(
-            nn.Linear(d, config.ffn_dim), nn.ReLU(inplace=True), nn.Dropout(config.dropout),
-            nn.Linear(config.ffn_dim, d), nn.Dropout(config.dropout),
+            nn.Linear(d, config.ffn_dim),
+            nn.ReLU(inplace=True),
+            nn.Dropout(config.dropout),
+            nn.Linear(config.ffn_dim, d),
+            nn.Dropout(config.dropout),
         )
         self.norm_ffn = nn.LayerNorm(d)
         self.dropout = nn.Dropout(config.dropout)
@@ -399,7 +403,5 @@ class SynergisticDecoderLayer(nn.Module):
         :return: (Q_A^l, Q_R^l, e^l [B, Aq, M, A], top-K indices [B, Aq, M, K])."""
         relation = self.topo_decoder(queries, relation, agent_tokens)
         topo_logits = self.topo_head(relation, queries)
-        queries, index = self.trans_decoder(
-            queries, agent_tokens, map_tokens, relation, topo_logits, agent_valid, map_valid, feedback_xy
-        )
+        queries, index = self.trans_decoder(queries, agent_tokens, map_tokens, relation, topo_logits, agent_valid, map_valid, feedback_xy)
         return queries, relation, topo_logits, index

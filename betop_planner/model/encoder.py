@@ -55,9 +55,7 @@ class PoseEncoding(nn.Module):
         exponents = torch.linspace(0.0, math.log(config.pos_scale), config.pos_frequencies)
         self.register_buffer("frequencies", 2.0 * math.pi * torch.exp(exponents) / config.pos_scale)
         in_dim = 4 * config.pos_frequencies + 2
-        self.proj = nn.Sequential(
-            nn.Linear(in_dim, config.d_model), nn.ReLU(inplace=True), nn.Linear(config.d_model, config.d_model)
-        )
+        self.proj = nn.Sequential(nn.Linear(in_dim, config.d_model), nn.ReLU(inplace=True), nn.Linear(config.d_model, config.d_model))
 
     def forward(self, pose: Tensor) -> Tensor:
         """:param pose: [..., 4] x, y, cos h, sin h.
@@ -78,7 +76,9 @@ class PointNetEncoder(nn.Module):
     def __init__(self, in_dim: int, hidden_dim: int, out_dim: int) -> None:
         super().__init__()
         self.stage1 = nn.Sequential(
-            nn.Linear(in_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.ReLU(inplace=True),
+            nn.Linear(in_dim, hidden_dim),
+            nn.LayerNorm(hidden_dim),
+            nn.ReLU(inplace=True),
             nn.Linear(hidden_dim, hidden_dim),
         )
         self.stage2 = nn.Sequential(nn.Linear(2 * hidden_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU(inplace=True))
@@ -250,7 +250,9 @@ class EncoderLayer(nn.Module):
         self.proj = nn.Linear(d, d)
         self.norm2 = nn.LayerNorm(d)
         self.ffn = nn.Sequential(
-            nn.Linear(d, config.ffn_dim), nn.ReLU(inplace=True), nn.Dropout(config.dropout),
+            nn.Linear(d, config.ffn_dim),
+            nn.ReLU(inplace=True),
+            nn.Dropout(config.dropout),
             nn.Linear(config.ffn_dim, d),
         )
         self.dropout = nn.Dropout(config.dropout)
@@ -264,9 +266,7 @@ class EncoderLayer(nn.Module):
         h = self.num_heads
         q, k, v = self.qkv(self.norm1(x)).reshape(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4)
         mask = None if valid is None else valid[:, None, None, :]
-        att = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=mask, dropout_p=self.attn_dropout if self.training else 0.0
-        )
+        att = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.attn_dropout if self.training else 0.0)
         x = x + self.dropout(self.proj(att.transpose(1, 2).reshape(b, n, d)))
         return x + self.dropout(self.ffn(self.norm2(x)))
 

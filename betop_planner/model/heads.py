@@ -28,8 +28,9 @@ RHO_LIMIT = 0.5
 
 def _mlp(in_dim: int, hidden: int, out_dim: int, bias: bool = True) -> nn.Sequential:
     # Score heads pass bias=False: a constant logit offset cancels in the softmax (no gradient).
-    return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden),
-                         nn.ReLU(inplace=True), nn.Linear(hidden, out_dim, bias=bias))
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, out_dim, bias=bias)
+    )
 
 
 def anchor_to_pose(traj: Tensor, pose: Tensor) -> Tensor:
@@ -42,9 +43,7 @@ def anchor_to_pose(traj: Tensor, pose: Tensor) -> Tensor:
     :return: [..., T, 6] shifted trajectories.
     """
     heading = torch.atan2(pose[..., 3], pose[..., 2])
-    shift = torch.cat(
-        [pose[..., 0:2], pose.new_zeros(pose.shape[:-1] + (3,)), heading.unsqueeze(-1)], dim=-1
-    ).unsqueeze(-2)  # [..., 1, 6]
+    shift = torch.cat([pose[..., 0:2], pose.new_zeros(pose.shape[:-1] + (3,)), heading.unsqueeze(-1)], dim=-1).unsqueeze(-2)  # [..., 1, 6]
     return traj + shift
 
 
@@ -141,15 +140,9 @@ class BranchedPlanningHead(nn.Module):
         self.num_branches = config.num_branches
         self.trunk = _mlp(d, d, config.branch_steps * TRAJ_CHANNELS)
         self.trunk_score = _mlp(d, d, 1, bias=False)
-        self.prior = nn.Sequential(
-            nn.Linear(config.branch_steps * 4, d), nn.ReLU(inplace=True), nn.Linear(d, config.num_branches * d)
-        )
-        self.branch_fuse = nn.Sequential(
-            nn.Linear(2 * d, d), nn.ReLU(inplace=True), nn.Linear(d, d), nn.ReLU(inplace=True)
-        )
-        self.branch = nn.Sequential(
-            nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, self.tail_steps * TRAJ_CHANNELS)
-        )
+        self.prior = nn.Sequential(nn.Linear(config.branch_steps * 4, d), nn.ReLU(inplace=True), nn.Linear(d, config.num_branches * d))
+        self.branch_fuse = nn.Sequential(nn.Linear(2 * d, d), nn.ReLU(inplace=True), nn.Linear(d, d), nn.ReLU(inplace=True))
+        self.branch = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, self.tail_steps * TRAJ_CHANNELS))
         self.branch_score = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, 1, bias=False))
 
     def forward(self, ego_queries: Tensor, ego_pose: Tensor, step_prior: Optional[Tensor] = None) -> Dict[str, Tensor]:
@@ -162,15 +155,11 @@ class BranchedPlanningHead(nn.Module):
         b, m, d = ego_queries.shape
         trunk_prior = None if step_prior is None else step_prior.unsqueeze(1)  # [B, 1, 2]
         branch_prior = None if step_prior is None else step_prior[:, None, None]  # [B, 1, 1, 2]
-        trunk = anchor_to_pose(
-            to_trajectory(self.trunk(ego_queries), self.branch_steps, trunk_prior), ego_pose.unsqueeze(1)
-        )
+        trunk = anchor_to_pose(to_trajectory(self.trunk(ego_queries), self.branch_steps, trunk_prior), ego_pose.unsqueeze(1))
         trunk_logits = self.trunk_score(ego_queries).squeeze(-1)  # [B, M]
         fixed = trunk.detach()
         heading = fixed[..., 5]
-        prior_in = torch.cat(
-            [fixed[..., 0:2] / POSITION_NORMALISER, heading.cos().unsqueeze(-1), heading.sin().unsqueeze(-1)], -1
-        )  # [B, M, tb, 4]
+        prior_in = torch.cat([fixed[..., 0:2] / POSITION_NORMALISER, heading.cos().unsqueeze(-1), heading.sin().unsqueeze(-1)], -1)  # [B, M, tb, 4]
         prior = self.prior(prior_in.flatten(-2)).reshape(b, m, self.num_branches, d)  # [B, M, MJ, D]
         hidden = self.branch_fuse(torch.cat([prior, ego_queries.unsqueeze(2).expand_as(prior)], dim=-1))
         branch = to_trajectory(self.branch(hidden), self.tail_steps, branch_prior)  # [B, M, MJ, T-tb, 6]

@@ -33,6 +33,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Type
 
+from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput
+from nuplan.planning.simulation.planner.planner_report import PlannerReport
+from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory
+
 from betop_planner.common.io import sha256_file
 from betop_planner.common.overrides import WiringError, coerce_fields
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS
@@ -40,9 +44,6 @@ from betop_planner.nuplan.planners import CorePlannerAdapter, CorePlannerReport
 from betop_planner.planners.baselines import PlannerConfigError
 from betop_planner.planners.plan_sources import PLAN_SOURCES, step_count_key
 from betop_planner.planners.shipped import SHIPPED, SHIPPED_CHECKPOINT, CheckpointNotFoundError
-from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput
-from nuplan.planning.simulation.planner.planner_report import PlannerReport
-from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory
 
 logger = logging.getLogger(__name__)
 
@@ -50,8 +51,13 @@ PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # .../betop_planner
 NUM_STEPS_KEY = "num_steps"
 #: core report counters summed over segments (every other numeric key ending in "_ms" is a timing)
 COUNT_KEYS = (
-    "num_steps", "num_fallbacks", "num_emergency_brakes", "num_path_builds",
-    "num_non_finite_output_fallbacks", "num_imminent_collision_fallbacks", "num_exception_fallbacks",
+    "num_steps",
+    "num_fallbacks",
+    "num_emergency_brakes",
+    "num_path_builds",
+    "num_non_finite_output_fallbacks",
+    "num_imminent_collision_fallbacks",
+    "num_exception_fallbacks",
     *(step_count_key(source) for source in PLAN_SOURCES),  # where the executed steps' plans came from
 )
 SUMMARY_PREFIX = "core_"
@@ -372,16 +378,14 @@ class NuPlanBeTopPDMPlanner(_StageReportingAdapter):
     def _build_core(self):  # type: ignore[no-untyped-def]
         """:return: the core BeTop-PDM planner around this process's cached model."""
         from betop_planner.planners.betop import BeTopInference
-        from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig
-        from betop_planner.planners.pdm.betop_motion_model import BeTopPDMPlanner
+        from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig, BeTopPDMPlanner
         from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig
 
         mm_names = {f.name for f in dataclasses.fields(BeTopMotionModelConfig)}
         mm_cfg = BeTopMotionModelConfig(**{k: v for k, v in self._params.items() if k in mm_names})
         pdm_cfg = PDMClosedConfig(**{k: v for k, v in self._params.items() if k not in mm_names})
         model = cached_model(self.checkpoint, mm_cfg.device, mm_cfg.num_threads)
-        inference = BeTopInference(model, device=mm_cfg.device, num_threads=mm_cfg.num_threads,
-                                   num_decoded_agents=mm_cfg.num_decoded_agents)
+        inference = BeTopInference(model, device=mm_cfg.device, num_threads=mm_cfg.num_threads, num_decoded_agents=mm_cfg.num_decoded_agents)
         return BeTopPDMPlanner(pdm_cfg, BeTopMotionModel(inference, mm_cfg))
 
 
@@ -408,7 +412,17 @@ NUPLAN_PLANNERS: Dict[str, Type[_StageReportingAdapter]] = {
 }
 
 __all__ = [
-    "CheckpointPathError", "CoreStageReport", "MODEL_LOADS", "NUPLAN_PLANNERS", "NuPlanBeTopNetworkPlanner",
-    "NuPlanBeTopPDMPlanner", "NuPlanBeTopPlanner", "NuPlanPDMClosedPlanner", "cached_model", "checkpoint_digest",
-    "coerce_nested_configs", "resolve_nuplan_checkpoint", "summarize_stage_segments",
+    "CheckpointPathError",
+    "CoreStageReport",
+    "MODEL_LOADS",
+    "NUPLAN_PLANNERS",
+    "NuPlanBeTopNetworkPlanner",
+    "NuPlanBeTopPDMPlanner",
+    "NuPlanBeTopPlanner",
+    "NuPlanPDMClosedPlanner",
+    "cached_model",
+    "checkpoint_digest",
+    "coerce_nested_configs",
+    "resolve_nuplan_checkpoint",
+    "summarize_stage_segments",
 ]

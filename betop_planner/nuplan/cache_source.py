@@ -22,16 +22,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
+from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
+from nuplan.planning.scenario_builder.abstract_scenario_builder import AbstractScenarioBuilder
+from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
 from omegaconf import OmegaConf
 
+from betop_planner.features.factory import BUILDER_ID, feature_spec, sample_builder
 from betop_planner.features.spec import FeatureSpec
 from betop_planner.nuplan.scenario_log import ScenarioLogConfig, scenario_to_log
 from betop_planner.scene import ScenarioLog
 from betop_planner.training.cache import CacheConfig, ScenarioRef, build_cache
-from betop_planner.features.factory import BUILDER_ID, feature_spec, sample_builder
-from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
-from nuplan.planning.scenario_builder.abstract_scenario_builder import AbstractScenarioBuilder
-from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
 
 logger = logging.getLogger(__name__)
 
@@ -176,9 +176,7 @@ class NuPlanLogFactory:
         if not found:
             raise NuPlanSourceError(f"scenario token '{token}' (type '{scenario_type}') is not produced by the scenario builder")
         if found[0].scenario_type != scenario_type:
-            raise NuPlanSourceError(
-                f"scenario token '{token}' has type '{found[0].scenario_type}', the cache ref says '{scenario_type}'"
-            )
+            raise NuPlanSourceError(f"scenario token '{token}' has type '{found[0].scenario_type}', the cache ref says '{scenario_type}'")
         return found[0]
 
     def __call__(self, scenario_type: str, token: object) -> ScenarioLog:
@@ -254,8 +252,14 @@ def build_nuplan_cache(
         builder_id=cache_builder_id(log_config),
     )
     return build_cache(
-        Path(cache_dir), refs, factory, sample_builder(spec), config, spec,
-        workers=int(opts["workers"]), overwrite=bool(opts["overwrite"]),
+        Path(cache_dir),
+        refs,
+        factory,
+        sample_builder(spec),
+        config,
+        spec,
+        workers=int(opts["workers"]),
+        overwrite=bool(opts["overwrite"]),
     )
 
 

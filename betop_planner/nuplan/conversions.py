@@ -14,11 +14,6 @@ from collections import OrderedDict
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple, Type
 
 import numpy as np
-
-from betop_planner.common.state import DT, AgentIndex, AgentType, EgoIndex, TrafficLightStatus
-from betop_planner.planners.interface import Trajectory
-from betop_planner.maps.map_model import RoadMap
-from betop_planner.scene import AgentTracks, Scene
 from nuplan.common.actor_state.agent import Agent
 from nuplan.common.actor_state.ego_state import EgoState
 from nuplan.common.actor_state.oriented_box import OrientedBox
@@ -31,6 +26,11 @@ from nuplan.common.actor_state.vehicle_parameters import VehicleParameters, get_
 from nuplan.common.maps.maps_datatypes import TrafficLightStatusData, TrafficLightStatusType
 from nuplan.planning.simulation.observation.observation_type import DetectionsTracks
 from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory
+
+from betop_planner.common.state import DT, AgentIndex, AgentType, EgoIndex, TrafficLightStatus
+from betop_planner.maps.map_model import RoadMap
+from betop_planner.planners.interface import Trajectory
+from betop_planner.scene import AgentTracks, Scene
 
 US_PER_S = 1_000_000
 STEP_US = int(round(DT * US_PER_S))
@@ -186,7 +186,9 @@ def tracks_to_tracked_objects(tracks: AgentTracks, step: int, time_point: TimePo
         obj_type = CORE_TO_NUPLAN_TYPE[int(tracks.types[n])]
         box = OrientedBox(
             StateSE2(s[AgentIndex.X], s[AgentIndex.Y], s[AgentIndex.HEADING]),
-            float(tracks.sizes[n, 0]), float(tracks.sizes[n, 1]), DEFAULT_BOX_HEIGHT,
+            float(tracks.sizes[n, 0]),
+            float(tracks.sizes[n, 1]),
+            DEFAULT_BOX_HEIGHT,
         )
         token = str(tracks.ids[n])
         meta = SceneObjectMetadata(time_point.time_us, token=f"{token}@{step}", track_id=int(n), track_token=token)
@@ -213,10 +215,19 @@ def _frame_rows(obs: DetectionsTracks, t: int) -> List[FrameRow]:
             continue  # ego and unknown types are not agents
         box, c = obj.box, obj.center
         vel = obj.velocity if isinstance(obj, Agent) else None
-        rows.append((
-            obj.track_token, core_type, box.length, box.width, c.x, c.y, c.heading,
-            vel.x if vel is not None else 0.0, vel.y if vel is not None else 0.0,
-        ))
+        rows.append(
+            (
+                obj.track_token,
+                core_type,
+                box.length,
+                box.width,
+                c.x,
+                c.y,
+                c.heading,
+                vel.x if vel is not None else 0.0,
+                vel.y if vel is not None else 0.0,
+            )
+        )
     return rows
 
 
@@ -246,9 +257,7 @@ class FrameCache:
         return rows
 
 
-def observations_to_tracks(
-    observations: Sequence[DetectionsTracks], cache: Optional[FrameCache] = None
-) -> AgentTracks:
+def observations_to_tracks(observations: Sequence[DetectionsTracks], cache: Optional[FrameCache] = None) -> AgentTracks:
     """Tracks over a history buffer, keyed by track token, in order of first appearance.
 
     :param observations: one DetectionsTracks per step, oldest first.
@@ -278,8 +287,8 @@ def observations_to_tracks(
     ni, ti = e[:, 0].astype(int), e[:, 1].astype(int)
     states[ni, ti] = e[:, 2:]
     valid[ni, ti] = True
-    vel_bad = ~np.isfinite(states[..., AgentIndex.VX:]).all(-1)
-    states[..., AgentIndex.VX:][vel_bad] = 0.0  # nuPlan marks unknown velocities with NaN
+    vel_bad = ~np.isfinite(states[..., AgentIndex.VX :]).all(-1)
+    states[..., AgentIndex.VX :][vel_bad] = 0.0  # nuPlan marks unknown velocities with NaN
     return AgentTracks(np.array(list(index), dtype=object), np.array(types), np.array(sizes), states, valid)
 
 
@@ -364,6 +373,4 @@ def trajectory_to_interpolated(
     plain = rows.tolist()
     rates = [yaw_rate_of_row(r, vehicle) for r in plain]
     accels = [0.0] + [(b - a) / trajectory.dt for a, b in zip(rates[:-1], rates[1:])]
-    return InterpolatedTrajectory(
-        [_ego_state(row, TimePoint(start_us + j * step_us), vehicle, accels[j]) for j, row in enumerate(plain)]
-    )
+    return InterpolatedTrajectory([_ego_state(row, TimePoint(start_us + j * step_us), vehicle, accels[j]) for j, row in enumerate(plain)])

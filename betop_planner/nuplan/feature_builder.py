@@ -14,6 +14,15 @@ from typing import Any, ClassVar, Dict, List, Optional, Tuple, Type
 
 import numpy as np
 import torch
+from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
+from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput
+from nuplan.planning.training.preprocessing.feature_builders.abstract_feature_builder import AbstractFeatureBuilder
+from nuplan.planning.training.preprocessing.features.abstract_model_feature import (
+    AbstractModelFeature,
+    FeatureDataType,
+    to_tensor,
+)
+from nuplan.planning.training.preprocessing.target_builders.abstract_target_builder import AbstractTargetBuilder
 
 from betop_planner.common.state import DT
 from betop_planner.features.builder import build_features, build_targets
@@ -27,21 +36,22 @@ from betop_planner.nuplan.conversions import (
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
 from betop_planner.nuplan.planner_input import history_window, region_around_present, scene_from_planner_input
 from betop_planner.scene import Scene
-from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
-from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput
-from nuplan.planning.training.preprocessing.feature_builders.abstract_feature_builder import AbstractFeatureBuilder
-from nuplan.planning.training.preprocessing.features.abstract_model_feature import (
-    AbstractModelFeature,
-    FeatureDataType,
-    to_tensor,
-)
-from nuplan.planning.training.preprocessing.target_builders.abstract_target_builder import AbstractTargetBuilder
 
 #: model inputs (plus the frame's world pose), as :func:`build_features` returns them
 FEATURE_KEYS: Tuple[str, ...] = (
-    "agent_history", "agent_history_mask", "agent_type", "agent_mask",
-    "map_points", "map_points_mask", "map_mask", "map_type", "map_on_route",
-    "map_traffic_light", "map_speed_limit", "map_has_speed_limit", "ego_pose",
+    "agent_history",
+    "agent_history_mask",
+    "agent_type",
+    "agent_mask",
+    "map_points",
+    "map_points_mask",
+    "map_mask",
+    "map_type",
+    "map_on_route",
+    "map_traffic_light",
+    "map_speed_limit",
+    "map_has_speed_limit",
+    "ego_pose",
 )
 #: training targets and BeTop labels, as :func:`build_targets` returns them
 TARGET_KEYS: Tuple[str, ...] = ("agent_future", "agent_future_mask", "topo_agent", "topo_map")
@@ -148,15 +158,19 @@ def scene_from_scenario(scenario: AbstractScenario, iteration: int, map_cache: R
     route = scenario.get_route_roadblock_ids()
     region = region_around_present(map_cache, scenario.map_api, egos, route)
     return scene_from_nuplan(
-        egos, objs, list(scenario.get_traffic_light_status_at_iteration(iteration)), route,
-        scenario.get_mission_goal(), region.road_map, str(scenario.token), iteration,
+        egos,
+        objs,
+        list(scenario.get_traffic_light_status_at_iteration(iteration)),
+        route,
+        scenario.get_mission_goal(),
+        region.road_map,
+        str(scenario.token),
+        iteration,
         iteration * float(scenario.database_interval),
     )
 
 
-def scene_from_simulation(
-    current_input: PlannerInput, initialization: PlannerInitialization, map_cache: RoadMapCache, num_history: int
-) -> Scene:
+def scene_from_simulation(current_input: PlannerInput, initialization: PlannerInitialization, map_cache: RoadMapCache, num_history: int) -> Scene:
     """The scene a learned planner's features are built on in nuPlan's simulation: the same
     window, clock and map region as a scenario iteration's (see :func:`scene_from_scenario`).
 
@@ -168,8 +182,14 @@ def scene_from_simulation(
     :raises FeatureBuildError: the history's ego states and observations differ in number.
     """
     return scene_from_planner_input(
-        current_input, initialization, "simulation", num_history=num_history, time_base="sample_interval",
-        map_cache=map_cache, filter_route=False, history_error=FeatureBuildError,
+        current_input,
+        initialization,
+        "simulation",
+        num_history=num_history,
+        time_base="sample_interval",
+        map_cache=map_cache,
+        filter_route=False,
+        history_error=FeatureBuildError,
     )
 
 
@@ -195,8 +215,7 @@ class _SceneSource:
             self.spec = FeatureSpec(**self.spec)
         if not self.map_radius > max(self.spec.map_radius, self.spec.agent_radius):
             raise FeatureBuildError(
-                f"map_radius ({self.map_radius} m) must exceed the feature radii "
-                f"(map {self.spec.map_radius} m, agents {self.spec.agent_radius} m)"
+                f"map_radius ({self.map_radius} m) must exceed the feature radii (map {self.spec.map_radius} m, agents {self.spec.agent_radius} m)"
             )
 
     @property

@@ -17,15 +17,15 @@ from __future__ import annotations
 from typing import Optional, Type
 
 import numpy as np
-
-from betop_planner.nuplan.conversions import ego_state_to_array, time_point_of_index, tracks_to_tracked_objects
-from betop_planner.scene import AgentTracks
-from betop_planner.sim.interactive_agents import InteractiveAgents
 from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
 from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer
 from nuplan.planning.simulation.observation.abstract_observation import AbstractObservation
 from nuplan.planning.simulation.observation.observation_type import DetectionsTracks, Observation
 from nuplan.planning.simulation.simulation_time_controller.simulation_iteration import SimulationIteration
+
+from betop_planner.nuplan.conversions import ego_state_to_array, time_point_of_index, tracks_to_tracked_objects
+from betop_planner.scene import AgentTracks
+from betop_planner.sim.interactive_agents import InteractiveAgents
 
 
 class BetopInteractiveAgents(AbstractObservation):
@@ -38,8 +38,7 @@ class BetopInteractiveAgents(AbstractObservation):
         log = getattr(scenario, "log", None)
         if log is None:
             raise ValueError(
-                f"observation betop_interactive_agents needs a synthetic scenario (scenario_builder=betop_synthetic), "
-                f"got {type(scenario).__name__}"
+                f"observation betop_interactive_agents needs a synthetic scenario (scenario_builder=betop_synthetic), got {type(scenario).__name__}"
             )
         self._scenario = scenario
         self._log = log
@@ -71,9 +70,7 @@ class BetopInteractiveAgents(AbstractObservation):
         tracks = AgentTracks(self._log.agents.ids, self._log.agents.types, self._log.agents.sizes, self._states, self._valid)
         return DetectionsTracks(tracks_to_tracked_objects(tracks, self._k, time_point_of_index(self._k)))
 
-    def update_observation(
-        self, iteration: SimulationIteration, next_iteration: SimulationIteration, history: SimulationHistoryBuffer
-    ) -> None:
+    def update_observation(self, iteration: SimulationIteration, next_iteration: SimulationIteration, history: SimulationHistoryBuffer) -> None:
         """Move the actors one step, reacting to the ego state of ``iteration`` (the buffer's latest).
 
         :param iteration: the present iteration. :param next_iteration: the next one.

@@ -15,12 +15,12 @@ from typing import Dict, FrozenSet, List, Sequence, Tuple
 
 import numpy as np
 import shapely
-from shapely.geometry import Polygon
-
-from betop_planner.maps.map_model import DRIVABLE_AREA_BUFFER, Crosswalk, Lane, RoadMap, Roadblock, StopLine
 from nuplan.common.actor_state.state_representation import Point2D
 from nuplan.common.maps.abstract_map import AbstractMap
 from nuplan.common.maps.maps_datatypes import SemanticMapLayer
+from shapely.geometry import Polygon
+
+from betop_planner.maps.map_model import DRIVABLE_AREA_BUFFER, Crosswalk, Lane, Roadblock, RoadMap, StopLine
 
 DEFAULT_RADIUS = 200.0  # [m] region radius; covers 8 s at motorway speed with margin
 DEFAULT_CELL = 50.0  # [m] cache grid: centres in one cell share a region
@@ -53,9 +53,7 @@ def _polygon_points(polygon: Polygon) -> np.ndarray:
     return np.asarray(polygon.exterior.coords, dtype=np.float64)[:-1]
 
 
-def build_road_map(
-    map_api: AbstractMap, center: Sequence[float], radius: float, route_roadblock_ids: Sequence[str] = ()
-) -> RoadMap:
+def build_road_map(map_api: AbstractMap, center: Sequence[float], radius: float, route_roadblock_ids: Sequence[str] = ()) -> RoadMap:
     """Convert the part of a nuPlan map around a point (and the route) into a core RoadMap.
 
     :param map_api: nuPlan map.
@@ -64,8 +62,13 @@ def build_road_map(
     :param route_roadblock_ids: roadblock / roadblock-connector ids always included.
     :return: the core map; object ids are nuPlan's.
     """
-    layers = [SemanticMapLayer.ROADBLOCK, SemanticMapLayer.ROADBLOCK_CONNECTOR, SemanticMapLayer.LANE,
-              SemanticMapLayer.LANE_CONNECTOR, SemanticMapLayer.CROSSWALK]
+    layers = [
+        SemanticMapLayer.ROADBLOCK,
+        SemanticMapLayer.ROADBLOCK_CONNECTOR,
+        SemanticMapLayer.LANE,
+        SemanticMapLayer.LANE_CONNECTOR,
+        SemanticMapLayer.CROSSWALK,
+    ]
     found = map_api.get_proximal_map_objects(Point2D(float(center[0]), float(center[1])), float(radius), layers)
     blocks: Dict[str, object] = {}
     for rb in found[SemanticMapLayer.ROADBLOCK] + found[SemanticMapLayer.ROADBLOCK_CONNECTOR]:
@@ -76,9 +79,7 @@ def build_road_map(
     for rb_id in route_roadblock_ids:
         if rb_id in blocks:
             continue
-        obj = map_api.get_map_object(rb_id, SemanticMapLayer.ROADBLOCK) or map_api.get_map_object(
-            rb_id, SemanticMapLayer.ROADBLOCK_CONNECTOR
-        )
+        obj = map_api.get_map_object(rb_id, SemanticMapLayer.ROADBLOCK) or map_api.get_map_object(rb_id, SemanticMapLayer.ROADBLOCK_CONNECTOR)
         if obj is None:
             raise MapConversionError(f"route roadblock '{rb_id}' is on neither layer of map '{map_api.map_name}'")
         blocks[rb_id] = obj
@@ -97,20 +98,22 @@ def build_road_map(
             left = adj_l.id if adj_l is not None and adj_l.id in edges else None
             right = adj_r.id if adj_r is not None and adj_r.id in edges else None
         has_tl = bool(is_conn and lane.has_traffic_lights())
-        lanes.append(Lane(
-            id=lane.id,
-            roadblock_id=lane.get_roadblock_id(),
-            centerline=_xy(lane.baseline_path),
-            left_boundary=_xy(lane.left_boundary),
-            right_boundary=_xy(lane.right_boundary),
-            speed_limit=lane.speed_limit_mps,
-            predecessors=tuple(e.id for e in lane.incoming_edges if e.id in edges),
-            successors=tuple(e.id for e in lane.outgoing_edges if e.id in edges),
-            is_connector=is_conn,
-            left_neighbor=left,
-            right_neighbor=right,
-            has_traffic_light=has_tl,
-        ))
+        lanes.append(
+            Lane(
+                id=lane.id,
+                roadblock_id=lane.get_roadblock_id(),
+                centerline=_xy(lane.baseline_path),
+                left_boundary=_xy(lane.left_boundary),
+                right_boundary=_xy(lane.right_boundary),
+                speed_limit=lane.speed_limit_mps,
+                predecessors=tuple(e.id for e in lane.incoming_edges if e.id in edges),
+                successors=tuple(e.id for e in lane.outgoing_edges if e.id in edges),
+                is_connector=is_conn,
+                left_neighbor=left,
+                right_neighbor=right,
+                has_traffic_light=has_tl,
+            )
+        )
         if has_tl:
             for sl in lane.stop_lines:
                 sid = sl.id if all(s.id != sl.id for s in stop_lines) else f"{sl.id}:{lane.id}"
@@ -121,21 +124,22 @@ def build_road_map(
         members = [e for e in rb.interior_edges]
         if "Connector" not in type(rb).__name__:
             members.sort(key=lambda e: getattr(e, "index", 0))
-        roadblocks.append(Roadblock(
-            id=rb_id,
-            lane_ids=tuple(e.id for e in members),
-            is_connector="Connector" in type(rb).__name__,
-            predecessors=tuple(e.id for e in rb.incoming_edges if e.id in blocks),
-            successors=tuple(e.id for e in rb.outgoing_edges if e.id in blocks),
-            polygon=rb.polygon,
-        ))
+        roadblocks.append(
+            Roadblock(
+                id=rb_id,
+                lane_ids=tuple(e.id for e in members),
+                is_connector="Connector" in type(rb).__name__,
+                predecessors=tuple(e.id for e in rb.incoming_edges if e.id in blocks),
+                successors=tuple(e.id for e in rb.outgoing_edges if e.id in blocks),
+                polygon=rb.polygon,
+            )
+        )
     crosswalks = [Crosswalk(c.id, _polygon_points(c.polygon)) for c in found[SemanticMapLayer.CROSSWALK]]
     lanes, roadblocks = _merge_bridges(lanes, roadblocks, bridge_roadblock_ids(map_api))
     surfaces = _drivable_surfaces(map_api, center, radius)
     # nuPlan's DRIVABLE_AREA layer is the finished surface its metrics judge (for a synthetic map, the
     # core map's area, buffered once already): buffer it again and the planner sees a wider road
-    return RoadMap(map_api.map_name, lanes, roadblocks, crosswalks, stop_lines, surfaces,
-                   drivable_buffer=0.0 if surfaces else DRIVABLE_AREA_BUFFER)
+    return RoadMap(map_api.map_name, lanes, roadblocks, crosswalks, stop_lines, surfaces, drivable_buffer=0.0 if surfaces else DRIVABLE_AREA_BUFFER)
 
 
 def bridge_roadblock_ids(map_api: AbstractMap) -> FrozenSet[str]:
@@ -195,12 +199,14 @@ def _merge_bridges(lanes: List[Lane], roadblocks: List[Roadblock], bridges: Froz
             continue
         after = {b: next((rbb.successors for rbb in roadblocks if rbb.id == b), ()) for b in rb.successors if b in gone}
         before = {b: next((rbb.predecessors for rbb in roadblocks if rbb.id == b), ()) for b in rb.predecessors if b in gone}
-        out_rbs.append(dataclasses.replace(
-            rb,
-            successors=tuple(dict.fromkeys(s for b in rb.successors for s in after.get(b, (b,)))),
-            predecessors=tuple(dict.fromkeys(p for b in rb.predecessors for p in before.get(b, (b,)))),
-            polygon=None if rb.id in grown else rb.polygon,  # the union of its (now longer) lanes
-        ))
+        out_rbs.append(
+            dataclasses.replace(
+                rb,
+                successors=tuple(dict.fromkeys(s for b in rb.successors for s in after.get(b, (b,)))),
+                predecessors=tuple(dict.fromkeys(p for b in rb.predecessors for p in before.get(b, (b,)))),
+                polygon=None if rb.id in grown else rb.polygon,  # the union of its (now longer) lanes
+            )
+        )
     return list(by_id.values()), out_rbs
 
 

@@ -20,14 +20,14 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import geopandas as gpd
 import numpy as np
 import shapely
-from shapely.geometry import LineString, Polygon
-
-from betop_planner.maps.bridges import BRIDGE_LENGTH, BRIDGE_SUFFIX, split_direct_links  # noqa: F401 (re-exported)
-from betop_planner.maps.map_model import Lane, MapError, RoadMap
 from nuplan.common.maps.maps_datatypes import StopLineType
 from nuplan.common.maps.nuplan_map.nuplan_map import NuPlanMap
 from nuplan.database.maps_db.imapsdb import IMapsDB
 from nuplan.database.maps_db.layer import MapLayer
+from shapely.geometry import LineString, Polygon
+
+from betop_planner.maps.bridges import BRIDGE_LENGTH, BRIDGE_SUFFIX, split_direct_links  # noqa: F401 (re-exported)
+from betop_planner.maps.map_model import Lane, MapError, RoadMap
 
 MAPS_DB_VERSION = "betop-synthetic-1"
 # GPKG maps hold NaN where a baseline belongs to the other kind of object; the devkit casts the column
@@ -277,8 +277,18 @@ def _lane_rows(
     fid_of: Dict[str, str],
     tl_stops: Dict[str, List[str]],
     fresh: Callable[[], str],
-) -> Tuple[List[Dict[str, object]], List[object], List[Dict[str, object]], List[object], List[Dict[str, object]], List[object],
-           List[Dict[str, object]], List[object], List[Dict[str, object]], List[object]]:
+) -> Tuple[
+    List[Dict[str, object]],
+    List[object],
+    List[Dict[str, object]],
+    List[object],
+    List[Dict[str, object]],
+    List[object],
+    List[Dict[str, object]],
+    List[object],
+    List[Dict[str, object]],
+    List[object],
+]:
     """Lanes, lane connectors, their baselines and boundaries.
 
     :return: rows and geometries of lanes_polygons, lane_connectors,
@@ -298,11 +308,17 @@ def _lane_rows(
         base_geoms.append(LineString(lane.centerline))
         if not lane.is_connector:
             order = rb_lane_ids[lane.roadblock_id]
-            lane_rows.append({
-                "fid": fid, "lane_fid": int(fid), "lane_group_fid": int(fid_of[lane.roadblock_id]),
-                "lane_index": order.index(lane.id), "speed_limit_mps": speed,
-                "left_boundary_fid": int(left_fid), "right_boundary_fid": int(right_fid),
-            })
+            lane_rows.append(
+                {
+                    "fid": fid,
+                    "lane_fid": int(fid),
+                    "lane_group_fid": int(fid_of[lane.roadblock_id]),
+                    "lane_index": order.index(lane.id),
+                    "speed_limit_mps": speed,
+                    "left_boundary_fid": int(left_fid),
+                    "right_boundary_fid": int(right_fid),
+                }
+            )
             lane_geoms.append(lane.polygon)
             base_rows.append({"fid": fresh(), "lane_fid": int(fid), "lane_connector_fid": _NO_FID})
             continue
@@ -315,16 +331,25 @@ def _lane_rows(
                     f"{len(lane.successors)} successors; nuPlan's schema needs exactly one of each"
                 )
             src, dst = lane.predecessors[0], lane.successors[0]
-        conn_rows.append({
-            "fid": fid, "exit_lane_fid": int(fid_of[src]), "entry_lane_fid": int(fid_of[dst]),
-            "lane_group_connector_fid": int(fid_of[group_of_lane.get(lane.id, lane.roadblock_id)]), "speed_limit_mps": speed,
-            "traffic_light_stop_line_fids": ",".join(tl_stops.get(lane.id, [])) if lane.has_traffic_light else "",
-        })
+        conn_rows.append(
+            {
+                "fid": fid,
+                "exit_lane_fid": int(fid_of[src]),
+                "entry_lane_fid": int(fid_of[dst]),
+                "lane_group_connector_fid": int(fid_of[group_of_lane.get(lane.id, lane.roadblock_id)]),
+                "speed_limit_mps": speed,
+                "traffic_light_stop_line_fids": ",".join(tl_stops.get(lane.id, [])) if lane.has_traffic_light else "",
+            }
+        )
         conn_geoms.append(lane.polygon)
-        cpoly_rows.append({
-            "fid": fresh(), "lane_connector_fid": int(fid),
-            "left_boundary_fid": int(left_fid), "right_boundary_fid": int(right_fid),
-        })
+        cpoly_rows.append(
+            {
+                "fid": fresh(),
+                "lane_connector_fid": int(fid),
+                "left_boundary_fid": int(left_fid),
+                "right_boundary_fid": int(right_fid),
+            }
+        )
         cpoly_geoms.append(lane.polygon)
         base_rows.append({"fid": fresh(), "lane_fid": _NO_FID, "lane_connector_fid": int(fid)})
     return lane_rows, lane_geoms, conn_rows, conn_geoms, cpoly_rows, cpoly_geoms, base_rows, base_geoms, bnd_rows, bnd_geoms
@@ -361,16 +386,24 @@ def _lane_group_rows(
             groups = {(rb.predecessors[0], rb.successors[0]): rb.id}
         for (a, b), gid in sorted(groups.items()):
             members = [lid for lid in rb.lane_ids if group_of_lane.get(lid, rb.id) == gid]
-            gconn_rows.append({
-                "fid": fid_of[gid], "from_lane_group_fid": int(fid_of[a]),
-                "to_lane_group_fid": int(fid_of[b]), "intersection_fid": inter_of_rb[rb.id],
-            })
+            gconn_rows.append(
+                {
+                    "fid": fid_of[gid],
+                    "from_lane_group_fid": int(fid_of[a]),
+                    "to_lane_group_fid": int(fid_of[b]),
+                    "intersection_fid": inter_of_rb[rb.id],
+                }
+            )
             gconn_geoms.append(shapely.union_all([road_map.lanes[i].polygon for i in members]))
     for (a, b), rbc_id in bridges.items():
-        gconn_rows.append({
-            "fid": fid_of[rbc_id], "from_lane_group_fid": int(fid_of[a]), "to_lane_group_fid": int(fid_of[b]),
-            "intersection_fid": np.nan,
-        })
+        gconn_rows.append(
+            {
+                "fid": fid_of[rbc_id],
+                "from_lane_group_fid": int(fid_of[a]),
+                "to_lane_group_fid": int(fid_of[b]),
+                "intersection_fid": np.nan,
+            }
+        )
         gconn_geoms.append(shapely.union_all([bridge_lanes[i].polygon for i in bridge_members[rbc_id]]))
     return group_rows, group_geoms, gconn_rows, gconn_geoms
 
@@ -419,13 +452,15 @@ def build_map_layers(road_map: RoadMap) -> MapLayers:
 
     layers = {
         "lanes_polygons": _frame(
-            lane_rows, lane_geoms,
+            lane_rows,
+            lane_geoms,
             ["lane_fid", "lane_group_fid", "lane_index", "speed_limit_mps", "left_boundary_fid", "right_boundary_fid"],
         ),
         "baseline_paths": _frame(base_rows, base_geoms, ["lane_fid", "lane_connector_fid"]),
         "boundaries": _frame(bnd_rows, bnd_geoms, ["boundary_type_fid"]),
         "lane_connectors": _frame(
-            conn_rows, conn_geoms,
+            conn_rows,
+            conn_geoms,
             ["exit_lane_fid", "entry_lane_fid", "lane_group_connector_fid", "speed_limit_mps", "traffic_light_stop_line_fids"],
         ),
         "gen_lane_connectors_scaled_width_polygons": _frame(

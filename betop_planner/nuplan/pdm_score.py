@@ -42,17 +42,17 @@ from pathlib import Path
 from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
+from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
+from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
 
 from betop_planner.common.io import atomic_write_text
 from betop_planner.common.parent_watch import exit_with_parent
+from betop_planner.evaluation.inter_mining import GAMMA, is_inter, select_inter
 from betop_planner.evaluation.pdm_score import SUB_SCORES, PDMScoreVersion, pdm_score_log
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
 from betop_planner.nuplan.scenario_log import ScenarioLogConfig, scenario_to_log
 from betop_planner.planners.interface import AbstractPlanner
 from betop_planner.planners.registry import build_planner
-from betop_planner.evaluation.inter_mining import GAMMA, is_inter, select_inter
-from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
-from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
 
 CSV_COLUMNS = ("token", "log_name", "scenario_type", "planner", "version") + SUB_SCORES + ("error",)
 CAV_PLANNER = "constant_acceleration"
@@ -95,8 +95,12 @@ def score_scenario(
     """
     version = PDMScoreVersion.parse(version)
     row: Dict[str, object] = {
-        "token": scenario.token, "log_name": scenario.log_name, "scenario_type": scenario.scenario_type,
-        "planner": planner.name(), "version": version.value, "error": "",
+        "token": scenario.token,
+        "log_name": scenario.log_name,
+        "scenario_type": scenario.scenario_type,
+        "planner": planner.name(),
+        "version": version.value,
+        "error": "",
     }
     try:
         log = scenario_to_log(scenario, PDM_LOG_CONFIG, maps if maps is not None else RoadMapCache(radius=map_radius))
@@ -139,8 +143,9 @@ _WORKER: Dict[str, object] = {}
 
 def _worker_init(planner_name: str, planner_params: Dict[str, Any], version: str, map_radius: float) -> None:
     exit_with_parent()  # first, so a parent killed while the planner loads leaves no orphan either
-    _WORKER.update(planner=build_planner(planner_name, **planner_params), version=version, map_radius=map_radius,
-                   maps=RoadMapCache(radius=map_radius))
+    _WORKER.update(
+        planner=build_planner(planner_name, **planner_params), version=version, map_radius=map_radius, maps=RoadMapCache(radius=map_radius)
+    )
 
 
 def _worker_score(scenario: AbstractScenario) -> Dict[str, object]:
@@ -157,8 +162,9 @@ def _rows_in_order(
             yield score_scenario(scenario, planner, version, map_radius, maps)
         return
     # spawn: torch and the devkit are not fork-safe; each worker imports and builds its own planner
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init,
-                             initargs=(planner_name, planner_params, version, map_radius)) as pool:
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init, initargs=(planner_name, planner_params, version, map_radius)
+    ) as pool:
         yield from pool.map(_worker_score, todo)
 
 
@@ -296,9 +302,7 @@ def check_tokens_found(scenario_filter: ScenarioFilter, scenarios: Sequence[Abst
     found = {s.token for s in scenarios}
     missing = [t for t in _requested_tokens(scenario_filter) if t not in found]
     if missing:
-        raise NuPlanScoringError(
-            f"{len(missing)} scenario token(s) of the filter were not found by the scenario builder: {missing[:10]}"
-        )
+        raise NuPlanScoringError(f"{len(missing)} scenario token(s) of the filter were not found by the scenario builder: {missing[:10]}")
 
 
 def with_betop_search_path(overrides: Sequence[str]) -> List[str]:
@@ -331,10 +335,10 @@ def build_nuplan_scenarios(overrides: Sequence[str]) -> List[AbstractScenario]:
     from hydra import compose, initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
     from hydra.utils import instantiate
-
-    from betop_planner.nuplan.scenario_builder import SyntheticScenarioBuilder
     from nuplan.planning.script.builders.scenario_filter_builder import build_scenario_filter, is_valid_token
     from nuplan.planning.utils.multithreading.worker_sequential import Sequential
+
+    from betop_planner.nuplan.scenario_builder import SyntheticScenarioBuilder
 
     GlobalHydra.instance().clear()
     initialize_config_module(NUPLAN_CONFIG_MODULE, version_base=None)
@@ -367,9 +371,17 @@ def parse_arguments(argv: Sequence[str]) -> Tuple[Dict[str, Any], Dict[str, Any]
     :param argv: command-line arguments.
     :return: (options with defaults filled in, planner fields, Hydra overrides).
     """
-    options: Dict[str, Any] = {"mode": "score", "planner": "pdm_closed", "version": "v1.0", "output_dir": None,
-                               "workers": 1, "gamma": GAMMA, "filter_name": DEFAULT_FILTER_NAME, "resume": True,
-                               "map_radius": DEFAULT_RADIUS}
+    options: Dict[str, Any] = {
+        "mode": "score",
+        "planner": "pdm_closed",
+        "version": "v1.0",
+        "output_dir": None,
+        "workers": 1,
+        "gamma": GAMMA,
+        "filter_name": DEFAULT_FILTER_NAME,
+        "resume": True,
+        "map_radius": DEFAULT_RADIUS,
+    }
     planner_fields: Dict[str, Any] = {}
     overrides: List[str] = []
     for arg in argv:
@@ -379,7 +391,7 @@ def parse_arguments(argv: Sequence[str]) -> Tuple[Dict[str, Any], Dict[str, Any]
         if key in OWN_KEYS:
             options[key] = value if key in ("planner", "version", "output_dir", "filter_name", "mode") else _parse_value(value)
         elif key.startswith("planner."):
-            planner_fields[key[len("planner."):]] = _parse_value(value)
+            planner_fields[key[len("planner.") :]] = _parse_value(value)
         else:
             overrides.append(arg)
     if options["mode"] not in MODES:
@@ -402,19 +414,38 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     scenarios = build_nuplan_scenarios(overrides)
     out = Path(options["output_dir"])
     if options["mode"] == "score":
-        rows = score_scenarios(scenarios, options["planner"], planner_fields, options["version"],
-                               csv_path(out, options["planner"], options["version"]), int(options["workers"]),
-                               float(options["map_radius"]), bool(options["resume"]))
+        rows = score_scenarios(
+            scenarios,
+            options["planner"],
+            planner_fields,
+            options["version"],
+            csv_path(out, options["planner"], options["version"]),
+            int(options["workers"]),
+            float(options["map_radius"]),
+            bool(options["resume"]),
+        )
         scores = np.array([float(r["score"]) for r in rows])  # type: ignore[arg-type]
         errors = sum(1 for r in rows if r["error"])
-        print(f"PDMScore {options['version']} of {options['planner']} over {len(rows)} scenarios: "
-              f"{scores.mean() if len(scores) else float('nan'):.4f} ({errors} errors) -> {csv_path(out, options['planner'], options['version'])}")
+        print(
+            f"PDMScore {options['version']} of {options['planner']} over {len(rows)} scenarios: "
+            f"{scores.mean() if len(scores) else float('nan'):.4f} ({errors} errors) -> {csv_path(out, options['planner'], options['version'])}"
+        )
     else:
-        mined, path = mine_scenarios(scenarios, out, options["version"], float(options["gamma"]), options["filter_name"],
-                                     int(options["workers"]), float(options["map_radius"]), bool(options["resume"]))
-        print(f"mined {len(mined)} of {len(scenarios)} scenarios -> {path}\n"
-              f"use: hydra.searchpath=[{','.join(NUPLAN_SEARCH_PATH)},file://{path.parent.parent.resolve()}] "
-              f"scenario_filter={options['filter_name']}")
+        mined, path = mine_scenarios(
+            scenarios,
+            out,
+            options["version"],
+            float(options["gamma"]),
+            options["filter_name"],
+            int(options["workers"]),
+            float(options["map_radius"]),
+            bool(options["resume"]),
+        )
+        print(
+            f"mined {len(mined)} of {len(scenarios)} scenarios -> {path}\n"
+            f"use: hydra.searchpath=[{','.join(NUPLAN_SEARCH_PATH)},file://{path.parent.parent.resolve()}] "
+            f"scenario_filter={options['filter_name']}"
+        )
     return 0
 
 
@@ -423,7 +454,18 @@ if __name__ == "__main__":  # pragma: no cover
 
 
 __all__ = [
-    "CSV_COLUMNS", "NuPlanScoringError", "build_nuplan_scenarios", "check_tokens_found", "csv_path", "main",
-    "mine_scenarios", "mined_filter_yaml", "parse_arguments", "read_rows", "score_scenario", "score_scenarios",
-    "PDM_LOG_CONFIG", "write_rows",
+    "CSV_COLUMNS",
+    "NuPlanScoringError",
+    "build_nuplan_scenarios",
+    "check_tokens_found",
+    "csv_path",
+    "main",
+    "mine_scenarios",
+    "mined_filter_yaml",
+    "parse_arguments",
+    "read_rows",
+    "score_scenario",
+    "score_scenarios",
+    "PDM_LOG_CONFIG",
+    "write_rows",
 ]

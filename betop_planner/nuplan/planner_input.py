@@ -18,15 +18,15 @@ from __future__ import annotations
 from typing import Any, List, Literal, Optional, Sequence, Tuple, Type
 
 import numpy as np
+from nuplan.common.actor_state.ego_state import EgoState
+from nuplan.common.maps.abstract_map import AbstractMap
+from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput
 
 from betop_planner.common.state import DT
 from betop_planner.nuplan.conversions import ConversionError, FrameCache, check_history_lengths, scene_from_nuplan
 from betop_planner.nuplan.map_api import MapRegion, RoadMapCache
 from betop_planner.nuplan.scenario_log import iteration_stride
 from betop_planner.scene import Scene
-from nuplan.common.actor_state.ego_state import EgoState
-from nuplan.common.maps.abstract_map import AbstractMap
-from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput
 
 #: how a scene's ``time_s`` is derived from the iteration index
 TimeBase = Literal["iteration", "sample_interval"]
@@ -128,8 +128,16 @@ def scene_from_planner_input(
     if filter_route:
         route = route_in_region(tuple(route), region)
     return scene_from_nuplan(
-        egos, observations, current_input.traffic_light_data or [], route, initialization.mission_goal,
-        region.road_map, scenario_id, int(current_input.iteration.index), time_s, frame_cache,
+        egos,
+        observations,
+        current_input.traffic_light_data or [],
+        route,
+        initialization.mission_goal,
+        region.road_map,
+        scenario_id,
+        int(current_input.iteration.index),
+        time_s,
+        frame_cache,
     )
 
 

@@ -13,6 +13,10 @@ from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Type
 
 import numpy as np
+from nuplan.planning.simulation.observation.observation_type import DetectionsTracks, Observation
+from nuplan.planning.simulation.planner.abstract_planner import AbstractPlanner, PlannerInitialization, PlannerInput
+from nuplan.planning.simulation.planner.planner_report import PlannerReport
+from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory
 
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS
 from betop_planner.nuplan.conversions import FrameCache, ego_state_to_array, trajectory_to_interpolated
@@ -22,10 +26,6 @@ from betop_planner.planners import interface as core
 from betop_planner.planners.registry import build_planner_from
 from betop_planner.scene import Scene
 from betop_planner.sim.engine import emergency_brake_trajectory
-from nuplan.planning.simulation.observation.observation_type import DetectionsTracks, Observation
-from nuplan.planning.simulation.planner.abstract_planner import AbstractPlanner, PlannerInitialization, PlannerInput
-from nuplan.planning.simulation.planner.planner_report import PlannerReport
-from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory
 
 REGION_MARGIN = 80.0  # [m] rebuild the map region before ego gets this close to its edge
 MAX_RECORDED_FAILURES = 20
@@ -197,17 +197,25 @@ class CorePlannerAdapter(AbstractPlanner):
         if self._region is not self._initialized_region:
             self._initialized_region = self._region
             goal = self._init.mission_goal
-            self._core.initialize(core.PlannerInitialization(
-                map=self._region.road_map,
-                route_roadblock_ids=route,
-                mission_goal=np.array([goal.x, goal.y, goal.heading]) if goal is not None else ego[:3].copy(),
-                scenario_id=self.name(),
-            ))
+            self._core.initialize(
+                core.PlannerInitialization(
+                    map=self._region.road_map,
+                    route_roadblock_ids=route,
+                    mission_goal=np.array([goal.x, goal.y, goal.heading]) if goal is not None else ego[:3].copy(),
+                    scenario_id=self.name(),
+                )
+            )
         # the core simulator's view: the whole buffer on nuPlan's iteration clock, the held region
         # and the route the core planner was initialised with, so both simulators score one run
         return scene_from_planner_input(
-            current_input, self._init, self.name(), num_history=None, time_base="iteration",
-            region=self._region, filter_route=True, frame_cache=self._frames,
+            current_input,
+            self._init,
+            self.name(),
+            num_history=None,
+            time_base="iteration",
+            region=self._region,
+            filter_route=True,
+            frame_cache=self._frames,
         )
 
 

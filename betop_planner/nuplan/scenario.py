@@ -10,6 +10,16 @@ from __future__ import annotations
 from typing import Generator, List, Optional, Set, Tuple
 
 import numpy as np
+from nuplan.common.actor_state.ego_state import EgoState
+from nuplan.common.actor_state.state_representation import StateSE2, TimePoint
+from nuplan.common.actor_state.tracked_objects import TrackedObjects
+from nuplan.common.actor_state.vehicle_parameters import VehicleParameters, get_pacifica_parameters
+from nuplan.common.maps.abstract_map import AbstractMap
+from nuplan.common.maps.maps_datatypes import TrafficLightStatusData, TrafficLightStatuses
+from nuplan.common.maps.nuplan_map.nuplan_map import NuPlanMap
+from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
+from nuplan.planning.simulation.observation.observation_type import DetectionsTracks, Sensors
+from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
 
 from betop_planner.nuplan.conversions import (
     ego_array_to_state,
@@ -19,17 +29,6 @@ from betop_planner.nuplan.conversions import (
 )
 from betop_planner.nuplan.maps_db import InMemoryMapsDB, MapLayers, build_map_layers
 from betop_planner.scene import ScenarioLog
-from nuplan.common.actor_state.ego_state import EgoState
-from nuplan.common.actor_state.state_representation import StateSE2, TimePoint
-from nuplan.common.actor_state.tracked_objects import TrackedObjects
-from nuplan.common.actor_state.vehicle_parameters import VehicleParameters, get_pacifica_parameters
-
-from nuplan.common.maps.abstract_map import AbstractMap
-from nuplan.common.maps.maps_datatypes import TrafficLightStatusData, TrafficLightStatuses
-from nuplan.common.maps.nuplan_map.nuplan_map import NuPlanMap
-from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
-from nuplan.planning.simulation.observation.observation_type import DetectionsTracks, Sensors
-from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
 
 LOG_NAME_PREFIX = "betop_synthetic"
 
@@ -87,9 +86,7 @@ class SyntheticScenario(AbstractScenario):
 
     def _index(self, iteration: int) -> int:
         if not 0 <= iteration < self._log.num_iterations:
-            raise ScenarioAdapterError(
-                f"scenario '{self.token}': iteration {iteration} outside [0, {self._log.num_iterations})"
-            )
+            raise ScenarioAdapterError(f"scenario '{self.token}': iteration {iteration} outside [0, {self._log.num_iterations})")
         return self._log.num_history + int(iteration)
 
     def _sample(self, iteration: int, time_horizon: float, num_samples: Optional[int], past: bool) -> List[int]:
@@ -181,9 +178,7 @@ class SyntheticScenario(AbstractScenario):
         """Inherited, see superclass."""
         return self.get_ego_state_at_iteration(self.get_number_of_iterations() - 1).rear_axle
 
-    def get_tracked_objects_at_iteration(
-        self, iteration: int, future_trajectory_sampling: Optional[TrajectorySampling] = None
-    ) -> DetectionsTracks:
+    def get_tracked_objects_at_iteration(self, iteration: int, future_trajectory_sampling: Optional[TrajectorySampling] = None) -> DetectionsTracks:
         """Inherited, see superclass. Agent predictions (future_trajectory_sampling) are not attached."""
         return self._objects(self._index(iteration))
 
@@ -262,7 +257,10 @@ class SyntheticScenario(AbstractScenario):
             yield Sensors(pointcloud=None, images=None)
 
     def get_past_tracked_objects(
-        self, iteration: int, time_horizon: float, num_samples: Optional[int] = None,
+        self,
+        iteration: int,
+        time_horizon: float,
+        num_samples: Optional[int] = None,
         future_trajectory_sampling: Optional[TrajectorySampling] = None,
     ) -> Generator[DetectionsTracks, None, None]:
         """Inherited, see superclass."""
@@ -270,7 +268,10 @@ class SyntheticScenario(AbstractScenario):
             yield self._objects(k)
 
     def get_future_tracked_objects(
-        self, iteration: int, time_horizon: float, num_samples: Optional[int] = None,
+        self,
+        iteration: int,
+        time_horizon: float,
+        num_samples: Optional[int] = None,
         future_trajectory_sampling: Optional[TrajectorySampling] = None,
     ) -> Generator[DetectionsTracks, None, None]:
         """Inherited, see superclass."""

@@ -11,9 +11,6 @@ from __future__ import annotations
 
 from typing import Dict, List, Optional, Sequence, Tuple, Type
 
-from betop_planner.nuplan.maps_db import InMemoryMapsDB, MapsDBError, build_map_layers
-from betop_planner.nuplan.scenario import SyntheticScenario, scenario_token
-from betop_planner.scenarios import SCENARIO_TYPES, generate, parse_scenarios, suite
 from nuplan.common.actor_state.vehicle_parameters import VehicleParameters
 from nuplan.common.maps.abstract_map import AbstractMap
 from nuplan.common.maps.abstract_map_factory import AbstractMapFactory
@@ -22,6 +19,10 @@ from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
 from nuplan.planning.scenario_builder.abstract_scenario_builder import AbstractScenarioBuilder, RepartitionStrategy
 from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
 from nuplan.planning.utils.multithreading.worker_pool import WorkerPool
+
+from betop_planner.nuplan.maps_db import InMemoryMapsDB, MapsDBError, build_map_layers
+from betop_planner.nuplan.scenario import SyntheticScenario, scenario_token
+from betop_planner.scenarios import SCENARIO_TYPES, generate, parse_scenarios, suite
 
 ScenarioRef = Tuple[str, int]
 
@@ -88,9 +89,7 @@ def select_references(candidates: Sequence[ScenarioRef], scenario_filter: Scenar
         have = {_token_of(r): r for r in refs}
         missing = [t for t in wanted if t not in have]
         if missing:
-            raise ScenarioSelectionError(
-                f"scenario tokens {missing} are not in the candidate set (tokens look like 'cut_in-0000')"
-            )
+            raise ScenarioSelectionError(f"scenario tokens {missing} are not in the candidate set (tokens look like 'cut_in-0000')")
         keep = set(wanted)
         refs = [r for r in refs if _token_of(r) in keep]
     if scenario_filter.num_scenarios_per_type is not None:

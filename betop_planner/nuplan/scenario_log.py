@@ -17,6 +17,10 @@ from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+from nuplan.common.actor_state.state_representation import StateSE2
+from nuplan.common.maps.abstract_map import AbstractMap
+from nuplan.common.maps.maps_datatypes import SemanticMapLayer
+from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
 
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS, NUM_HISTORY_STEPS, TrafficLightStatus
 from betop_planner.features.spec import FeatureSpec
@@ -24,10 +28,6 @@ from betop_planner.maps.map_model import RoadMap
 from betop_planner.nuplan.conversions import ego_states_to_array, observations_to_tracks, traffic_lights_to_dict
 from betop_planner.nuplan.map_api import MapRegion, RoadMapCache, build_road_map
 from betop_planner.scene import ScenarioLog, TrafficLights
-from nuplan.common.actor_state.state_representation import StateSE2
-from nuplan.common.maps.abstract_map import AbstractMap
-from nuplan.common.maps.maps_datatypes import SemanticMapLayer
-from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
 
 #: [m] map kept beyond the ego path: the feature radius plus one polyline piece
 DEFAULT_MAP_MARGIN = FeatureSpec().map_radius + FeatureSpec().polyline_length
@@ -90,9 +90,7 @@ def iteration_stride(database_interval: float, token: str = "<scenario>") -> int
         raise ScenarioLogConversionError(f"scenario '{token}': database_interval must be positive, got {database_interval}")
     stride = int(round(DT / database_interval))
     if stride < 1 or abs(stride * database_interval - DT) > _INTERVAL_TOLERANCE:
-        raise ScenarioLogConversionError(
-            f"scenario '{token}': database_interval {database_interval} s does not divide the core's {DT} s step"
-        )
+        raise ScenarioLogConversionError(f"scenario '{token}': database_interval {database_interval} s does not divide the core's {DT} s step")
     return stride
 
 
@@ -133,8 +131,7 @@ def check_route(map_api: AbstractMap, route_roadblock_ids: Sequence[str], token:
                 break
         if found is None:
             raise UnknownRouteRoadblockError(
-                f"scenario '{token}': route roadblock '{rb_id}' is on neither ROADBLOCK nor "
-                f"ROADBLOCK_CONNECTOR of map '{map_api.map_name}'"
+                f"scenario '{token}': route roadblock '{rb_id}' is on neither ROADBLOCK nor ROADBLOCK_CONNECTOR of map '{map_api.map_name}'"
             )
 
 
@@ -176,9 +173,7 @@ def _goal(scenario: AbstractScenario) -> np.ndarray:
     return np.array([goal.x, goal.y, goal.heading], dtype=np.float64)
 
 
-def scenario_to_log(
-    scenario: AbstractScenario, config: ScenarioLogConfig = ScenarioLogConfig(), maps: Optional[RoadMapCache] = None
-) -> ScenarioLog:
+def scenario_to_log(scenario: AbstractScenario, config: ScenarioLogConfig = ScenarioLogConfig(), maps: Optional[RoadMapCache] = None) -> ScenarioLog:
     """Convert a nuPlan scenario into a core log (scenario id = the scenario's token).
 
     :param scenario: any nuPlan ``AbstractScenario``.
@@ -211,8 +206,7 @@ def scenario_to_log(
         short = {k: v for k, v in counts.items() if v != config.num_history}
         if short:
             raise ScenarioLogConversionError(
-                f"scenario '{token}': {config.num_history} history steps needed before iteration {first}, "
-                f"the scenario returned {short}"
+                f"scenario '{token}': {config.num_history} history steps needed before iteration {first}, the scenario returned {short}"
             )
     egos += [scenario.get_ego_state_at_iteration(i) for i in iterations]
     observations += [scenario.get_tracked_objects_at_iteration(i) for i in iterations]
@@ -268,9 +262,7 @@ def scenario_to_log(
     )
 
 
-def cached_map_region(
-    maps: RoadMapCache, map_api: AbstractMap, centre: Sequence[float], route_roadblock_ids: Sequence[str], token: str
-) -> MapRegion:
+def cached_map_region(maps: RoadMapCache, map_api: AbstractMap, centre: Sequence[float], route_roadblock_ids: Sequence[str], token: str) -> MapRegion:
     """:meth:`RoadMapCache.region` with its failures named after the scenario.
 
     :param maps: the region cache.
@@ -289,9 +281,7 @@ def cached_map_region(
         ) from exc
 
 
-def convert_map_region(
-    map_api: AbstractMap, centre: Sequence[float], radius: float, route_roadblock_ids: Sequence[str], token: str
-) -> RoadMap:
+def convert_map_region(map_api: AbstractMap, centre: Sequence[float], radius: float, route_roadblock_ids: Sequence[str], token: str) -> RoadMap:
     """:func:`build_road_map` with its failures named after the scenario.
 
     :param map_api: the scenario's map.

@@ -14,13 +14,12 @@ from typing import Any, Dict, List, Sequence
 from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
-from omegaconf import DictConfig
-
 from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
 from nuplan.planning.script.builders.observation_builder import build_observations
 from nuplan.planning.simulation.history.simulation_history import SimulationHistory
 from nuplan.planning.simulation.simulation import Simulation
 from nuplan.planning.simulation.simulation_setup import SimulationSetup
+from omegaconf import DictConfig
 
 NUPLAN_SIMULATION_CONFIG_MODULE = "nuplan.planning.script.config.simulation"
 
@@ -74,9 +73,7 @@ class NuPlanRun:
         return {k: float(v[0].metric_score) for k, v in self.metrics.items() if v and v[0].metric_score is not None}
 
 
-def run_in_nuplan(
-    scenario: AbstractScenario, challenge: str, planner: str, output_dir: Path, overrides: Sequence[str] = ()
-) -> NuPlanRun:
+def run_in_nuplan(scenario: AbstractScenario, challenge: str, planner: str, output_dir: Path, overrides: Sequence[str] = ()) -> NuPlanRun:
     """Simulate one scenario in the devkit's ``Simulation`` with a planner config of ours and score
     it with the challenge's metric engine.
 
@@ -90,9 +87,7 @@ def run_in_nuplan(
     from nuplan.planning.script.builders.metric_builder import build_metrics_engines
     from nuplan.planning.simulation.runner.simulations_runner import SimulationRunner
 
-    cfg = compose_simulation_config(
-        [f"+simulation={challenge}", f"planner={planner}", "worker=sequential", f"output_dir={output_dir}", *overrides]
-    )
+    cfg = compose_simulation_config([f"+simulation={challenge}", f"planner={planner}", "worker=sequential", f"output_dir={output_dir}", *overrides])
     instance = instantiate(cfg.planner[planner])
     simulation = simulation_from_config(cfg, scenario)
     report = SimulationRunner(simulation, instance).run()

@@ -17,8 +17,8 @@ from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS, EgoIndex
 from betop_planner.planners.fallback import FallbackGuard
 from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
-from betop_planner.trajectory import Trajectory
 from betop_planner.scene import ScenarioLog, Scene
+from betop_planner.trajectory import Trajectory
 
 MS_PER_S = 1000.0
 
@@ -236,9 +236,7 @@ class LogReplayPlanner(AbstractPlanner):
         if self._log is None:
             raise RuntimeError("LogReplayPlanner.initialize_with_log(log) must be called before initialize()")
         if initialization.scenario_id and initialization.scenario_id != self._log.scenario_id:
-            raise ValueError(
-                f"log replay holds scenario '{self._log.scenario_id}' but was initialised for '{initialization.scenario_id}'"
-            )
+            raise ValueError(f"log replay holds scenario '{self._log.scenario_id}' but was initialised for '{initialization.scenario_id}'")
         self._timer.reset()
         self._num_padded_steps = 0
 

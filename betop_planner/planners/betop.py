@@ -54,28 +54,17 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from betop_planner.control.controller import rollout_lqr_bicycle
 from betop_planner.common.geometry import project_points, to_global_poses, to_local_poses
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS, EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
+from betop_planner.control.controller import rollout_lqr_bicycle
 from betop_planner.features.spec import FeatureSpec
 from betop_planner.maps.map_model import MapError, RoadMap
+from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, PDMScores
+from betop_planner.model.build import betop_model_factory
 from betop_planner.model.costs import clearance_cost, trunk_marginal_clearance
 from betop_planner.planners.baselines import PlannerConfigError, StepTimer, braking_speeds, straight_line_trajectory
-from betop_planner.planners.betop_scoring import (
-    along_centreline,
-    braked_along_path,
-    contingency_scores,
-    imminent_collision,
-    offroad_fraction,
-    pdm_combined_scores,
-    plan_confidence,
-    plan_costs,
-)
-from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
-from betop_planner.planners.interface import PlannerInitialization, PlannerInput
-from betop_planner.trajectory import Trajectory
 from betop_planner.planners.betop_inference import (
     CAP_NONE,
     MOTION_MODES,
@@ -89,6 +78,20 @@ from betop_planner.planners.betop_inference import (
     complete_undecoded_agents,
     forecast_from_outputs,
 )
+from betop_planner.planners.betop_scoring import (
+    along_centreline,
+    braked_along_path,
+    contingency_scores,
+    imminent_collision,
+    offroad_fraction,
+    pdm_combined_scores,
+    plan_confidence,
+    plan_costs,
+)
+from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
+from betop_planner.planners.interface import PlannerInitialization, PlannerInput
+from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
+from betop_planner.planners.pdm.proposals import ProposalConfig, build_proposal_paths
 from betop_planner.planners.plan_sources import (
     NETWORK_SOURCES,
     PLAN_SOURCES,
@@ -101,12 +104,9 @@ from betop_planner.planners.plan_sources import (
     source_counts,
     step_count_key,
 )
-from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
-from betop_planner.planners.pdm.proposals import ProposalConfig, build_proposal_paths
-from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, PDMScores
-from betop_planner.scene import Scene
 from betop_planner.planners.shipped import SHIPPED
-from betop_planner.model.build import betop_model_factory
+from betop_planner.scene import Scene
+from betop_planner.trajectory import Trajectory
 
 SCORING_CONTINGENCY = "contingency"
 SCORING_PDM = "pdm"
@@ -127,6 +127,7 @@ PRESETS: Dict[str, Dict[str, object]] = {
     "betop_network": {"brake_candidates": 0, "centreline_candidates": 0, "drivable_weight": 0.0},
 }
 REANCHOR_DISTANCE = 3.0  # [m] rebuild the scorer's centreline when ego is farther from it (PDM-Closed's value)
+
 
 # ------------------------------------------------------------------------------------------ planner
 @dataclass(frozen=True)
@@ -204,7 +205,9 @@ class BeTopPlannerConfig:
 
     def __post_init__(self) -> None:
         choices = {
-            "scoring": SCORING_MODES, "pdm_motion_mode": MOTION_MODES, "pdm_observation_modes": (MODES_MOST_LIKELY, MODES_ALL),
+            "scoring": SCORING_MODES,
+            "pdm_motion_mode": MOTION_MODES,
+            "pdm_observation_modes": (MODES_MOST_LIKELY, MODES_ALL),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -410,19 +413,24 @@ class BeTopPlanner(GuardedPlanner):
             agent_valid = raw["agent_valid"]
             # one clearance computation serves the safety net and the trunk cost
             clearance = trunk_marginal_clearance(trunk_xy, agent_xy, agent_valid, size)  # [1, M, t_b]
-            if bool(imminent_collision(
-                trunk_xy, agent_xy, agent_valid, cfg.imminent_steps, cfg.imminent_distance, size, clearance
-            )[0]):
+            if bool(imminent_collision(trunk_xy, agent_xy, agent_valid, cfg.imminent_steps, cfg.imminent_distance, size, clearance)[0]):
                 return self._explicit_fallback(
-                    scene, out, REASON_IMMINENT,
+                    scene,
+                    out,
+                    REASON_IMMINENT,
                     f"every trunk passes within {cfg.imminent_distance} m of a predicted agent within {cfg.imminent_steps} steps",
                 )
             confidence = plan_confidence(raw["plan_log_probs"])  # [1, K]
             world = self._plans_world(out)  # [K, T, 3]
             if cfg.scoring == SCORING_CONTINGENCY:
                 cost = plan_costs(
-                    trunk_xy, agent_xy, agent_valid, raw["branch"].shape[2], cfg.repulsive_radius,
-                    agent_size=size, trunk_clearance=clearance,
+                    trunk_xy,
+                    agent_xy,
+                    agent_valid,
+                    raw["branch"].shape[2],
+                    cfg.repulsive_radius,
+                    agent_size=size,
+                    trunk_clearance=clearance,
                 )
                 sources = np.zeros(0, dtype=np.int64)
                 line_sources, line_fits = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool)
@@ -431,7 +439,8 @@ class BeTopPlanner(GuardedPlanner):
                 num_model = raw["plan"].shape[1]
                 if cfg.centreline_candidates > 0 and self._pdm_term_on:
                     confidence, cost, world, line_sources, line_fits = self._with_centreline_candidates(
-                        scene, out, confidence, cost, world, agent_xy, size, num_model)
+                        scene, out, confidence, cost, world, agent_xy, size, num_model
+                    )
                 # one batched rollout and PDM scoring of the model's plans, the braked paths and the
                 # centreline candidates together (PDM normalises progress over the whole set), then
                 # the ineligible ones are masked
@@ -444,7 +453,7 @@ class BeTopPlanner(GuardedPlanner):
                 if len(line_sources):
                     # a candidate that must stop where the route's lanes end (ego's lane ends, the
                     # route goes on in the next one) keeps neither the plan's timing nor its lane change
-                    rollout[len(world) - len(line_sources):][~line_fits] = np.inf
+                    rollout[len(world) - len(line_sources) :][~line_fits] = np.inf
                 cost = cost + torch.as_tensor(rollout, dtype=cost.dtype)[None]
                 scored = contingency_scores(confidence, cost, cfg.lambda_m)
                 scores, chosen, cost_np = scored.score[0].double().numpy(), int(scored.best[0]), cost[0].double().numpy()
@@ -459,9 +468,9 @@ class BeTopPlanner(GuardedPlanner):
         finally:
             self._scoring_s.append(time.perf_counter() - t0)
 
-    def _with_brake_candidates(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, cost: Tensor,
-                               world: np.ndarray, agent_xy: Tensor, size: Tensor
-                               ) -> Tuple[Tensor, Tensor, np.ndarray, np.ndarray]:
+    def _with_brake_candidates(
+        self, scene: Scene, out: BeTopOutputs, confidence: Tensor, cost: Tensor, world: np.ndarray, agent_xy: Tensor, size: Tensor
+    ) -> Tuple[Tensor, Tensor, np.ndarray, np.ndarray]:
         """Append the braked paths of the most confident plans (their source's confidence, their
         own trunk cost against the marginal predictions).
 
@@ -478,13 +487,15 @@ class BeTopPlanner(GuardedPlanner):
         clearance = trunk_marginal_clearance(trunk, agent_xy, raw["agent_valid"], size)  # [1, E, t_b]
         extra = clearance_cost(clearance, cfg.repulsive_radius).mean(-1).to(cost.dtype)  # [1, E]
         return (
-            torch.cat([confidence, confidence[:, top]], 1), torch.cat([cost, extra], 1),
-            np.concatenate([world, to_global_poses(braked, out.ego_pose)], 0), top.numpy(),
+            torch.cat([confidence, confidence[:, top]], 1),
+            torch.cat([cost, extra], 1),
+            np.concatenate([world, to_global_poses(braked, out.ego_pose)], 0),
+            top.numpy(),
         )
 
-    def _with_centreline_candidates(self, scene: Scene, out: BeTopOutputs, confidence: Tensor, cost: Tensor,
-                                    world: np.ndarray, agent_xy: Tensor, size: Tensor, num_model: int
-                                    ) -> Tuple[Tensor, Tensor, np.ndarray, np.ndarray, np.ndarray]:
+    def _with_centreline_candidates(
+        self, scene: Scene, out: BeTopOutputs, confidence: Tensor, cost: Tensor, world: np.ndarray, agent_xy: Tensor, size: Tensor, num_model: int
+    ) -> Tuple[Tensor, Tensor, np.ndarray, np.ndarray, np.ndarray]:
         """Append the speed profiles of the most confident model plans driven along the route's
         centreline (their source's confidence, their own trunk cost against the marginal predictions).
 
@@ -501,8 +512,11 @@ class BeTopPlanner(GuardedPlanner):
         clearance = trunk_marginal_clearance(trunk, agent_xy, raw["agent_valid"], size)  # [1, E, t_b]
         extra = clearance_cost(clearance, cfg.repulsive_radius).mean(-1).to(cost.dtype)  # [1, E]
         return (
-            torch.cat([confidence, confidence[:, top]], 1), torch.cat([cost, extra], 1),
-            np.concatenate([world, lined], 0), top.numpy(), fits,
+            torch.cat([confidence, confidence[:, top]], 1),
+            torch.cat([cost, extra], 1),
+            np.concatenate([world, lined], 0),
+            top.numpy(),
+            fits,
         )
 
     def _along_route(self, scene: Scene, plans: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
@@ -539,8 +553,16 @@ class BeTopPlanner(GuardedPlanner):
         # the network's own forecast: BeTop-PDM's reversal hold, off-route mean and speed cap each
         # lost in this planner's PDM term (docs/results.md, "Retired in 0.10.0")
         forecast = forecast_from_outputs(
-            out, scene, steps, DT, cfg.pdm_motion_mode, cfg.num_interactive, out.raw["branch"].shape[2],
-            no_reversing=False, mean_off_route=False, cap_off_route=CAP_NONE,
+            out,
+            scene,
+            steps,
+            DT,
+            cfg.pdm_motion_mode,
+            cfg.num_interactive,
+            out.raw["branch"].shape[2],
+            no_reversing=False,
+            mean_off_route=False,
+            cap_off_route=CAP_NONE,
         )
         observation = PDMObservation.from_forecast(forecast, ego, tuple(self._collided), cfg.pdm_observation_modes, self._vehicle)
         self._collided.update(observation.collided_track_ids)
@@ -566,7 +588,8 @@ class BeTopPlanner(GuardedPlanner):
         if use_drivable:
             # the PDM scorer has tested the same footprints against the drivable area already
             off = (
-                pdm.offroad_steps[:, 1:].mean(-1) if pdm is not None
+                pdm.offroad_steps[:, 1:].mean(-1)
+                if pdm is not None
                 else offroad_fraction(self._map, states[:, 1:, : EgoIndex.HEADING + 1], self._vehicle)
             )  # [K], the steps after the present
             cost += cfg.drivable_weight * off
@@ -638,8 +661,17 @@ class BeTopPlanner(GuardedPlanner):
         states[0] = ego
         return Trajectory(states, scene.time_s, DT)
 
-    def _record_step(self, out: BeTopOutputs, world: np.ndarray, confidence: np.ndarray, cost: np.ndarray,
-                     scores: np.ndarray, chosen: int, fallback: str, source: str = SOURCE_SAFETY_BRAKE) -> None:
+    def _record_step(
+        self,
+        out: BeTopOutputs,
+        world: np.ndarray,
+        confidence: np.ndarray,
+        cost: np.ndarray,
+        scores: np.ndarray,
+        chosen: int,
+        fallback: str,
+        source: str = SOURCE_SAFETY_BRAKE,
+    ) -> None:
         raw = out.raw
         n = len(out.agent_index)
         traj = raw["agent_traj"][0, 1 : 1 + n].double().numpy()  # [N, M, T, 6]
@@ -647,9 +679,17 @@ class BeTopPlanner(GuardedPlanner):
         probs = torch.softmax(raw["agent_logits"][0, 1 : 1 + n].double(), -1).numpy()
         topo = torch.sigmoid(raw["topo_agent_logits"][0, 0].double()).amax(0)[1 : 1 + n].numpy()  # [N]
         self.last_step = BeTopStep(
-            plans_xy=world[..., :2], confidence=confidence, cost=cost, scores=scores, chosen=int(chosen),
-            predictions=pred, prediction_probs=probs, prediction_agent_index=out.agent_index.copy(),
-            topology_scores=topo, fallback=fallback, source=source,
+            plans_xy=world[..., :2],
+            confidence=confidence,
+            cost=cost,
+            scores=scores,
+            chosen=int(chosen),
+            predictions=pred,
+            prediction_probs=probs,
+            prediction_agent_index=out.agent_index.copy(),
+            topology_scores=topo,
+            fallback=fallback,
+            source=source,
         )
 
     def _explicit_fallback(self, scene: Scene, out: BeTopOutputs, reason: str, detail: str) -> Trajectory:
@@ -661,8 +701,17 @@ class BeTopPlanner(GuardedPlanner):
         nan = np.full(k, np.nan)
         if reason == REASON_NON_FINITE:
             self.last_step = BeTopStep(
-                np.zeros((0, 0, 2)), nan, nan, nan, -1, np.zeros((0, 0, 0, 2)), np.zeros((0, 0)),
-                out.agent_index.copy(), np.zeros(0), reason, SOURCE_SAFETY_BRAKE,
+                np.zeros((0, 0, 2)),
+                nan,
+                nan,
+                nan,
+                -1,
+                np.zeros((0, 0, 0, 2)),
+                np.zeros((0, 0)),
+                out.agent_index.copy(),
+                np.zeros(0),
+                reason,
+                SOURCE_SAFETY_BRAKE,
             )
         else:
             self._record_step(out, self._plans_world(out), nan, nan, nan, -1, reason)
@@ -726,7 +775,18 @@ def build_betop_network_planner(**options: Any) -> BeTopPlanner:
 
 # The inference names are re-exported: the planner's constructor takes a BeTopInference.
 __all__ = [
-    "BeTopInference", "BeTopOutputs", "BeTopPlanner", "BeTopPlannerConfig", "BeTopPlannerError", "BeTopStep",
-    "NETWORK_SOURCES", "PLAN_SOURCES", "PRESETS", "build_betop_network_planner", "build_betop_planner",
-    "check_model_compatible", "complete_undecoded_agents", "preset_config",
+    "BeTopInference",
+    "BeTopOutputs",
+    "BeTopPlanner",
+    "BeTopPlannerConfig",
+    "BeTopPlannerError",
+    "BeTopStep",
+    "NETWORK_SOURCES",
+    "PLAN_SOURCES",
+    "PRESETS",
+    "build_betop_network_planner",
+    "build_betop_planner",
+    "check_model_compatible",
+    "complete_undecoded_agents",
+    "preset_config",
 ]

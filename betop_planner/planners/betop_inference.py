@@ -179,9 +179,17 @@ def on_route_agents(scene: Scene, present: np.ndarray) -> np.ndarray:
 
 
 def forecast_from_outputs(
-    outputs: BeTopOutputs, scene: Scene, horizon_steps: int, dt: float, mode: str = MODE_TOP1,
-    num_interactive: int = 4, num_joint: int = 6, radius: Optional[float] = None, no_reversing: bool = False,
-    mean_off_route: bool = False, cap_off_route: str = CAP_NONE,
+    outputs: BeTopOutputs,
+    scene: Scene,
+    horizon_steps: int,
+    dt: float,
+    mode: str = MODE_TOP1,
+    num_interactive: int = 4,
+    num_joint: int = 6,
+    radius: Optional[float] = None,
+    no_reversing: bool = False,
+    mean_off_route: bool = False,
+    cap_off_route: str = CAP_NONE,
 ) -> AgentForecast:
     """World-frame forecast of the scene's selected agents from one BeTopNet step.
 
@@ -272,8 +280,12 @@ def forecast_from_outputs(
         return AgentForecast.empty(int(horizon_steps), dt)
     agents = scene.agents
     return AgentForecast(
-        agents.ids[sel[keep]], types[keep], agents.sizes[sel[keep]], poses[keep],
-        np.ones((int(keep.sum()), int(horizon_steps) + 1), dtype=bool), dt,
+        agents.ids[sel[keep]],
+        types[keep],
+        agents.sizes[sel[keep]],
+        poses[keep],
+        np.ones((int(keep.sum()), int(horizon_steps) + 1), dtype=bool),
+        dt,
         probabilities=None if probabilities is None else probabilities[keep],
     )
 
@@ -309,8 +321,13 @@ class BeTopOutputs:
         raw = self.raw
         valid = raw["agent_valid"][0]  # [A]
         checks = (
-            raw["plan"], raw["plan_log_probs"], raw["trunk"], raw["branch"],
-            raw["agent_traj"][0, valid], raw["agent_logits"][0, valid], raw["topo_agent_logits"][0, 0],
+            raw["plan"],
+            raw["plan_log_probs"],
+            raw["trunk"],
+            raw["branch"],
+            raw["agent_traj"][0, valid],
+            raw["agent_logits"][0, valid],
+            raw["topo_agent_logits"][0, 0],
         )
         return all(bool(torch.isfinite(t).all()) for t in checks)
 
@@ -333,9 +350,7 @@ def check_model_compatible(config: ModelConfig, spec: FeatureSpec, what: str = "
         raise BeTopPlannerError(f"{what} is incompatible with the planner's features: {diffs}")
 
 
-def complete_undecoded_agents(
-    raw: Dict[str, Tensor], scene: Scene, agent_index: np.ndarray, ego_pose: np.ndarray
-) -> Dict[str, Tensor]:
+def complete_undecoded_agents(raw: Dict[str, Tensor], scene: Scene, agent_index: np.ndarray, ego_pose: np.ndarray) -> Dict[str, Tensor]:
     """Give the agent slots the network did not decode PDM-Closed's constant-velocity forecast.
 
     With ``num_decoded_agents`` the network predicts slots 0..Aq-1 only (ego and the nearest

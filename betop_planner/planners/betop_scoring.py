@@ -188,7 +188,11 @@ def along_centreline(plans: np.ndarray, present: np.ndarray, centreline: np.ndar
 
 
 def nearest_agent_distance(
-    trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, num_steps: int, agent_size: Optional[Tensor] = None,
+    trunk_xy: Tensor,
+    agent_xy: Tensor,
+    agent_valid: Tensor,
+    num_steps: int,
+    agent_size: Optional[Tensor] = None,
     trunk_clearance: Optional[Tensor] = None,
 ) -> Tensor:
     """Distance of each trunk to the nearest predicted agent mode over its first steps.
@@ -209,8 +213,13 @@ def nearest_agent_distance(
 
 
 def imminent_collision(
-    trunk_xy: Tensor, agent_xy: Tensor, agent_valid: Tensor, num_steps: int, threshold: float,
-    agent_size: Optional[Tensor] = None, trunk_clearance: Optional[Tensor] = None,
+    trunk_xy: Tensor,
+    agent_xy: Tensor,
+    agent_valid: Tensor,
+    num_steps: int,
+    threshold: float,
+    agent_size: Optional[Tensor] = None,
+    trunk_clearance: Optional[Tensor] = None,
 ) -> Tensor:
     """Every trunk passes within ``threshold`` of some predicted agent mode within its first steps.
 
@@ -241,6 +250,15 @@ def pdm_combined_scores(pdm_score: Tensor, confidence: Tensor, weight: float) ->
 
 
 __all__ = [
-    "PlanScores", "ScoringError", "plan_confidence", "plan_costs", "contingency_scores", "along_centreline",
-    "nearest_agent_distance", "imminent_collision", "braked_along_path", "offroad_fraction", "pdm_combined_scores",
+    "PlanScores",
+    "ScoringError",
+    "plan_confidence",
+    "plan_costs",
+    "contingency_scores",
+    "along_centreline",
+    "nearest_agent_distance",
+    "imminent_collision",
+    "braked_along_path",
+    "offroad_fraction",
+    "pdm_combined_scores",
 ]

@@ -37,8 +37,8 @@ from betop_planner.common.geometry import wrap_angle
 from betop_planner.common.state import EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
-from betop_planner.trajectory import Trajectory, TrajectoryError
 from betop_planner.scene import Scene
+from betop_planner.trajectory import Trajectory, TrajectoryError
 
 MAX_RECORDED_FALLBACKS = 20  # the report keeps the first reasons; the count is always complete
 REASON_INVALID_PLAN = "invalid_plan"
@@ -133,8 +133,9 @@ def _step_length_problem(motion: PlanMotion, limits: PlanLimits) -> Optional[str
     if not over.any():
         return None
     k = int(np.argmax(over))  # the first one
-    return (f"step {k + 1} moves {motion.step_length[k]:.1f} m in {motion.dt:g} s "
-            f"(limit {allowed:.1f} m: {speed_bound:g} m/s + {limits.step_slack:g} m)")
+    return (
+        f"step {k + 1} moves {motion.step_length[k]:.1f} m in {motion.dt:g} s (limit {allowed:.1f} m: {speed_bound:g} m/s + {limits.step_slack:g} m)"
+    )
 
 
 def _yaw_rate_problem(motion: PlanMotion, limits: PlanLimits) -> Optional[str]:
@@ -165,8 +166,10 @@ def _acceleration_problem(motion: PlanMotion, limits: PlanLimits) -> Optional[st
     if not over.any():
         return None
     k = int(np.argmax(over))
-    return (f"steps {k + 1}-{k + 2 * w} imply {accel[k]:.0f} m/s^2: their mean speed goes from {mean[k]:.1f} to "
-            f"{mean[k + w]:.1f} m/s within {w * motion.dt:g} s (limit {limits.max_acceleration:g} m/s^2)")
+    return (
+        f"steps {k + 1}-{k + 2 * w} imply {accel[k]:.0f} m/s^2: their mean speed goes from {mean[k]:.1f} to "
+        f"{mean[k + w]:.1f} m/s within {w * motion.dt:g} s (limit {limits.max_acceleration:g} m/s^2)"
+    )
 
 
 #: in this order: a jump or a flipped heading also implies a huge acceleration, but is named for what it is
@@ -321,8 +324,12 @@ class FallbackGuard:
             return trajectory
         self.kinds[REASON_NON_FINITE_FALLBACK] = self.kinds.get(REASON_NON_FINITE_FALLBACK, 0) + 1
         if len(self.records) < self.max_recorded:
-            self.records.append({"iteration": int(iteration),
-                                 "reason": f"{REASON_NON_FINITE_FALLBACK}: the brake is unusable ({problem}); holding the last finite ego state"})
+            self.records.append(
+                {
+                    "iteration": int(iteration),
+                    "reason": f"{REASON_NON_FINITE_FALLBACK}: the brake is unusable ({problem}); holding the last finite ego state",
+                }
+            )
         return hold_last_finite_state(scene, trajectory if isinstance(trajectory, Trajectory) else None)
 
     def report(self) -> Dict[str, object]:

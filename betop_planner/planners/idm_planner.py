@@ -61,8 +61,8 @@ from betop_planner.planners.baselines import (
 )
 from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
 from betop_planner.planners.interface import PlannerInitialization
-from betop_planner.trajectory import Trajectory
 from betop_planner.scene import Scene
+from betop_planner.trajectory import Trajectory
 
 LEAD_NONE, LEAD_AGENT, LEAD_RED_LIGHT, LEAD_ROUTE_END = "none", "agent", "red_light", "route_end"
 _PATH_BEHIND_S = 10.0  # [m] path kept behind ego for agent projection (agents alongside / just behind)
@@ -219,9 +219,7 @@ class IDMPlanner(GuardedPlanner):
         self._lead_counts = {k: 0 for k in (LEAD_NONE, LEAD_AGENT, LEAD_RED_LIGHT, LEAD_ROUTE_END)}
         self._path = None
         road_map = initialization.map
-        route = road_map.validate_route(
-            initialization.route_roadblock_ids, f"IDM planner, scenario '{initialization.scenario_id}'"
-        )
+        route = road_map.validate_route(initialization.route_roadblock_ids, f"IDM planner, scenario '{initialization.scenario_id}'")
         self._map, self._route = road_map, route
 
     def generate_planner_report(self) -> Dict[str, object]:

@@ -14,7 +14,6 @@ import dataclasses
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Type
 
 from betop_planner.common.overrides import WiringError, coerce_fields
-
 from betop_planner.planners.baselines import (
     ConstantVelocityConfig,
     ConstantVelocityPlanner,
@@ -24,8 +23,8 @@ from betop_planner.planners.baselines import (
 )
 from betop_planner.planners.constant_acceleration import ConstantAccelerationConfig, ConstantAccelerationPlanner
 from betop_planner.planners.idm_planner import IDMPlanner, IDMPlannerConfig
-from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig, PDMClosedPlanner
 from betop_planner.planners.interface import AbstractPlanner
+from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig, PDMClosedPlanner
 
 PlannerFactory = Callable[..., AbstractPlanner]
 #: () -> the config dataclasses whose fields a planner's options set (a callable: the BeTop ones import torch)
@@ -104,9 +103,7 @@ _OPTION_TYPES: Dict[str, OptionTypes] = {
 }
 
 
-def register_planner(
-    name: str, factory: PlannerFactory, overwrite: bool = False, option_types: Optional[OptionTypes] = None
-) -> None:
+def register_planner(name: str, factory: PlannerFactory, overwrite: bool = False, option_types: Optional[OptionTypes] = None) -> None:
     """Add a planner factory under a name.
 
     :param name: planner name.

@@ -229,9 +229,7 @@ def _yield_outcome(result: SimulationResult, setup: ScenarioSetup) -> str:
     keys = [result.index(k) for k in setup.key_agent_ids if k in result.ids]
     if not keys:
         return "no_interaction"
-    ego_yield = any(
-        result.yielded[e, k] >= MIN_YIELD_STEPS and _entry_order(result, setup, result.ids[k]) == "agent_first" for k in keys
-    )
+    ego_yield = any(result.yielded[e, k] >= MIN_YIELD_STEPS and _entry_order(result, setup, result.ids[k]) == "agent_first" for k in keys)
     if ego_yield:
         return "ego_yielded"
     agent_yield = any(result.yielded[k, e] >= MIN_YIELD_STEPS for k in keys)
@@ -240,7 +238,7 @@ def _yield_outcome(result: SimulationResult, setup: ScenarioSetup) -> str:
 
 def _ego_min_speed(result: SimulationResult, upto: Optional[int] = None) -> float:
     v = result.speeds[result.index(EGO_ID)]
-    return float(v[NUM_HISTORY_STEPS : upto].min())
+    return float(v[NUM_HISTORY_STEPS:upto].min())
 
 
 # ------------------------------------------------------------------------------------- builders
@@ -253,9 +251,7 @@ def unprotected_left_turn(rng: np.random.Generator) -> ScenarioSetup:
     lanes = int(rng.integers(1, 3))
     cfg = M.IntersectionConfig(lanes_per_direction=lanes, traffic_lights=True)
     road = M.intersection(cfg)
-    ego, ego_path, ego_lanes, stop_station, ego_speed, ego_station = _ego_approaching_arm_1(
-        road, "left", rng, (7.0, 10.0), (30.0, 50.0)
-    )
+    ego, ego_path, ego_lanes, stop_station, ego_speed, ego_station = _ego_approaching_arm_1(road, "left", rng, (7.0, 10.0), (30.0, 50.0))
     # ego reaches the crossing point ~ (distance + 12 m) / speed from now
     t_ego = (stop_station - ego_station + 12.0) / ego_speed
     delta = float(rng.uniform(-3.0, 3.0))
@@ -278,7 +274,11 @@ def unprotected_left_turn(rng: np.random.Generator) -> ScenarioSetup:
     green_until = int(rng.integers(170, 200))
     lights = _two_phase_lights(road, (1, 3), green_until, True)
     return ScenarioSetup(
-        road, tuple(actors), _route_of(road, ego_lanes), lights, tuple(key_ids),
+        road,
+        tuple(actors),
+        _route_of(road, ego_lanes),
+        lights,
+        tuple(key_ids),
         {"lanes": lanes, "ego_speed": ego_speed, "timing_offset_s": delta, "green_until_step": green_until},
         _yield_outcome,
     )
@@ -294,9 +294,7 @@ def unsignalized_intersection(rng: np.random.Generator) -> ScenarioSetup:
     stops = {"all_way_stop": (0, 1, 2, 3), "ego_minor": (1, 3), "ego_major": (0, 2)}[control]
     road = M.intersection(M.IntersectionConfig(stop_signs=stops))
     movement = ["straight", "straight", "left", "right"][int(rng.integers(0, 4))]
-    ego, ego_path, ego_lanes, stop_station, ego_speed, ego_station = _ego_approaching_arm_1(
-        road, movement, rng, (6.0, 10.0), (25.0, 45.0)
-    )
+    ego, ego_path, ego_lanes, stop_station, ego_speed, ego_station = _ego_approaching_arm_1(road, movement, rng, (6.0, 10.0), (25.0, 45.0))
     t_ego = (stop_station - ego_station) / ego_speed + (2.5 if 1 in stops else 0.0)
     actors: List[ActorSpec] = [ego]
     key_ids: List[str] = []
@@ -313,7 +311,11 @@ def unsignalized_intersection(rng: np.random.Generator) -> ScenarioSetup:
     path, _ = _intersection_path(road, 3, "straight")
     actors += _stream("oncoming_", path, rng, float(rng.uniform(150.0, 250.0)), 1, (3.0, 5.0), 8.0)
     return ScenarioSetup(
-        road, tuple(actors), _route_of(road, ego_lanes), {}, tuple(key_ids),
+        road,
+        tuple(actors),
+        _route_of(road, ego_lanes),
+        {},
+        tuple(key_ids),
         {"control": control, "ego_movement": movement, "ego_speed": ego_speed},
         _yield_outcome,
     )
@@ -349,7 +351,11 @@ def signalized_intersection(rng: np.random.Generator) -> ScenarioSetup:
         return "ego_stopped_at_red" if stopped.any() else "ego_passed_on_green"
 
     return ScenarioSetup(
-        road, tuple(actors), _route_of(road, ego_lanes), lights, ("lead",),
+        road,
+        tuple(actors),
+        _route_of(road, ego_lanes),
+        lights,
+        ("lead",),
         {"ego_movement": movement, "green_at_step": green_at, "ego_speed": ego_speed},
         outcome,
     )
@@ -391,7 +397,11 @@ def zipper_merge(rng: np.random.Generator) -> ScenarioSetup:
         return {"ego_yielded": "ego_merged_behind", "agent_yielded": "ego_merged_ahead", "ego_went_first": "ego_merged_ahead"}.get(label, label)
 
     return ScenarioSetup(
-        road, tuple(actors), _route_of(road, ego_lanes), {}, key_ids,
+        road,
+        tuple(actors),
+        _route_of(road, ego_lanes),
+        {},
+        key_ids,
         {"ego_on_ramp": ego_on_ramp, "speed": speed, "timing_offset_s": delta},
         outcome,
     )
@@ -409,8 +419,13 @@ def cut_in(rng: np.random.Generator) -> ScenarioSetup:
     ego_station = float(rng.uniform(40.0, 70.0))
     ego = _ego(path, ego_station, ego_speed, rng, speed_schedule=((0, 0.85),))
     cutter = _vehicle(
-        "cutter", path, ego_station - float(rng.uniform(0.0, 10.0)), ego_speed + float(rng.uniform(3.0, 5.0)), rng,
-        assertiveness=(0.3, 1.0), start_offset=cfg.lane_width,
+        "cutter",
+        path,
+        ego_station - float(rng.uniform(0.0, 10.0)),
+        ego_speed + float(rng.uniform(3.0, 5.0)),
+        rng,
+        assertiveness=(0.3, 1.0),
+        start_offset=cfg.lane_width,
         maneuver=Maneuver("lane_change", 0.0, earliest_step=int(rng.integers(30, 60))),
     )
     lead = _vehicle("lead", path, ego_station + float(rng.uniform(70.0, 100.0)), ego_speed, rng, speed_schedule=((0, 0.85),))
@@ -432,7 +447,11 @@ def cut_in(rng: np.random.Generator) -> ScenarioSetup:
         return "ego_braked_for_cut_in" if acc.min() < -0.5 else "ego_kept_speed"
 
     return ScenarioSetup(
-        road, tuple(actors), _route_of(road, ego_lanes), {}, ("cutter",),
+        road,
+        tuple(actors),
+        _route_of(road, ego_lanes),
+        {},
+        ("cutter",),
         {"ego_speed": ego_speed, "cutter_assertiveness": cutter.personality.assertiveness},
         outcome,
     )
@@ -473,7 +492,11 @@ def stop_and_go(rng: np.random.Generator) -> ScenarioSetup:
         return f"ego_stopped_{stops}_times" if stops else "ego_slowed_without_stopping"
 
     return ScenarioSetup(
-        road, tuple(actors), _route_of(road, ego_lanes), {}, ("queue_0",),
+        road,
+        tuple(actors),
+        _route_of(road, ego_lanes),
+        {},
+        ("queue_0",),
         {"queue_length": num_between + 1, "leader_schedule": schedule},
         outcome,
     )
@@ -533,7 +556,11 @@ def pedestrian_crossing(rng: np.random.Generator) -> ScenarioSetup:
         return "ego_passed_first"
 
     return ScenarioSetup(
-        road, tuple(actors), _route_of(road, ego_lanes), {}, tuple(key_ids),
+        road,
+        tuple(actors),
+        _route_of(road, ego_lanes),
+        {},
+        tuple(key_ids),
         {"crosswalk_x": x_c, "ego_speed": ego_speed, "num_pedestrians": len(key_ids)},
         outcome,
     )
@@ -577,7 +604,11 @@ def cyclist_alongside(rng: np.random.Generator) -> ScenarioSetup:
         return "ego_waited_then_passed_cyclist" if waited else "ego_passed_cyclist"
 
     return ScenarioSetup(
-        road, tuple(actors), _route_of(road, ego_lanes), {}, ("cyclist",),
+        road,
+        tuple(actors),
+        _route_of(road, ego_lanes),
+        {},
+        ("cyclist",),
         {"ego_speed": ego_speed, "cyclist_speed": cyc_speed, "left_lane_vehicles": len(background)},
         outcome,
     )
@@ -596,7 +627,11 @@ def lane_change_dense_traffic(rng: np.random.Generator) -> ScenarioSetup:
     speed = float(rng.uniform(7.0, 11.0))
     ego_station = float(rng.uniform(70.0, 120.0))
     ego = _ego(
-        path, ego_station, speed, rng, start_offset=-cfg.lane_width,
+        path,
+        ego_station,
+        speed,
+        rng,
+        start_offset=-cfg.lane_width,
         maneuver=Maneuver("lane_change", 0.0, earliest_step=int(rng.integers(20, 40)), lane_end_station=lane_end),
     )
     headway = (1.0, 2.0) if rng.uniform() < 0.5 else (1.8, 3.5)
@@ -611,17 +646,18 @@ def lane_change_dense_traffic(rng: np.random.Generator) -> ScenarioSetup:
         if t0 < 0:
             return "ego_never_merged"
         # a follower that slowed for ego for at least 1 s and ended up behind it opened the gap
-        helped = [
-            j for j in range(len(result.ids))
-            if result.cooperated[j, e] >= 10 and result.stations[j, t0] < result.stations[e, t0]
-        ]
-        stopped = result.speeds[e, :t0 + 1].min() < 0.5
+        helped = [j for j in range(len(result.ids)) if result.cooperated[j, e] >= 10 and result.stations[j, t0] < result.stations[e, t0]]
+        stopped = result.speeds[e, : t0 + 1].min() < 0.5
         if helped:
             return "agent_opened_gap"
         return "ego_stopped_for_gap" if stopped else "ego_found_gap"
 
     return ScenarioSetup(
-        road, tuple(actors), _route_of(road, ref_lanes), {}, key_ids,
+        road,
+        tuple(actors),
+        _route_of(road, ref_lanes),
+        {},
+        key_ids,
         {"speed": speed, "stream_size": len(stream), "lane_end_x": lane_end, "headway_range_s": headway},
         outcome,
     )
@@ -643,9 +679,16 @@ def parked_vehicle_pass(rng: np.random.Generator) -> ScenarioSetup:
     parked = _vehicle("parked", path, parked_station, 0.0, rng, is_static=True, start_offset=-float(rng.uniform(0.2, 0.5)))
     # a warning cone just off the lane edge behind the parked car: a static object for the scene
     cone = ActorSpec(
-        id="cone", agent_type=AgentType.STATIC, length=CONE_SIZE, width=CONE_SIZE, path=path,
-        start_station=parked_station - parked.length / 2.0 - 2.0, start_speed=0.0,
-        personality=Personality.from_assertiveness(0.5), start_offset=-(cfg.lane_width / 2.0 + 0.4), is_static=True,
+        id="cone",
+        agent_type=AgentType.STATIC,
+        length=CONE_SIZE,
+        width=CONE_SIZE,
+        path=path,
+        start_station=parked_station - parked.length / 2.0 - 2.0,
+        start_speed=0.0,
+        personality=Personality.from_assertiveness(0.5),
+        start_offset=-(cfg.lane_width / 2.0 + 0.4),
+        is_static=True,
     )
     on_path = build_path(road, _road_lanes("bwd", 0, cfg.num_segments))
     # oncoming cars meet ego around the parked car at drawn offsets
@@ -667,7 +710,11 @@ def parked_vehicle_pass(rng: np.random.Generator) -> ScenarioSetup:
         return "ego_waited_for_oncoming" if result.speeds[e, : t0 + 1].min() < 1.0 else "ego_passed_without_stopping"
 
     return ScenarioSetup(
-        road, tuple(actors), _route_of(road, ego_lanes), {}, key_ids,
+        road,
+        tuple(actors),
+        _route_of(road, ego_lanes),
+        {},
+        key_ids,
         {"ego_speed": ego_speed, "parked_x": parked_station, "oncoming_speed": on_speed, "oncoming_offset_s": offset},
         outcome,
         passing_roadblock_ids=tuple(M.road_roadblock_id("bwd", k) for k in range(cfg.num_segments)),
@@ -681,9 +728,7 @@ def t_junction_left_turn(rng: np.random.Generator) -> ScenarioSetup:
     :return: the set-up.
     """
     road = M.intersection(M.IntersectionConfig(arms=(0, 1, 2), stop_signs=(1,)))
-    ego, ego_path, ego_lanes, stop_station, ego_speed, ego_station = _ego_approaching_arm_1(
-        road, "left", rng, (5.0, 9.0), (20.0, 40.0)
-    )
+    ego, ego_path, ego_lanes, stop_station, ego_speed, ego_station = _ego_approaching_arm_1(road, "left", rng, (5.0, 9.0), (20.0, 40.0))
     t_ego = (stop_station - ego_station) / ego_speed + 3.0
     actors: List[ActorSpec] = [ego]
     key_ids: List[str] = []
@@ -697,7 +742,11 @@ def t_junction_left_turn(rng: np.random.Generator) -> ScenarioSetup:
         actors += stream
         key_ids.append(stream[0].id)
     return ScenarioSetup(
-        road, tuple(actors), _route_of(road, ego_lanes), {}, tuple(key_ids),
+        road,
+        tuple(actors),
+        _route_of(road, ego_lanes),
+        {},
+        tuple(key_ids),
         {"ego_speed": ego_speed, "major_arms": list(arms)},
         _yield_outcome,
     )

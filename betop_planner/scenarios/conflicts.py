@@ -69,9 +69,7 @@ def find_conflicts(path_a: ActorPath, path_b: ActorPath, threshold: float) -> Li
     # each candidate sample searches the stretch of path_b around its nearest coarse sample
     nearest = np.argmin(d2, axis=1)[np.minimum(idx // COARSE_STRIDE, len(coarse_a) - 1)] * COARSE_STRIDE
     win = np.clip(nearest[:, None] + np.arange(-3 * COARSE_STRIDE, 3 * COARSE_STRIDE + 1)[None, :], 0, len(pb) - 1)
-    station_b, lateral, heading_b, _ = project_onto_samples(
-        pb[win], path_b.headings[win], path_b.stations[win], pa[idx][:, None, :]
-    )
+    station_b, lateral, heading_b, _ = project_onto_samples(pb[win], path_b.headings[win], path_b.stations[win], pa[idx][:, None, :])
     station_b, lateral, heading_b = station_b[:, 0], lateral[:, 0], heading_b[:, 0]
     near = np.abs(lateral) < threshold
     zones: List[ConflictZone] = []

@@ -40,8 +40,8 @@ from betop_planner.scenarios.driver_params import (
     WINDOW_AHEAD,
     WINDOW_BEHIND,
 )
-from betop_planner.scenarios.paths import project_onto_samples
 from betop_planner.scenarios.lane_changes import LateralManeuvers
+from betop_planner.scenarios.paths import project_onto_samples
 from betop_planner.scenarios.right_of_way import RightOfWayRules
 
 

@@ -13,10 +13,10 @@ import numpy as np
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import AgentIndex, AgentType
 from betop_planner.common.vehicle import center_to_rear_axle
-from betop_planner.scene import AgentTracks, ScenarioLog, TrafficLights
-from betop_planner.scenarios.catalog import EGO_ID, NUM_STEPS, SCENARIO_BUILDERS, SCENARIO_TYPES, ScenarioSetup
 from betop_planner.scenarios.actors import SimulationResult
+from betop_planner.scenarios.catalog import EGO_ID, NUM_STEPS, SCENARIO_BUILDERS, SCENARIO_TYPES, ScenarioSetup
 from betop_planner.scenarios.driver import simulate_actors
+from betop_planner.scene import AgentTracks, ScenarioLog, TrafficLights
 
 
 class ScenarioGenerationError(ValueError):
@@ -56,8 +56,14 @@ def build_setup(scenario_type: str, seed: int, remove_key_agents: bool = False) 
     if remove_key_agents:
         keep = tuple(a for a in setup.actors if a.id not in setup.key_agent_ids)
         setup = ScenarioSetup(
-            setup.map, keep, setup.route_roadblock_ids, setup.light_status, (), setup.parameters,
-            setup.outcome, setup.passing_roadblock_ids,
+            setup.map,
+            keep,
+            setup.route_roadblock_ids,
+            setup.light_status,
+            (),
+            setup.parameters,
+            setup.outcome,
+            setup.passing_roadblock_ids,
         )
     return setup
 

@@ -116,9 +116,11 @@ class LateralManeuvers(ActorState):
             dist_out = float(np.clip(gap, MIN_BLEND_DISTANCE * 0.8, dist_out))
         dist_back = max(v_d * LANE_CHANGE_TIME, MIN_BLEND_DISTANCE)
         pass_distance = gap + self.length[o] + self.length[i] + PASS_RETURN_GAP + PASS_RETURN_HEADWAY * self.v[o] + 0.7 * dist_back
-        horizon = (travel_time(pass_distance, self.v[i], self.accel_max[i], v_d)) * max(
-            1.0, v_d / rel_speed
-        ) if self.v[o] > 0.5 else (travel_time(pass_distance, self.v[i], self.accel_max[i], v_d))
+        horizon = (
+            (travel_time(pass_distance, self.v[i], self.accel_max[i], v_d)) * max(1.0, v_d / rel_speed)
+            if self.v[o] > 0.5
+            else (travel_time(pass_distance, self.v[i], self.accel_max[i], v_d))
+        )
         horizon += self.specs[i].personality.accepted_gap
         clear, _ = self._gap_clear(i, m.target_offset, horizon, proj, (o,), step)
         if clear and (gap >= MIN_BLEND_DISTANCE * 0.8 or not standing):

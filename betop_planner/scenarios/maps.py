@@ -18,7 +18,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from betop_planner.common.geometry import offset_polyline, resample_polyline
-from betop_planner.maps.map_model import Crosswalk, Lane, MapError, RoadMap, Roadblock, StopLine
+from betop_planner.maps.map_model import Crosswalk, Lane, MapError, Roadblock, RoadMap, StopLine
 
 LANE_WIDTH = 3.5  # [m]
 URBAN_SPEED_LIMIT = 13.4  # [m/s] 30 mph
@@ -144,10 +144,7 @@ class _Builder:
                     rb_succ[ra].append(rb)
                 if ra not in rb_pred[rb]:
                     rb_pred[rb].append(ra)
-        roadblocks = [
-            Roadblock(rb, tuple(ids), self.rb_connector[rb], tuple(rb_pred[rb]), tuple(rb_succ[rb]))
-            for rb, ids in self.rb_lanes.items()
-        ]
+        roadblocks = [Roadblock(rb, tuple(ids), self.rb_connector[rb], tuple(rb_pred[rb]), tuple(rb_succ[rb])) for rb, ids in self.rb_lanes.items()]
         # A shoulder beside the kerb-side lane: nuPlan's roadblock polygons reach the kerb, past the
         # outer lane boundary, and a tracked car that widens a turn a little is still on the road.
         shoulders = [
@@ -228,9 +225,13 @@ def straight_road(config: StraightRoadConfig, name: str = "straight_road") -> Ro
             ids = []
             for i in range(n_here):
                 y = sign * (i + 0.5) * w
-                x0, x1 = (k * seg_len, (k + 1) * seg_len) if direction == "fwd" else (
-                    config.length - k * seg_len,
-                    config.length - (k + 1) * seg_len,
+                x0, x1 = (
+                    (k * seg_len, (k + 1) * seg_len)
+                    if direction == "fwd"
+                    else (
+                        config.length - k * seg_len,
+                        config.length - (k + 1) * seg_len,
+                    )
                 )
                 lid = road_lane_id(direction, k, i)
                 b.add(_lane(lid, road_roadblock_id(direction, k), _line((x0, y), (x1, y)), w, config.speed_limit))
@@ -378,9 +379,7 @@ def intersection(config: IntersectionConfig, name: str = "intersection") -> Road
     # polygons are: a turning car whose tracker cuts or widens the curve is still on the road.
     # On the side of a missing arm the box stops at the through road's edge.
     half = {a: (d if a in arms else n * w) for a in range(4)}
-    b.drivable_areas.append(
-        np.array([[-half[0], -half[1]], [half[2], -half[1]], [half[2], half[3]], [-half[0], half[3]]])
-    )
+    b.drivable_areas.append(np.array([[-half[0], -half[1]], [half[2], -half[1]], [half[2], half[3]], [-half[0], half[3]]]))
     if config.crosswalks:
         road = 2 * n * w
         for a in arms:

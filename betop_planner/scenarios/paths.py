@@ -186,11 +186,7 @@ def project_onto_samples(
     :return: station [B, Q], lateral offset [B, Q] (left positive), path heading [B, Q],
         sample index [B, Q] within the window.
     """
-    d2 = (
-        (query**2).sum(-1)[..., None]
-        - 2.0 * np.matmul(query, np.swapaxes(points, 1, 2))
-        + (points**2).sum(-1)[:, None, :]
-    )  # [B, Q, K]
+    d2 = (query**2).sum(-1)[..., None] - 2.0 * np.matmul(query, np.swapaxes(points, 1, 2)) + (points**2).sum(-1)[:, None, :]  # [B, Q, K]
     best = np.argmin(d2, axis=-1)  # [B, Q]
     rows = np.arange(points.shape[0])[:, None]
     r = query - points[rows, best]  # [B, Q, 2]

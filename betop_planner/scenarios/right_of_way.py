@@ -50,7 +50,7 @@ class RightOfWayRules(ActorState):
             return 0.0
         if self.specs[j].depart_step > step:
             return np.inf
-        return (travel_time(distance, self.v[j], self.accel_max[j], max(self._desired_speed(j, step), 0.5)))
+        return travel_time(distance, self.v[j], self.accel_max[j], max(self._desired_speed(j, step), 0.5))
 
     def _committed(self, i: int, distance: float) -> bool:
         return distance < 0.0 or (self.v[i] > 1.0 and self.v[i] ** 2 / (2.0 * HARD_DECEL) > distance)
@@ -132,7 +132,7 @@ class RightOfWayRules(ActorState):
                         yield_now = False
                     else:
                         exit_i = (z.end_a if z.kind == "cross" else z.start_a) - rear
-                        t_clear = (travel_time(exit_i, self.v[i], self.accel_max[i], max(self._desired_speed(i, step), 0.5)))
+                        t_clear = travel_time(exit_i, self.v[i], self.accel_max[i], max(self._desired_speed(i, step), 0.5))
                         if self.specs[i].depart_step > step:
                             t_clear += (self.specs[i].depart_step - step) * DT
                         eta_j = self._eta(j, dist_j, step)

@@ -111,9 +111,7 @@ def _parse_seeds(text: str, item: str) -> List[int]:
                 if hi < lo:
                     raise ValueError
                 if hi - lo + 1 + len(seeds) > MAX_LISTED_SCENARIOS:
-                    raise SuiteError(
-                        f"seeds '{part}' in '{item}' name {hi - lo + 1:,} scenarios; at most {MAX_LISTED_SCENARIOS:,} per list"
-                    )
+                    raise SuiteError(f"seeds '{part}' in '{item}' name {hi - lo + 1:,} scenarios; at most {MAX_LISTED_SCENARIOS:,} per list")
                 seeds.extend(range(lo, hi + 1))
             else:
                 seeds.append(int(part))

@@ -45,13 +45,13 @@ from typing import Callable, List, Optional, Protocol, Tuple
 import numpy as np
 
 from betop_planner.common.state import DT, EgoIndex
+from betop_planner.history import Challenge, SimulationHistory
 from betop_planner.planners.baselines import braking_speeds, straight_line_trajectory
 from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
-from betop_planner.trajectory import MIN_PLAN_HORIZON_S, Trajectory
 from betop_planner.scene import AgentTracks, ScenarioLog, Scene
 from betop_planner.sim.agents import AgentPolicy, LogReplayAgents
 from betop_planner.sim.idm_agents import IDMAgents, IDMAgentsConfig
-from betop_planner.history import Challenge, SimulationHistory
+from betop_planner.trajectory import MIN_PLAN_HORIZON_S, Trajectory
 
 #: [m/s^2] deceleration of the emergency brake after a planner failure; just inside nuPlan's
 #: comfort bound on longitudinal deceleration (-4.05 m/s^2) so the brake alone is not a comfort failure
@@ -257,9 +257,7 @@ class Simulator:
                     route_roadblock_ids=log.route_roadblock_ids,
                     mission_goal=log.mission_goal,
                     ego_history=ego_view[i : k + 1],
-                    agents=AgentTracks(
-                        tracks.ids, tracks.types, tracks.sizes, states_view[:, i : k + 1], valid_view[:, i : k + 1]
-                    ),
+                    agents=AgentTracks(tracks.ids, tracks.types, tracks.sizes, states_view[:, i : k + 1], valid_view[:, i : k + 1]),
                     traffic_lights=log.traffic_lights.at(k),
                 )
                 try:
@@ -277,9 +275,7 @@ class Simulator:
                 except PlannerFailure as exc:
                     failure, failure_iteration, trajectory = f"iteration {i}: {exc}", i, None
             if trajectory is None:
-                trajectory = emergency_brake_trajectory(
-                    ego[k], time_s, _num_steps(cfg.min_plan_horizon_s, dt), dt, cfg.emergency_deceleration
-                )
+                trajectory = emergency_brake_trajectory(ego[k], time_s, _num_steps(cfg.min_plan_horizon_s, dt), dt, cfg.emergency_deceleration)
             if next_ego is None:
                 next_ego = _brake_step(ego[k], dt, cfg.emergency_deceleration)
             trajectories.append(trajectory)
@@ -321,9 +317,7 @@ class Simulator:
             if getattr(planner, "requires_scenario", False):
                 hook = getattr(planner, "initialize_with_log", None)
                 if hook is None:
-                    raise PlannerFailure(
-                        f"planner '{planner_display_name(planner)}' sets requires_scenario but has no initialize_with_log(log)"
-                    )
+                    raise PlannerFailure(f"planner '{planner_display_name(planner)}' sets requires_scenario but has no initialize_with_log(log)")
                 hook(log)
             planner.initialize(
                 PlannerInitialization(
@@ -356,9 +350,7 @@ class Simulator:
         except ValueError as exc:
             raise PlannerFailure(f"invalid trajectory: {exc}") from exc
         if not abs(trajectory.start_time_s - time_s) <= START_TIME_TOLERANCE_S:
-            raise PlannerFailure(
-                f"invalid trajectory: it starts at {trajectory.start_time_s:.3f} s, the present is {time_s:.3f} s"
-            )
+            raise PlannerFailure(f"invalid trajectory: it starts at {trajectory.start_time_s:.3f} s, the present is {time_s:.3f} s")
         return trajectory, elapsed
 
     @staticmethod

@@ -234,8 +234,14 @@ class IDMAgents(AgentPolicy):
         gap, lead_speed = self._leaders(act, k, ego_state, ego_centre, red)
 
         acc = idm_acceleration(
-            self._speed[act], gap, lead_speed, self._target[act],
-            cfg.min_gap_to_lead_agent, cfg.headway_time, cfg.accel_max, cfg.decel_max,
+            self._speed[act],
+            gap,
+            lead_speed,
+            self._target[act],
+            cfg.min_gap_to_lead_agent,
+            cfg.headway_time,
+            cfg.accel_max,
+            cfg.decel_max,
         )
         self._progress[act], self._speed[act] = idm_step(self._progress[act], self._speed[act], acc, log.dt)
         self._update_footprints(act)
@@ -278,9 +284,9 @@ class IDMAgents(AgentPolicy):
         # an agent's footprint is the union of its two parts; distance and intersection with a union
         # are the min / any over the parts, so the parts are indexed separately instead of unioned
         parts = np.concatenate([boxes[:1], own[:, 0], own[:, 1], boxes[1:], np.asarray([g for _, g in stop_geoms], dtype=object)])
-        owner = np.concatenate(
-            [[0], 1 + np.arange(n_a), 1 + np.arange(n_a), 1 + n_a + np.arange(n_ol), 1 + n_a + n_ol + np.arange(n_sl)]
-        ).astype(np.int64)  # [parts] obstacle of each part
+        owner = np.concatenate([[0], 1 + np.arange(n_a), 1 + np.arange(n_a), 1 + n_a + np.arange(n_ol), 1 + n_a + n_ol + np.arange(n_sl)]).astype(
+            np.int64
+        )  # [parts] obstacle of each part
         ego_speed = float(np.hypot(ego_state[EgoIndex.VX], ego_state[EgoIndex.VY]))
         geom_speed = np.concatenate([[ego_speed], self._speed[act], np.zeros(n_ol + n_sl)])  # [G]
         geom_heading = np.concatenate([[ego_state[EgoIndex.HEADING]], self._poses[act, 2], np.zeros(n_ol + n_sl)])  # [G]
@@ -344,9 +350,7 @@ class IDMAgents(AgentPolicy):
             self._progress[a] = 0.0
         return changed
 
-    def _sub_paths(
-        self, act: np.ndarray, start: np.ndarray, stop: np.ndarray, ends: Optional[np.ndarray] = None
-    ) -> np.ndarray:
+    def _sub_paths(self, act: np.ndarray, start: np.ndarray, stop: np.ndarray, ends: Optional[np.ndarray] = None) -> np.ndarray:
         """Pieces of the agents' paths as line strings.
 
         :param act: [R] agent indices.

@@ -57,8 +57,9 @@ class ExpertCorridor:
 EXPERT_CORRIDOR = ExpertCorridor()
 
 
-def ego_passed_first(log: ScenarioLog, stations: np.ndarray, valid: np.ndarray, zones: Dict[Tuple[int, int], list],
-                     lengths: np.ndarray, ego: int, rows: Dict[str, int]) -> Optional[float]:
+def ego_passed_first(
+    log: ScenarioLog, stations: np.ndarray, valid: np.ndarray, zones: Dict[Tuple[int, int], list], lengths: np.ndarray, ego: int, rows: Dict[str, int]
+) -> Optional[float]:
     """Whether ego's front reached its first conflict zone with every key agent before that agent's.
 
     :param log: the scenario (its metadata names the key agents).
@@ -102,9 +103,7 @@ class InteractiveAgents(AgentPolicy):
         :return: the actors at iteration 0 (the log's)."""
         meta = log.metadata
         if "scenario_type" not in meta or "seed" not in meta:
-            raise AgentPolicyError(
-                f"interactive agents re-drive synthetic scenarios only; '{log.scenario_id}' names no scenario type and seed"
-            )
+            raise AgentPolicyError(f"interactive agents re-drive synthetic scenarios only; '{log.scenario_id}' names no scenario type and seed")
         setup = build_setup(str(meta["scenario_type"]), int(meta["seed"]), bool(meta.get("remove_key_agents", False)))
         num_steps = log.num_history + log.num_iterations
         driver = SteppedDriver(setup.actors, num_steps, {k: v[:num_steps] for k, v in setup.light_status.items()})
@@ -140,14 +139,14 @@ class InteractiveAgents(AgentPolicy):
         """Whether the simulated ego has left the corridor around the driver's own (expert) ego."""
         result, step, e = self._driver.result(), self._driver.step, self._ego
         path = self._setup.actors[e].path
-        station, lateral, _, _ = project_onto_samples(
-            path.points[None], path.headings[None], path.stations[None], centre[None, None, :2]
+        station, lateral, _, _ = project_onto_samples(path.points[None], path.headings[None], path.stations[None], centre[None, None, :2])
+        offsets = np.abs(
+            [
+                float(station[0, 0]) - result.stations[e, step],
+                float(lateral[0, 0]) - result.offsets[e, step],
+                speed - result.speeds[e, step],
+            ]
         )
-        offsets = np.abs([
-            float(station[0, 0]) - result.stations[e, step],
-            float(lateral[0, 0]) - result.offsets[e, step],
-            speed - result.speeds[e, step],
-        ])
         self._max_offsets = np.maximum(self._max_offsets, offsets)
         bounds = (self._corridor.station, self._corridor.lateral, self._corridor.speed)
         return bool(np.any(offsets > np.asarray(bounds)))

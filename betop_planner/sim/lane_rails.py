@@ -15,9 +15,7 @@ JUNCTION_EPS = 1e-3  # [m] consecutive path points closer than this are one poin
 SIMPLIFY_TOLERANCE = 0.01  # [m] largest deviation when thinning path polylines before buffering
 
 
-def interpolate_padded_polylines(
-    points: np.ndarray, stations: np.ndarray, counts: np.ndarray, query: np.ndarray
-) -> np.ndarray:
+def interpolate_padded_polylines(points: np.ndarray, stations: np.ndarray, counts: np.ndarray, query: np.ndarray) -> np.ndarray:
     """Batched :func:`~betop_planner.common.geometry.interpolate_polyline` over polylines of different lengths.
 
     Polylines are padded to a common length P; padded entries repeat the last point and station.

@@ -203,8 +203,7 @@ def folder_lock(folder: Union[str, Path], label: str) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise FolderBusyError(
-                f"output folder '{folder}' is being written by another run ({_lock_holder(fd)}); "
-                "wait for it to finish, or choose another output_dir"
+                f"output folder '{folder}' is being written by another run ({_lock_holder(fd)}); wait for it to finish, or choose another output_dir"
             ) from None
         except OSError as error:  # a file system without flock (some network mounts): run unlocked
             warnings.warn(f"cannot lock {folder / LOCK_FILE} ({error.strerror}); running without a lock", ResultsStoreWarning, stacklevel=3)

@@ -53,10 +53,10 @@ from tqdm import tqdm
 from betop_planner.common import interrupts
 from betop_planner.common.interrupts import RunInterrupted
 from betop_planner.common.parent_watch import exit_with_parent
+from betop_planner.history import Challenge, SimulationHistory
 from betop_planner.planners.interface import AbstractPlanner
 from betop_planner.scene import ScenarioLog
 from betop_planner.sim.engine import EgoController, Simulator, SimulatorConfig, planner_display_name
-from betop_planner.history import Challenge, SimulationHistory
 from betop_planner.sim.results_store import ROW_DIGEST_KEY, ResultsStore, RunOwner, run_config_hash
 
 #: bump when a change to the simulator changes results, so stored rows are recomputed
@@ -235,8 +235,7 @@ def _interaction_fields(agents_report: Mapping[str, object]) -> Dict[str, object
     """
     if "ego_passed_first" not in agents_report:
         return {}
-    return {"ego_passed_first": agents_report["ego_passed_first"],
-            "agents_see_ego_from": agents_report.get("sees_simulated_ego_from_iteration")}
+    return {"ego_passed_first": agents_report["ego_passed_first"], "agents_see_ego_from": agents_report.get("sees_simulated_ego_from_iteration")}
 
 
 def _tail(text: str) -> str:
@@ -489,9 +488,7 @@ def _stop_pool(pool: cf.ProcessPoolExecutor) -> None:
             process.join(KILL_WAIT_S)
 
 
-def _keep_finished(
-    futures: Mapping[cf.Future, ScenarioSpec], store: ResultsStore, bar: object, rows: Dict[str, Dict[str, object]]
-) -> None:
+def _keep_finished(futures: Mapping[cf.Future, ScenarioSpec], store: ResultsStore, bar: object, rows: Dict[str, Dict[str, object]]) -> None:
     """Store the rows that had arrived but were not stored yet when the run stopped (not the failed or cancelled ones)."""
     for future, spec in futures.items():
         if spec.scenario_id in rows or not future.done() or future.cancelled() or future.exception() is not None:

@@ -71,9 +71,7 @@ def _check_shapes(futures_shape: Tuple[int, ...], valid_shape: Tuple[int, ...], 
         raise ValueError(f"present_poses must be {(futures_shape[0], futures_shape[1], 3)}, got {tuple(poses_shape)}")
 
 
-def _check_params(
-    proximity: float, min_travel: float, touch_tolerance: float, gate: str = GATE_START, travel: str = TRAVEL_PATH
-) -> None:
+def _check_params(proximity: float, min_travel: float, touch_tolerance: float, gate: str = GATE_START, travel: str = TRAVEL_PATH) -> None:
     if gate not in PROXIMITY_GATES:
         raise ValueError(f"proximity_gate must be one of {PROXIMITY_GATES}, got {gate!r}")
     if travel not in TRAVEL_MODES:
@@ -168,8 +166,16 @@ def _runs_with_both_sides_numpy(left: np.ndarray, right: np.ndarray, gate: np.nd
 
 
 def _block_sides(
-    fx: np.ndarray, fy: np.ndarray, cos: np.ndarray, sin: np.ndarray, rows: np.ndarray, cols: np.ndarray,
-    prox2: np.float32, tol: np.float32, gate: str, scratch: Tuple[np.ndarray, ...],
+    fx: np.ndarray,
+    fy: np.ndarray,
+    cos: np.ndarray,
+    sin: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    prox2: np.float32,
+    tol: np.float32,
+    gate: str,
+    scratch: Tuple[np.ndarray, ...],
 ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Sides of one scene's (rows x cols) block, time-major, and their one-step flips.
 
@@ -267,18 +273,14 @@ def braid_labels(
     # [U, T] and active intervals [U, T-1] each
     where_u, left_u, right_u, gate_u = [], [], [], []
     size = t * a * a
-    scratch = tuple(np.empty(size, dtype=np.float32) for _ in range(4)) + tuple(
-        np.empty(size, dtype=bool) for _ in range(6)
-    )
+    scratch = tuple(np.empty(size, dtype=np.float32) for _ in range(4)) + tuple(np.empty(size, dtype=bool) for _ in range(6))
     for k in range(b):
         # only rows of movers and columns of observed agents can hold a 1: work on that block
         rows = np.nonzero(moving[k] & observed[k])[0]  # [R]
         cols = np.nonzero(observed[k])[0]  # [C]
         if len(rows) == 0 or len(cols) < 2:
             continue
-        left, right, near, side, flip = _block_sides(
-            fx_t[k], fy_t[k], cos[k], sin[k], rows, cols, prox2, tol, proximity_gate, scratch
-        )
+        left, right, near, side, flip = _block_sides(fx_t[k], fy_t[k], cos[k], sin[k], rows, cols, prox2, tol, proximity_gate, scratch)
         crossed = _any_over_time(flip)  # [R, C]
         out[k, rows[:, None], cols[None, :]] = crossed
         # both sides seen but no one-step flip: a passage through the touch band, sides in
@@ -294,7 +296,5 @@ def braid_labels(
             gate_u.append((near[:-1, undecided] & side[1:, undecided] & side[:-1, undecided]).T)
     if where_u:
         scene_u, i_u, j_u = (np.concatenate(parts) for parts in zip(*where_u))
-        out[scene_u, i_u, j_u] = _runs_with_both_sides_numpy(
-            np.concatenate(left_u), np.concatenate(right_u), np.concatenate(gate_u)
-        )
+        out[scene_u, i_u, j_u] = _runs_with_both_sides_numpy(np.concatenate(left_u), np.concatenate(right_u), np.concatenate(gate_u))
     return out

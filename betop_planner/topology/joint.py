@@ -53,10 +53,7 @@ def select_interactive_agents(
     if ego_topology.dim() == 3:
         ego_topology = ego_topology.max(dim=1).values
     if ego_topology.dim() != 2 or ego_topology.shape != agent_mask.shape:
-        raise ValueError(
-            f"ego_topology must be [B, A] or [B, M, A] matching agent_mask {tuple(agent_mask.shape)}, "
-            f"got {tuple(ego_topology.shape)}"
-        )
+        raise ValueError(f"ego_topology must be [B, A] or [B, M, A] matching agent_mask {tuple(agent_mask.shape)}, got {tuple(ego_topology.shape)}")
     if num_agents < 1:
         raise ValueError(f"num_agents must be >= 1, got {num_agents}")
     mask = agent_mask.to(torch.bool).clone()

@@ -109,9 +109,7 @@ class CacheConfig:
         if self.first_iteration < 0:
             raise CacheError(f"CacheConfig.first_iteration must be >= 0, got {self.first_iteration}")
         if self.last_iteration is not None and self.last_iteration <= self.first_iteration:
-            raise CacheError(
-                f"CacheConfig.last_iteration ({self.last_iteration}) must exceed first_iteration ({self.first_iteration})"
-            )
+            raise CacheError(f"CacheConfig.last_iteration ({self.last_iteration}) must exceed first_iteration ({self.first_iteration})")
         if self.scenarios_per_shard < 1:
             raise CacheError(f"CacheConfig.scenarios_per_shard must be >= 1, got {self.scenarios_per_shard}")
         if not 0 <= self.compression_level <= 9:
@@ -450,9 +448,7 @@ def build_cache(
     digest = cache_config_hash(config, spec, scenarios)
     for stale in root.glob(f"*{TMP_SUFFIX}"):  # leftovers of an interrupted write, never listed
         stale.unlink()
-    groups = [
-        tuple(scenarios[i : i + config.scenarios_per_shard]) for i in range(0, len(scenarios), config.scenarios_per_shard)
-    ]
+    groups = [tuple(scenarios[i : i + config.scenarios_per_shard]) for i in range(0, len(scenarios), config.scenarios_per_shard)]
     done: Dict[int, Dict[str, object]] = {}
     manifest_path = root / MANIFEST_NAME
     if manifest_path.exists():
@@ -489,9 +485,7 @@ def build_cache(
         manifest["complete"] = len(done) == len(groups)
         _write_manifest(root, manifest)
 
-    todo = [
-        ShardTask(str(root), i, group, log_factory, sample_builder, config) for i, group in enumerate(groups) if i not in done
-    ]
+    todo = [ShardTask(str(root), i, group, log_factory, sample_builder, config) for i, group in enumerate(groups) if i not in done]
     if done:
         logger.info("cache %s: resuming, %d of %d shards already built", root, len(done), len(groups))
     if not todo:
@@ -529,9 +523,7 @@ class CacheReader:
     :param allow_incomplete: accept a manifest whose build has not finished (listed shards only).
     """
 
-    def __init__(
-        self, root: Path, expected_spec_version: str = FEATURE_SPEC_VERSION, allow_incomplete: bool = False
-    ) -> None:
+    def __init__(self, root: Path, expected_spec_version: str = FEATURE_SPEC_VERSION, allow_incomplete: bool = False) -> None:
         self.root = Path(root)
         path = self.root / MANIFEST_NAME
         if not path.is_file():
@@ -554,9 +546,7 @@ class CacheReader:
         if not self.shards:
             reasons = [f["reason"] for e in m.get("shards", []) for f in e.get("failures", [])][:3]
             raise CacheEmptyError(
-                f"{path}: cache holds no samples ({m.get('num_failed', 0)} failed to build"
-                + (f", e.g. {reasons}" if reasons else "")
-                + ")"
+                f"{path}: cache holds no samples ({m.get('num_failed', 0)} failed to build" + (f", e.g. {reasons}" if reasons else "") + ")"
             )
         self.schema: Dict[str, Dict[str, object]] = m["schema"]
         self.shard_sizes = np.array([int(e["num_samples"]) for e in self.shards], dtype=np.int64)  # [S]
@@ -602,14 +592,10 @@ class CacheReader:
             raise CacheCorruptError(f"shard {path} listed in the manifest cannot be read: {exc}") from exc
         digest = hashlib.sha256(data).hexdigest()
         if digest != entry["sha256"]:
-            raise CacheCorruptError(
-                f"shard {path} is corrupt: sha256 {digest[:16]}... does not match the manifest's {str(entry['sha256'])[:16]}..."
-            )
+            raise CacheCorruptError(f"shard {path} is corrupt: sha256 {digest[:16]}... does not match the manifest's {str(entry['sha256'])[:16]}...")
         decoded = decode_shard(data, self.schema, str(path))
         if decoded.num_samples != int(entry["num_samples"]):
-            raise CacheCorruptError(
-                f"shard {path} holds {decoded.num_samples} samples, the manifest says {entry['num_samples']}"
-            )
+            raise CacheCorruptError(f"shard {path} holds {decoded.num_samples} samples, the manifest says {entry['num_samples']}")
         return decoded
 
     def summary(self) -> Dict[str, object]:

@@ -66,8 +66,9 @@ class ClosedLoopValConfig:
             raise ValueError(f"closed_loop_val.planner must be one of {sorted(PRESETS)}, got {self.planner!r}")
 
 
-def closed_loop_score(model: torch.nn.Module, scenarios: Sequence[Tuple[str, int]], challenge: str = "cls_nr",
-                      planner: str = "betop") -> Dict[str, float]:
+def closed_loop_score(
+    model: torch.nn.Module, scenarios: Sequence[Tuple[str, int]], challenge: str = "cls_nr", planner: str = "betop"
+) -> Dict[str, float]:
     """Mean closed-loop score of the BeTop planner driven by ``model`` on ``scenarios``.
 
     :param model: a BeTopNet (a copy is put in eval mode; the caller's model is not touched).
@@ -133,8 +134,13 @@ class ClosedLoopValidation(Callback):
 
     def state_dict(self) -> Dict[str, object]:
         """:return: what a resumed run must remember."""
-        return {"best": self.best, "history": list(self.history), "last_step": self._last_step,
-                "best_step": self._best_step, "best_training": dict(self._best_training)}
+        return {
+            "best": self.best,
+            "history": list(self.history),
+            "last_step": self._last_step,
+            "best_step": self._best_step,
+            "best_training": dict(self._best_training),
+        }
 
     def load_state_dict(self, state_dict: Dict[str, object]) -> None:
         """:param state_dict: restored on resume."""
@@ -152,8 +158,14 @@ class ClosedLoopValidation(Callback):
         result = closed_loop_score(pl_module.model, self.config.scenarios, self.config.challenge, self.config.planner)
         result["step"] = float(step)
         self.history.append(result)
-        logger.info("closed-loop validation at step %d: %s %.4f over %d scenarios (%.0f s)", step,
-                    self.config.challenge, result["score"], int(result["num_scenarios"]), result["seconds"])
+        logger.info(
+            "closed-loop validation at step %d: %s %.4f over %d scenarios (%.0f s)",
+            step,
+            self.config.challenge,
+            result["score"],
+            int(result["num_scenarios"]),
+            result["seconds"],
+        )
         if log:  # Lightning refuses self.log() once training has ended
             pl_module.log(CLOSED_LOOP_METRIC, result["score"], on_step=True, on_epoch=False, batch_size=1)
         if self.config.keep_all:
@@ -170,8 +182,7 @@ class ClosedLoopValidation(Callback):
         return self.path.parent / "closed_loop" / f"step_{int(step)}.pt"
 
     def _selected_by(self) -> str:
-        return (f"{CLOSED_LOOP_METRIC} ({self.config.planner}, {self.config.challenge}, max) "
-                f"over {len(self.config.scenarios)} val scenarios")
+        return f"{CLOSED_LOOP_METRIC} ({self.config.planner}, {self.config.challenge}, max) over {len(self.config.scenarios)} val scenarios"
 
     def _export_kept(self, pl_module: L.LightningModule, step: int, score: float) -> None:
         training = self._training(pl_module, step, f"every closed-loop evaluation (keep_all); {self._selected_by()}")
@@ -190,15 +201,13 @@ class ClosedLoopValidation(Callback):
         training.update(card_fields(getattr(pl_module, "grad_shares", None) or {}))
         return training
 
-    def _export(self, pl_module: L.LightningModule, path: Path, step: int, score: float,
-                training: Mapping[str, object]) -> None:
+    def _export(self, pl_module: L.LightningModule, path: Path, step: int, score: float, training: Mapping[str, object]) -> None:
         # Open-loop validation metrics go in only when they were measured on these very weights:
         # the last validation may be an epoch old when the closed loop runs mid-epoch.
         same = int(getattr(pl_module, "last_val_step", -1)) == step
         metrics = {**(getattr(pl_module, "last_val_metrics", {}) if same else {}), CLOSED_LOOP_METRIC: float(score)}
         path.parent.mkdir(parents=True, exist_ok=True)
-        save_checkpoint(path, pl_module.model, self.model_config, self.data_summary, metrics, dict(training),
-                        FEATURE_SPEC_VERSION)
+        save_checkpoint(path, pl_module.model, self.model_config, self.data_summary, metrics, dict(training), FEATURE_SPEC_VERSION)
         write_model_card(path)
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:

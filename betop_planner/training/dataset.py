@@ -247,9 +247,7 @@ class StatePerturbation:
         return perturb_ego_state(sample, offset, dv, self.blend_steps)
 
 
-def perturb_ego_state(
-    sample: Dict[str, np.ndarray], offset: np.ndarray, speed_offset: float, blend_steps: int
-) -> Dict[str, np.ndarray]:
+def perturb_ego_state(sample: Dict[str, np.ndarray], offset: np.ndarray, speed_offset: float, blend_steps: int) -> Dict[str, np.ndarray]:
     """Move the sample's frame to ``offset`` (ego's perturbed present pose); see :class:`StatePerturbation`.
 
     :param sample: sample dict in the spec's layout.

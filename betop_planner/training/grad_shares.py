@@ -66,22 +66,19 @@ def gradient_shares(model: nn.Module, terms: Mapping[str, Tensor]) -> GradientSh
     params = [p for ps in groups.values() for p in ps]  # one backward per term covers every group
     squares: Dict[str, Dict[str, float]] = {g: {} for g in groups}
     for name, term in terms.items():
-        grads = (
-            torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
-            if params and term.requires_grad else [None] * len(params)
-        )
+        grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True) if params and term.requires_grad else [None] * len(params)
         start = 0
         for group, ps in groups.items():
-            part = grads[start:start + len(ps)]
+            part = grads[start : start + len(ps)]
             start += len(ps)
             squares[group][name] = sum(float((g.detach() ** 2).sum()) for g in part if g is not None)
     norms: Dict[str, float] = {}
     shares: Dict[str, float] = {}
     for group, per_term in squares.items():
-        total = sum(v ** 0.5 for v in per_term.values())
+        total = sum(v**0.5 for v in per_term.values())
         for name, sq in per_term.items():
-            norms[f"{group}/{name}"] = sq ** 0.5
-            shares[f"{group}/{name}"] = sq ** 0.5 / total if total > 0 else 0.0
+            norms[f"{group}/{name}"] = sq**0.5
+            shares[f"{group}/{name}"] = sq**0.5 / total if total > 0 else 0.0
     return GradientShares(norms, shares)
 
 
@@ -91,8 +88,7 @@ def card_fields(shares_by_when: Mapping[str, Mapping[str, float]]) -> Dict[str, 
     :param shares_by_when: when measured ("step0", "end") -> term -> share.
     :return: ``grad_share_<when>/<term>`` -> share rounded to 4 digits.
     """
-    return {f"grad_share_{when}/{k}": round(float(v), 4) for when, shares in sorted(shares_by_when.items())
-            for k, v in shares.items()}
+    return {f"grad_share_{when}/{k}": round(float(v), 4) for when, shares in sorted(shares_by_when.items()) for k, v in shares.items()}
 
 
 def weighted_terms(losses: Mapping[str, Tensor], topology_weight: float, contingency_weight: float) -> Dict[str, Tensor]:

@@ -116,19 +116,11 @@ class LossConfig:
 
     def __post_init__(self) -> None:
         if self.regression_reduction not in REGRESSION_REDUCTIONS:
-            raise ValueError(
-                f"LossConfig.regression_reduction must be one of {REGRESSION_REDUCTIONS}, "
-                f"got {self.regression_reduction!r}"
-            )
+            raise ValueError(f"LossConfig.regression_reduction must be one of {REGRESSION_REDUCTIONS}, got {self.regression_reduction!r}")
         if self.topology_reduction not in TOPOLOGY_REDUCTIONS:
-            raise ValueError(
-                f"LossConfig.topology_reduction must be one of {TOPOLOGY_REDUCTIONS}, got {self.topology_reduction!r}"
-            )
+            raise ValueError(f"LossConfig.topology_reduction must be one of {TOPOLOGY_REDUCTIONS}, got {self.topology_reduction!r}")
         if self.contingency_reduction not in CONTINGENCY_REDUCTIONS:
-            raise ValueError(
-                f"LossConfig.contingency_reduction must be one of {CONTINGENCY_REDUCTIONS}, "
-                f"got {self.contingency_reduction!r}"
-            )
+            raise ValueError(f"LossConfig.contingency_reduction must be one of {CONTINGENCY_REDUCTIONS}, got {self.contingency_reduction!r}")
         if self.num_interactive < 1:
             raise ValueError(f"LossConfig.num_interactive must be >= 1, got {self.num_interactive}")
         if self.focal_alpha is not None and not 0.0 < self.focal_alpha < 1.0:
@@ -192,7 +184,11 @@ def heading_error(traj: Tensor, target_heading: Tensor, mask: Tensor) -> Tensor:
 
 
 def topology_bce(
-    logits: Tensor, target: Tensor, mask: Tensor, gamma: float = 0.0, reduction: str = "sum",
+    logits: Tensor,
+    target: Tensor,
+    mask: Tensor,
+    gamma: float = 0.0,
+    reduction: str = "sum",
     alpha: Optional[float] = None,
 ) -> Tensor:
     """(Focal) binary cross-entropy over the last axis where valid.
@@ -227,9 +223,7 @@ def _near_mean(phi: Tensor, near: Tensor, weight: Optional[Tensor] = None) -> Te
     return (phi * w).sum() / m.sum().clamp(min=1.0)
 
 
-def contingency_cost(
-    layer: Dict[str, Tensor], agent_valid: Tensor, config: LossConfig, agent_size: Optional[Tensor] = None
-) -> Tuple[Tensor, Tensor]:
+def contingency_cost(layer: Dict[str, Tensor], agent_valid: Tensor, config: LossConfig, agent_size: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     """C_M (worst case of each trunk against all marginal predictions up to t_b) and
     sum_j P_j C_J (each branch against the recombined joint predictions), reduced over the batch.
 
@@ -246,8 +240,13 @@ def contingency_cost(
     radius = config.repulsive_radius
     nearest_m = trunk_marginal_clearance(trunk, agents, agent_valid, agent_size)  # [B, M, tb]
     nearest_j, joint_prob = branch_joint_clearance(
-        branch, agents, layer["agent_logits"].detach(), agent_valid, layer["topo_agent_logits"][:, 0],
-        config.num_interactive, agent_size,
+        branch,
+        agents,
+        layer["agent_logits"].detach(),
+        agent_valid,
+        layer["topo_agent_logits"][:, 0],
+        config.num_interactive,
+        agent_size,
     )  # [B, M, J, T-tb], [B, J]
     phi_m, phi_j = clearance_cost(nearest_m, radius), clearance_cost(nearest_j, radius)
     weight_j = joint_prob[:, None, :, None].expand_as(phi_j)
@@ -278,21 +277,15 @@ def _targets(batch: Dict[str, Tensor], num_agents: int, num_future: int) -> Tupl
             raise LossInputError(f"batch is missing target '{key}'")
     future, mask = batch["agent_future"], batch["agent_future_mask"]
     if future.dim() != 4 or future.shape[1] != num_agents or future.shape[2] != num_future:
-        raise LossInputError(
-            f"batch['agent_future'] has shape {tuple(future.shape)}, expected [B, {num_agents}, {num_future}, 3]"
-        )
+        raise LossInputError(f"batch['agent_future'] has shape {tuple(future.shape)}, expected [B, {num_agents}, {num_future}, 3]")
     if tuple(mask.shape) != tuple(future.shape[:3]):
-        raise LossInputError(
-            f"batch['agent_future_mask'] has shape {tuple(mask.shape)}, expected {tuple(future.shape[:3])}"
-        )
+        raise LossInputError(f"batch['agent_future_mask'] has shape {tuple(mask.shape)}, expected {tuple(future.shape[:3])}")
     mask = mask.bool()
     # Masked steps may hold anything (even NaN); zero them so that masked products stay finite.
     return future.masked_fill(~mask.unsqueeze(-1), 0.0), mask
 
 
-def layer_losses(
-    layer: Dict[str, Tensor], batch: Dict[str, Tensor], agent_valid: Tensor, map_valid: Tensor, config: LossConfig
-) -> Dict[str, Tensor]:
+def layer_losses(layer: Dict[str, Tensor], batch: Dict[str, Tensor], agent_valid: Tensor, map_valid: Tensor, config: LossConfig) -> Dict[str, Tensor]:
     """All loss terms of one decoder layer.
 
     :param layer: that layer's outputs.
@@ -323,9 +316,7 @@ def layer_losses(
     agent_nll, agent_cls, agent_head = _masked_mean(nll, others), _masked_mean(cls, others), _masked_mean(head, others)
     best_ade = ade.gather(2, best.unsqueeze(-1)).squeeze(-1)  # [B, A]
     agent_ade = _masked_mean(best_ade, others)
-    ego_marginal = _masked_mean(
-        nll[:, 0] + cls[:, 0] + config.heading_weight * head[:, 0] + config.ade_weight * best_ade[:, 0], ego_has
-    )
+    ego_marginal = _masked_mean(nll[:, 0] + cls[:, 0] + config.heading_weight * head[:, 0] + config.ade_weight * best_ade[:, 0], ego_has)
 
     # Ego plans: WTA over the M x M_J full plans.
     plan = layer["plan"]  # [B, MP, T, 6]
@@ -351,13 +342,11 @@ def layer_losses(
     if config.topology_reduction == "valid_mean":
         # the authors' pairs: rows of movers with a future, columns of other agents with a future
         pair = rows[:, :, None] & has_future[:, None, :] & ~eye
-        topo_agent = topology_bce(row, batch["topo_agent"].to(row.dtype), pair, config.focal_gamma,
-                                  "valid_mean", config.focal_alpha)
+        topo_agent = topology_bce(row, batch["topo_agent"].to(row.dtype), pair, config.focal_gamma, "valid_mean", config.focal_alpha)
     else:
         col_mask = (agent_valid.unsqueeze(1) & ~eye).expand(b, -1, -1)
         topo_agent = _masked_mean(
-            topology_bce(row, batch["topo_agent"].to(row.dtype), col_mask, config.focal_gamma,
-                         config.topology_reduction, config.focal_alpha),
+            topology_bce(row, batch["topo_agent"].to(row.dtype), col_mask, config.focal_gamma, config.topology_reduction, config.focal_alpha),
             rows,
         )
     map_logits = layer["topo_map_logits"]  # [B, A, M, P]
@@ -371,8 +360,9 @@ def layer_losses(
         topo_map = topology_bce(map_row, map_target, map_pair, config.focal_gamma, "valid_mean", config.focal_alpha)
     else:
         topo_map = _masked_mean(
-            topology_bce(map_row, map_target, map_valid.unsqueeze(1).expand(-1, a, -1), config.focal_gamma,
-                         config.topology_reduction, config.focal_alpha),
+            topology_bce(
+                map_row, map_target, map_valid.unsqueeze(1).expand(-1, a, -1), config.focal_gamma, config.topology_reduction, config.focal_alpha
+            ),
             has_future,
         )
 
@@ -384,26 +374,41 @@ def layer_losses(
     marginal_cost, joint_cost = contingency_cost(layer, agent_valid, config, agent_size)
 
     imitation = (
-        ego_nll + ego_cls + config.heading_weight * ego_head + config.ade_weight * ego_ade
-        + agent_nll + agent_cls + config.heading_weight * agent_head + config.ade_weight * agent_ade
+        ego_nll
+        + ego_cls
+        + config.heading_weight * ego_head
+        + config.ade_weight * ego_ade
+        + agent_nll
+        + agent_cls
+        + config.heading_weight * agent_head
+        + config.ade_weight * agent_ade
         + config.ego_marginal_weight * ego_marginal
     )
     topology = topo_agent + topo_map
     contingency = marginal_cost + joint_cost
     total = imitation + config.topology_weight * topology + config.contingency_weight * contingency
     return {
-        "ego_nll": ego_nll, "ego_cls": ego_cls, "ego_heading": ego_head, "ego_ade": ego_ade,
+        "ego_nll": ego_nll,
+        "ego_cls": ego_cls,
+        "ego_heading": ego_head,
+        "ego_ade": ego_ade,
         "ego_marginal": ego_marginal,
-        "agent_nll": agent_nll, "agent_cls": agent_cls, "agent_heading": agent_head, "agent_ade": agent_ade,
-        "topo_agent": topo_agent, "topo_map": topo_map,
-        "contingency_marginal": marginal_cost, "contingency_joint": joint_cost,
-        "imitation": imitation, "topology": topology, "contingency": contingency, "total": total,
+        "agent_nll": agent_nll,
+        "agent_cls": agent_cls,
+        "agent_heading": agent_head,
+        "agent_ade": agent_ade,
+        "topo_agent": topo_agent,
+        "topo_map": topo_map,
+        "contingency_marginal": marginal_cost,
+        "contingency_joint": joint_cost,
+        "imitation": imitation,
+        "topology": topology,
+        "contingency": contingency,
+        "total": total,
     }
 
 
-def betop_loss(
-    outputs: Dict[str, Any], batch: Dict[str, Tensor], config: Optional[LossConfig] = None
-) -> Dict[str, Tensor]:
+def betop_loss(outputs: Dict[str, Any], batch: Dict[str, Tensor], config: Optional[LossConfig] = None) -> Dict[str, Tensor]:
     """Deep-supervised BeTopNet loss: every term averaged over the decoder layers.
 
     :param outputs: ``BeTopNet.forward`` output (needs ``layers``, ``agent_valid``, ``map_valid``).
@@ -423,7 +428,17 @@ def betop_loss(
 
 
 __all__ = [
-    "LossConfig", "LossInputError", "betop_loss", "layer_losses", "contingency_cost", "movers",
-    "trunk_marginal_cost", "branch_joint_cost", "FAR_DISTANCE",
-    "gaussian_nll", "average_displacement", "topology_bce", "repulsive_cost",
+    "LossConfig",
+    "LossInputError",
+    "betop_loss",
+    "layer_losses",
+    "contingency_cost",
+    "movers",
+    "trunk_marginal_cost",
+    "branch_joint_cost",
+    "FAR_DISTANCE",
+    "gaussian_nll",
+    "average_displacement",
+    "topology_bce",
+    "repulsive_cost",
 ]

@@ -259,4 +259,4 @@ def constant_velocity_positions(velocity: np.ndarray, num_steps: int, dt: float 
     :return: [N, 1, num_steps, 2] positions (one mode).
     """
     times = dt * np.arange(1, num_steps + 1)  # [T]
-    return (np.asarray(velocity, dtype=np.float64)[:, None, None, :] * times[None, None, :, None])
+    return np.asarray(velocity, dtype=np.float64)[:, None, None, :] * times[None, None, :, None]

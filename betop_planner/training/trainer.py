@@ -37,8 +37,8 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
 from betop_planner.features.spec import FEATURE_SPEC_VERSION
-from betop_planner.training.cache import CacheReader
 from betop_planner.model.checkpoint import describe_mismatch, load_checkpoint, save_checkpoint, write_model_card
+from betop_planner.training.cache import CacheReader
 from betop_planner.training.closed_loop_val import ClosedLoopValidation, closed_loop_val_config
 from betop_planner.training.dataset import ShardedDataset, ShardGroupedSampler, StatePerturbation, split_shards
 from betop_planner.training.grad_shares import card_fields
@@ -219,8 +219,7 @@ class PlanningModule(L.LightningModule):
             self.grad_shares["step0"] = step
         if last:
             self.grad_shares["end"] = step
-        logger.info("gradient shares at step %d: %s", self.global_step,
-                    ", ".join(f"{k} {v:.3f}" for k, v in shares.shares.items()))
+        logger.info("gradient shares at step %d: %s", self.global_step, ", ".join(f"{k} {v:.3f}" for k, v in shares.shares.items()))
         # straight to the loggers, at this step only (self.log would repeat the value in every row)
         for sink in getattr(self, "loggers", None) or []:
             sink.log_metrics({f"train/grad_share/{k}": v for k, v in shares.shares.items()}, step=self.global_step)
@@ -347,9 +346,7 @@ class BestCheckpointExporter(Callback):
         training.update(self.lineage)
         self._grad_shares.update(getattr(pl_module, "grad_shares", {}) or {})
         training.update(card_fields(self._grad_shares))
-        save_checkpoint(
-            self.path, pl_module.model, self.model_config, self.data_summary, dict(metrics), training, FEATURE_SPEC_VERSION
-        )
+        save_checkpoint(self.path, pl_module.model, self.model_config, self.data_summary, dict(metrics), training, FEATURE_SPEC_VERSION)
         write_model_card(self.path)
         return self.path
 
@@ -636,10 +633,16 @@ def constant_velocity_metrics(
         moved = constant_velocity_positions(present[:, EGO_VELOCITY], num_steps)[:, 0]  # [A, T, 2]
         others = present[1:, None, 0:2] + moved[1:]  # [A-1, T, 2] from each agent's present position
         mask = s["agent_future_mask"].astype(bool) & s["agent_mask"].astype(bool)[:, None]  # [A, T]
-        acc.update(PredictionBatch(
-            moved[None, EGO_SLOT : EGO_SLOT + 1], s["agent_future"][None, EGO_SLOT, :, :2], mask[None, EGO_SLOT],
-            agent_preds=others[None, :, None], agent_target=s["agent_future"][None, 1:, :, :2], agent_target_mask=mask[None, 1:],
-        ))
+        acc.update(
+            PredictionBatch(
+                moved[None, EGO_SLOT : EGO_SLOT + 1],
+                s["agent_future"][None, EGO_SLOT, :, :2],
+                mask[None, EGO_SLOT],
+                agent_preds=others[None, :, None],
+                agent_target=s["agent_future"][None, 1:, :, :2],
+                agent_target_mask=mask[None, 1:],
+            )
+        )
     metrics = acc.compute()
     metrics["num_samples"] = float(len(dataset))
     return metrics

@@ -16,19 +16,19 @@ from dataclasses import dataclass, field
 from typing import Dict, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
+from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
-from matplotlib import colormaps
 
 from betop_planner.common.geometry import box_corners, to_global_points
 from betop_planner.common.state import AgentIndex, AgentType, EgoIndex, TrafficLightStatus
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters, rear_axle_to_center
-from betop_planner.maps.map_model import RoadMap
-from betop_planner.trajectory import Trajectory
-from betop_planner.scene import AgentTracks, Scene
 from betop_planner.history import SimulationHistory
+from betop_planner.maps.map_model import RoadMap
+from betop_planner.scene import AgentTracks, Scene
+from betop_planner.trajectory import Trajectory
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -162,25 +162,25 @@ class BirdsEyeRenderer:
         self.ax.add_collection(PolyCollection(polys, facecolors=faces, edgecolors="none", zorder=Z_LANE))
         if crosswalks:
             self.ax.add_collection(
-                PolyCollection([c.polygon for c in crosswalks], facecolors=CROSSWALK_FACE, edgecolors="#999999",
-                               hatch="///", linewidths=0.5, zorder=Z_LANE)
+                PolyCollection(
+                    [c.polygon for c in crosswalks], facecolors=CROSSWALK_FACE, edgecolors="#999999", hatch="///", linewidths=0.5, zorder=Z_LANE
+                )
             )
         bounds = [ln.left_boundary for ln in lanes if not ln.is_connector] + [ln.right_boundary for ln in lanes if not ln.is_connector]
         self.ax.add_collection(LineCollection(bounds, colors=BOUNDARY_COLOR, linewidths=0.8, zorder=Z_LINES))
         self.ax.add_collection(
-            LineCollection([ln.centerline for ln in lanes], colors=CENTERLINE_COLOR, linewidths=0.6,
-                           linestyles=(0, (4, 4)), zorder=Z_LINES)
+            LineCollection([ln.centerline for ln in lanes], colors=CENTERLINE_COLOR, linewidths=0.6, linestyles=(0, (4, 4)), zorder=Z_LINES)
         )
         if road_map.stop_lines:
             self.ax.add_collection(
-                PolyCollection([s.polygon for s in road_map.stop_lines.values()], facecolors=STOP_LINE_COLOR,
-                               edgecolors="none", zorder=Z_LINES)
+                PolyCollection([s.polygon for s in road_map.stop_lines.values()], facecolors=STOP_LINE_COLOR, edgecolors="none", zorder=Z_LINES)
             )
         lit = [ln for ln in lanes if ln.is_connector]
         self._light_lane_ids = [ln.id for ln in lit]
         if lit:
-            self._light_lines = LineCollection([ln.centerline for ln in lit], colors=LIGHT_COLORS[int(TrafficLightStatus.UNKNOWN)],
-                                               linewidths=2.0, zorder=Z_LIGHTS)
+            self._light_lines = LineCollection(
+                [ln.centerline for ln in lit], colors=LIGHT_COLORS[int(TrafficLightStatus.UNKNOWN)], linewidths=2.0, zorder=Z_LIGHTS
+            )
             self.ax.add_collection(self._light_lines)
 
     # ------------------------------------------------------------------ dynamic layer
@@ -228,8 +228,19 @@ class BirdsEyeRenderer:
         self._draw_ego(ego)
         text = label if label is not None else (overlays.title if overlays is not None else None)
         if text:
-            self._add(self.ax.text(0.01, 0.99, text, transform=self.ax.transAxes, va="top", ha="left", fontsize=10,
-                                   zorder=Z_TEXT, bbox=dict(facecolor="white", alpha=0.8, edgecolor="none")))
+            self._add(
+                self.ax.text(
+                    0.01,
+                    0.99,
+                    text,
+                    transform=self.ax.transAxes,
+                    va="top",
+                    ha="left",
+                    fontsize=10,
+                    zorder=Z_TEXT,
+                    bbox=dict(facecolor="white", alpha=0.8, edgecolor="none"),
+                )
+            )
 
     def _light_color(self, lane_id: str, traffic_lights: Dict[str, TrafficLightStatus]):
         """A listed connector takes its light's colour, an unlisted signalised one UNKNOWN, others none."""
@@ -258,10 +269,11 @@ class BirdsEyeRenderer:
         idx = np.nonzero(now)[0]
         poses = agents.states[idx, -1, : AgentIndex.HEADING + 1]  # [K, 3]
         corners = box_corners(poses, agents.sizes[idx, 0], agents.sizes[idx, 1])  # [K, 4, 2]
-        self._add(self.ax.add_collection(
-            PolyCollection(list(corners), facecolors=[colors[i] for i in idx], edgecolors="black", linewidths=0.6,
-                           zorder=Z_AGENTS)
-        ))
+        self._add(
+            self.ax.add_collection(
+                PolyCollection(list(corners), facecolors=[colors[i] for i in idx], edgecolors="black", linewidths=0.6, zorder=Z_AGENTS)
+            )
+        )
         front_mid = 0.5 * (corners[:, 0] + corners[:, 3])  # [K, 2]
         heading_lines = np.stack([poses[:, :2], front_mid], 1)  # [K, 2, 2]
         self._add(self.ax.add_collection(LineCollection(list(heading_lines), colors="black", linewidths=0.8, zorder=Z_AGENTS)))
@@ -274,12 +286,9 @@ class BirdsEyeRenderer:
             self._add(self.ax.plot(trail[:, 0], trail[:, 1], color=EGO_COLOR, alpha=0.45, linewidth=1.5, zorder=Z_TRAILS)[0])
         center = rear_axle_to_center(present[: EgoIndex.HEADING + 1], veh)
         corners = box_corners(center, veh.length, veh.width)  # [4, 2]
-        self._add(self.ax.add_collection(
-            PolyCollection([corners], facecolors=EGO_COLOR, edgecolors="black", linewidths=0.8, zorder=Z_EGO)
-        ))
+        self._add(self.ax.add_collection(PolyCollection([corners], facecolors=EGO_COLOR, edgecolors="black", linewidths=0.8, zorder=Z_EGO)))
         front_mid = 0.5 * (corners[0] + corners[3])
-        self._add(self.ax.plot([center[0], front_mid[0]], [center[1], front_mid[1]], color="white", linewidth=1.0,
-                               zorder=Z_EGO + 0.1)[0])
+        self._add(self.ax.plot([center[0], front_mid[0]], [center[1], front_mid[1]], color="white", linewidth=1.0, zorder=Z_EGO + 0.1)[0])
 
     def _draw_plan(self, plan: Trajectory) -> None:
         xy = plan.states[:, : EgoIndex.Y + 1]
@@ -327,9 +336,7 @@ class BirdsEyeRenderer:
             cmap = colormaps[BRANCH_COLORMAP]
             best = int(np.argmax(scores)) if k else -1
             widths = [2.5 if i == best else 1.0 for i in range(k)]
-            self._add(self.ax.add_collection(
-                LineCollection(list(pts), colors=[cmap(float(v)) for v in norm], linewidths=widths, zorder=Z_BRANCH)
-            ))
+            self._add(self.ax.add_collection(LineCollection(list(pts), colors=[cmap(float(v)) for v in norm], linewidths=widths, zorder=Z_BRANCH)))
             if ov.ego_plan_scores is not None and k:
                 end = pts[best, -1]
                 self._add(self.ax.text(end[0], end[1], f"{scores[best]:.2f}", fontsize=8, zorder=Z_TEXT))
@@ -343,10 +350,16 @@ class BirdsEyeRenderer:
                 ends = agents.states[show, -1, : AgentIndex.Y + 1]
                 segs = np.stack([np.broadcast_to(ego_center, ends.shape), ends], 1)  # [E, 2, 2]
                 s = np.clip(score[show], 0.0, 1.0)
-                self._add(self.ax.add_collection(LineCollection(
-                    list(segs), colors=[to_rgba(TOPOLOGY_COLOR, 0.2 + 0.8 * v) for v in s], linewidths=0.5 + 3.0 * s,
-                    zorder=Z_TOPO,
-                )))
+                self._add(
+                    self.ax.add_collection(
+                        LineCollection(
+                            list(segs),
+                            colors=[to_rgba(TOPOLOGY_COLOR, 0.2 + 0.8 * v) for v in s],
+                            linewidths=0.5 + 3.0 * s,
+                            zorder=Z_TOPO,
+                        )
+                    )
+                )
 
     # ------------------------------------------------------------------ output
     def to_rgba(self) -> np.ndarray:
@@ -428,6 +441,5 @@ def render_history_gif(
     if parent:
         os.makedirs(parent, exist_ok=True)
     duration_ms = int(round(every * log.dt * 1000))
-    frames[0].save(path, format="GIF", save_all=True, append_images=frames[1:], duration=duration_ms, loop=0,
-                   optimize=False, disposal=1)
+    frames[0].save(path, format="GIF", save_all=True, append_images=frames[1:], duration=duration_ms, loop=0, optimize=False, disposal=1)
     return path

@@ -3,6 +3,7 @@ with a pluggable motion model: forecast -> proposals -> LQR + bicycle forecast -
 
 from __future__ import annotations
 
+from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, PDMScores
 from betop_planner.planners.pdm.motion_models import (
     AgentForecast,
     ConstantVelocityMotionModel,
@@ -11,7 +12,6 @@ from betop_planner.planners.pdm.motion_models import (
 )
 from betop_planner.planners.pdm.observation import PDMObservation
 from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig, PDMClosedPlanner
-from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, PDMScores
 
 __all__ = [
     "AgentForecast",

@@ -107,9 +107,7 @@ class BeTopMotionModelConfig:
         check_flag(self.no_reversing, "no_reversing", "BeTop motion model")
         check_flag(self.mean_off_route, "mean_off_route", "BeTop motion model")
         if self.cap_off_route not in CAP_MODES:
-            raise PlannerConfigError(
-                f"BeTop motion model 'cap_off_route' must be one of {CAP_MODES}, got {self.cap_off_route!r}"
-            )
+            raise PlannerConfigError(f"BeTop motion model 'cap_off_route' must be one of {CAP_MODES}, got {self.cap_off_route!r}")
 
 
 class BeTopMotionModel:
@@ -131,8 +129,17 @@ class BeTopMotionModel:
             raise ForecastError(f"BeTopNet output holds non-finite values at iteration {scene.iteration}")
         cfg = self.config
         return forecast_from_outputs(
-            outputs, scene, horizon_steps, dt, cfg.mode, cfg.num_interactive, cfg.num_joint, cfg.radius,
-            cfg.no_reversing, cfg.mean_off_route, cfg.cap_off_route,
+            outputs,
+            scene,
+            horizon_steps,
+            dt,
+            cfg.mode,
+            cfg.num_interactive,
+            cfg.num_joint,
+            cfg.radius,
+            cfg.no_reversing,
+            cfg.mean_off_route,
+            cfg.cap_off_route,
         )
 
 
@@ -171,7 +178,9 @@ def build_betop_pdm_planner(**options: Any) -> BeTopPDMPlanner:
     mm_cfg = BeTopMotionModelConfig(**{k: v for k, v in options.items() if k in mm_fields})
     pdm_cfg = PDMClosedConfig(**{k: v for k, v in options.items() if k in pdm_fields})
     inference = BeTopInference.from_checkpoint(
-        mm_cfg.checkpoint, device=mm_cfg.device, num_threads=mm_cfg.num_threads,
+        mm_cfg.checkpoint,
+        device=mm_cfg.device,
+        num_threads=mm_cfg.num_threads,
         num_decoded_agents=mm_cfg.num_decoded_agents,
     )
     return BeTopPDMPlanner(pdm_cfg, BeTopMotionModel(inference, mm_cfg))
@@ -179,7 +188,12 @@ def build_betop_pdm_planner(**options: Any) -> BeTopPDMPlanner:
 
 # The forecast names are re-exported: they are this motion model's modes and conversion.
 __all__ = [
-    "MOTION_MODES", "BeTopMotionModel", "BeTopMotionModelConfig", "BeTopPDMPlanner", "build_betop_pdm_planner",
+    "MOTION_MODES",
+    "BeTopMotionModel",
+    "BeTopMotionModelConfig",
+    "BeTopPDMPlanner",
+    "build_betop_pdm_planner",
     "check_num_decoded_agents",
-    "forecast_from_outputs", "resample_poses",
+    "forecast_from_outputs",
+    "resample_poses",
 ]

@@ -118,7 +118,12 @@ class AgentForecast:
         best = np.argmax(self.probabilities, axis=1)  # [N]
         rows = np.arange(self.num_agents)
         return AgentForecast(
-            self.ids, self.types, self.sizes, self.poses[rows, best], self.valid, self.dt,
+            self.ids,
+            self.types,
+            self.sizes,
+            self.poses[rows, best],
+            self.valid,
+            self.dt,
             velocities=self.velocities[rows, best],
         )
 
@@ -126,8 +131,12 @@ class AgentForecast:
     def empty(num_steps: int, dt: float) -> "AgentForecast":
         """:param num_steps: T. :param dt: [s]. :return: a forecast without agents."""
         return AgentForecast(
-            np.zeros(0, dtype=object), np.zeros(0, dtype=np.int64), np.zeros((0, 2)),
-            np.zeros((0, num_steps + 1, 3)), np.zeros((0, num_steps + 1), dtype=bool), dt,
+            np.zeros(0, dtype=object),
+            np.zeros(0, dtype=np.int64),
+            np.zeros((0, 2)),
+            np.zeros((0, num_steps + 1, 3)),
+            np.zeros((0, num_steps + 1), dtype=bool),
+            dt,
         )
 
 
@@ -181,8 +190,13 @@ class ConstantVelocityMotionModel:
         poses[..., 2] = heading[:, None]
         vel = np.broadcast_to(dxy[:, None], (len(idx), len(times), 2))
         return AgentForecast(
-            agents.ids[idx], agents.types[idx], agents.sizes[idx], poses,
-            np.ones((len(idx), len(times)), dtype=bool), dt, velocities=vel,
+            agents.ids[idx],
+            agents.types[idx],
+            agents.sizes[idx],
+            poses,
+            np.ones((len(idx), len(times)), dtype=bool),
+            dt,
+            velocities=vel,
         )
 
 
@@ -220,6 +234,11 @@ class LogReplayMotionModel:
             return AgentForecast.empty(int(horizon_steps), dt)
         st = np.where(valid[idx, :, None], states[idx], 0.0)
         return AgentForecast(
-            tracks.ids[idx], tracks.types[idx], tracks.sizes[idx], st[..., :3], valid[idx], dt,
+            tracks.ids[idx],
+            tracks.types[idx],
+            tracks.sizes[idx],
+            st[..., :3],
+            valid[idx],
+            dt,
             velocities=st[..., AgentIndex.VX : AgentIndex.VY + 1],
         )

@@ -128,9 +128,11 @@ class PDMObservation:
         static = types == int(AgentType.STATIC)
         speeds = np.where(static[:, None], 0.0, np.hypot(vel[..., 0], vel[..., 1]))
         ego_center = rear_axle_to_center(np.asarray(ego_state, dtype=np.float64)[: EgoIndex.HEADING + 1], vehicle)
-        touching = valid[:, 0] & boxes_intersect(
-            ego_center[None], vehicle.length, vehicle.width, poses[:, 0], sizes[:, 0], sizes[:, 1]
-        ) if len(ids) else np.zeros(0, dtype=bool)
+        touching = (
+            valid[:, 0] & boxes_intersect(ego_center[None], vehicle.length, vehicle.width, poses[:, 0], sizes[:, 0], sizes[:, 1])
+            if len(ids)
+            else np.zeros(0, dtype=bool)
+        )
         earlier = np.isin(track_ids.astype(str), np.asarray(list(previously_collided), dtype=str)) if len(ids) else touching
         return PDMObservation(
             ids=ids,

@@ -38,16 +38,16 @@ from typing import Dict, List, Optional, Set
 
 import numpy as np
 
-from betop_planner.control.controller import rollout_lqr_bicycle
 from betop_planner.common.geometry import project_points, wrap_angle
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
+from betop_planner.control.controller import rollout_lqr_bicycle
 from betop_planner.maps.map_model import RoadMap
+from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, PDMScores
 from betop_planner.planners.baselines import PlannerConfigError, StepTimer, braking_speeds, straight_line_trajectory
 from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
 from betop_planner.planners.interface import PlannerInitialization
-from betop_planner.trajectory import Trajectory
 from betop_planner.planners.pdm.motion_models import ConstantVelocityMotionModel, MotionModel
 from betop_planner.planners.pdm.observation import MODES_ALL, MODES_MOST_LIKELY, PDMObservation
 from betop_planner.planners.pdm.proposals import (
@@ -58,8 +58,8 @@ from betop_planner.planners.pdm.proposals import (
     generate_proposals,
     red_light_stations,
 )
-from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, PDMScores
 from betop_planner.scene import Scene
+from betop_planner.trajectory import Trajectory
 
 STAGES = ("forecast", "proposals", "simulation", "scoring")
 
@@ -187,9 +187,7 @@ class PDMClosedPlanner(GuardedPlanner):
         self._guard.reset()
         self.last_step = None
         road_map = initialization.map
-        route = road_map.validate_route(
-            initialization.route_roadblock_ids, f"PDM-Closed, scenario '{initialization.scenario_id}'"
-        )
+        route = road_map.validate_route(initialization.route_roadblock_ids, f"PDM-Closed, scenario '{initialization.scenario_id}'")
         self._map, self._route = road_map, route
         self._scorer = PDMScorer(road_map, route, self._config.scorer, self._vehicle)
 

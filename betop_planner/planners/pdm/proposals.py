@@ -36,11 +36,10 @@ from betop_planner.common.idm import idm_acceleration, idm_step
 from betop_planner.common.state import EgoIndex, TrafficLightStatus
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.maps.map_model import RoadMap
-from betop_planner.planners.baselines import PlannerConfigError
 from betop_planner.maps.route_path import RoutePath, build_route_path
+from betop_planner.planners.baselines import PlannerConfigError
 from betop_planner.planners.idm_planner import IDMPlannerConfig
 from betop_planner.planners.pdm.observation import PDMObservation
-
 
 _WINDOW_BEHIND = 10.0  # [m] centreline kept behind ego for locating objects alongside / just behind
 _WINDOW_AHEAD = 10.0  # [m] beyond the farthest reachable station
@@ -254,8 +253,14 @@ def generate_proposals(
                 if t == 1:
                     kinds = ["agent" if c else kd for c, kd in zip(closer, kinds)]
         acc = idm_acceleration(
-            speed, np.maximum(lead_rear - (station + front), 0.0), lead_speed, target,
-            config.min_gap_to_lead_agent, config.headway_time, config.accel_max, config.decel_max,
+            speed,
+            np.maximum(lead_rear - (station + front), 0.0),
+            lead_speed,
+            target,
+            config.min_gap_to_lead_agent,
+            config.headway_time,
+            config.accel_max,
+            config.decel_max,
         )
         new_station, new_speed = idm_step(station, speed, acc, dt)
         # never let the bumper pass the leader's rear (forward Euler overshoots a stopped leader)

@@ -142,3 +142,46 @@ def test_the_cli_runs_the_challenge(tmp_path, capsys):
     # the expert went first at this junction (measured on the log: t_junction_left_turn/10000 above)
     assert row["ego_passed_first"] == 1.0 and summary["ego_passed_first"] == 1.0 and summary["ego_passed_first_scenarios"] == 1
     assert "challenge=closed_loop_interactive_agents" in capsys.readouterr().out
+
+
+def _expert_states(log, iteration):
+    """The log's ego states from iteration 0 to ``iteration`` (what log replay drives, untracked)."""
+    return log.ego[log.num_history : log.num_history + iteration + 1].copy()
+
+
+def test_a_recovery_from_the_experts_own_state_is_the_log():
+    """Handed back where the expert is, the driver drives on as the log does (to the mm: ego's
+    speed comes back from its pose differences)."""
+    from betop_planner.sim.interactive_agents import recovery_log
+
+    log = generate("stop_and_go", 10000)
+    rec = recovery_log(log, _expert_states(log, 30), 30)
+    k = log.step_index(30)
+    assert rec.ego.shape == log.ego.shape and rec.metadata["recovery_from_iteration"] == 30
+    np.testing.assert_array_equal(rec.ego[: k + 1], log.ego[: k + 1])  # the past is the run's
+    assert np.abs(rec.ego[k:, :2] - log.ego[k:, :2]).max() < 0.01
+    np.testing.assert_allclose(rec.agents.states, log.agents.states, atol=1e-9)
+
+
+def test_a_recovery_from_a_displaced_ego_returns_to_the_lane():
+    """Ego 1.2 m left of the expert: the expert's recovery starts there and blends back into the
+    lane within a lane change's distance; the future is smooth enough to track."""
+    from betop_planner.common.state import EgoIndex
+    from betop_planner.planners.fallback import PlanLimits, plan_problem
+    from betop_planner.sim.interactive_agents import recovery_log
+    from betop_planner.trajectory import Trajectory
+
+    log = generate("stop_and_go", 10000)
+    ego = _expert_states(log, 30)
+    heading = ego[30, EgoIndex.HEADING]
+    ego[30, EgoIndex.X] -= 1.2 * np.sin(heading)
+    ego[30, EgoIndex.Y] += 1.2 * np.cos(heading)
+    rec = recovery_log(log, ego, 30)
+    k = log.step_index(30)
+    d = rec.ego[k:, :2] - log.ego[k:, :2]
+    lateral = -np.sin(log.ego[k:, 2]) * d[:, 0] + np.cos(log.ego[k:, 2]) * d[:, 1]
+    assert lateral[0] == pytest.approx(1.2) and abs(lateral[20]) < 1.0 and np.abs(lateral[50:]).max() < 0.05
+    future = Trajectory(rec.ego[k : k + 81], 3.0, 0.1)
+    assert plan_problem(future, PlanLimits()) is None  # a label a planner could drive
+    with pytest.raises(AgentPolicyError, match="recovery_log needs ego states up to iteration 40"):
+        recovery_log(log, ego, 40)

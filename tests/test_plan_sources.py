@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from test_centreline_candidates import BASE, SidewaysPlans  # noqa: E402
+from test_centreline_candidates import BASE, NUM_CANDIDATES, SidewaysPlans  # noqa: E402
 
 from betop_planner.common.state import EgoIndex  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
@@ -19,8 +19,6 @@ from betop_planner.planners.plan_sources import PLAN_SOURCES, network_share, sou
 from betop_planner.planners.registry import build_planner  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 from betop_planner.sim.runner import _plan_source_fields  # noqa: E402
-
-NUM_CANDIDATES = 3
 
 
 @pytest.fixture(scope="module")

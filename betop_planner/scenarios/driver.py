@@ -35,11 +35,14 @@ from betop_planner.scenarios.driver_params import (
     EXTERNAL_WAIT_DISTANCE,
     EXTERNAL_WAIT_SPEED,
     HARD_DECEL,
+    LANE_CHANGE_TIME,
+    MIN_BLEND_DISTANCE,
     OCCUPANCY_MARGIN,
     SIGNAL_DISTANCE,
     WINDOW_AHEAD,
     WINDOW_BEHIND,
 )
+from betop_planner.scenarios.driver_state import RECOVERY_SLOT
 from betop_planner.scenarios.lane_changes import LateralManeuvers
 from betop_planner.scenarios.paths import project_onto_samples
 from betop_planner.scenarios.right_of_way import RightOfWayRules
@@ -161,6 +164,32 @@ class _Simulation(RightOfWayRules, LateralManeuvers):
         self.poses_out[i, step] = pose
         self.vel_out[i, step] = v[i] * np.array([np.cos(pose[2]), np.sin(pose[2])])
         self.speed_out[i, step], self.station_out[i, step], self.offset_out[i, step] = v[i], s[i], lateral[0, 0]
+
+    def hand_back(self) -> None:
+        """Give the externally driven actor back to its own rules from where it is now.
+
+        Its lateral offset blends back to the nearer of its lane (offset 0) and the target of a
+        manoeuvre it has under way (a lane change not yet started, or a pass on its way out), over
+        the distance a lane change takes at its speed; a manoeuvre whose target it takes is done.
+        From the next step its rules drive it again, the others see it as any actor.
+        """
+        if self.external is None:
+            raise ValueError("hand_back needs an actor driven from outside (drive_externally first)")
+        i, self.external = int(self.external), None
+        current = float(self.start_offset[i] + self.blend_dd[i].sum())
+        m = self.specs[i].maneuver
+        pending = m is not None and ((m.kind == "lane_change" and self.maneuver_phase[i] != 2) or (m.kind == "pass" and self.maneuver_phase[i] == 1))
+        target = 0.0
+        if pending and abs(m.target_offset - current) < abs(current):  # type: ignore[union-attr]
+            target = float(m.target_offset)  # type: ignore[union-attr]
+            if m.kind == "lane_change":  # type: ignore[union-attr]
+                self.maneuver_phase[i] = 2
+        elif pending and m.kind == "pass":  # type: ignore[union-attr]
+            self.maneuver_phase[i] = 2  # back in its lane: the pass is over
+        distance = max(max(float(self.v[i]), 3.0) * LANE_CHANGE_TIME, MIN_BLEND_DISTANCE)
+        self.blend_s0[i, RECOVERY_SLOT] = self.s[i]
+        self.blend_ds[i, RECOVERY_SLOT] = distance
+        self.blend_dd[i, RECOVERY_SLOT] = target - current
 
     def _spawn(self, step: int) -> None:
         poses = None
@@ -298,6 +327,10 @@ class SteppedDriver:
         """:param index: actor row. :param centre_pose: [3] its box-centre pose now.
         :param speed: [m/s] its speed now. See :meth:`_Simulation.drive_externally`."""
         self._sim.drive_externally(index, centre_pose, speed)
+
+    def hand_back(self) -> None:
+        """Let the externally driven actor's own rules drive it again (see :meth:`_Simulation.hand_back`)."""
+        self._sim.hand_back()
 
     def advance(self) -> None:
         """Move everyone to the next step and record it."""

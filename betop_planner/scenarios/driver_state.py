@@ -17,6 +17,9 @@ from betop_planner.scenarios.conflicts import ConflictZone, find_conflicts
 from betop_planner.scenarios.driver_params import CONFLICT_MARGIN, WINDOW_AHEAD, WINDOW_BEHIND
 from betop_planner.scenarios.paths import project_onto_samples
 
+BLEND_SLOTS = 3
+RECOVERY_SLOT = 2
+
 
 def smoothstep(x: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Quintic smoothstep and its derivative, clamped to [0, 1]."""
@@ -90,9 +93,11 @@ class ActorState:
         self.v = np.array([0.0 if s.is_static else s.start_speed for s in specs], dtype=np.float64)
         self.active = np.zeros(n, dtype=bool)
         self.done = np.zeros(n, dtype=bool)
-        self.blend_s0 = np.zeros((n, 2))
-        self.blend_ds = np.ones((n, 2))
-        self.blend_dd = np.zeros((n, 2))
+        # lateral blends: slots 0 and 1 for the manoeuvres (a pass's way out and back), slot 2 for
+        # the way back to the lane of an actor handed back after being driven from outside
+        self.blend_s0 = np.zeros((n, BLEND_SLOTS))
+        self.blend_ds = np.ones((n, BLEND_SLOTS))
+        self.blend_dd = np.zeros((n, BLEND_SLOTS))
         self.start_offset = np.array([s.start_offset for s in specs])
         self.maneuver_phase = np.zeros(n, dtype=np.int64)  # 0 pending, 1 out (pass), 2 done
         self.maneuver_step = np.full(n, -1)

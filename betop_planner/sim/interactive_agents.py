@@ -21,18 +21,20 @@ log is refused at ``initialize`` with a one-line reason.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import AgentIndex, EgoIndex
-from betop_planner.common.vehicle import rear_axle_to_center
+from betop_planner.common.vehicle import center_to_rear_axle, rear_axle_to_center
 from betop_planner.scenarios.catalog import EGO_ID
 from betop_planner.scenarios.driver import SteppedDriver
 from betop_planner.scenarios.generator import build_setup
 from betop_planner.scenarios.paths import project_onto_samples
-from betop_planner.scene import ScenarioLog
+from betop_planner.scene import AgentTracks, ScenarioLog
 from betop_planner.sim.agents import AgentPolicy, AgentPolicyError
 
 
@@ -105,7 +107,7 @@ class InteractiveAgents(AgentPolicy):
         if "scenario_type" not in meta or "seed" not in meta:
             raise AgentPolicyError(f"interactive agents re-drive synthetic scenarios only; '{log.scenario_id}' names no scenario type and seed")
         setup = build_setup(str(meta["scenario_type"]), int(meta["seed"]), bool(meta.get("remove_key_agents", False)))
-        num_steps = log.num_history + log.num_iterations
+        num_steps = log.num_steps  # the whole log: a recovery runs on past the last iteration
         driver = SteppedDriver(setup.actors, num_steps, {k: v[:num_steps] for k, v in setup.light_status.items()})
         ids = [a.id for a in setup.actors]
         missing = [str(i) for i in log.agents.ids if str(i) not in ids]
@@ -180,3 +182,65 @@ class InteractiveAgents(AgentPolicy):
             "max_speed_offset_mps": float(self._max_offsets[2]),
             "ego_passed_first": ego_passed_first(self._log, result.stations, result.valid, result.zones, lengths, self._ego, ids),
         }
+
+
+def recovery_log(log: ScenarioLog, ego: np.ndarray, iteration: int, corridor: ExpertCorridor = EXPERT_CORRIDOR) -> ScenarioLog:
+    """The expert's recovery from where a closed-loop run had ego at ``iteration``: a label for
+    the states a learned planner reaches (DAgger-style), made by the driver that made the log.
+
+    The past is the run's: ego's simulated states, and the actors as the interactive closed loop
+    moves them around that ego. At ``iteration`` ego is handed back to the driver's own rules
+    (:meth:`~betop_planner.scenarios.driver.SteppedDriver.hand_back`: its lateral offset blends
+    back to its lane) and everyone drives on to the log's last step, so ego's future is the
+    expert's recovery from that state and the actors' futures react to it.
+
+    :param log: a synthetic scenario.
+    :param ego: [I', EgoIndex.SIZE] the run's ego states from iteration 0, at least up to ``iteration``.
+    :param iteration: the state to recover from.
+    :param corridor: the interactive loop's expert corridor, for the past.
+    :return: a log of the same scenario and length (``metadata["recovery_from_iteration"]``).
+    """
+    ego = np.asarray(ego, dtype=np.float64)
+    if not 0 <= int(iteration) < log.num_iterations or ego.ndim != 2 or ego.shape[0] <= int(iteration):
+        raise AgentPolicyError(
+            f"recovery_log needs ego states up to iteration {iteration} of '{log.scenario_id}' "
+            f"({log.num_iterations} iterations), got an array of shape {ego.shape}"
+        )
+    if not np.isfinite(ego[: iteration + 1]).all():
+        raise AgentPolicyError(f"recovery_log: ego states up to iteration {iteration} are not all finite")
+    policy = InteractiveAgents(corridor)
+    policy.initialize(log, ego[0])
+    for i in range(int(iteration)):
+        policy.propagate(i, ego[i])
+    driver, e = policy._driver, policy._ego
+    present = ego[iteration]
+    driver.drive_externally(e, rear_axle_to_center(present[: EgoIndex.HEADING + 1]), float(present[EgoIndex.VX]))
+    driver.hand_back()
+    while driver.step < log.num_steps - 1:
+        driver.advance()
+    result = driver.result()
+    if not result.valid[e].all():
+        raise AgentPolicyError(f"recovery_log: in '{log.scenario_id}' the expert leaves its path before the log's end")
+    k = log.step_index(int(iteration))
+    past = np.concatenate([log.ego[: log.num_history], ego[: iteration + 1]])  # [k + 1, EgoIndex.SIZE]
+    rear = center_to_rear_axle(result.poses[e])  # [T, 3]
+    rear[: k + 1] = past[:, : EgoIndex.HEADING + 1]
+    ego_states = ego_states_from_poses(rear)  # the future's kinematics from its path
+    ego_states[: k + 1] = past
+    rows = policy._rows
+    states = np.zeros_like(log.agents.states)  # [N, T, AgentIndex.SIZE]
+    valid = result.valid[rows]  # [N, T]
+    states[..., AgentIndex.X] = result.poses[rows, :, 0]
+    states[..., AgentIndex.Y] = result.poses[rows, :, 1]
+    states[..., AgentIndex.HEADING] = result.poses[rows, :, 2]
+    states[..., AgentIndex.VX] = result.velocities[rows, :, 0]
+    states[..., AgentIndex.VY] = result.velocities[rows, :, 1]
+    states[~valid] = 0.0
+    agents = AgentTracks(log.agents.ids, log.agents.types, log.agents.sizes, states, valid)
+    return dataclasses.replace(
+        log,
+        scenario_id=f"{log.scenario_id}@recovery{int(iteration)}",
+        ego=ego_states,
+        agents=agents,
+        metadata={**log.metadata, "recovery_from_iteration": int(iteration)},
+    )

@@ -69,17 +69,24 @@ def build_cache_from_config(cfg: Mapping[str, Any]) -> Dict[str, object]:
 
         return build_cache_from_nuplan_config(cfg)
     spec = feature_spec(cfg.get("spec"))
+    builder, builder_id = sample_builder(spec), BUILDER_ID
+    if build.get("recovery"):
+        # the expert's recoveries from a planner's closed-loop states instead of the logs' scenes
+        from betop_planner.training.recovery_samples import RecoveryConfig, RecoverySampleBuilder
+
+        recovery = RecoveryConfig.from_node(dict(build["recovery"]))
+        builder, builder_id = RecoverySampleBuilder(builder, recovery), BUILDER_ID + recovery.builder_suffix
     config = CacheConfig(
         sample_every=int(build.get("sample_every", 10)),
         scenarios_per_shard=int(build.get("scenarios_per_shard", 16)),
         codec=str(build.get("codec", "deflate")),
-        builder_id=BUILDER_ID,
+        builder_id=builder_id,
     )
     return build_cache(
         Path(data["cache_dir"]),
         scenario_list(build),
         log_factory,
-        sample_builder(spec),
+        builder,
         config,
         spec,
         workers=int(build.get("workers", 1)),

@@ -21,6 +21,8 @@ data:
     scenarios_per_shard: 16
     codec: deflate           # deflate (fast) | lzma (~40 % smaller shards, slower to write)
     workers: 2
+    recovery: null           # DAgger-style: e.g. {planner: betop_network, checkpoint: shipped, challenge: cls_i}: each
+                             # sample is the expert's recovery from where that planner's closed loop had ego
     nuplan:                  # nuPlan scenarios instead (needs the devkit; docs/nuplan_training.md)
       overrides: null        # devkit overrides, e.g. [scenario_builder=nuplan_mini, scenario_filter=all_scenarios]
       log: {}                # ScenarioLogConfig fields (betop_planner/nuplan/scenario_log.py)

@@ -270,5 +270,5 @@ def test_a_partial_summary_is_marked_with_its_counts(tmp_path):
 
 
 def test_the_resume_hint_drops_what_would_start_the_run_over():
-    overrides = ["planner=idm", "scenarios='cut_in:1,cut_in:2'", "resume=false", "overwrite=true", "output_dir=/tmp/a b"]
-    assert resume_command("simulate", overrides) == "betop simulate planner=idm scenarios=cut_in:1,cut_in:2 'output_dir=/tmp/a b'"
+    overrides = ["planner=idm", "scenarios='cut_in:1,cut_in:2'", "resume=false", "overwrite=true", "output_dir=runs/a b"]
+    assert resume_command("simulate", overrides) == "betop simulate planner=idm scenarios=cut_in:1,cut_in:2 'output_dir=runs/a b'"

@@ -10,6 +10,19 @@ import torch
 from betop_planner.common.state import TrafficLightStatus
 from betop_planner.features.spec import AgentCategory, PolylineType
 
+#: the small BeTopNet the planner tests drive (ModelConfig fields): one layer each, 16 wide, top-4 attention
+TINY_PLANNER_MODEL = dict(
+    d_model=16,
+    num_heads=2,
+    ffn_dim=32,
+    num_encoder_layers=1,
+    num_decoder_layers=1,
+    map_hidden_dim=16,
+    topo_hidden_dim=16,
+    topo_top_k=4,
+    pos_frequencies=4,
+    dropout=0.0,
+)
 #: the smallest BeTopNet the tests build (ModelConfig fields)
 TINY_MODEL = dict(d_model=16, num_heads=2, ffn_dim=32, num_encoder_layers=1, num_decoder_layers=1, map_hidden_dim=8, topo_hidden_dim=8, dropout=0.0)
 

@@ -13,6 +13,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from model_fixtures import TINY_PLANNER_MODEL  # noqa: E402
+
 from betop_planner.common.geometry import to_global_poses  # noqa: E402
 from betop_planner.common.state import EgoIndex  # noqa: E402
 from betop_planner.features.builder import select_agents  # noqa: E402
@@ -46,19 +48,7 @@ from betop_planner.scenarios import generate  # noqa: E402
 
 # velocity prior: the untrained plans start at ego's speed (a random first step can imply an
 # acceleration the planner guard refuses)
-TINY = ModelConfig(
-    d_model=16,
-    num_heads=2,
-    ffn_dim=32,
-    num_encoder_layers=1,
-    num_decoder_layers=1,
-    map_hidden_dim=16,
-    topo_hidden_dim=16,
-    topo_top_k=4,
-    pos_frequencies=4,
-    dropout=0.0,
-    velocity_prior=True,
-)
+TINY = ModelConfig(**TINY_PLANNER_MODEL, velocity_prior=True)
 # the random-init model's predictions are arbitrary; the normal path is tested with the check off
 NO_IMMINENT = BeTopPlannerConfig(imminent_distance=0.0, strict=True)
 

@@ -9,6 +9,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from model_fixtures import TINY_PLANNER_MODEL  # noqa: E402
+
 from betop_planner.common.state import EgoIndex  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
@@ -17,19 +19,7 @@ from betop_planner.planners.betop_scoring import ScoringError, along_centreline 
 from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 
-TINY = ModelConfig(
-    d_model=16,
-    num_heads=2,
-    ffn_dim=32,
-    num_encoder_layers=1,
-    num_decoder_layers=1,
-    map_hidden_dim=16,
-    topo_hidden_dim=16,
-    topo_top_k=4,
-    pos_frequencies=4,
-    dropout=0.0,
-    velocity_prior=True,
-)
+TINY = ModelConfig(**TINY_PLANNER_MODEL, velocity_prior=True)
 # untrained predictions are arbitrary: the safety net off, the PDM term decisive, no braked paths
 BASE = BeTopPlannerConfig(imminent_distance=0.0, strict=True, pdm_cost_weight=1e3, drivable_weight=0.0, brake_candidates=0, centreline_candidates=0)
 NUM_CANDIDATES = 3

@@ -6,23 +6,14 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from model_fixtures import TINY_PLANNER_MODEL  # noqa: E402
+
 from betop_planner.app.cli import main  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.model.checkpoint import model_card_path, save_checkpoint, write_model_card  # noqa: E402
 from betop_planner.training.trainer import constant_velocity_metrics, evaluate  # noqa: E402
 
-TINY = ModelConfig(
-    d_model=16,
-    num_heads=2,
-    ffn_dim=32,
-    num_encoder_layers=1,
-    num_decoder_layers=1,
-    map_hidden_dim=16,
-    topo_hidden_dim=16,
-    topo_top_k=4,
-    pos_frequencies=4,
-    dropout=0.0,
-)
+TINY = ModelConfig(**TINY_PLANNER_MODEL)
 SPEC = {"num_agents": 9, "num_polylines": 48}
 
 

@@ -15,6 +15,7 @@ import pytest
 pytest.importorskip("nuplan", reason="nuPlan devkit not installed (see docs/nuplan.md); nuPlan PDMScore tests need it")
 pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies missing (see docs/nuplan.md)")
 
+from model_fixtures import TINY_PLANNER_MODEL  # noqa: E402
 from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter  # noqa: E402
 from nuplan.planning.utils.multithreading.worker_sequential import Sequential  # noqa: E402
 
@@ -283,18 +284,7 @@ def test_learned_planner_scores_like_the_core_path(scenarios, logs, tmp_path) ->
     from betop_planner.model import BeTopNet, ModelConfig
     from betop_planner.model.checkpoint import save_checkpoint
 
-    tiny = ModelConfig(
-        d_model=16,
-        num_heads=2,
-        ffn_dim=32,
-        num_encoder_layers=1,
-        num_decoder_layers=1,
-        map_hidden_dim=16,
-        topo_hidden_dim=16,
-        topo_top_k=4,
-        pos_frequencies=4,
-        dropout=0.0,
-    )
+    tiny = ModelConfig(**TINY_PLANNER_MODEL)
     torch.manual_seed(0)
     ckpt = save_checkpoint(tmp_path / "tiny.pt", BeTopNet(tiny).eval(), dataclasses.asdict(tiny), {"note": "test"})
     params = {"checkpoint": str(ckpt), "imminent_distance": 0.0, "strict": True}

@@ -18,6 +18,7 @@ pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies miss
 torch = pytest.importorskip("torch")
 
 from hydra.utils import instantiate  # noqa: E402
+from model_fixtures import TINY_PLANNER_MODEL  # noqa: E402
 from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization  # noqa: E402
 from test_nuplan_adapter import _compose, _planner_input  # noqa: E402
 
@@ -44,18 +45,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 PLANNER_CONFIGS = REPO_ROOT / "betop_planner" / "config" / "nuplan" / "planner"
 SIM_CONFIGS = REPO_ROOT / "sim_configs"
 PRESETS = REPO_ROOT / "betop_planner" / "config" / "nuplan" / "betop_benchmark"
-TINY = ModelConfig(
-    d_model=16,
-    num_heads=2,
-    ffn_dim=32,
-    num_encoder_layers=1,
-    num_decoder_layers=1,
-    map_hidden_dim=16,
-    topo_hidden_dim=16,
-    topo_top_k=4,
-    pos_frequencies=4,
-    dropout=0.0,
-)
+TINY = ModelConfig(**TINY_PLANNER_MODEL)
 STAGE_KEYS = ("core_features_mean_ms", "core_inference_mean_ms", "core_scoring_mean_ms")
 
 

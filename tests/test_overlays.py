@@ -7,6 +7,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from model_fixtures import TINY_PLANNER_MODEL  # noqa: E402
+
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.planners.baselines import ConstantVelocityPlanner  # noqa: E402
 from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig, BeTopStep  # noqa: E402
@@ -15,18 +17,7 @@ from betop_planner.sim.engine import simulate  # noqa: E402
 from betop_planner.viz.overlays import OverlayRecorder, overlays_from_step  # noqa: E402
 from betop_planner.viz.render import render_history_gif, render_scene  # noqa: E402
 
-TINY = ModelConfig(
-    d_model=16,
-    num_heads=2,
-    ffn_dim=32,
-    num_encoder_layers=1,
-    num_decoder_layers=1,
-    map_hidden_dim=16,
-    topo_hidden_dim=16,
-    topo_top_k=4,
-    pos_frequencies=4,
-    dropout=0.0,
-)
+TINY = ModelConfig(**TINY_PLANNER_MODEL)
 
 
 @pytest.fixture(scope="module")

@@ -417,3 +417,36 @@ def test_initial_mode_queries_start_apart() -> None:
     token_part = model.query_proj(tokens[:, :3]).unsqueeze(2)
     assert torch.allclose(queries[:, 0] - token_part[:, 0], model.mode_queries[0].expand(4, -1, -1), atol=1e-5)
     assert torch.allclose(queries[:, 2] - token_part[:, 2], model.mode_queries[1].expand(4, -1, -1), atol=1e-5)
+
+
+def _perturb_route_layers(model: BeTopNet, seed: int = 1) -> None:
+    """Give the zero-started route projections weights, so the route context reaches the queries."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for layer in model.route_layers:
+            layer.out.weight.copy_(torch.randn(layer.out.weight.shape, generator=gen) * 0.5)
+
+
+def test_route_attention_starts_as_the_model_without_it() -> None:
+    """A route-attending model holding a plain model's weights gives that model's outputs exactly
+    (the projections start at zero); trained weights move ego's plans only, and only through the route."""
+    plain = _model()
+    routed = _model(dataclasses.replace(SMALL, route_attention=True))
+    state = routed.state_dict()
+    state.update(plain.state_dict())
+    routed.load_state_dict(state)
+    assert routed.warm_start_additions() == ["route_layers."] and plain.warm_start_additions() == []
+    batch = random_batch(3, seed=4)
+    batch["map_on_route"][:, :4] = True
+    with torch.no_grad():
+        base, same = plain(batch), routed(batch)
+        assert torch.equal(base["plan"], same["plan"]) and torch.equal(base["agent_traj"], same["agent_traj"])
+        _perturb_route_layers(routed)
+        moved = routed(batch)
+        assert (moved["plan"] - base["plan"]).abs().max() > 1e-3  # ego's plans follow the route context
+        # the other agents' rows never see it (row-independent decoder)
+        assert torch.allclose(moved["agent_traj"][:, 1:], base["agent_traj"][:, 1:], atol=1e-6)
+        off_route = dict(batch, map_on_route=torch.zeros_like(batch["map_on_route"]))
+        rerouted = routed(dict(batch, map_on_route=batch["map_on_route"].roll(3, dims=1)))
+        assert (rerouted["plan"] - moved["plan"]).abs().max() > 1e-4  # another route, other plans
+        assert torch.isfinite(routed(off_route)["plan"]).all()  # no route: the null token alone

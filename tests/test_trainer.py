@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from lightning.pytorch.callbacks import Callback
+from omegaconf import OmegaConf
 from training_fixtures import TINY_CONFIG, FakeBuilder, fake_log_factory, tiny_extractor, tiny_factory, tiny_loss
 
 from betop_planner.app.compose import compose
@@ -361,3 +362,156 @@ def test_max_time_bounds_a_run_and_still_exports(cache, tmp_path):
     best = fit(_cfg(cache, tmp_path / "timed", "trainer.max_epochs=500", "trainer.max_time=00:00:00:01"), COMPONENTS)
     steps = load_checkpoint(best, tiny_factory).training["global_step"]
     assert best.exists() and 0 < steps < 500
+
+
+def test_warm_start_adds_zero_started_modules_and_records_them(tmp_path):
+    """A route-attending BeTopNet warm-starts from one without route attention: every shared tensor
+    is the parent's, the new ones keep their zero-started initialisation, and the card counts them."""
+    from model_fixtures import TINY_MODEL
+
+    from betop_planner.model.build import betop_model_factory
+    from betop_planner.model.checkpoint import save_checkpoint
+    from betop_planner.training.trainer import warm_start
+
+    torch.manual_seed(0)
+    parent_cfg = dict(TINY_MODEL)
+    parent = betop_model_factory(parent_cfg)
+    path = save_checkpoint(tmp_path / "parent.pt", parent, parent_cfg, {"cache": "none"})
+    child_cfg = {**parent_cfg, "route_attention": True}
+    torch.manual_seed(1)
+    child = betop_model_factory(child_cfg)
+    facts = warm_start(child, child_cfg, path, betop_model_factory)
+    state = child.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in parent.state_dict().items())
+    added = [k for k in state if k.startswith("route_layers.")]
+    assert added and all(not state[k].any() for k in added if k.split(".")[2] == "out")
+    assert facts["init_from_new_parameters"] == f"{sum(state[k].numel() for k in added)} in route_layers (zero-started)"
+    assert "route_attention: '<absent>' -> True" in facts["init_from_config_changes"]
+    # the other way round a tensor would be lost: refused
+    with pytest.raises(TrainingConfigError, match="unexpected keys"):
+        routed_path = save_checkpoint(tmp_path / "routed.pt", child, child_cfg, {"cache": "none"})
+        warm_start(betop_model_factory(parent_cfg), parent_cfg, routed_path, betop_model_factory)
+
+
+def test_extra_caches_join_the_training_samples_and_an_incomplete_cache_needs_consent(cache, tmp_path):
+    """data.extra_cache_dirs adds another cache's samples (the card lists it); an unfinished cache is
+    refused unless data.allow_incomplete=true, and a mistyped value names its key."""
+    import json
+
+    from betop_planner.training.trainer import make_loaders
+
+    extra = tmp_path / "extra"
+    build_cache(extra, [("cut_in", s) for s in range(20, 24)], fake_log_factory, FakeBuilder(), CacheConfig(sample_every=3, scenarios_per_shard=2))
+    plain = lambda *extra_args: OmegaConf.to_container(_cfg(cache, tmp_path / "out", "data.val_fraction=0.0", *extra_args), resolve=True)  # noqa: E731
+    alone, _, _ = make_loaders(plain(), stack_collate)
+    joined, _, summary = make_loaders(plain(f"data.extra_cache_dirs=[{extra}]"), stack_collate)
+    assert len(joined.dataset) == len(alone.dataset) + 40  # 4 more scenarios of 10 samples
+    assert summary["train_extra_caches"][0]["cache"] == str(extra) and summary["train_num_samples"] == len(joined.dataset)
+    seen = {joined.dataset.sample_id(i)[0] for i in range(len(joined.dataset))}
+    assert {"cut_in/0020", "cut_in/0023", "cut_in/0000"} <= seen
+    manifest = json.loads((extra / "manifest.json").read_text())
+    (extra / "manifest.json").write_text(json.dumps({**manifest, "complete": False}))
+    with pytest.raises(Exception, match="incomplete"):
+        make_loaders(plain(f"data.extra_cache_dirs=[{extra}]"), stack_collate)
+    _, _, summary = make_loaders(plain(f"data.extra_cache_dirs=[{extra}]", "data.allow_incomplete=true"), stack_collate)
+    assert summary["train_extra_caches"][0]["complete"] is False
+    with pytest.raises(Exception, match="data.allow_incomplete"):
+        make_loaders(plain("data.allow_incomplete=maybe"), stack_collate)
+    with pytest.raises(TrainingConfigError, match="must be a list"):
+        make_loaders(plain(f"data.extra_cache_dirs={extra}"), stack_collate)
+
+
+_KILLED_RUN = """
+import os, signal, sys
+sys.path.insert(0, {tests!r})
+from lightning.pytorch.callbacks import Callback
+from training_fixtures import TINY_CONFIG, tiny_extractor, tiny_factory, tiny_loss
+from betop_planner.app.compose import compose
+from betop_planner.training.dataset import stack_collate
+from betop_planner.training.trainer import TrainingComponents, fit
+
+class Kill(Callback):
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        if trainer.global_step == {kill_at}:
+            os.kill(os.getpid(), signal.SIGKILL)  # no clean-up of any kind, as a crash or an OOM kill
+
+components = TrainingComponents(tiny_factory, {{**TINY_CONFIG, "dropout": 0.3}}, tiny_loss, tiny_extractor, stack_collate)
+fit(compose("training/default", {overrides!r}), components, callbacks=[Kill()] if {kill_at} >= 0 else [])
+"""
+
+
+@pytest.mark.parametrize("kill_at", [3, 13])
+def test_a_run_killed_mid_epoch_resumes_bit_for_bit(cache, tmp_path, kill_at):
+    """kill -9 mid-epoch (step 3 of epoch 0, step 13 = 3 into epoch 1), then resume=auto: the final
+    weights, optimiser state and best.pt weights equal an uninterrupted run's exactly (dropout on,
+    augmentation on)."""
+    import hashlib
+    import subprocess
+    import sys
+
+    def run(out: Path, kill: int) -> subprocess.CompletedProcess:
+        overrides = [
+            f"data.cache_dir={cache}",
+            f"output_dir={out}",
+            "data.val_fraction=0.2",
+            "trainer.max_epochs=2",
+            "trainer.batch_size=8",
+            "trainer.every_n_train_steps=2",
+            "scheduler.warmup_steps=3",
+            "optimizer.lr=3e-3",
+            "command=pytest",
+            "trainer.num_threads=1",
+            "augmentation.enabled=true",
+        ]
+        script = _KILLED_RUN.format(tests=str(Path(__file__).parent), kill_at=kill, overrides=overrides)
+        return subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert run(full, -1).returncode == 0
+    killed = run(cut, kill_at)
+    assert killed.returncode == -9, killed.stderr[-2000:]
+    assert torch.load(cut / "lightning" / "last.ckpt", weights_only=True)["global_step"] == kill_at - 1  # last even step
+    resumed = run(cut, -1)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    a = torch.load(full / "lightning" / "last.ckpt", weights_only=True)
+    b = torch.load(cut / "lightning" / "last.ckpt", weights_only=True)
+    assert a["global_step"] == b["global_step"] == 20
+    for k in a["state_dict"]:
+        assert torch.equal(a["state_dict"][k], b["state_dict"][k]), k
+    for sa, sb in zip(a["optimizer_states"][0]["state"].values(), b["optimizer_states"][0]["state"].values()):
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    digest = lambda p: hashlib.sha256(b"".join(t.numpy().tobytes() for t in load_checkpoint(p, tiny_factory).model.state_dict().values())).hexdigest()  # noqa: E731
+    assert digest(full / "best.pt") == digest(cut / "best.pt")
+
+
+def test_bad_resume_files_are_refused_in_one_line_naming_the_file(cache, full_run, tmp_path):
+    """Truncated, foreign, code-carrying and mismatched resume files: one line naming the file, and
+    never torch's advice to load with weights_only=False."""
+    import pickle
+
+    good = (full_run / "lightning" / "last.ckpt").read_bytes()
+    cases = {
+        "truncated": good[: len(good) // 2],
+        "foreign": b"this is not a checkpoint at all",
+        "pickle_code": pickle.dumps({"state_dict": {}, "payload": __import__("collections").OrderedDict}),
+    }
+    torch.save({"state_dict": {}, "epoch": 0}, tmp_path / "not_lightning.ckpt")
+    other = {**torch.load(full_run / "lightning" / "last.ckpt", weights_only=True)}
+    other["state_dict"] = {k + "_renamed": v for k, v in other["state_dict"].items()}
+    torch.save(other, tmp_path / "other_model.ckpt")
+    for name, data in cases.items():
+        (tmp_path / f"{name}.ckpt").write_bytes(data)
+    expect = {
+        "truncated": "is not a readable training state",
+        "foreign": "is not a readable training state",
+        "pickle_code": "holds objects other than tensors",
+        "not_lightning": "is not a Lightning training state",
+        "other_model": "does not fit the model being trained",
+    }
+    for name, message in expect.items():
+        path = tmp_path / f"{name}.ckpt"
+        with pytest.raises(TrainingConfigError) as info:
+            fit(_cfg(cache, tmp_path / f"out_{name}", f"resume={path}"), COMPONENTS)
+        text = str(info.value)
+        assert message in text and str(path) in text and "\n" not in text, text
+        assert "weights_only" not in text

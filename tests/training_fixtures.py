@@ -112,7 +112,10 @@ class TinyPlanner(nn.Module):
         self.num_modes = int(config["num_modes"])
         self.num_future = int(config["num_future"])
         hidden = int(config["hidden"])
-        self.encoder = nn.Sequential(nn.Linear(8, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        layers = [nn.Linear(8, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()]
+        if float(config.get("dropout", 0.0)) > 0:  # only then: a resumed run must restore its masks' random state
+            layers.append(nn.Dropout(float(config["dropout"])))
+        self.encoder = nn.Sequential(*layers)
         self.traj = nn.Linear(hidden, self.num_modes * self.num_future * 2)
         self.topo = nn.Bilinear(hidden, hidden, 1)
 

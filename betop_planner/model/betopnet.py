@@ -9,7 +9,7 @@ from torch import Tensor, nn
 
 from betop_planner.common.state import DT
 from betop_planner.model.config import ModelConfig
-from betop_planner.model.decoder import MapTopoHead, RelationInit, SynergisticDecoderLayer, feedback_steps
+from betop_planner.model.decoder import MapTopoHead, RelationInit, RouteAttention, SynergisticDecoderLayer, feedback_steps
 from betop_planner.model.encoder import InputError, SceneEncoder
 from betop_planner.model.heads import IPPHeads
 
@@ -135,6 +135,14 @@ class BeTopNet(nn.Module):
         self.layers = nn.ModuleList([SynergisticDecoderLayer(cfg, first=(i == 0)) for i in range(cfg.num_decoder_layers)])
         self.heads = nn.ModuleList([IPPHeads(cfg) for _ in range(cfg.num_decoder_layers)])
         self.map_topo_heads = nn.ModuleList([MapTopoHead(cfg) for _ in range(cfg.num_decoder_layers)])
+        self.route_layers: Optional[nn.ModuleList] = None
+        if cfg.route_attention:
+            self.route_layers = nn.ModuleList([RouteAttention(cfg) for _ in range(cfg.num_decoder_layers)])
+
+    def warm_start_additions(self) -> List[str]:
+        """:return: prefixes of the parameters a warm start may find absent from its parent: modules
+        whose outputs start at zero (the parent's outputs are then this model's first outputs)."""
+        return ["route_layers."] if self.route_layers is not None else []
 
     def forward(self, batch: Dict[str, Tensor], all_layers: bool = True, num_decoded_agents: Optional[int] = None) -> Dict[str, Any]:
         """:param batch: feature batch with a leading B (see ``features/spec.py``); A >= 1, P >= 0.
@@ -184,6 +192,8 @@ class BeTopNet(nn.Module):
         last = len(self.layers) - 1
         for i, (layer, heads, map_head) in enumerate(zip(self.layers, self.heads, self.map_topo_heads)):
             queries, relation, topo_logits, index = layer(queries, relation, agent_tokens, map_tokens, agent_valid, map_valid, feedback_xy)
+            if self.route_layers is not None:
+                queries = self.route_layers[i](queries, map_tokens, scene["route_valid"])
             out: Dict[str, Tensor] = {"topo_agent_logits": topo_logits, "topo_index": index}
             if all_layers or i == last:
                 out.update(heads(queries, pose, step_prior))

@@ -58,6 +58,11 @@ class ModelConfig:
     :param velocity_prior: trajectory heads regress residuals on each agent's constant-velocity
         rollout (present velocity x DT added to every step) instead of raw steps; not in the
         paper, off by default (and for checkpoints that predate it).
+    :param route_attention: ego's plan queries also attend, in every decoder layer, to the
+        polylines of its route only (as PlanTF and Pluto condition their plans on the route); the
+        other queries see the route only through the map tokens' on-route embedding. Not in the
+        paper; off by default (and for checkpoints that predate it). Its output projection starts
+        at zero, so a warm start from a model without it begins with that model's outputs.
     :param agent_features: per-step agent input features (feature spec).
     :param map_point_features: per-point map input features (feature spec).
     :param num_agent_types: agent categories (embedding rows).
@@ -86,6 +91,7 @@ class ModelConfig:
     dropout: float = 0.1
     mode_query_init_std: float = 1.0
     velocity_prior: bool = False
+    route_attention: bool = False
     relation_per_mode: bool = True
     topo_attend_self: bool = False
     agent_features: int = AGENT_FEATURES

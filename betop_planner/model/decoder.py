@@ -295,6 +295,38 @@ class MapAttention(nn.Module):
         return self.attn(queries.reshape(b, a * m, d), keys, valid).reshape(b, a, m, d)
 
 
+class RouteAttention(nn.Module):
+    """Ego's mode queries attend to the on-route polylines only, added through a zero-started projection.
+
+    The map attention spreads ego's queries over every polyline, and ego's plans drifted off the
+    lane in closed loop: this gives them a context that is the route alone. A learned null token
+    keeps the softmax defined when no polyline is on the route. The output projection starts at
+    zero, so a model warm-started from one without it gives that model's outputs until trained.
+
+    :param config: model sizes.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.null = nn.Parameter(torch.zeros(1, 1, config.d_model))
+        self.attn = MaskedAttention(config)
+        self.out = nn.Linear(config.d_model, config.d_model)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, queries: Tensor, map_tokens: Tensor, route_valid: Tensor) -> Tensor:
+        """:param queries: [B, Aq, M, D] mode queries; row 0 is ego's.
+        :param map_tokens: [B, P, D] S_M.
+        :param route_valid: [B, P] bool, valid polylines on ego's route.
+        :return: [B, Aq, M, D], ego's row updated and the other rows unchanged."""
+        b = queries.shape[0]
+        keys = torch.cat([self.null.expand(b, -1, -1), map_tokens], dim=1)  # [B, 1+P, D]
+        valid = torch.cat([route_valid.new_ones(b, 1), route_valid], dim=1)  # [B, 1+P]
+        ego = queries[:, 0]  # [B, M, D]
+        ego = ego + self.out(self.attn(ego, keys, valid))
+        return torch.cat([ego.unsqueeze(1), queries[:, 1:]], dim=1)
+
+
 class TransDecoder(nn.Module):
     """Mode-query update: feedback of the last trajectory, mode self-attention, topology-guided
     agent attention, map attention, fusion with the agent's own encoding, feed-forward.

@@ -288,8 +288,9 @@ class SceneEncoder(nn.Module):
     def forward(self, batch: Dict[str, Tensor]) -> Dict[str, Tensor]:
         """:param batch: the feature batch (see ``features/spec.py``).
         :return: dict with ``agent_tokens`` [B, A, D], ``map_tokens`` [B, P, D], ``agent_valid``
-            [B, A], ``map_valid`` [B, P], ``agent_pose`` [B, A, 4], ``agent_velocity`` [B, A, 2]
-            (present vx, vy; zeros where unobserved; padded tokens are zeros)."""
+            [B, A], ``map_valid`` [B, P], ``route_valid`` [B, P] (valid and on ego's route),
+            ``agent_pose`` [B, A, 4], ``agent_velocity`` [B, A, 2] (present vx, vy; zeros where
+            unobserved; padded tokens are zeros)."""
         # Masked entries may hold anything (even NaN): zero them so no product with a mask leaks.
         history = batch["agent_history"].masked_fill(~batch["agent_history_mask"].unsqueeze(-1), 0.0)
         points = batch["map_points"].masked_fill(~batch["map_points_mask"].unsqueeze(-1), 0.0)
@@ -319,6 +320,7 @@ class SceneEncoder(nn.Module):
             "map_tokens": out[:, num_agents:],
             "agent_valid": agent_valid,
             "map_valid": map_valid,
+            "route_valid": map_valid & batch["map_on_route"],
             "agent_pose": agent_pose,
             "agent_velocity": history[:, :, -1, 4:6],
         }

@@ -609,8 +609,58 @@ class CacheReader:
             "num_failed": int(m.get("num_failed", 0)),
             "num_scenarios": int(m.get("num_scenarios", 0)),
             "num_shards": self.num_shards,
+            "complete": bool(m.get("complete")),
             "feature_spec": dict(m.get("feature_spec", {})),
         }
+
+
+class CacheUnion:
+    """Several caches read as one: their shards in order (the first cache's, then the next's, ...).
+
+    Training reads an expert cache and, beside it, e.g. a cache of recovery samples
+    (``data.extra_cache_dirs``). The caches must share the feature spec and the sample schema.
+
+    :param readers: opened caches, at least one.
+    """
+
+    def __init__(self, readers: Sequence[CacheReader]) -> None:
+        if not readers:
+            raise CacheEmptyError("CacheUnion needs at least one cache")
+        first = readers[0]
+        for other in readers[1:]:
+            if other.manifest.get("feature_spec") != first.manifest.get("feature_spec"):
+                raise CacheVersionError(f"{other.root}: its feature spec differs from {first.root}'s; the caches cannot be read together")
+            if other.schema != first.schema:
+                raise CacheVersionError(f"{other.root}: its sample schema differs from {first.root}'s; the caches cannot be read together")
+        self.readers = list(readers)
+        self.root = first.root
+        self.schema = first.schema
+        self._owner = [(r, s) for r in self.readers for s in range(r.num_shards)]  # shard position -> (reader, its shard)
+        self.shard_sizes = np.concatenate([r.shard_sizes for r in self.readers])  # [S]
+
+    @property
+    def num_shards(self) -> int:
+        """:return: shards over all caches."""
+        return len(self._owner)
+
+    @property
+    def num_samples(self) -> int:
+        """:return: samples over all caches."""
+        return int(self.shard_sizes.sum())
+
+    def load_shard(self, shard: int) -> ShardData:
+        """:param shard: position in the union. :return: the decoded shard (checked by its own cache)."""
+        reader, own = self._owner[shard]
+        return reader.load_shard(own)
+
+    def summary(self) -> Dict[str, object]:
+        """:return: the first cache's summary; with more caches, also each one's and the totals."""
+        out = dict(self.readers[0].summary())
+        if len(self.readers) > 1:
+            out["extra_caches"] = [{k: v for k, v in r.summary().items() if k != "feature_spec"} for r in self.readers[1:]]
+            out["num_samples"] = self.num_samples
+            out["num_shards"] = self.num_shards
+        return out
 
 
 def open_cache(root: Path, expected_spec_version: str = FEATURE_SPEC_VERSION) -> CacheReader:

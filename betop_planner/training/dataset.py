@@ -131,10 +131,24 @@ class ShardGroupedSampler(Sampler):
         self.window_shards = max(1, int(window_shards))
         self.with_epoch = bool(with_epoch)
         self.epoch = 0
+        self._resume: Optional[Tuple[int, int]] = None  # (epoch, samples of it already trained on)
 
     def set_epoch(self, epoch: int) -> None:
         """:param epoch: the epoch whose order the next iteration yields (Lightning calls this)."""
         self.epoch = int(epoch)
+
+    def resume_at(self, epoch: int, consumed: int) -> None:
+        """Make the next iteration over ``epoch`` start after its first ``consumed`` samples.
+
+        A run resumed mid-epoch then trains on exactly the samples the interrupted epoch had left,
+        in the same order; later epochs are whole again.
+
+        :param epoch: the interrupted epoch.
+        :param consumed: samples of its order already trained on (batches x batch size).
+        """
+        if consumed < 0:
+            raise ValueError(f"resume_at: consumed must be >= 0, got {consumed}")
+        self._resume = (int(epoch), int(consumed))
 
     def __len__(self) -> int:
         return int(self.starts[-1])
@@ -155,6 +169,9 @@ class ShardGroupedSampler(Sampler):
 
     def __iter__(self) -> Iterator[SampleKey]:
         order = self.order(self.epoch)
+        if self._resume is not None and self._resume[0] == self.epoch:
+            order = order[self._resume[1] :]
+            self._resume = None
         if self.with_epoch:
             return iter([(self.epoch, int(i)) for i in order])
         return iter([int(i) for i in order])

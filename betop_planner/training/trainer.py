@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import pickle
 import platform
 import sys
 import time
@@ -36,9 +37,10 @@ from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
+from betop_planner.common.overrides import coerce_value
 from betop_planner.features.spec import FEATURE_SPEC_VERSION
 from betop_planner.model.checkpoint import describe_mismatch, load_checkpoint, save_checkpoint, write_model_card
-from betop_planner.training.cache import CacheReader
+from betop_planner.training.cache import CacheReader, CacheUnion
 from betop_planner.training.closed_loop_val import ClosedLoopValidation, closed_loop_val_config
 from betop_planner.training.dataset import ShardedDataset, ShardGroupedSampler, StatePerturbation, split_shards
 from betop_planner.training.grad_shares import card_fields
@@ -262,6 +264,49 @@ def hardware_summary() -> str:
     )
 
 
+class DataPosition(Callback):
+    """Where the training stands inside its epoch, and the random state, kept in the resume file.
+
+    Lightning's resume state holds the weights, the optimiser and the loops' counters, but a run
+    killed mid-epoch restarts the epoch's data from its first batch and draws new dropout masks:
+    the resumed weights then drift from an uninterrupted run's. This callback stores the batches
+    the current epoch has trained on and torch's random state; on resume the sampler skips those
+    batches (:meth:`ShardGroupedSampler.resume_at`) and the random state is put back, so the run
+    continues bit for bit (CPU; GPU kernels may still be non-deterministic).
+
+    :param sampler: the training loader's sampler.
+    :param batch_size: samples per training batch.
+    """
+
+    def __init__(self, sampler: ShardGroupedSampler, batch_size: int) -> None:
+        self.sampler, self.batch_size = sampler, int(batch_size)
+        self.epoch, self.batches = 0, 0
+
+    def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """A new epoch (or the resumed one: its restored count stands until its first batch ends)."""
+        if trainer.current_epoch != self.epoch:
+            self.epoch, self.batches = trainer.current_epoch, 0
+
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int) -> None:
+        """Count the batch (before the resume checkpoint of this step is written: checkpoints run last)."""
+        self.epoch, self.batches = trainer.current_epoch, batch_idx + 1
+
+    def state_dict(self) -> Dict[str, Any]:
+        """:return: the epoch, its trained batches and torch's random state (tensors and plain values only)."""
+        state: Dict[str, Any] = {"epoch": self.epoch, "batches": self.batches, "torch_rng": torch.get_rng_state()}
+        if torch.cuda.is_available() and torch.cuda.is_initialized():
+            state["cuda_rng"] = torch.cuda.get_rng_state_all()
+        return state
+
+    def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
+        """:param state_dict: restored on resume; the next pass over that epoch skips its trained batches."""
+        self.epoch, self.batches = int(state_dict["epoch"]), int(state_dict["batches"])
+        self.sampler.resume_at(self.epoch, self.batches * self.batch_size)
+        torch.set_rng_state(state_dict["torch_rng"])
+        if "cuda_rng" in state_dict and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state_dict["cuda_rng"])
+
+
 class BestCheckpointExporter(Callback):
     """Writes our checkpoint + model card whenever the monitored validation metric improves.
 
@@ -401,7 +446,12 @@ def make_loaders(cfg: Mapping[str, Any], collate: Collate):
     :return: (train loader, val loader or None, data summary dict).
     """
     data, seed = cfg["data"], int(cfg["seed"])
-    reader = CacheReader(Path(data["cache_dir"]), FEATURE_SPEC_VERSION)
+    incomplete = coerce_value(data.get("allow_incomplete", False), bool, "data.allow_incomplete")
+    extra = data.get("extra_cache_dirs") or []
+    if isinstance(extra, str):
+        raise TrainingConfigError(f"data.extra_cache_dirs must be a list of cache folders, got the string {extra!r}")
+    readers = [CacheReader(Path(str(d)), FEATURE_SPEC_VERSION, allow_incomplete=incomplete) for d in [data["cache_dir"], *extra]]
+    reader: Union[CacheReader, CacheUnion] = readers[0] if len(readers) == 1 else CacheUnion(readers)
     batch_size = int(cfg["trainer"]["batch_size"])
     if batch_size < 1:
         raise TrainingConfigError(f"trainer.batch_size must be >= 1, got {batch_size}")
@@ -421,7 +471,10 @@ def make_loaders(cfg: Mapping[str, Any], collate: Collate):
     summary["train_samples_used"] = len(train_set)
     sampler = ShardGroupedSampler(train_set.shard_sizes, seed, True, int(data.get("shuffle_window_shards", 4)), True)
     workers = int(data.get("num_workers", 0))
-    train_loader = DataLoader(train_set, batch_size, sampler=sampler, collate_fn=collate, num_workers=workers)
+    # The loader's own generator: making an iterator must not draw from torch's global random state,
+    # which a resumed run restores (DataPosition) and dropout reads.
+    generator = torch.Generator().manual_seed(seed)
+    train_loader = DataLoader(train_set, batch_size, sampler=sampler, collate_fn=collate, num_workers=workers, generator=generator)
     val_loader = None
     if val_reader is not None:
         val_set = ShardedDataset(val_reader, val_shards, in_memory)
@@ -445,11 +498,44 @@ def _resume_path(cfg: Mapping[str, Any], out: Path) -> Optional[str]:
     return str(path)
 
 
+RESUME_KEYS = ("state_dict", "optimizer_states", "loops", "global_step")
+
+
+def read_resume_state(path: Path, module: nn.Module) -> None:
+    """Check a resume file before Lightning reads it: one line naming the file for each way it can be bad.
+
+    It is read as the checkpoints are, tensors and plain values only, so a file that carries code
+    is refused rather than run; it must be a Lightning training state whose weights fit ``module``.
+
+    :param path: the resume file (``lightning/last.ckpt`` or ``resume=<path>``).
+    :param module: the LightningModule about to be resumed.
+    :raises TrainingConfigError: truncated, foreign, code-carrying or mismatched files.
+    """
+    fresh = "delete it or pass resume=null to start afresh"
+    try:
+        state = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise TrainingConfigError(
+            f"resume: {path} holds objects other than tensors and plain values; it is refused (loading it could run code): {fresh}"
+        ) from None
+    except Exception as exc:  # noqa: BLE001 - a damaged file fails in many ways (EOF, zip, unpickler stack); all are one line
+        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:120]
+        raise TrainingConfigError(f"resume: {path} is not a readable training state (truncated or not a torch file: {reason}); {fresh}") from None
+    missing = [k for k in RESUME_KEYS if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise TrainingConfigError(f"resume: {path} is not a Lightning training state (it lacks {', '.join(missing)}); {fresh}")
+    problems = describe_mismatch(module.state_dict(), state["state_dict"])
+    if problems:
+        raise TrainingConfigError(f"resume: {path} does not fit the model being trained: {'; '.join(problems)}; {fresh}")
+
+
 def warm_start(model: nn.Module, model_config: Mapping[str, object], path: Path, model_factory: ModelFactory) -> Dict[str, object]:
     """Start training from a checkpoint's weights (``init_from``) instead of a fresh initialisation.
 
     The checkpoint is loaded strictly (its own file, card and config checks), then its tensors are
-    copied into ``model``, which must have exactly the same names and shapes. The configs may differ
+    copied into ``model``, which must have exactly the same names and shapes, except for modules
+    the model names in ``warm_start_additions()``: those start at zero output and keep their own
+    initialisation. The configs may differ
     in fields that change behaviour but not parameters (``topo_top_k``, ``relation_per_mode``, ...):
     those differences are recorded, as is the parent's own lineage, so a model card names every
     run its weights passed through.
@@ -462,21 +548,27 @@ def warm_start(model: nn.Module, model_config: Mapping[str, object], path: Path,
     """
     loaded = load_checkpoint(Path(path), model_factory)
     parent = loaded.model.state_dict()
-    problems = describe_mismatch(model.state_dict(), parent)
+    own = model.state_dict()
+    # Modules the model declares zero-started (their outputs begin at 0) may be new to the parent.
+    prefixes = tuple(getattr(model, "warm_start_additions", lambda: [])())
+    added = sorted(k for k in own if k not in parent and prefixes and k.startswith(prefixes))
+    problems = describe_mismatch({k: v for k, v in own.items() if k not in added}, parent)
     if problems:
         raise TrainingConfigError(f"init_from: {path} does not fit the model being trained: " + "; ".join(problems))
-    model.load_state_dict(parent, strict=True)
+    model.load_state_dict({**own, **parent}, strict=True)
     changes = [
         f"{k}: {loaded.model_config.get(k, '<absent>')!r} -> {model_config.get(k, '<absent>')!r}"
         for k in sorted(set(loaded.model_config) | set(model_config))
         if loaded.model_config.get(k, "<absent>") != model_config.get(k, "<absent>")
     ]
+    modules = sorted({p.rstrip(".") for p in prefixes if any(k.startswith(p) for k in added)})
     link = f"{path} (weights {loaded.weights_sha256[:12]}, {loaded.training.get('global_step', '?')} steps)"
     parent_lineage = loaded.training.get("lineage")
     return {
         "init_from": str(path),
         "init_from_weights_sha256": loaded.weights_sha256,
         "init_from_config_changes": ", ".join(changes) if changes else "none",
+        "init_from_new_parameters": f"{sum(own[k].numel() for k in added)} in {', '.join(modules)} (zero-started)" if added else "none",
         "lineage": f"{link} <- {parent_lineage}" if parent_lineage else link,
     }
 
@@ -559,7 +651,7 @@ def fit(
         log_every_n_steps=int(tr["log_every_n_steps"]),
         limit_train_batches=tr.get("limit_train_batches"),
         limit_val_batches=tr.get("limit_val_batches"),
-        callbacks=[exporter, resume_state, *extra, *callbacks],
+        callbacks=[exporter, DataPosition(train_loader.sampler, int(tr["batch_size"])), resume_state, *extra, *callbacks],
         logger=loggers,
         default_root_dir=str(out),
         enable_progress_bar=False,
@@ -567,7 +659,10 @@ def fit(
         num_sanity_val_steps=0,
         use_distributed_sampler=False,
     )
-    trainer.fit(module, train_loader, val_loader, ckpt_path=_resume_path(cfg, out))
+    resume = _resume_path(cfg, out)
+    if resume is not None:
+        read_resume_state(Path(resume), module)
+    trainer.fit(module, train_loader, val_loader, ckpt_path=resume)
     return exporter.path
 
 

@@ -9,7 +9,9 @@ command: null                # recorded in the model card; null records the proc
 
 data:
   cache_dir: cache/train     # a cache built by betop_planner.training.cache.build_cache
-  val_cache_dir: null        # separate validation cache; null splits val_fraction of cache_dir's shards off
+  extra_cache_dirs: []       # more caches whose samples join cache_dir's (e.g. a recovery cache, data.build.recovery)
+  allow_incomplete: false    # also train on a cache whose build has not finished (its written shards; the card says so)
+  val_cache_dir: null        # separate validation cache; null splits val_fraction of the training shards off
   val_fraction: 0.1          # whole shards (= groups of scenarios) go to validation
   shuffle_window_shards: 4   # shards whose samples are mixed together in one epoch window
   shards_in_memory: 8        # decoded shards kept per dataset

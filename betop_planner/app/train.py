@@ -10,7 +10,7 @@ from typing import Optional, Sequence
 
 from betop_planner.app.compose import compose
 from betop_planner.app.wiring import build_cache_from_config, cache_build_requested
-from betop_planner.training.trainer import _plain, fit
+from betop_planner.training.trainer import _plain, fit, is_rank_zero
 
 
 def main(argv: Optional[Sequence[str]] = None, command: Optional[str] = None) -> Path:
@@ -29,7 +29,8 @@ def main(argv: Optional[Sequence[str]] = None, command: Optional[str] = None) ->
     if cache_build_requested(build):  # resumable: a finished cache is only re-checked
         build_cache_from_config(cfg)
     best = fit(cfg)
-    print(f"best checkpoint: {best}")
+    if is_rank_zero():  # a ddp run's other ranks return too; one line is the run's answer
+        print(f"best checkpoint: {best}")
     return best
 
 

@@ -155,7 +155,14 @@ class ClosedLoopValidation(Callback):
         if step == self._last_step:
             return
         self._last_step = step
-        result = closed_loop_score(pl_module.model, self.config.scenarios, self.config.challenge, self.config.planner)
+        # With several ranks, rank 0 drives the scenarios and the others wait for its result in the
+        # broadcast: every rank then logs (and selects by) the same score; only rank 0 writes files.
+        result: Optional[Dict[str, float]] = None
+        if trainer.is_global_zero:
+            result = closed_loop_score(pl_module.model, self.config.scenarios, self.config.challenge, self.config.planner)
+        if trainer.world_size > 1:
+            result = trainer.strategy.broadcast(result, src=0)
+        assert result is not None
         result["step"] = float(step)
         self.history.append(result)
         logger.info(
@@ -202,6 +209,8 @@ class ClosedLoopValidation(Callback):
         return training
 
     def _export(self, pl_module: L.LightningModule, path: Path, step: int, score: float, training: Mapping[str, object]) -> None:
+        if pl_module.trainer is not None and not pl_module.trainer.is_global_zero:
+            return  # one writer: rank 0
         # Open-loop validation metrics go in only when they were measured on these very weights:
         # the last validation may be an epoch old when the closed loop runs mid-epoch.
         same = int(getattr(pl_module, "last_val_step", -1)) == step

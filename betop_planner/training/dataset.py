@@ -132,6 +132,40 @@ class ShardGroupedSampler(Sampler):
         self.with_epoch = bool(with_epoch)
         self.epoch = 0
         self._resume: Optional[Tuple[int, int]] = None  # (epoch, samples of it already trained on)
+        self.rank, self.world_size, self.batch_size = 0, 1, 1
+
+    def shard(self, rank: int, world_size: int, batch_size: int) -> None:
+        """Yield one rank's part of each epoch (data-parallel training; Lightning's ``setup`` calls this).
+
+        The epoch's order stays the single-process one. It is cut into global batches of
+        ``world_size x batch_size`` samples, and rank r takes the r-th ``batch_size`` of each, so a
+        step of ``world_size`` ranks sees the samples one process with the global batch would (the
+        averaged gradients then match). The last, short global batch is split as evenly as the ranks
+        allow; every sample is visited exactly once per epoch over all ranks. Only when it holds
+        fewer samples than there are ranks, a rank left without one repeats the epoch's last sample
+        (every rank must take the same number of steps).
+
+        :param rank: this process's global rank.
+        :param world_size: number of ranks.
+        :param batch_size: per-rank batch size.
+        """
+        if not 0 <= rank < world_size or batch_size < 1:
+            raise ValueError(f"shard: need 0 <= rank < world_size and batch_size >= 1, got {rank}, {world_size}, {batch_size}")
+        self.rank, self.world_size, self.batch_size = int(rank), int(world_size), int(batch_size)
+
+    def _rank_part(self, order: np.ndarray) -> np.ndarray:
+        """:param order: [N] the epoch's order. :return: this rank's indices, in step order."""
+        w, b = self.world_size, self.batch_size
+        if w == 1:
+            return order
+        g = w * b
+        full = len(order) // g
+        head = order[: full * g].reshape(full, w, b)[:, self.rank].reshape(-1)  # [full * b]
+        tail = order[full * g :]
+        if len(tail) == 0:
+            return head
+        part = np.array_split(tail, w)[self.rank]
+        return np.concatenate([head, part if len(part) else tail[-1:]])
 
     def set_epoch(self, epoch: int) -> None:
         """:param epoch: the epoch whose order the next iteration yields (Lightning calls this)."""
@@ -151,13 +185,20 @@ class ShardGroupedSampler(Sampler):
         self._resume = (int(epoch), int(consumed))
 
     def __len__(self) -> int:
-        return int(self.starts[-1])
+        """:return: this rank's samples per epoch (all of them with one process)."""
+        n = int(self.starts[-1])
+        if self.world_size == 1:
+            return n
+        g = self.world_size * self.batch_size
+        rest = n % g
+        own = len(np.array_split(np.arange(rest), self.world_size)[self.rank]) if rest else 0
+        return (n // g) * self.batch_size + (max(own, 1) if rest else 0)
 
     def order(self, epoch: int) -> np.ndarray:
         """:param epoch: epoch. :return: [N] dataset indices in the order of that epoch."""
         n_shards = len(self.shard_sizes)
         if not self.shuffle:
-            return np.arange(len(self), dtype=np.int64)
+            return np.arange(int(self.starts[-1]), dtype=np.int64)
         rng = np.random.default_rng([self.seed, int(epoch)])
         shard_order = rng.permutation(n_shards)
         out: List[np.ndarray] = []
@@ -168,7 +209,7 @@ class ShardGroupedSampler(Sampler):
         return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
 
     def __iter__(self) -> Iterator[SampleKey]:
-        order = self.order(self.epoch)
+        order = self._rank_part(self.order(self.epoch))
         if self._resume is not None and self._resume[0] == self.epoch:
             order = order[self._resume[1] :]
             self._resume = None

@@ -29,7 +29,7 @@ over batches so an epoch's mean is exact, not a mean of batch means.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List, Optional
+from typing import Dict, List, Mapping, Optional
 
 import numpy as np
 from scipy.special import logsumexp
@@ -241,6 +241,27 @@ class MetricAccumulator:
             out["topo_accuracy"] = topology_accuracy(logits, labels)
             out["topo_auc"] = roc_auc(logits, labels)
         return out
+
+    def state(self) -> Dict[str, object]:
+        """:return: the accumulated sums, counts and topology scores (picklable; see :meth:`merge`)."""
+        return {
+            "sums": dict(self._sums),
+            "counts": dict(self._counts),
+            "topo_logits": list(self._topo_logits),
+            "topo_labels": list(self._topo_labels),
+        }
+
+    def merge(self, state: Mapping[str, object]) -> None:
+        """Add another accumulator's :meth:`state` (another rank's share of a validation epoch).
+
+        :param state: what :meth:`state` returned there.
+        """
+        for name, value in dict(state["sums"]).items():  # type: ignore[arg-type]
+            self._sums[name] = self._sums.get(name, 0.0) + float(value)
+        for name, value in dict(state["counts"]).items():  # type: ignore[arg-type]
+            self._counts[name] = self._counts.get(name, 0) + int(value)
+        self._topo_logits.extend(state["topo_logits"])  # type: ignore[arg-type]
+        self._topo_labels.extend(state["topo_labels"])  # type: ignore[arg-type]
 
     def reset(self) -> None:
         """Forget everything accumulated."""

@@ -26,7 +26,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import lightning as L
 import numpy as np
@@ -201,7 +201,7 @@ class PlanningModule(L.LightningModule):
         _, losses = self._losses(batch)
         n = self._batch_size(batch)
         self._record_grad_shares(losses, batch_idx)
-        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=n, on_step=True, on_epoch=True)
+        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=n, on_step=True, on_epoch=True, sync_dist=True)
         self.log("train/lr", self.optimizers().param_groups[0]["lr"], batch_size=n, on_step=True, on_epoch=False)
         return losses[TOTAL_KEY]
 
@@ -234,17 +234,26 @@ class PlanningModule(L.LightningModule):
         """:param batch: feature batch. :param batch_idx: index."""
         outputs, losses = self._losses(batch)
         n = self._batch_size(batch)
-        self.log_dict({f"val/loss_{k}": v.detach() for k, v in losses.items()}, batch_size=n, on_epoch=True)
+        self.log_dict({f"val/loss_{k}": v.detach() for k, v in losses.items()}, batch_size=n, on_epoch=True, sync_dist=True)
         self.val_metrics.update(self.extractor(outputs, batch))
 
     def on_validation_epoch_end(self) -> None:
-        """Log exact epoch means of the validation metrics."""
+        """Log exact epoch means of the validation metrics (over every rank's samples)."""
+        if self.trainer is not None and self.trainer.world_size > 1:
+            import torch.distributed as dist
+
+            shares: List[Any] = [None] * self.trainer.world_size
+            dist.all_gather_object(shares, self.val_metrics.state())
+            merged = MetricAccumulator(self.val_metrics.fde_step, self.val_metrics.miss_threshold)
+            for share in shares:
+                merged.merge(share)
+            self.val_metrics = merged
         metrics = self.val_metrics.compute()
         self.last_val_metrics = {f"val/{k}": float(v) for k, v in metrics.items()}
         self.last_val_step = int(self.global_step)
         finite = {k: v for k, v in self.last_val_metrics.items() if np.isfinite(v)}
         if finite:
-            self.log_dict(finite)
+            self.log_dict(finite, sync_dist=True)  # the same on every rank: the mean of equals
 
     def configure_optimizers(self) -> Dict[str, Any]:
         """:return: AdamW and a per-step LambdaLR."""
@@ -274,13 +283,28 @@ class DataPosition(Callback):
     batches (:meth:`ShardGroupedSampler.resume_at`) and the random state is put back, so the run
     continues bit for bit (CPU; GPU kernels may still be non-deterministic).
 
+    With several ranks it also gives each rank its part of the data (:meth:`ShardGroupedSampler.shard`).
+
     :param sampler: the training loader's sampler.
-    :param batch_size: samples per training batch.
+    :param batch_size: samples per training batch (per rank).
+    :param val_sampler: the validation loader's sampler, sharded the same way.
     """
 
-    def __init__(self, sampler: ShardGroupedSampler, batch_size: int) -> None:
-        self.sampler, self.batch_size = sampler, int(batch_size)
+    def __init__(self, sampler: ShardGroupedSampler, batch_size: int, val_sampler: Optional[ShardGroupedSampler] = None) -> None:
+        self.sampler, self.batch_size, self.val_sampler = sampler, int(batch_size), val_sampler
         self.epoch, self.batches = 0, 0
+
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        """The ranks are known here (after the launch, before the loaders are read): each takes its part."""
+        for sampler, batch_size in self.samplers(trainer):
+            sampler.shard(trainer.global_rank, trainer.world_size, batch_size)
+
+    def samplers(self, trainer: L.Trainer) -> List[Tuple[ShardGroupedSampler, int]]:
+        """:return: the training sampler and the validation one (if any), with their batch sizes."""
+        out = [(self.sampler, self.batch_size)]
+        if self.val_sampler is not None:
+            out.append((self.val_sampler, self.batch_size))
+        return out
 
     def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         """A new epoch (or the resumed one: its restored count stands until its first batch ends)."""
@@ -342,6 +366,7 @@ class BestCheckpointExporter(Callback):
         self.loss_summary: Dict[str, object] = {}
         self.lineage: Dict[str, object] = {}  # set by fit() for a warm start (init_from)
         self._grad_shares: Dict[str, Dict[str, float]] = {}  # survives a resume (step0 is never recomputed)
+        self.batch_size = 0  # per-rank batch, set by fit() (the card's global batch)
 
     def state_dict(self) -> Dict[str, Any]:
         """:return: the state Lightning stores in its checkpoint."""
@@ -377,10 +402,14 @@ class BestCheckpointExporter(Callback):
         :param epochs: epochs trained into these weights.
         :return: the checkpoint path.
         """
+        if not trainer.is_global_zero:  # one writer: rank 0 (every rank holds the same weights)
+            return self.path
         training = {
             "command": self.command,
             "epochs": int(epochs),
             "global_step": int(trainer.global_step),
+            "world_size": int(trainer.world_size),
+            "global_batch": int(self.batch_size) * int(trainer.world_size) * int(trainer.accumulate_grad_batches),
             "duration_s": round(self._elapsed(), 1),
             "hardware": hardware_summary(),
             "monitor": f"{self.monitor} ({self.mode})",
@@ -573,6 +602,14 @@ def warm_start(model: nn.Module, model_config: Mapping[str, object], path: Path,
     }
 
 
+def is_rank_zero() -> bool:
+    """:return: whether this process is rank 0 of its run (always, without data parallelism); after
+    ``fit`` the other ranks of a ddp run say False, so only one process reports."""
+    from lightning.fabric.utilities.rank_zero import rank_zero_only
+
+    return int(getattr(rank_zero_only, "rank", 0)) == 0
+
+
 def fit(
     cfg: Union[DictConfig, Mapping[str, Any]],
     components: Optional[TrainingComponents] = None,
@@ -621,6 +658,8 @@ def fit(
     )
     exporter.loss_summary = dict(components.loss_summary or {})
     exporter.lineage = dict(lineage)
+    exporter.batch_size = int(tr["batch_size"])
+    val_sampler = val_loader.sampler if val_loader is not None else None
     extra: List[Callback] = []
     closed_loop = closed_loop_val_config(cfg.get("closed_loop_val"))
     if closed_loop is not None:
@@ -644,6 +683,8 @@ def fit(
         max_time=tr.get("max_time"),  # "DD:HH:MM:SS": bounded runs on a lent accelerator
         accelerator=str(tr["accelerator"]),
         devices=tr["devices"],
+        strategy=str(tr.get("strategy") or "auto"),  # ddp: one process per device (gloo on CPU, nccl on GPU)
+        num_nodes=int(tr.get("num_nodes") or 1),
         precision=tr["precision"],
         gradient_clip_val=float(tr["grad_clip"]) if tr.get("grad_clip") else None,
         gradient_clip_algorithm="norm",
@@ -651,7 +692,7 @@ def fit(
         log_every_n_steps=int(tr["log_every_n_steps"]),
         limit_train_batches=tr.get("limit_train_batches"),
         limit_val_batches=tr.get("limit_val_batches"),
-        callbacks=[exporter, DataPosition(train_loader.sampler, int(tr["batch_size"])), resume_state, *extra, *callbacks],
+        callbacks=[exporter, DataPosition(train_loader.sampler, int(tr["batch_size"]), val_sampler), resume_state, *extra, *callbacks],
         logger=loggers,
         default_root_dir=str(out),
         enable_progress_bar=False,

@@ -56,10 +56,12 @@ scheduler:
 
 trainer:
   max_epochs: 20
-  batch_size: 32
+  batch_size: 32             # per device (rank)
   grad_clip: 5.0             # gradient norm clip; null disables
   accelerator: cpu
-  devices: 1
+  devices: 1                 # devices per node; with strategy=ddp one process each
+  strategy: auto             # auto | ddp (data-parallel: each rank its part of every global batch, docs/nuplan_training.md)
+  num_nodes: 1               # nodes of a multi-node ddp run (the global batch is batch_size x devices x num_nodes)
   precision: 32-true
   num_threads: null          # torch.set_num_threads; null leaves torch's default
   deterministic: true

@@ -208,8 +208,7 @@ def main() -> None:
                 first = rec["first_difference"]
                 print(
                     f"{rec['scenario']:34s} steps {rec['steps']:4d}  same trajectory {rec['same_trajectory']:4d}  "
-                    f"max gap {rec['max_gap_m']:.3g} m"
-                    + (f"  first difference at {first['iteration']}: {json.dumps({k: v for k, v in first.items() if k != 'iteration'})}" if first else "")
+                    f"max gap {rec['max_gap_m']:.3g} m" + (f"  first difference at {first['iteration']}: {json.dumps(first)}" if first else "")
                 )
     total: Tuple[int, int] = (sum(r["steps"] for r in records), sum(r["same_trajectory"] for r in records))
     commit = tuplan_commit(args.tuplan_commit)

@@ -152,10 +152,10 @@ def test_run_benchmark_script_names_the_challenge(tmp_path, preset, challenge) -
 
 
 def test_pin_set_has_what_the_devkit_imports_and_betop_train_needs() -> None:
-    """docs/nuplan.md's pip line pins pytest (imported by the devkit at run time) and lightning 2.x."""
-    text = (REPO_ROOT / "docs" / "nuplan.md").read_text(encoding="utf-8")
-    block = re.sub(r"\\\n\s*", " ", text.split("```bash", 1)[1].split("```", 1)[0])
-    pins = dict(re.findall(r"(?<![\w-])([A-Za-z][\w.-]*)==([\w.]+)", block))
+    """The one pin list (requirements/nuplan.txt, installed by docs/nuplan.md and the Dockerfile)
+    pins pytest (imported by the devkit at run time), ray, and lightning 2.x for betop train."""
+    text = (REPO_ROOT / "requirements" / "nuplan.txt").read_text(encoding="utf-8")
+    pins = dict(re.findall(r"^([A-Za-z][\w.-]*)==([\w.]+)", text, flags=re.M))
     assert "pytest" in pins
     assert pins.get("lightning", "").startswith("2.")
     assert pins.get("pytorch-lightning", "2").startswith("2.")

@@ -128,6 +128,7 @@ class ClosedLoopValidation(Callback):
         self.command = command
         self.best: Optional[float] = None
         self.history: List[Dict[str, float]] = []
+        self._rank_zero = True  # this process writes the checkpoints (rank 0 of a ddp run; set per evaluation)
         self._last_step = -1
         self._best_step = -1
         self._best_training: Dict[str, object] = {}
@@ -158,9 +159,10 @@ class ClosedLoopValidation(Callback):
         # With several ranks, rank 0 drives the scenarios and the others wait for its result in the
         # broadcast: every rank then logs (and selects by) the same score; only rank 0 writes files.
         result: Optional[Dict[str, float]] = None
-        if trainer.is_global_zero:
+        self._rank_zero = bool(getattr(trainer, "is_global_zero", True))
+        if self._rank_zero:
             result = closed_loop_score(pl_module.model, self.config.scenarios, self.config.challenge, self.config.planner)
-        if trainer.world_size > 1:
+        if int(getattr(trainer, "world_size", 1)) > 1:
             result = trainer.strategy.broadcast(result, src=0)
         assert result is not None
         result["step"] = float(step)
@@ -209,7 +211,7 @@ class ClosedLoopValidation(Callback):
         return training
 
     def _export(self, pl_module: L.LightningModule, path: Path, step: int, score: float, training: Mapping[str, object]) -> None:
-        if pl_module.trainer is not None and not pl_module.trainer.is_global_zero:
+        if not self._rank_zero:
             return  # one writer: rank 0
         # Open-loop validation metrics go in only when they were measured on these very weights:
         # the last validation may be an epoch old when the closed loop runs mid-epoch.
@@ -222,6 +224,7 @@ class ClosedLoopValidation(Callback):
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         """A validation at an evaluated step (an epoch's end) adds its open-loop metrics to that step's checkpoints."""
         step = int(trainer.global_step)
+        self._rank_zero = bool(getattr(trainer, "is_global_zero", True))
         if getattr(trainer, "sanity_checking", False) or int(getattr(pl_module, "last_val_step", -1)) != step:
             return
         if self._best_step == step and self.path.exists():

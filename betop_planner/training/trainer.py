@@ -239,10 +239,11 @@ class PlanningModule(L.LightningModule):
 
     def on_validation_epoch_end(self) -> None:
         """Log exact epoch means of the validation metrics (over every rank's samples)."""
-        if self.trainer is not None and self.trainer.world_size > 1:
+        trainer = self._trainer  # None outside a Trainer (the property would raise)
+        if trainer is not None and trainer.world_size > 1:
             import torch.distributed as dist
 
-            shares: List[Any] = [None] * self.trainer.world_size
+            shares: List[Any] = [None] * trainer.world_size
             dist.all_gather_object(shares, self.val_metrics.state())
             merged = MetricAccumulator(self.val_metrics.fde_step, self.val_metrics.miss_threshold)
             for share in shares:
@@ -402,14 +403,14 @@ class BestCheckpointExporter(Callback):
         :param epochs: epochs trained into these weights.
         :return: the checkpoint path.
         """
-        if not trainer.is_global_zero:  # one writer: rank 0 (every rank holds the same weights)
+        if not getattr(trainer, "is_global_zero", True):  # one writer: rank 0 (every rank holds the same weights)
             return self.path
         training = {
             "command": self.command,
             "epochs": int(epochs),
             "global_step": int(trainer.global_step),
-            "world_size": int(trainer.world_size),
-            "global_batch": int(self.batch_size) * int(trainer.world_size) * int(trainer.accumulate_grad_batches),
+            "world_size": int(getattr(trainer, "world_size", 1)),
+            "global_batch": int(self.batch_size) * int(getattr(trainer, "world_size", 1)) * int(getattr(trainer, "accumulate_grad_batches", 1)),
             "duration_s": round(self._elapsed(), 1),
             "hardware": hardware_summary(),
             "monitor": f"{self.monitor} ({self.mode})",

@@ -37,14 +37,15 @@ RUN git clone "${NUPLAN_DEVKIT_REPO}" /opt/nuplan-devkit \
     && rm -rf /opt/nuplan-devkit/.git \
     && python -m pip install --no-deps -e /opt/nuplan-devkit
 
-# the devkit's runtime dependencies: the one pin list docs/nuplan.md also installs
-COPY requirements/nuplan.txt /tmp/nuplan-requirements.txt
-RUN python -m pip install -r /tmp/nuplan-requirements.txt \
+# the devkit's runtime dependencies: the one pin list docs/nuplan.md also installs (copied alone
+# first, so that a source change does not rebuild this layer)
+WORKDIR /opt/betop-planner
+COPY requirements/nuplan.txt requirements/nuplan.txt
+RUN python -m pip install -r requirements/nuplan.txt \
     && python -c "import nuplan.planning.simulation.simulation, nuplan.common.maps.nuplan_map.nuplan_map"
 
 # this package, editable so the shipped checkpoint (betop_planner/checkpoints/) and the
 # Hydra search-path plugin (hydra_plugins/) are used from the source tree as they are
-WORKDIR /opt/betop-planner
 COPY . /opt/betop-planner
 RUN test -f betop_planner/checkpoints/betop_synthetic_small_0_6.pt \
         || { echo "betop_planner/checkpoints/betop_synthetic_small_0_6.pt is missing from the build context" >&2; exit 1; } \

@@ -170,39 +170,27 @@ def test_two_ranks_of_half_the_batch_give_the_first_step_gradients_of_one_proces
     done = _run_two_ranks(cache, out, "trainer.batch_size=4", "trainer.max_epochs=1", "trainer.limit_train_batches=1", "data.val_fraction=0.0")
     assert done.returncode == 0, done.stderr[-3000:]
     ddp = torch.load(out / "grads_step0.pt", weights_only=True)
-    grads = {}
+    grads = _first_step_gradients(cache, tmp_path / "single", batch_size=8)
+    assert sorted(grads) == sorted(ddp)
+    for k in grads:
+        torch.testing.assert_close(ddp[k], grads[k], rtol=1e-5, atol=1e-6)
+    # the check can fail: another global batch (half of it) gives other gradients
+    other = _first_step_gradients(cache, tmp_path / "single4", batch_size=4)
+    assert any(not torch.allclose(other[k], grads[k], rtol=1e-5, atol=1e-6) for k in grads)
+    np.testing.assert_equal(len(grads), len(other))
 
+
+def _first_step_gradients(cache: Path, out: Path, batch_size: int) -> dict:
+    """:return: parameter name -> gradient of one process's first optimiser step."""
     from lightning.pytorch.callbacks import Callback
+
+    grads: dict = {}
 
     class Grab(Callback):
         def on_before_optimizer_step(self, trainer, pl_module, optimizer):
             if trainer.global_step == 0:
                 grads.update({k: p.grad.clone() for k, p in pl_module.model.named_parameters()})
 
-    cfg = compose(
-        "training/default",
-        _overrides(
-            cache, tmp_path / "single", "trainer.batch_size=8", "trainer.max_epochs=1", "trainer.limit_train_batches=1", "data.val_fraction=0.0"
-        ),
-    )
-    fit(cfg, _components(), callbacks=[Grab()])
-    assert sorted(grads) == sorted(ddp)
-    for k in grads:
-        torch.testing.assert_close(ddp[k], grads[k], rtol=1e-5, atol=1e-6)
-    # the check can fail: another global batch (another seed) gives other gradients
-    other = {}
-
-    class GrabOther(Callback):
-        def on_before_optimizer_step(self, trainer, pl_module, optimizer):
-            if trainer.global_step == 0:
-                other.update({k: p.grad.clone() for k, p in pl_module.model.named_parameters()})
-
-    cfg_other = compose(
-        "training/default",
-        _overrides(
-            cache, tmp_path / "single4", "trainer.batch_size=4", "trainer.max_epochs=1", "trainer.limit_train_batches=1", "data.val_fraction=0.0"
-        ),
-    )
-    fit(cfg_other, _components(), callbacks=[GrabOther()])
-    assert any(not torch.allclose(other[k], grads[k], rtol=1e-5, atol=1e-6) for k in grads)
-    np.testing.assert_equal(len(grads), len(other))
+    extra = (f"trainer.batch_size={batch_size}", "trainer.max_epochs=1", "trainer.limit_train_batches=1", "data.val_fraction=0.0")
+    fit(compose("training/default", _overrides(cache, out, *extra)), _components(), callbacks=[Grab()])
+    return grads

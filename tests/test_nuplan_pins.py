@@ -31,7 +31,7 @@ def test_every_pin_is_exact_and_the_list_holds_what_the_devkit_needs():
 
 def test_the_dockerfile_installs_the_pin_list_and_pins_nothing_of_its_own():
     docker = (ROOT / "Dockerfile").read_text()
-    assert "COPY requirements/nuplan.txt" in docker and "pip install -r /tmp/nuplan-requirements.txt" in docker
+    assert "COPY requirements/nuplan.txt requirements/nuplan.txt" in docker and "pip install -r requirements/nuplan.txt" in docker
     own = set(re.findall(r'"([A-Za-z0-9_.-]+)==', docker)) - {"torch"}
     assert not own, f"the Dockerfile pins {sorted(own)} itself; pins belong in requirements/nuplan.txt"
     assert "PYTHONPATH" not in re.sub(r"#.*", "", docker), "the editable install needs no PYTHONPATH"

@@ -419,6 +419,15 @@ def test_extra_caches_join_the_training_samples_and_an_incomplete_cache_needs_co
         make_loaders(plain("data.allow_incomplete=maybe"), stack_collate)
     with pytest.raises(TrainingConfigError, match="must be a list"):
         make_loaders(plain(f"data.extra_cache_dirs={extra}"), stack_collate)
+    # a cache of other samples (another key) cannot join: one line naming it
+    other = tmp_path / "other_schema"
+
+    def with_extra_key(log, iteration):
+        return {**FakeBuilder()(log, iteration), "extra_key": np.zeros(2, np.float32)}
+
+    build_cache(other, [("cut_in", 30)], fake_log_factory, with_extra_key, CacheConfig(sample_every=3, scenarios_per_shard=2))
+    with pytest.raises(Exception, match=f"{other}: its sample schema differs"):
+        make_loaders(plain(f"data.extra_cache_dirs=[{other}]"), stack_collate)
 
 
 _KILLED_RUN = """

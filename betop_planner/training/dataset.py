@@ -187,12 +187,7 @@ class ShardGroupedSampler(Sampler):
     def __len__(self) -> int:
         """:return: this rank's samples per epoch (all of them with one process)."""
         n = int(self.starts[-1])
-        if self.world_size == 1:
-            return n
-        g = self.world_size * self.batch_size
-        rest = n % g
-        own = len(np.array_split(np.arange(rest), self.world_size)[self.rank]) if rest else 0
-        return (n // g) * self.batch_size + (max(own, 1) if rest else 0)
+        return n if self.world_size == 1 else len(self._rank_part(np.arange(n)))  # the one rule, on positions
 
     def order(self, epoch: int) -> np.ndarray:
         """:param epoch: epoch. :return: [N] dataset indices in the order of that epoch."""

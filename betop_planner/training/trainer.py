@@ -26,7 +26,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Union
 
 import lightning as L
 import numpy as np
@@ -297,15 +297,9 @@ class DataPosition(Callback):
 
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         """The ranks are known here (after the launch, before the loaders are read): each takes its part."""
-        for sampler, batch_size in self.samplers(trainer):
-            sampler.shard(trainer.global_rank, trainer.world_size, batch_size)
-
-    def samplers(self, trainer: L.Trainer) -> List[Tuple[ShardGroupedSampler, int]]:
-        """:return: the training sampler and the validation one (if any), with their batch sizes."""
-        out = [(self.sampler, self.batch_size)]
-        if self.val_sampler is not None:
-            out.append((self.val_sampler, self.batch_size))
-        return out
+        for sampler in (self.sampler, self.val_sampler):
+            if sampler is not None:
+                sampler.shard(trainer.global_rank, trainer.world_size, self.batch_size)
 
     def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         """A new epoch (or the resumed one: its restored count stands until its first batch ends)."""

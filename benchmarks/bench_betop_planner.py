@@ -8,7 +8,7 @@ the next scenario, so that the machine's drift over a run (its speed moved by 10
 hour on 2026-12-22) falls on all planners alike. The first pass warms up and is not reported
 (unless it is the only one). Besides the pooled p50, the ratio BeTop / PDM-Closed is given per
 (pass, scenario) pair, as its median and quartiles; ``betop_no_rollout_terms`` is the same model with the
-scorer's terms on the tracked rollout off (``drivable_weight=0 pdm_cost_weight=0``, 0.6.x's
+scorer's terms on the tracked rollout off (``cost.drivable_weight=0 cost.pdm_weight=0``, 0.6.x's
 scorer), ``betop_no_pdm_term`` with only the PDM term off (0.7.0's scorer) and
 ``betop_no_brake_candidates`` without the braked and centreline candidates (0.8.0's planner) and
 ``betop_no_centreline_candidates`` without the centreline candidates (0.9.3's planner), so their
@@ -24,7 +24,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 from typing import Dict, List
 
@@ -32,12 +31,13 @@ import numpy as np
 import torch
 from timing import planner_step_times_ms
 
-from betop_planner.features.spec import FeatureSpec
-from betop_planner.model import BeTopNet, ModelConfig
-from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig
-from betop_planner.planners.betop_inference import BeTopInference
-from betop_planner.planners.pdm import PDMClosedPlanner
-from betop_planner.scenarios.generator import generate
+from betop_planner.features.spec import FeatureSpec  # noqa: E402
+from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
+from betop_planner.planners.betop.config import BeTopPlannerConfig, SafetyConfig, SelectionConfig, updated  # noqa: E402
+from betop_planner.planners.betop.inference import BeTopInference  # noqa: E402
+from betop_planner.planners.betop.planner import BeTopPlanner  # noqa: E402
+from betop_planner.planners.pdm import PDMClosedPlanner  # noqa: E402
+from betop_planner.scenarios.generator import generate  # noqa: E402
 
 
 def main() -> None:
@@ -54,21 +54,23 @@ def main() -> None:
     args = parser.parse_args()
     torch.manual_seed(0)
     logs = [generate(t, args.seed) for t in args.types]
-    cfg = BeTopPlannerConfig(scoring=args.scoring, num_threads=args.threads, device=args.device, imminent_distance=0.0)
+    cfg = BeTopPlannerConfig(
+        num_threads=args.threads, device=args.device, selection=SelectionConfig(scoring=args.scoring), safety=SafetyConfig(imminent_distance=0.0)
+    )
     if args.model == "shipped":
         model = BeTopInference.from_checkpoint("shipped", FeatureSpec(), args.device, args.threads).model
     else:
         model = BeTopNet(ModelConfig())
     variants = {
-        "betop_no_rollout_terms": dict(drivable_weight=0.0, pdm_cost_weight=0.0),
-        "betop_no_pdm_term": dict(pdm_cost_weight=0.0),
-        "betop_no_brake_candidates": dict(brake_candidates=0, centreline_candidates=0),
-        "betop_no_centreline_candidates": dict(centreline_candidates=0),
+        "betop_no_rollout_terms": dict(cost={"drivable_weight": 0.0, "pdm_weight": 0.0}),
+        "betop_no_pdm_term": dict(cost={"pdm_weight": 0.0}),
+        "betop_no_brake_candidates": dict(candidates={"braked": 0, "centreline": 0}),
+        "betop_no_centreline_candidates": dict(candidates={"centreline": 0}),
         "betop": {},
     }
     # one model runner per planner (each caches its last scene's outputs), all on the same weights
     planners = {"pdm_closed": PDMClosedPlanner()}
-    planners.update({name: BeTopPlanner(dataclasses.replace(cfg, **kw), model=model) for name, kw in variants.items()})
+    planners.update({name: BeTopPlanner(updated(cfg, **kw), model=model) for name, kw in variants.items()})
     betop = planners["betop"]
     samples: Dict[str, List[np.ndarray]] = {name: [] for name in planners}
     paired: List[float] = []  # BeTop / PDM-Closed p50 per (pass, scenario)

@@ -34,9 +34,10 @@ import torch
 
 from betop_planner.common.geometry import to_global_poses
 from betop_planner.common.state import DT, AgentIndex
-from betop_planner.planners.betop_inference import BeTopInference, forecast_from_outputs
+from betop_planner.planners.betop.forecast import forecast_from_outputs
+from betop_planner.planners.betop.inference import BeTopInference
+from betop_planner.planners.betop.shipped import SHIPPED
 from betop_planner.planners.pdm.motion_models import ConstantVelocityMotionModel
-from betop_planner.planners.shipped import SHIPPED
 from betop_planner.scenarios.generator import generate
 from betop_planner.scenarios.suites import parse_scenarios
 from betop_planner.scene import ScenarioLog

@@ -23,8 +23,10 @@ import numpy as np
 import torch
 
 from betop_planner.metrics import score_history
-from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig
-from betop_planner.planners.shipped import SHIPPED
+from betop_planner.planners.betop.candidates import network_plans_world
+from betop_planner.planners.betop.config import BeTopPlannerConfig
+from betop_planner.planners.betop.planner import BeTopPlanner
+from betop_planner.planners.betop.shipped import SHIPPED
 from betop_planner.scenarios.generator import generate
 from betop_planner.scenarios.suites import parse_scenarios
 from betop_planner.scene import EgoIndex, ScenarioLog, Scene
@@ -40,18 +42,13 @@ class OracleChoiceBeTop(BeTopPlanner):
     def initialize_with_log(self, log: ScenarioLog) -> None:
         """:param log: the scenario (the expert's ego states are read from it)."""
         self._log = log
-        self._plans: Optional[np.ndarray] = None
-
-    def _plans_world(self, out):  # noqa: ANN001, ANN202 - the parent's signature
-        self._plans = super()._plans_world(out)  # [K, T, 3]
-        return self._plans
 
     def _trajectory(self, scene: Scene, plan_world: np.ndarray) -> Trajectory:
-        if self._plans is not None:
-            future = self._log.future_ego(int(scene.iteration), self._plans.shape[1])[:, [EgoIndex.X, EgoIndex.Y]]  # [n, 2]
-            if len(future):
-                error = np.linalg.norm(self._plans[:, : len(future), :2] - future[None], axis=-1).mean(-1)  # [K]
-                plan_world = self._plans[int(np.argmin(error))]
+        plans = network_plans_world(self.inference.run(scene))  # [K, T, 3] the step's (cached) network plans
+        future = self._log.future_ego(int(scene.iteration), plans.shape[1])[:, [EgoIndex.X, EgoIndex.Y]]  # [n, 2]
+        if len(future):
+            error = np.linalg.norm(plans[:, : len(future), :2] - future[None], axis=-1).mean(-1)  # [K]
+            plan_world = plans[int(np.argmin(error))]
         return super()._trajectory(scene, plan_world)
 
 

@@ -17,40 +17,60 @@ from model_fixtures import TINY_PLANNER_MODEL  # noqa: E402
 
 from betop_planner.common.geometry import to_global_poses  # noqa: E402
 from betop_planner.common.state import EgoIndex  # noqa: E402
+from betop_planner.common.vehicle import PACIFICA  # noqa: E402
 from betop_planner.features.builder import select_agents  # noqa: E402
 from betop_planner.features.spec import FeatureSpec  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.model.build import betop_model_factory  # noqa: E402
 from betop_planner.model.checkpoint import CheckpointError, save_checkpoint  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
-from betop_planner.planners.betop import BeTopInference, BeTopPlanner, BeTopPlannerConfig, BeTopPlannerError  # noqa: E402
-from betop_planner.planners.betop_scoring import (  # noqa: E402
+from betop_planner.planners.betop.candidates import (  # noqa: E402
+    braked_along_path,  # noqa: E402
+    network_candidates,
+    network_plans_world,
+    with_extra_candidates,
+)
+from betop_planner.planners.betop.config import (  # noqa: E402
+    BeTopMotionModelConfig,  # noqa: E402
+    BeTopPDMForecastConfig,
+    BeTopPlannerConfig,
+    CandidatesConfig,
+    SafetyConfig,
+    SelectionConfig,
+    updated,
+)
+from betop_planner.planners.betop.cost import (  # noqa: E402
     ScoringError,
-    braked_along_path,
     contingency_scores,
-    imminent_collision,
-    nearest_agent_distance,
     offroad_fraction,
+    pdm_scores,  # noqa: E402
     plan_confidence,
     plan_costs,
 )
+from betop_planner.planners.betop.forecast import resample_poses  # noqa: E402
+from betop_planner.planners.betop.inference import BeTopInference, BeTopPlannerError  # noqa: E402
+from betop_planner.planners.betop.motion_model import BeTopMotionModel  # noqa: E402
+from betop_planner.planners.betop.planner import BeTopPlanner  # noqa: E402
+from betop_planner.planners.betop.rollout import tracked_states  # noqa: E402
+from betop_planner.planners.betop.safety import imminent_collision, nearest_agent_distance  # noqa: E402
+from betop_planner.planners.betop.shipped import CheckpointNotFoundError  # noqa: E402
+from betop_planner.planners.betop_pdm import BeTopPDMPlanner  # noqa: E402
 from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
 from betop_planner.planners.pdm import ConstantVelocityMotionModel, PDMClosedConfig, PDMClosedPlanner  # noqa: E402
-from betop_planner.planners.pdm.betop_motion_model import (  # noqa: E402
-    BeTopMotionModel,
-    BeTopMotionModelConfig,
-    BeTopPDMPlanner,
-    resample_poses,
-)
 from betop_planner.planners.registry import build_planner  # noqa: E402
-from betop_planner.planners.shipped import CheckpointNotFoundError  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 
 # velocity prior: the untrained plans start at ego's speed (a random first step can imply an
 # acceleration the planner guard refuses)
 TINY = ModelConfig(**TINY_PLANNER_MODEL, velocity_prior=True)
 # the random-init model's predictions are arbitrary; the normal path is tested with the check off
-NO_IMMINENT = BeTopPlannerConfig(imminent_distance=0.0, strict=True)
+NO_IMMINENT = BeTopPlannerConfig(strict=True, safety=SafetyConfig(imminent_distance=0.0))
+
+
+def pdm_of(planner, scene, out, states):
+    """:return: PDM's scores of tracked rollouts as the planner's PDM term computes them."""
+    cfg = planner.config
+    return pdm_scores(planner.context, scene, out, states, cfg.forecast, cfg.cost.observation_modes, PACIFICA)
 
 
 def tiny_model(seed: int = 0) -> BeTopNet:
@@ -177,7 +197,7 @@ def test_planner_returns_valid_world_frame_trajectory(cut_in):
     log, scene = cut_in
     # without the centreline candidates, which can go farther than every plan and so move the
     # PDM term's progress normaliser (tests/test_centreline_candidates.py)
-    planner = BeTopPlanner(dataclasses.replace(NO_IMMINENT, centreline_candidates=0), model=tiny_model())
+    planner = BeTopPlanner(updated(NO_IMMINENT, candidates={"centreline": 0}), model=tiny_model())
     init(planner, log)
     traj = planner.compute_planner_trajectory(PlannerInput(10, scene))
     traj.validate()
@@ -195,13 +215,13 @@ def test_planner_returns_valid_world_frame_trajectory(cut_in):
     # + the default drivable_weight x each plan's off-road share when tracked + pdm_cost_weight x
     # (1 - its PDM score against the model's forecast)
     out = planner.inference.run(scene)
-    states = planner._tracked_states(scene, planner._plans_world(out), 40)
+    states = tracked_states(scene.ego_state, network_plans_world(out), 40)
     offroad = offroad_fraction(log.map, states[:, 1:, :3])
-    pdm = planner._pdm_scores(scene, out, states).score
+    pdm = pdm_of(planner, scene, out, states).score
     assert np.ptp(pdm) > 0, "the case must tell the plans apart by their PDM scores"
     expected = (raw["plan_log_probs"].exp() - 0.5 * cost)[0].double().numpy() - 0.5 * (2.0 * offroad + 1.0 * (1.0 - pdm))
     # the model's plans first; the default braked and centreline candidates after them
-    assert len(step.scores) == TINY.num_plans + planner.config.brake_candidates + planner.config.centreline_candidates
+    assert len(step.scores) == TINY.num_plans + planner.config.candidates.braked + planner.config.candidates.centreline
     np.testing.assert_allclose(step.scores[: TINY.num_plans], expected, rtol=1e-6, atol=1e-6)
     assert step.chosen == int(np.argmax(expected)) and step.scores[step.chosen] >= step.scores.max()
     # states[1:] are the chosen plan's poses taken to the world frame
@@ -220,7 +240,7 @@ def test_planner_returns_valid_world_frame_trajectory(cut_in):
 
 def test_pdm_scoring_mode_picks_among_the_most_confident(cut_in):
     log, scene = cut_in
-    cfg = dataclasses.replace(NO_IMMINENT, scoring="pdm", pdm_top_k=4)
+    cfg = updated(NO_IMMINENT, selection={"scoring": "pdm", "pdm_top_k": 4})
     planner = BeTopPlanner(cfg, model=tiny_model())
     init(planner, log)
     planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
@@ -266,7 +286,7 @@ class AgentOnEveryTrunk(torch.nn.Module):
 
 def test_forced_imminent_collision_brakes_and_says_why(cut_in):
     log, scene = cut_in
-    planner = BeTopPlanner(BeTopPlannerConfig(strict=True, imminent_distance=0.5), model=AgentOnEveryTrunk(tiny_model()))
+    planner = BeTopPlanner(BeTopPlannerConfig(strict=True, safety=SafetyConfig(imminent_distance=0.5)), model=AgentOnEveryTrunk(tiny_model()))
     init(planner, log)
     planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
     report = planner.generate_planner_report()
@@ -338,7 +358,7 @@ def test_loading_errors_name_the_problem(tmp_path):
     with pytest.raises(PlannerConfigError, match="lamda"):
         build_planner("betop", lamda=0.5)
     with pytest.raises(PlannerConfigError, match="scoring"):
-        BeTopPlannerConfig(scoring="best")
+        BeTopPlannerConfig(selection=SelectionConfig(scoring="best"))
 
 
 def test_registry_import_does_not_import_torch():
@@ -346,18 +366,6 @@ def test_registry_import_does_not_import_torch():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert "betop" in out.stdout and "betop_pdm" in out.stdout
-
-
-def test_yaml_params_are_config_fields():
-    yaml = pytest.importorskip("yaml")
-    root = Path(__file__).resolve().parents[1] / "betop_planner" / "config" / "planner"
-    betop = yaml.safe_load((root / "betop.yaml").read_text())
-    assert betop["name"] == "betop"
-    assert BeTopPlannerConfig(**betop["params"]) == BeTopPlannerConfig()  # YAML defaults are the code's
-    pdm = yaml.safe_load((root / "betop_pdm.yaml").read_text())
-    mm = {f.name for f in dataclasses.fields(BeTopMotionModelConfig)}
-    pdm_fields = {f.name for f in dataclasses.fields(PDMClosedConfig)}
-    assert set(pdm["params"]) <= mm | pdm_fields
 
 
 # ------------------------------------------------------------------------------------------ BeTop-PDM
@@ -376,7 +384,7 @@ def test_motion_model_forecasts_the_selected_agents_from_their_present(cut_in):
     sel = select_agents(scene, FeatureSpec())
     for mode in ("top1", "joint"):
         # every agent's top-1 (the mean of the off-route agents' modes: tests/test_forecast_off_route.py)
-        config = BeTopMotionModelConfig(mode=mode, num_joint=3, mean_off_route=False)
+        config = BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(mode=mode, num_joint=3, mean_off_route=False))
         fc = BeTopMotionModel(inference, config).predict(scene, 40, 0.1)
         assert fc.ids.tolist() == scene.agents.ids[sel].tolist()
         assert fc.poses.shape == (len(sel), 1 if mode == "top1" else 3, 41, 3)
@@ -389,7 +397,7 @@ def test_motion_model_forecasts_the_selected_agents_from_their_present(cut_in):
         top = out.raw["agent_logits"][0, 1 : 1 + len(sel)].argmax(-1).numpy()
         world = to_global_poses(first[np.arange(len(sel)), top][:, None], out.ego_pose)[:, 0]
         np.testing.assert_allclose(fc.most_likely().poses[:, 0, 1, :2], world[:, :2], atol=1e-9)
-    near = BeTopMotionModel(inference, BeTopMotionModelConfig(radius=50.0)).predict(scene, 10, 0.1)
+    near = BeTopMotionModel(inference, BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(radius=50.0))).predict(scene, 10, 0.1)
     dist = np.linalg.norm(scene.agents.states[sel, -1, :2] - scene.ego_state[:2], axis=-1)
     assert near.ids.tolist() == scene.agents.ids[sel[dist <= 50.0]].tolist()
 
@@ -422,13 +430,15 @@ def test_betop_pdm_equals_pdm_closed_when_predictions_are_constant_velocity(cut_
     cv = PDMClosedPlanner(cfg, motion_model=ConstantVelocityMotionModel())
     init(cv, log)
     traj_cv = cv.compute_planner_trajectory(PlannerInput(10, scene))
-    same = BeTopPDMPlanner(cfg, BeTopMotionModel(BeTopInference(ConstantVelocityNet(tiny_model())), BeTopMotionModelConfig(radius=50.0)))
+    same = BeTopPDMPlanner(
+        cfg, BeTopMotionModel(BeTopInference(ConstantVelocityNet(tiny_model())), BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(radius=50.0)))
+    )
     init(same, log)
     traj_same = same.compute_planner_trajectory(PlannerInput(10, scene))
     assert same.last_step.chosen == cv.last_step.chosen
     np.testing.assert_allclose(traj_same.states, traj_cv.states, atol=1e-6)
     # the random network's own predictions are a different forecast: the observation follows it
-    betop = BeTopPDMPlanner(cfg, BeTopMotionModel(BeTopInference(tiny_model()), BeTopMotionModelConfig(radius=50.0)))
+    betop = BeTopPDMPlanner(cfg, BeTopMotionModel(BeTopInference(tiny_model()), BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(radius=50.0))))
     init(betop, log)
     betop.compute_planner_trajectory(PlannerInput(10, scene)).validate()
     fc = betop.motion_model.predict(scene, cfg.trajectory_steps, cfg.dt)
@@ -440,7 +450,7 @@ def test_betop_pdm_equals_pdm_closed_when_predictions_are_constant_velocity(cut_
 def test_network_runs_once_per_scene_for_planner_and_motion_model(cut_in):
     log, scene = cut_in
     inference = BeTopInference(tiny_model())
-    planner = BeTopPlanner(dataclasses.replace(NO_IMMINENT, scoring="pdm"), inference=inference)
+    planner = BeTopPlanner(updated(NO_IMMINENT, selection={"scoring": "pdm"}), inference=inference)
     init(planner, log)
     planner.compute_planner_trajectory(PlannerInput(10, scene))
     BeTopMotionModel(inference).predict(scene, 40, 0.1)
@@ -452,8 +462,10 @@ def test_joint_mode_most_likely_is_top1(cut_in):
     inference = BeTopInference(tiny_model(3))
     # (with mean_off_route an off-route interactive agent has the mean in "top1", its modes in "joint";
     # cap_off_route caps both alike)
-    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mode="top1", mean_off_route=False)).predict(scene, 40, 0.1)
-    joint_config = BeTopMotionModelConfig(mode="joint", num_interactive=2, num_joint=4, mean_off_route=False)
+    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(mode="top1", mean_off_route=False))).predict(
+        scene, 40, 0.1
+    )
+    joint_config = BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(mode="joint", num_interactive=2, num_joint=4, mean_off_route=False))
     joint = BeTopMotionModel(inference, joint_config).predict(scene, 40, 0.1)
     np.testing.assert_allclose(joint.most_likely().poses, top1.poses)
     # at most K_M agents have differing alternatives; the others repeat their top-1 future
@@ -508,7 +520,7 @@ def test_betop_pdm_with_ego_only_decoding_equals_pdm_closed(cut_in):
     init(cv, log)
     traj_cv = cv.compute_planner_trajectory(PlannerInput(10, scene))
     inference = BeTopInference(tiny_model(), num_decoded_agents=1)
-    betop = BeTopPDMPlanner(cfg, BeTopMotionModel(inference, BeTopMotionModelConfig(radius=50.0)))
+    betop = BeTopPDMPlanner(cfg, BeTopMotionModel(inference, BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(radius=50.0))))
     init(betop, log)
     traj = betop.compute_planner_trajectory(PlannerInput(10, scene))
     assert betop.last_step.chosen == cv.last_step.chosen
@@ -519,7 +531,7 @@ def test_planner_plans_with_subset_decoding_in_both_scoring_modes(cut_in):
     log, scene = cut_in
     n = len(select_agents(scene, FeatureSpec()))
     for scoring in ("contingency", "pdm"):
-        cfg = dataclasses.replace(NO_IMMINENT, scoring=scoring, num_decoded_agents=2)
+        cfg = updated(NO_IMMINENT, num_decoded_agents=2, selection={"scoring": scoring})
         planner = BeTopPlanner(cfg, model=tiny_model())
         assert planner.inference.num_decoded_agents == 2
         init(planner, log)
@@ -527,7 +539,7 @@ def test_planner_plans_with_subset_decoding_in_both_scoring_modes(cut_in):
         step = planner.last_step
         assert step.fallback == "" and step.predictions.shape == (n, TINY.num_modes, TINY.num_future, 2)
         assert np.isfinite(step.predictions).all()
-    joint = BeTopMotionModel(planner.inference, BeTopMotionModelConfig(mode="joint", num_interactive=3, num_joint=4))
+    joint = BeTopMotionModel(planner.inference, BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(mode="joint", num_interactive=3, num_joint=4)))
     fc = joint.predict(scene, 40, 0.1)
     # only slot 1 is decoded: it is the one interactive agent whose futures may differ
     varies = ~np.isclose(fc.poses, fc.poses[:, :1]).all(axis=(1, 2, 3))
@@ -586,14 +598,14 @@ class FannedPlans(torch.nn.Module):
 def test_drivable_term_moves_the_choice_off_the_kerb(cut_in):
     """The off-road share of each plan's tracked rollout enters C_k with its weight; made large it decides."""
     log, scene = cut_in
-    cfg = dataclasses.replace(NO_IMMINENT, pdm_cost_weight=0.0)  # the PDM term sees the kerb too
-    base = BeTopPlanner(dataclasses.replace(cfg, drivable_weight=0.0), model=FannedPlans(tiny_model()))  # term off
-    heavy = BeTopPlanner(dataclasses.replace(cfg, drivable_weight=1e3), model=FannedPlans(tiny_model()))
+    cfg = updated(NO_IMMINENT, cost={"pdm_weight": 0.0})  # the PDM term sees the kerb too
+    base = BeTopPlanner(updated(cfg, cost={"drivable_weight": 0.0}), model=FannedPlans(tiny_model()))  # term off
+    heavy = BeTopPlanner(updated(cfg, cost={"drivable_weight": 1e3}), model=FannedPlans(tiny_model()))
     for planner in (base, heavy):
         init(planner, log)
         planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
-    world = heavy._plans_world(heavy.inference.run(scene))  # [K, T, 3] the plans the step scored
-    tracked = heavy._tracked_states(scene, world, 40)[:, 1:, :3]  # [K, 40, 3] as the controller would drive them
+    world = network_plans_world(heavy.inference.run(scene))  # [K, T, 3] the plans the step scored
+    tracked = tracked_states(scene.ego_state, world, 40)[:, 1:, :3]  # [K, 40, 3] as the controller would drive them
     assert tracked.shape == (TINY.num_plans, 40, 3) and not np.allclose(tracked, world[:, :40])
     off = offroad_fraction(log.map, tracked)
     assert np.ptp(off) > 0, "the case must hold plans on and off the road"
@@ -605,14 +617,14 @@ def test_drivable_term_moves_the_choice_off_the_kerb(cut_in):
 def test_pdm_term_moves_the_choice_to_the_best_pdm_score(cut_in):
     """(1 - PDM score) of each tracked plan enters C_k with pdm_cost_weight; made large it decides."""
     log, scene = cut_in
-    cfg = dataclasses.replace(NO_IMMINENT, brake_candidates=0, centreline_candidates=0)  # the model's plans only
-    base = BeTopPlanner(dataclasses.replace(cfg, pdm_cost_weight=0.0), model=tiny_model())
-    heavy = BeTopPlanner(dataclasses.replace(cfg, pdm_cost_weight=1e3), model=tiny_model())
+    cfg = updated(NO_IMMINENT, candidates={"braked": 0, "centreline": 0})  # the model's plans only
+    base = BeTopPlanner(updated(cfg, cost={"pdm_weight": 0.0}), model=tiny_model())
+    heavy = BeTopPlanner(updated(cfg, cost={"pdm_weight": 1e3}), model=tiny_model())
     for planner in (base, heavy):
         init(planner, log)
         planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
     out = heavy.inference.run(scene)
-    pdm = heavy._pdm_scores(scene, out, heavy._tracked_states(scene, heavy._plans_world(out), 40)).score  # [K]
+    pdm = pdm_of(heavy, scene, out, tracked_states(scene.ego_state, network_plans_world(out), 40)).score  # [K]
     assert np.ptp(pdm) > 0
     np.testing.assert_allclose(heavy.last_step.scores, base.last_step.scores - 0.5 * 1e3 * (1.0 - pdm), atol=1e-2)
     assert pdm[heavy.last_step.chosen] == pdm.max() and pdm[base.last_step.chosen] < pdm.max()
@@ -661,10 +673,10 @@ class WallAhead(torch.nn.Module):
 
 @pytest.mark.parametrize("bad", [-1, 1.5])
 def test_brake_candidates_must_be_a_count(bad):
-    with pytest.raises(PlannerConfigError, match="brake_candidates"):
-        BeTopPlannerConfig(brake_candidates=bad)
+    with pytest.raises(PlannerConfigError, match="candidates 'braked'"):
+        BeTopPlannerConfig(candidates=CandidatesConfig(braked=bad))
     with pytest.raises(PlannerConfigError, match="brake_decel"):
-        BeTopPlannerConfig(brake_decel=0.0)
+        BeTopPlannerConfig(candidates=CandidatesConfig(brake_decel=0.0))
 
 
 def test_brake_candidates_are_scored_and_chosen_when_every_plan_meets_the_agent(cut_in):
@@ -674,9 +686,9 @@ def test_brake_candidates_are_scored_and_chosen_when_every_plan_meets_the_agent(
     speed = float(scene.ego_state[EgoIndex.VX])
     assert speed > 5.0
     distance = speed**2 / (2 * 3.0) + 12.0  # the braked paths stop ~8 m behind its rear
-    cfg = dataclasses.replace(NO_IMMINENT, pdm_cost_weight=1e3, drivable_weight=0.0, brake_candidates=0, brake_decel=3.0, centreline_candidates=0)
+    cfg = updated(NO_IMMINENT, cost={"pdm_weight": 1e3, "drivable_weight": 0.0}, candidates={"braked": 0, "brake_decel": 3.0, "centreline": 0})
     only_model = BeTopPlanner(cfg, model=WallAhead(tiny_model(), distance))
-    braking = BeTopPlanner(dataclasses.replace(cfg, brake_candidates=3), model=WallAhead(tiny_model(), distance))
+    braking = BeTopPlanner(updated(cfg, candidates={"braked": 3}), model=WallAhead(tiny_model(), distance))
     for planner in (only_model, braking):
         init(planner, log)
         planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
@@ -690,12 +702,19 @@ def test_brake_candidates_are_scored_and_chosen_when_every_plan_meets_the_agent(
     assert np.all(reach < speed**2 / 6.0 + 0.1)
     assert step.chosen >= k, "a braked path is chosen"
     out = braking.inference.run(scene)
-    world = braking._plans_world(out)  # [K, T, 3]
     confidence = torch.as_tensor(step.confidence[None, :k])
-    _, _, full, sources = braking._with_brake_candidates(
-        scene, out, confidence, torch.zeros_like(confidence), world, out.raw["agent_traj"][..., [0, 1, 5]], out.raw["agent_size"]
-    )  # [K + 3, T, 3]
-    pdm = braking._pdm_scores(scene, out, braking._tracked_states(scene, full, 40)).score  # [K + 3]
+    cands = with_extra_candidates(
+        network_candidates(out, confidence, torch.zeros_like(confidence)),
+        braking.context,
+        scene,
+        out,
+        braking.config.candidates,
+        out.raw["agent_traj"][..., [0, 1, 5]],
+        out.raw["agent_size"],
+        braking.config.cost.repulsive_radius,
+    )
+    full, sources = cands.world, cands.braked_sources  # [K + 3, T, 3], [3]
+    pdm = pdm_of(braking, scene, out, tracked_states(scene.ego_state, full, 40)).score  # [K + 3]
     assert pdm[only_model.last_step.chosen] == 0.0 and pdm[step.chosen] > 0.3
     np.testing.assert_array_equal(sources, top)
 
@@ -705,16 +724,16 @@ def test_brake_candidates_stay_out_where_their_plans_do_not_collide(cut_in):
     ahead every candidate scores -inf and the step is the model-only step's; without the PDM
     term (no route) there are none."""
     log, scene = cut_in
-    cfg = dataclasses.replace(NO_IMMINENT, pdm_cost_weight=1e3, drivable_weight=0.0, brake_candidates=0, centreline_candidates=0)
+    cfg = updated(NO_IMMINENT, cost={"pdm_weight": 1e3, "drivable_weight": 0.0}, candidates={"braked": 0, "centreline": 0})
     k = TINY.num_plans
     only_model = BeTopPlanner(cfg, model=WallAhead(tiny_model(), 500.0))
-    braking = BeTopPlanner(dataclasses.replace(cfg, brake_candidates=3), model=WallAhead(tiny_model(), 500.0))
+    braking = BeTopPlanner(updated(cfg, candidates={"braked": 3}), model=WallAhead(tiny_model(), 500.0))
     for planner in (only_model, braking):
         init(planner, log)
         planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
     assert np.all(np.isneginf(braking.last_step.scores[k:])) and np.isfinite(braking.last_step.scores[:k]).all()
     assert braking.last_step.chosen == only_model.last_step.chosen < k
-    no_route = BeTopPlanner(dataclasses.replace(cfg, brake_candidates=3), model=WallAhead(tiny_model(), 20.0))
+    no_route = BeTopPlanner(updated(cfg, candidates={"braked": 3}), model=WallAhead(tiny_model(), 20.0))
     no_route.initialize(PlannerInitialization(log.map, [], log.mission_goal, log.scenario_id))
     no_route.compute_planner_trajectory(PlannerInput(10, scene)).validate()
     assert len(no_route.last_step.scores) == k

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -12,17 +10,36 @@ torch = pytest.importorskip("torch")
 from model_fixtures import TINY_PLANNER_MODEL  # noqa: E402
 
 from betop_planner.common.state import EgoIndex  # noqa: E402
+from betop_planner.common.vehicle import PACIFICA  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
-from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig  # noqa: E402
-from betop_planner.planners.betop_scoring import ScoringError, along_centreline  # noqa: E402
+from betop_planner.planners.betop.candidates import (  # noqa: E402
+    along_centreline,  # noqa: E402
+    along_route,
+    network_plans_world,
+)
+from betop_planner.planners.betop.config import BeTopPlannerConfig, CandidatesConfig, CostConfig, SafetyConfig, updated  # noqa: E402
+from betop_planner.planners.betop.cost import ScoringError, pdm_scores  # noqa: E402
+from betop_planner.planners.betop.planner import BeTopPlanner  # noqa: E402
+from betop_planner.planners.betop.rollout import tracked_states  # noqa: E402
 from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 
 TINY = ModelConfig(**TINY_PLANNER_MODEL, velocity_prior=True)
 # untrained predictions are arbitrary: the safety net off, the PDM term decisive, no braked paths
-BASE = BeTopPlannerConfig(imminent_distance=0.0, strict=True, pdm_cost_weight=1e3, drivable_weight=0.0, brake_candidates=0, centreline_candidates=0)
+BASE = BeTopPlannerConfig(
+    strict=True,
+    safety=SafetyConfig(imminent_distance=0.0),
+    cost=CostConfig(pdm_weight=1e3, drivable_weight=0.0),
+    candidates=CandidatesConfig(braked=0, centreline=0),
+)
 NUM_CANDIDATES = 3
+
+
+def pdm_of(planner, scene, out, states):
+    """:return: PDM's scores of tracked rollouts as the planner's PDM term computes them."""
+    cfg = planner.config
+    return pdm_scores(planner.context, scene, out, states, cfg.forecast, cfg.cost.observation_modes, PACIFICA)
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +108,7 @@ def test_centreline_candidates_replace_plans_that_leave_the_road(cut_in):
     speed = float(scene.ego_state[EgoIndex.VX])
     model = SidewaysPlans(drift=4.0, speed=speed)
     only_model = _run(BASE, model, log, scene)
-    lined = _run(dataclasses.replace(BASE, centreline_candidates=NUM_CANDIDATES), model, log, scene)
+    lined = _run(updated(BASE, candidates={"centreline": NUM_CANDIDATES}), model, log, scene)
     k = only_model.last_step.scores.shape[0]
     step = lined.last_step
     assert step.plans_xy.shape[0] == k + NUM_CANDIDATES and step.chosen >= k, "a centreline candidate is chosen"
@@ -99,9 +116,9 @@ def test_centreline_candidates_replace_plans_that_leave_the_road(cut_in):
     top = np.argsort(-step.confidence[:k], kind="stable")[:NUM_CANDIDATES]
     np.testing.assert_allclose(step.confidence[k:], step.confidence[top])  # each keeps its source's confidence
     out = lined.inference.run(scene)
-    world = lined._plans_world(out)
-    full = np.concatenate([world, lined._along_route(scene, world[top])[0]], 0)  # the step's candidates
-    pdm = lined._pdm_scores(scene, out, lined._tracked_states(scene, full, 40))
+    world = network_plans_world(out)
+    full = np.concatenate([world, along_route(lined.context, scene, world[top])[0]], 0)  # the step's candidates
+    pdm = pdm_of(lined, scene, out, tracked_states(scene.ego_state, full, 40))
     assert np.all(pdm.drivable_area[top] == 0.0), "the case must have the source plans leave the road"
     assert pdm.drivable_area[step.chosen] == 1.0 and pdm.drivable_area[only_model.last_step.chosen] == 0.0
     travelled = np.linalg.norm(step.plans_xy[step.chosen, -1] - scene.ego_state[[EgoIndex.X, EgoIndex.Y]])
@@ -118,12 +135,12 @@ def test_centreline_candidates_eligibility(cut_in, short_route, eligible):
     model = SidewaysPlans(drift=0.0, speed=speed)
     route = list(log.route_roadblock_ids)[:1] if short_route else list(log.route_roadblock_ids)
     runs = {}
-    for name, cfg in (("model", BASE), ("lined", dataclasses.replace(BASE, centreline_candidates=NUM_CANDIDATES))):
+    for name, cfg in (("model", BASE), ("lined", updated(BASE, candidates={"centreline": NUM_CANDIDATES}))):
         planner = BeTopPlanner(cfg, model=model)
         planner.initialize(PlannerInitialization(log.map, route, log.mission_goal, log.scenario_id))
         planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
         runs[name] = planner
-    ahead = runs["lined"]._centreline(scene.ego_state, 1e4)  # the route's path to its end, from 10 m behind ego
+    ahead = runs["lined"].context.centreline(scene.ego_state, 1e4)  # the route's path to its end, from 10 m behind ego
     length = float(np.linalg.norm(np.diff(ahead, axis=0), axis=-1).sum()) - 10.0
     assert (length < speed * 8.0) == short_route, "the case must have the plans outrun only the short route"
     only_model, lined = runs["model"].last_step, runs["lined"].last_step
@@ -134,16 +151,16 @@ def test_centreline_candidates_eligibility(cut_in, short_route, eligible):
         assert np.all(np.isneginf(lined.scores[k:])) and lined.chosen == only_model.chosen
 
 
-@pytest.mark.parametrize("field, bad", [("centreline_candidates", -1), ("centreline_candidates", 1.5)])
-def test_centreline_options_are_checked(field, bad):
-    with pytest.raises(PlannerConfigError, match=field):
-        BeTopPlannerConfig(**{field: bad})
+@pytest.mark.parametrize("bad", [-1, 1.5, True])
+def test_centreline_options_are_checked(bad):
+    with pytest.raises(PlannerConfigError, match="candidates 'centreline'"):
+        BeTopPlannerConfig(candidates=CandidatesConfig(centreline=bad))
 
 
 def test_route_window_follows_ego_and_rebuilds_once_ego_leaves_the_path(cut_in):
     """The step's route window is a fresh planner's for the same pose: asked twice from one pose,
     from a pose further on, and from one beside the path, where the path is rebuilt."""
-    from betop_planner.planners.betop import REANCHOR_DISTANCE
+    from betop_planner.planners.betop.context import REANCHOR_DISTANCE
 
     log, scene = cut_in
 
@@ -154,14 +171,14 @@ def test_route_window_follows_ego_and_rebuilds_once_ego_leaves_the_path(cut_in):
 
     kept = planner()
     ego = scene.ego_state.copy()
-    first = kept._centreline(ego, 30.0)
-    paths = kept._paths
-    assert np.array_equal(kept._centreline(ego, 50.0)[: len(first)], first)
+    first = kept.context.centreline(ego, 30.0)
+    paths = kept.context._paths
+    assert np.array_equal(kept.context.centreline(ego, 50.0)[: len(first)], first)
     heading = ego[EgoIndex.HEADING]
     ahead, beside = ego.copy(), ego.copy()
     ahead[[EgoIndex.X, EgoIndex.Y]] += 6.0 * np.array([np.cos(heading), np.sin(heading)])
     beside[[EgoIndex.X, EgoIndex.Y]] += (REANCHOR_DISTANCE + 2.0) * np.array([-np.sin(heading), np.cos(heading)])
     for pose, rebuilt in ((ahead, False), (beside, True)):
-        window = kept._centreline(pose, 30.0)
-        assert (kept._paths is not paths) == rebuilt
-        assert np.array_equal(window, planner()._centreline(pose, 30.0))
+        window = kept.context.centreline(pose, 30.0)
+        assert (kept.context._paths is not paths) == rebuilt
+        assert np.array_equal(window, planner().context.centreline(pose, 30.0))

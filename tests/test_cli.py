@@ -99,7 +99,7 @@ def test_every_packaged_model_card_has_its_checkpoint():
     """A card whose checkpoint was removed (as the legacy ones were in 0.10.0) is removed with it;
     the shipped default is among the checkpoints."""
     import betop_planner
-    from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
+    from betop_planner.planners.betop.shipped import SHIPPED_CHECKPOINT
 
     cards = sorted(p.stem for p in (Path(betop_planner.__file__).parent / "checkpoints").glob("*.md"))
     assert cards == [Path(name).stem for name in _packaged_checkpoints()]
@@ -113,7 +113,7 @@ def test_packaged_checkpoints_load_and_carry_their_card(name):
     pytest.importorskip("torch")
     from betop_planner.model.build import betop_model_factory
     from betop_planner.model.checkpoint import load_checkpoint, model_card_path
-    from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
+    from betop_planner.planners.betop.shipped import SHIPPED_CHECKPOINT
 
     path = SHIPPED_CHECKPOINT.parent / name
     assert path.is_file() and path.stat().st_size <= 25 * 2**20
@@ -126,7 +126,7 @@ def test_main_job_runs_the_shipped_betop_planner(tmp_path, capsys):
     """`betop simulate` defaults to the BeTop planner with the checkpoint shipped in the package."""
     pytest.importorskip("torch")
     from betop_planner.model.checkpoint import model_card_path, read_checkpoint
-    from betop_planner.planners.shipped import SHIPPED_CHECKPOINT
+    from betop_planner.planners.betop.shipped import SHIPPED_CHECKPOINT
 
     assert SHIPPED_CHECKPOINT.is_file() and SHIPPED_CHECKPOINT.stat().st_size <= 25 * 2**20
     payload = read_checkpoint(SHIPPED_CHECKPOINT)  # verifies the weights' sha256

@@ -154,7 +154,7 @@ def test_the_preset_that_drives_is_configurable(tmp_path, monkeypatch):
 def test_closed_loop_score_drives_the_network_preset(monkeypatch):
     """The network preset's planner is the one that drives (its name and its options)."""
     built = []
-    from betop_planner.planners import betop as betop_module
+    from betop_planner.planners.betop import planner as betop_module
 
     original = betop_module.BeTopPlanner.__init__
 

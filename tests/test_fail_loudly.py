@@ -37,8 +37,8 @@ needs_torch = pytest.mark.skipif(importlib.util.find_spec("torch") is None, reas
     [
         pytest.param(["planner.params.checkpoint={tmp}/missing.pt"], "missing.pt does not exist", marks=needs_torch),
         (["planner=idm", "+planner.params.x=1"], "no option(s) ['x']"),
-        pytest.param(["planner.params.num_threads=0"], "num_threads must be a positive integer", marks=needs_torch),
-        pytest.param(["planner.params.scoring=nosuch"], "'scoring' must be one of", marks=needs_torch),
+        pytest.param(["planner.params.num_threads=0"], "'num_threads' must be a positive integer", marks=needs_torch),
+        pytest.param(["planner.params.selection.scoring=nosuch"], "'scoring' must be one of", marks=needs_torch),
         pytest.param(["planner=betop_pdm", "planner.params.checkpoint={tmp}/random.pt"], "random.pt", marks=needs_torch),
     ],
 )

@@ -13,7 +13,7 @@ from model_fixtures import TINY_MODEL  # noqa: E402
 from betop_planner.common.state import AgentIndex  # noqa: E402
 from betop_planner.features.spec import FeatureSpec  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
-from betop_planner.planners.betop_inference import BeTopInference  # noqa: E402
+from betop_planner.planners.betop.inference import BeTopInference  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 
 torch.set_num_threads(1)

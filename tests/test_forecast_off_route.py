@@ -13,8 +13,10 @@ from model_fixtures import TINY_MODEL, HeadingPathNet  # noqa: E402
 
 from betop_planner.common.state import AgentType  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
-from betop_planner.planners.betop_inference import BeTopInference, mode_mean, on_route_agents  # noqa: E402
-from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
+from betop_planner.planners.betop.config import BeTopMotionModelConfig, BeTopPDMForecastConfig  # noqa: E402
+from betop_planner.planners.betop.forecast import mode_mean, on_route_agents  # noqa: E402
+from betop_planner.planners.betop.inference import BeTopInference  # noqa: E402
+from betop_planner.planners.betop.motion_model import BeTopMotionModel  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 
 # mode m of every agent drives on along its present heading at SPEED_FACTORS[m] x its speed,
@@ -57,8 +59,10 @@ def test_agents_off_ego_s_lane_get_the_mean_of_their_modes_and_its_leader_keeps_
     net = HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS)
     inference = BeTopInference(net)
     horizon = net.config.num_future
-    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mean_off_route=False, cap_off_route="none")).predict(scene, horizon, 0.1)
-    mixed = BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route="none")).predict(scene, horizon, 0.1)
+    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(mean_off_route=False, cap_off_route="none"))).predict(
+        scene, horizon, 0.1
+    )
+    mixed = BeTopMotionModel(inference, BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(cap_off_route="none"))).predict(scene, horizon, 0.1)
     sel = [list(scene.agents.ids).index(i) for i in top1.ids]
     present = scene.agents.states[sel, -1, :3]
     speed = np.maximum(np.hypot(scene.agents.states[sel, -1, 3], scene.agents.states[sel, -1, 4]), 1.0)
@@ -85,8 +89,10 @@ def test_pedestrians_and_cyclists_off_ego_s_lane_keep_their_top_1(scenario_type,
     torch.manual_seed(0)
     net = HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS)
     inference = BeTopInference(net)
-    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(mean_off_route=False, cap_off_route="none")).predict(scene, 40, 0.1)
-    mixed = BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route="none")).predict(scene, 40, 0.1)
+    top1 = BeTopMotionModel(inference, BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(mean_off_route=False, cap_off_route="none"))).predict(
+        scene, 40, 0.1
+    )
+    mixed = BeTopMotionModel(inference, BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(cap_off_route="none"))).predict(scene, 40, 0.1)
     sel = [list(scene.agents.ids).index(i) for i in top1.ids]
     off = ~on_route_agents(scene, scene.agents.states[sel, -1, :3])
     kind = top1.types == int(kept)

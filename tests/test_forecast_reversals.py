@@ -16,8 +16,10 @@ from betop_planner.features.builder import select_agents  # noqa: E402
 from betop_planner.features.spec import FeatureSpec  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
-from betop_planner.planners.betop_inference import FORWARD_ONLY_TYPES, BeTopInference, hold_reversals  # noqa: E402
-from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
+from betop_planner.planners.betop.config import BeTopMotionModelConfig, BeTopPDMForecastConfig  # noqa: E402
+from betop_planner.planners.betop.forecast import FORWARD_ONLY_TYPES, hold_reversals  # noqa: E402
+from betop_planner.planners.betop.inference import BeTopInference  # noqa: E402
+from betop_planner.planners.betop.motion_model import BeTopMotionModel  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 
 
@@ -62,8 +64,10 @@ def test_motion_model_holds_vehicles_and_cyclists_the_network_sends_backwards(sc
     torch.manual_seed(0)
     model = BeTopNet(ModelConfig(**TINY_MODEL)).eval()
     inference = BeTopInference(HeadingPathNet(model, [-1.0] * model.config.num_modes))  # every mode backwards
-    raw = BeTopMotionModel(inference, BeTopMotionModelConfig(no_reversing=False, cap_off_route="none")).predict(scene, 40, 0.1)
-    held = BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route="none")).predict(scene, 40, 0.1)
+    raw = BeTopMotionModel(inference, BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(no_reversing=False, cap_off_route="none"))).predict(
+        scene, 40, 0.1
+    )
+    held = BeTopMotionModel(inference, BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(cap_off_route="none"))).predict(scene, 40, 0.1)
     present = scene.agents.states[sel, -1, :3]
     forward_only = np.isin(types, FORWARD_ONLY_TYPES)
     # without the hold every agent ends behind where it is now ...

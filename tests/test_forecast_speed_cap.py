@@ -10,12 +10,19 @@ torch = pytest.importorskip("torch")
 from model_fixtures import TINY_MODEL, HeadingPathNet  # noqa: E402
 
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
-from betop_planner.planners import betop as betop_module  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
-from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig  # noqa: E402
-from betop_planner.planners.betop_inference import BeTopInference, cap_speed, on_route_agents  # noqa: E402
+from betop_planner.planners.betop import cost as betop_module  # noqa: E402
+from betop_planner.planners.betop.config import (  # noqa: E402
+    BeTopMotionModelConfig,  # noqa: E402
+    BeTopPDMForecastConfig,
+    BeTopPlannerConfig,
+    SafetyConfig,
+)
+from betop_planner.planners.betop.forecast import cap_speed, on_route_agents  # noqa: E402
+from betop_planner.planners.betop.inference import BeTopInference  # noqa: E402
+from betop_planner.planners.betop.motion_model import BeTopMotionModel  # noqa: E402
+from betop_planner.planners.betop.planner import BeTopPlanner  # noqa: E402
 from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
-from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 
 SPEED_FACTORS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
@@ -62,7 +69,10 @@ def _forecasts(horizon: int, *caps: str):
     scene = generate("zipper_merge", 10000).scene_at(10)
     torch.manual_seed(0)
     inference = BeTopInference(HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS))
-    return scene, [BeTopMotionModel(inference, BeTopMotionModelConfig(cap_off_route=c)).predict(scene, horizon, 0.1) for c in caps]
+    return scene, [
+        BeTopMotionModel(inference, BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(cap_off_route=c))).predict(scene, horizon, 0.1)
+        for c in caps
+    ]
 
 
 def test_vehicles_off_ego_s_lane_go_no_faster_than_now_and_the_lane_keeps_its_forecast():
@@ -95,7 +105,7 @@ def test_ahead_caps_only_the_vehicles_ahead_of_ego_and_keeps_those_behind():
 
 def test_cap_off_route_must_name_a_mode():
     with pytest.raises(PlannerConfigError, match="cap_off_route"):
-        BeTopMotionModelConfig(cap_off_route="yes")
+        BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(cap_off_route="yes"))
 
 
 def test_the_betop_planner_s_pdm_term_scores_against_the_network_s_own_forecast(monkeypatch):
@@ -115,12 +125,14 @@ def test_the_betop_planner_s_pdm_term_scores_against_the_network_s_own_forecast(
     monkeypatch.setattr(betop_module, "forecast_from_outputs", recording)
     torch.manual_seed(0)
     inference = BeTopInference(HeadingPathNet(BeTopNet(ModelConfig(**TINY_MODEL)).eval(), SPEED_FACTORS, LOGITS))
-    planner = BeTopPlanner(BeTopPlannerConfig(imminent_distance=0.0), inference=inference)
+    planner = BeTopPlanner(BeTopPlannerConfig(safety=SafetyConfig(imminent_distance=0.0)), inference=inference)
     planner.initialize(PlannerInitialization(log.map, log.route_roadblock_ids, log.mission_goal, log.scenario_id))
     planner.compute_planner_trajectory(PlannerInput(10, scene)).validate()
     (scored,) = seen
     horizon = scored.poses.shape[2] - 1
-    plain = BeTopMotionModel(inference, BeTopMotionModelConfig(no_reversing=False, mean_off_route=False, cap_off_route="none"))
+    plain = BeTopMotionModel(
+        inference, BeTopMotionModelConfig(forecast=BeTopPDMForecastConfig(no_reversing=False, mean_off_route=False, cap_off_route="none"))
+    )
     np.testing.assert_array_equal(scored.poses, plain.predict(scene, horizon, 0.1).poses)
     sel = [list(scene.agents.ids).index(i) for i in scored.ids]
     on = on_route_agents(scene, scene.agents.states[sel, -1, :3])

@@ -18,7 +18,7 @@ pytest.importorskip("nuplan", reason="nuPlan devkit not installed (see docs/nupl
 pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies missing (see docs/nuplan.md)")
 pd = pytest.importorskip("pandas", reason="pandas (a devkit dependency) is needed to read the runner report")
 
-from betop_planner.planners.shipped import SHIPPED_CHECKPOINT  # noqa: E402
+from betop_planner.planners.betop.shipped import SHIPPED_CHECKPOINT  # noqa: E402
 
 pytestmark = pytest.mark.nuplan
 

@@ -36,8 +36,8 @@ from betop_planner.nuplan.betop_planners import (  # noqa: E402
 from betop_planner.nuplan.planners import CorePlannerAdapter  # noqa: E402
 from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
-from betop_planner.planners.betop import BeTopPlannerConfig  # noqa: E402
-from betop_planner.planners.shipped import SHIPPED, SHIPPED_CHECKPOINT  # noqa: E402
+from betop_planner.planners.betop.config import BeTopPlannerConfig  # noqa: E402
+from betop_planner.planners.betop.shipped import SHIPPED, SHIPPED_CHECKPOINT  # noqa: E402
 
 pytestmark = pytest.mark.nuplan
 
@@ -81,7 +81,7 @@ def test_betop_planner_runs_all_steps_in_nuplan_simulation(checkpoint, cut_in, e
             f"+simulation={experiment}",
             "planner=betop",
             f"planner.betop.checkpoint={checkpoint}",
-            "planner.betop.imminent_distance=0.0",
+            "planner.betop.safety.imminent_distance=0.0",
             "planner.betop.num_threads=1",
             "worker=sequential",
             f"output_dir={tmp_path}",
@@ -118,14 +118,14 @@ def test_hydra_composes_and_instantiates_betop_pdm_and_pdm_closed(checkpoint, cu
         [
             "planner=betop_pdm",
             f"planner.betop_pdm.checkpoint={checkpoint}",
-            "planner.betop_pdm.mode=joint",
+            "planner.betop_pdm.forecast.mode=joint",
             "+planner.betop_pdm.proposal.lateral_offsets=[-0.5,0.0,0.5]",
         ]
     )
     betop_pdm = instantiate(cfg.planner.betop_pdm)
     assert isinstance(betop_pdm, NuPlanBeTopPDMPlanner) and betop_pdm.name() == "betop_pdm"
     assert betop_pdm.core_planner.name() == "betop_pdm"
-    assert betop_pdm.core_planner.motion_model.config.mode == "joint"
+    assert betop_pdm.core_planner.motion_model.config.forecast.mode == "joint"
     assert betop_pdm.core_planner.config.proposal.lateral_offsets == (-0.5, 0.0, 0.5)
     cfg = _compose(["planner=pdm_closed", "+planner.pdm_closed.proposal.headway_time=1.0", "+planner.pdm_closed.scorer.progress_weight=3.0"])
     pdm = instantiate(cfg.planner.pdm_closed)
@@ -287,15 +287,15 @@ def test_hydra_composes_the_network_preset_and_counts_its_plan_sources(checkpoin
     """planner=betop_network builds the core preset under its own name; the runner report sums
     where the executed steps' plans came from (the core's flat counters)."""
     from betop_planner.nuplan.betop_planners import NuPlanBeTopNetworkPlanner
-    from betop_planner.planners.betop import preset_config
+    from betop_planner.planners.betop.config import preset_config
 
-    cfg = _compose(["planner=betop_network", f"planner.betop_network.checkpoint={checkpoint}", "+planner.betop_network.imminent_distance=0.0"])
+    cfg = _compose(["planner=betop_network", f"planner.betop_network.checkpoint={checkpoint}", "planner.betop_network.safety.imminent_distance=0.0"])
     planner = instantiate(cfg.planner.betop_network)
     assert isinstance(planner, NuPlanBeTopNetworkPlanner) and planner.name() == "betop_network"
     _initialize(planner, cut_in)
     core = planner.core_planner
     assert core.name() == "betop_network"
-    assert core.config == preset_config("betop_network", checkpoint=str(checkpoint), imminent_distance=0.0)
+    assert core.config == preset_config("betop_network", checkpoint=str(checkpoint), safety={"imminent_distance": 0.0})
     for iteration in (0, 1):
         planner.compute_trajectory(_planner_input(cut_in, iteration))
     stats = planner.generate_planner_report().compute_summary_statistics()

@@ -11,7 +11,7 @@ from benchmark_modules import load_benchmark  # noqa: E402
 from model_fixtures import TINY_MODEL  # noqa: E402
 
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
-from betop_planner.planners.betop import BeTopPlannerConfig  # noqa: E402
+from betop_planner.planners.betop.config import BeTopPlannerConfig  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 from betop_planner.scene import EgoIndex  # noqa: E402
 

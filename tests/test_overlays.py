@@ -11,7 +11,9 @@ from model_fixtures import TINY_PLANNER_MODEL  # noqa: E402
 
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.planners.baselines import ConstantVelocityPlanner  # noqa: E402
-from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig, BeTopStep  # noqa: E402
+from betop_planner.planners.betop.config import BeTopPlannerConfig, SafetyConfig  # noqa: E402
+from betop_planner.planners.betop.planner import BeTopPlanner  # noqa: E402
+from betop_planner.planners.betop.step_record import BeTopStep  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 from betop_planner.sim.engine import simulate  # noqa: E402
 from betop_planner.viz.overlays import OverlayRecorder, overlays_from_step  # noqa: E402
@@ -24,7 +26,7 @@ TINY = ModelConfig(**TINY_PLANNER_MODEL)
 def recorded():
     torch.manual_seed(0)
     log = generate("cut_in", 10000)
-    planner = BeTopPlanner(BeTopPlannerConfig(imminent_distance=0.0), model=BeTopNet(TINY).eval())
+    planner = BeTopPlanner(BeTopPlannerConfig(safety=SafetyConfig(imminent_distance=0.0)), model=BeTopNet(TINY).eval())
     recorder = OverlayRecorder(planner, log.agents.num_agents)
     history = simulate(log, recorder, "cls_nr")
     return log, history, recorder

@@ -13,7 +13,8 @@ from test_centreline_candidates import BASE, NUM_CANDIDATES, SidewaysPlans  # no
 
 from betop_planner.common.state import EgoIndex  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
-from betop_planner.planners.betop import PRESETS, BeTopPlanner, BeTopPlannerConfig, preset_config  # noqa: E402
+from betop_planner.planners.betop.config import PRESETS, BeTopPlannerConfig, preset_config, updated  # noqa: E402
+from betop_planner.planners.betop.planner import BeTopPlanner  # noqa: E402
 from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
 from betop_planner.planners.plan_sources import PLAN_SOURCES, network_share, source_counts, step_count_key  # noqa: E402
 from betop_planner.planners.registry import build_planner  # noqa: E402
@@ -64,7 +65,7 @@ def test_the_network_plan_and_the_centreline_candidate_are_told_apart(cut_in):
     assert steps == [expected, expected] and only.last_step.source == expected
     assert counts == {s: (2 if s == expected else 0) for s in PLAN_SOURCES}
     assert report[step_count_key(expected)] == 2
-    lined = _steps(dataclasses.replace(BASE, centreline_candidates=NUM_CANDIDATES), model, log, scene)
+    lined = _steps(updated(BASE, candidates={"centreline": NUM_CANDIDATES}), model, log, scene)
     steps, counts, _ = _sources(lined)
     assert steps == ["centreline", "centreline"] and counts["centreline"] == 2
     assert network_share(counts) == 0.0
@@ -76,7 +77,7 @@ def test_a_raised_step_is_the_guards_and_the_safety_net_its_own(cut_in):
     broken = _steps(dataclasses.replace(BASE, strict=False), Raising(model.model), log, scene, steps=1)
     assert _sources(broken)[0] == ["fallback"]
     # every trunk "within 1 km" of an agent in 1 s: the planner's own safety net brakes
-    braking = _steps(dataclasses.replace(BASE, imminent_distance=1e3), model, log, scene, steps=1)
+    braking = _steps(updated(BASE, safety={"imminent_distance": 1e3}), model, log, scene, steps=1)
     assert _sources(braking)[0] == ["safety_brake"] and braking.last_step.source == "safety_brake"
     # a new scenario forgets the old steps
     braking.initialize(PlannerInitialization(log.map, log.route_roadblock_ids, log.mission_goal, log.scenario_id))
@@ -100,7 +101,7 @@ def test_betop_network_preset_is_the_network_plans_only():
     assert (cfg.brake_candidates, cfg.centreline_candidates, cfg.drivable_weight) == (0, 0, 0.0)
     assert cfg.pdm_cost_weight > 0 and cfg.lambda_m == BeTopPlannerConfig().lambda_m  # the PDM short-term term stays
     assert preset_config("betop") == BeTopPlannerConfig()
-    assert preset_config("betop_network", lambda_m=0.25).lambda_m == 0.25  # the caller's options win
+    assert preset_config("betop_network", cost={"lambda_m": 0.25}).lambda_m == 0.25  # the caller's options win
     with pytest.raises(PlannerConfigError, match="no option"):
         preset_config("betop_network", centreline=3)
     with pytest.raises(PlannerConfigError, match="unknown BeTop preset"):

@@ -15,15 +15,15 @@ from typing import List
 import numpy as np
 import pytest
 
-from betop_planner.common.state import AgentIndex, EgoIndex
-from betop_planner.maps.map_model import RoadMap
-from betop_planner.planners.baselines import braking_speeds, straight_line_trajectory
-from betop_planner.planners.fallback import REASON_INITIALIZE, FallbackGuard, PlanLimits, plan_problem
-from betop_planner.planners.interface import PlannerInitialization, PlannerInput
-from betop_planner.planners.registry import build_planner
-from betop_planner.scenarios import SCENARIO_TYPES, generate
-from betop_planner.sim.engine import simulate
-from betop_planner.trajectory import Trajectory
+from betop_planner.common.state import AgentIndex, EgoIndex  # noqa: E402
+from betop_planner.maps.map_model import RoadMap  # noqa: E402
+from betop_planner.planners.baselines import braking_speeds, straight_line_trajectory  # noqa: E402
+from betop_planner.planners.fallback import REASON_INITIALIZE, FallbackGuard, PlanLimits, plan_problem  # noqa: E402
+from betop_planner.planners.interface import PlannerInitialization, PlannerInput  # noqa: E402
+from betop_planner.planners.registry import build_planner  # noqa: E402
+from betop_planner.scenarios import SCENARIO_TYPES, generate  # noqa: E402
+from betop_planner.sim.engine import simulate  # noqa: E402
+from betop_planner.trajectory import Trajectory  # noqa: E402
 
 EMPTY_MAP = RoadMap("empty", [], [])
 FUZZ_SEEDS_ENV = "BETOP_FUZZ_SEEDS"
@@ -262,9 +262,10 @@ def test_a_route_or_map_initialize_cannot_use_brakes_every_step_with_the_reason(
 
 
 def test_betop_ranking_by_route_progress_brakes_without_a_route_and_says_why(betop):
-    from betop_planner.planners.betop import BeTopPlanner, BeTopPlannerConfig
+    from betop_planner.planners.betop.config import BeTopPlannerConfig, SelectionConfig  # noqa: E402
+    from betop_planner.planners.betop.planner import BeTopPlanner
 
-    planner = BeTopPlanner(BeTopPlannerConfig(scoring="pdm"), inference=betop.inference)
+    planner = BeTopPlanner(BeTopPlannerConfig(selection=SelectionConfig(scoring="pdm")), inference=betop.inference)
     log = _log()
     _init(planner, log, route=())
     plan = planner.compute_planner_trajectory(PlannerInput(10, dataclasses.replace(_scene(), route_roadblock_ids=())))

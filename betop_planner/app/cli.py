@@ -646,7 +646,7 @@ def cmd_evaluate(overrides: Sequence[str]) -> int:
 
     from betop_planner.app.wiring import build_cache_from_config
     from betop_planner.model.checkpoint import read_checkpoint, write_model_card
-    from betop_planner.planners.shipped import resolve_checkpoint
+    from betop_planner.planners.betop.shipped import resolve_checkpoint
     from betop_planner.training.trainer import constant_velocity_metrics, evaluate
 
     cfg = compose("evaluate", overrides)

@@ -52,6 +52,9 @@ def _hydra_compose(config_name: str, overrides: Sequence[str]) -> DictConfig:
     from hydra import initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
 
+    from betop_planner.planners.option_nodes import register_planner_options
+
+    register_planner_options()  # the planner YAMLs select these nodes
     GlobalHydra.instance().clear()
     with initialize_config_module(config_module=CONFIG_MODULE, version_base=None):
         return hydra_compose(config_name=config_name, overrides=list(overrides))

@@ -13,7 +13,7 @@ The repulsive potential is phi(d) = 1 / (1 + d), cut off to 0 beyond ``radius`` 
 code: 3 m). Both ``C_M`` (each trunk against every other agent's marginal modes, worst case per
 step) and ``C_J`` (branch j against joint mode j of the K_M interactive agents) are built from
 the per-step nearest clearances returned here; the loss uses both, the planner's scorer ``C_M``
-(``training/losses.py``, ``planners/betop_scoring.py``).
+(``training/losses.py``, ``planners/betop/cost.py``).
 """
 
 from __future__ import annotations

@@ -42,8 +42,8 @@ from betop_planner.common.overrides import WiringError, coerce_fields
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS
 from betop_planner.nuplan.planners import CorePlannerAdapter, CorePlannerReport
 from betop_planner.planners.baselines import PlannerConfigError
+from betop_planner.planners.betop.shipped import SHIPPED, SHIPPED_CHECKPOINT, CheckpointNotFoundError
 from betop_planner.planners.plan_sources import PLAN_SOURCES, step_count_key
-from betop_planner.planners.shipped import SHIPPED, SHIPPED_CHECKPOINT, CheckpointNotFoundError
 
 logger = logging.getLogger(__name__)
 
@@ -87,7 +87,7 @@ def cached_model(path: Path, device: str, num_threads: Optional[int]) -> Any:
     :param num_threads: torch CPU threads of the first load.
     :return: the model (shared: inference only, it holds no per-scenario state).
     """
-    from betop_planner.planners.betop import BeTopInference
+    from betop_planner.planners.betop.inference import BeTopInference
 
     key = (checkpoint_digest(path), str(device))
     if key not in _MODELS:
@@ -318,8 +318,9 @@ class NuPlanBeTopPlanner(_StageReportingAdapter):
 
     :param checkpoint: BeTopNet checkpoint (None: ``BeTopPlannerConfig().checkpoint``).
     :param map_radius: [m] map region converted for the core planner.
-    :param config_fields: any other field of :class:`~betop_planner.planners.betop.BeTopPlannerConfig`
-        (device, num_threads, scoring, lambda_m, pdm_top_k, imminent_distance, strict, ...).
+    :param config_fields: any other field of :class:`~betop_planner.planners.betop.config.BeTopPlannerConfig`
+        (device, num_threads, strict, and the nested ``forecast``, ``candidates``, ``cost``, ``selection``,
+        ``safety`` as mappings).
     """
 
     lazy_core = True
@@ -327,16 +328,20 @@ class NuPlanBeTopPlanner(_StageReportingAdapter):
     preset = "betop"
 
     def __init__(self, checkpoint: Optional[str] = None, map_radius: float = DEFAULT_RADIUS, **config_fields: Any) -> None:
-        from betop_planner.planners.betop import BeTopPlannerConfig
+        from betop_planner.planners.betop.config import PRESETS, RENAMED, BeTopPlannerConfig, merge_options, refuse_renamed
 
-        config_fields = _check_fields(self.preset, config_fields, [BeTopPlannerConfig])
+        refuse_renamed(config_fields, RENAMED, f"planner.{self.preset}")
+        # the preset's nested fields first: a nested mapping coerced alone would fill them with the defaults
+        config_fields = _check_fields(self.preset, merge_options(PRESETS[self.preset], config_fields), [BeTopPlannerConfig])
         path = resolve_nuplan_checkpoint(checkpoint, BeTopPlannerConfig().checkpoint, self.preset)
         super().__init__(self.preset, {**config_fields, "checkpoint": str(path)}, map_radius, self.preset)
         self.checkpoint = path
 
     def _build_core(self):  # type: ignore[no-untyped-def]
         """:return: the core BeTop planner around this process's cached model."""
-        from betop_planner.planners.betop import BeTopInference, BeTopPlanner, preset_config
+        from betop_planner.planners.betop.config import preset_config
+        from betop_planner.planners.betop.inference import BeTopInference
+        from betop_planner.planners.betop.planner import BeTopPlanner
 
         cfg = preset_config(self.preset, **self._params)
         model = cached_model(self.checkpoint, cfg.device, cfg.num_threads)
@@ -357,18 +362,18 @@ class NuPlanBeTopPDMPlanner(_StageReportingAdapter):
 
     :param checkpoint: BeTopNet checkpoint (None: ``BeTopMotionModelConfig().checkpoint``).
     :param map_radius: [m] map region converted for the core planner.
-    :param config_fields: fields of :class:`~betop_planner.planners.pdm.betop_motion_model.BeTopMotionModelConfig`
-        (device, num_threads, mode, num_interactive, num_joint, radius, no_reversing, mean_off_route,
-        cap_off_route) and of
+    :param config_fields: fields of :class:`~betop_planner.planners.betop.config.BeTopMotionModelConfig`
+        (device, num_threads, ``forecast`` as a mapping) and of
         :class:`~betop_planner.planners.pdm.pdm_closed.PDMClosedConfig` (``proposal`` / ``scorer`` as mappings).
     """
 
     lazy_core = True
 
     def __init__(self, checkpoint: Optional[str] = None, map_radius: float = DEFAULT_RADIUS, **config_fields: Any) -> None:
-        from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModelConfig
+        from betop_planner.planners.betop.config import RENAMED_MOTION_MODEL, BeTopMotionModelConfig, refuse_renamed
         from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig
 
+        refuse_renamed(config_fields, RENAMED_MOTION_MODEL, "planner.betop_pdm")
         config_fields = _check_fields("betop_pdm", config_fields, [BeTopMotionModelConfig, PDMClosedConfig])
         path = resolve_nuplan_checkpoint(checkpoint, BeTopMotionModelConfig().checkpoint, "betop_pdm")
         options = coerce_nested_configs(PDMClosedConfig, config_fields)
@@ -377,8 +382,10 @@ class NuPlanBeTopPDMPlanner(_StageReportingAdapter):
 
     def _build_core(self):  # type: ignore[no-untyped-def]
         """:return: the core BeTop-PDM planner around this process's cached model."""
-        from betop_planner.planners.betop import BeTopInference
-        from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModel, BeTopMotionModelConfig, BeTopPDMPlanner
+        from betop_planner.planners.betop.config import BeTopMotionModelConfig
+        from betop_planner.planners.betop.inference import BeTopInference
+        from betop_planner.planners.betop.motion_model import BeTopMotionModel
+        from betop_planner.planners.betop_pdm import BeTopPDMPlanner
         from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig
 
         mm_names = {f.name for f in dataclasses.fields(BeTopMotionModelConfig)}

@@ -11,7 +11,8 @@ It runs before the devkit composes anything, so it is also where a ``run_simulat
 nuPlan's data and lacks it stops: one line on stderr naming the missing variables and our docs,
 exit status 2 (:func:`~betop_planner.common.nuplan_env.nuplan_data_problem`), instead of an
 omegaconf traceback after an output folder was made under the home directory. Runs of our
-synthetic scenario builder need no data and are never stopped.
+synthetic scenario builder need no data and are never stopped. It also registers the planners'
+option nodes (``planners/option_nodes.py``) that our planner YAMLs select.
 """
 
 from __future__ import annotations
@@ -49,3 +50,7 @@ class BetopPlannerSearchPathPlugin(SearchPathPlugin):
                 print(problem, file=sys.stderr)
                 raise SystemExit(EXIT_USAGE)
             search_path.append(provider="betop-planner", path=BETOP_NUPLAN_CONFIG_PATH)
+            # the planner YAMLs select their options from the ConfigStore (generated from the core dataclasses)
+            from betop_planner.planners.option_nodes import register_planner_options
+
+            register_planner_options()

@@ -48,35 +48,47 @@ def _config_factory(planner_cls: Type[AbstractPlanner], config_cls: type, name: 
 
 def _betop_factory(**kwargs: Any) -> AbstractPlanner:
     """BeTop planner; imported here so that importing the registry does not import torch."""
-    from betop_planner.planners.betop import build_betop_planner
+    from betop_planner.planners.betop.planner import build_betop_planner
 
     return build_betop_planner(**kwargs)
 
 
 def _betop_network_factory(**kwargs: Any) -> AbstractPlanner:
     """BeTop over the network's own plans only (the ``betop_network`` preset); imported lazily (torch)."""
-    from betop_planner.planners.betop import build_betop_network_planner
+    from betop_planner.planners.betop.planner import build_betop_network_planner
 
     return build_betop_network_planner(**kwargs)
 
 
 def _betop_pdm_factory(**kwargs: Any) -> AbstractPlanner:
     """PDM-Closed with the BeTopNet motion model; imported lazily (torch)."""
-    from betop_planner.planners.pdm.betop_motion_model import build_betop_pdm_planner
+    from betop_planner.planners.betop_pdm import build_betop_pdm_planner
 
     return build_betop_pdm_planner(**kwargs)
 
 
 def _betop_option_types() -> Sequence[type]:
-    """:return: the BeTop planner's config class; imported here (torch)."""
-    from betop_planner.planners.betop import BeTopPlannerConfig
+    """:return: the BeTop planner's config class (torch-free)."""
+    from betop_planner.planners.betop.config import BeTopPlannerConfig
 
     return (BeTopPlannerConfig,)
 
 
+def _betop_preset(name: str) -> Callable[[], Mapping[str, Any]]:
+    """:return: () -> the preset's nested field values, merged under the options before they are
+    coerced (a nested mapping coerced first would fill the preset's fields with the defaults)."""
+
+    def preset() -> Mapping[str, Any]:
+        from betop_planner.planners.betop.config import PRESETS
+
+        return PRESETS[name]
+
+    return preset
+
+
 def _betop_pdm_option_types() -> Sequence[type]:
-    """:return: BeTop-PDM's config classes (its motion model's, then PDM-Closed's); imported here (torch)."""
-    from betop_planner.planners.pdm.betop_motion_model import BeTopMotionModelConfig
+    """:return: BeTop-PDM's config classes (its motion model's, then PDM-Closed's; torch-free)."""
+    from betop_planner.planners.betop.config import BeTopMotionModelConfig
 
     return (BeTopMotionModelConfig, PDMClosedConfig)
 
@@ -101,6 +113,8 @@ _OPTION_TYPES: Dict[str, OptionTypes] = {
     "betop_network": _betop_option_types,
     "betop_pdm": _betop_pdm_option_types,
 }
+#: planner -> () -> nested option values merged under the caller's (the BeTop presets)
+_PRESET_OPTIONS: Dict[str, Callable[[], Mapping[str, Any]]] = {name: _betop_preset(name) for name in ("betop", "betop_network")}
 
 
 def register_planner(name: str, factory: PlannerFactory, overwrite: bool = False, option_types: Optional[OptionTypes] = None) -> None:
@@ -116,6 +130,7 @@ def register_planner(name: str, factory: PlannerFactory, overwrite: bool = False
         raise ValueError(f"planner '{name}' is already registered")
     _REGISTRY[name] = factory
     _OPTION_TYPES.pop(name, None)
+    _PRESET_OPTIONS.pop(name, None)
     if option_types is not None:
         _OPTION_TYPES[name] = option_types
 
@@ -149,6 +164,10 @@ def build_planner_from(name: str, options: Mapping[str, Any], key: str) -> Abstr
     except KeyError:
         raise ValueError(f"unknown planner '{name}'; available: {available_planners()}") from None
     types = _OPTION_TYPES.get(name)
+    if name in _PRESET_OPTIONS:
+        from betop_planner.planners.betop.config import merge_options
+
+        options = merge_options(_PRESET_OPTIONS[name](), options)
     try:
         coerced = coerce_fields(types(), options, key) if types is not None else dict(options)
     except WiringError as error:  # a planner's bad option is a planner config error, whatever the cause

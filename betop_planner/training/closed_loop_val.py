@@ -60,7 +60,7 @@ class ClosedLoopValConfig:
             raise ValueError(f"closed_loop_val.every_n_train_steps must be a positive integer, got {self.every_n_train_steps!r}")
         if not isinstance(self.keep_all, bool):
             raise ValueError(f"closed_loop_val.keep_all must be true or false, got {self.keep_all!r}")
-        from betop_planner.planners.betop import PRESETS  # lazy: torch
+        from betop_planner.planners.betop.config import PRESETS
 
         if self.planner not in PRESETS:
             raise ValueError(f"closed_loop_val.planner must be one of {sorted(PRESETS)}, got {self.planner!r}")
@@ -74,12 +74,13 @@ def closed_loop_score(
     :param model: a BeTopNet (a copy is put in eval mode; the caller's model is not touched).
     :param scenarios: (type, seed) pairs.
     :param challenge: challenge name.
-    :param planner: the BeTop preset (``betop_planner.planners.betop.PRESETS``).
+    :param planner: the BeTop preset (``betop_planner.planners.betop.config.PRESETS``).
     :return: ``score`` (mean), ``num_scenarios``, ``num_failed`` and ``seconds``.
     """
     # lazy: training does not need the simulator unless this hook is on
     from betop_planner.metrics import score_history
-    from betop_planner.planners.betop import BeTopPlanner, preset_config
+    from betop_planner.planners.betop.config import preset_config
+    from betop_planner.planners.betop.planner import BeTopPlanner
     from betop_planner.scenarios.generator import generate
     from betop_planner.sim.engine import simulate
 

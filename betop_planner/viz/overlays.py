@@ -1,7 +1,7 @@
 """What a planner saw and decided, kept per iteration for renders.
 
 :class:`OverlayRecorder` wraps any planner; after each step it asks the planner for its last
-decision (``last_step``, as :class:`~betop_planner.planners.betop.BeTopStep` carries it: every
+decision (``last_step``, as :class:`~betop_planner.planners.betop.step_record.BeTopStep` carries it: every
 branched plan with its score, the agents' predictions, ego's topology) and keeps it as
 :class:`~betop_planner.viz.render.RenderOverlays` by iteration. Planners without ``last_step``
 record nothing and render as before.

@@ -11,7 +11,7 @@ from typing import Optional, Union
 #: the checkpoint value that names the model shipped inside the package
 SHIPPED = "shipped"
 #: the shipped model (0.6.0: trained with 0.5.0's mechanisms on the synthetic train suites; its model card lies beside it)
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "betop_synthetic_small_0_6.pt"
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "betop_synthetic_small_0_6.pt"
 
 
 class CheckpointNotFoundError(ValueError):

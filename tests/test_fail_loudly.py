@@ -16,7 +16,7 @@ from betop_planner.app.cli import main
 from betop_planner.history import Challenge
 from betop_planner.planners.registry import register_planner
 from betop_planner.sim.results_store import ROW_DIGEST_KEY, ResultsStore, ResultsStoreWarning
-from betop_planner.sim.runner import run_scenarios
+from betop_planner.sim.runner import SimulationRun, run_scenarios
 
 ONE = "scenarios=cut_in:10000"
 
@@ -139,14 +139,16 @@ def _run(out_dir, log_factory=None):
     log_factory = log_factory or _Counting()  # the same factory kind every run: it is part of the config hash
     return run_scenarios(
         SPECS,
-        sf.make_planner,
-        Challenge.CLOSED_LOOP_NONREACTIVE,
-        out_dir,
-        workers=1,
-        log_factory=log_factory,
-        score_fn=sf.score,
-        controller_factory=sf.make_controller,
-        progress=False,
+        SimulationRun(
+            sf.make_planner,
+            Challenge.CLOSED_LOOP_NONREACTIVE,
+            out_dir,
+            workers=1,
+            log_factory=log_factory,
+            score_fn=sf.score,
+            controller_factory=sf.make_controller,
+            progress=False,
+        ),
     )
 
 

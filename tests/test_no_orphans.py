@@ -32,11 +32,11 @@ SCRIPTS = {
     + textwrap.dedent(
         """
         import sim_fixtures as sf
-        from betop_planner.sim.runner import run_scenarios
+        from betop_planner.sim.runner import SimulationRun, run_scenarios
 
         if __name__ == "__main__":
-            run_scenarios([("a", 1), ("a", 2)], sf.make_planner, "cls_nr", {out!r}, workers=2,
-                          log_factory=Sleepy(), score_fn=sf.score, progress=False)
+            run = SimulationRun(sf.make_planner, "cls_nr", {out!r}, workers=2, log_factory=Sleepy(), score_fn=sf.score, progress=False)
+            run_scenarios([("a", 1), ("a", 2)], run)
         """
     ),
     # `betop cache ... data.build.workers=2`: the cache builder's pool

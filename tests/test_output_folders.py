@@ -18,7 +18,7 @@ from betop_planner.app.compose import ConfigError, compose
 from betop_planner.common.resources import available_memory_bytes, cap_workers
 from betop_planner.history import Challenge
 from betop_planner.sim.results_store import OWNER_FILE, FolderBusyError, FolderOwnedError, ResultsStore
-from betop_planner.sim.runner import run_scenarios
+from betop_planner.sim.runner import SimulationRun, run_scenarios
 
 ONE = "scenarios=cut_in:10000"
 ROW = "cut_in__10000.json"
@@ -34,14 +34,16 @@ def _error_line(capsys) -> str:
 def _run(out_dir, specs=SPECS, **kwargs):
     return run_scenarios(
         specs,
-        sf.make_planner,
-        Challenge.CLOSED_LOOP_NONREACTIVE,
-        out_dir,
-        log_factory=sf.log_from_spec,
-        score_fn=sf.score,
-        controller_factory=sf.make_controller,
-        progress=False,
-        **kwargs,
+        SimulationRun(
+            sf.make_planner,
+            Challenge.CLOSED_LOOP_NONREACTIVE,
+            out_dir,
+            log_factory=sf.log_from_spec,
+            score_fn=sf.score,
+            controller_factory=sf.make_controller,
+            progress=False,
+            **kwargs,
+        ),
     )
 
 

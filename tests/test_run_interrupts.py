@@ -19,7 +19,7 @@ from betop_planner.app.cli import main, resume_command
 from betop_planner.history import Challenge
 from betop_planner.metrics import write_results
 from betop_planner.sim.results_store import ResultsStore
-from betop_planner.sim.runner import RunInterrupted, ScenarioSpec, run_scenarios, strip_timings
+from betop_planner.sim.runner import RunInterrupted, ScenarioSpec, SimulationRun, run_scenarios, strip_timings
 
 pytestmark = pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc")
 
@@ -240,14 +240,16 @@ def test_a_keyboard_interrupt_inside_a_scenario_stops_the_run_and_is_no_error_ro
     with pytest.raises(RunInterrupted) as stopped:
         run_scenarios(
             specs,
-            sf.make_planner,
-            Challenge.CLOSED_LOOP_NONREACTIVE,
-            tmp_path,
-            workers=workers,
-            log_factory=InterruptingLogFactory("cruise/0001"),
-            score_fn=sf.score,
-            controller_factory=sf.make_controller,
-            progress=False,
+            SimulationRun(
+                sf.make_planner,
+                Challenge.CLOSED_LOOP_NONREACTIVE,
+                tmp_path,
+                workers=workers,
+                log_factory=InterruptingLogFactory("cruise/0001"),
+                score_fn=sf.score,
+                controller_factory=sf.make_controller,
+                progress=False,
+            ),
         )
     stop = stopped.value
     assert stop.signum == signal.SIGINT and stop.exit_status == 130 and stop.planned == 3

@@ -18,7 +18,7 @@ from betop_planner.sim.results_store import (
     row_filename,
     run_config_hash,
 )
-from betop_planner.sim.runner import RunnerError, ScenarioSpec, run_scenarios, strip_timings
+from betop_planner.sim.runner import RunnerError, ScenarioSpec, SimulationRun, run_scenarios, strip_timings
 
 SPECS = [("cruise", 0), ("cruise", 1), ("stopper", 2), ("crasher", 3), ("broken", 4)]
 
@@ -37,15 +37,17 @@ class CountingLogFactory:
 def _run(out_dir, workers=1, log_factory=sf.log_from_spec, **kwargs):
     return run_scenarios(
         SPECS,
-        sf.make_planner,
-        Challenge.CLOSED_LOOP_NONREACTIVE,
-        out_dir,
-        workers=workers,
-        log_factory=log_factory,
-        score_fn=sf.score,
-        controller_factory=sf.make_controller,
-        progress=False,
-        **kwargs,
+        SimulationRun(
+            sf.make_planner,
+            Challenge.CLOSED_LOOP_NONREACTIVE,
+            out_dir,
+            workers=workers,
+            log_factory=log_factory,
+            score_fn=sf.score,
+            controller_factory=sf.make_controller,
+            progress=False,
+            **kwargs,
+        ),
     )
 
 
@@ -109,7 +111,8 @@ def test_two_workers_give_the_same_rows_as_one(tmp_path):
 
 
 def test_a_planner_that_cannot_be_built_fails_every_row_without_crashing(tmp_path):
-    rows = run_scenarios(SPECS[:2], _broken_planner_factory, "cls_nr", tmp_path, log_factory=sf.log_from_spec, score_fn=sf.score, progress=False)
+    run = SimulationRun(_broken_planner_factory, "cls_nr", tmp_path, log_factory=sf.log_from_spec, score_fn=sf.score, progress=False)
+    rows = run_scenarios(SPECS[:2], run)
     assert [r["status"] for r in rows] == ["error", "error"]
     assert all("building the planner" in r["error"] and "no weights" in r["error"] for r in rows)
 
@@ -120,9 +123,9 @@ def _broken_planner_factory():
 
 def test_bad_arguments_raise(tmp_path):
     with pytest.raises(RunnerError, match="more than once"):
-        run_scenarios([("a", 1), ("a", 1)], sf.make_planner, "cls_nr", tmp_path, progress=False)
+        run_scenarios([("a", 1), ("a", 1)], SimulationRun(sf.make_planner, "cls_nr", tmp_path, progress=False))
     with pytest.raises(RunnerError, match="workers"):
-        run_scenarios([("a", 1)], sf.make_planner, "cls_nr", tmp_path, workers=0, progress=False)
+        run_scenarios([("a", 1)], SimulationRun(sf.make_planner, "cls_nr", tmp_path, workers=0, progress=False))
     with pytest.raises(RunnerError, match="seed"):
         ScenarioSpec("a", -1)
     with pytest.raises(RunnerError, match="pair"):
@@ -158,7 +161,7 @@ def test_defaults_generate_and_score_a_synthetic_scenario(tmp_path):
     from betop_planner.planners.baselines import ConstantVelocityPlanner
 
     scenario_type = sorted(generator.SCENARIO_TYPES)[0]
-    rows = run_scenarios([(scenario_type, 0)], ConstantVelocityPlanner, "cls_nr", tmp_path, progress=False)
+    rows = run_scenarios([(scenario_type, 0)], SimulationRun(ConstantVelocityPlanner, "cls_nr", tmp_path, progress=False))
     row = rows[0]
     assert row["status"] in ("ok", "planner_failure"), row["error"]
     assert row["num_planner_calls"] == 149
@@ -178,13 +181,15 @@ def _off_road_idm_planner():
 def test_rows_count_the_planners_own_fallbacks(tmp_path):
     rows = run_scenarios(
         SPECS[:1],
-        _off_road_idm_planner,
-        Challenge.CLOSED_LOOP_NONREACTIVE,
-        tmp_path,
-        log_factory=sf.log_from_spec,
-        score_fn=sf.score,
-        controller_factory=sf.make_controller,
-        progress=False,
+        SimulationRun(
+            _off_road_idm_planner,
+            Challenge.CLOSED_LOOP_NONREACTIVE,
+            tmp_path,
+            log_factory=sf.log_from_spec,
+            score_fn=sf.score,
+            controller_factory=sf.make_controller,
+            progress=False,
+        ),
     )
     assert rows[0]["status"] == "ok" and rows[0]["planner_fallbacks"] == rows[0]["num_planner_calls"] > 0
     normal = _run(tmp_path / "normal")

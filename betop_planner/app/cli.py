@@ -297,7 +297,7 @@ def cmd_simulate(overrides: Sequence[str]) -> int:
     """:param overrides: Hydra overrides for simulate.yaml. :return: exit code."""
     from betop_planner.history import Challenge
     from betop_planner.metrics import aggregate, write_results
-    from betop_planner.sim.runner import run_scenarios
+    from betop_planner.sim.runner import SimulationRun, run_scenarios
 
     cfg = compose("simulate", overrides)
     challenge = Challenge.parse(str(cfg.challenge))
@@ -311,8 +311,7 @@ def cmd_simulate(overrides: Sequence[str]) -> int:
     print(f"betop simulate: {run} scenarios={label} ({len(specs)}) workers={workers} -> {out_dir}")
     with _own_folder(out_dir, f"betop simulate {run}", overwrite):
         try:
-            rows = run_scenarios(
-                specs,
+            run = SimulationRun(
                 planner_factory=planner_factory(cfg),
                 challenge=challenge,
                 out_dir=out_dir,
@@ -321,8 +320,8 @@ def cmd_simulate(overrides: Sequence[str]) -> int:
                 overwrite=overwrite,
                 controller_factory=controller,
                 run_config=result_config(cfg),
-                planner=planner if workers == 1 else None,
             )
+            rows = run_scenarios(specs, run, planner=planner if workers == 1 else None)
         except RunInterrupted as stop:
             stop.note = _write_partial(stop, out_dir)
             raise
@@ -540,7 +539,7 @@ def _evaluate_pdm_scores(cfg: DictConfig, planner_cfg: DictConfig, specs, out_di
     """
     from betop_planner.evaluation.pdm_score import PDMScoreVersion, pdm_score_log
     from betop_planner.metrics import write_results
-    from betop_planner.sim.runner import run_scenarios
+    from betop_planner.sim.runner import SimulationRun, run_scenarios
 
     version = PDMScoreVersion.parse(str(cfg.version))
     workers = options.workers
@@ -549,10 +548,8 @@ def _evaluate_pdm_scores(cfg: DictConfig, planner_cfg: DictConfig, specs, out_di
     planner = build_planner_or_fail(planner_cfg_node)
     with _own_folder(out_dir, f"betop pdm_score planner={planner_cfg.name} version={version.value}", options.overwrite):
         try:
-            rows = run_scenarios(
-                specs,
+            run = SimulationRun(
                 planner_factory=planner_factory(planner_cfg_node),
-                planner=planner if workers == 1 else None,
                 challenge="cls_nr",  # unused by the evaluation; kept for the row layout
                 out_dir=out_dir,
                 workers=workers,
@@ -562,6 +559,7 @@ def _evaluate_pdm_scores(cfg: DictConfig, planner_cfg: DictConfig, specs, out_di
                 task=f"pdm_score_{version.value}",
                 run_config={"planner": OmegaConf.to_container(planner_cfg, resolve=True), "version": version.value},
             )
+            rows = run_scenarios(specs, run, planner=planner if workers == 1 else None)
         except RunInterrupted as stop:
             stop.note = _write_partial(stop, out_dir)
             raise

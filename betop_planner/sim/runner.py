@@ -25,34 +25,30 @@ configuration.
 A run owns its folder (:meth:`ResultsStore.claim`): it refuses a folder another live run writes or
 one holding another configuration's rows, unless ``overwrite=True`` (which removes the old rows).
 
-Ctrl-C / SIGTERM (:mod:`betop_planner.common.interrupts`): the first signal stops the run within a
-few seconds: pool workers ignore SIGINT themselves (a terminal sends it to the whole process
-group), the parent cancels what has not started, terminates the workers (kills the ones that do
-not exit) and raises :class:`RunInterrupted` carrying every finished row, each already stored. A
-scenario cut short gets no row, never an error row, so a rerun (resume) computes it. A second
-signal exits at once.
+What a run is, is one :class:`SimulationRun` (planner, challenge, folder, workers, ...); the process
+pool, the parent watch, the threads per worker and Ctrl-C / SIGTERM are the job runner's
+(:mod:`betop_planner.common.jobs`): the first signal stops the run within a few seconds and raises
+:class:`RunInterrupted` carrying every finished row, each already stored. A scenario cut short gets
+no row, never an error row, so a rerun (resume) computes it. A second signal exits at once.
 """
 
 from __future__ import annotations
 
 import collections
-import concurrent.futures as cf
 import dataclasses
-import multiprocessing
+import functools
 import signal
-import sys
 import time
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
-from tqdm import tqdm
 
 from betop_planner.common import interrupts
 from betop_planner.common.interrupts import RunInterrupted
-from betop_planner.common.parent_watch import exit_with_parent
+from betop_planner.common.jobs import JobOptions, JobResult, run_jobs
 from betop_planner.history import Challenge, SimulationHistory
 from betop_planner.planners.interface import AbstractPlanner
 from betop_planner.scene import ScenarioLog
@@ -65,12 +61,6 @@ SIM_VERSION = "1"
 TIMING_FIELDS = ("latency_p50_ms", "latency_p95_ms", "sim_overhead_s", "wall_s")
 _MS_PER_S = 1000.0
 _ERROR_TAIL_CHARS = 2000
-#: [s] how often the parent looks for a stop signal while it waits for the pool's rows
-STOP_POLL_S = 0.1
-#: [s] how long stopped workers get to exit after SIGTERM before they are killed
-STOP_GRACE_S = 1.0
-#: [s] how long a killed worker is waited for
-KILL_WAIT_S = 1.0
 
 ScoreFn = Callable[[SimulationHistory], Mapping[str, float]]
 #: (log, planner) -> metrics: an evaluation that replaces the closed-loop run (e.g. PDMScore at the start)
@@ -167,8 +157,12 @@ class _Worker:
         except Exception:  # noqa: BLE001 - reported on every row of this worker
             self.build_error = "building the planner / controller failed:\n" + _tail(traceback.format_exc())
 
+    def __call__(self, task: Tuple[ScenarioSpec, str]) -> Dict[str, object]:
+        """:param task: (scenario, configuration hash). :return: the row (see :meth:`run`)."""
+        return self.run(*task)
+
     def run(self, spec: ScenarioSpec, chash: str) -> Dict[str, object]:
-        """Simulate and score one scenario; never raises.
+        """Simulate and score one scenario; never raises an ``Exception``.
 
         :param spec: the scenario.
         :param chash: configuration hash stored in the row.
@@ -177,7 +171,8 @@ class _Worker:
         start = time.perf_counter()
         row = _empty_row(spec, self.setup.task or self.setup.simulator_config.challenge.value, chash)
         row["planner"] = self.planner_name
-        if self.build_error is not None:
+        planner = self.planner
+        if self.build_error is not None or planner is None:
             row.update(status="error", error=self.build_error)
             return row
         try:
@@ -185,25 +180,26 @@ class _Worker:
             if not isinstance(log, ScenarioLog):
                 raise RunnerError(f"log_factory returned {type(log).__name__} for '{spec.scenario_id}', not a ScenarioLog")
             if self.setup.evaluate_fn is not None:
-                row["metrics"] = {str(k): float(v) for k, v in dict(self.setup.evaluate_fn(log, self.planner)).items()}
+                row["metrics"] = {str(k): float(v) for k, v in dict(self.setup.evaluate_fn(log, planner)).items()}
                 row["status"] = "ok"
                 row["wall_s"] = time.perf_counter() - start
                 return row
-            history = self.simulator.run(log, self.planner)
+            history = self.simulator.run(log, planner)
+            report: Mapping[str, Any] = history.report
             row["planner"] = history.planner_name
             times = history.step_times_s[np.isfinite(history.step_times_s)]
             if len(times):
                 row["latency_p50_ms"] = float(np.percentile(times, 50) * _MS_PER_S)
                 row["latency_p95_ms"] = float(np.percentile(times, 95) * _MS_PER_S)
-            row["num_planner_calls"] = int(history.report.get("num_planner_calls", len(times)))
-            row["sim_overhead_s"] = float(history.report.get("sim_overhead_s", float("nan")))
+            row["num_planner_calls"] = int(report.get("num_planner_calls", len(times)))
+            row["sim_overhead_s"] = float(report.get("sim_overhead_s", float("nan")))
             row["failure"] = history.failure
             # a planner's own safety net (brake instead of a crash) is not a simulator failure: count it
-            planner_report = history.report.get("planner_report", {})
+            planner_report = report.get("planner_report", {})
             fallbacks = planner_report.get("num_fallbacks")
             row["planner_fallbacks"] = int(fallbacks) if isinstance(fallbacks, (int, float)) else None
             row.update(_plan_source_fields(planner_report))
-            row.update(_interaction_fields(history.report.get("agents_report", {})))
+            row.update(_interaction_fields(report.get("agents_report", {})))
             row["metrics"] = {str(k): float(v) for k, v in dict(self.setup.score_fn(history)).items()}
             row["status"] = "planner_failure" if history.failure else "ok"
         except Exception:  # noqa: BLE001 - one broken scenario must not stop the others
@@ -263,27 +259,6 @@ def _empty_row(spec: ScenarioSpec, task: str, chash: str) -> Dict[str, object]:
     }
 
 
-# per-process worker, set by the pool initializer; a process pool has no other way to keep state
-# between tasks without re-pickling the planner for every scenario
-_PROCESS_WORKER: Optional[_Worker] = None
-
-
-def _init_process(setup: _WorkerSetup, threads_per_worker: Optional[int]) -> None:
-    global _PROCESS_WORKER
-    interrupts.ignore_sigint()  # the parent decides what a Ctrl-C means (it reaches the whole process group)
-    exit_with_parent()  # first, so a parent killed while the planner loads leaves no orphan either
-    _PROCESS_WORKER = _Worker(setup)
-    torch = sys.modules.get("torch")  # only when the planner brought it in: importing torch costs seconds
-    if threads_per_worker is not None and torch is not None:
-        torch.set_num_threads(int(threads_per_worker))
-
-
-def _run_in_process(spec: ScenarioSpec, chash: str) -> Dict[str, object]:
-    if _PROCESS_WORKER is None:  # pragma: no cover - the initializer always runs first
-        raise RuntimeError("worker process was not initialised")
-    return _PROCESS_WORKER.run(spec, chash)
-
-
 def _describe(fn: object) -> str:
     """A stable description of a factory for the config hash (qualified name and partial arguments)."""
     args = getattr(fn, "args", None)
@@ -295,36 +270,22 @@ def _describe(fn: object) -> str:
     return name
 
 
-def run_scenarios(
-    specs: Sequence[Union[ScenarioSpec, Tuple[str, int]]],
-    planner_factory: Callable[[], AbstractPlanner],
-    challenge: Union[Challenge, str],
-    out_dir: Union[str, Path],
-    workers: int = 1,
-    resume: bool = True,
-    log_factory: Optional[Callable[[ScenarioSpec], ScenarioLog]] = None,
-    score_fn: Optional[ScoreFn] = None,
-    controller_factory: Optional[Callable[[], EgoController]] = None,
-    simulator_config: Optional[SimulatorConfig] = None,
-    run_config: Optional[Mapping[str, object]] = None,
-    progress: bool = True,
-    threads_per_worker: Optional[int] = 1,
-    evaluate_fn: Optional[EvaluateFn] = None,
-    task: Optional[str] = None,
-    planner: Optional[AbstractPlanner] = None,
-    overwrite: bool = False,
-) -> List[Dict[str, object]]:
-    """Simulate a planner over scenarios and return one result row per scenario, in ``specs`` order.
+@dataclass(frozen=True)
+class SimulationRun:
+    """One run of :func:`run_scenarios`: what it computes (the planner, the challenge, the factories,
+    the simulator and ``run_config``, all in the rows' config hash) and how it goes (folder, workers,
+    resume, progress: none of which changes a row).
 
-    :param specs: scenarios as :class:`ScenarioSpec` or (type, seed) pairs; ids must be unique.
     :param planner_factory: builds the planner (called once per worker process).
     :param challenge: challenge (enum or name, e.g. ``"cls_nr"``).
     :param out_dir: folder of per-scenario row files.
     :param workers: processes; 1 runs in this process (no pool).
     :param resume: reuse stored rows whose config hash matches.
+    :param overwrite: remove the rows already in ``out_dir`` (of any configuration) and compute every
+        scenario, instead of refusing a folder that holds another configuration's rows.
     :param log_factory: spec -> log; default the package's scenario generator.
     :param score_fn: history -> metrics; default ``betop_planner.metrics.score_history``.
-    :param controller_factory: builds the ego controller per worker; default nuPlan's two-stage controller.
+    :param controller_factory: builds the ego controller per worker; default (None) nuPlan's two-stage controller.
     :param simulator_config: simulator knobs; its challenge is replaced by ``challenge``.
     :param run_config: anything else that determines results (checkpoint, planner parameters); it is
         part of the config hash, so changing it recomputes every row.
@@ -334,11 +295,72 @@ def run_scenarios(
     :param evaluate_fn: ``(log, planner) -> metrics`` run instead of the simulation and ``score_fn``
         (e.g. PDMScore at the scenario's start); rows then carry no latency or failure fields.
     :param task: the rows' ``challenge`` field when ``evaluate_fn`` is set (default: the challenge).
-    :param planner: a planner the caller already built with ``planner_factory`` (e.g. to check that
-        it can be built before any scenario runs); used instead of building another one when
-        ``workers == 1``. The config hash is still taken from ``planner_factory``.
-    :param overwrite: remove the rows already in ``out_dir`` (of any configuration) and compute every
-        scenario, instead of refusing a folder that holds another configuration's rows.
+    """
+
+    planner_factory: Callable[[], AbstractPlanner]
+    challenge: Union[Challenge, str]
+    out_dir: Union[str, Path]
+    workers: int = 1
+    resume: bool = True
+    overwrite: bool = False
+    log_factory: Callable[[ScenarioSpec], ScenarioLog] = default_log_factory
+    score_fn: ScoreFn = default_score_fn
+    controller_factory: Optional[Callable[[], EgoController]] = None
+    simulator_config: Optional[SimulatorConfig] = None
+    run_config: Mapping[str, object] = field(default_factory=dict)
+    progress: bool = True
+    threads_per_worker: Optional[int] = 1
+    evaluate_fn: Optional[EvaluateFn] = None
+    task: Optional[str] = None
+
+    def __post_init__(self) -> None:
+        if int(self.workers) != self.workers or self.workers < 1:
+            raise RunnerError(f"workers must be a positive integer, got {self.workers!r}")
+        object.__setattr__(self, "workers", int(self.workers))
+        object.__setattr__(self, "challenge", Challenge.parse(self.challenge))
+
+    @property
+    def simulator(self) -> SimulatorConfig:
+        """:return: the simulator configuration of this run (``simulator_config`` with this run's challenge)."""
+        return dataclasses.replace(self.simulator_config or SimulatorConfig(), challenge=Challenge.parse(self.challenge))
+
+    @property
+    def row_task(self) -> str:
+        """:return: the rows' ``challenge`` field: ``task`` for an evaluation, else the challenge's name."""
+        return self.task if self.evaluate_fn is not None and self.task else Challenge.parse(self.challenge).value
+
+    def config(self) -> Dict[str, object]:
+        """What the rows of this run depend on: the config hash's inputs (``scenario_id`` aside) and the owner file's.
+
+        :return: a JSON-safe dict; its keys and values are the same for every release that must
+            resume the folders of the ones before (a change here recomputes every stored row).
+        """
+        shared: Dict[str, object] = {
+            "sim_version": SIM_VERSION,
+            "simulator": repr(self.simulator),
+            "planner": _describe(self.planner_factory),
+            "controller": _describe(self.controller_factory) if self.controller_factory is not None else "default",
+            "log_factory": _describe(self.log_factory),
+            "score_fn": _describe(self.score_fn),
+            "run_config": dict(self.run_config),
+        }
+        if self.evaluate_fn is not None:  # only then, so closed-loop rows keep their hashes
+            shared["evaluate_fn"] = _describe(self.evaluate_fn)
+        return shared
+
+
+def run_scenarios(
+    specs: Sequence[Union[ScenarioSpec, Tuple[str, int]]],
+    run: SimulationRun,
+    planner: Optional[AbstractPlanner] = None,
+) -> List[Dict[str, object]]:
+    """Simulate a planner over scenarios and return one result row per scenario, in ``specs`` order.
+
+    :param specs: scenarios as :class:`ScenarioSpec` or (type, seed) pairs; ids must be unique.
+    :param run: the planner, challenge, folder and options.
+    :param planner: a planner the caller already built with ``run.planner_factory`` (e.g. to check
+        that it can be built before any scenario runs); used instead of building another one when
+        ``run.workers == 1``. The config hash is still taken from ``planner_factory``.
     :return: rows (see the module docstring).
     :raises RunInterrupted: SIGINT / SIGTERM stopped the run; it carries the finished rows (stored).
     :raises FolderBusyError: another live run writes ``out_dir``.
@@ -349,57 +371,48 @@ def run_scenarios(
     dupes = sorted(i for i, n in collections.Counter(ids).items() if n > 1)
     if dupes:
         raise RunnerError(f"specs name the same scenario more than once: {dupes[:5]}")
-    if int(workers) != workers or workers < 1:
-        raise RunnerError(f"workers must be a positive integer, got {workers!r}")
-    challenge = Challenge.parse(challenge)
-    base = simulator_config or SimulatorConfig()
-    sim_config = dataclasses.replace(base, challenge=challenge)
     setup = _WorkerSetup(
-        planner_factory=planner_factory,
-        log_factory=log_factory or default_log_factory,
-        score_fn=score_fn or default_score_fn,
-        simulator_config=sim_config,
-        controller_factory=controller_factory,
-        evaluate_fn=evaluate_fn,
-        task=task if evaluate_fn is not None else None,
+        planner_factory=run.planner_factory,
+        log_factory=run.log_factory,
+        score_fn=run.score_fn,
+        simulator_config=run.simulator,
+        controller_factory=run.controller_factory,
+        evaluate_fn=run.evaluate_fn,
+        task=run.task if run.evaluate_fn is not None else None,
     )
-    store = ResultsStore(out_dir)
-    shared = {
-        "sim_version": SIM_VERSION,
-        "simulator": repr(sim_config),
-        "planner": _describe(planner_factory),
-        "controller": _describe(controller_factory) if controller_factory is not None else "default",
-        "log_factory": _describe(setup.log_factory),
-        "score_fn": _describe(setup.score_fn),
-        "run_config": dict(run_config or {}),
-    }
-    if evaluate_fn is not None:  # only then, so closed-loop rows keep their hashes
-        shared["evaluate_fn"] = _describe(evaluate_fn)
+    store = ResultsStore(run.out_dir)
+    shared = run.config()
     hashes = {s.scenario_id: run_config_hash({**shared, "scenario_id": s.scenario_id}) for s in specs}
 
-    kind = "task" if evaluate_fn is not None else "challenge"
-    owner = RunOwner(f"planner={_planner_name(planner_factory)} {kind}={setup.task or challenge.value}", shared)
+    kind = "task" if run.evaluate_fn is not None else "challenge"
+    owner = RunOwner(f"planner={_planner_name(run.planner_factory)} {kind}={run.row_task}", shared)
     rows: Dict[str, Dict[str, object]] = {}
-    with interrupts.stop_on_signals(), store.claim(owner, hashes, overwrite=overwrite):
+    # the job runner handles signals while the scenarios run; this covers the claim and the reads around it
+    with interrupts.stop_on_signals(), store.claim(owner, hashes, overwrite=run.overwrite):
         try:
             todo: List[ScenarioSpec] = []
             for spec in specs:
-                stored = store.read(spec.scenario_id, hashes[spec.scenario_id]) if resume and not overwrite else None
+                stored = store.read(spec.scenario_id, hashes[spec.scenario_id]) if run.resume and not run.overwrite else None
                 if stored is not None and stored.get("status") != "error":  # errors are retried
                     rows[spec.scenario_id] = stored
                 else:
                     todo.append(spec)
-            desc = f"{'evaluate' if evaluate_fn else 'simulate'} {setup.task or challenge.value}"
-            with tqdm(total=len(specs), initial=len(specs) - len(todo), desc=desc, disable=not progress) as bar:
-                if todo and workers == 1:
-                    worker = _Worker(setup, planner)
-                    for spec in todo:
-                        row = worker.run(spec, hashes[spec.scenario_id])  # an interrupt here leaves this scenario rowless
-                        with interrupts.deferred():  # a row that is known is stored whole
-                            rows[spec.scenario_id] = _finish(store, row, bar)
-                elif todo:
-                    _run_pool(setup, todo, hashes, min(int(workers), len(todo)), threads_per_worker, store, bar, rows)
-        except KeyboardInterrupt as stop:  # RunInterrupted from the handler, or a plain Ctrl-C
+
+            def keep(result: JobResult[Dict[str, object]]) -> None:
+                spec = todo[result.index]
+                row = result.value if result.value is not None else _dead_worker_row(spec, setup, hashes[spec.scenario_id], result)
+                rows[spec.scenario_id] = _finish(store, row)
+
+            options = JobOptions(
+                workers=run.workers,
+                threads_per_worker=run.threads_per_worker,
+                progress=run.progress,
+                description=f"{'evaluate' if run.evaluate_fn else 'simulate'} {run.row_task}",
+                done_before=len(specs) - len(todo),
+            )
+            worker = functools.partial(_Worker, setup, planner if run.workers == 1 else None)
+            run_jobs(worker, [(spec, hashes[spec.scenario_id]) for spec in todo], options, on_result=keep)
+        except KeyboardInterrupt as stop:  # RunInterrupted from a handler, or a plain Ctrl-C
             signum = stop.signum if isinstance(stop, RunInterrupted) else signal.SIGINT
             raise RunInterrupted(signum, rows=[rows[i] for i in ids if i in rows], planned=len(specs)) from None
     return [rows[i] for i in ids]
@@ -414,94 +427,16 @@ def _planner_name(factory: Callable[[], AbstractPlanner]) -> str:
     return str(getattr(base, "__qualname__", type(base).__name__))
 
 
-def _run_pool(
-    setup: _WorkerSetup,
-    todo: Sequence[ScenarioSpec],
-    hashes: Mapping[str, str],
-    workers: int,
-    threads_per_worker: Optional[int],
-    store: ResultsStore,
-    bar: object,
-    rows: Dict[str, Dict[str, object]],
-) -> None:
-    """Run ``todo`` on a spawn pool, storing each row into ``rows`` as it arrives.
-
-    On any exception (a stop signal above all) the pool is stopped at once rather than drained,
-    and the rows that finished meanwhile are kept before the exception goes on.
-    """
-    pool = cf.ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=multiprocessing.get_context("spawn"),
-        initializer=_init_process,
-        initargs=(setup, threads_per_worker),
-    )
-    futures: Dict[cf.Future, ScenarioSpec] = {}
-    try:
-        # a stop signal is only recorded in here and raised when the block ends: raised inside the
-        # executor's own locks (submit, wait) it could leave one held and the cleanup below would hang
-        with interrupts.deferred():
-            with interrupts.children_ignore_sigint():  # the workers are started by these submits
-                for spec in todo:
-                    futures[pool.submit(_run_in_process, spec, hashes[spec.scenario_id])] = spec
-            remaining = set(futures)
-            while remaining and not interrupts.stop_pending():
-                done, remaining = cf.wait(remaining, timeout=STOP_POLL_S, return_when=cf.FIRST_COMPLETED)
-                for future in done:
-                    spec = futures[future]
-                    rows[spec.scenario_id] = _finish(store, _pool_row(future, spec, setup, hashes[spec.scenario_id]), bar)
-        pool.shutdown(wait=True)
-    except BaseException:
-        with interrupts.deferred():
-            _stop_pool(pool)
-            _keep_finished(futures, store, bar, rows)
-        raise
+def _dead_worker_row(spec: ScenarioSpec, setup: _WorkerSetup, chash: str, result: JobResult) -> Dict[str, object]:
+    """:return: the error row of a scenario whose worker process died (a worker's own errors are rows already)."""
+    row = _empty_row(spec, setup.task or setup.simulator_config.challenge.value, chash)
+    row.update(status="error", error=_tail(result.error or "the worker returned no row"))
+    return row
 
 
-def _pool_row(future: cf.Future, spec: ScenarioSpec, setup: _WorkerSetup, chash: str) -> Dict[str, object]:
-    """:return: a finished future's row; a dead worker process is this scenario's error row.
-
-    :raises RunInterrupted: the worker was interrupted: the run stops, the scenario gets no row.
-    """
-    try:
-        return future.result()
-    except KeyboardInterrupt as stop:
-        raise stop if isinstance(stop, RunInterrupted) else RunInterrupted(signal.SIGINT) from None
-    except Exception:  # noqa: BLE001 - a dead worker process is this scenario's error
-        row = _empty_row(spec, setup.task or setup.simulator_config.challenge.value, chash)
-        row.update(status="error", error=_tail(traceback.format_exc()))
-        return row
-
-
-def _stop_pool(pool: cf.ProcessPoolExecutor) -> None:
-    """Stop a pool now: cancel what has not started, terminate the workers, kill those that linger."""
-    # the executor has no public way to stop running tasks; its process table is the only handle
-    processes = list((getattr(pool, "_processes", None) or {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
-    for process in processes:
-        if process.is_alive():
-            process.terminate()
-    deadline = time.monotonic() + STOP_GRACE_S
-    for process in processes:
-        process.join(max(deadline - time.monotonic(), 0.0))
-        if process.is_alive():
-            process.kill()
-            process.join(KILL_WAIT_S)
-
-
-def _keep_finished(futures: Mapping[cf.Future, ScenarioSpec], store: ResultsStore, bar: object, rows: Dict[str, Dict[str, object]]) -> None:
-    """Store the rows that had arrived but were not stored yet when the run stopped (not the failed or cancelled ones)."""
-    for future, spec in futures.items():
-        if spec.scenario_id in rows or not future.done() or future.cancelled() or future.exception() is not None:
-            continue
-        row = future.result()
-        if isinstance(row, dict):
-            rows[spec.scenario_id] = _finish(store, row, bar)
-
-
-def _finish(store: ResultsStore, row: Dict[str, object], bar: object) -> Dict[str, object]:
-    """Store a row, advance the bar, return the row as stored (JSON round trip, so reruns compare equal)."""
+def _finish(store: ResultsStore, row: Dict[str, object]) -> Dict[str, object]:
+    """Store a row, return it as stored (JSON round trip, so reruns compare equal)."""
     store.write(row)
-    bar.update(1)
     stored = store.read(str(row["scenario_id"]))
     return stored if stored is not None else row
 

@@ -30,9 +30,7 @@ import hashlib
 import io
 import json
 import logging
-import multiprocessing
 import zipfile
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
@@ -40,7 +38,7 @@ from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Uni
 import numpy as np
 
 from betop_planner.common.io import TMP_SUFFIX, atomic_write_bytes, sha256_file
-from betop_planner.common.parent_watch import exit_with_parent
+from betop_planner.common.jobs import JobOptions, JobResult, run_jobs
 from betop_planner.features.spec import FEATURE_SPEC_VERSION, FeatureSpec
 from betop_planner.topology.braids import LABELS_VERSION
 
@@ -409,9 +407,9 @@ def _merged_schema(entries: Sequence[Mapping[str, object]]) -> Optional[Dict[str
     return schema
 
 
-def _default_context() -> str:
-    # fork keeps workers cheap (no re-import of the caller's modules); spawn where fork is missing
-    return "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+def _shard_builder() -> Callable[[ShardTask], Dict[str, object]]:
+    """:return: the job runner's worker for a shard task (a shard needs no state kept between tasks)."""
+    return build_shard
 
 
 def build_cache(
@@ -423,7 +421,6 @@ def build_cache(
     spec: FeatureSpec = FeatureSpec(),
     workers: int = 1,
     overwrite: bool = False,
-    mp_context: Optional[str] = None,
 ) -> Dict[str, object]:
     """Build (or finish building) a sharded cache.
 
@@ -433,10 +430,13 @@ def build_cache(
     :param sample_builder: (ScenarioLog, iteration) -> sample dict, the spec already bound.
     :param config: sampling / shard settings.
     :param spec: the feature spec the builder uses (recorded in the manifest).
-    :param workers: processes; 1 builds in this process.
+    :param workers: processes (the job runner's spawn pool, :mod:`betop_planner.common.jobs`); 1 builds in this process.
     :param overwrite: discard an existing cache built with another config instead of refusing.
-    :param mp_context: multiprocessing start method; default fork where available.
     :return: the final manifest.
+    :raises RunInterrupted: SIGINT / SIGTERM stopped the build; every shard finished before is in the
+        manifest, so a rerun resumes from there.
+    :raises Exception: the first (in shard order) of the errors that shard tasks raised, after every
+        other shard was built and recorded (e.g. ``BrokenProcessPool`` when a worker process died).
     """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -490,16 +490,17 @@ def build_cache(
         logger.info("cache %s: resuming, %d of %d shards already built", root, len(done), len(groups))
     if not todo:
         record(done[min(done)])
-    elif workers == 1:
-        for task in todo:
-            record(build_shard(task))
-    else:
-        ctx = multiprocessing.get_context(mp_context or _default_context())
-        # workers exit when this process dies (kill -9 would otherwise leave them under PID 1)
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=exit_with_parent) as pool:
-            futures = [pool.submit(build_shard, task) for task in todo]
-            for future in as_completed(futures):
-                record(future.result())
+        return manifest
+
+    def keep(result: JobResult[Dict[str, object]]) -> None:
+        if result.value is not None:  # a failed shard stays out of the manifest: a rerun builds it
+            record(result.value)
+
+    results = run_jobs(_shard_builder, todo, JobOptions(workers=workers), on_result=keep)
+    failed = [r for r in results if not r.ok]
+    if failed:
+        logger.warning("cache %s: %d of %d shard tasks failed; the first one's error follows", root, len(failed), len(todo))
+        raise failed[0].exception if failed[0].exception is not None else CacheError(f"cache {root}: a shard task failed:\n{failed[0].error}")
     return manifest
 
 

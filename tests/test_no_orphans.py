@@ -1,4 +1,5 @@
-"""kill -9 of a run with a process pool leaves no worker (and no resource tracker) behind."""
+"""kill -9 of a run with a process pool leaves no worker (and no resource tracker) behind: the job
+runner's (:mod:`betop_planner.common.jobs`), through each of its callers and alone."""
 
 from __future__ import annotations
 
@@ -50,15 +51,41 @@ SCRIPTS = {
             build_cache(Path({out!r}), [("a", 1), ("a", 2)], Sleepy(), Sleepy(), CacheConfig(scenarios_per_shard=1), workers=2)
         """
     ),
-    # `python -m betop_planner.nuplan.pdm_score ... workers=2`: the nuPlan PDM-score table's spawn pool
+    # `python -m betop_planner.nuplan.pdm_score ... workers=2`: the nuPlan PDM-score table's pool
     "pdm_score": HEADER
     + textwrap.dedent(
         """
-        import betop_planner.nuplan.pdm_score as pdm_score
+        from betop_planner.nuplan.pdm_score import score_scenarios
+
+
+        class SleepyScenario:
+            \"\"\"A scenario whose log name, read first by a worker that scores it, only waits (the parent reads its token).\"\"\"
+
+            def __init__(self, token):
+                self.token = token
+
+            @property
+            def log_name(self):
+                return Sleepy()()
+
 
         if __name__ == "__main__":
-            pdm_score._worker_score = Sleepy()  # what each worker runs per scenario: here it only waits
-            list(pdm_score._rows_in_order([1, 2], "constant_velocity", {{}}, "v1.1", 50.0, workers=2))
+            score_scenarios([SleepyScenario("a"), SleepyScenario("b")], "constant_velocity", {{}}, "v1.1", workers=2)
+        """
+    ),
+    # the job runner itself, which the three above run on
+    "jobs": HEADER
+    + textwrap.dedent(
+        """
+        from betop_planner.common.jobs import JobOptions, run_jobs
+
+
+        def sleepy_worker():
+            return Sleepy()
+
+
+        if __name__ == "__main__":
+            run_jobs(sleepy_worker, [1, 2], JobOptions(workers=2))
         """
     ),
 }

@@ -311,7 +311,7 @@ def cmd_simulate(overrides: Sequence[str]) -> int:
     print(f"betop simulate: {run} scenarios={label} ({len(specs)}) workers={workers} -> {out_dir}")
     with _own_folder(out_dir, f"betop simulate {run}", overwrite):
         try:
-            run = SimulationRun(
+            simulation = SimulationRun(
                 planner_factory=planner_factory(cfg),
                 challenge=challenge,
                 out_dir=out_dir,
@@ -321,7 +321,7 @@ def cmd_simulate(overrides: Sequence[str]) -> int:
                 controller_factory=controller,
                 run_config=result_config(cfg),
             )
-            rows = run_scenarios(specs, run, planner=planner if workers == 1 else None)
+            rows = run_scenarios(specs, simulation, planner=planner if workers == 1 else None)
         except RunInterrupted as stop:
             stop.note = _write_partial(stop, out_dir)
             raise
@@ -548,7 +548,7 @@ def _evaluate_pdm_scores(cfg: DictConfig, planner_cfg: DictConfig, specs, out_di
     planner = build_planner_or_fail(planner_cfg_node)
     with _own_folder(out_dir, f"betop pdm_score planner={planner_cfg.name} version={version.value}", options.overwrite):
         try:
-            run = SimulationRun(
+            simulation = SimulationRun(
                 planner_factory=planner_factory(planner_cfg_node),
                 challenge="cls_nr",  # unused by the evaluation; kept for the row layout
                 out_dir=out_dir,
@@ -559,7 +559,7 @@ def _evaluate_pdm_scores(cfg: DictConfig, planner_cfg: DictConfig, specs, out_di
                 task=f"pdm_score_{version.value}",
                 run_config={"planner": OmegaConf.to_container(planner_cfg, resolve=True), "version": version.value},
             )
-            rows = run_scenarios(specs, run, planner=planner if workers == 1 else None)
+            rows = run_scenarios(specs, simulation, planner=planner if workers == 1 else None)
         except RunInterrupted as stop:
             stop.note = _write_partial(stop, out_dir)
             raise

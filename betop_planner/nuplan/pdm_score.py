@@ -34,19 +34,19 @@ logged status of every step.
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import sys
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
 from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
 
 from betop_planner.common.io import atomic_write_text
-from betop_planner.common.parent_watch import exit_with_parent
+from betop_planner.common.jobs import JobOptions, JobResult, run_jobs
 from betop_planner.evaluation.inter_mining import GAMMA, is_inter, select_inter
 from betop_planner.evaluation.pdm_score import SUB_SCORES, PDMScoreVersion, pdm_score_log
 from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
@@ -94,20 +94,31 @@ def score_scenario(
     :return: a row with :data:`CSV_COLUMNS`.
     """
     version = PDMScoreVersion.parse(version)
-    row: Dict[str, object] = {
-        "token": scenario.token,
-        "log_name": scenario.log_name,
-        "scenario_type": scenario.scenario_type,
-        "planner": planner.name(),
-        "version": version.value,
-        "error": "",
-    }
+    row = _row_of(scenario, planner.name(), version)
     try:
         log = scenario_to_log(scenario, PDM_LOG_CONFIG, maps if maps is not None else RoadMapCache(radius=map_radius))
         row.update(pdm_score_log(log, planner, version))
     except Exception as error:  # noqa: BLE001 - one bad scenario must not stop the batch (the core's rule)
-        row.update({k: 0.0 for k in SUB_SCORES})
-        row["error"] = f"{type(error).__name__}: {error}"
+        _fail(row, error)
+    return row
+
+
+def _row_of(scenario: AbstractScenario, planner_name: str, version: PDMScoreVersion) -> Dict[str, object]:
+    """:return: a score row's identity fields, no error yet."""
+    return {
+        "token": scenario.token,
+        "log_name": scenario.log_name,
+        "scenario_type": scenario.scenario_type,
+        "planner": planner_name,
+        "version": version.value,
+        "error": "",
+    }
+
+
+def _fail(row: Dict[str, object], error: BaseException) -> Dict[str, object]:
+    """A failed scenario scores 0 on every sub-score, with the error in the row. :return: the row."""
+    row.update({k: 0.0 for k in SUB_SCORES})
+    row["error"] = f"{type(error).__name__}: {error}"
     return row
 
 
@@ -136,36 +147,34 @@ def write_rows(rows: Sequence[Mapping[str, object]], path: Union[str, Path]) -> 
     return atomic_write_text(path, buf.getvalue())
 
 
-# Per-process state of a worker of the process pool: its planner is built once (a learned planner
-# loads its model once per worker). Only worker processes fill it.
-_WORKER: Dict[str, object] = {}
+@dataclass(frozen=True)
+class _ScorerSetup:
+    """What a worker needs to build its planner (picklable: a pool worker builds its own).
+
+    :param planner_name: core registry name.
+    :param planner_params: its config fields.
+    :param version: PDMScore version.
+    :param map_radius: [m] map region radius.
+    """
+
+    planner_name: str
+    planner_params: Dict[str, Any] = field(default_factory=dict)
+    version: PDMScoreVersion = PDMScoreVersion.V1_0
+    map_radius: float = DEFAULT_RADIUS
 
 
-def _worker_init(planner_name: str, planner_params: Dict[str, Any], version: str, map_radius: float) -> None:
-    exit_with_parent()  # first, so a parent killed while the planner loads leaves no orphan either
-    _WORKER.update(
-        planner=build_planner(planner_name, **planner_params), version=version, map_radius=map_radius, maps=RoadMapCache(radius=map_radius)
-    )
+class _Scorer:
+    """The job runner's worker: one planner and one map region cache for all the scenarios of a process
+    (a learned planner loads its model once per worker)."""
 
+    def __init__(self, setup: _ScorerSetup, planner: Optional[AbstractPlanner] = None) -> None:
+        self.setup = setup
+        self.planner = planner if planner is not None else build_planner(setup.planner_name, **setup.planner_params)
+        self.maps = RoadMapCache(radius=setup.map_radius)
 
-def _worker_score(scenario: AbstractScenario) -> Dict[str, object]:
-    return score_scenario(scenario, _WORKER["planner"], _WORKER["version"], _WORKER["map_radius"], _WORKER["maps"])  # type: ignore[arg-type]
-
-
-def _rows_in_order(
-    todo: Sequence[AbstractScenario], planner_name: str, planner_params: Dict[str, Any], version: str, map_radius: float, workers: int
-) -> Iterator[Dict[str, object]]:
-    if workers <= 1 or len(todo) <= 1:
-        planner = build_planner(planner_name, **planner_params)
-        maps = RoadMapCache(radius=map_radius)
-        for scenario in todo:
-            yield score_scenario(scenario, planner, version, map_radius, maps)
-        return
-    # spawn: torch and the devkit are not fork-safe; each worker imports and builds its own planner
-    with ProcessPoolExecutor(
-        max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init, initargs=(planner_name, planner_params, version, map_radius)
-    ) as pool:
-        yield from pool.map(_worker_score, todo)
+    def __call__(self, scenario: AbstractScenario) -> Dict[str, object]:
+        """:param scenario: nuPlan scenario. :return: its score row."""
+        return score_scenario(scenario, self.planner, self.setup.version, self.setup.map_radius, self.maps)
 
 
 def csv_path(output_dir: Union[str, Path], planner_name: str, version: Union[PDMScoreVersion, str]) -> Path:
@@ -203,19 +212,28 @@ def score_scenarios(
     duplicated = sorted({t for t in tokens if tokens.count(t) > 1})
     if duplicated:
         raise NuPlanScoringError(f"scenario tokens appear more than once: {duplicated[:5]}")
-    params = dict(planner_params or {})
-    if workers > 1:
-        build_planner(planner_name, **params)  # bad options fail here, not inside a worker
+    setup = _ScorerSetup(planner_name, dict(planner_params or {}), version, float(map_radius))
+    planner = build_planner(planner_name, **setup.planner_params)  # bad options fail here, not inside a worker
     done: Dict[str, Dict[str, object]] = {}
     if out_csv is not None and resume:
         for row in read_rows(out_csv):
             if row["version"] == version.value and not row["error"] and row["token"] in tokens:
                 done[str(row["token"])] = row
     todo = [s for s in scenarios if s.token not in done]
-    for row in _rows_in_order(todo, planner_name, params, version.value, float(map_radius), int(workers)):
+
+    def keep(result: JobResult[Dict[str, object]]) -> None:
+        scenario = todo[result.index]
+        if result.value is not None:
+            row = result.value
+        else:  # a worker that died or could not build its planner: this scenario's error, scored again on resume
+            row = _fail(_row_of(scenario, planner.name(), version), result.exception or RuntimeError(result.error))
         done[str(row["token"])] = row
         if out_csv is not None:
             write_rows([done[t] for t in tokens if t in done], out_csv)
+
+    # threads_per_worker=None: each worker keeps torch's own thread count, as this adapter always has
+    options = JobOptions(workers=int(workers), threads_per_worker=None)
+    run_jobs(functools.partial(_Scorer, setup, planner if workers == 1 else None), todo, options, on_result=keep)
     rows = [done[t] for t in tokens]
     if out_csv is not None:
         write_rows(rows, out_csv)

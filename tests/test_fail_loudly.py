@@ -156,7 +156,7 @@ class _Counting:
     """Counts the logs it builds."""
 
     def __init__(self) -> None:
-        self.built = []
+        self.built: list = []
 
     def __call__(self, spec):
         self.built.append(spec.scenario_id)

@@ -27,7 +27,7 @@ class CountingLogFactory:
     """Counts the logs it builds (in-process runs only)."""
 
     def __init__(self) -> None:
-        self.built = []
+        self.built: list = []
 
     def __call__(self, spec):
         self.built.append(spec.scenario_id)

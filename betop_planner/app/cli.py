@@ -39,7 +39,7 @@ import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Iterator, List, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple, cast
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -147,7 +147,7 @@ RUNTIME_KEYS = ("output_dir", "resume", "workers", "overwrite")
 
 def result_config(cfg: DictConfig) -> Dict[str, object]:
     """:param cfg: a command's config. :return: what its results depend on (no :data:`RUNTIME_KEYS`)."""
-    config = OmegaConf.to_container(cfg, resolve=True)
+    config = cast(Dict[str, object], OmegaConf.to_container(cfg, resolve=True))
     return {k: v for k, v in config.items() if k not in RUNTIME_KEYS}
 
 
@@ -194,7 +194,7 @@ def planner_factory(cfg: DictConfig):
     """:param cfg: config with a `planner` node (name, params). :return: picklable zero-arg planner factory."""
     from betop_planner.planners.registry import build_planner
 
-    params = OmegaConf.to_container(cfg.planner.get("params", {}), resolve=True) or {}
+    params = cast(Dict[str, Any], OmegaConf.to_container(cfg.planner.get("params", {}), resolve=True) or {})
     return functools.partial(build_planner, str(cfg.planner.name), **params)
 
 
@@ -223,7 +223,7 @@ def format_table(rows: List[Dict[str, object]], columns: Dict[str, str]) -> str:
     header = ["type", "n", "failed"] + list(columns.values())
     lines = []
 
-    def summarise(name: str, group: List[Dict[str, object]]) -> List[str]:
+    def summarise(name: str, group: List[Dict[str, Any]]) -> List[str]:
         vals = []
         for c in columns:
             xs = [float(r[c]) for r in group if r.get(c) is not None and r.get(c) == r.get(c)]
@@ -248,7 +248,7 @@ NETWORK_SHARE = "network_plan_share"
 KEPT_RUN_FIELDS = ("seed", "status", "failure", "error", "planner_fallbacks", "latency_p50_ms", "latency_p95_ms")
 
 
-def flatten_rows(rows: List[Dict[str, object]]) -> List[Dict[str, object]]:
+def flatten_rows(rows: List[Dict[str, Any]]) -> List[Dict[str, object]]:
     """Runner rows -> flat metric rows; a scenario that errored scores 0 (it is counted, not dropped).
 
     :param rows: rows of :func:`betop_planner.sim.runner.run_scenarios` (metrics nested).
@@ -272,7 +272,7 @@ def flatten_rows(rows: List[Dict[str, object]]) -> List[Dict[str, object]]:
     return flat
 
 
-def summary_fields(rows: List[Dict[str, object]]) -> Dict[str, object]:
+def summary_fields(rows: List[Dict[str, Any]]) -> Dict[str, object]:
     """Top-level fields of a run's summary besides the aggregate.
 
     :param rows: runner rows.
@@ -527,7 +527,7 @@ class _RunOptions:
         return _RunOptions(capped_workers(positive_int(cfg.workers, "workers")), resume, overwrite)
 
 
-def _evaluate_pdm_scores(cfg: DictConfig, planner_cfg: DictConfig, specs, out_dir: Path, options: _RunOptions) -> List[Dict[str, object]]:
+def _evaluate_pdm_scores(cfg: DictConfig, planner_cfg: DictConfig, specs, out_dir: Path, options: _RunOptions) -> List[Dict[str, Any]]:
     """PDMScore rows of one planner through the scenario runner (process pool, resumable rows).
 
     :param cfg: config with ``version``.
@@ -596,7 +596,7 @@ def cmd_mine(overrides: Sequence[str]) -> int:
     out_dir = Path(str(cfg.output_dir))
     print(f"betop mine: scenarios={label} ({len(specs)}) version={cfg.version} gamma={cfg.gamma} -> {cfg.out}")
     gamma = float(cfg.gamma)
-    scores = {}
+    scores: Dict[str, Dict[Any, float]] = {}
     candidates = list(specs)
     for role, name in (("cav", "constant_acceleration"), ("expert", "log_replay")):
         flat = _evaluate_pdm_scores(cfg, OmegaConf.create({"name": name, "params": {}}), candidates, out_dir / name, options)
@@ -653,7 +653,8 @@ def cmd_evaluate(overrides: Sequence[str]) -> int:
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
     # the sizes the model was trained with (the cache summary in its data summary), paper sizes otherwise
-    spec = dict(dict(read_checkpoint(checkpoint).get("data_summary", {})).get("train_feature_spec", {}) or {})
+    payload: Dict[str, Any] = read_checkpoint(checkpoint)
+    spec = dict(dict(payload.get("data_summary", {})).get("train_feature_spec", {}) or {})
     spec.pop("version", None)
     build = {
         "scenarios": specs,
@@ -662,7 +663,7 @@ def cmd_evaluate(overrides: Sequence[str]) -> int:
         "workers": int(cfg.workers),
     }
     manifest = build_cache_from_config({"data": {"cache_dir": str(cfg.cache_dir), "build": build}, "spec": spec})
-    kwargs = {"fde_step": int(cfg.fde_step), "miss_threshold": float(cfg.miss_threshold)}
+    kwargs: Dict[str, Any] = {"fde_step": int(cfg.fde_step), "miss_threshold": float(cfg.miss_threshold)}
     model = evaluate(checkpoint, Path(str(cfg.cache_dir)), batch_size=int(cfg.batch_size), **kwargs)
     baseline = constant_velocity_metrics(Path(str(cfg.cache_dir)), **kwargs)
     print(

@@ -304,9 +304,9 @@ def mine_scenarios(
     ok = [i for i, (c, e) in enumerate(zip(tables[CAV_PLANNER], tables[EXPERT_PLANNER])) if not c["error"] and not e["error"]]
     cav = {str(tables[CAV_PLANNER][i]["token"]): float(tables[CAV_PLANNER][i]["score"]) for i in ok}  # type: ignore[arg-type]
     expert = {str(tables[EXPERT_PLANNER][i]["token"]): float(tables[EXPERT_PLANNER][i]["score"]) for i in ok}  # type: ignore[arg-type]
-    mined = select_inter(cav, expert, gamma)  # type: ignore[arg-type]
+    mined = [str(t) for t in select_inter(cav, expert, gamma)]  # type: ignore[arg-type]  # keyed by token here, not (type, seed)
     path = atomic_write_text(out / "scenario_filter" / f"{filter_name}.yaml", mined_filter_yaml(mined, version, gamma, len(scenarios)))
-    return [str(t) for t in mined], path
+    return mined, path
 
 
 # ------------------------------------------------------------------------------- nuPlan scenarios

@@ -400,7 +400,7 @@ def run_scenarios(
 
             def keep(result: JobResult[Dict[str, object]]) -> None:
                 spec = todo[result.index]
-                row = result.value if result.value is not None else _dead_worker_row(spec, setup, hashes[spec.scenario_id], result)
+                row = result.value if result.value is not None else _task_error_row(spec, setup, hashes[spec.scenario_id], result)
                 rows[spec.scenario_id] = _finish(store, row)
 
             options = JobOptions(
@@ -427,8 +427,9 @@ def _planner_name(factory: Callable[[], AbstractPlanner]) -> str:
     return str(getattr(base, "__qualname__", type(base).__name__))
 
 
-def _dead_worker_row(spec: ScenarioSpec, setup: _WorkerSetup, chash: str, result: JobResult) -> Dict[str, object]:
-    """:return: the error row of a scenario whose worker process died (a worker's own errors are rows already)."""
+def _task_error_row(spec: ScenarioSpec, setup: _WorkerSetup, chash: str, result: JobResult) -> Dict[str, object]:
+    """:return: the error row of a scenario whose task failed outside the worker's own guard: its
+    worker process died (the errors a worker catches are rows already)."""
     row = _empty_row(spec, setup.task or setup.simulator_config.challenge.value, chash)
     row.update(status="error", error=_tail(result.error or "the worker returned no row"))
     return row

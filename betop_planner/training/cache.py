@@ -33,7 +33,7 @@ import logging
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -194,9 +194,9 @@ def schema_of(sample: Mapping[str, np.ndarray]) -> Dict[str, Dict[str, object]]:
 def _set_member_level(info: zipfile.ZipInfo, level: Optional[int]) -> None:
     # ZipFile.open(info, "w") takes the level from the ZipInfo, not from the ZipFile
     if hasattr(zipfile.ZipInfo, "compress_level"):  # Python >= 3.13
-        info.compress_level = level
+        info.compress_level = level  # type: ignore[attr-defined]
     else:
-        info._compresslevel = level
+        info._compresslevel = level  # type: ignore[attr-defined]
 
 
 def encode_shard(
@@ -265,7 +265,7 @@ class ShardData:
     arrays: Dict[str, np.ndarray]
     lengths: Dict[str, np.ndarray]
     offsets: Dict[str, np.ndarray]
-    schema: Dict[str, Dict[str, object]]
+    schema: Dict[str, Dict[str, Any]]
     scenario_ids: np.ndarray
     iterations: np.ndarray
 
@@ -394,7 +394,7 @@ def _write_manifest(root: Path, manifest: Dict[str, object]) -> None:
     atomic_write_bytes(root / MANIFEST_NAME, json.dumps(manifest, indent=1, sort_keys=True).encode())
 
 
-def _merged_schema(entries: Sequence[Mapping[str, object]]) -> Optional[Dict[str, Dict[str, object]]]:
+def _merged_schema(entries: Sequence[Mapping[str, Any]]) -> Optional[Dict[str, Dict[str, object]]]:
     schema: Optional[Dict[str, Dict[str, object]]] = None
     for entry in entries:
         s = entry.get("schema")
@@ -449,7 +449,7 @@ def build_cache(
     for stale in root.glob(f"*{TMP_SUFFIX}"):  # leftovers of an interrupted write, never listed
         stale.unlink()
     groups = [tuple(scenarios[i : i + config.scenarios_per_shard]) for i in range(0, len(scenarios), config.scenarios_per_shard)]
-    done: Dict[int, Dict[str, object]] = {}
+    done: Dict[int, Dict[str, Any]] = {}
     manifest_path = root / MANIFEST_NAME
     if manifest_path.exists():
         old = _read_manifest_json(manifest_path)
@@ -475,7 +475,7 @@ def build_cache(
         "complete": False,
     }
 
-    def record(entry: Dict[str, object]) -> None:
+    def record(entry: Dict[str, Any]) -> None:
         done[int(entry["index"])] = entry
         shards = [done[i] for i in sorted(done)]
         manifest["shards"] = shards
@@ -509,7 +509,7 @@ def build_cache(
 # ---------------------------------------------------------------------------------------------
 
 
-def _read_manifest_json(path: Path) -> Dict[str, object]:
+def _read_manifest_json(path: Path) -> Dict[str, Any]:
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError) as exc:
@@ -543,7 +543,7 @@ class CacheReader:
                 "rerun build_cache on this directory to finish it"
             )
         self.manifest = m
-        self.shards: List[Dict[str, object]] = [e for e in m.get("shards", []) if int(e["num_samples"]) > 0]
+        self.shards: List[Dict[str, Any]] = [e for e in m.get("shards", []) if int(e["num_samples"]) > 0]
         if not self.shards:
             reasons = [f["reason"] for e in m.get("shards", []) for f in e.get("failures", [])][:3]
             raise CacheEmptyError(

@@ -5,7 +5,7 @@
 #       -> the synthetic closed-loop benchmark of the shipped BeTop checkpoint (results/ on the host)
 #   docker run --rm betop-planner betop simulate planner=pdm_closed challenge=cls_r suite=mini
 #   docker run --rm -e NUPLAN_DATA_ROOT=/data -e NUPLAN_MAPS_ROOT=/maps -v ...:/data -v ...:/maps betop-planner \
-#       python -m betop_planner.nuplan.cache_source scenario_builder=nuplan_mini scenario_filter=one_of_each_scenario_type cache_dir=/opt/betop-planner/cache/nuplan
+#       python -m betop_planner.nuplan.plugin.cache_source scenario_builder=nuplan_mini scenario_filter=one_of_each_scenario_type cache_dir=/opt/betop-planner/cache/nuplan
 #
 # The dependency set is requirements/nuplan.txt, the one the devkit is known to run with on
 # Python 3.11 (that file says why each pin). The devkit's own run_training.py needs lightning 1.9.5

@@ -3,7 +3,7 @@
 Both sides run the same synthetic scenario closed loop with non-reactive agents (CLS-NR, every
 step) and the shipped BeTopNet checkpoint:
 
-- nuPlan: ``betop_planner.nuplan.betop_planners.NuPlanBeTopPlanner`` in the devkit's ``Simulation``
+- nuPlan: ``betop_planner.nuplan.plugin.betop_planners.NuPlanBeTopPlanner`` in the devkit's ``Simulation``
   (configs composed from the devkit's ``+simulation=closed_loop_nonreactive_agents``); the step time
   is nuPlan's ``compute_trajectory`` runtime from the planner report, which contains the
   nuPlan -> core scene and core -> nuPlan trajectory conversions (``conversion_runtimes``).
@@ -119,8 +119,8 @@ def run_nuplan(scenario_type: str, seed: int, threads: int, output_dir: Path) ->
     from hydra.utils import instantiate
     from nuplan.planning.simulation.runner.simulations_runner import SimulationRunner
 
-    from betop_planner.nuplan.scenario import SyntheticScenario
-    from betop_planner.nuplan.simulation_setup import simulation_from_config
+    from betop_planner.nuplan.plugin.simulation_setup import simulation_from_config
+    from betop_planner.nuplan.world.scenario import SyntheticScenario
 
     cfg = _compose_nuplan_config(threads, output_dir)
     scenario = SyntheticScenario.from_reference(scenario_type, seed)

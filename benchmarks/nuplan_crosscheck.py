@@ -27,8 +27,8 @@ import numpy as np
 
 from betop_planner.app.cli import NETWORK_SHARE, TABLE_COLUMNS
 from betop_planner.metrics.closed_loop import closed_loop_metrics
-from betop_planner.nuplan.scenario import SyntheticScenario
-from betop_planner.nuplan.simulation_setup import run_in_nuplan
+from betop_planner.nuplan.plugin.simulation_setup import run_in_nuplan
+from betop_planner.nuplan.world.scenario import SyntheticScenario
 from betop_planner.planners.registry import build_planner
 from betop_planner.scenarios import SCENARIO_TYPES, generate
 from betop_planner.sim.engine import simulate

@@ -34,8 +34,8 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 from hydra.utils import instantiate
 
-from betop_planner.nuplan.scenario import SyntheticScenario
-from betop_planner.nuplan.simulation_setup import compose_simulation_config, simulation_from_config
+from betop_planner.nuplan.plugin.simulation_setup import compose_simulation_config, simulation_from_config
+from betop_planner.nuplan.world.scenario import SyntheticScenario
 from betop_planner.scenarios import SCENARIO_TYPES
 
 #: tuplan_garage's pdm_closed_planner.yaml, as its file gives it

@@ -33,11 +33,18 @@ LAYERS: Tuple[Tuple[str, ...], ...] = (
     ("sim",),
     ("evaluation", "viz"),
     ("training",),
-    ("nuplan",),  # the devkit adapters; entered lazily only from app/
+    ("nuplan",),  # the devkit adapters (inside them: NUPLAN_LAYERS); entered lazily only from app/
     ("app",),  # composition: CLI, Hydra compose, training entry, cache wiring
     ("__init__", "__main__"),
 )
 LEVEL = {unit: level for level, units in enumerate(LAYERS) for unit in units}
+
+# Inside nuplan/, bottom to top: its root modules ("": the devkit check and the conversions both
+# adapters share), world/ (core -> devkit: our maps, scenarios and agents served to the devkit) and
+# plugin/ (devkit -> core: the devkit runs our planners, builders, cache source and PDMScore).
+# plugin/ may import world/ (it recognises what world/ serves: a served map's bridges, the
+# synthetic builder); world/ never imports plugin/, and the root imports neither.
+NUPLAN_LAYERS: Tuple[str, ...] = ("", "world", "plugin")
 
 
 def _unit(module: str) -> str:
@@ -46,9 +53,10 @@ def _unit(module: str) -> str:
     return parts[1] if len(parts) > 1 else "__init__"
 
 
-def _imports(path: Path) -> Set[str]:
-    """:param path: a module file. :return: every betop_planner module it imports (absolute names)."""
-    rel = path.relative_to(PACKAGE.parent).with_suffix("")
+def _imports(path: Path, package_dir: Path = PACKAGE) -> Set[str]:
+    """:param path: a module file. :param package_dir: the package folder it is in.
+    :return: every betop_planner module it imports (absolute names)."""
+    rel = path.relative_to(package_dir.parent).with_suffix("")
     package = ".".join(rel.parts[:-1]) if path.name != "__init__.py" else ".".join(rel.parts[:-1])
     found = set()
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
@@ -134,6 +142,69 @@ def test_common_imports_nothing_above_it():
 def test_only_the_composition_layer_enters_the_nuplan_adapters():
     graph = _unit_graph()
     assert sorted(source for source, targets in graph.items() if "nuplan" in targets) == ["app"]
+
+
+def _nuplan_edges(package_dir: Path = PACKAGE) -> Dict[Tuple[str, str], List[str]]:
+    """:param package_dir: the package folder.
+    :return: (part of nuplan/, imported part) -> the modules that import it; a part is a subfolder
+    of nuplan/, or "" for its root modules."""
+    root = package_dir / "nuplan"
+
+    def part(module: str) -> str:
+        parts = module.split(".")
+        return parts[2] if len(parts) > 2 and (root / parts[2]).is_dir() else ""
+
+    edges: Dict[Tuple[str, str], List[str]] = defaultdict(list)
+    for path in sorted(root.rglob("*.py")):
+        module = ".".join(path.relative_to(package_dir.parent).with_suffix("").parts)
+        for name in _imports(path, package_dir):
+            if (name == "betop_planner.nuplan" or name.startswith("betop_planner.nuplan.")) and part(name) != part(module):
+                edges[(part(module), part(name))].append(module)
+    return edges
+
+
+def _nuplan_upward(package_dir: Path = PACKAGE) -> List[str]:
+    """:param package_dir: the package folder. :return: the imports inside nuplan/ that break NUPLAN_LAYERS."""
+    level = {part: i for i, part in enumerate(NUPLAN_LAYERS)}
+    where = {part: f"nuplan/{part}/" if part else "nuplan/*.py" for part in level}
+    return [
+        f"{where[source]} -> {where[target]} ({sorted(set(modules))[:3]})"
+        for (source, target), modules in sorted(_nuplan_edges(package_dir).items())
+        if level[target] > level[source]
+    ]
+
+
+def test_every_nuplan_subpackage_has_a_layer():
+    parts = {p.relative_to(PACKAGE / "nuplan").parts[0] for p in (PACKAGE / "nuplan").glob("*/**/*.py")}
+    assert sorted(parts - set(NUPLAN_LAYERS)) == [], "add the new nuplan/ subfolder to NUPLAN_LAYERS"
+    assert parts == set(NUPLAN_LAYERS) - {""}
+
+
+def test_the_nuplan_adapters_point_one_way():
+    """world/ (our world served to the devkit) never imports plugin/ (the devkit runs our code);
+    the root modules of nuplan/ (the shared conversions) import neither."""
+    assert _nuplan_upward() == []
+
+
+def test_the_one_way_rule_catches_an_import_against_it(tmp_path):
+    """The rule above, on a hand-made package: a deferred world -> plugin import and a root ->
+    world import are caught; plugin -> world and plugin -> root are allowed."""
+    modules = {
+        "__init__.py": "",
+        "nuplan/__init__.py": "",
+        "nuplan/conversions.py": "from betop_planner.nuplan import world\n",
+        "nuplan/world/__init__.py": "",
+        "nuplan/world/scenario.py": "from betop_planner.nuplan.conversions import x\ndef f():\n    from ..plugin.map_api import y\n",
+        "nuplan/plugin/__init__.py": "",
+        "nuplan/plugin/map_api.py": "from betop_planner.nuplan.world.scenario import z\nfrom betop_planner.nuplan.conversions import x\n",
+    }
+    for name, text in modules.items():
+        (tmp_path / "betop_planner" / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / "betop_planner" / name).write_text(text, encoding="utf-8")
+    assert _nuplan_upward(tmp_path / "betop_planner") == [
+        "nuplan/*.py -> nuplan/world/ (['betop_planner.nuplan.conversions'])",
+        "nuplan/world/ -> nuplan/plugin/ (['betop_planner.nuplan.world.scenario'])",
+    ]
 
 
 @pytest.mark.parametrize("unit", ["common", "maps", "control", "metrics", "planners", "sim", "training", "app"])

@@ -1,7 +1,7 @@
 """The first metric sample's yaw acceleration: a backward difference against the state before it.
 
 nuPlan's initial ego state of a synthetic scenario carries the yaw rate of its steering and the
-yaw acceleration against the log state before iteration 0 (``betop_planner.nuplan.scenario``);
+yaw acceleration against the log state before iteration 0 (``betop_planner.nuplan.world.scenario``);
 the core's comfort metric uses the same, so a run whose first simulated step turns the wheels is
 judged alike by both (it used to repeat the second sample's value, which nuPlan cannot know).
 """

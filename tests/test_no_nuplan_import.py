@@ -94,7 +94,7 @@ def test_adapter_without_devkit_raises_one_clear_import_error() -> None:
     assert "nuplan-devkit" in message and "pip install" in message and "docs/nuplan.md" in message
 
 
-@pytest.mark.parametrize("module", ["betop_planner.nuplan.planners", "betop_planner.nuplan.scenario"])
+@pytest.mark.parametrize("module", ["betop_planner.nuplan.plugin.planners", "betop_planner.nuplan.world.scenario"])
 def test_adapter_submodules_without_devkit_raise_the_same_error(module: str) -> None:
     """A submodule import fails at the package guard, not deep inside with a bare ModuleNotFoundError."""
     proc = _run(HIDE_DEVKIT + f"\ntry:\n    import {module}\nexcept ImportError as exc:\n    print(type(exc).__name__)\n")

@@ -50,11 +50,11 @@ SCRIPTS = {
             build_cache(Path({out!r}), [("a", 1), ("a", 2)], Sleepy(), Sleepy(), CacheConfig(scenarios_per_shard=1), workers=2)
         """
     ),
-    # `python -m betop_planner.nuplan.pdm_score ... workers=2`: the nuPlan PDM-score table's spawn pool
+    # `python -m betop_planner.nuplan.plugin.pdm_score ... workers=2`: the nuPlan PDM-score table's spawn pool
     "pdm_score": HEADER
     + textwrap.dedent(
         """
-        import betop_planner.nuplan.pdm_score as pdm_score
+        import betop_planner.nuplan.plugin.pdm_score as pdm_score
 
         if __name__ == "__main__":
             pdm_score._worker_score = Sleepy()  # what each worker runs per scenario: here it only waits

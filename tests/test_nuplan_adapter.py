@@ -35,8 +35,10 @@ from betop_planner.nuplan.conversions import (  # noqa: E402
     time_point_of_index,
     trajectory_to_interpolated,
 )
-from betop_planner.nuplan.map_api import RoadMapCache, build_road_map  # noqa: E402
-from betop_planner.nuplan.maps_db import (  # noqa: E402
+from betop_planner.nuplan.plugin.map_api import RoadMapCache, build_road_map  # noqa: E402
+from betop_planner.nuplan.plugin.planners import CorePlannerAdapter  # noqa: E402
+from betop_planner.nuplan.plugin.simulation_setup import compose_simulation_config, run_in_nuplan  # noqa: E402
+from betop_planner.nuplan.world.maps_db import (  # noqa: E402
     REQUIRED_LAYERS,
     InMemoryMapsDB,
     MapLayers,
@@ -44,10 +46,8 @@ from betop_planner.nuplan.maps_db import (  # noqa: E402
     build_map_layers,
     nuplan_map_from_road_map,
 )
-from betop_planner.nuplan.planners import CorePlannerAdapter  # noqa: E402
-from betop_planner.nuplan.scenario import ScenarioAdapterError, SyntheticScenario  # noqa: E402
-from betop_planner.nuplan.scenario_builder import ScenarioSelectionError, SyntheticScenarioBuilder  # noqa: E402
-from betop_planner.nuplan.simulation_setup import compose_simulation_config, run_in_nuplan  # noqa: E402
+from betop_planner.nuplan.world.scenario import ScenarioAdapterError, SyntheticScenario  # noqa: E402
+from betop_planner.nuplan.world.scenario_builder import ScenarioSelectionError, SyntheticScenarioBuilder  # noqa: E402
 from betop_planner.planners.interface import AbstractPlanner as CoreAbstractPlanner  # noqa: E402
 from betop_planner.planners.interface import Trajectory  # noqa: E402
 from betop_planner.planners.registry import available_planners, build_planner, register_planner  # noqa: E402
@@ -175,7 +175,7 @@ def test_expert_route_crosses_every_bridge(ref) -> None:
     from nuplan.common.maps.abstract_map_objects import LaneConnector
     from nuplan.planning.metrics.utils.route_extractor import get_route
 
-    from betop_planner.nuplan.maps_db import BRIDGE_SUFFIX
+    from betop_planner.nuplan.world.maps_db import BRIDGE_SUFFIX
 
     log = generate(*ref)
     nmap, layers = nuplan_map_from_road_map(log.map)
@@ -576,7 +576,7 @@ def test_plugin_leaves_other_hydra_apps_alone() -> None:
     """The search path grows only for applications that hold nuPlan's configs."""
     from hydra._internal.config_search_path_impl import ConfigSearchPathImpl
 
-    from betop_planner.nuplan.hydra_plugin import BETOP_NUPLAN_CONFIG_PATH, BetopPlannerSearchPathPlugin
+    from betop_planner.nuplan.plugin.hydra_plugin import BETOP_NUPLAN_CONFIG_PATH, BetopPlannerSearchPathPlugin
 
     plugin = BetopPlannerSearchPathPlugin()
     other = ConfigSearchPathImpl()

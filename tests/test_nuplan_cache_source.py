@@ -20,7 +20,7 @@ from betop_planner.app.wiring import log_factory as core_log_factory  # noqa: E4
 from betop_planner.features.builder import build_sample  # noqa: E402
 from betop_planner.features.factory import sample_builder  # noqa: E402
 from betop_planner.features.spec import FeatureSpec  # noqa: E402
-from betop_planner.nuplan.cache_source import (  # noqa: E402
+from betop_planner.nuplan.plugin.cache_source import (  # noqa: E402
     NuPlanSourceError,
     build_cache_from_nuplan_config,
     build_nuplan_cache,
@@ -29,8 +29,8 @@ from betop_planner.nuplan.cache_source import (  # noqa: E402
     main,
     parse_arguments,
 )
-from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
-from betop_planner.nuplan.scenario_log import scenario_to_log  # noqa: E402
+from betop_planner.nuplan.plugin.scenario_log import scenario_to_log  # noqa: E402
+from betop_planner.nuplan.world.scenario import SyntheticScenario  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 from betop_planner.training.cache import CacheConfig, CacheError, CacheReader, build_cache  # noqa: E402
 

@@ -114,7 +114,7 @@ def test_the_data_free_builders_are_exactly_ours_and_read_no_nuplan_variable():
 
 
 def test_the_plugin_stops_on_the_decision_before_adding_our_configs():
-    source = (REPO / "betop_planner" / "nuplan" / "hydra_plugin.py").read_text(encoding="utf-8")
+    source = (REPO / "betop_planner" / "nuplan" / "plugin" / "hydra_plugin.py").read_text(encoding="utf-8")
     body = source.split("def manipulate_search_path", 1)[1]
     assert body.index("nuplan_data_problem(sys.argv, os.environ)") < body.index("raise SystemExit(EXIT_USAGE)")
     assert body.index("raise SystemExit(EXIT_USAGE)") < body.index("search_path.append(")

@@ -24,7 +24,7 @@ from nuplan.planning.simulation.simulation_time_controller.simulation_iteration 
 
 from betop_planner.features.builder import build_features, build_sample  # noqa: E402
 from betop_planner.features.spec import FeatureSpec  # noqa: E402
-from betop_planner.nuplan.feature_builder import (  # noqa: E402
+from betop_planner.nuplan.plugin.feature_builder import (  # noqa: E402
     FEATURE_KEYS,
     TARGET_KEYS,
     BetopFeatureBuilder,
@@ -33,9 +33,9 @@ from betop_planner.nuplan.feature_builder import (  # noqa: E402
     BetopTargets,
     FeatureBuildError,
 )
-from betop_planner.nuplan.planner_input import history_window  # noqa: E402
-from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
-from betop_planner.nuplan.scenario_log import scenario_to_log  # noqa: E402
+from betop_planner.nuplan.plugin.planner_input import history_window  # noqa: E402
+from betop_planner.nuplan.plugin.scenario_log import scenario_to_log  # noqa: E402
+from betop_planner.nuplan.world.scenario import SyntheticScenario  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 
 pytestmark = pytest.mark.nuplan

@@ -72,7 +72,7 @@ def test_nuplan_config_finds_our_groups_in_a_clean_subprocess(tmp_path) -> None:
 import json
 from hydra.core.plugins import Plugins
 from hydra.plugins.search_path_plugin import SearchPathPlugin
-from betop_planner.nuplan.simulation_setup import compose_simulation_config
+from betop_planner.nuplan.plugin.simulation_setup import compose_simulation_config
 plugins = [p.__name__ for p in Plugins.instance().discover(SearchPathPlugin)]
 cfg = compose_simulation_config(["+betop_benchmark=cls_nr_test14_hard", "planner=betop_core_idm",
                                  "scenario_builder=betop_synthetic", "scenario_filter=betop_synthetic_one_per_type"])
@@ -83,8 +83,8 @@ print(json.dumps({"plugins": plugins, "planner": cfg.planner.betop_core_idm._tar
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert "BetopPlannerSearchPathPlugin" in out["plugins"]
-    assert out["planner"] == "betop_planner.nuplan.planners.CorePlannerAdapter"
-    assert out["builder"].startswith("betop_planner.nuplan.scenario_builder")
+    assert out["planner"] == "betop_planner.nuplan.plugin.planners.CorePlannerAdapter"
+    assert out["builder"].startswith("betop_planner.nuplan.world.scenario_builder")
     assert out["job"] == "closed_loop_nonreactive_agents"
 
 

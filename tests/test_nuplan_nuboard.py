@@ -35,8 +35,8 @@ from hydra import compose, initialize_config_module  # noqa: E402
 from hydra.core.global_hydra import GlobalHydra  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
 
-from betop_planner.nuplan.maps_db import MapsDBError  # noqa: E402
-from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
+from betop_planner.nuplan.world.maps_db import MapsDBError  # noqa: E402
+from betop_planner.nuplan.world.scenario import SyntheticScenario  # noqa: E402
 
 pytestmark = [pytest.mark.nuplan, pytest.mark.slow]
 

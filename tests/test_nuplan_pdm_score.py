@@ -1,4 +1,4 @@
-"""PDMScore and Test14-Inter mining over nuPlan scenarios (betop_planner.nuplan.pdm_score), run on
+"""PDMScore and Test14-Inter mining over nuPlan scenarios (betop_planner.nuplan.plugin.pdm_score), run on
 the synthetic nuPlan scenario builder and checked against the core's PDMScore of the same logs.
 
 Every test skips (with the reason) when the nuPlan devkit is not importable.
@@ -23,8 +23,8 @@ from betop_planner.common.state import NUM_FUTURE_STEPS, NUM_HISTORY_STEPS  # no
 from betop_planner.evaluation.inter_mining import is_inter  # noqa: E402
 from betop_planner.evaluation.pdm_score import SUB_SCORES, pdm_score_log  # noqa: E402
 from betop_planner.nuplan.conversions import ego_state_to_array  # noqa: E402
-from betop_planner.nuplan.map_api import RoadMapCache  # noqa: E402
-from betop_planner.nuplan.pdm_score import (  # noqa: E402
+from betop_planner.nuplan.plugin.map_api import RoadMapCache  # noqa: E402
+from betop_planner.nuplan.plugin.pdm_score import (  # noqa: E402
     PDM_LOG_CONFIG,
     NuPlanScoringError,
     build_nuplan_scenarios,
@@ -37,8 +37,8 @@ from betop_planner.nuplan.pdm_score import (  # noqa: E402
     score_scenarios,
     with_betop_search_path,
 )
-from betop_planner.nuplan.scenario_builder import ScenarioSelectionError, SyntheticScenarioBuilder  # noqa: E402
-from betop_planner.nuplan.scenario_log import scenario_to_log  # noqa: E402
+from betop_planner.nuplan.plugin.scenario_log import scenario_to_log  # noqa: E402
+from betop_planner.nuplan.world.scenario_builder import ScenarioSelectionError, SyntheticScenarioBuilder  # noqa: E402
 from betop_planner.planners.interface import AbstractPlanner as CoreAbstractPlanner  # noqa: E402
 from betop_planner.planners.registry import build_planner, register_planner  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
@@ -262,7 +262,7 @@ def test_argument_parsing() -> None:
 
 @pytest.mark.slow
 def test_command_line_scores_a_filter(logs, tmp_path) -> None:
-    """``python -m betop_planner.nuplan.pdm_score`` end to end: the filter's token list selects one scenario."""
+    """``python -m betop_planner.nuplan.plugin.pdm_score`` end to end: the filter's token list selects one scenario."""
     args = [
         "planner=pdm_closed",
         "version=v1.1",

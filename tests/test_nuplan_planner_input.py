@@ -18,11 +18,11 @@ from nuplan.planning.simulation.simulation_time_controller.simulation_iteration 
 
 from betop_planner.common.state import DT  # noqa: E402
 from betop_planner.nuplan.conversions import ConversionError  # noqa: E402
-from betop_planner.nuplan.feature_builder import FeatureBuildError, scene_from_simulation  # noqa: E402
-from betop_planner.nuplan.map_api import RoadMapCache  # noqa: E402
-from betop_planner.nuplan.planner_input import region_around_present, route_in_region, scene_from_planner_input  # noqa: E402
-from betop_planner.nuplan.planners import CorePlannerAdapter  # noqa: E402
-from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
+from betop_planner.nuplan.plugin.feature_builder import FeatureBuildError, scene_from_simulation  # noqa: E402
+from betop_planner.nuplan.plugin.map_api import RoadMapCache  # noqa: E402
+from betop_planner.nuplan.plugin.planner_input import region_around_present, route_in_region, scene_from_planner_input  # noqa: E402
+from betop_planner.nuplan.plugin.planners import CorePlannerAdapter  # noqa: E402
+from betop_planner.nuplan.world.scenario import SyntheticScenario  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 from betop_planner.scene import Scene  # noqa: E402
 

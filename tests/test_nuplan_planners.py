@@ -24,7 +24,7 @@ from test_nuplan_adapter import _compose, _planner_input  # noqa: E402
 
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.model.checkpoint import save_checkpoint  # noqa: E402
-from betop_planner.nuplan.betop_planners import (  # noqa: E402
+from betop_planner.nuplan.plugin.betop_planners import (  # noqa: E402
     CheckpointPathError,
     CoreStageReport,
     NuPlanBeTopPDMPlanner,
@@ -33,8 +33,8 @@ from betop_planner.nuplan.betop_planners import (  # noqa: E402
     resolve_nuplan_checkpoint,
     summarize_stage_segments,
 )
-from betop_planner.nuplan.planners import CorePlannerAdapter  # noqa: E402
-from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
+from betop_planner.nuplan.plugin.planners import CorePlannerAdapter  # noqa: E402
+from betop_planner.nuplan.world.scenario import SyntheticScenario  # noqa: E402
 from betop_planner.planners.baselines import PlannerConfigError  # noqa: E402
 from betop_planner.planners.betop import BeTopPlannerConfig  # noqa: E402
 from betop_planner.planners.shipped import SHIPPED, SHIPPED_CHECKPOINT  # noqa: E402
@@ -73,7 +73,7 @@ def test_betop_planner_runs_all_steps_in_nuplan_simulation(checkpoint, cut_in, e
     """149 steps of nuPlan's Simulation with planner=betop; the report carries the core's stage times."""
     from nuplan.planning.simulation.runner.simulations_runner import SimulationRunner
 
-    from betop_planner.nuplan.simulation_setup import simulation_from_config
+    from betop_planner.nuplan.plugin.simulation_setup import simulation_from_config
 
     # the random model's predictions are arbitrary: the imminent-collision brake is switched off
     cfg = _compose(
@@ -252,7 +252,7 @@ def test_model_loads_once_per_process_and_stays_out_of_pickles(checkpoint, cut_i
     import pickle
     import shutil
 
-    from betop_planner.nuplan import betop_planners
+    from betop_planner.nuplan.plugin import betop_planners
 
     monkeypatch.setattr(betop_planners, "_MODELS", {})
     monkeypatch.setattr(betop_planners, "MODEL_LOADS", [])
@@ -286,7 +286,7 @@ def test_model_loads_once_per_process_and_stays_out_of_pickles(checkpoint, cut_i
 def test_hydra_composes_the_network_preset_and_counts_its_plan_sources(checkpoint, cut_in) -> None:
     """planner=betop_network builds the core preset under its own name; the runner report sums
     where the executed steps' plans came from (the core's flat counters)."""
-    from betop_planner.nuplan.betop_planners import NuPlanBeTopNetworkPlanner
+    from betop_planner.nuplan.plugin.betop_planners import NuPlanBeTopNetworkPlanner
     from betop_planner.planners.betop import preset_config
 
     cfg = _compose(["planner=betop_network", f"planner.betop_network.checkpoint={checkpoint}", "+planner.betop_network.imminent_distance=0.0"])

@@ -16,9 +16,7 @@ pytest.importorskip("geopandas", reason="nuPlan devkit runtime dependencies miss
 
 import shapely  # noqa: E402
 
-from betop_planner.nuplan.maps_db import BRIDGE_SUFFIX, InMemoryMapsDB, MapsDBError  # noqa: E402
-from betop_planner.nuplan.scenario import SyntheticScenario  # noqa: E402
-from betop_planner.nuplan.scenario_log import (  # noqa: E402
+from betop_planner.nuplan.plugin.scenario_log import (  # noqa: E402
     MissingMapLayerError,
     ScenarioLogConfig,
     ScenarioLogConversionError,
@@ -27,6 +25,8 @@ from betop_planner.nuplan.scenario_log import (  # noqa: E402
     map_region_of_path,
     scenario_to_log,
 )
+from betop_planner.nuplan.world.maps_db import BRIDGE_SUFFIX, InMemoryMapsDB, MapsDBError  # noqa: E402
+from betop_planner.nuplan.world.scenario import SyntheticScenario  # noqa: E402
 from betop_planner.scenarios import generate  # noqa: E402
 from betop_planner.scene import ScenarioLog  # noqa: E402
 

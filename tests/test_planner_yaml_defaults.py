@@ -24,7 +24,7 @@ from betop_planner.planners.pdm.pdm_closed import PDMClosedConfig
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CORE_PLANNER_CONFIGS = REPO_ROOT / "betop_planner" / "config" / "planner"
 PLANNER_CONFIGS = REPO_ROOT / "betop_planner" / "config" / "nuplan" / "planner"
-MAP_API = REPO_ROOT / "betop_planner" / "nuplan" / "map_api.py"
+MAP_API = REPO_ROOT / "betop_planner" / "nuplan" / "plugin" / "map_api.py"
 CLASS_NAMES = {"betop": "NuPlanBeTopPlanner", "betop_pdm": "NuPlanBeTopPDMPlanner", "pdm_closed": "NuPlanPDMClosedPlanner"}
 #: the core config dataclasses behind each planner name (the registry's)
 CONFIG_CLASSES: Dict[str, List[type]] = {
@@ -81,7 +81,7 @@ def _planner_yamls() -> List[PlannerYaml]:
         assert core["name"] == name
         out.append(PlannerYaml(f"core/{name}", core["params"] or {}, classes))
         nuplan = yaml.safe_load((PLANNER_CONFIGS / f"{name}.yaml").read_text())[name]
-        assert nuplan["_target_"] == f"betop_planner.nuplan.betop_planners.{CLASS_NAMES[name]}"
+        assert nuplan["_target_"] == f"betop_planner.nuplan.plugin.betop_planners.{CLASS_NAMES[name]}"
         out.append(PlannerYaml(f"nuplan/{name}", nuplan, classes))
     return out
 
@@ -100,7 +100,7 @@ def _field_names(classes: List[type]) -> List[str]:
 
 
 def _default_map_radius() -> float:
-    """:return: ``DEFAULT_RADIUS`` of ``nuplan/map_api.py``, read from its source (the module imports the devkit)."""
+    """:return: ``DEFAULT_RADIUS`` of ``nuplan/plugin/map_api.py``, read from its source (the module imports the devkit)."""
     for node in ast.parse(MAP_API.read_text(encoding="utf-8")).body:
         if isinstance(node, (ast.Assign, ast.AnnAssign)):
             targets = node.targets if isinstance(node, ast.Assign) else [node.target]
@@ -157,7 +157,7 @@ def test_betop_network_yamls_are_the_preset() -> None:
     core = yaml.safe_load((CORE_PLANNER_CONFIGS / "betop_network.yaml").read_text())
     nuplan = yaml.safe_load((PLANNER_CONFIGS / "betop_network.yaml").read_text())["betop_network"]
     assert core["name"] == "betop_network"
-    assert nuplan["_target_"] == "betop_planner.nuplan.betop_planners.NuPlanBeTopNetworkPlanner"
+    assert nuplan["_target_"] == "betop_planner.nuplan.plugin.betop_planners.NuPlanBeTopNetworkPlanner"
     for where, params in (("core", core["params"]), ("nuplan", nuplan)):
         fields = {k: v for k, v in params.items() if k not in ("_target_", "_convert_", "checkpoint", "map_radius")}
         for key in PRESETS["betop_network"]:

@@ -57,7 +57,7 @@ def cache_build_requested(build: Mapping[str, Any]) -> bool:
 def build_cache_from_config(cfg: Mapping[str, Any]) -> Dict[str, object]:
     """Build (or resume) ``data.cache_dir`` from ``data.build`` with the real generator and builder,
     or, when ``data.build.nuplan.overrides`` names a devkit scenario builder + filter, from nuPlan
-    scenarios (:mod:`betop_planner.nuplan.cache_source`; needs the devkit).
+    scenarios (:mod:`betop_planner.nuplan.plugin.cache_source`; needs the devkit).
 
     :param cfg: training config (``data.cache_dir``, ``data.build``; optional ``spec`` overrides).
     :return: the cache manifest.
@@ -65,7 +65,7 @@ def build_cache_from_config(cfg: Mapping[str, Any]) -> Dict[str, object]:
     data = cfg["data"]
     build = data["build"]
     if has_nuplan_source(build):
-        from betop_planner.nuplan.cache_source import build_cache_from_nuplan_config  # needs the devkit
+        from betop_planner.nuplan.plugin.cache_source import build_cache_from_nuplan_config  # needs the devkit
 
         return build_cache_from_nuplan_config(cfg)
     spec = feature_spec(cfg.get("spec"))

@@ -1,5 +1,5 @@
 """Does a nuPlan command need nuPlan's data, and is it there? The check our Hydra search-path plugin
-runs before the devkit composes its config (``betop_planner/nuplan/hydra_plugin.py``).
+runs before the devkit composes its config (``betop_planner/nuplan/plugin/hydra_plugin.py``).
 
 Without it, ``run_simulation.py +betop_benchmark=... planner=betop`` on a machine without nuPlan's
 data ends, after Hydra has made an output folder under ``~/nuplan/exp``, in an 87-line omegaconf

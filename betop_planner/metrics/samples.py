@@ -143,7 +143,7 @@ def ego_yaw_rate_and_accel(
     :param vehicle: ego geometry (wheel base).
     :param previous_state: [EgoIndex.SIZE] the state ``dt`` before the first sample (the log's, before
         iteration 0): the first yaw acceleration is its backward difference, as nuPlan's initial ego
-        state carries it (``betop_planner.nuplan.scenario``). None: the first sample repeats the
+        state carries it (``betop_planner.nuplan.world.scenario``). None: the first sample repeats the
         second's, as nothing earlier is known.
     :return: [S, 2] (yaw rate [rad/s], yaw acceleration [rad/s^2]).
     """

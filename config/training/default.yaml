@@ -27,7 +27,7 @@ data:
                              # sample is the expert's recovery from where that planner's closed loop had ego
     nuplan:                  # nuPlan scenarios instead (needs the devkit; docs/nuplan_training.md)
       overrides: null        # devkit overrides, e.g. [scenario_builder=nuplan_mini, scenario_filter=all_scenarios]
-      log: {}                # ScenarioLogConfig fields (betop_planner/nuplan/scenario_log.py)
+      log: {}                # ScenarioLogConfig fields (betop_planner/nuplan/plugin/scenario_log.py)
 
 augmentation:                # ego present-state perturbation (training samples only), see training/dataset.py
   enabled: false

@@ -6,4 +6,4 @@ from __future__ import annotations
 import importlib.util
 
 if importlib.util.find_spec("nuplan") is not None:
-    from betop_planner.nuplan.hydra_plugin import BetopPlannerSearchPathPlugin  # noqa: F401
+    from betop_planner.nuplan.plugin.hydra_plugin import BetopPlannerSearchPathPlugin  # noqa: F401

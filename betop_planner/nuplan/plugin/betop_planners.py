@@ -39,8 +39,8 @@ from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTr
 
 from betop_planner.common.io import sha256_file
 from betop_planner.common.overrides import WiringError, coerce_fields
-from betop_planner.nuplan.map_api import DEFAULT_RADIUS
-from betop_planner.nuplan.planners import CorePlannerAdapter, CorePlannerReport
+from betop_planner.nuplan.plugin.map_api import DEFAULT_RADIUS
+from betop_planner.nuplan.plugin.planners import CorePlannerAdapter, CorePlannerReport
 from betop_planner.planners.baselines import PlannerConfigError
 from betop_planner.planners.plan_sources import PLAN_SOURCES, step_count_key
 from betop_planner.planners.shipped import SHIPPED, SHIPPED_CHECKPOINT, CheckpointNotFoundError

@@ -29,7 +29,7 @@ from omegaconf import OmegaConf
 
 from betop_planner.features.factory import BUILDER_ID, feature_spec, sample_builder
 from betop_planner.features.spec import FeatureSpec
-from betop_planner.nuplan.scenario_log import ScenarioLogConfig, scenario_to_log
+from betop_planner.nuplan.plugin.scenario_log import ScenarioLogConfig, scenario_to_log
 from betop_planner.scene import ScenarioLog
 from betop_planner.training.cache import CacheConfig, ScenarioRef, build_cache
 

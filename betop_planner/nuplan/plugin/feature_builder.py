@@ -33,8 +33,8 @@ from betop_planner.nuplan.conversions import (
     observations_to_tracks,
     scene_from_nuplan,
 )
-from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
-from betop_planner.nuplan.planner_input import history_window, region_around_present, scene_from_planner_input
+from betop_planner.nuplan.plugin.map_api import DEFAULT_RADIUS, RoadMapCache
+from betop_planner.nuplan.plugin.planner_input import history_window, region_around_present, scene_from_planner_input
 from betop_planner.scene import Scene
 
 #: model inputs (plus the frame's world pose), as :func:`build_features` returns them

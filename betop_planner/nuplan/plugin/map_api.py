@@ -152,7 +152,7 @@ def bridge_roadblock_ids(map_api: AbstractMap) -> FrozenSet[str]:
     :param map_api: a nuPlan map.
     :return: fids of its bridge roadblock connectors (empty for every other map, nuPlan's included).
     """
-    from betop_planner.nuplan.maps_db import InMemoryMapsDB
+    from betop_planner.nuplan.world.maps_db import InMemoryMapsDB
 
     db = getattr(map_api, "_maps_db", None)
     if not isinstance(db, InMemoryMapsDB):

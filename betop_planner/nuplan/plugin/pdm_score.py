@@ -49,8 +49,8 @@ from betop_planner.common.io import atomic_write_text
 from betop_planner.common.parent_watch import exit_with_parent
 from betop_planner.evaluation.inter_mining import GAMMA, is_inter, select_inter
 from betop_planner.evaluation.pdm_score import SUB_SCORES, PDMScoreVersion, pdm_score_log
-from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
-from betop_planner.nuplan.scenario_log import ScenarioLogConfig, scenario_to_log
+from betop_planner.nuplan.plugin.map_api import DEFAULT_RADIUS, RoadMapCache
+from betop_planner.nuplan.plugin.scenario_log import ScenarioLogConfig, scenario_to_log
 from betop_planner.planners.interface import AbstractPlanner
 from betop_planner.planners.registry import build_planner
 
@@ -312,7 +312,7 @@ def with_betop_search_path(overrides: Sequence[str]) -> List[str]:
     :param overrides: Hydra overrides; a ``hydra.searchpath=[...]`` among them gets betop's path appended.
     :return: the overrides, with a search path that holds nuPlan's and betop's configs.
     """
-    from betop_planner.nuplan.hydra_plugin import BETOP_NUPLAN_CONFIG_PATH
+    from betop_planner.nuplan.plugin.hydra_plugin import BETOP_NUPLAN_CONFIG_PATH
 
     out = list(overrides)
     for i, item in enumerate(out):
@@ -338,7 +338,7 @@ def build_nuplan_scenarios(overrides: Sequence[str]) -> List[AbstractScenario]:
     from nuplan.planning.script.builders.scenario_filter_builder import build_scenario_filter, is_valid_token
     from nuplan.planning.utils.multithreading.worker_sequential import Sequential
 
-    from betop_planner.nuplan.scenario_builder import SyntheticScenarioBuilder
+    from betop_planner.nuplan.world.scenario_builder import SyntheticScenarioBuilder
 
     GlobalHydra.instance().clear()
     initialize_config_module(NUPLAN_CONFIG_MODULE, version_base=None)

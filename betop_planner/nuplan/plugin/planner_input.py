@@ -24,8 +24,8 @@ from nuplan.planning.simulation.planner.abstract_planner import PlannerInitializ
 
 from betop_planner.common.state import DT
 from betop_planner.nuplan.conversions import ConversionError, FrameCache, check_history_lengths, scene_from_nuplan
-from betop_planner.nuplan.map_api import MapRegion, RoadMapCache
-from betop_planner.nuplan.scenario_log import iteration_stride
+from betop_planner.nuplan.plugin.map_api import MapRegion, RoadMapCache
+from betop_planner.nuplan.plugin.scenario_log import iteration_stride
 from betop_planner.scene import Scene
 
 #: how a scene's ``time_s`` is derived from the iteration index

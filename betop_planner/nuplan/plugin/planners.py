@@ -20,8 +20,8 @@ from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTr
 
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS
 from betop_planner.nuplan.conversions import FrameCache, ego_state_to_array, trajectory_to_interpolated
-from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
-from betop_planner.nuplan.planner_input import route_in_region, scene_from_planner_input
+from betop_planner.nuplan.plugin.map_api import DEFAULT_RADIUS, RoadMapCache
+from betop_planner.nuplan.plugin.planner_input import route_in_region, scene_from_planner_input
 from betop_planner.planners import interface as core
 from betop_planner.planners.registry import build_planner_from
 from betop_planner.scene import Scene

@@ -26,7 +26,7 @@ from betop_planner.common.state import DT, NUM_FUTURE_STEPS, NUM_HISTORY_STEPS, 
 from betop_planner.features.spec import FeatureSpec
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.nuplan.conversions import ego_states_to_array, observations_to_tracks, traffic_lights_to_dict
-from betop_planner.nuplan.map_api import MapRegion, RoadMapCache, build_road_map
+from betop_planner.nuplan.plugin.map_api import MapRegion, RoadMapCache, build_road_map
 from betop_planner.scene import ScenarioLog, TrafficLights
 
 #: [m] map kept beyond the ego path: the feature radius plus one polyline piece

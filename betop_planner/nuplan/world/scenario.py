@@ -27,7 +27,7 @@ from betop_planner.nuplan.conversions import (
     tracks_to_tracked_objects,
     traffic_lights_from_dict,
 )
-from betop_planner.nuplan.maps_db import InMemoryMapsDB, MapLayers, build_map_layers
+from betop_planner.nuplan.world.maps_db import InMemoryMapsDB, MapLayers, build_map_layers
 from betop_planner.scene import ScenarioLog
 
 LOG_NAME_PREFIX = "betop_synthetic"

@@ -20,8 +20,8 @@ from nuplan.planning.scenario_builder.abstract_scenario_builder import AbstractS
 from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
 from nuplan.planning.utils.multithreading.worker_pool import WorkerPool
 
-from betop_planner.nuplan.maps_db import InMemoryMapsDB, MapsDBError, build_map_layers
-from betop_planner.nuplan.scenario import SyntheticScenario, scenario_token
+from betop_planner.nuplan.world.maps_db import InMemoryMapsDB, MapsDBError, build_map_layers
+from betop_planner.nuplan.world.scenario import SyntheticScenario, scenario_token
 from betop_planner.scenarios import SCENARIO_TYPES, generate, parse_scenarios, suite
 
 ScenarioRef = Tuple[str, int]

@@ -3,7 +3,7 @@
 # defaults (tests/test_planner_yaml_defaults.py checks they agree, without the devkit). checkpoint: null -> the core
 # config's default checkpoint; override with planner.betop.checkpoint=/path/to/model.pt
 betop:
-  _target_: betop_planner.nuplan.betop_planners.NuPlanBeTopPlanner
+  _target_: betop_planner.nuplan.plugin.betop_planners.NuPlanBeTopPlanner
   _convert_: 'all'
   checkpoint: null
   map_radius: 200.0           # [m] map region converted for the core planner

@@ -5,7 +5,7 @@
 # drivable-area term. Any other field of BeTopPlannerConfig may be added with a plus
 # (+planner.betop_network.lambda_m=0.3); the values below are the preset's (tests/test_planner_yaml_defaults.py).
 betop_network:
-  _target_: betop_planner.nuplan.betop_planners.NuPlanBeTopNetworkPlanner
+  _target_: betop_planner.nuplan.plugin.betop_planners.NuPlanBeTopNetworkPlanner
   _convert_: 'all'
   checkpoint: null
   map_radius: 200.0           # [m] map region converted for the core planner

@@ -3,7 +3,7 @@
 # its defaults) plus any field of betop_planner.planners.pdm.pdm_closed.PDMClosedConfig, e.g.
 # +planner.betop_pdm.proposal.headway_time=1.0. checkpoint: null -> the core config's default.
 betop_pdm:
-  _target_: betop_planner.nuplan.betop_planners.NuPlanBeTopPDMPlanner
+  _target_: betop_planner.nuplan.plugin.betop_planners.NuPlanBeTopPDMPlanner
   _convert_: 'all'
   checkpoint: null
   map_radius: 200.0           # [m]

@@ -3,7 +3,7 @@
 # defaults; proposal / scorer take ProposalConfig / PDMScorerConfig fields, e.g.
 # +planner.pdm_closed.proposal.headway_time=1.0).
 pdm_closed:
-  _target_: betop_planner.nuplan.betop_planners.NuPlanPDMClosedPlanner
+  _target_: betop_planner.nuplan.plugin.betop_planners.NuPlanPDMClosedPlanner
   _convert_: 'all'
   map_radius: 200.0           # [m]
   proposal_steps: 40          # 4 s simulated and scored

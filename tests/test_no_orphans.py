@@ -51,11 +51,11 @@ SCRIPTS = {
             build_cache(Path({out!r}), [("a", 1), ("a", 2)], Sleepy(), Sleepy(), CacheConfig(scenarios_per_shard=1), workers=2)
         """
     ),
-    # `python -m betop_planner.nuplan.pdm_score ... workers=2`: the nuPlan PDM-score table's pool
+    # `python -m betop_planner.nuplan.plugin.pdm_score ... workers=2`: the nuPlan PDM-score table's pool
     "pdm_score": HEADER
     + textwrap.dedent(
         """
-        from betop_planner.nuplan.pdm_score import score_scenarios
+        from betop_planner.nuplan.plugin.pdm_score import score_scenarios
 
 
         class SleepyScenario:

@@ -5,7 +5,7 @@ defaults:
   - /planner_options@betop: betop
   - _self_
 betop:
-  _target_: betop_planner.nuplan.betop_planners.NuPlanBeTopPlanner
+  _target_: betop_planner.nuplan.plugin.betop_planners.NuPlanBeTopPlanner
   _convert_: 'all'
   checkpoint: null            # null: the core default ("shipped"); a relative path is also looked up in Hydra's original working directory
   map_radius: 200.0           # [m] map region converted for the core planner

@@ -5,6 +5,6 @@ defaults:
   - /planner_options@pdm_closed: pdm_closed
   - _self_
 pdm_closed:
-  _target_: betop_planner.nuplan.betop_planners.NuPlanPDMClosedPlanner
+  _target_: betop_planner.nuplan.plugin.betop_planners.NuPlanPDMClosedPlanner
   _convert_: 'all'
   map_radius: 200.0           # [m] map region converted for the core planner

@@ -6,8 +6,8 @@ iteration and ``num_future`` steps after the last one. A scenario sampled faster
 
 Ids are nuPlan's: tracks by track token, traffic lights by lane connector id, route and map by
 map object id. The map is the region of the scenario's map around the whole ego path (plus a
-margin), converted once with :func:`betop_planner.nuplan.map_api.build_road_map`, or, given a
-:class:`~betop_planner.nuplan.map_api.RoadMapCache`, the cache's fixed-radius region around ego's
+margin), converted once with :func:`betop_planner.nuplan.plugin.map_api.build_road_map`, or, given a
+:class:`~betop_planner.nuplan.plugin.map_api.RoadMapCache`, the cache's fixed-radius region around ego's
 first iteration (PDMScore scores thousands of one-iteration logs on a few maps).
 """
 
@@ -26,7 +26,7 @@ from betop_planner.common.state import DT, NUM_FUTURE_STEPS, NUM_HISTORY_STEPS, 
 from betop_planner.features.spec import FeatureSpec
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.nuplan.conversions import ego_states_to_array, observations_to_tracks, traffic_lights_to_dict
-from betop_planner.nuplan.map_api import MapRegion, RoadMapCache, build_road_map
+from betop_planner.nuplan.plugin.map_api import MapRegion, RoadMapCache, build_road_map
 from betop_planner.scene import ScenarioLog, TrafficLights
 
 #: [m] map kept beyond the ego path: the feature radius plus one polyline piece

@@ -8,7 +8,7 @@ Per scenario (one implementation, the core's): the nuPlan scenario becomes a sho
 :class:`~betop_planner.scene.ScenarioLog` around iteration 0 (the one nuPlan -> log converter,
 :func:`betop_planner.nuplan.scenario_log.scenario_to_log` with :data:`PDM_LOG_CONFIG`: 2 s of
 logged past, the present, 8 s of logged future; the map is a fixed-radius region around ego from a
-:class:`~betop_planner.nuplan.map_api.RoadMapCache` shared by a worker's scenarios),
+:class:`~betop_planner.nuplan.plugin.map_api.RoadMapCache` shared by a worker's scenarios),
 and :func:`betop_planner.evaluation.pdm_score.pdm_score_log` plans once, tracks 4 s with the LQR +
 kinematic bicycle against the logged (non-reactive) agents and scores with the core PDM scorer,
 PDM-Closed as the progress reference. ``planner`` is a core registry name (``pdm_closed``,
@@ -49,8 +49,8 @@ from betop_planner.common.io import atomic_write_text
 from betop_planner.common.jobs import JobOptions, JobResult, run_jobs
 from betop_planner.evaluation.inter_mining import GAMMA, is_inter, select_inter
 from betop_planner.evaluation.pdm_score import SUB_SCORES, PDMScoreVersion, pdm_score_log
-from betop_planner.nuplan.map_api import DEFAULT_RADIUS, RoadMapCache
-from betop_planner.nuplan.scenario_log import ScenarioLogConfig, scenario_to_log
+from betop_planner.nuplan.plugin.map_api import DEFAULT_RADIUS, RoadMapCache
+from betop_planner.nuplan.plugin.scenario_log import ScenarioLogConfig, scenario_to_log
 from betop_planner.planners.interface import AbstractPlanner
 from betop_planner.planners.registry import build_planner
 
@@ -330,7 +330,7 @@ def with_betop_search_path(overrides: Sequence[str]) -> List[str]:
     :param overrides: Hydra overrides; a ``hydra.searchpath=[...]`` among them gets betop's path appended.
     :return: the overrides, with a search path that holds nuPlan's and betop's configs.
     """
-    from betop_planner.nuplan.hydra_plugin import BETOP_NUPLAN_CONFIG_PATH
+    from betop_planner.nuplan.plugin.hydra_plugin import BETOP_NUPLAN_CONFIG_PATH
 
     out = list(overrides)
     for i, item in enumerate(out):
@@ -356,7 +356,7 @@ def build_nuplan_scenarios(overrides: Sequence[str]) -> List[AbstractScenario]:
     from nuplan.planning.script.builders.scenario_filter_builder import build_scenario_filter, is_valid_token
     from nuplan.planning.utils.multithreading.worker_sequential import Sequential
 
-    from betop_planner.nuplan.scenario_builder import SyntheticScenarioBuilder
+    from betop_planner.nuplan.world.scenario_builder import SyntheticScenarioBuilder
 
     GlobalHydra.instance().clear()
     initialize_config_module(NUPLAN_CONFIG_MODULE, version_base=None)

@@ -41,7 +41,7 @@ setup(
         "tqdm>=4.60",
     ],
     extras_require={
-        "test": ["pytest>=7", "ruff>=0.6"],
+        "test": ["pytest>=7", "ruff>=0.6", "mypy>=2.5"],
         # The devkit itself is installed from its repository (see README); this extra pins the
         # versions it is known to run with on Python 3.11.
         "nuplan": ["SQLAlchemy>=1.4,<2", "protobuf>=3.20,<4", "numpy<2"],

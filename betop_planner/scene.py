@@ -10,7 +10,7 @@ Time indexing of a log: index ``NUM_HISTORY_STEPS + i`` is scenario iteration ``
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
@@ -154,7 +154,7 @@ class ScenarioLog:
     num_history: int = NUM_HISTORY_STEPS
     num_iterations: int = NUM_ITERATIONS
     dt: float = DT
-    metadata: Dict[str, object] = field(default_factory=dict)
+    metadata: Dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         ego = np.asarray(self.ego, dtype=np.float64)

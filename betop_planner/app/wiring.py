@@ -6,14 +6,14 @@ trainer are in :mod:`betop_planner.training.components`.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Tuple
+from typing import Any, Dict, List, Mapping, Tuple, Union
 
 from betop_planner.common.overrides import WiringError
 from betop_planner.features.factory import BUILDER_ID, feature_spec, sample_builder
 from betop_planner.training.cache import CacheConfig, build_cache
 
 
-def log_factory(scenario_type: str, seed: int):
+def log_factory(scenario_type: str, seed: Union[int, str]):
     """:param scenario_type: type name. :param seed: seed. :return: the generated ScenarioLog (picklable top-level function)."""
     from betop_planner.scenarios.generator import generate
 

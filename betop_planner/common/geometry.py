@@ -108,7 +108,7 @@ def rotate_vectors(vectors: np.ndarray, theta: np.ndarray) -> np.ndarray:
     return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
 
 
-def box_corners(poses: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
+def box_corners(poses: np.ndarray, length: float | np.ndarray, width: float | np.ndarray) -> np.ndarray:
     """Corners of oriented boxes centred at ``poses``.
 
     :param poses: [..., 3] box centres.
@@ -191,7 +191,7 @@ def polyline_headings(polyline: np.ndarray) -> np.ndarray:
     return np.concatenate([h, h[-1:]])
 
 
-def interpolate_polyline(polyline: np.ndarray, stations: np.ndarray) -> np.ndarray:
+def interpolate_polyline(polyline: np.ndarray, stations: float | np.ndarray) -> np.ndarray:
     """Poses at given stations along a polyline (clamped to its ends).
 
     :param polyline: [P, 2] points.
@@ -226,6 +226,7 @@ def resample_polyline(polyline: np.ndarray, num_points: int | None = None, spaci
             raise ValueError(f"num_points must be >= 2, got {num_points}")
         stations = np.linspace(0.0, s[-1], num_points)
     else:
+        assert spacing is not None  # exactly one of the two is given (checked above)
         if spacing <= 0:
             raise ValueError(f"spacing must be positive, got {spacing}")
         stations = np.arange(0.0, s[-1], spacing)

@@ -32,14 +32,14 @@ class IDMParameters:
 
 
 def idm_acceleration(
-    velocity: np.ndarray,
-    gap: np.ndarray,
-    lead_velocity: np.ndarray,
-    target_velocity: np.ndarray,
-    min_gap: np.ndarray = 1.0,
-    headway_time: np.ndarray = 1.5,
-    accel_max: np.ndarray = 1.0,
-    decel_max: np.ndarray = 2.0,
+    velocity: float | np.ndarray,
+    gap: float | np.ndarray,
+    lead_velocity: float | np.ndarray,
+    target_velocity: float | np.ndarray,
+    min_gap: float | np.ndarray = 1.0,
+    headway_time: float | np.ndarray = 1.5,
+    accel_max: float | np.ndarray = 1.0,
+    decel_max: float | np.ndarray = 2.0,
 ) -> np.ndarray:
     """IDM acceleration, clipped to [-decel_max, accel_max] as nuPlan's forward-Euler solver does.
 

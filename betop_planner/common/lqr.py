@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Tuple
+from typing import Tuple, cast
 
 import numpy as np
 from scipy.linalg import solveh_banded
@@ -481,7 +481,7 @@ def tracking_targets(
         lateral_model=np.ascontiguousarray(lateral_model),
         longitudinal_gain=gain,
         reference_stopping=stopping,
-        any_stopping=stopping.any(0),
+        any_stopping=cast(np.ndarray, stopping.any(0)),  # cast: a reduction of a 2-d array is an array
     )
 
 

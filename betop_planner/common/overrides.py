@@ -27,7 +27,7 @@ import functools
 import numbers
 import re
 import typing
-from typing import Any, Dict, Mapping, Sequence
+from typing import Any, Dict, Mapping, Sequence, cast
 
 import numpy as np
 
@@ -65,7 +65,7 @@ def describe(annotation: Any) -> str:
     if origin in (tuple, list):
         return "a list"
     if dataclasses.is_dataclass(annotation):
-        return f"a mapping of {annotation.__name__} fields"
+        return f"a mapping of {cast(type, annotation).__name__} fields"  # cast: an annotation is a class, not an instance
     return {int: "an integer", float: "a number", bool: "true or false (or yes / no)", str: "a string"}.get(
         annotation, getattr(annotation, "__name__", str(annotation))
     )
@@ -81,7 +81,7 @@ def _to_int(value: Any, key: str) -> int:
     if isinstance(value, numbers.Integral):
         return int(value)
     if isinstance(value, numbers.Real) and np.isfinite(float(value)) and float(value).is_integer():
-        return int(value)
+        return int(value)  # type: ignore[call-overload]  # typeshed's int() refuses numbers.Real (typed __trunc__ -> Integral)
     if isinstance(value, str) and _INTEGER_TEXT.fullmatch(value.strip()):
         return int(value.strip())
     raise _refuse(key, int, value)

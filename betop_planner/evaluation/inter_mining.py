@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Callable, Dict, List, Mapping, Optional, Sequence, SupportsFloat, Tuple, Union, cast
 
 from betop_planner.common.io import atomic_write_text
 from betop_planner.evaluation.pdm_score import PDMScoreVersion, pdm_score_scenarios
@@ -70,8 +70,9 @@ def mine_inter(
     keys = [(str(t), int(s)) for t, s in specs]
     cav = pdm_score_scenarios(keys, ConstantAccelerationPlanner, version, log_factory=log_factory)
     expert = pdm_score_scenarios(keys, LogReplayPlanner, version, log_factory=log_factory)
-    cav_scores = {k: float(r["score"]) for k, r in zip(keys, cav)}
-    expert_scores = {k: float(r["score"]) for k, r in zip(keys, expert)}
+    # cast: a row's score is a float (pdm_score_scenarios)
+    cav_scores = {k: float(cast(SupportsFloat, r["score"])) for k, r in zip(keys, cav)}
+    expert_scores = {k: float(cast(SupportsFloat, r["score"])) for k, r in zip(keys, expert)}
     mined = select_inter(cav_scores, expert_scores, gamma)
     if out_path is not None:
         write_mined(out_path, mined, version, gamma, cav_scores, expert_scores)

@@ -167,7 +167,7 @@ def write_csv_atomic(rows: Sequence[Dict[str, object]], path: Union[str, Path], 
 
 
 def pdm_score_scenarios(
-    specs: Sequence[Union[Tuple[str, int], object]],
+    specs: Sequence[Union[Tuple[str, int], ScenarioSpec]],
     planner_factory: Callable[[], AbstractPlanner],
     version: Union[PDMScoreVersion, str] = PDMScoreVersion.V1_0,
     out_csv: Optional[Union[str, Path]] = None,

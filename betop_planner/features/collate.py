@@ -9,7 +9,7 @@ axis so no tensor has a zero-length token axis.
 
 from __future__ import annotations
 
-from typing import Dict, List, Mapping
+from typing import Dict, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -51,7 +51,7 @@ def _to_tensor(name: str, value: np.ndarray) -> torch.Tensor:
     raise CollateError(f"key '{name}' has unsupported dtype {value.dtype}")
 
 
-def collate_samples(samples: List[Mapping[str, np.ndarray]]) -> Dict[str, torch.Tensor]:
+def collate_samples(samples: Sequence[Mapping[str, np.ndarray]]) -> Dict[str, torch.Tensor]:
     """Stack samples (dicts of numpy arrays from the feature builder) into a batch.
 
     :param samples: one or more samples with identical keys and shapes.

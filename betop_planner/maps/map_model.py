@@ -226,7 +226,7 @@ class RoadMap:
             raise MapError(f"map '{self.name}' has no roadblock '{roadblock_id}'") from None
 
     # ------------------------------------------------------------------ spatial queries
-    def lanes_in_radius(self, point: Sequence[float], radius: float, include_connectors: bool = True) -> List[Lane]:
+    def lanes_in_radius(self, point: Sequence[float] | np.ndarray, radius: float, include_connectors: bool = True) -> List[Lane]:
         """Lanes whose polygon lies within ``radius`` of a point, in map order (deterministic).
 
         :param point: (x, y).
@@ -238,26 +238,26 @@ class RoadMap:
         lanes = [self.lanes[self._lane_ids[i]] for i in np.sort(idx)]
         return [ln for ln in lanes if include_connectors or not ln.is_connector]
 
-    def crosswalks_in_radius(self, point: Sequence[float], radius: float) -> List[Crosswalk]:
+    def crosswalks_in_radius(self, point: Sequence[float] | np.ndarray, radius: float) -> List[Crosswalk]:
         """:param point: (x, y). :param radius: [m]. :return: crosswalks within radius, in map order."""
         if not self._crosswalk_ids:
             return []
         idx = self._crosswalk_tree.query(shapely.Point(point[0], point[1]), predicate="dwithin", distance=radius)
         return [self.crosswalks[self._crosswalk_ids[i]] for i in np.sort(idx)]
 
-    def lanes_containing(self, point: Sequence[float]) -> List[Lane]:
+    def lanes_containing(self, point: Sequence[float] | np.ndarray) -> List[Lane]:
         """:param point: (x, y). :return: every lane/connector whose polygon contains the point."""
         idx = self._lane_tree.query(shapely.Point(point[0], point[1]), predicate="intersects")
         return [self.lanes[self._lane_ids[i]] for i in np.sort(idx)]
 
-    def roadblocks_containing(self, point: Sequence[float]) -> List[Roadblock]:
+    def roadblocks_containing(self, point: Sequence[float] | np.ndarray) -> List[Roadblock]:
         """:param point: (x, y). :return: roadblocks whose polygon contains the point."""
         idx = self._rb_tree.query(shapely.Point(point[0], point[1]), predicate="intersects")
         return [self.roadblocks[self._rb_ids[i]] for i in np.sort(idx)]
 
     def nearest_lane(
         self,
-        pose: Sequence[float],
+        pose: Sequence[float] | np.ndarray,
         heading_weight: float = 2.0,
         candidates: Optional[Iterable[str]] = None,
         max_distance: float = 50.0,
@@ -412,7 +412,7 @@ class RoadMap:
             out.append(p[1:] if np.linalg.norm(p[0] - out[-1][-1]) < 1e-3 else p)
         return np.concatenate(out)
 
-    def route_centerline(self, route_roadblock_ids: Sequence[str], pose: Sequence[float]) -> np.ndarray:
+    def route_centerline(self, route_roadblock_ids: Sequence[str], pose: Sequence[float] | np.ndarray) -> np.ndarray:
         """Centreline ego should follow: the route lane path from the lane best matching ``pose``.
 
         :param route_roadblock_ids: route.

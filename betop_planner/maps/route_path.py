@@ -19,9 +19,13 @@ _JUNCTION_TOLERANCE = 1e-3  # [m] lane_path_centerline's rule for dropping a dup
 class RouteSearchSettings(Protocol):
     """What the search reads from a planner's config (``IDMPlannerConfig`` has these fields)."""
 
-    max_route_distance: float
-    use_speed_limit: bool
-    target_velocity: float
+    # read-only properties, so frozen dataclasses such as IDMPlannerConfig match
+    @property
+    def max_route_distance(self) -> float: ...
+    @property
+    def use_speed_limit(self) -> bool: ...
+    @property
+    def target_velocity(self) -> float: ...
 
 
 @dataclass(frozen=True)

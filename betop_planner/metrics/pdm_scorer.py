@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple, cast
 
 import numpy as np
 import shapely
@@ -246,17 +246,18 @@ def ego_areas(
             interior[i] = road_map.lane_in_drivable_interior(lid)
         connector[i] = lane.is_connector
     corners_in, center_in = inside[..., :4], inside[..., 4]
-    rear_in_connector = inside[connector, ..., 5].any(0) if connector.any() else np.zeros(shape, dtype=bool)
+    # casts: reductions over one axis of [L, ..., k] arrays are arrays (the stubs say scalar-or-array)
+    rear_in_connector = cast(np.ndarray, inside[connector, ..., 5].any(0)) if connector.any() else np.zeros(shape, dtype=bool)
     any_corner = corners_in.any(-1)  # [L, ...]
     multiple = (any_corner.sum(0) > 1) & ~(corners_in.all(-1).any(0))
     # a corner inside a lane that lies in the drivable area's interior is on the drivable area:
     # only the other corners need the (large) drivable polygon's test; the answers are the same
-    drivable = corners_in[interior].any(0) if interior.any() else np.zeros(shape + (4,), dtype=bool)  # [..., 4]
+    drivable = cast(np.ndarray, corners_in[interior].any(0)) if interior.any() else np.zeros(shape + (4,), dtype=bool)  # [..., 4]
     rest = ~drivable
     if rest.any():
         drivable[rest] = road_map.is_in_drivable_area(corners[rest])
-    non_drivable = ~drivable.all(-1)
-    oncoming = ~center_in[np.asarray(on_route, dtype=bool)].any(0) if len(lane_ids) else np.ones(shape, dtype=bool)
+    non_drivable = ~cast(np.ndarray, drivable.all(-1))
+    oncoming = ~cast(np.ndarray, center_in[np.asarray(on_route, dtype=bool)].any(0)) if len(lane_ids) else np.ones(shape, dtype=bool)
     return multiple, non_drivable, oncoming, rear_in_connector
 
 

@@ -75,7 +75,7 @@ class _ProgressComputer:
         # roadblock (and for the first pose on the first baseline)
         need = self.inside.copy()
         need[0, 0] = True
-        self.proj = np.zeros(need.shape)
+        self.proj: np.ndarray = np.zeros(need.shape)  # annotated: the stubs give zeros of an unknown-length shape a 0-d one
         b_idx, s_idx = np.nonzero(need)
         lanes = np.array([b.baseline for b in blocks], dtype=np.int64)
         self.proj[b_idx, s_idx] = queries.locate(lanes[b_idx], pts[s_idx])

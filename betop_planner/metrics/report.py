@@ -16,7 +16,7 @@ import io
 import json
 from collections import defaultdict
 from pathlib import Path
-from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Dict, List, Mapping, Optional, Sequence, SupportsFloat, Tuple, cast
 
 import numpy as np
 
@@ -88,7 +88,8 @@ def aggregate(rows: List[Dict[str, object]]) -> Dict[str, float]:
     total = len(rows)
     out: Dict[str, float] = {"num_scenarios": float(total)}
     for c in cols:
-        vals = [float(r[c]) for r in rows if r.get(c) is not None]
+        # cast: the metric columns hold numbers (score_history's values)
+        vals = [float(cast(SupportsFloat, r[c])) for r in rows if r.get(c) is not None]
         out[c] = float(np.sum(vals) / total) if vals else float("nan")
     by_type: Dict[str, List[Dict[str, object]]] = defaultdict(list)
     for r in rows:
@@ -97,12 +98,12 @@ def aggregate(rows: List[Dict[str, object]]) -> Dict[str, float]:
         group = by_type[t]
         out[f"{t}/num_scenarios"] = float(len(group))
         for c in cols:
-            vals = [float(r[c]) for r in group if r.get(c) is not None]
+            vals = [float(cast(SupportsFloat, r[c])) for r in group if r.get(c) is not None]  # cast: as above
             out[f"{t}/{c}"] = float(np.mean(vals)) if vals else float("nan")
     return out
 
 
-def _finite_or_none(values: Dict[str, object]) -> Dict[str, object]:
+def _finite_or_none(values: Mapping[str, object]) -> Dict[str, object]:
     # strict JSON has no NaN / inf: a metric nobody reported becomes null
     return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in values.items()}
 

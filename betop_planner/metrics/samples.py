@@ -199,7 +199,12 @@ def agent_samples(agents: AgentTracks, num_samples: int) -> AgentSamples:
 
 
 def boxes_intersect(
-    pose_a: np.ndarray, length_a: np.ndarray, width_a: np.ndarray, pose_b: np.ndarray, length_b: np.ndarray, width_b: np.ndarray
+    pose_a: np.ndarray,
+    length_a: float | np.ndarray,
+    width_a: float | np.ndarray,
+    pose_b: np.ndarray,
+    length_b: float | np.ndarray,
+    width_b: float | np.ndarray,
 ) -> np.ndarray:
     """Oriented-box intersection by the separating-axis test, batched; touching counts (shapely ``intersects``).
 

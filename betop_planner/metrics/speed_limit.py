@@ -15,7 +15,7 @@ violation. With over-speed ``o_t = max(0, speed_t - limit_t)``:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional
+from typing import List, Optional, cast
 
 import numpy as np
 
@@ -42,7 +42,7 @@ def _limit(queries: MapQueries, objs: RouteObjects) -> Optional[float]:
     # an unknown limit anywhere (None) means no check; a connector without neighbours cannot be checked either
     if not limits or not all(limits):
         return None
-    return float(max(limits))
+    return float(max(cast(List[float], limits)))  # cast: all() above leaves no None
 
 
 def overspeed(queries: MapQueries, speed: np.ndarray, route: List[RouteObjects]) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, cast
 
 import torch
 from torch import Tensor, nn
@@ -201,7 +201,8 @@ class BeTopNet(nn.Module):
                 # Fed back as displacements from each agent's present position (frame-shift invariant).
                 feedback_xy = out["agent_traj"][..., steps, 0:2] - pose[:, :, None, None, 0:2]  # [B, Aq, M, F, 2]
             else:
-                feedback_xy = heads.prediction.mean_displacements(queries, steps, step_prior)
+                # cast: self.heads holds IPPHeads (a ModuleList yields plain Modules)
+                feedback_xy = cast(IPPHeads, heads).prediction.mean_displacements(queries, steps, step_prior)
             layers.append(out)
         final: Dict[str, Any] = dict(layers[-1])
         final["layers"] = layers

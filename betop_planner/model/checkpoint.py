@@ -35,7 +35,7 @@ import pickle
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, List, Mapping, Optional
+from typing import Any, Callable, Dict, List, Mapping, Optional
 
 import torch
 from torch import nn
@@ -92,7 +92,7 @@ def weights_sha256(state_dict: Mapping[str, torch.Tensor]) -> str:
     return h.hexdigest()
 
 
-def _plain(value: object) -> object:
+def _plain(value: object) -> Any:
     """JSON round trip: keeps the payload loadable with ``weights_only=True``."""
     return json.loads(json.dumps(value, default=str))
 
@@ -161,11 +161,11 @@ def describe_mismatch(expected: Mapping[str, torch.Tensor], found: Mapping[str, 
     return problems
 
 
-def read_checkpoint(path: Path) -> Dict[str, object]:
+def read_checkpoint(path: Path) -> Dict[str, Any]:
     """Read a checkpoint's payload without building a model (verifies format and weights hash).
 
     :param path: checkpoint file.
-    :return: the payload dict.
+    :return: the payload dict (values as loaded: only the format and the weights are checked).
     """
     path = Path(path)
     if not path.is_file():
@@ -215,7 +215,7 @@ def _check_container(path: Path) -> None:
     raise CheckpointError(f"checkpoint {path} is not a torch checkpoint (no zip archive header: damaged or another format)")
 
 
-def verify_model_card(path: Path, payload: Mapping[str, object]) -> None:
+def verify_model_card(path: Path, payload: Mapping[str, Any]) -> None:
     """Check that the model card next to a checkpoint describes it (no card: nothing to check).
 
     The card records the weights' sha256 and the model config; a card whose sha256 differs

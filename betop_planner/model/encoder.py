@@ -8,7 +8,7 @@ valid count. Padded tokens come out as exact zeros, so adding padding changes no
 from __future__ import annotations
 
 import math
-from typing import Dict, Optional, Tuple
+from typing import Dict, Optional, Tuple, cast
 
 import torch
 import torch.nn.functional as F
@@ -48,6 +48,8 @@ class PoseEncoding(nn.Module):
 
     :param config: model sizes (``pos_frequencies``, ``pos_scale``, ``d_model``).
     """
+
+    frequencies: Tensor  # a buffer, registered in __init__
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -103,6 +105,7 @@ class PointNetEncoder(nn.Module):
         # stage2's first Linear on cat([h, pooled[set]]) is W_h h + (W_p pooled + b)[set]: the pooled
         # half is applied per set, not per point, which halves the per-point product (same weights).
         linear, norm, act = self.stage2
+        linear = cast(nn.Linear, linear)  # stage2 starts with a Linear (a Sequential yields plain Modules)
         w_point, w_set = linear.weight[:, : self.hidden_dim], linear.weight[:, self.hidden_dim :]
         per_set = F.linear(pooled, w_set, linear.bias)  # [S, D]
         h2 = act(norm(torch.addmm(per_set.index_select(0, set_idx), h, w_point.t())))  # [V, D]

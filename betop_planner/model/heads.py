@@ -5,7 +5,7 @@ Trajectory channels (last axis, 6): mu_x, mu_y, log sigma_x, log sigma_y, rho, h
 
 from __future__ import annotations
 
-from typing import Dict, Optional
+from typing import Dict, Optional, cast
 
 import torch
 import torch.nn.functional as F
@@ -111,7 +111,7 @@ class PredictionHead(nn.Module):
         hidden = queries
         for module in list(self.traj)[:-1]:
             hidden = module(hidden)  # [B, A, M, D]
-        last = self.traj[-1]
+        last = cast(nn.Linear, self.traj[-1])  # cast: _mlp ends in a Linear (a Sequential yields plain Modules)
         rows = last.weight.reshape(self.num_future, TRAJ_CHANNELS, -1)[:, 0:2].cumsum(0)[steps]  # [F, 2, D]
         bias = last.bias.reshape(self.num_future, TRAJ_CHANNELS)[:, 0:2].cumsum(0)[steps]  # [F, 2]
         out = F.linear(hidden, rows.flatten(0, 1) * STEP_SCALE, bias.flatten() * STEP_SCALE)

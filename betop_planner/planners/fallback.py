@@ -29,7 +29,7 @@ import abc
 import functools
 import math
 from dataclasses import dataclass
-from typing import Any, Callable, Dict, List, Optional
+from typing import TYPE_CHECKING, Any, Callable, Dict, List, Optional, cast
 
 import numpy as np
 
@@ -39,6 +39,10 @@ from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.planners.interface import AbstractPlanner, PlannerInitialization, PlannerInput
 from betop_planner.scene import Scene
 from betop_planner.trajectory import Trajectory, TrajectoryError
+
+if TYPE_CHECKING:  # for annotations only: baselines imports this module
+    from betop_planner.maps.map_model import RoadMap
+    from betop_planner.planners.baselines import StepTimer
 
 MAX_RECORDED_FALLBACKS = 20  # the report keeps the first reasons; the count is always complete
 REASON_INVALID_PLAN = "invalid_plan"
@@ -321,7 +325,8 @@ class FallbackGuard:
             if scene is None:
                 raise
         if problem is None or scene is None:
-            return trajectory
+            # cast: reached only when fallback() returned (had it raised, a missing scene re-raises and a scene leaves a problem)
+            return cast(Trajectory, trajectory)
         self.kinds[REASON_NON_FINITE_FALLBACK] = self.kinds.get(REASON_NON_FINITE_FALLBACK, 0) + 1
         if len(self.records) < self.max_recorded:
             self.records.append(
@@ -378,10 +383,15 @@ class GuardedPlanner(AbstractPlanner):
     report, as a failed step is, instead of the simulator losing the planner for the scenario.
     """
 
+    # set by every subclass (see above); declared for the checks below
+    _map: Optional[RoadMap]
+    _timer: StepTimer
+    _guard: FallbackGuard
+
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
         if "initialize" in cls.__dict__:
-            cls.initialize = _guarded_initialize(cls.__dict__["initialize"])  # type: ignore[method-assign]
+            setattr(cls, "initialize", _guarded_initialize(cls.__dict__["initialize"]))  # setattr: mypy refuses assigning to a method
 
     @abc.abstractmethod
     def _plan(self, scene: Scene) -> Trajectory:

@@ -255,6 +255,7 @@ class IDMPlanner(GuardedPlanner):
             off_path = abs(float(d)) > cfg.reanchor_distance or abs(float(wrap_angle(pose[2] - h))) > cfg.reanchor_heading
             if not off_path:
                 return float(s), float(d), float(h)
+        assert self._map is not None  # set by initialize: compute_planner_trajectory plans only after it succeeded
         self._path = build_route_path(self._map, self._route, pose, cfg)
         self._num_path_builds += 1
         s, d, h = project_points(self._path.polyline, pose[:2])
@@ -262,6 +263,7 @@ class IDMPlanner(GuardedPlanner):
 
     def _find_leads(self, scene: Scene, ego_station: float) -> Leads:
         """Agents occupying the corridor ahead, red-light stop points and the route end."""
+        assert self._path is not None  # _anchor set it this step
         cfg, path, veh = self._config, self._path, self._vehicle
         max_speed = max(float(path.lane_target_speed.max()), float(scene.ego_state[EgoIndex.VX]))
         lookahead_end = ego_station + veh.front_length + max_speed * cfg.horizon_s
@@ -324,6 +326,7 @@ class IDMPlanner(GuardedPlanner):
         lead_rear, lead_speed = float(leads.rear_station[j]), float(leads.velocity[j])
         kind = leads.kind[j] if lead_rear - (station + front) < _influence_gap(speed, cfg) else LEAD_NONE
         self._lead_counts[kind] = self._lead_counts.get(kind, 0) + 1
+        assert self._path is not None  # _anchor set it this step
         lane_start = self._path.lane_start.tolist()
         lane_speed = self._path.lane_target_speed.tolist()
         stations, speeds = np.empty(n + 1), np.empty(n + 1)
@@ -362,6 +365,7 @@ class IDMPlanner(GuardedPlanner):
 
         :return: [T, 3] poses.
         """
+        assert self._path is not None  # _anchor set it this step
         base = interpolate_polyline(self._path.polyline, stations)  # [T, 3]
         length = self._config.lateral_convergence_distance
         u = np.clip((stations - station0) / length, 0.0, 1.0)

@@ -116,7 +116,8 @@ class _Simulation(RightOfWayRules, LateralManeuvers):
         and goes otherwise; it never signals a lane change (it has no indicator), so nobody opens
         a gap for it. The others read these the way they read any actor's: ``going`` now,
         ``yielding_to`` and ``held_station`` one step later."""
-        e = int(self.external)  # type: ignore[arg-type] - called only when set
+        assert self.external is not None  # called only when set
+        e = int(self.external)
         front, rear = float(self.s[e] + self.length[e] / 2.0), float(self.s[e] - self.length[e] / 2.0)
         waiting = bool(self.v[e] < EXTERNAL_WAIT_SPEED)
         self.signalling[e] = False
@@ -251,7 +252,7 @@ class _Simulation(RightOfWayRules, LateralManeuvers):
         if self.external is not None:
             self._external_intent(step)
         # polite followers open a gap for signalling neighbours ahead of them
-        for i in np.flatnonzero(self.signalling):
+        for i in np.flatnonzero(self.signalling).tolist():  # python ints, as i is in the loops above
             for j in self.signal_followers.get(int(i), []):
                 if self.specs[j].personality.politeness <= 0.5 or not in_win[j, i]:
                     continue

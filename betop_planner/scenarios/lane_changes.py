@@ -92,6 +92,7 @@ class LateralManeuvers(ActorState):
             if m.lane_end_station is not None:
                 add(m.lane_end_station - PASS_WAIT_GAP - self._front(i) + self.min_gap[i], 0.0)
             return
+        assert m.obstacle_id is not None  # a pass names its obstacle (Maneuver checks)
         o = self.id_index.get(m.obstacle_id)
         if o is None or not self.active[o]:
             return

@@ -63,7 +63,7 @@ class ActorPath:
     lane_starts: np.ndarray
     controls: Tuple[PathControl, ...]
 
-    def pose_at(self, station: np.ndarray, offset: np.ndarray = 0.0, offset_slope: np.ndarray = 0.0) -> np.ndarray:
+    def pose_at(self, station: float | np.ndarray, offset: float | np.ndarray = 0.0, offset_slope: float | np.ndarray = 0.0) -> np.ndarray:
         """Pose at stations, shifted sideways.
 
         :param station: [...] stations.
@@ -152,6 +152,7 @@ def build_path(
     limit = np.where(np.isfinite(limit), limit, np.nanmax(np.append(limit, 1.0)))
     controls = []
     if polyline is None:
+        assert road_map is not None  # a lane path without a map raised above
         stop_kinds = {s.lane_id: s.kind for s in road_map.stop_lines.values()}
         for start, lid in zip(lane_starts, lane_ids):
             lane = road_map.lane(lid)

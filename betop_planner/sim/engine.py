@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Callable, List, Optional, Protocol, Tuple
+from typing import Callable, Dict, List, Optional, Protocol, Tuple, Union
 
 import numpy as np
 
@@ -270,6 +270,7 @@ class Simulator:
             if cfg.challenge == Challenge.OPEN_LOOP:
                 next_ego = log.ego[k + 1]
             elif trajectory is not None:
+                assert controller is not None  # None only in open loop (the branch above)
                 try:
                     next_ego = self._track(controller, ego[k], trajectory, time_s, dt)
                 except PlannerFailure as exc:
@@ -287,7 +288,7 @@ class Simulator:
 
         wall_s = time.perf_counter() - wall_start
         planner_time_s = float(np.nansum(step_times))
-        report = {
+        report: Dict[str, object] = {
             "planner_report": _planner_report(planner),
             "agents_report": policy.report(),
             "failure_iteration": failure_iteration,
@@ -387,7 +388,7 @@ def _planner_report(planner: AbstractPlanner) -> dict:
 def simulate(
     log: ScenarioLog,
     planner: AbstractPlanner,
-    challenge: Challenge = Challenge.CLOSED_LOOP_NONREACTIVE,
+    challenge: Union[Challenge, str] = Challenge.CLOSED_LOOP_NONREACTIVE,
     controller: Optional[EgoController] = None,
 ) -> SimulationHistory:
     """One-call convenience over :class:`Simulator`.
@@ -398,4 +399,4 @@ def simulate(
     :param controller: ego controller; ``None`` for nuPlan's two-stage controller.
     :return: the simulation history.
     """
-    return Simulator(SimulatorConfig(challenge=challenge), controller=controller).run(log, planner)
+    return Simulator(SimulatorConfig(challenge=Challenge.parse(challenge)), controller=controller).run(log, planner)

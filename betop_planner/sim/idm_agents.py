@@ -164,14 +164,14 @@ class IDMAgents(AgentPolicy):
             self._stop_lines.setdefault(stop_line.lane_id, []).append(Polygon(stop_line.polygon))
         types = tracks.types
         self._open_loop_rows = np.nonzero(np.isin(types, cfg.open_loop_types))[0]
-        vehicle_rows = np.nonzero((types == int(AgentType.VEHICLE)) & tracks.valid[:, k])[0]
+        vehicle_rows: np.ndarray = np.nonzero((types == int(AgentType.VEHICLE)) & tracks.valid[:, k])[0]
 
         open_loop_now = self._open_loop_rows[tracks.valid[self._open_loop_rows, k]]
         occupied = list(box_polygons(tracks.states[open_loop_now, k, :3], tracks.sizes[open_loop_now]))
         occupied.append(ego_footprint(ego_state, self._vehicle))
         ego_speed = float(np.hypot(ego_state[EgoIndex.VX], ego_state[EgoIndex.VY]))
 
-        kept: List[Tuple[int, Lane, float, float, Polygon, np.ndarray]] = []
+        kept: List[Tuple[int, Lane, np.ndarray, float, float, Polygon, np.ndarray]] = []
         self._num_dropped = 0
         for row in vehicle_rows:
             state = tracks.states[row, k]
@@ -268,6 +268,7 @@ class IDMAgents(AgentPolicy):
             speed along the agent's heading [A'] [m/s]).
         """
         log = self._log
+        assert log is not None  # set by initialize; only propagate calls this, after checking
         # obstacles: ego, every active agent's footprint, open-loop objects now, red stop lines on routes
         tracks = log.agents
         ol_rows = self._open_loop_rows[tracks.valid[self._open_loop_rows, k]]
@@ -321,6 +322,7 @@ class IDMAgents(AgentPolicy):
 
         :return: True when the path changed (the packed arrays must be rebuilt).
         """
+        assert self._log is not None  # set by initialize; only propagate calls this, after checking
         cfg, road_map = self._config, self._log.map
         path = self._paths[a]
         stations = arc_length(path)
@@ -392,6 +394,7 @@ class IDMAgents(AgentPolicy):
 
     def _observe(self, k: int) -> Tuple[np.ndarray, np.ndarray]:
         """:param k: log step of the present. :return: (states [N, AgentIndex.SIZE], valid [N]) of all log agents."""
+        assert self._log is not None  # set by initialize, which runs first
         tracks = self._log.agents
         states = np.zeros((tracks.num_agents, AgentIndex.SIZE))
         valid = np.zeros(tracks.num_agents, dtype=bool)

@@ -30,7 +30,7 @@ import numpy as np
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import AgentIndex, EgoIndex
 from betop_planner.common.vehicle import center_to_rear_axle, rear_axle_to_center
-from betop_planner.scenarios.catalog import EGO_ID
+from betop_planner.scenarios.catalog import EGO_ID, ScenarioSetup
 from betop_planner.scenarios.driver import SteppedDriver
 from betop_planner.scenarios.generator import build_setup
 from betop_planner.scenarios.paths import project_onto_samples
@@ -98,7 +98,7 @@ class InteractiveAgents(AgentPolicy):
         self._ego = -1
         self._latched_iteration: Optional[int] = None
         self._max_offsets = np.zeros(3)
-        self._setup = None
+        self._setup: Optional[ScenarioSetup] = None
 
     def initialize(self, log: ScenarioLog, ego_state: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """:param log: a synthetic scenario. :param ego_state: ego at iteration 0 (the log's).
@@ -139,6 +139,7 @@ class InteractiveAgents(AgentPolicy):
 
     def _outside_corridor(self, centre: np.ndarray, speed: float) -> bool:
         """Whether the simulated ego has left the corridor around the driver's own (expert) ego."""
+        assert self._driver is not None and self._setup is not None  # set by initialize; propagate checks it
         result, step, e = self._driver.result(), self._driver.step, self._ego
         path = self._setup.actors[e].path
         station, lateral, _, _ = project_onto_samples(path.points[None], path.headings[None], path.stations[None], centre[None, None, :2])
@@ -155,6 +156,7 @@ class InteractiveAgents(AgentPolicy):
 
     def _states(self) -> Tuple[np.ndarray, np.ndarray]:
         """The log's agents (in the log's order) at the driver's present step."""
+        assert self._driver is not None  # set by initialize before it (or propagate) calls this
         result, k = self._driver.result(), self._driver.step
         rows = self._rows
         states = np.zeros((len(rows), int(AgentIndex.SIZE)))
@@ -172,6 +174,7 @@ class InteractiveAgents(AgentPolicy):
         offsets from the expert before that, and whether ego passed its key agents first."""
         if self._driver is None or self._log is None:
             return {}
+        assert self._setup is not None  # set with the driver
         result = self._driver.result()
         lengths = np.array([a.length for a in self._setup.actors])
         ids = {a.id: i for i, a in enumerate(self._setup.actors)}
@@ -213,6 +216,7 @@ def recovery_log(log: ScenarioLog, ego: np.ndarray, iteration: int, corridor: Ex
     for i in range(int(iteration)):
         policy.propagate(i, ego[i])
     driver, e = policy._driver, policy._ego
+    assert driver is not None  # set by initialize
     present = ego[iteration]
     driver.drive_externally(e, rear_axle_to_center(present[: EgoIndex.HEADING + 1]), float(present[EgoIndex.VX]))
     driver.hand_back()

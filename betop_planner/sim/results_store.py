@@ -30,7 +30,7 @@ import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Iterator, List, Mapping, Optional, Tuple, Union
+from typing import Dict, Iterator, List, Mapping, Optional, Tuple, Union, cast
 
 from betop_planner.common.io import atomic_write_text
 
@@ -288,7 +288,7 @@ class ResultsStore:
         if "scenario_id" not in row:
             raise ResultsStoreError("a result row needs a 'scenario_id'")
         target = self.path(str(row["scenario_id"]))
-        body = json_safe({k: v for k, v in row.items() if k != ROW_DIGEST_KEY})
+        body = cast(Dict[str, object], json_safe({k: v for k, v in row.items() if k != ROW_DIGEST_KEY}))  # cast: a mapping comes back a dict
         body[ROW_DIGEST_KEY] = row_digest(body)
         atomic_write_text(target, json.dumps(body, sort_keys=True, indent=1, allow_nan=False))
         return target

@@ -43,7 +43,7 @@ retired in 0.10.0).
 
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Tuple, cast
 
 import numpy as np
 import torch
@@ -263,7 +263,7 @@ def braid_labels(
     if b == 0 or t < 2 or a < 2:
         return out
     fx, fy, valid, cos, sin, moving = _prepare_numpy(futures, valid, poses, min_travel, travel)
-    observed = valid.any(-1)  # [B, A]
+    observed = cast(np.ndarray, valid.any(-1))  # [B, A]; cast: a reduction of a 3-d array is an array
     # time-major per scene [B, T, A]: the reductions over time then combine whole [R, C] planes,
     # which numpy does far faster than reducing a short last axis
     fx_t, fy_t = np.ascontiguousarray(fx.transpose(0, 2, 1)), np.ascontiguousarray(fy.transpose(0, 2, 1))

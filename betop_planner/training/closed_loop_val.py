@@ -19,7 +19,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, cast
 
 import lightning as L
 import numpy as np
@@ -143,13 +143,13 @@ class ClosedLoopValidation(Callback):
             "best_training": dict(self._best_training),
         }
 
-    def load_state_dict(self, state_dict: Dict[str, object]) -> None:
+    def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
         """:param state_dict: restored on resume."""
-        self.best = state_dict.get("best")  # type: ignore[assignment]
-        self.history = list(state_dict.get("history", []))  # type: ignore[arg-type]
-        self._last_step = int(state_dict.get("last_step", -1))  # type: ignore[arg-type]
-        self._best_step = int(state_dict.get("best_step", -1))  # type: ignore[arg-type]
-        self._best_training = dict(state_dict.get("best_training", {}))  # type: ignore[arg-type]
+        self.best = state_dict.get("best")
+        self.history = list(state_dict.get("history", []))
+        self._last_step = int(state_dict.get("last_step", -1))
+        self._best_step = int(state_dict.get("best_step", -1))
+        self._best_training = dict(state_dict.get("best_training", {}))
 
     def _evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule, log: bool = True) -> None:
         step = int(trainer.global_step)
@@ -161,7 +161,8 @@ class ClosedLoopValidation(Callback):
         result: Optional[Dict[str, float]] = None
         self._rank_zero = bool(getattr(trainer, "is_global_zero", True))
         if self._rank_zero:
-            result = closed_loop_score(pl_module.model, self.config.scenarios, self.config.challenge, self.config.planner)
+            # cast: the training module's network (Module.__getattr__ types any attribute Tensor | Module)
+            result = closed_loop_score(cast(torch.nn.Module, pl_module.model), self.config.scenarios, self.config.challenge, self.config.planner)
         if int(getattr(trainer, "world_size", 1)) > 1:
             result = trainer.strategy.broadcast(result, src=0)
         assert result is not None
@@ -218,7 +219,8 @@ class ClosedLoopValidation(Callback):
         same = int(getattr(pl_module, "last_val_step", -1)) == step
         metrics = {**(getattr(pl_module, "last_val_metrics", {}) if same else {}), CLOSED_LOOP_METRIC: float(score)}
         path.parent.mkdir(parents=True, exist_ok=True)
-        save_checkpoint(path, pl_module.model, self.model_config, self.data_summary, metrics, dict(training), FEATURE_SPEC_VERSION)
+        model = cast(torch.nn.Module, pl_module.model)  # cast: its network (Module.__getattr__ types attributes Tensor | Module)
+        save_checkpoint(path, model, self.model_config, self.data_summary, metrics, dict(training), FEATURE_SPEC_VERSION)
         write_model_card(path)
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
@@ -228,6 +230,7 @@ class ClosedLoopValidation(Callback):
         if getattr(trainer, "sanity_checking", False) or int(getattr(pl_module, "last_val_step", -1)) != step:
             return
         if self._best_step == step and self.path.exists():
+            assert self.best is not None  # set with _best_step
             self._export(pl_module, self.path, step, float(self.best), self._best_training)
         if self.config.keep_all and self._last_step == step and self.step_path(step).exists():
             self._export_kept(pl_module, step, float(self.history[-1]["score"]))
@@ -243,7 +246,7 @@ class ClosedLoopValidation(Callback):
         self._evaluate(trainer, pl_module, log=False)
 
 
-def closed_loop_val_config(node: Optional[Mapping[str, object]]) -> Optional[ClosedLoopValConfig]:
+def closed_loop_val_config(node: Optional[Mapping[str, Any]]) -> Optional[ClosedLoopValConfig]:
     """:param node: the training config's ``closed_loop_val`` node (``scenarios: null`` disables).
     :return: the config, or None when disabled."""
     if not node or not node.get("scenarios"):
@@ -256,7 +259,7 @@ def closed_loop_val_config(node: Optional[Mapping[str, object]]) -> Optional[Clo
         every_n_train_steps=int(node.get("every_n_train_steps", 400)),
         challenge=str(node.get("challenge", "cls_nr")),
         checkpoint_name=str(node.get("checkpoint_name", "best_closed_loop.pt")),
-        keep_all=node.get("keep_all", False),  # type: ignore[arg-type] - checked in ClosedLoopValConfig
+        keep_all=node.get("keep_all", False),  # checked in ClosedLoopValConfig
         planner=str(node.get("planner", "betop")),
     )
 

@@ -27,7 +27,7 @@ from betop_planner.common.geometry import (
     to_local_poses,
     wrap_angle,
 )
-from betop_planner.training.cache import CacheEmptyError, CacheReader, ShardData
+from betop_planner.training.cache import CacheEmptyError, CacheReader, CacheUnion, ShardData
 
 SampleKey = Union[int, Tuple[int, int]]  # global index, or (epoch, global index)
 Transform = Callable[[Dict[str, np.ndarray], np.random.Generator], Dict[str, np.ndarray]]
@@ -40,7 +40,7 @@ _X, _Y, _COS, _SIN, _VX, _VY = 0, 1, 2, 3, 4, 5
 class ShardedDataset(Dataset):
     """Map-style dataset over (a subset of the shards of) a cache.
 
-    :param reader: an opened cache.
+    :param reader: an opened cache (or a union of caches).
     :param shards: shard positions to expose (default all), in this order.
     :param max_shards_in_memory: decoded shards kept (least recently used evicted).
     :param transform: optional ``(sample, rng) -> sample`` applied on read (augmentation).
@@ -49,7 +49,7 @@ class ShardedDataset(Dataset):
 
     def __init__(
         self,
-        reader: CacheReader,
+        reader: Union[CacheReader, CacheUnion],
         shards: Optional[Sequence[int]] = None,
         max_shards_in_memory: int = 8,
         transform: Optional[Transform] = None,
@@ -118,7 +118,7 @@ class ShardGroupedSampler(Sampler):
 
     def __init__(
         self,
-        shard_sizes: Sequence[int],
+        shard_sizes: Union[Sequence[int], np.ndarray],
         seed: int = 0,
         shuffle: bool = True,
         window_shards: int = 4,

@@ -29,7 +29,7 @@ over batches so an epoch's mean is exact, not a mean of batch means.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List, Mapping, Optional
+from typing import Any, Dict, List, Mapping, Optional, cast
 
 import numpy as np
 from scipy.special import logsumexp
@@ -211,7 +211,8 @@ class MetricAccumulator:
                 chosen = preds[np.arange(b * a), best][:, None]  # [B*A, 1, T, 2]
                 top1 = trajectory_errors(chosen, target, target_mask, self.fde_step, self.miss_threshold)
                 self._add_errors("agent", top1, top1=True)
-            self._add("agent_spread_8s", mode_spread(preds, -1), target_mask.any(-1))
+            # cast: a reduction of the 2-d mask is an array
+            self._add("agent_spread_8s", mode_spread(preds, -1), cast(np.ndarray, target_mask.any(-1)))
         if batch.topo_logits is not None:
             logits = np.asarray(batch.topo_logits, dtype=np.float64)
             labels = np.asarray(batch.topo_labels, dtype=np.float64)
@@ -251,17 +252,17 @@ class MetricAccumulator:
             "topo_labels": list(self._topo_labels),
         }
 
-    def merge(self, state: Mapping[str, object]) -> None:
+    def merge(self, state: Mapping[str, Any]) -> None:
         """Add another accumulator's :meth:`state` (another rank's share of a validation epoch).
 
         :param state: what :meth:`state` returned there.
         """
-        for name, value in dict(state["sums"]).items():  # type: ignore[arg-type]
+        for name, value in dict(state["sums"]).items():
             self._sums[name] = self._sums.get(name, 0.0) + float(value)
-        for name, value in dict(state["counts"]).items():  # type: ignore[arg-type]
+        for name, value in dict(state["counts"]).items():
             self._counts[name] = self._counts.get(name, 0) + int(value)
-        self._topo_logits.extend(state["topo_logits"])  # type: ignore[arg-type]
-        self._topo_labels.extend(state["topo_labels"])  # type: ignore[arg-type]
+        self._topo_logits.extend(state["topo_logits"])
+        self._topo_labels.extend(state["topo_labels"])
 
     def reset(self) -> None:
         """Forget everything accumulated."""

@@ -26,13 +26,15 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Union, cast
 
 import lightning as L
 import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from lightning.pytorch.core.optimizer import LightningOptimizer
 from lightning.pytorch.loggers import CSVLogger
+from lightning.pytorch.utilities.types import OptimizerLRSchedulerConfig
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
 from torch.utils.data import DataLoader
@@ -202,7 +204,8 @@ class PlanningModule(L.LightningModule):
         n = self._batch_size(batch)
         self._record_grad_shares(losses, batch_idx)
         self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=n, on_step=True, on_epoch=True, sync_dist=True)
-        self.log("train/lr", self.optimizers().param_groups[0]["lr"], batch_size=n, on_step=True, on_epoch=False)
+        # cast: configure_optimizers gives one optimizer
+        self.log("train/lr", cast(LightningOptimizer, self.optimizers()).param_groups[0]["lr"], batch_size=n, on_step=True, on_epoch=False)
         return losses[TOTAL_KEY]
 
     def _record_grad_shares(self, losses: Dict[str, Tensor], batch_idx: int) -> None:
@@ -256,7 +259,7 @@ class PlanningModule(L.LightningModule):
         if finite:
             self.log_dict(finite, sync_dist=True)  # the same on every rank: the mean of equals
 
-    def configure_optimizers(self) -> Dict[str, Any]:
+    def configure_optimizers(self) -> OptimizerLRSchedulerConfig:
         """:return: AdamW and a per-step LambdaLR."""
         cfg = self.optim
         optimizer = torch.optim.AdamW(self.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas))
@@ -419,8 +422,9 @@ class BestCheckpointExporter(Callback):
         write_model_card(self.path)
         return self.path
 
-    def on_validation_end(self, trainer: L.Trainer, pl_module: PlanningModule) -> None:
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         """Export when the monitored metric improved."""
+        pl_module = cast(PlanningModule, pl_module)  # cast: fit() gives this callback to a PlanningModule's trainer
         if trainer.sanity_checking:
             return
         metrics = dict(pl_module.last_val_metrics)
@@ -429,14 +433,16 @@ class BestCheckpointExporter(Callback):
             self.best = float(value)
             self.export(trainer, pl_module, metrics, trainer.current_epoch + 1)  # validation ends an epoch
 
-    def on_train_end(self, trainer: L.Trainer, pl_module: PlanningModule) -> None:
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         """Without any validation result, export the final weights so ``fit`` always returns a checkpoint."""
+        pl_module = cast(PlanningModule, pl_module)  # cast: fit() gives this callback to a PlanningModule's trainer
         if not self.path.exists():
             self.export(trainer, pl_module, dict(pl_module.last_val_metrics), trainer.current_epoch)
 
 
 def _plain(cfg: Union[DictConfig, Mapping[str, Any]]) -> Dict[str, Any]:
-    return OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    # cast: a DictConfig's container is a dict
+    return cast(Dict[str, Any], OmegaConf.to_container(cfg, resolve=True)) if isinstance(cfg, DictConfig) else dict(cfg)
 
 
 def optim_config(cfg: Mapping[str, Any]) -> OptimConfig:
@@ -480,8 +486,9 @@ def make_loaders(cfg: Mapping[str, Any], collate: Collate):
     if batch_size < 1:
         raise TrainingConfigError(f"trainer.batch_size must be >= 1, got {batch_size}")
     summary: Dict[str, object] = {"train_" + k: v for k, v in reader.summary().items()}
+    val_reader: Union[CacheReader, CacheUnion, None]
     if data.get("val_cache_dir"):
-        val_reader: Optional[CacheReader] = CacheReader(Path(data["val_cache_dir"]), FEATURE_SPEC_VERSION)
+        val_reader = CacheReader(Path(data["val_cache_dir"]), FEATURE_SPEC_VERSION)
         train_shards: Optional[List[int]] = None
         val_shards: Optional[List[int]] = None
         summary.update({"val_" + k: v for k, v in val_reader.summary().items()})

@@ -9,7 +9,7 @@ record nothing and render as before.
 
 from __future__ import annotations
 
-from typing import Dict, Optional
+from typing import Any, Dict, Optional
 
 import numpy as np
 
@@ -21,7 +21,7 @@ from betop_planner.viz.render import RenderOverlays
 MAX_PLANS_DRAWN = 36
 
 
-def overlays_from_step(step: object, num_scene_agents: int, title: Optional[str] = None) -> Optional[RenderOverlays]:
+def overlays_from_step(step: Any, num_scene_agents: int, title: Optional[str] = None) -> Optional[RenderOverlays]:
     """Turn a BeTop step record into render overlays (world frame).
 
     :param step: an object with BeTopStep's fields (``plans_xy``, ``scores``, ``predictions``,

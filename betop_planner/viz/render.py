@@ -17,6 +17,7 @@ from typing import Dict, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 from matplotlib import colormaps
+from matplotlib.artist import Artist
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.colors import to_rgba
@@ -133,7 +134,7 @@ class BirdsEyeRenderer:
         road_map: RoadMap,
         route_roadblock_ids: Sequence[str] = (),
         config: Optional[RenderConfig] = None,
-        map_center: Optional[Sequence[float]] = None,
+        map_center: Optional[Union[Sequence[float], np.ndarray]] = None,
     ) -> None:
         self.config = config or RenderConfig()
         inches = self.config.size_px / self.config.dpi
@@ -142,14 +143,14 @@ class BirdsEyeRenderer:
         self.ax = self.figure.add_axes((0.0, 0.0, 1.0, 1.0))
         self.ax.set_axis_off()
         self.ax.set_aspect("equal")
-        self._dynamic: List[object] = []
+        self._dynamic: List[Artist] = []
         self._map = road_map
         self._light_lane_ids: List[str] = []
         self._light_lines: Optional[LineCollection] = None
         self._draw_map(road_map, set(route_roadblock_ids), map_center)
 
     # ------------------------------------------------------------------ static layer
-    def _draw_map(self, road_map: RoadMap, route: set, center: Optional[Sequence[float]]) -> None:
+    def _draw_map(self, road_map: RoadMap, route: set, center: Optional[Union[Sequence[float], np.ndarray]]) -> None:
         if center is None:
             lanes = list(road_map.lanes.values())
             crosswalks = list(road_map.crosswalks.values())

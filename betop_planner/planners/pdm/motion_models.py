@@ -115,6 +115,7 @@ class AgentForecast:
 
     def most_likely(self) -> "AgentForecast":
         """:return: the single-future forecast of each agent's most probable mode."""
+        assert self.probabilities is not None and self.velocities is not None  # __post_init__ sets both
         best = np.argmax(self.probabilities, axis=1)  # [N]
         rows = np.arange(self.num_agents)
         return AgentForecast(

@@ -90,7 +90,7 @@ class PDMObservation:
             raise IndexError(f"observation step {step} outside [0, {self.num_steps}]")
         corners = box_corners(self.poses[:, step], self.sizes[:, 0], self.sizes[:, 1])  # [M, 4, 2]
         polys = shapely.polygons(corners) if len(corners) else np.zeros(0, dtype=object)
-        return np.where(self.valid[:, step], polys, None)
+        return np.where(self.valid[:, step], polys, None)  # type: ignore[arg-type, return-value]  # numpy's stubs: None is no ArrayLike
 
     @staticmethod
     def from_forecast(
@@ -111,11 +111,13 @@ class PDMObservation:
         """
         if modes == MODES_MOST_LIKELY:
             fc = forecast.most_likely()
+            assert fc.velocities is not None  # AgentForecast.__post_init__ sets it
             poses, vel = fc.poses[:, 0], fc.velocities[:, 0]  # [M, T+1, 3], [M, T+1, 2]
             ids, track_ids = fc.ids, fc.ids
             types, sizes, valid = fc.types, fc.sizes, fc.valid
         elif modes == MODES_ALL:
             n, k = forecast.num_agents, forecast.num_modes
+            assert forecast.velocities is not None  # AgentForecast.__post_init__ sets it
             poses = forecast.poses.reshape(n * k, -1, 3)
             vel = forecast.velocities.reshape(n * k, -1, 2)
             track_ids = np.repeat(forecast.ids, k)

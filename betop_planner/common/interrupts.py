@@ -20,7 +20,7 @@ import signal
 import threading
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Dict, Iterator, List, Mapping, Optional, Sequence
+from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence
 
 #: a process ended by signal N exits with 128 + N, as a shell reports it (SIGINT 130, SIGTERM 143)
 EXIT_STATUS_BASE = 128
@@ -71,7 +71,7 @@ class _State:
     deferring: int = 0  # nested deferred contexts
     received: Optional[int] = None  # the first signal inside the outermost context
     pending: bool = False  # received inside deferred(), not raised yet
-    previous: Dict[int, object] = field(default_factory=dict)  # handlers to restore
+    previous: Dict[int, Any] = field(default_factory=dict)  # handlers to restore (signal.signal's return: a handler, an int or None)
 
 
 _STATE = _State()

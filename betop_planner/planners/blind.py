@@ -65,7 +65,8 @@ class BlindMonitor:
 
     def reset(self) -> None:
         """Forget the previous scenario."""
-        self.__init__()
+        self.blind = {}
+        self.no_route_steps = self.non_finite_agent_steps = self.max_non_finite_agents = 0
 
     def check(self, scene: Scene) -> Optional[str]:
         """Record what this step lacks. :param scene: the present scene. :return: a reason to brake, or None."""

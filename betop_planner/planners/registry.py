@@ -11,7 +11,7 @@ inside the planner (``invalid literal for int()``).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Type
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
 from betop_planner.common.overrides import WiringError, coerce_fields
 from betop_planner.planners.baselines import (
@@ -33,7 +33,7 @@ OptionTypes = Callable[[], Sequence[type]]
 PLANNER_PARAMS_KEY = "planner.params"
 
 
-def _config_factory(planner_cls: Type[AbstractPlanner], config_cls: type, name: str) -> PlannerFactory:
+def _config_factory(planner_cls: Callable[[Any], AbstractPlanner], config_cls: type, name: str) -> PlannerFactory:
     """A factory that builds ``config_cls(**kwargs)`` and passes it to ``planner_cls``, naming unknown keys."""
     fields = {f.name for f in dataclasses.fields(config_cls)}
 

@@ -101,6 +101,7 @@ class BeTopPlanner(GuardedPlanner):
         self._timer = StepTimer()
         self._guard = FallbackGuard(cfg.strict, blind_check=True)  # planners/blind.py: no map -> brake, recorded
         self._context = ScenarioContext()
+        self._map: Optional[RoadMap] = None  # the context's, read by GuardedPlanner (None before initialize)
         self._safety = SafetyRecord()
         self._scoring_s: List[float] = []
         self._step_source = SOURCE_FALLBACK
@@ -116,11 +117,6 @@ class BeTopPlanner(GuardedPlanner):
     def context(self) -> ScenarioContext:
         """:return: this scenario's context (map, route, PDM scorer, route centreline)."""
         return self._context
-
-    @property
-    def _map(self) -> Optional[RoadMap]:
-        """The scenario's map (None before ``initialize``), as :class:`GuardedPlanner` reads it."""
-        return self._context.road_map
 
     def name(self) -> str:
         """:return: planner name (``betop``, or the preset's)."""
@@ -138,8 +134,9 @@ class BeTopPlanner(GuardedPlanner):
         """
         pdm_selection = self._config.selection.scoring == SCORING_PDM
         needs_scorer = pdm_selection or self._config.cost.pdm_weight > 0.0
-        self._context = ScenarioContext()  # a failed build must not leave the last scenario's behind
+        self._context, self._map = ScenarioContext(), None  # a failed build must not leave the last scenario's behind
         self._context = ScenarioContext.build(initialization, needs_scorer, pdm_selection, self._vehicle)
+        self._map = self._context.road_map
         self._timer.reset()
         self._guard.reset()
         self.inference.reset_timing()

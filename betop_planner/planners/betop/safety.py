@@ -92,7 +92,8 @@ class SafetyRecord:
 
     def reset(self) -> None:
         """Forget the previous scenario."""
-        self.__init__()  # type: ignore[misc]  # re-running __init__ is the reset
+        self.reasons = {REASON_NON_FINITE: 0, REASON_IMMINENT: 0}
+        self.records = []
 
     def add(self, iteration: int, reason: str, detail: str) -> None:
         """:param iteration: the step. :param reason: a ``REASON_*``. :param detail: what the check saw."""

@@ -229,6 +229,7 @@ class PDMClosedPlanner(GuardedPlanner):
         # progress differences only need the stretch ego can reach; a short polyline projects faster
         reach = float(s_ego) + float(np.abs(proposals.stations[:, cfg.proposal_steps] - proposals.stations[:, 0]).max())
         centreline, _ = paths.route.window(float(s_ego) - 10.0, reach + 10.0)
+        assert self._scorer is not None  # initialize() built it (a failed one brakes every step, so _plan never runs)
         scores = self._scorer.score(simulated, observation, centreline, cfg.dt)
         t4 = time.perf_counter()
         for stage, dur in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
@@ -251,6 +252,7 @@ class PDMClosedPlanner(GuardedPlanner):
             _, d, h = project_points(self._paths.route.polyline, pose[:2])
             if abs(float(d)) <= cfg.reanchor_distance and abs(float(wrap_angle(pose[2] - h))) <= cfg.reanchor_heading:
                 return self._paths
+        assert self._map is not None  # set by initialize(), as the scorer is
         self._paths = build_proposal_paths(self._map, self._route, pose, cfg.proposal)
         self._num_path_builds += 1
         return self._paths

@@ -42,13 +42,22 @@ class OracleChoiceBeTop(BeTopPlanner):
     def initialize_with_log(self, log: ScenarioLog) -> None:
         """:param log: the scenario (the expert's ego states are read from it)."""
         self._log = log
+        self._plans: Optional[np.ndarray] = None
+
+    def _plan(self, scene: Scene) -> Trajectory:
+        # the step's network plans (the inference is cached per scene: the planner's own call reuses it)
+        self._plans = network_plans_world(self.inference.run(scene))  # [K, T, 3]
+        try:
+            return super()._plan(scene)
+        finally:
+            self._plans = None
 
     def _trajectory(self, scene: Scene, plan_world: np.ndarray) -> Trajectory:
-        plans = network_plans_world(self.inference.run(scene))  # [K, T, 3] the step's (cached) network plans
-        future = self._log.future_ego(int(scene.iteration), plans.shape[1])[:, [EgoIndex.X, EgoIndex.Y]]  # [n, 2]
-        if len(future):
-            error = np.linalg.norm(plans[:, : len(future), :2] - future[None], axis=-1).mean(-1)  # [K]
-            plan_world = plans[int(np.argmin(error))]
+        if self._plans is not None:
+            future = self._log.future_ego(int(scene.iteration), self._plans.shape[1])[:, [EgoIndex.X, EgoIndex.Y]]  # [n, 2]
+            if len(future):
+                error = np.linalg.norm(self._plans[:, : len(future), :2] - future[None], axis=-1).mean(-1)  # [K]
+                plan_world = self._plans[int(np.argmin(error))]
         return super()._trajectory(scene, plan_world)
 
 

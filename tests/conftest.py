@@ -1,7 +1,9 @@
 """Test collection: the core without torch (Python 3.9 with the devkit's pins) still tests itself.
 
-CI installs torch, so nothing is skipped there; where torch is absent, the test files that need it
-are left out of collection and the session header says so.
+CI installs torch but not the nuPlan devkit (it is not on PyPI): there the adapter tests (marker
+``nuplan``) skip, and they run in the devkit's venv (``python -m pytest -m nuplan``, docs/nuplan.md).
+Where torch is absent, the test files that need it are left out of collection and the session
+header says so.
 """
 
 import importlib.util

@@ -164,4 +164,4 @@ def test_closed_loop_score_drives_the_network_preset(monkeypatch):
 
     monkeypatch.setattr(betop_module.BeTopPlanner, "__init__", spy)
     closed_loop_score(_model(0), SCENARIOS, planner="betop_network")
-    assert built[0][0] == "betop_network" and built[0][1].centreline_candidates == 0 and built[0][1].brake_candidates == 0
+    assert built[0][0] == "betop_network" and built[0][1].candidates.centreline == 0 and built[0][1].candidates.braked == 0

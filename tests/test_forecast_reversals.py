@@ -82,7 +82,7 @@ def test_motion_model_holds_vehicles_and_cyclists_the_network_sends_backwards(sc
     np.testing.assert_array_equal(held.poses[~forward_only], raw.poses[~forward_only])
 
 
-@pytest.mark.parametrize("config, field", [(BeTopMotionModelConfig, "no_reversing"), (BeTopMotionModelConfig, "mean_off_route")])
+@pytest.mark.parametrize("config, field", [(BeTopPDMForecastConfig, "no_reversing"), (BeTopPDMForecastConfig, "mean_off_route")])
 @pytest.mark.parametrize("bad", ["no", "yes", 0, 1, None])
 def test_the_forecast_switches_take_only_true_or_false(config, field, bad):
     # (the off-route mean's switches: tests/test_forecast_off_route.py tests what they do)

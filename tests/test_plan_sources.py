@@ -98,11 +98,12 @@ def test_runner_row_fields_and_shares():
 
 def test_betop_network_preset_is_the_network_plans_only():
     cfg = preset_config("betop_network")
-    assert (cfg.brake_candidates, cfg.centreline_candidates, cfg.drivable_weight) == (0, 0, 0.0)
-    assert cfg.pdm_cost_weight > 0 and cfg.lambda_m == BeTopPlannerConfig().lambda_m  # the PDM short-term term stays
+    assert (cfg.candidates.braked, cfg.candidates.centreline, cfg.cost.drivable_weight) == (0, 0, 0.0)
+    assert cfg.cost.pdm_weight > 0 and cfg.cost.lambda_m == BeTopPlannerConfig().cost.lambda_m  # the PDM short-term term stays
     assert preset_config("betop") == BeTopPlannerConfig()
-    assert preset_config("betop_network", cost={"lambda_m": 0.25}).lambda_m == 0.25  # the caller's options win
-    with pytest.raises(PlannerConfigError, match="no option"):
+    tuned = preset_config("betop_network", cost={"lambda_m": 0.25})
+    assert tuned.cost.lambda_m == 0.25 and tuned.cost.drivable_weight == 0.0  # the caller's options win, field by field
+    with pytest.raises(PlannerConfigError, match="unknown field"):
         preset_config("betop_network", centreline=3)
     with pytest.raises(PlannerConfigError, match="unknown BeTop preset"):
         preset_config("betop_nothing")

@@ -67,7 +67,8 @@ class Rule:
             elif self.minimum == 0:
                 text = f"a non-negative {noun}"
             elif self.minimum is not None:
-                text = f"a {noun} {'>' if self.strict else '>='} {self.minimum:g}"
+                article = "an" if noun == "integer" else "a"
+                text = f"{article} {noun} {'>' if self.strict else '>='} {self.minimum:g}"
             else:
                 text = f"a finite {noun}"
         return f"{text} or None" if self.optional else text

@@ -2,7 +2,7 @@
 
 The scenario runner (:mod:`betop_planner.sim.runner`), the feature cache build
 (:mod:`betop_planner.training.cache`) and PDMScore over nuPlan scenarios
-(:mod:`betop_planner.nuplan.pdm_score`) all run through :func:`run_jobs`; what each keeps for
+(:mod:`betop_planner.nuplan.plugin.pdm_score`) all run through :func:`run_jobs`; what each keeps for
 itself is its store (which tasks are done already, where a result goes) and what a result means.
 
 A run is a worker factory and a list of tasks. The factory (``make_worker``) is called once per

@@ -323,7 +323,7 @@ def scene_from_nuplan(
     frame_cache: Optional[FrameCache] = None,
 ) -> Scene:
     """A core scene from nuPlan objects: the one conversion planners, feature builders and scenario
-    sources share (a planner input goes through :func:`betop_planner.nuplan.planner_input.scene_from_planner_input`).
+    sources share (a planner input goes through :func:`betop_planner.nuplan.plugin.planner_input.scene_from_planner_input`).
 
     :param ego_states: ego history, oldest first, last = present.
     :param observations: one DetectionsTracks per ego state.

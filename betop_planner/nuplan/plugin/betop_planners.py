@@ -1,6 +1,6 @@
 """BeTop, BeTop-PDM and PDM-Closed behind nuPlan's planner API (``planner=betop|betop_pdm|pdm_closed``).
 
-Thin subclasses of :class:`~betop_planner.nuplan.planners.CorePlannerAdapter`: each builds the core
+Thin subclasses of :class:`~betop_planner.nuplan.plugin.planners.CorePlannerAdapter`: each builds the core
 registry planner of the same name from its constructor arguments (the fields of the core config
 dataclass), and its report adds the core planner's per-stage times (BeTop: features / inference /
 scoring; PDM-Closed: forecast / proposals / simulation / scoring; BeTop-PDM: both sets).

@@ -8,7 +8,7 @@ scenario by token (the filter narrowed to it) and converts it with :func:`scenar
 
 Command line (anything not ``scenario_builder*`` / ``scenario_filter*`` configures the cache)::
 
-    python -m betop_planner.nuplan.cache_source scenario_builder=betop_synthetic \
+    python -m betop_planner.nuplan.plugin.cache_source scenario_builder=betop_synthetic \
         scenario_filter=betop_synthetic_all "scenario_builder.scenarios='cut_in:10000-10002'" \
         cache_dir=cache/nuplan_train sample_every=10 workers=2
 """
@@ -309,7 +309,7 @@ def parse_arguments(argv: Sequence[str]) -> Tuple[List[str], Dict[str, Any]]:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """``python -m betop_planner.nuplan.cache_source scenario_builder=... scenario_filter=... cache_dir=...``.
+    """``python -m betop_planner.nuplan.plugin.cache_source scenario_builder=... scenario_filter=... cache_dir=...``.
 
     :param argv: arguments (``sys.argv[1:]`` when None).
     :return: exit status.

@@ -1,12 +1,12 @@
 """PDMScore and Test14-Inter mining over the scenarios of a nuPlan scenario builder + filter.
 
-``python -m betop_planner.nuplan.pdm_score [mode=score|mine] planner=NAME [planner.FIELD=VALUE ...]
+``python -m betop_planner.nuplan.plugin.pdm_score [mode=score|mine] planner=NAME [planner.FIELD=VALUE ...]
 version=v1.0|v1.1 output_dir=DIR workers=N [gamma=0.1] [filter_name=NAME] [resume=true]
 scenario_builder=... scenario_filter=... [any other override of nuPlan's simulation config]``
 
 Per scenario (one implementation, the core's): the nuPlan scenario becomes a short core
 :class:`~betop_planner.scene.ScenarioLog` around iteration 0 (the one nuPlan -> log converter,
-:func:`betop_planner.nuplan.scenario_log.scenario_to_log` with :data:`PDM_LOG_CONFIG`: 2 s of
+:func:`betop_planner.nuplan.plugin.scenario_log.scenario_to_log` with :data:`PDM_LOG_CONFIG`: 2 s of
 logged past, the present, 8 s of logged future; the map is a fixed-radius region around ego from a
 :class:`~betop_planner.nuplan.plugin.map_api.RoadMapCache` shared by a worker's scenarios),
 and :func:`betop_planner.evaluation.pdm_score.pdm_score_log` plans once, tracks 4 s with the LQR +
@@ -265,7 +265,7 @@ def mined_filter_yaml(tokens: Sequence[str], version: Union[PDMScoreVersion, str
         "shuffle": False,
     }
     header = (
-        f"# Mined by betop_planner.nuplan.pdm_score (mode=mine): PDMScore {PDMScoreVersion.parse(version).value} at iteration 0,\n"
+        f"# Mined by betop_planner.nuplan.plugin.pdm_score (mode=mine): PDMScore {PDMScoreVersion.parse(version).value} at iteration 0,\n"
         f"# PDMScore({CAV_PLANNER}) < {gamma} and PDMScore({EXPERT_PLANNER}) >= {1.0 - gamma};\n"
         f"# {len(tokens)} of {num_candidates} candidate scenarios.\n"
     )

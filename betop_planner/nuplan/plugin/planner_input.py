@@ -2,12 +2,12 @@
 
 Two callers convert planner inputs and differ on purpose, so every difference is a parameter:
 
-- the planner adapter (:class:`betop_planner.nuplan.planners.CorePlannerAdapter`) hands its core
+- the planner adapter (:class:`betop_planner.nuplan.plugin.planners.CorePlannerAdapter`) hands its core
   planner the whole history buffer at the iteration's time (``index * DT``), on the map region it
   holds until ego nears its edge (the core planner is initialised on that same region), with the
   route cut to the region's roadblocks: the scene our own simulator builds, which is what makes
   nuPlan's metric engine and ours agree on its runs;
-- the feature builder (:func:`betop_planner.nuplan.feature_builder.scene_from_simulation`) keeps
+- the feature builder (:func:`betop_planner.nuplan.plugin.feature_builder.scene_from_simulation`) keeps
   the last ``num_history + 1`` buffer entries at the core's 0.1 s step and times the scene on the
   buffer's sample interval, as features of a scenario iteration are built, asking its region
   cache for the region around ego on every call and keeping the route as given.

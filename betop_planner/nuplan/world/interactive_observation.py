@@ -1,6 +1,6 @@
 """The interactive closed loop inside nuPlan's simulator (``observation=betop_interactive_agents``).
 
-A devkit observation over a synthetic scenario (:class:`~betop_planner.nuplan.scenario.SyntheticScenario`)
+A devkit observation over a synthetic scenario (:class:`~betop_planner.nuplan.world.scenario.SyntheticScenario`)
 whose actors are moved by the scenario's own driver with the simulated ego among them: the core
 policy :class:`~betop_planner.sim.interactive_agents.InteractiveAgents`, fed the ego state nuPlan's
 history buffer holds at each iteration (the state before the controller moves it, as the core

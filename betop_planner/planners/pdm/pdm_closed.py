@@ -34,10 +34,11 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Set
+from typing import ClassVar, Dict, List, Optional, Set, Type
 
 import numpy as np
 
+from betop_planner.common.checked_fields import CheckedConfig, choice, flag, integer, positive
 from betop_planner.common.geometry import project_points, wrap_angle
 from betop_planner.common.kinematics import ego_states_from_poses
 from betop_planner.common.state import DT, EgoIndex
@@ -65,7 +66,7 @@ STAGES = ("forecast", "proposals", "simulation", "scoring")
 
 
 @dataclass(frozen=True)
-class PDMClosedConfig:
+class PDMClosedConfig(CheckedConfig):
     """Configuration of :class:`PDMClosedPlanner` (defaults: tuplan_garage's ``pdm_closed_planner.yaml``).
 
     :param proposal: proposal set (paths x IDM policies).
@@ -82,32 +83,25 @@ class PDMClosedConfig:
     :param strict: re-raise step failures instead of braking (debugging / tests).
     """
 
+    config_owner: ClassVar[str] = "PDM-Closed config"
+    config_error: ClassVar[Type[Exception]] = PlannerConfigError
     proposal: ProposalConfig = field(default_factory=ProposalConfig)
     scorer: PDMScorerConfig = field(default_factory=PDMScorerConfig)
-    proposal_steps: int = 40
-    trajectory_steps: int = 80
-    dt: float = DT
+    proposal_steps: int = integer(40, minimum=2)
+    trajectory_steps: int = integer(80, minimum=2)
+    dt: float = positive(DT)
     emergency_time_to_collision_s: float = 2.0
     emergency_max_speed: float = 5.0
-    emergency_decel: float = 4.05
-    observation_modes: str = MODES_MOST_LIKELY
-    reanchor_distance: float = 3.0
-    reanchor_heading: float = math.pi / 3.0
-    strict: bool = False
+    emergency_decel: float = positive(4.05)
+    observation_modes: str = choice(MODES_MOST_LIKELY, (MODES_MOST_LIKELY, MODES_ALL))
+    reanchor_distance: float = positive(3.0)
+    reanchor_heading: float = positive(math.pi / 3.0)
+    strict: bool = flag(False)
 
     def __post_init__(self) -> None:
-        for name in ("proposal_steps", "trajectory_steps"):
-            value = getattr(self, name)
-            if int(value) != value or value < 2:
-                raise PlannerConfigError(f"PDM-Closed config '{name}' must be an integer >= 2, got {value!r}")
-        if self.trajectory_steps < self.proposal_steps:
+        super().__post_init__()  # each field's rule
+        if self.trajectory_steps < self.proposal_steps:  # the one rule across fields
             raise PlannerConfigError("PDM-Closed trajectory_steps must be >= proposal_steps")
-        for name in ("dt", "emergency_decel", "reanchor_distance", "reanchor_heading"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise PlannerConfigError(f"PDM-Closed config '{name}' must be positive, got {value!r}")
-        if self.observation_modes not in (MODES_MOST_LIKELY, MODES_ALL):
-            raise PlannerConfigError(f"observation_modes must be '{MODES_MOST_LIKELY}' or '{MODES_ALL}', got {self.observation_modes!r}")
 
 
 @dataclass(frozen=True)

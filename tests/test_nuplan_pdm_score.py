@@ -234,7 +234,7 @@ def test_argument_parsing() -> None:
             "mode=mine",
             "planner=betop",
             "planner.checkpoint=/x.pt",
-            "planner.lambda_m=0.25",
+            "planner.cost.lambda_m=0.25",
             "version=v1.1",
             "output_dir=outputs/o",
             "workers=2",
@@ -243,7 +243,7 @@ def test_argument_parsing() -> None:
         ]
     )
     assert options["mode"] == "mine" and options["workers"] == 2 and options["version"] == "v1.1"
-    assert fields == {"checkpoint": "/x.pt", "lambda_m": 0.25}
+    assert fields == {"checkpoint": "/x.pt", "cost": {"lambda_m": 0.25}}
     assert overrides == ["scenario_builder=betop_synthetic", "scenario_filter=test14_inter"]
     for bad, match in (
         (["output_dir=/o"], "scenario_builder"),
@@ -287,7 +287,7 @@ def test_learned_planner_scores_like_the_core_path(scenarios, logs, tmp_path) ->
     tiny = ModelConfig(**TINY_PLANNER_MODEL)
     torch.manual_seed(0)
     ckpt = save_checkpoint(tmp_path / "tiny.pt", BeTopNet(tiny).eval(), dataclasses.asdict(tiny), {"note": "test"})
-    params = {"checkpoint": str(ckpt), "imminent_distance": 0.0, "strict": True}
+    params = {"checkpoint": str(ckpt), "safety": {"imminent_distance": 0.0}, "strict": True}
     row = score_scenarios(scenarios[1:2], "betop", params, "v1.0")[0]
     assert row["error"] == ""
     core = pdm_score_log(logs[row["token"]], build_planner("betop", **params), "v1.0")

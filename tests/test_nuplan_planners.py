@@ -119,7 +119,7 @@ def test_hydra_composes_and_instantiates_betop_pdm_and_pdm_closed(checkpoint, cu
             "planner=betop_pdm",
             f"planner.betop_pdm.checkpoint={checkpoint}",
             "planner.betop_pdm.forecast.mode=joint",
-            "+planner.betop_pdm.proposal.lateral_offsets=[-0.5,0.0,0.5]",
+            "planner.betop_pdm.proposal.lateral_offsets=[-0.5,0.0,0.5]",
         ]
     )
     betop_pdm = instantiate(cfg.planner.betop_pdm)
@@ -127,7 +127,7 @@ def test_hydra_composes_and_instantiates_betop_pdm_and_pdm_closed(checkpoint, cu
     assert betop_pdm.core_planner.name() == "betop_pdm"
     assert betop_pdm.core_planner.motion_model.config.forecast.mode == "joint"
     assert betop_pdm.core_planner.config.proposal.lateral_offsets == (-0.5, 0.0, 0.5)
-    cfg = _compose(["planner=pdm_closed", "+planner.pdm_closed.proposal.headway_time=1.0", "+planner.pdm_closed.scorer.progress_weight=3.0"])
+    cfg = _compose(["planner=pdm_closed", "planner.pdm_closed.proposal.headway_time=1.0", "planner.pdm_closed.scorer.progress_weight=3.0"])
     pdm = instantiate(cfg.planner.pdm_closed)
     assert isinstance(pdm, NuPlanPDMClosedPlanner) and isinstance(pdm, CorePlannerAdapter)
     assert pdm.core_planner.config.proposal.headway_time == 1.0

@@ -35,4 +35,10 @@ def main(argv: Optional[Sequence[str]] = None, command: Optional[str] = None) ->
 
 
 if __name__ == "__main__":
-    main()
+    from betop_planner.common.interrupts import RunInterrupted
+
+    try:
+        main()
+    except RunInterrupted as stop:  # a signal in the cache build or in training: one line and its status (130 / 143)
+        print(f"python -m betop_planner.app.train: stopped by {stop}; rerun the same command to resume", file=sys.stderr)
+        sys.exit(stop.exit_status)

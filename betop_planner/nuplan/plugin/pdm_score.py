@@ -409,7 +409,12 @@ def parse_arguments(argv: Sequence[str]) -> Tuple[Dict[str, Any], Dict[str, Any]
         if key in OWN_KEYS:
             options[key] = value if key in ("planner", "version", "output_dir", "filter_name", "mode") else _parse_value(value)
         elif key.startswith("planner."):
-            planner_fields[key[len("planner.") :]] = _parse_value(value)
+            # a nested field (planner.cost.lambda_m=0.3) becomes a mapping, as the planner configs take it
+            *path, leaf = key[len("planner.") :].split(".")
+            node = planner_fields
+            for part in path:
+                node = node.setdefault(part, {})
+            node[leaf] = _parse_value(value)
         else:
             overrides.append(arg)
     if options["mode"] not in MODES:

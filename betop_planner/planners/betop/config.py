@@ -297,7 +297,8 @@ def refuse_renamed(options: Mapping[str, Any], renamed: Mapping[str, str], what:
     :raises PlannerConfigError: naming the new field of the first old name."""
     for name in options:
         if name in renamed:
-            raise PlannerConfigError(f"{what}: '{name}' is '{renamed[name]}' since 0.12.0 (e.g. {what}.{renamed[name]}=...)")
+            where = f"{what}.{renamed[name]}" if " " not in what else renamed[name]  # a config key, or a planner's name
+            raise PlannerConfigError(f"{what}: '{name}' is '{renamed[name]}' since 0.12.0 (set {where}=...)")
 
 
 def updated(config: Any, **options: Any) -> Any:

@@ -1,6 +1,7 @@
-# the BeTop planner (config/planner/betop.yaml), e.g. planner.betop.cost.lambda_m=0.3, behind nuPlan's planner API. The options and their defaults come from the core config
-# dataclasses (ConfigStore group planner_options, betop_planner/planners/option_nodes.py); this file
-# only adds what nuPlan needs.
+# The BeTop planner (config/planner/betop.yaml) behind nuPlan's planner API, e.g.
+# planner.betop.checkpoint=/path/to/best.pt planner.betop.cost.lambda_m=0.3.
+# Every option and its default comes from the core config dataclasses (ConfigStore group
+# planner_options, betop_planner/planners/option_nodes.py); this file adds only what nuPlan needs.
 defaults:
   - /planner_options@betop: betop
   - _self_

@@ -1,6 +1,7 @@
-# BeTop over the network's own plans only (config/planner/betop_network.yaml), behind nuPlan's planner API. The options and their defaults come from the core config
-# dataclasses (ConfigStore group planner_options, betop_planner/planners/option_nodes.py); this file
-# only adds what nuPlan needs.
+# BeTop over the network's own plans only (config/planner/betop_network.yaml) behind nuPlan's
+# planner API, e.g. planner.betop_network.checkpoint=/path/to/best.pt.
+# Every option and its default comes from the core config dataclasses (ConfigStore group
+# planner_options, betop_planner/planners/option_nodes.py); this file adds only what nuPlan needs.
 defaults:
   - /planner_options@betop_network: betop_network
   - _self_

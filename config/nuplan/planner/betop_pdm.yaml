@@ -1,6 +1,7 @@
-# BeTop-PDM (config/planner/betop_pdm.yaml), e.g. planner.betop_pdm.forecast.mode=joint, behind nuPlan's planner API. The options and their defaults come from the core config
-# dataclasses (ConfigStore group planner_options, betop_planner/planners/option_nodes.py); this file
-# only adds what nuPlan needs.
+# BeTop-PDM (config/planner/betop_pdm.yaml) behind nuPlan's planner API, e.g.
+# planner.betop_pdm.forecast.mode=joint planner.betop_pdm.proposal.headway_time=1.0.
+# Every option and its default comes from the core config dataclasses (ConfigStore group
+# planner_options, betop_planner/planners/option_nodes.py); this file adds only what nuPlan needs.
 defaults:
   - /planner_options@betop_pdm: betop_pdm
   - _self_

@@ -1,6 +1,7 @@
-# the core PDM-Closed (PDMClosedConfig, tuplan_garage's defaults), e.g. planner.pdm_closed.proposal.headway_time=1.0, behind nuPlan's planner API. The options and their defaults come from the core config
-# dataclasses (ConfigStore group planner_options, betop_planner/planners/option_nodes.py); this file
-# only adds what nuPlan needs.
+# The core PDM-Closed (PDMClosedConfig: tuplan_garage's defaults, constant-velocity forecasts)
+# behind nuPlan's planner API, e.g. planner.pdm_closed.proposal.headway_time=1.0.
+# Every option and its default comes from the core config dataclasses (ConfigStore group
+# planner_options, betop_planner/planners/option_nodes.py); this file adds only what nuPlan needs.
 defaults:
   - /planner_options@pdm_closed: pdm_closed
   - _self_

@@ -59,9 +59,8 @@ class BlindMonitor:
 
     def __init__(self) -> None:
         self.blind: Dict[str, int] = {}
-        self.no_route_steps = 0
-        self.non_finite_agent_steps = 0
-        self.max_non_finite_agents = 0
+        self.no_route_steps = self.non_finite_agent_steps = self.max_non_finite_agents = 0
+        self.reset()
 
     def reset(self) -> None:
         """Forget the previous scenario."""

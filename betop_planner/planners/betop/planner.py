@@ -60,8 +60,6 @@ from betop_planner.planners.plan_sources import SOURCE_FALLBACK, SOURCE_SAFETY_B
 from betop_planner.scene import Scene
 from betop_planner.trajectory import Trajectory
 
-STAGES = ("features", "inference", "scoring")
-
 
 class BeTopPlanner(GuardedPlanner):
     """BeTopNet planner with the contingency-branch scorer (see the module docstring).

@@ -87,8 +87,9 @@ class SafetyRecord:
     """The safety net's brakes over one scenario: counts by reason and the first few with their iteration."""
 
     def __init__(self) -> None:
-        self.reasons: Dict[str, int] = {REASON_NON_FINITE: 0, REASON_IMMINENT: 0}
+        self.reasons: Dict[str, int] = {}
         self.records: List[Dict[str, object]] = []
+        self.reset()
 
     def reset(self) -> None:
         """Forget the previous scenario."""

@@ -61,6 +61,9 @@ from betop_planner.metrics.samples import boxes_intersect, relative_angle
 from betop_planner.metrics.ttc import AHEAD_ANGLE_DEG
 
 AGENT_TYPES = (int(AgentType.VEHICLE), int(AgentType.PEDESTRIAN), int(AgentType.BICYCLE))  # nuPlan AGENT_TYPES
+# relative margin of the squared-distance prefilter of box pairs: far above float64 rounding, so
+# the pairs it drops are ones the exact bounding-circle test drops too
+NEAR_MARGIN = 1e-6
 
 
 class ScorerInputError(ValueError):
@@ -207,6 +210,19 @@ def classify_collisions(
     return out
 
 
+def _in_polygon(polygon: shapely.Polygon, points: np.ndarray) -> np.ndarray:
+    """:param polygon: a (prepared) polygon. :param points: [..., 2]. :return: [...] inside (GEOS ``contains``)."""
+    x, y = points[..., 0], points[..., 1]
+    x0, y0, x1, y1 = polygon.bounds
+    # a point outside the polygon's bounding box is outside it: the box test is four comparisons,
+    # the polygon test a query per point, and most lanes near ego hold only a few of the points
+    box = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+    inside = np.zeros(x.shape, dtype=bool)
+    if box.any():
+        inside[box] = shapely.contains_xy(polygon, x[box], y[box])
+    return inside
+
+
 def ego_areas(
     road_map: RoadMap,
     lane_ids: Sequence[str],
@@ -226,38 +242,35 @@ def ego_areas(
     :return: [...] bool each: (in multiple lanes, non-drivable, oncoming traffic, rear axle in an intersection).
     """
     shape = centers.shape[:-1]
-    # one containment test per lane over every point: 4 corners, centre, rear axle
-    pts = np.concatenate([corners, centers[..., None, :], rear_axles[..., None, :]], axis=-2)  # [..., 6, 2]
-    inside = np.zeros((len(lane_ids),) + shape + (6,), dtype=bool)  # [L, ..., 6]
-    connector = np.zeros(len(lane_ids), dtype=bool)
+    on_route = np.asarray(on_route, dtype=bool)
+    corners_in = np.zeros((len(lane_ids),) + shape + (4,), dtype=bool)  # [L, ..., 4]
+    center_in_route = np.zeros(shape, dtype=bool)  # the centre inside some on-route lane
+    rear_in_connector = np.zeros(shape, dtype=bool)
     interior = np.zeros(len(lane_ids), dtype=bool)  # lanes inside the drivable area's interior
-    px, py = pts[..., 0], pts[..., 1]
     for i, lid in enumerate(lane_ids):
         lane = road_map.lane(lid)
         shapely.prepare(lane.polygon)  # caches an index inside the geometry; the polygon is unchanged
-        # a point outside the lane's bounding box is outside the lane: the box test is four
-        # comparisons, the polygon test a query per point, and most lanes near ego hold only a
-        # few of the candidates' points (this halves the scorer's area tests)
-        x0, y0, x1, y1 = lane.polygon.bounds
-        box = (px >= x0) & (px <= x1) & (py >= y0) & (py <= y1)  # [..., 6]
-        if box.any():
-            inside[i][box] = shapely.contains_xy(lane.polygon, px[box], py[box])
-            # asked only of lanes that hold points: the first answer per lane costs a polygon test
+        corners_in[i] = _in_polygon(lane.polygon, corners)
+        if corners_in[i].any():
+            # asked only of lanes that hold a corner: the first answer per lane costs a polygon test
             interior[i] = road_map.lane_in_drivable_interior(lid)
-        connector[i] = lane.is_connector
-    corners_in, center_in = inside[..., :4], inside[..., 4]
-    # casts: reductions over one axis of [L, ..., k] arrays are arrays (the stubs say scalar-or-array)
-    rear_in_connector = cast(np.ndarray, inside[connector, ..., 5].any(0)) if connector.any() else np.zeros(shape, dtype=bool)
+        # the centre counts in on-route lanes only and the rear axle in connectors only: the
+        # other lanes' tests of these points would be computed and never read
+        if on_route[i]:
+            center_in_route |= _in_polygon(lane.polygon, centers)
+        if lane.is_connector:
+            rear_in_connector |= _in_polygon(lane.polygon, rear_axles)
     any_corner = corners_in.any(-1)  # [L, ...]
     multiple = (any_corner.sum(0) > 1) & ~(corners_in.all(-1).any(0))
     # a corner inside a lane that lies in the drivable area's interior is on the drivable area:
     # only the other corners need the (large) drivable polygon's test; the answers are the same
+    # (cast: reductions over one axis of [L, ..., k] arrays are arrays; the stubs say scalar-or-array)
     drivable = cast(np.ndarray, corners_in[interior].any(0)) if interior.any() else np.zeros(shape + (4,), dtype=bool)  # [..., 4]
     rest = ~drivable
     if rest.any():
         drivable[rest] = road_map.is_in_drivable_area(corners[rest])
     non_drivable = ~cast(np.ndarray, drivable.all(-1))
-    oncoming = ~cast(np.ndarray, center_in[np.asarray(on_route, dtype=bool)].any(0)) if len(lane_ids) else np.ones(shape, dtype=bool)
+    oncoming = ~center_in_route if len(lane_ids) else np.ones(shape, dtype=bool)
     return multiple, non_drivable, oncoming, rear_in_connector
 
 
@@ -346,14 +359,20 @@ def boxes_hit(
     :param mask: [...] pairs that may count (broadcast shape).
     :return: [...] bool, True where the boxes intersect and the pair is in the mask.
     """
-    d = np.hypot(pose_a[..., 0] - pose_b[..., 0], pose_a[..., 1] - pose_b[..., 1])  # [...]
+    dx = pose_a[..., 0] - pose_b[..., 0]  # [...]
+    dy = pose_a[..., 1] - pose_b[..., 1]
     # bounding circles: pairs farther apart than the sum of half diagonals cannot touch
     reach = 0.5 * np.hypot(length_a, width_a) + 0.5 * np.hypot(length_b, width_b)  # [M]
-    cand = np.broadcast_to(mask, d.shape) & (d <= reach)
-    hit = np.zeros(d.shape, dtype=bool)
-    idx = np.nonzero(cand)
+    # squared distances first, with a margin that keeps every pair the exact test below keeps:
+    # hypot over the whole grid cost more than everything else here, and few pairs are near
+    near = dx * dx + dy * dy <= np.square(reach * (1.0 + NEAR_MARGIN))
+    near &= mask
+    hit = np.zeros(near.shape, dtype=bool)
+    idx = np.nonzero(near)
     if len(idx[0]):
-        shape = d.shape
+        shape = near.shape
+        keep = np.hypot(dx[idx], dy[idx]) <= np.broadcast_to(reach, shape)[idx]  # the circles' test as before
+        idx = tuple(i[keep] for i in idx)
         pa = np.broadcast_to(pose_a, shape + (3,))[idx]
         pb = np.broadcast_to(pose_b, shape + (3,))[idx]
         lb = np.broadcast_to(length_b, shape)[idx]

@@ -218,19 +218,28 @@ def boxes_intersect(
     """
     pose_a = np.asarray(pose_a, dtype=np.float64)
     pose_b = np.asarray(pose_b, dtype=np.float64)
-    ua = np.stack([np.cos(pose_a[..., 2]), np.sin(pose_a[..., 2])], -1)  # [..., 2] length axis of a
-    va = np.stack([-ua[..., 1], ua[..., 0]], -1)
-    ub = np.stack([np.cos(pose_b[..., 2]), np.sin(pose_b[..., 2])], -1)
-    vb = np.stack([-ub[..., 1], ub[..., 0]], -1)
+    # the four test axes: a's length axis (ca, sa) and width axis (-sa, ca), b's likewise
+    ca, sa = np.cos(pose_a[..., 2]), np.sin(pose_a[..., 2])
+    cb, sb = np.cos(pose_b[..., 2]), np.sin(pose_b[..., 2])
     ha, wa = np.asarray(length_a) / 2.0, np.asarray(width_a) / 2.0
     hb, wb = np.asarray(length_b) / 2.0, np.asarray(width_b) / 2.0
-    d = pose_b[..., :2] - pose_a[..., :2]
-    separated = np.zeros(np.broadcast_shapes(d.shape[:-1], np.shape(ha), np.shape(hb)), dtype=bool)
-    for axis in (ua, va, ub, vb):
-        ra = ha * np.abs((ua * axis).sum(-1)) + wa * np.abs((va * axis).sum(-1))
-        rb = hb * np.abs((ub * axis).sum(-1)) + wb * np.abs((vb * axis).sum(-1))
+    dx, dy = pose_b[..., 0] - pose_a[..., 0], pose_b[..., 1] - pose_a[..., 1]
+    # Each projection is a two-term dot product written out (x1 * x2 + y1 * y2, the order a sum
+    # over a last axis of 2 takes, so the answers are the same bit for bit): a reduction over
+    # rows of two costs several times the arithmetic. Per axis: the projections of a's length and
+    # width axes, of b's, and of the centre offset.
+    projections = (
+        (ca * ca + sa * sa, -sa * ca + ca * sa, cb * ca + sb * sa, -sb * ca + cb * sa, dx * ca + dy * sa),  # a's length axis
+        (ca * -sa + sa * ca, sa * sa + ca * ca, cb * -sa + sb * ca, -sb * -sa + cb * ca, dx * -sa + dy * ca),  # a's width axis
+        (ca * cb + sa * sb, -sa * cb + ca * sb, cb * cb + sb * sb, -sb * cb + cb * sb, dx * cb + dy * sb),  # b's length axis
+        (ca * -sb + sa * cb, -sa * -sb + ca * cb, cb * -sb + sb * cb, sb * sb + cb * cb, dx * -sb + dy * cb),  # b's width axis
+    )
+    separated = np.zeros(np.broadcast_shapes(dx.shape, np.shape(ha), np.shape(hb)), dtype=bool)
+    for a_length, a_width, b_length, b_width, offset in projections:
+        ra = ha * np.abs(a_length) + wa * np.abs(a_width)
+        rb = hb * np.abs(b_length) + wb * np.abs(b_width)
         # a small tolerance keeps exactly touching boxes "intersecting" despite rounding
-        separated |= np.abs((d * axis).sum(-1)) > ra + rb + 1e-9
+        separated |= np.abs(offset) > ra + rb + 1e-9
     return ~separated
 
 

@@ -12,20 +12,32 @@ scorer's terms on the tracked rollout off (``cost.drivable_weight=0 cost.pdm_wei
 scorer), ``betop_no_pdm_term`` with only the PDM term off (0.7.0's scorer) and
 ``betop_no_brake_candidates`` without the braked and centreline candidates (0.8.0's planner) and
 ``betop_no_centreline_candidates`` without the centreline candidates (0.9.3's planner), so their
-costs are measured in the same run. The imminent-collision check is off so every step runs the scorer (random
-predictions would often trigger the brake and skip scoring). Target: BeTop p50 <= 40 ms.
+costs are measured in the same run. ``betop_pdm`` is PDM-Closed with the same network as its motion
+model (BeTop-PDM). The imminent-collision check is off so every step runs the scorer (random
+predictions would often trigger the brake and skip scoring).
+
+``--forward-kernels`` adds the third ratio of issue 38's targets, in the same run: the paper-size
+planner forward (random weights, batch 1, 33 agents all decoded, 64 polylines, ``--forward-threads``)
+against the time it spends inside its matrix-product and attention kernels
+(``bench_model.product_kernel_ms``, profiler self time).
+
+Targets (issue 38): BeTop / PDM-Closed <= 1.0, BeTop-PDM / PDM-Closed <= 1.3 (per-pair medians,
+shipped model, one thread), paper-size forward / kernels <= 1.3. The absolute 40 ms target of
+earlier versions is the machine's, the ratios are the planner's.
 
 Usage::
 
+    python benchmarks/bench_betop_planner.py --model shipped --threads 1 --repeats 4 --forward-kernels
     python benchmarks/bench_betop_planner.py --threads 2 --types cut_in stop_and_go unprotected_left_turn --every 10
-    python benchmarks/bench_betop_planner.py --model shipped --threads 1 --repeats 4
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-from typing import Dict, List
+import sys
+from pathlib import Path
+from typing import Dict, List, Tuple
 
 import numpy as np
 import torch
@@ -35,9 +47,18 @@ from betop_planner.features.spec import FeatureSpec  # noqa: E402
 from betop_planner.model import BeTopNet, ModelConfig  # noqa: E402
 from betop_planner.planners.betop.config import BeTopPlannerConfig, SafetyConfig, SelectionConfig, updated  # noqa: E402
 from betop_planner.planners.betop.inference import BeTopInference  # noqa: E402
+from betop_planner.planners.betop.motion_model import BeTopMotionModel  # noqa: E402
 from betop_planner.planners.betop.planner import BeTopPlanner  # noqa: E402
+from betop_planner.planners.betop_pdm import BeTopPDMPlanner  # noqa: E402
+from betop_planner.planners.interface import AbstractPlanner  # noqa: E402
 from betop_planner.planners.pdm import PDMClosedPlanner  # noqa: E402
 from betop_planner.scenarios.generator import generate  # noqa: E402
+
+# the planners whose step is reported as a ratio to PDM-Closed's, with issue 38's targets
+RATIO_PLANNERS = {"betop": 1.0, "betop_pdm": 1.3}
+FORWARD_KERNEL_TARGET = 1.3
+# the forward / kernels ratio's inputs (bench_model.py's planning sizes)
+FORWARD_AGENTS, FORWARD_POLYLINES = 33, 64
 
 
 def main() -> None:
@@ -51,6 +72,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--scoring", default="contingency", choices=["contingency", "pdm"])
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--forward-kernels", action="store_true", help="also the paper-size planner forward / its product kernels")
+    parser.add_argument("--forward-threads", type=int, default=2, help="torch threads of the forward / kernels ratio")
+    parser.add_argument("--forward-runs", type=int, default=20, help="timed forwards of that ratio")
     args = parser.parse_args()
     torch.manual_seed(0)
     logs = [generate(t, args.seed) for t in args.types]
@@ -69,11 +93,12 @@ def main() -> None:
         "betop": {},
     }
     # one model runner per planner (each caches its last scene's outputs), all on the same weights
-    planners = {"pdm_closed": PDMClosedPlanner()}
+    planners: Dict[str, AbstractPlanner] = {"pdm_closed": PDMClosedPlanner()}
+    planners["betop_pdm"] = BeTopPDMPlanner(None, BeTopMotionModel(BeTopInference(model, FeatureSpec(), args.device, args.threads)))
     planners.update({name: BeTopPlanner(updated(cfg, **kw), model=model) for name, kw in variants.items()})
     betop = planners["betop"]
     samples: Dict[str, List[np.ndarray]] = {name: [] for name in planners}
-    paired: List[float] = []  # BeTop / PDM-Closed p50 per (pass, scenario)
+    paired: Dict[str, List[float]] = {name: [] for name in RATIO_PLANNERS}  # p50 / PDM-Closed's per (pass, scenario)
     for rep in range(args.repeats):
         for log in logs:
             times = {name: planner_step_times_ms(planner, [log], args.every) for name, planner in planners.items()}
@@ -81,7 +106,8 @@ def main() -> None:
                 continue  # warm-up
             for name, t in times.items():
                 samples[name].append(t)
-            paired.append(float(np.median(times["betop"]) / np.median(times["pdm_closed"])))
+            for name in RATIO_PLANNERS:
+                paired[name].append(float(np.median(times[name]) / np.median(times["pdm_closed"])))
     results = {name: np.concatenate(t) for name, t in samples.items()}
     report = betop.generate_planner_report()
     print(
@@ -90,14 +116,46 @@ def main() -> None:
     )
     for name, t in results.items():
         print(f"{name:31s} p50 {np.percentile(t, 50):7.1f} ms  p95 {np.percentile(t, 95):7.1f} ms  mean {t.mean():7.1f} ms")
-    ratio = np.percentile(results["betop"], 50) / np.percentile(results["pdm_closed"], 50)
-    q1, med, q3 = np.percentile(paired, [25, 50, 75])
-    print(f"betop / pdm_closed p50 ratio {ratio:.2f} pooled; per (pass, scenario) median {med:.2f} (IQR {q1:.2f}-{q3:.2f}, n={len(paired)})")
+    for name, target in RATIO_PLANNERS.items():
+        ratio = np.percentile(results[name], 50) / np.percentile(results["pdm_closed"], 50)
+        q1, med, q3 = np.percentile(paired[name], [25, 50, 75])
+        print(
+            f"{name} / pdm_closed p50 ratio {ratio:.2f} pooled; per (pass, scenario) median {med:.2f} "
+            f"(IQR {q1:.2f}-{q3:.2f}, n={len(paired[name])}); target <= {target}: {'met' if med <= target else 'NOT met'}"
+        )
     print(
         "betop stages (last scenario): "
         + ", ".join(f"{s} mean {report[f'{s}_mean_ms']:.1f} / p95 {report[f'{s}_p95_ms']:.1f} ms" for s in ("features", "inference", "scoring"))
     )
-    print(f"betop p50 target 40 ms: {'met' if np.percentile(results['betop'], 50) <= 40.0 else 'NOT met'}")
+    if args.forward_kernels:
+        forward, kernels = forward_kernel_ms(args.forward_threads, args.forward_runs)
+        print(
+            f"paper-size planner forward (batch 1, 33 agents all decoded, 64 polylines, {args.forward_threads} threads) "
+            f"{forward:.1f} ms, its product kernels {kernels:.1f} ms: ratio {forward / kernels:.2f}; "
+            f"target <= {FORWARD_KERNEL_TARGET}: {'met' if forward / kernels <= FORWARD_KERNEL_TARGET else 'NOT met'}"
+        )
+
+
+def forward_kernel_ms(threads: int, runs: int) -> Tuple[float, float]:
+    """The paper-size planner forward and the time it spends in its product kernels (bench_model.py's measures).
+
+    :param threads: torch threads while measuring (restored after).
+    :param runs: timed forwards.
+    :return: (median forward ms, mean kernel ms per forward).
+    """
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # bench_model's random batches live with the tests
+    from bench_model import planner_forward_ms, product_kernel_ms
+    from model_fixtures import random_batch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        model = BeTopNet(ModelConfig()).eval()
+        batch = random_batch(1, FORWARD_AGENTS, FORWARD_POLYLINES, seed=1, valid_agents=FORWARD_AGENTS, valid_polylines=FORWARD_POLYLINES)
+        forward = planner_forward_ms(model, batch, [], runs)["wall"]["all"]
+        return forward, product_kernel_ms(model, batch, runs, all_layers=False)
+    finally:
+        torch.set_num_threads(before)
 
 
 if __name__ == "__main__":

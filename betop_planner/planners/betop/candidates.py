@@ -113,46 +113,32 @@ def with_extra_candidates(
     :param radius: phi's cut-off (``cost.repulsive_radius``).
     :return: the candidates, the network's first.
     """
-    if config.braked > 0:
-        cands = _with_braked(cands, scene, out, config, agent_xy, size, radius)
-    if config.centreline > 0:
-        cands = _with_centreline(cands, context, scene, out, config, agent_xy, size, radius)
-    return cands
-
-
-def _with_braked(cands: Candidates, scene: Scene, out: BeTopOutputs, config: CandidatesConfig, agent_xy: Tensor, size: Tensor, radius) -> Candidates:
-    raw = out.raw
-    top = torch.argsort(cands.confidence[0], descending=True, stable=True)[: config.braked]  # [E]
-    paths = raw["plan"][0, top].double().numpy()[..., POSE]  # [E, T, 3] ego frame
-    braked = braked_along_path(paths, float(scene.ego_state[EgoIndex.VX]), config.brake_decel, DT)  # [E, T, 3]
-    trunk = torch.as_tensor(braked[None, :, : raw["trunk"].shape[2]], dtype=agent_xy.dtype)  # [1, E, t_b, 3]
-    extra = trunk_cost(trunk, out, agent_xy, size, radius, cands.cost.dtype)  # [1, E]
-    return Candidates(
-        np.concatenate([cands.world, to_global_poses(braked, out.ego_pose)], 0),
-        torch.cat([cands.confidence, cands.confidence[:, top]], 1),
-        torch.cat([cands.cost, extra], 1),
-        cands.num_network,
-        top.numpy(),
-        cands.centreline_fits,
-    )
-
-
-def _with_centreline(
-    cands: Candidates, context: ScenarioContext, scene: Scene, out: BeTopOutputs, config: CandidatesConfig, agent_xy: Tensor, size: Tensor, radius
-) -> Candidates:
     raw, n = out.raw, cands.num_network
-    top = torch.argsort(cands.confidence[0, :n], descending=True, stable=True)[: config.centreline]  # [E]
-    lined, fits = along_route(context, scene, cands.world[top.numpy()])  # [E, T, 3] world, [E]
-    trunk = torch.as_tensor(to_local_poses(lined, out.ego_pose)[None, :, : raw["trunk"].shape[2]], dtype=agent_xy.dtype)  # [1, E, t_b, 3]
+    tb = raw["trunk"].shape[2]
+    worlds, confidences, trunks = [cands.world], [cands.confidence], []  # trunks: [E, t_b, 3] ego frame
+    braked_sources, fits = cands.braked_sources, cands.centreline_fits
+    # each source picks from the network's plans alone, most confident first
+    ranked = torch.argsort(cands.confidence[0, :n], descending=True, stable=True)  # [K]
+    if config.braked > 0:
+        top = ranked[: config.braked]  # [E]
+        paths = raw["plan"][0, top].double().numpy()[..., POSE]  # [E, T, 3] ego frame
+        braked = braked_along_path(paths, float(scene.ego_state[EgoIndex.VX]), config.brake_decel, DT)  # [E, T, 3]
+        worlds.append(to_global_poses(braked, out.ego_pose))
+        confidences.append(cands.confidence[:, top])
+        trunks.append(braked[:, :tb])
+        braked_sources = top.numpy()
+    if config.centreline > 0:
+        top = ranked[: config.centreline]  # [E]
+        lined, fits = along_route(context, scene, cands.world[top.numpy()])  # [E, T, 3] world, [E]
+        worlds.append(lined)
+        confidences.append(cands.confidence[:, top])
+        trunks.append(to_local_poses(lined, out.ego_pose)[:, :tb])
+    if not trunks:
+        return cands
+    # one clearance computation for every extra trunk (each row's cost is its own)
+    trunk = torch.as_tensor(np.concatenate(trunks)[None], dtype=agent_xy.dtype)  # [1, E, t_b, 3]
     extra = trunk_cost(trunk, out, agent_xy, size, radius, cands.cost.dtype)  # [1, E]
-    return Candidates(
-        np.concatenate([cands.world, lined], 0),
-        torch.cat([cands.confidence, cands.confidence[:, top]], 1),
-        torch.cat([cands.cost, extra], 1),
-        n,
-        cands.braked_sources,
-        fits,
-    )
+    return Candidates(np.concatenate(worlds, 0), torch.cat(confidences, 1), torch.cat([cands.cost, extra], 1), n, braked_sources, fits)
 
 
 def along_route(context: ScenarioContext, scene: Scene, plans: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:

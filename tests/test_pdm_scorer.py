@@ -219,3 +219,31 @@ def test_ego_areas_box_prefilter_gives_the_polygon_test_s_answer():
     for g, w in zip(got, want):
         np.testing.assert_array_equal(g, w)
     assert all(w.any() for w in want)
+
+
+def test_boxes_hit_answers_as_testing_every_pair_also_at_the_bounding_circles_edge():
+    # the squared-distance prefilter must keep every pair the exact test finds touching: boxes
+    # meeting corner to corner lie exactly the sum of their half diagonals apart
+    from betop_planner.metrics.pdm_scorer import boxes_hit
+    from betop_planner.metrics.samples import boxes_intersect
+
+    rng = np.random.default_rng(3)
+    ego = np.concatenate([rng.uniform(-8.0, 8.0, (20, 6, 1, 2)), rng.uniform(-np.pi, np.pi, (20, 6, 1, 1))], -1)  # [B, T, 1, 3]
+    objects = np.concatenate([rng.uniform(-8.0, 8.0, (1, 6, 5, 2)), rng.uniform(-np.pi, np.pi, (1, 6, 5, 1))], -1)  # [1, T, M, 3]
+    length, width = rng.uniform(1.0, 5.0, 5), rng.uniform(0.5, 2.5, 5)
+    # object 0 (the ego box's shape, scaled) at step 0 touches candidate 0's box corner to corner,
+    # the two diagonals on one line: the centres lie exactly the circles' reach apart
+    length[0], width[0] = 6.0, 3.0
+    ego[0, 0, 0] = (0.0, 0.0, 0.0)
+    objects[0, 0, 0] = (2.0 + 0.5 * length[0], 1.0 + 0.5 * width[0], 0.0)
+    mask = rng.uniform(size=(1, 6, 5)) < 0.8
+    mask[0, 0, 0] = True
+    got = boxes_hit(ego, 4.0, 2.0, objects, length, width, mask)
+    shape = got.shape
+    every = (np.broadcast_to(ego, shape + (3,)), 4.0, 2.0, np.broadcast_to(objects, shape + (3,)))
+    want = boxes_intersect(*every, np.broadcast_to(length, shape), np.broadcast_to(width, shape)) & np.broadcast_to(mask, shape)
+    np.testing.assert_array_equal(got, want)
+    assert got[0, 0, 0] and got.any() and (~got).any()
+    # one millimetre farther apart along the diagonal the corners no longer meet
+    objects[0, 0, 0, :2] += 1e-3
+    assert not boxes_hit(ego, 4.0, 2.0, objects, length, width, mask)[0, 0, 0]

@@ -11,6 +11,10 @@
 #   VARIANT        small | paper (small). small: the shipped CPU variant (D = 64, 2 + 2 layers),
 #                  warm-started from INIT; paper: the paper-size model (D = 128, 4 + 4) from scratch.
 #   INIT           parent checkpoint of the small variant (betop_planner/checkpoints/betop_synthetic_small_0_6.pt)
+#   ROUTE          1: the ego plan queries attend to the route's polylines (+model.route_attention=true;
+#                  a small-variant parent without it warm-starts the new layers at zero) (0)
+#   EXTRA_CACHES   comma-separated caches trained on beside the built one, e.g. a closed-loop recovery
+#                  cache built on this machine and carried to the GPU one (betop cache ... data.cache_dir=...) ()
 #   SCENARIOS      training scenarios for the cache (train: seeds 0-199 of every type, 66,000 samples)
 #   VAL_SCENARIOS  validation scenarios (all:200-203)
 #   TRAIN_MINUTES  wall-clock limit of the training itself (5)
@@ -31,6 +35,8 @@ cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
 VARIANT=${VARIANT:-small}
 INIT=${INIT:-betop_planner/checkpoints/betop_synthetic_small_0_6.pt}
+ROUTE=${ROUTE:-0}
+EXTRA_CACHES=${EXTRA_CACHES:-}
 SCENARIOS=${SCENARIOS:-train}
 VAL_SCENARIOS=${VAL_SCENARIOS:-all:200-203}
 TRAIN_MINUTES=${TRAIN_MINUTES:-5}
@@ -50,6 +56,26 @@ if [[ "${DRY_RUN:-0}" == 1 ]]; then
   EXTRA=(trainer.max_epochs=1 trainer.num_threads=1)
 fi
 
+# the model's arguments first: a bad variable fails here, before minutes of cache building
+if [[ "$VARIANT" == small ]]; then
+  MODEL=(+model.d_model=64 +model.num_heads=4 +model.ffn_dim=256 +model.num_encoder_layers=2 +model.num_decoder_layers=2
+         +model.velocity_prior=true +loss.ade_weight=1.0 "init_from=$INIT" scheduler.warmup_steps=200)
+elif [[ "$VARIANT" == paper ]]; then
+  MODEL=(scheduler.warmup_steps=500)
+else
+  echo "VARIANT must be small or paper, got '$VARIANT'" >&2; exit 2
+fi
+if [[ "$ROUTE" == 1 ]]; then
+  MODEL+=(+model.route_attention=true)
+elif [[ "$ROUTE" != 0 ]]; then
+  echo "ROUTE must be 0 or 1, got '$ROUTE'" >&2; exit 2
+fi
+if [[ -n "$EXTRA_CACHES" ]]; then
+  for c in ${EXTRA_CACHES//,/ }; do
+    [[ -f "$c/manifest.json" ]] || { echo "EXTRA_CACHES: '$c' holds no cache (no manifest.json)" >&2; exit 2; }
+  done
+  MODEL+=("data.extra_cache_dirs=[$EXTRA_CACHES]")
+fi
 mkdir -p "$WORK" "$DEST"
 WORK=$(cd "$WORK" && pwd)  # absolute: the caches and the wheels' site are read from other processes
 log() { echo "$*" | tee -a "$DEST/run.txt"; }
@@ -59,7 +85,7 @@ if ! "$PYTHON" -c "import hydra, shapely" 2>/dev/null; then
 fi
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
 BETOP=("$PYTHON" -m betop_planner.app.cli)
-log "variant=$VARIANT batch=$BATCH lr=$LR minutes=$TRAIN_MINUTES cores=$CORES accelerator=$ACCELERATOR"
+log "variant=$VARIANT route=$ROUTE extra_caches=$EXTRA_CACHES batch=$BATCH lr=$LR minutes=$TRAIN_MINUTES cores=$CORES accelerator=$ACCELERATOR"
 "$PYTHON" -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(), torch.cuda.get_device_name(0) if torch.cuda.is_available() else '')" | tee -a "$DEST/run.txt"
 
 t0=$(date +%s)
@@ -68,14 +94,6 @@ t0=$(date +%s)
 t1=$(date +%s)
 log "cache_s=$((t1 - t0)) samples=$("$PYTHON" -c "import json; print(json.load(open('$WORK/cache_train/manifest.json'))['num_samples'])")"
 
-if [[ "$VARIANT" == small ]]; then
-  MODEL=(+model.d_model=64 +model.num_heads=4 +model.ffn_dim=256 +model.num_encoder_layers=2 +model.num_decoder_layers=2
-         +model.velocity_prior=true +loss.ade_weight=1.0 "init_from=$INIT" scheduler.warmup_steps=200)
-elif [[ "$VARIANT" == paper ]]; then
-  MODEL=(scheduler.warmup_steps=500)
-else
-  echo "VARIANT must be small or paper, got '$VARIANT'" >&2; exit 2
-fi
 # deterministic=false: CUDA has no deterministic kernels for some scatter ops the model uses
 TRAIN=("${BETOP[@]}" train "data.cache_dir=$WORK/cache_train" "data.val_cache_dir=$WORK/cache_val" "output_dir=$WORK/run"
        "${MODEL[@]}" augmentation.enabled=true "optimizer.lr=$LR" "trainer.batch_size=$BATCH"

@@ -19,7 +19,9 @@ predictions would often trigger the brake and skip scoring).
 ``--forward-kernels`` adds the third ratio of issue 38's targets, in the same run: the paper-size
 planner forward (random weights, batch 1, 33 agents all decoded, 64 polylines, ``--forward-threads``)
 against the time it spends inside its matrix-product and attention kernels
-(``bench_model.product_kernel_ms``, profiler self time).
+(``bench_model.product_kernel_ms``, profiler self time). The network's share (BeTop's features
+and forward, mean per step, over PDM-Closed's p50, per pass and scenario) is the BeTop ratio the
+planner would have with a scorer that cost nothing.
 
 Targets (issue 38): BeTop / PDM-Closed <= 1.0, BeTop-PDM / PDM-Closed <= 1.3 (per-pair medians,
 shipped model, one thread), paper-size forward / kernels <= 1.3. The absolute 40 ms target of
@@ -99,6 +101,7 @@ def main() -> None:
     betop = planners["betop"]
     samples: Dict[str, List[np.ndarray]] = {name: [] for name in planners}
     paired: Dict[str, List[float]] = {name: [] for name in RATIO_PLANNERS}  # p50 / PDM-Closed's per (pass, scenario)
+    network: List[float] = []  # BeTop's features + forward, mean per step / PDM-Closed's p50, per (pass, scenario)
     for rep in range(args.repeats):
         for log in logs:
             times = {name: planner_step_times_ms(planner, [log], args.every) for name, planner in planners.items()}
@@ -108,6 +111,8 @@ def main() -> None:
                 samples[name].append(t)
             for name in RATIO_PLANNERS:
                 paired[name].append(float(np.median(times[name]) / np.median(times["pdm_closed"])))
+            stages = betop.generate_planner_report()  # this scenario's (the planner resets them per scenario)
+            network.append((stages["features_mean_ms"] + stages["inference_mean_ms"]) / float(np.median(times["pdm_closed"])))
     results = {name: np.concatenate(t) for name, t in samples.items()}
     report = betop.generate_planner_report()
     print(
@@ -127,6 +132,9 @@ def main() -> None:
         "betop stages (last scenario): "
         + ", ".join(f"{s} mean {report[f'{s}_mean_ms']:.1f} / p95 {report[f'{s}_p95_ms']:.1f} ms" for s in ("features", "inference", "scoring"))
     )
+    # what the network alone costs of PDM-Closed's step: the BeTop / PDM-Closed ratio with a scorer for free
+    q1, med, q3 = np.percentile(network, [25, 50, 75])
+    print(f"betop features + network alone / pdm_closed p50: median {med:.2f} (IQR {q1:.2f}-{q3:.2f}, n={len(network)})")
     if args.forward_kernels:
         forward, kernels = forward_kernel_ms(args.forward_threads, args.forward_runs)
         print(

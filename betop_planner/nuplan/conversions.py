@@ -3,7 +3,8 @@
 Conventions (both sides agree, so the conversions are exact up to float rounding):
 
 - ego: rear-axle pose, body-frame rear-axle velocity / acceleration, tyre steering angle and rate;
-- agents: box centre pose, world-frame velocity, (length, width), keyed by nuPlan's track token;
+- agents: box centre pose, world-frame velocity, (length, width), keyed by nuPlan's track token
+  (a core id is served as a fixed-length hex token, :func:`served_token`, read back by :func:`core_id`);
 - time: a log index ``k`` sits at ``k * DT`` seconds, ``TimePoint(k * 100_000)`` microseconds.
 """
 
@@ -54,6 +55,38 @@ NUPLAN_TO_CORE_TYPE: Dict[TrackedObjectType, int] = {
     TrackedObjectType.GENERIC_OBJECT: int(AgentType.STATIC),
 }
 _DYNAMIC_TYPES = {TrackedObjectType.VEHICLE, TrackedObjectType.PEDESTRIAN, TrackedObjectType.BICYCLE}
+#: [bytes] a served track token holds the id's UTF-8 bytes, NUL-padded to this many, as hex
+TOKEN_BYTES = 32
+
+
+def served_token(track_id: str) -> str:
+    """A core track id as the track token the devkit is served.
+
+    nuPlan's IDM agents read meaning into token text: ``IDMAgentManager`` takes a leader whose
+    token contains "ego" for ego and one containing "stop_line" for a stop line, and its occupancy
+    map leaves out of an agent's nearest-obstacle search every token that is a substring of the
+    agent's. Real tokens are hex strings of one length, so none of that fires there; a synthetic
+    id such as ``ego_lane_lead`` or ``merge_1`` (in ``merge_10``) would. Hex digits never spell
+    those words, and at one length no token is a substring of another.
+
+    :param track_id: the core id (at most :data:`TOKEN_BYTES` bytes of UTF-8).
+    :return: ``2 * TOKEN_BYTES`` hex digits; the id's bytes order the tokens as they order the ids.
+    """
+    raw = str(track_id).encode("utf-8")
+    if len(raw) > TOKEN_BYTES:
+        raise ConversionError(f"track id '{track_id}' is longer than {TOKEN_BYTES} bytes; it cannot be served as a token")
+    return raw.ljust(TOKEN_BYTES, b"\0").hex()
+
+
+def core_id(token: str) -> str:
+    """:param token: a track token. :return: the core id it serves (:func:`served_token`), or the
+    token itself when it is not one of ours (the devkit's own 16-digit tokens)."""
+    if len(token) != 2 * TOKEN_BYTES:
+        return token
+    try:
+        return bytes.fromhex(token).rstrip(b"\0").decode("utf-8")
+    except ValueError:
+        return token
 
 
 class ConversionError(ValueError):
@@ -190,7 +223,7 @@ def tracks_to_tracked_objects(tracks: AgentTracks, step: int, time_point: TimePo
             float(tracks.sizes[n, 1]),
             DEFAULT_BOX_HEIGHT,
         )
-        token = str(tracks.ids[n])
+        token = served_token(str(tracks.ids[n]))
         meta = SceneObjectMetadata(time_point.time_us, token=f"{token}@{step}", track_id=int(n), track_token=token)
         if obj_type in _DYNAMIC_TYPES:
             objects.append(Agent(obj_type, box, StateVector2D(s[AgentIndex.VX], s[AgentIndex.VY]), meta))
@@ -217,7 +250,7 @@ def _frame_rows(obs: DetectionsTracks, t: int) -> List[FrameRow]:
         vel = obj.velocity if isinstance(obj, Agent) else None
         rows.append(
             (
-                obj.track_token,
+                core_id(obj.track_token),
                 core_type,
                 box.length,
                 box.width,

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import sim_fixtures as sf
 
-from betop_planner.common.geometry import arc_length, interpolate_polyline
 from betop_planner.common.state import AgentIndex, AgentType, EgoIndex, TrafficLightStatus
 from betop_planner.common.vehicle import PACIFICA
 from betop_planner.history import Challenge
@@ -19,7 +18,6 @@ from betop_planner.sim.engine import (
     emergency_brake_trajectory,
 )
 from betop_planner.sim.idm_agents import IDMAgents, IDMAgentsConfig
-from betop_planner.sim.lane_rails import interpolate_padded_polylines
 from betop_planner.trajectory import Trajectory
 
 H = sf.H
@@ -149,7 +147,10 @@ def test_reactive_vehicle_stops_at_red_light_and_passes_on_green():
         stops[light] = (x[valid], history.agents.states[0, valid, AgentIndex.VX])
     x_red, v_red = stops[TrafficLightStatus.RED]
     assert np.all(x_red + 4.5 / 2 <= sf.STOP_LINE_X), "front bumper must stay behind the stop line"
-    assert x_red[-1] > sf.STOP_LINE_X - 10.0 and abs(v_red[-1]) < 0.05
+    # a red light ends the path: nuPlan's paths end at their last lane's second-to-last centreline
+    # point (10 m before the stop line on this road), and IDM stops about its min gap before that
+    path_end = sf.STOP_LINE_X - 10.0
+    assert path_end - 2.0 < x_red[-1] + 4.5 / 2 <= path_end and abs(v_red[-1]) < 0.05
     x_green, _ = stops[TrafficLightStatus.GREEN]
     assert x_green.max() > sf.CONNECTOR_END_X
 
@@ -214,19 +215,6 @@ def test_idm_config_and_order_errors():
         IDMAgentsConfig(open_loop_types=(int(AgentType.VEHICLE),))
     with pytest.raises(AgentPolicyError, match="before initialize"):
         IDMAgents().propagate(0, np.zeros(EgoIndex.SIZE))
-
-
-def test_padded_interpolation_matches_single_polyline_interpolation():
-    rng = np.random.default_rng(0)
-    lines = [np.cumsum(rng.uniform(0.2, 3.0, size=(n, 2)), axis=0) for n in (2, 5, 9)]
-    width = max(len(p) for p in lines)
-    pts = np.stack([np.concatenate([p, np.repeat(p[-1:], width - len(p), 0)]) for p in lines])
-    stations = [arc_length(p) for p in lines]
-    st = np.stack([np.concatenate([s, np.repeat(s[-1:], width - len(s))]) for s in stations])
-    query = rng.uniform(-2.0, 40.0, size=(3, 7))
-    out = interpolate_padded_polylines(pts, st, np.array([len(p) for p in lines]), query)
-    for a, p in enumerate(lines):
-        np.testing.assert_allclose(out[a], interpolate_polyline(p, query[a]), atol=1e-9)
 
 
 # ------------------------------------------------------------------ failures

@@ -1,33 +1,36 @@
 """nuPlan-style IDM agents (reactive), the simulator's policy for the CLS-R challenge.
 
-Reactive agents follow nuPlan's ``IDMAgents`` observation (``idm_agents_observation.yaml``):
+Reactive agents follow nuPlan's ``IDMAgents`` observation (``idm_agents_observation.yaml``,
+``IDMAgentManager``, ``IDMAgent``), rule for rule:
 
 - Only vehicles observed at iteration 0 become IDM agents. A vehicle first seen later never
   appears (nuPlan builds its agents from ``initial_tracked_objects`` only). A vehicle whose centre
   is on no lane / lane connector, or whose box snapped onto the lane's centreline overlaps ego, an
   open-loop object or an earlier agent, is dropped for the whole run, as nuPlan drops it.
-- Each agent rides its lane's centreline ("map rails"), box centre on the centreline, at the speed
-  of its logged velocity. Its path is extended over lane successors whenever less than
-  ``minimum_path_length + target_velocity * headway_time`` lies ahead: the successor with the least
-  curvature at its start wins; a connector with a traffic light is entered only on GREEN, one
-  without only when not RED. So a red light ends the path at the stop line and IDM stops there.
-- Every step the leader is the obstacle nearest (polygon distance) to the agent's own occupancy
-  footprint among those intersecting its path-to-go corridor (half-width = agent width / 2): ego,
-  other IDM agents (their projected footprints: box + ``v * headway_time`` ahead), open-loop
-  objects (speed 0), and the stop lines of RED connectors on the agent's route (speed 0). With no
-  leader, the end of the path is the leader (speed 0, gap = path left - length / 2).
+- The lane graph is the bridged one nuPlan is served (:func:`~betop_planner.maps.bridges.bridged_map`:
+  a lane -> lane link runs through a 5 m bridge connector), so routes and path ends are nuPlan's.
+- Each agent rides a rail (:class:`~betop_planner.sim.lane_rails.Rail`, nuPlan's ``InterpolatedPath``):
+  the lane's own centreline points with headings interpolated between them. Its path is extended
+  over lane successors whenever less than ``minimum_path_length + target_velocity * headway_time``
+  lies ahead: the successor with the least curvature at its start (nuPlan's three-point estimate)
+  wins; a connector with a traffic light is entered only on GREEN, one without only when not RED.
+  The target speed is the end lane's speed limit, read when the agent moves (so an extension
+  over several lanes in one step tests the limit the agent had before it).
+- The agents move one after another in log order. Each one's leader is the obstacle nearest
+  (polygon distance) to its own occupancy footprint among those intersecting its path-to-go
+  corridor (half-width = agent width / 2): ego, the other IDM agents (their projected footprints:
+  box + ``v * headway_time`` ahead; those earlier in the order already moved this step, with their
+  new speed), the open-loop objects of the next iteration (speed 0) and the stop lines of RED
+  connectors on the agent's route (speed 0). With no leader, the end of the path is the leader
+  (speed 0, gap = path left - length / 2).
 - IDM parameters are nuPlan's (target 10 m/s unless the lane has a speed limit, min gap 1 m,
   headway 1.5 s, accel 1 m/s^2, decel 2 m/s^2); agents farther than 100 m from ego are removed.
 
-Deviations, both for speed: (1) all agents are updated simultaneously from the previous step's
-footprints (nuPlan updates them one after another, so an agent late in its dictionary sees the
-already-moved footprints of earlier ones, one 0.1 s step newer); this also makes the result
-independent of agent order. (2) Agents ride centrelines thinned by Douglas-Peucker with a 1 cm
-tolerance (:func:`thin_polyline`), so no pose moves by more than 1 cm.
-
-Open-loop objects (pedestrians, bicycles, static objects) replay the log, including those that
-appear later. nuPlan's config lists PEDESTRIAN and the static kinds but not BICYCLE, so in nuPlan
-bicycles vanish from the reactive challenge; here they replay the log (the project's choice).
+Open-loop objects replay the log, including those that appear later. By default they are the
+pedestrians, bicycles and static objects. nuPlan's config lists PEDESTRIAN and the static kinds
+but not BICYCLE, so in nuPlan bicycles vanish from the reactive challenge; here they replay the
+log (the project's choice: a cyclist on the road is real). ``open_loop_types=NUPLAN_OPEN_LOOP_TYPES``
+gives nuPlan's rule.
 """
 
 from __future__ import annotations
@@ -38,19 +41,31 @@ from typing import Deque, Dict, List, Optional, Tuple
 
 import numpy as np
 import shapely
-from shapely.geometry import Polygon
+from shapely.geometry import LineString, Polygon
 
-from betop_planner.common.geometry import arc_length, interpolate_polyline, project_points, wrap_angle
 from betop_planner.common.idm import idm_acceleration, idm_step
 from betop_planner.common.state import AgentIndex, AgentType, EgoIndex, TrafficLightStatus
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters, rear_axle_to_center
-from betop_planner.maps.map_model import Lane
+from betop_planner.maps.bridges import bridged_map
+from betop_planner.maps.map_model import Lane, RoadMap
 from betop_planner.scene import ScenarioLog
 from betop_planner.sim.agents import AgentPolicy, AgentPolicyError, ego_footprint
-from betop_planner.sim.lane_rails import JUNCTION_EPS, box_polygons, interpolate_padded_polylines, start_curvature, starting_lane, thin_polyline
+from betop_planner.sim.lane_rails import (
+    Rail,
+    baseline_curvature_at_start,
+    baseline_poses,
+    box_polygons,
+    path_to_go,
+    rail_from_poses,
+    rail_piece,
+    snapped_pose,
+    starting_lane,
+)
 
 #: agent types that replay the log in the reactive challenge (everything that is not a vehicle)
 OPEN_LOOP_TYPES: Tuple[int, ...] = (int(AgentType.PEDESTRIAN), int(AgentType.BICYCLE), int(AgentType.STATIC))
+#: nuPlan's ``open_loop_detections_types``: no BICYCLE, so cyclists vanish from its reactive challenge
+NUPLAN_OPEN_LOOP_TYPES: Tuple[int, ...] = (int(AgentType.PEDESTRIAN), int(AgentType.STATIC))
 
 
 @dataclass(frozen=True)
@@ -64,8 +79,14 @@ class IDMAgentsConfig:
     :param decel_max: [m/s^2] maximum deceleration (positive).
     :param minimum_path_length: [m] path kept ahead of an agent beyond ``target_velocity * headway_time``.
     :param radius: [m] agents farther than this from ego are removed for the rest of the run.
-    :param open_loop_types: agent types that replay the log.
+    :param open_loop_types: agent types that replay the log; the others (bar vehicles) vanish.
+        :data:`NUPLAN_OPEN_LOOP_TYPES` is nuPlan's list (no bicycles).
     :param max_route_len: lanes remembered per agent (their red stop lines are obeyed).
+    :param nuplan_starting_segment: pick each vehicle's starting lane by nuPlan's two slips too:
+        the heading difference unwrapped (a vehicle heading -pi on a lane pointing +pi takes a
+        turning connector instead), and a connector only inside an intersection (a vehicle on a
+        bridge connector, the last 5 m of a lane linked straight to the next, is dropped). False
+        (the default): the difference wrapped, and any connector where the centre is on no lane.
     """
 
     target_velocity: float = 10.0
@@ -77,6 +98,7 @@ class IDMAgentsConfig:
     radius: float = 100.0
     open_loop_types: Tuple[int, ...] = OPEN_LOOP_TYPES
     max_route_len: int = 5
+    nuplan_starting_segment: bool = False
 
     def __post_init__(self) -> None:
         for name in ("target_velocity", "headway_time", "accel_max", "decel_max", "radius"):
@@ -93,13 +115,51 @@ class IDMAgentsConfig:
             raise AgentPolicyError("IDMAgentsConfig.open_loop_types must not contain VEHICLE")
         object.__setattr__(self, "open_loop_types", tuple(int(t) for t in self.open_loop_types))
 
+    @classmethod
+    def from_text(cls, text: Optional[str]) -> "IDMAgentsConfig":
+        """A config from command-line text (the cross-check scripts' ``--idm``).
+
+        :param text: ``key=value,...`` over the fields; ``open_loop_types=nuplan`` is
+            :data:`NUPLAN_OPEN_LOOP_TYPES`, ``open_loop_types=1+3`` lists AgentType values; empty: the defaults.
+        :return: the config.
+        """
+        values: Dict[str, object] = {}
+        for part in (text or "").split(","):
+            if not part.strip():
+                continue
+            key, _, raw = (x.strip() for x in part.partition("="))
+            if key not in cls.__dataclass_fields__:
+                raise AgentPolicyError(f"unknown IDMAgentsConfig field '{key}'; fields: {', '.join(cls.__dataclass_fields__)}")
+            default = getattr(cls(), key)
+            if key == "open_loop_types":
+                values[key] = NUPLAN_OPEN_LOOP_TYPES if raw == "nuplan" else tuple(int(t) for t in raw.split("+") if t)
+            elif isinstance(default, bool):
+                if raw.lower() not in ("true", "false"):
+                    raise AgentPolicyError(f"IDMAgentsConfig.{key} takes true or false, got '{raw}'")
+                values[key] = raw.lower() == "true"
+            else:
+                values[key] = type(default)(raw)
+        return cls(**values)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class _Obstacles:
+    """What an agent may follow this step, besides the other agents.
+
+    :param geoms: [K] ego's box, then the open-loop boxes (nuPlan's occupancy-map order after the agents).
+    :param speed: [K] speeds [m/s] (ego's; 0 for open-loop objects).
+    :param heading: [K] headings [rad] (ego's; unused for the rest).
+    """
+
+    geoms: np.ndarray
+    speed: np.ndarray
+    heading: np.ndarray
+
 
 class IDMAgents(AgentPolicy):
     """Reactive agents: vehicles are IDM agents on lane rails, everything else replays the log.
 
-    See the module docstring for the rules (they are nuPlan's ``IDMAgents``). The A agents' state
-    is held as arrays over A; each agent's path is a polyline, packed into [A, P] arrays whenever
-    a path changes (only when a lane is appended), so a step is a handful of batched operations.
+    See the module docstring for the rules (they are nuPlan's ``IDMAgents``).
 
     :param config: IDM and path parameters.
     :param vehicle: ego geometry (for ego's footprint).
@@ -109,6 +169,7 @@ class IDMAgents(AgentPolicy):
         self._config = config or IDMAgentsConfig()
         self._vehicle = vehicle
         self._log: Optional[ScenarioLog] = None
+        self._map: Optional[RoadMap] = None
         self._stop_lines: Dict[str, List[Polygon]] = {}
         self._open_loop_rows = np.zeros(0, dtype=np.int64)
         self._num_dropped = 0
@@ -123,30 +184,15 @@ class IDMAgents(AgentPolicy):
     def _reset_agents(self, n: int) -> None:
         self._rows = np.zeros(n, dtype=np.int64)  # [A] row in the log's tracks
         self._size = np.zeros((n, 2))  # [A] (length, width)
-        self._progress = np.zeros(n)  # [A] station of the box centre along the path [m]
+        self._progress = np.zeros(n)  # [A] station of the box centre along the rail (not clamped) [m]
         self._speed = np.zeros(n)  # [A] [m/s]
         self._target = np.zeros(n)  # [A] desired speed [m/s]
         self._active = np.zeros(n, dtype=bool)  # [A]
         self._poses = np.zeros((n, 3))  # [A, 3] box-centre pose at the present
-        self._footprints = np.zeros((n, 2), dtype=object)  # [A, 2] occupancy: swept path ahead, box
-        self._paths: List[np.ndarray] = []  # A x [P_a, 2]
+        self._footprints = np.zeros(n, dtype=object)  # [A] occupancy: box + swept path ahead
+        self._rails: List[Rail] = []
         self._routes: List[Deque[str]] = []  # lanes driven or planned, newest last
         self._end_lanes: List[Lane] = []
-        self._pack()
-
-    def _pack(self) -> None:
-        """Pack the paths into padded arrays (padding repeats the last point)."""
-        n = len(self._paths)
-        counts = np.array([len(p) for p in self._paths], dtype=np.int64)
-        width = int(counts.max()) if n else 2
-        self._pts = np.zeros((n, width, 2))  # [A, P, 2]
-        self._st = np.zeros((n, width))  # [A, P]
-        for a, path in enumerate(self._paths):
-            st = arc_length(path)
-            self._pts[a, : len(path)], self._pts[a, len(path) :] = path, path[-1]
-            self._st[a, : len(path)], self._st[a, len(path) :] = st, st[-1]
-        self._cnt = counts
-        self._end = self._st[np.arange(n), counts - 1] if n else np.zeros(0)  # [A] path length
 
     def initialize(self, log: ScenarioLog, ego_state: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """Turn the vehicles seen at iteration 0 into IDM agents.
@@ -157,13 +203,15 @@ class IDMAgents(AgentPolicy):
         """
         cfg = self._config
         self._log = log
+        self._map = road_map = bridged_map(log.map)
         tracks = log.agents
         k = log.step_index(0)
         self._stop_lines = {}
-        for stop_line in log.map.stop_lines.values():
+        for stop_line in road_map.stop_lines.values():
             self._stop_lines.setdefault(stop_line.lane_id, []).append(Polygon(stop_line.polygon))
         types = tracks.types
-        self._open_loop_rows = np.nonzero(np.isin(types, cfg.open_loop_types))[0]
+        # nuPlan lists the open-loop objects type by type, in the order of its config
+        self._open_loop_rows = np.concatenate([np.nonzero(types == t)[0] for t in cfg.open_loop_types] or [np.zeros(0, np.int64)])
         vehicle_rows: np.ndarray = np.nonzero((types == int(AgentType.VEHICLE)) & tracks.valid[:, k])[0]
 
         open_loop_now = self._open_loop_rows[tracks.valid[self._open_loop_rows, k]]
@@ -171,41 +219,43 @@ class IDMAgents(AgentPolicy):
         occupied.append(ego_footprint(ego_state, self._vehicle))
         ego_speed = float(np.hypot(ego_state[EgoIndex.VX], ego_state[EgoIndex.VY]))
 
-        kept: List[Tuple[int, Lane, np.ndarray, float, float, Polygon, np.ndarray]] = []
+        kept: List[Tuple[int, Lane, float, float, Polygon]] = []
         self._num_dropped = 0
+        wrap, connectors_at = True, None
+        if cfg.nuplan_starting_segment:  # nuPlan's intersection layer: the core map's connector roadblocks
+            wrap, connectors_at = False, lambda xy: any(rb.is_connector for rb in log.map.roadblocks_containing(xy))
         for row in vehicle_rows:
             state = tracks.states[row, k]
-            lane = starting_lane(log.map, state[: AgentIndex.HEADING + 1])
+            lane = starting_lane(road_map, state[: AgentIndex.HEADING + 1], wrap, connectors_at)
             if lane is None:
                 self._num_dropped += 1
                 continue
-            rail = thin_polyline(lane.centerline)
-            station = float(project_points(rail, state[:2])[0])
-            snapped = interpolate_polyline(rail, station)
-            box = box_polygons(snapped[None], tracks.sizes[row][None])[0]
+            station = float(LineString(lane.centerline).project(shapely.Point(float(state[0]), float(state[1]))))
+            box = box_polygons(snapped_pose(lane.centerline, state[:2])[None], tracks.sizes[row][None])[0]
             if shapely.intersects(box, np.asarray(occupied, dtype=object)).any():
                 self._num_dropped += 1
                 continue
             occupied.append(box)
             speed = float(np.hypot(state[AgentIndex.VX], state[AgentIndex.VY]))
-            kept.append((int(row), lane, rail, station, speed if np.isfinite(speed) else ego_speed, box, snapped))
+            kept.append((int(row), lane, station, speed if np.isfinite(speed) else ego_speed, box))
 
         self._reset_agents(len(kept))
-        for a, (row, lane, rail, station, speed, box, snapped) in enumerate(kept):
+        for a, (row, lane, station, speed, box) in enumerate(kept):
             self._rows[a], self._size[a] = row, tracks.sizes[row]
             self._progress[a], self._speed[a] = station, speed
             self._target[a] = lane.speed_limit or cfg.target_velocity
-            self._poses[a], self._footprints[a] = snapped, (box, box)  # nuPlan starts from the bare box
-            self._paths.append(rail)
+            rail = rail_from_poses(baseline_poses(lane.centerline))
+            self._rails.append(rail)
+            self._poses[a] = rail.at(np.array([self._bounded(a)]))[0]
+            self._footprints[a] = box  # nuPlan starts from the snapped box (its heading from 0.5 m ahead)
             self._routes.append(deque([lane.id], maxlen=cfg.max_route_len))
             self._end_lanes.append(lane)
         self._active[:] = True
-        self._pack()
         self._num_removed = 0
         return self._observe(k)
 
     def propagate(self, iteration: int, ego_state: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """One IDM step of every active agent, reacting to ego at ``iteration``.
+        """One IDM step of every active agent, one after another, reacting to ego at ``iteration``.
 
         :param iteration: present iteration.
         :param ego_state: [EgoIndex.SIZE] ego at ``iteration``.
@@ -214,7 +264,7 @@ class IDMAgents(AgentPolicy):
         if self._log is None:
             raise AgentPolicyError("IDMAgents.propagate called before initialize")
         cfg, log = self._config, self._log
-        k, k_next = log.step_index(iteration), log.step_index(iteration + 1)
+        k_next = log.step_index(iteration + 1)
 
         ego_centre = rear_axle_to_center(ego_state[: EgoIndex.HEADING + 1], self._vehicle)
         far = self._active & (np.linalg.norm(self._poses[:, :2] - ego_centre[:2], axis=-1) > cfg.radius)
@@ -227,24 +277,24 @@ class IDMAgents(AgentPolicy):
         lights = log.traffic_lights.at(k_next)
         red = {lid for lid, s in lights.items() if s == TrafficLightStatus.RED}
         green = {lid for lid, s in lights.items() if s == TrafficLightStatus.GREEN}
-        short = act[self._end[act] - self._progress[act] < cfg.minimum_path_length + self._target[act] * cfg.headway_time]
-        if any([self._plan_route(int(a), red, green) for a in short]):
-            self._pack()
-
-        gap, lead_speed = self._leaders(act, k, ego_state, ego_centre, red)
-
-        acc = idm_acceleration(
-            self._speed[act],
-            gap,
-            lead_speed,
-            self._target[act],
-            cfg.min_gap_to_lead_agent,
-            cfg.headway_time,
-            cfg.accel_max,
-            cfg.decel_max,
-        )
-        self._progress[act], self._speed[act] = idm_step(self._progress[act], self._speed[act], acc, log.dt)
-        self._update_footprints(act)
+        obstacles = self._obstacles(k_next, ego_state, ego_centre)
+        for a in act:  # nuPlan's dictionary order: the vehicles' order in the log
+            self._plan_route(int(a), red, green)
+            gap, lead_speed, length_rear = self._leader(int(a), act, obstacles, red)
+            self._target[a] = self._end_lanes[a].speed_limit or self._target[a]
+            acc = idm_acceleration(
+                self._speed[a],
+                gap - length_rear,
+                lead_speed,
+                self._target[a],
+                cfg.min_gap_to_lead_agent,
+                cfg.headway_time,
+                cfg.accel_max,
+                cfg.decel_max,
+            )
+            progress, speed = idm_step(self._progress[a], self._speed[a], acc, log.dt)
+            self._progress[a], self._speed[a] = float(progress), float(speed)
+            self._update_footprint(int(a))
         return self._observe(k_next)
 
     def report(self) -> Dict[str, object]:
@@ -256,79 +306,74 @@ class IDMAgents(AgentPolicy):
         }
 
     # ------------------------------------------------------------------ internals
-    def _leaders(self, act: np.ndarray, k: int, ego_state: np.ndarray, ego_centre: np.ndarray, red: set) -> Tuple[np.ndarray, np.ndarray]:
-        """Each active agent's leader: the obstacle nearest its footprint among those in its path-to-go corridor.
+    def _bounded(self, a: int) -> float:
+        """:param a: agent. :return: [m] its progress clamped to its rail."""
+        return float(np.clip(self._progress[a], 0.0, self._rails[a].end))
 
-        :param act: [A'] active agent indices.
-        :param k: log step of the present.
-        :param ego_state: [EgoIndex.SIZE] ego at the present.
-        :param ego_centre: [3] ego's box-centre pose.
-        :param red: lane connector ids with a RED light.
-        :return: (gap [A'] to the leader, or to the path's end when there is none [m], the leader's
-            speed along the agent's heading [A'] [m/s]).
-        """
-        log = self._log
-        assert log is not None  # set by initialize; only propagate calls this, after checking
-        # obstacles: ego, every active agent's footprint, open-loop objects now, red stop lines on routes
-        tracks = log.agents
-        ol_rows = self._open_loop_rows[tracks.valid[self._open_loop_rows, k]]
-        route_red = [set(self._routes[a]) & red for a in act] if red else [set() for _ in act]
-        stop_lanes = sorted(set().union(*route_red))
-        stop_geoms = [(lid, poly) for lid in stop_lanes for poly in self._stop_lines.get(lid, [])]
-        n_a, n_ol, n_sl = len(act), len(ol_rows), len(stop_geoms)
-        boxes = box_polygons(  # ego and the open-loop objects in one call
-            np.concatenate([ego_centre[None], tracks.states[ol_rows, k, :3]]),
-            np.concatenate([[[self._vehicle.length, self._vehicle.width]], tracks.sizes[ol_rows]]),
-        )
-        n_obstacles = 1 + n_a + n_ol + n_sl  # [G]: ego, agents, open-loop objects, stop lines
-        own = self._footprints[act]  # [A', 2] each agent's footprint as two parts (swept path, box)
-        # an agent's footprint is the union of its two parts; distance and intersection with a union
-        # are the min / any over the parts, so the parts are indexed separately instead of unioned
-        parts = np.concatenate([boxes[:1], own[:, 0], own[:, 1], boxes[1:], np.asarray([g for _, g in stop_geoms], dtype=object)])
-        owner = np.concatenate([[0], 1 + np.arange(n_a), 1 + np.arange(n_a), 1 + n_a + np.arange(n_ol), 1 + n_a + n_ol + np.arange(n_sl)]).astype(
-            np.int64
-        )  # [parts] obstacle of each part
-        ego_speed = float(np.hypot(ego_state[EgoIndex.VX], ego_state[EgoIndex.VY]))
-        geom_speed = np.concatenate([[ego_speed], self._speed[act], np.zeros(n_ol + n_sl)])  # [G]
-        geom_heading = np.concatenate([[ego_state[EgoIndex.HEADING]], self._poses[act, 2], np.zeros(n_ol + n_sl)])  # [G]
-        applies = np.ones((n_a, n_obstacles), dtype=bool)  # [A', G] may lead: not itself; stop lines of own route only
-        applies[np.arange(n_a), 1 + np.arange(n_a)] = False
-        if n_sl:
-            applies[:, 1 + n_a + n_ol :] = np.array([[lid in rr for lid, _ in stop_geoms] for rr in route_red])
-
-        # [A'] path-to-go (present pose to the path's end) swept by the agent's half width
-        last = self._pts[act, self._cnt[act] - 1]  # [A', 2]
-        ends = np.stack([self._poses[act], np.concatenate([last, self._poses[act, 2:]], -1)], 1)  # [A', 2, 3]
-        to_go = self._sub_paths(act, self._progress[act], self._end[act], ends)
-        corridors = shapely.buffer(to_go, self._size[act, 1] / 2.0, cap_style="flat")
-        ai, pi = shapely.STRtree(parts).query(corridors, predicate="intersects")  # (agent, part) pairs
-        gi = owner[pi]
-        keep = applies[ai, gi]
-        ai, pi, gi = ai[keep], pi[keep], gi[keep]
-        dist = np.full((n_a, n_obstacles), np.inf)  # [A', G] footprint-to-obstacle distance of the hits
-        if len(ai):
-            d = np.minimum(shapely.distance(own[ai, 0], parts[pi]), shapely.distance(own[ai, 1], parts[pi]))
-            np.minimum.at(dist, (ai, gi), d)
-        nearest = np.argmin(dist, axis=1)  # [A']
-        has_leader = np.isfinite(dist[np.arange(n_a), nearest])
-        rel_heading = wrap_angle(geom_heading[nearest] - self._poses[act, 2])
-        lead_speed = np.where(has_leader, geom_speed[nearest] * np.cos(rel_heading), 0.0)
-        # no leader: the end of the path is a standing leader (nuPlan)
-        gap = np.where(has_leader, dist[np.arange(n_a), nearest], self._end[act] - self._progress[act] - self._size[act, 0] / 2.0)
-        return gap, lead_speed
-
-    def _plan_route(self, a: int, red: set, green: set) -> bool:
-        """Extend agent ``a``'s path over lane successors (nuPlan's ``IDMAgent.plan_route``).
-
-        :return: True when the path changed (the packed arrays must be rebuilt).
-        """
+    def _obstacles(self, k_next: int, ego_state: np.ndarray, ego_centre: np.ndarray) -> _Obstacles:
+        """:param k_next: log step of the next iteration (nuPlan reads its open-loop objects there).
+        :param ego_state: [EgoIndex.SIZE] ego at the present. :param ego_centre: [3] ego's box centre.
+        :return: ego and the open-loop objects as obstacles."""
         assert self._log is not None  # set by initialize; only propagate calls this, after checking
-        cfg, road_map = self._config, self._log.map
-        path = self._paths[a]
-        stations = arc_length(path)
-        progress = float(np.clip(self._progress[a], 0.0, stations[-1]))
-        changed = False
-        while stations[-1] - progress < cfg.minimum_path_length + self._target[a] * cfg.headway_time:
+        tracks = self._log.agents
+        rows = self._open_loop_rows[tracks.valid[self._open_loop_rows, k_next]]
+        geoms = box_polygons(
+            np.concatenate([ego_centre[None], tracks.states[rows, k_next, :3]]),
+            np.concatenate([[[self._vehicle.length, self._vehicle.width]], tracks.sizes[rows]]),
+        )
+        ego_speed = float(np.hypot(ego_state[EgoIndex.VX], ego_state[EgoIndex.VY]))
+        speed = np.concatenate([[ego_speed], np.zeros(len(rows))])
+        heading = np.concatenate([[ego_state[EgoIndex.HEADING]], np.zeros(len(rows))])
+        return _Obstacles(geoms, speed, heading)
+
+    def _leader(self, a: int, act: np.ndarray, obstacles: _Obstacles, red: set) -> Tuple[float, float, float]:
+        """Agent ``a``'s leader (nuPlan's ``IDMAgentManager.propagate_agents``): the obstacle nearest
+        its footprint among those intersecting its path-to-go corridor.
+
+        The candidates are laid out as nuPlan's occupancy map holds them (agents in log order, ego,
+        open-loop objects, this agent's red stop lines) and the nearest is found with an STRtree
+        built the same way, so even ties (footprints already touching) resolve to the same obstacle.
+
+        :param a: the agent.
+        :param act: [A'] active agents (in order).
+        :param obstacles: ego and the open-loop objects.
+        :param red: lane connector ids with a RED light.
+        :return: (gap [m], the leader's speed along the agent's heading [m/s], the length to
+            subtract from the gap: 0 with a leader, half the agent's length for the path's end).
+        """
+        stop_geoms = [g for lid in dict.fromkeys(self._routes[a]) if lid in red for g in self._stop_lines.get(lid, [])]
+        geoms = np.concatenate([self._footprints[act], obstacles.geoms, np.asarray(stop_geoms, dtype=object)])
+        n_agents, n_fixed = len(act), len(obstacles.geoms)
+        corridor = shapely.buffer(LineString(path_to_go(self._rails[a], self._bounded(a))[:, :2]), self._size[a, 1] / 2.0, cap_style="flat")
+        hits = shapely.STRtree(geoms).query(corridor)  # nuPlan's occupancy-map query, itself among the hits
+        hits = hits[shapely.intersects(geoms[hits], corridor) & (hits != int(np.searchsorted(act, a)))]
+        if len(hits) == 0:  # free road: the end of the path stands still
+            return self._rails[a].end - self._progress[a], 0.0, self._size[a, 0] / 2.0
+        own = self._footprints[a]
+        nearest = int(hits[shapely.STRtree(geoms[hits]).nearest(own)])
+        gap = float(shapely.distance(own, geoms[nearest]))
+        if nearest < n_agents:
+            b = int(act[nearest])
+            speed, heading = self._speed[b], self._poses[b, 2]
+        elif nearest < n_agents + n_fixed:
+            speed, heading = obstacles.speed[nearest - n_agents], obstacles.heading[nearest - n_agents]
+        else:  # a stop line
+            speed, heading = 0.0, self._poses[a, 2]
+        relative = float(np.angle(np.exp(1j * (heading - self._poses[a, 2]))))
+        return gap, float(speed * np.cos(relative)), 0.0
+
+    def _plan_route(self, a: int, red: set, green: set) -> None:
+        """Extend agent ``a``'s rail over lane successors (nuPlan's ``IDMAgent.plan_route``).
+
+        :param a: the agent.
+        :param red: lane connector ids with a RED light.
+        :param green: lane connector ids with a GREEN light.
+        """
+        assert self._map is not None  # set by initialize; only propagate calls this, after checking
+        cfg, road_map = self._config, self._map
+        # the target speed of the test is the one the agent had when it last moved (nuPlan reads
+        # the new end lane's limit only in propagate)
+        while self._rails[a].end - self._progress[a] < cfg.minimum_path_length + self._target[a] * cfg.headway_time:
             allowed = []
             for lid in self._end_lanes[a].successors:
                 lane = road_map.lane(lid)
@@ -336,61 +381,28 @@ class IDMAgents(AgentPolicy):
                     allowed.append(lane)
             if not allowed:
                 break
-            lane = min(allowed, key=start_curvature)  # ties: first successor in map order
-            # the new path starts at the present position (nuPlan restarts progress at 0)
-            ahead = path[stations > progress + JUNCTION_EPS]
-            path = np.concatenate([self._poses[a, None, :2], ahead, thin_polyline(lane.centerline)])
-            path = path[np.concatenate([[True], np.linalg.norm(np.diff(path, axis=0), axis=-1) > JUNCTION_EPS])]
-            stations, progress = arc_length(path), 0.0
+            curvature = [abs(baseline_curvature_at_start(ln.centerline)) for ln in allowed]
+            lane = allowed[int(np.argmin(curvature))]  # ties: the first successor
+            poses = np.concatenate([path_to_go(self._rails[a], self._bounded(a)), baseline_poses(lane.centerline)])
+            self._rails[a] = rail_from_poses(poses)
+            self._progress[a] = 0.0  # the new rail starts at the present position (nuPlan restarts progress at 0)
             self._routes[a].append(lane.id)
             self._end_lanes[a] = lane
-            if lane.speed_limit:
-                self._target[a] = float(lane.speed_limit)
-            changed = True
-        if changed:
-            self._paths[a] = path
-            self._progress[a] = 0.0
-        return changed
 
-    def _sub_paths(self, act: np.ndarray, start: np.ndarray, stop: np.ndarray, ends: Optional[np.ndarray] = None) -> np.ndarray:
-        """Pieces of the agents' paths as line strings.
+    def _update_footprint(self, a: int) -> None:
+        """Agent ``a``'s new pose and occupancy footprint: the box plus the rail covered in
+        ``headway_time``, buffered by half the width (nuPlan's ``projected_footprint``).
 
-        :param act: [R] agent indices.
-        :param start: [R] first station (clamped to the path).
-        :param stop: [R] last station (clamped, at least ``start``).
-        :param ends: [R, 2, 3] path poses at the clamped start and stop, when the caller has them.
-        :return: [R] line strings; a piece shorter than a millimetre is a millimetre along the heading.
+        :param a: the agent.
         """
-        lo = np.clip(start, 0.0, self._end[act])
-        hi = np.clip(np.maximum(stop, lo), 0.0, self._end[act])
-        if ends is None:
-            ends = interpolate_padded_polylines(self._pts[act], self._st[act], self._cnt[act], np.stack([lo, hi], -1))
-        ends = np.array(ends, dtype=np.float64)  # [R, 2, 3], a copy: degenerate pieces are edited below
-        degenerate = hi - lo < JUNCTION_EPS
-        step = JUNCTION_EPS * np.stack([np.cos(ends[:, 0, 2]), np.sin(ends[:, 0, 2])], -1)
-        ends[degenerate, 1, :2] = ends[degenerate, 0, :2] + step[degenerate]
-        st = self._st[act]  # [R, P]
-        inner = (st > lo[:, None] + JUNCTION_EPS) & (st < hi[:, None] - JUNCTION_EPS) & ~degenerate[:, None]
-        coords = np.concatenate([ends[:, :1, :2], self._pts[act], ends[:, 1:, :2]], 1)  # [R, P + 2, 2]
-        mask = np.concatenate([np.ones((len(act), 1), bool), inner, np.ones((len(act), 1), bool)], 1)
-        return shapely.linestrings(coords[mask], indices=np.nonzero(mask)[0])
-
-    def _update_footprints(self, act: np.ndarray) -> None:
-        """New poses and occupancy footprints: the box plus the path covered in ``headway_time``
-        (nuPlan's ``projected_footprint``).
-
-        :param act: [R] agent indices.
-        """
-        end = self._end[act]
-        p = np.clip(self._progress[act], 0.0, end)
-        length, width = self._size[act, 0], self._size[act, 1]
-        lo = np.clip(p - length / 2.0, 0.0, end)
-        hi = np.clip(p + length / 2.0 + self._speed[act] * self._config.headway_time, lo, end)
-        at = interpolate_padded_polylines(self._pts[act], self._st[act], self._cnt[act], np.stack([p, lo, hi], -1))  # [R, 3, 3]
-        self._poses[act] = at[:, 0]
-        swept = self._sub_paths(act, lo, hi, at[:, 1:])
-        self._footprints[act, 0] = shapely.buffer(swept, width / 2.0, cap_style="flat")
-        self._footprints[act, 1] = box_polygons(self._poses[act], self._size[act])
+        rail, p = self._rails[a], self._bounded(a)
+        length, width = self._size[a]
+        lo = float(np.clip(self._progress[a] - length / 2.0, 0.0, rail.end))
+        hi = float(np.clip(self._progress[a] + length / 2.0 + self._speed[a] * self._config.headway_time, 0.0, rail.end))
+        self._poses[a] = rail.at(np.array([p]))[0]
+        swept = shapely.buffer(LineString(rail_piece(rail, lo, hi)), width / 2.0, cap_style="flat")
+        box = box_polygons(self._poses[a][None], self._size[a][None])[0]
+        self._footprints[a] = shapely.union(swept, box)
 
     def _observe(self, k: int) -> Tuple[np.ndarray, np.ndarray]:
         """:param k: log step of the present. :return: (states [N, AgentIndex.SIZE], valid [N]) of all log agents."""

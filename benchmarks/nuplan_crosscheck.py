@@ -12,6 +12,8 @@ Needs the nuPlan devkit and this package installed (see docs/nuplan.md); for exa
         --challenges closed_loop_nonreactive_agents,closed_loop_reactive_agents --seeds 31000-31002
 
 ``--scenarios 'cut_in:31000-31002,zipper_merge:31005'`` picks scenarios instead of all types x seeds.
+``--idm open_loop_types=nuplan`` runs our reactive agents with nuPlan's open-loop list (bicycles
+vanish, as in nuPlan's CLS-R); any ``key=value`` of ``IDMAgentsConfig`` goes.
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ from betop_planner.nuplan.plugin.simulation_setup import run_in_nuplan
 from betop_planner.nuplan.world.scenario import SyntheticScenario
 from betop_planner.planners.registry import build_planner
 from betop_planner.scenarios import SCENARIO_TYPES, generate
-from betop_planner.sim.engine import simulate
+from betop_planner.sim.engine import Simulator, SimulatorConfig
+from betop_planner.sim.idm_agents import IDMAgentsConfig
 
 #: the closed-loop sub-metrics, by nuPlan's metric names, with the short names `betop simulate` prints
 METRICS = {k: v for k, v in TABLE_COLUMNS["closed_loop"].items() if k not in ("score", "latency_p50_ms", NETWORK_SHARE)}
@@ -71,7 +74,9 @@ def parse_scenarios(text: str) -> List[Tuple[str, int]]:
     return out
 
 
-def compare_one(planner: str, challenge: str, scenario_type: str, seed: int, out: Path) -> Dict[str, object]:
+def compare_one(
+    planner: str, challenge: str, scenario_type: str, seed: int, out: Path, idm: IDMAgentsConfig = IDMAgentsConfig()
+) -> Dict[str, object]:
     """Run one scenario in both simulators.
 
     :param planner: core planner name (a key of :data:`NUPLAN_PLANNER`).
@@ -79,13 +84,14 @@ def compare_one(planner: str, challenge: str, scenario_type: str, seed: int, out
     :param scenario_type: synthetic scenario type.
     :param seed: its seed.
     :param out: scratch output folder.
+    :param idm: our reactive agents' config (CLS-R).
     :return: a row: both metric dicts, the largest ego deviation [m] and mean step times [ms].
     """
     log = generate(scenario_type, seed)
     experiment, overrides = NUPLAN_EXPERIMENT.get(challenge, (challenge, ()))
     run = run_in_nuplan(SyntheticScenario(log), experiment, NUPLAN_PLANNER[planner], out, overrides)
     theirs = run.scores()
-    history = simulate(log, build_planner(planner), CHALLENGES[challenge])
+    history = Simulator(SimulatorConfig(challenge=CHALLENGES[challenge], idm=idm)).run(log, build_planner(planner))
     ours = closed_loop_metrics(history)
     xy = np.array([[s.ego_state.rear_axle.x, s.ego_state.rear_axle.y] for s in run.history.data])
     dev = float(np.linalg.norm(xy - history.ego[: len(xy), :2], axis=1).max())
@@ -109,6 +115,7 @@ def main() -> None:
     parser.add_argument("--seeds", default="10000", help="seeds for every scenario type: 'a-b' or 'a,b'")
     parser.add_argument("--scenarios", default=None, help="'type:seeds,...' instead of all types x --seeds")
     parser.add_argument("--tol", type=float, default=1e-6, help="largest |nuPlan - ours| that counts as agreement")
+    parser.add_argument("--idm", default=None, help="our reactive agents' IDMAgentsConfig, 'key=value,...' (open_loop_types=nuplan)")
     parser.add_argument("--json", type=Path, default=None, help="also write every row to this JSON file")
     args = parser.parse_args()
     planners = [p.strip() for p in args.planners.split(",")]
@@ -119,6 +126,7 @@ def main() -> None:
     for c in challenges:
         if c not in CHALLENGES:
             raise SystemExit(f"unknown challenge '{c}'; challenges: {', '.join(CHALLENGES)}")
+    idm = IDMAgentsConfig.from_text(args.idm)
     cases = parse_scenarios(args.scenarios) if args.scenarios else [(t, s) for s in parse_seeds(args.seeds) for t in SCENARIO_TYPES]
 
     rows: List[Dict[str, object]] = []
@@ -127,7 +135,7 @@ def main() -> None:
         for planner in planners:
             for challenge in challenges:
                 for scenario_type, seed in cases:
-                    row = compare_one(planner, challenge, scenario_type, seed, Path(out))
+                    row = compare_one(planner, challenge, scenario_type, seed, Path(out), idm)
                     rows.append(row)
                     bad = [k for k in METRICS if not abs(row["nuplan"][k] - row["ours"][k]) <= args.tol]
                     print(

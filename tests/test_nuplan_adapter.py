@@ -639,3 +639,6 @@ def test_reactive_agent_parameters_match_nuplan_except_bicycles() -> None:
     their_types = {NUPLAN_TO_CORE_TYPE[TrackedObjectType[t]] for t in theirs.open_loop_detections_types}
     assert set(ours.open_loop_types) - their_types == {int(AgentType.BICYCLE)}
     assert their_types <= set(ours.open_loop_types)
+    from betop_planner.sim.idm_agents import NUPLAN_OPEN_LOOP_TYPES
+
+    assert set(NUPLAN_OPEN_LOOP_TYPES) == their_types  # the option that gives nuPlan's rule

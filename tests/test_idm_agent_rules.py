@@ -149,3 +149,9 @@ def test_same_inputs_same_agents() -> None:
     log = sf.make_log()
     a, b = _speeds_after(log, steps=20), _speeds_after(log, steps=20)
     np.testing.assert_array_equal(a, b)
+
+
+def test_a_two_point_baseline_keeps_both_points() -> None:
+    rail = rail_from_poses(baseline_poses(np.array([[0.0, 0.0], [2.0, 0.0]])))
+    np.testing.assert_allclose(rail.xy, [[0.0, 0.0], [2.0, 0.0]])
+    assert rail.end == pytest.approx(2.0)

@@ -76,14 +76,16 @@ def rail_from_poses(poses: np.ndarray) -> Rail:
     """nuPlan's ``create_path_from_se2``: arc length from the points, a point dropped when the next
     one repeats it, and the last point dropped (the function zips the states with the one-shorter mask).
 
-    :param poses: [P, 3] (x, y, heading), P >= 3 so that two points remain.
-    :return: the rail.
+    :param poses: [P, 3] (x, y, heading), P >= 2.
+    :return: the rail. Where nuPlan would be left with one point (and fail), the last point stays.
     """
     p = np.asarray(poses, dtype=np.float64)
     step = np.linalg.norm(np.diff(p[:, :2], axis=0), axis=-1)  # [P-1]
     station = np.concatenate([[0.0], np.cumsum(step)])
-    keep = ~np.isclose(step, 0.0)  # [P-1]: point i is kept when it is not repeated by i + 1; point P-1 never is
-    return Rail(p[:-1][keep, :2].copy(), np.unwrap(p[:-1][keep, 2]), station[:-1][keep])
+    keep = np.append(~np.isclose(step, 0.0), False)  # [P]: point i stays unless i + 1 repeats it; the last never
+    if keep.sum() < 2:
+        keep[-1] = True
+    return Rail(p[keep, :2].copy(), np.unwrap(p[keep, 2]), station[keep])
 
 
 def path_to_go(rail: Rail, progress: float) -> np.ndarray:

@@ -194,3 +194,20 @@ def test_rows_count_the_planners_own_fallbacks(tmp_path):
     assert rows[0]["status"] == "ok" and rows[0]["planner_fallbacks"] == rows[0]["num_planner_calls"] > 0
     normal = _run(tmp_path / "normal")
     assert all(r["planner_fallbacks"] in (None, 0) for r in normal if r["status"] == "ok")
+
+
+def test_only_reactive_folders_name_the_reactive_agents_version(tmp_path) -> None:
+    """A change of the IDM agents recomputes CLS-R rows and leaves the other challenges' hashes alone."""
+    import dataclasses
+
+    from betop_planner.sim.engine import SimulatorConfig
+    from betop_planner.sim.idm_agents import IDM_AGENTS_VERSION, IDMAgentsConfig
+
+    configs = {c: SimulationRun(sf.make_planner, c, tmp_path, progress=False).config() for c in ("cls_nr", "cls_r", "ols")}
+    assert configs["cls_r"]["idm_agents_version"] == IDM_AGENTS_VERSION
+    assert "idm_agents_version" not in configs["cls_nr"] and "idm_agents_version" not in configs["ols"]
+    # an option added later is out of the repr at its default (the folders' hash is unchanged) and in it when set
+    assert "nuplan_starting_segment" not in repr(IDMAgentsConfig())
+    nuplan_start = SimulatorConfig(idm=IDMAgentsConfig(nuplan_starting_segment=True))
+    run = dataclasses.replace(SimulationRun(sf.make_planner, "cls_r", tmp_path, progress=False), simulator_config=nuplan_start)
+    assert run_config_hash(run.config()) != run_config_hash(configs["cls_r"])

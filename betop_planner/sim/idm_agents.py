@@ -36,7 +36,7 @@ gives nuPlan's rule.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Deque, Dict, List, Optional, Tuple
 
 import numpy as np
@@ -66,9 +66,15 @@ from betop_planner.sim.lane_rails import (
 OPEN_LOOP_TYPES: Tuple[int, ...] = (int(AgentType.PEDESTRIAN), int(AgentType.BICYCLE), int(AgentType.STATIC))
 #: nuPlan's ``open_loop_detections_types``: no BICYCLE, so cyclists vanish from its reactive challenge
 NUPLAN_OPEN_LOOP_TYPES: Tuple[int, ...] = (int(AgentType.PEDESTRIAN), int(AgentType.STATIC))
+#: bump when a change to the reactive agents changes CLS-R results, so stored CLS-R rows are
+#: recomputed (the runner hashes it into CLS-R folders only; "2": nuPlan's rules step for step, 0.13.0)
+IDM_AGENTS_VERSION = "2"
+#: fields added after results folders were stored: left out of the repr at their defaults, so the
+#: simulator's repr (in every folder's config hash) stays that of the release before for the other challenges
+_LATER_FIELDS: Dict[str, object] = {"nuplan_starting_segment": False}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class IDMAgentsConfig:
     """Parameters of the reactive agents (nuPlan's ``idm_agents_observation.yaml``).
 
@@ -114,6 +120,11 @@ class IDMAgentsConfig:
         if int(AgentType.VEHICLE) in tuple(int(t) for t in self.open_loop_types):
             raise AgentPolicyError("IDMAgentsConfig.open_loop_types must not contain VEHICLE")
         object.__setattr__(self, "open_loop_types", tuple(int(t) for t in self.open_loop_types))
+
+    def __repr__(self) -> str:
+        """:return: the dataclass repr, less the fields of :data:`_LATER_FIELDS` that hold their defaults."""
+        shown = [f for f in fields(self) if f.repr and not (f.name in _LATER_FIELDS and getattr(self, f.name) == _LATER_FIELDS[f.name])]
+        return f"{type(self).__name__}({', '.join(f'{f.name}={getattr(self, f.name)!r}' for f in shown)})"
 
     @classmethod
     def from_text(cls, text: Optional[str]) -> "IDMAgentsConfig":

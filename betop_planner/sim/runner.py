@@ -53,6 +53,7 @@ from betop_planner.history import Challenge, SimulationHistory
 from betop_planner.planners.interface import AbstractPlanner
 from betop_planner.scene import ScenarioLog
 from betop_planner.sim.engine import EgoController, Simulator, SimulatorConfig, planner_display_name
+from betop_planner.sim.idm_agents import IDM_AGENTS_VERSION
 from betop_planner.sim.results_store import ROW_DIGEST_KEY, ResultsStore, RunOwner, run_config_hash
 
 #: bump when a change to the simulator changes results, so stored rows are recomputed
@@ -346,6 +347,8 @@ class SimulationRun:
         }
         if self.evaluate_fn is not None:  # only then, so closed-loop rows keep their hashes
             shared["evaluate_fn"] = _describe(self.evaluate_fn)
+        if Challenge.parse(self.challenge) == Challenge.CLOSED_LOOP_REACTIVE and self.evaluate_fn is None:
+            shared["idm_agents_version"] = IDM_AGENTS_VERSION  # CLS-R rows only: the other challenges keep theirs
         return shared
 
 

@@ -155,3 +155,24 @@ def test_a_two_point_baseline_keeps_both_points() -> None:
     rail = rail_from_poses(baseline_poses(np.array([[0.0, 0.0], [2.0, 0.0]])))
     np.testing.assert_allclose(rail.xy, [[0.0, 0.0], [2.0, 0.0]])
     assert rail.end == pytest.approx(2.0)
+
+
+def test_stepwise_comparison_finds_the_first_parting_step_and_agent() -> None:
+    from benchmark_modules import load_benchmark
+
+    stepwise = load_benchmark("nuplan_idm_stepwise")
+    states = np.zeros((4, 3, 4))
+    states[..., 2] = np.pi  # headings +pi here, -pi there: the same
+    valid = np.ones((4, 3), dtype=bool)
+    ours = stepwise.AgentSequence(states, valid)
+    theirs_states = states.copy()
+    theirs_states[..., 2] = -np.pi
+    assert stepwise.first_parting(ours, stepwise.AgentSequence(theirs_states, valid)).iteration is None
+    theirs_states[2:, 1, 3] = 0.5  # agent 1's speed from iteration 2
+    theirs_valid = valid.copy()
+    theirs_valid[3, 0] = False  # and agent 0 gone at iteration 3
+    p = stepwise.first_parting(ours, stepwise.AgentSequence(theirs_states, theirs_valid))
+    assert (p.iteration, p.row, p.what, p.max_state_diff) == (2, 1, "state", 0.5)
+    theirs_valid[1, 2] = False
+    p = stepwise.first_parting(ours, stepwise.AgentSequence(theirs_states, theirs_valid))
+    assert (p.iteration, p.row, p.what) == (1, 2, "presence") and np.isnan(p.theirs).all()

@@ -40,6 +40,7 @@ def idm_acceleration(
     headway_time: float | np.ndarray = 1.5,
     accel_max: float | np.ndarray = 1.0,
     decel_max: float | np.ndarray = 2.0,
+    exponent: float = ACCELERATION_EXPONENT,
 ) -> np.ndarray:
     """IDM acceleration, clipped to [-decel_max, accel_max] as nuPlan's forward-Euler solver does.
 
@@ -51,6 +52,7 @@ def idm_acceleration(
     :param headway_time: [...] time headway [s].
     :param accel_max: [...] max acceleration [m/s^2].
     :param decel_max: [...] comfortable deceleration [m/s^2].
+    :param exponent: acceleration exponent (nuPlan's IDM 4; tuplan_garage's PDM proposals 10).
     :return: [...] acceleration [m/s^2].
     """
     v = np.asarray(velocity, dtype=np.float64)
@@ -62,7 +64,7 @@ def idm_acceleration(
     # nuPlan clamps the gap at the minimum gap to avoid a division by zero
     s_alpha = np.maximum(gap, min_gap)
     interaction = np.where(np.isfinite(gap), (s_star / s_alpha) ** 2, 0.0)
-    acc = accel_max * (1.0 - (v / target) ** ACCELERATION_EXPONENT - interaction)
+    acc = accel_max * (1.0 - (v / target) ** exponent - interaction)
     return np.clip(acc, -np.asarray(decel_max), np.asarray(accel_max))
 
 

@@ -41,6 +41,13 @@ from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 # fit well posed when the reference stands still and the heading data carry no information.
 INITIAL_CURVATURE_PENALTY = 1e-10
 _TIME_EPS = 1e-6  # [s] slack when comparing times on the discretisation grid
+# How the velocity fit regularises the accelerations: nuPlan's LQRTracker penalises the
+# differences of consecutive accelerations (jerk); tuplan_garage's BatchLQRTracker builds that
+# difference matrix with its +1 entries overwritten (all but the last row's), so it penalises
+# every acceleration itself except the last two, and the difference of those two.
+VELOCITY_FIT_NUPLAN = "nuplan"
+VELOCITY_FIT_TUPLAN = "tuplan_garage"
+VELOCITY_FITS = (VELOCITY_FIT_NUPLAN, VELOCITY_FIT_TUPLAN)
 
 
 @dataclass(frozen=True)
@@ -57,6 +64,8 @@ class LQRParameters:
     :param curvature_rate_penalty: regularisation of the curvature fit (curvature rate).
     :param stopping_proportional_gain: [1/s] gain of the standstill speed controller.
     :param stopping_velocity: [m/s] below this (reference and ego) the standstill controller acts.
+    :param velocity_fit: the velocity fit's regulariser, ``VELOCITY_FIT_NUPLAN`` (jerk) or
+        ``VELOCITY_FIT_TUPLAN`` (tuplan_garage's batched tracker, see ``VELOCITY_FITS``).
     """
 
     q_longitudinal: Tuple[float, ...] = (10.0,)
@@ -69,8 +78,11 @@ class LQRParameters:
     curvature_rate_penalty: float = 1e-2
     stopping_proportional_gain: float = 0.5
     stopping_velocity: float = 0.2
+    velocity_fit: str = VELOCITY_FIT_NUPLAN
 
     def __post_init__(self) -> None:
+        if self.velocity_fit not in VELOCITY_FITS:
+            raise ValueError(f"LQRParameters.velocity_fit must be one of {VELOCITY_FITS}, got {self.velocity_fit!r}")
         for name, size in (("q_longitudinal", 1), ("r_longitudinal", 1), ("q_lateral", 3), ("r_lateral", 1)):
             value = tuple(float(v) for v in np.atleast_1d(getattr(self, name)))
             if len(value) != size:
@@ -180,7 +192,38 @@ def resample_reference_poses(poses: np.ndarray, poses_dt: float, fit_dt: float) 
 # ---------------------------------------------------------------------------------------------
 
 
-def fit_velocity_profile(poses: np.ndarray, dt: float, jerk_penalty: float) -> np.ndarray:
+def _velocity_fit_bands(num: int, velocity_fit: str) -> np.ndarray:
+    """Upper banded storage of the regulariser's ``D^T D`` over the speeds (times dt^2).
+
+    :param num: number of speeds M.
+    :param velocity_fit: ``VELOCITY_FIT_NUPLAN`` (second differences of the speeds: the jerk) or
+        ``VELOCITY_FIT_TUPLAN`` (first differences but for the last row, a second difference).
+    :return: [3, M]: row 2 the diagonal, row 1 the first and row 0 the second superdiagonal.
+    """
+    bands = np.zeros((3, num))
+    if num < 3:
+        return bands
+    if velocity_fit == VELOCITY_FIT_NUPLAN:
+        bands[2, :-2] += 1.0
+        bands[2, 1:-1] += 4.0
+        bands[2, 2:] += 1.0
+        bands[1, 1:-1] -= 2.0
+        bands[1, 2:] -= 2.0
+        bands[0, 2:] = 1.0
+        return bands
+    # rows j < M - 3: a_j = (v_{j+1} - v_j) / dt alone
+    first = num - 3
+    bands[2, :first] += 1.0
+    bands[2, 1 : first + 1] += 1.0
+    bands[1, 1 : first + 1] -= 1.0
+    # the last row: a_{M-2} - a_{M-3}, a second difference of the last three speeds
+    bands[2, -3:] += (1.0, 4.0, 1.0)
+    bands[1, -2:] -= 2.0
+    bands[0, -1] += 1.0
+    return bands
+
+
+def fit_velocity_profile(poses: np.ndarray, dt: float, jerk_penalty: float, velocity_fit: str = VELOCITY_FIT_NUPLAN) -> np.ndarray:
     """Speed profile of timed poses by nuPlan's jerk-regularised least squares.
 
     Minimises ``sum_k |d_k - dt v_k u_k|^2 + jerk_penalty * sum_j (a_{j+1} - a_j)^2`` with
@@ -191,23 +234,15 @@ def fit_velocity_profile(poses: np.ndarray, dt: float, jerk_penalty: float) -> n
     :param poses: [B, N, 3] poses at step ``dt``, N >= 2.
     :param dt: [s] step.
     :param jerk_penalty: weight of the squared acceleration differences.
+    :param velocity_fit: the regulariser (``VELOCITY_FITS``; nuPlan's jerk by default).
     :return: [B, N - 1] speeds at times ``k * dt``.
     """
     displacement = np.diff(poses[..., :2], axis=1)  # [B, M, 2]
     heading = poses[:, :-1, 2]  # [B, M]
     along = displacement[..., 0] * np.cos(heading) + displacement[..., 1] * np.sin(heading)  # [B, M]
     num = along.shape[1]
-    # upper banded storage of dt^2 I + (jerk_penalty / dt^2) D2^T D2 (D2: second differences):
-    # row 2 the diagonal, row 1 the first and row 0 the second superdiagonal
-    second_difference = np.zeros((3, num))
-    if num >= 3:
-        second_difference[2, :-2] += 1.0
-        second_difference[2, 1:-1] += 4.0
-        second_difference[2, 2:] += 1.0
-        second_difference[1, 1:-1] -= 2.0
-        second_difference[1, 2:] -= 2.0
-        second_difference[0, 2:] = 1.0
-    bands = (jerk_penalty / dt**2) * second_difference
+    # upper banded storage of dt^2 I + (jerk_penalty / dt^2) D^T D (D: the regulariser over the speeds)
+    bands = (jerk_penalty / dt**2) * _velocity_fit_bands(num, velocity_fit)
     bands[2] += dt**2
     return solveh_banded(bands, dt * along.T, check_finite=False).T  # [B, M]
 
@@ -270,7 +305,7 @@ def fit_reference_profiles(reference_poses: np.ndarray, reference_dt: float, par
     fitted = resample_reference_poses(poses, float(reference_dt), dt)
     if fitted.shape[1] < 2:
         raise ValueError(f"reference covers {(poses.shape[1] - 1) * reference_dt:.3f} s; the fit needs at least one discretization step of {dt} s")
-    velocity = fit_velocity_profile(fitted, dt, params.jerk_penalty)
+    velocity = fit_velocity_profile(fitted, dt, params.jerk_penalty, params.velocity_fit)
     curvature = fit_curvature_profile(fitted, velocity, dt, params.curvature_rate_penalty)
     return ReferenceProfiles(poses=poses, poses_dt=float(reference_dt), velocity=velocity, curvature=curvature, fit_dt=dt)
 

@@ -61,6 +61,14 @@ from betop_planner.metrics.samples import boxes_intersect, relative_angle
 from betop_planner.metrics.ttc import AHEAD_ANGLE_DEG
 
 AGENT_TYPES = (int(AgentType.VEHICLE), int(AgentType.PEDESTRIAN), int(AgentType.BICYCLE))  # nuPlan AGENT_TYPES
+# What counts as drivable for DAC: nuPlan's drivable surface (its metric; roadblocks, connectors and
+# generic drivable areas) or only the lane / lane-connector polygons (tuplan_garage's PDM scorer)
+DRIVABLE_SURFACE = "surface"
+DRIVABLE_LANES = "lanes"
+# Savitzky-Golay windows of the comfort signals: nuPlan's metric (accelerations 8, jerks 15) or
+# tuplan_garage's scorer (accelerations and jerks over the whole horizon; the jerks' input accelerations 8)
+COMFORT_WINDOWS_NUPLAN = "nuplan"
+COMFORT_WINDOWS_TUPLAN = "tuplan_garage"
 
 
 class ScorerInputError(ValueError):
@@ -88,6 +96,8 @@ class PDMScorerConfig:
     :param object_collision_score: multiplier of an at-fault collision with a static object.
     :param lane_search_radius: [m] lanes within this distance of ego take part in area tests.
     :param comfort: nuPlan's comfort bounds.
+    :param drivable_area: ``DRIVABLE_SURFACE`` (nuPlan's metric) or ``DRIVABLE_LANES`` (tuplan_garage).
+    :param comfort_windows: ``COMFORT_WINDOWS_NUPLAN`` or ``COMFORT_WINDOWS_TUPLAN`` (see the constants).
     """
 
     progress_weight: float = 5.0
@@ -104,8 +114,14 @@ class PDMScorerConfig:
     object_collision_score: float = 0.5
     lane_search_radius: float = 80.0
     comfort: ComfortConfig = ComfortConfig()
+    drivable_area: str = DRIVABLE_SURFACE
+    comfort_windows: str = COMFORT_WINDOWS_NUPLAN
 
     def __post_init__(self) -> None:
+        if self.drivable_area not in (DRIVABLE_SURFACE, DRIVABLE_LANES):
+            raise ValueError(f"drivable_area must be {DRIVABLE_SURFACE!r} or {DRIVABLE_LANES!r}, got {self.drivable_area!r}")
+        if self.comfort_windows not in (COMFORT_WINDOWS_NUPLAN, COMFORT_WINDOWS_TUPLAN):
+            raise ValueError(f"comfort_windows must be {COMFORT_WINDOWS_NUPLAN!r} or {COMFORT_WINDOWS_TUPLAN!r}, got {self.comfort_windows!r}")
         for name in ("progress_weight", "ttc_weight", "comfort_weight", "driving_direction_weight", "progress_distance_threshold"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
@@ -214,6 +230,7 @@ def ego_areas(
     corners: np.ndarray,
     centers: np.ndarray,
     rear_axles: np.ndarray,
+    lanes_only: bool = False,
 ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Where ego's footprint lies, per sample (tuplan_garage's ``EgoAreaIndex``).
 
@@ -223,6 +240,8 @@ def ego_areas(
     :param corners: [..., 4, 2] footprint corners.
     :param centers: [..., 2] footprint centres.
     :param rear_axles: [..., 2] rear-axle points.
+    :param lanes_only: a corner is drivable only inside one of the lanes (tuplan_garage's rule),
+        not anywhere on the drivable surface.
     :return: [...] bool each: (in multiple lanes, non-drivable, oncoming traffic, rear axle in an intersection).
     """
     shape = centers.shape[:-1]
@@ -253,8 +272,10 @@ def ego_areas(
     # a corner inside a lane that lies in the drivable area's interior is on the drivable area:
     # only the other corners need the (large) drivable polygon's test; the answers are the same
     drivable = cast(np.ndarray, corners_in[interior].any(0)) if interior.any() else np.zeros(shape + (4,), dtype=bool)  # [..., 4]
+    if lanes_only:
+        drivable = cast(np.ndarray, corners_in.any(0)) if len(lane_ids) else np.zeros(shape + (4,), dtype=bool)
     rest = ~drivable
-    if rest.any():
+    if rest.any() and not lanes_only:
         drivable[rest] = road_map.is_in_drivable_area(corners[rest])
     non_drivable = ~cast(np.ndarray, drivable.all(-1))
     oncoming = ~cast(np.ndarray, center_in[np.asarray(on_route, dtype=bool)].any(0)) if len(lane_ids) else np.ones(shape, dtype=bool)
@@ -271,7 +292,7 @@ def _savgol_operator(length: int, window: int, order: int, deriv: int, delta: fl
     return savgol_filter(eye, polyorder=order, window_length=window, deriv=deriv, delta=delta, axis=-1)
 
 
-def batched_comfort(states: np.ndarray, dt: float, config: ComfortConfig = ComfortConfig()) -> np.ndarray:
+def batched_comfort(states: np.ndarray, dt: float, config: ComfortConfig = ComfortConfig(), windows: str = COMFORT_WINDOWS_NUPLAN) -> np.ndarray:
     """nuPlan's six comfort bounds over batched state sequences (PDM's ``ego_is_comfortable``).
 
     Accelerations are the rear-axle ones of the states, as PDM reads them (nuPlan's metric adds
@@ -280,6 +301,7 @@ def batched_comfort(states: np.ndarray, dt: float, config: ComfortConfig = Comfo
     :param states: [B, T, EgoIndex.SIZE] states at step dt.
     :param dt: [s] step.
     :param config: bounds.
+    :param windows: ``COMFORT_WINDOWS_NUPLAN`` or ``COMFORT_WINDOWS_TUPLAN``.
     :return: [B] True where every signal stays within its bounds.
     """
     t = states.shape[1]
@@ -295,11 +317,15 @@ def batched_comfort(states: np.ndarray, dt: float, config: ComfortConfig = Comfo
     ax, ay = states[..., EgoIndex.AX], states[..., EgoIndex.AY]
     lon, lat, mag = smooth(ax), smooth(ay), smooth(np.hypot(ax, ay))
     heading = unwrap_heading(states[..., EgoIndex.HEADING], axis=-1)
+    lon_checked, lat_checked, jerk_window = lon, lat, JERK_WINDOW
+    if windows == COMFORT_WINDOWS_TUPLAN:
+        lon_checked, lat_checked = derivative(ax, t, ACCEL_ORDER, 0), derivative(ay, t, ACCEL_ORDER, 0)
+        jerk_window = t
     checks = (
-        (lon > config.min_lon_accel) & (lon < config.max_lon_accel),
-        np.abs(lat) < config.max_abs_lat_accel,
-        np.abs(derivative(mag, JERK_WINDOW, JERK_ORDER, 1)) < config.max_abs_mag_jerk,
-        np.abs(derivative(lon, JERK_WINDOW, JERK_ORDER, 1)) < config.max_abs_lon_jerk,
+        (lon_checked > config.min_lon_accel) & (lon_checked < config.max_lon_accel),
+        np.abs(lat_checked) < config.max_abs_lat_accel,
+        np.abs(derivative(mag, jerk_window, JERK_ORDER, 1)) < config.max_abs_mag_jerk,
+        np.abs(derivative(lon, jerk_window, JERK_ORDER, 1)) < config.max_abs_lon_jerk,
         np.abs(derivative(heading, YAW_WINDOW, YAW_RATE_ORDER, 1)) < config.max_abs_yaw_rate,
         np.abs(derivative(heading, YAW_WINDOW, YAW_ACCEL_ORDER, 2)) < config.max_abs_yaw_accel,
     )
@@ -420,7 +446,9 @@ class PDMScorer:
         lanes = self._map.lanes_in_radius(center[0, 0, :2], min(reach, cfg.lane_search_radius))
         lane_ids = [ln.id for ln in lanes]
         on_route = np.array([lid in self._route_lanes for lid in lane_ids], dtype=bool)
-        multiple, non_drivable, oncoming, in_junction = ego_areas(self._map, lane_ids, on_route, corners, center[..., :2], states[..., :2])
+        multiple, non_drivable, oncoming, in_junction = ego_areas(
+            self._map, lane_ids, on_route, corners, center[..., :2], states[..., :2], cfg.drivable_area == DRIVABLE_LANES
+        )
         lane_or_offroad = multiple | non_drivable  # [B, T]
 
         # occupancy over the horizon (+ TTC look-ahead), holding the last forecast step
@@ -501,7 +529,7 @@ class PDMScorer:
         # 4. progress along the centreline, comfort
         s_ends, _, _ = project_points(centerline, center[:, [0, -1], :2])  # [B, 2]
         progress_raw = np.maximum(s_ends[:, 1] - s_ends[:, 0], 0.0)
-        comfort = batched_comfort(states, dt, cfg.comfort).astype(np.float64)
+        comfort = batched_comfort(states, dt, cfg.comfort, cfg.comfort_windows).astype(np.float64)
 
         return self._aggregate(no_collision, drivable, direction, progress_raw, ttc, comfort, collision_time, ttc_time, non_drivable)
 

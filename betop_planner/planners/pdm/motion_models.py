@@ -20,7 +20,8 @@ from typing import Optional
 import numpy as np
 
 from betop_planner.common.geometry import wrap_angle
-from betop_planner.common.state import AgentIndex, AgentType
+from betop_planner.common.state import AgentIndex, AgentType, EgoIndex
+from betop_planner.common.vehicle import PACIFICA, VehicleParameters, rear_axle_to_center
 from betop_planner.scene import AgentTracks, ScenarioLog, Scene
 
 try:  # Python >= 3.8
@@ -161,10 +162,12 @@ def _check_horizon(horizon_steps: int, dt: float) -> None:
 class ConstantVelocityMotionModel:
     """PDM-Closed's forecast: constant speed along the (direction-corrected) heading.
 
-    :param radius: [m] agents farther than this from ego's rear axle are dropped (PDM's map radius).
+    :param radius: [m] agents farther than this from ego's box centre are dropped (PDM's map radius).
+    :param vehicle: ego geometry (where its box centre lies).
     """
 
     radius: float = 50.0
+    vehicle: VehicleParameters = PACIFICA
 
     def predict(self, scene: Scene, horizon_steps: int, dt: float) -> AgentForecast:
         """:param scene: present scene. :param horizon_steps: T. :param dt: [s].
@@ -172,7 +175,9 @@ class ConstantVelocityMotionModel:
         _check_horizon(horizon_steps, dt)
         agents = scene.agents
         present = agents.states[:, -1]  # [N, 5]
-        keep = agents.valid[:, -1] & (np.linalg.norm(present[:, :2] - scene.ego_state[:2], axis=-1) <= self.radius)
+        # measured from ego's box centre, as PDMObservation measures its map radius
+        ego_center = rear_axle_to_center(scene.ego_state[: EgoIndex.HEADING + 1], self.vehicle)
+        keep = agents.valid[:, -1] & (np.linalg.norm(present[:, :2] - ego_center[:2], axis=-1) <= self.radius)
         idx = np.nonzero(keep)[0]
         if len(idx) == 0:
             return AgentForecast.empty(int(horizon_steps), dt)

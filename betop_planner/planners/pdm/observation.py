@@ -15,6 +15,7 @@ Red lights are not occupancy here; the proposals stop at the stop point of a red
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -91,6 +92,22 @@ class PDMObservation:
         corners = box_corners(self.poses[:, step], self.sizes[:, 0], self.sizes[:, 1])  # [M, 4, 2]
         polys = shapely.polygons(corners) if len(corners) else np.zeros(0, dtype=object)
         return np.where(self.valid[:, step], polys, None)  # type: ignore[arg-type, return-value]  # numpy's stubs: None is no ArrayLike
+
+    def held(self, every: int) -> "PDMObservation":
+        """The occupancy at a coarser time resolution: step t holds step ``every * (t // every)``
+        (tuplan_garage's ``observation_sample_res``: its scorer sees the forecast every 0.2 s).
+
+        :param every: steps between the kept forecast steps (1: unchanged).
+        :return: the held observation.
+        """
+        if int(every) != every or every < 1:
+            raise ForecastError(f"observation sample steps must be a positive integer, got {every!r}")
+        if every == 1:
+            return self
+        src = (np.arange(self.num_steps + 1) // int(every)) * int(every)  # [T+1]
+        return dataclasses.replace(
+            self, poses=self.poses[:, src], speeds=self.speeds[:, src], velocities=self.velocities[:, src], valid=self.valid[:, src]
+        )
 
     @staticmethod
     def from_forecast(

@@ -34,18 +34,19 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import ClassVar, Dict, List, Optional, Set, Type
+from typing import ClassVar, Dict, List, Optional, Set, Tuple, Type
 
 import numpy as np
 
 from betop_planner.common.checked_fields import CheckedConfig, choice, flag, integer, positive
 from betop_planner.common.geometry import project_points, wrap_angle
 from betop_planner.common.kinematics import ego_states_from_poses
+from betop_planner.common.lqr import VELOCITY_FIT_TUPLAN, VELOCITY_FITS, LQRParameters
 from betop_planner.common.state import DT, EgoIndex
 from betop_planner.common.vehicle import PACIFICA, VehicleParameters
 from betop_planner.control.controller import rollout_lqr_bicycle
 from betop_planner.maps.map_model import RoadMap
-from betop_planner.metrics.pdm_scorer import PDMScorer, PDMScorerConfig, PDMScores
+from betop_planner.metrics.pdm_scorer import COMFORT_WINDOWS_TUPLAN, DRIVABLE_LANES, PDMScorer, PDMScorerConfig, PDMScores
 from betop_planner.planners.baselines import PlannerConfigError, StepTimer, braking_speeds, straight_line_trajectory
 from betop_planner.planners.fallback import FallbackGuard, GuardedPlanner
 from betop_planner.planners.interface import PlannerInitialization
@@ -55,14 +56,20 @@ from betop_planner.planners.pdm.proposals import (
     ProposalConfig,
     ProposalPaths,
     Proposals,
+    RedLights,
     build_proposal_paths,
     generate_proposals,
-    red_light_stations,
 )
 from betop_planner.scene import Scene
 from betop_planner.trajectory import Trajectory
 
 STAGES = ("forecast", "proposals", "simulation", "scoring")
+ROUTE_SEARCH_DEPTH = 30  # roadblocks: tuplan_garage's centreline search ends this far along the route
+#: PDM-Closed's scorer: tuplan_garage's rules where they differ from nuPlan's metrics (the lanes as
+#: the drivable area, found within its 50 m map radius; its comfort windows). The planner is the
+#: baseline a swapped-in planner is compared against, so it keeps tuplan_garage's choices; our
+#: PDMScore metric keeps nuPlan's.
+TUPLAN_SCORER = PDMScorerConfig(drivable_area=DRIVABLE_LANES, comfort_windows=COMFORT_WINDOWS_TUPLAN, lane_search_radius=50.0)
 
 
 @dataclass(frozen=True)
@@ -80,13 +87,17 @@ class PDMClosedConfig(CheckedConfig):
     :param observation_modes: "most_likely" or "all" (how multi-modal forecasts become occupancy).
     :param reanchor_distance: [m] rebuild the centreline when ego is farther than this from it.
     :param reanchor_heading: [rad] ... or its heading differs more than this.
+    :param observation_sample_steps: the scorer sees the forecast every this many steps, held in
+        between (tuplan_garage's ``observation_sample_res``).
+    :param tracker_velocity_fit: the proposal simulation's LQR velocity fit (``VELOCITY_FITS``:
+        tuplan_garage's batched tracker by default; ``"nuplan"`` is nuPlan's LQRTracker).
     :param strict: re-raise step failures instead of braking (debugging / tests).
     """
 
     config_owner: ClassVar[str] = "PDM-Closed config"
     config_error: ClassVar[Type[Exception]] = PlannerConfigError
     proposal: ProposalConfig = field(default_factory=ProposalConfig)
-    scorer: PDMScorerConfig = field(default_factory=PDMScorerConfig)
+    scorer: PDMScorerConfig = field(default_factory=lambda: TUPLAN_SCORER)
     proposal_steps: int = integer(40, minimum=2)
     trajectory_steps: int = integer(80, minimum=2)
     dt: float = positive(DT)
@@ -96,6 +107,8 @@ class PDMClosedConfig(CheckedConfig):
     observation_modes: str = choice(MODES_MOST_LIKELY, (MODES_MOST_LIKELY, MODES_ALL))
     reanchor_distance: float = positive(3.0)
     reanchor_heading: float = positive(math.pi / 3.0)
+    observation_sample_steps: int = integer(2, minimum=1)
+    tracker_velocity_fit: str = choice(VELOCITY_FIT_TUPLAN, VELOCITY_FITS)
     strict: bool = flag(False)
 
     def __post_init__(self) -> None:
@@ -144,6 +157,7 @@ class PDMClosedPlanner(GuardedPlanner):
         self._timer = StepTimer()
         self._map: Optional[RoadMap] = None
         self._route: tuple = ()
+        self._route_lanes: Tuple[str, ...] = ()
         self._scorer: Optional[PDMScorer] = None
         self._paths: Optional[ProposalPaths] = None
         self._collided: Set[str] = set()
@@ -183,6 +197,7 @@ class PDMClosedPlanner(GuardedPlanner):
         road_map = initialization.map
         route = road_map.validate_route(initialization.route_roadblock_ids, f"PDM-Closed, scenario '{initialization.scenario_id}'")
         self._map, self._route = road_map, route
+        self._route_lanes = tuple(lid for rb in route for lid in road_map.roadblock(rb).lane_ids)
         self._scorer = PDMScorer(road_map, route, self._config.scorer, self._vehicle)
 
     def generate_planner_report(self) -> Dict[str, object]:
@@ -212,19 +227,31 @@ class PDMClosedPlanner(GuardedPlanner):
         self._collided.update(observation.collided_track_ids)
         t1 = time.perf_counter()
         s_ego, _, _ = project_points(paths.route.polyline, ego[:2])
-        red = red_light_stations(paths, scene.traffic_lights, float(s_ego) + veh.front_length)
-        proposals = generate_proposals(paths, ego, observation, red, cfg.trajectory_steps, cfg.dt, cfg.proposal, veh)
+        assert self._map is not None  # set by initialize(), as the scorer is
+        red = RedLights.of_route(self._map, self._route_lanes, scene.traffic_lights, tuple(self._collided))
+        # a red connector ego already stands in is passed (tuplan_garage counts it as collided)
+        inside = red.containing(ego, veh)
+        if inside:
+            self._collided.update(inside)
+            red = RedLights.of_route(self._map, self._route_lanes, scene.traffic_lights, tuple(self._collided))
+        proposals = generate_proposals(paths, ego, observation, red, cfg.trajectory_steps, cfg.dt, cfg.proposal, veh, cfg.proposal_steps)
         t2 = time.perf_counter()
         b = proposals.poses.shape[0]
         simulated = rollout_lqr_bicycle(
-            np.repeat(ego[None], b, axis=0), proposals.poses[:, : cfg.proposal_steps + 1], cfg.dt, cfg.proposal_steps, cfg.dt
+            np.repeat(ego[None], b, axis=0),
+            proposals.poses[:, : cfg.proposal_steps + 1],
+            cfg.dt,
+            cfg.proposal_steps,
+            cfg.dt,
+            veh,
+            LQRParameters(velocity_fit=cfg.tracker_velocity_fit),
         )
         t3 = time.perf_counter()
         # progress differences only need the stretch ego can reach; a short polyline projects faster
         reach = float(s_ego) + float(np.abs(proposals.stations[:, cfg.proposal_steps] - proposals.stations[:, 0]).max())
         centreline, _ = paths.route.window(float(s_ego) - 10.0, reach + 10.0)
         assert self._scorer is not None  # initialize() built it (a failed one brakes every step, so _plan never runs)
-        scores = self._scorer.score(simulated, observation, centreline, cfg.dt)
+        scores = self._scorer.score(simulated, observation.held(cfg.observation_sample_steps), centreline, cfg.dt)
         t4 = time.perf_counter()
         for stage, dur in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
             self._stage_s[stage].append(dur)
@@ -247,7 +274,13 @@ class PDMClosedPlanner(GuardedPlanner):
             if abs(float(d)) <= cfg.reanchor_distance and abs(float(wrap_angle(pose[2] - h))) <= cfg.reanchor_heading:
                 return self._paths
         assert self._map is not None  # set by initialize(), as the scorer is
-        self._paths = build_proposal_paths(self._map, self._route, pose, cfg.proposal)
+        paths = build_proposal_paths(self._map, self._route, pose, cfg.proposal)
+        # tuplan_garage searches the centreline only as far as ROUTE_SEARCH_DEPTH roadblocks from ego's
+        route = tuple(dict.fromkeys(self._route))
+        start = route.index(self._map.lane(paths.route.lane_ids[0]).roadblock_id)
+        if len(route) - start > ROUTE_SEARCH_DEPTH:
+            paths = build_proposal_paths(self._map, route[start : start + ROUTE_SEARCH_DEPTH], pose, cfg.proposal)
+        self._paths = paths
         self._num_path_builds += 1
         return self._paths
 

@@ -1,27 +1,31 @@
 """PDM-Closed's proposals: IDM speed profiles along the route centreline and laterally offset copies.
 
 Behaviour follows tuplan_garage (``proposal/pdm_generator.py``, ``batch_idm_policy.py``,
-``abstract_pdm_closed_planner.py`` and ``pdm_closed_planner.yaml``):
+``abstract_pdm_closed_planner.py``, ``utils/pdm_path.py`` and ``pdm_closed_planner.yaml``), rule by
+rule, so that the same inputs give the same proposals (``benchmarks/tuplan_pdm_crosscheck.py``):
 
 - the centreline is the route lane path from the lane ego is on (the IDM planner's
-  :func:`~betop_planner.maps.route_path.build_route_path`, which searches the route graph);
-- paths: the centreline shifted by each lateral offset (-1, 0, +1 m);
-- longitudinal policies: IDM with target speed = fraction x speed limit of ego's lane
-  (fractions 0.2 .. 1.0; 15 m/s where the lane has none), min gap 1 m, headway 1.5 s,
-  accel 1.5 m/s^2, decel 3 m/s^2; 3 paths x 5 policies = 15 proposals;
-- leaders: at each step the nearest forecast object ahead whose box overlaps the path's
-  ego-wide corridor (re-searched every ``leading_agent_update_steps`` steps, held in between),
-  with its speed projected onto the path; a red route connector's stop point and the path's end
-  are stopped leaders;
-- the proposal poses lie on the path (the first one is ego's projection), so the LQR tracker
-  does the lateral convergence.
+  :func:`~betop_planner.maps.route_path.build_route_path`, which searches the route graph), as the
+  lanes' points one after another (a junction point appears twice) with each point's heading the
+  direction to its lane's next point; poses along it are linear in x, y and the unwrapped heading;
+- paths: the centreline's points shifted by each lateral offset (-1, 0, +1 m) along their own
+  heading's normal (the headings are kept);
+- longitudinal policies: IDM (acceleration exponent 10) with target speed = fraction x speed limit
+  of ego's lane (fractions 0.2 .. 1.0; 15 m/s where the lane has none), min gap 1 m, headway 1.5 s,
+  accel 1.5 m/s^2, decel 3 m/s^2; 3 paths x 5 policies = 15 proposals; forward Euler (the speed
+  is not clamped at 0);
+- leaders, searched at every ``leading_agent_update_steps``-th step and held in between (at the
+  first step the leader is the all-zero one tuplan_garage starts from: station 0, speed 0, so
+  every proposal brakes at ``decel_max`` for one step unless ego stands): among the objects whose
+  box intersects the path's corridor (the path from ego's station on as far as the fastest policy
+  goes in the trajectory horizon, widened by ego's half width) and whose centre projects ahead of
+  the proposal's station, the one nearest to ego's box; the gap is the distance between the
+  boxes, the leader's speed its speed along ego's heading (0 for static objects). A red route
+  lane connector is such an object (its polygon, speed 0). With none, the path's end is the
+  leader, half a vehicle length behind.
 
-Where it differs, and why: objects are located on a path by projecting their centres onto the
-centreline once and taking the box's extent along / across the local path direction (exact on
-straight segments), instead of one shapely corridor query per path and step; the bumper gap
-replaces the polygon distance (equal in a lane); the rollout never lets the front bumper pass a
-leader's rear (forward Euler can overshoot a stopped leader, as in the IDM planner); the leader
-is also searched at the first step (tuplan_garage's first step reuses the zero-initialised one).
+Where it differs: objects are boxes of the forecast (tuplan_garage: polygons of its own
+constant-velocity forecast, the same boxes for the constant-velocity motion model).
 """
 
 from __future__ import annotations
@@ -30,19 +34,22 @@ from dataclasses import dataclass
 from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
+import shapely
+from shapely.ops import substring
 
-from betop_planner.common.geometry import arc_length, interpolate_polyline, offset_polyline, project_points, wrap_angle
-from betop_planner.common.idm import idm_acceleration, idm_step
+from betop_planner.common.geometry import arc_length, box_corners, polyline_headings, project_points, wrap_angle
+from betop_planner.common.idm import idm_acceleration
 from betop_planner.common.state import EgoIndex, TrafficLightStatus
-from betop_planner.common.vehicle import PACIFICA, VehicleParameters
+from betop_planner.common.vehicle import PACIFICA, VehicleParameters, rear_axle_to_center
 from betop_planner.maps.map_model import RoadMap
 from betop_planner.maps.route_path import RoutePath, build_route_path
 from betop_planner.planners.baselines import PlannerConfigError
 from betop_planner.planners.idm_planner import IDMPlannerConfig
 from betop_planner.planners.pdm.observation import PDMObservation
 
-_WINDOW_BEHIND = 10.0  # [m] centreline kept behind ego for locating objects alongside / just behind
-_WINDOW_AHEAD = 10.0  # [m] beyond the farthest reachable station
+PDM_ACCELERATION_EXPONENT = 10.0  # tuplan_garage's BatchIDMPolicy (nuPlan's IDM agents use 4)
+_MIN_PATH_STATION = 1e-5  # [m] tuplan_garage's PDMPath clips interpolation stations to [this, length]
+RED_LIGHT_PREFIX = "red_light_"  # how a red connector is named among the leaders and the collided ids
 
 
 @dataclass(frozen=True)
@@ -94,19 +101,28 @@ class ProposalPaths:
 
     :param route: the centreline with lane stations, speed limits and stop points.
     :param offsets: [L] lateral offsets.
-    :param polylines: [L, P, 2] offset polylines (point i of each is the shift of centreline point i).
-    :param stations: [L, P] arc length of each offset polyline's points.
+    :param polylines: [L, P, 2] offset paths (point i of each is the shift of centreline point i;
+        a junction point appears twice, once per lane).
+    :param headings: [L, P] unwrapped heading of each point (the centreline's, for every path).
+    :param stations: [L, P] arc length of each path's points.
     """
 
     route: RoutePath
     offsets: np.ndarray
     polylines: np.ndarray
+    headings: np.ndarray
     stations: np.ndarray
 
-    def to_path_station(self, centre_station: np.ndarray) -> np.ndarray:
-        """:param centre_station: [...] stations on the centreline. :return: [L, ...] matching stations on each path."""
-        s = np.asarray(centre_station, dtype=np.float64)
-        return np.stack([np.interp(s, self.route.stations, st) for st in self.stations])
+    def poses_at(self, path: int, stations: np.ndarray) -> np.ndarray:
+        """:param path: path index. :param stations: [...] stations along it.
+        :return: [..., 3] poses, linear in x, y and the unwrapped heading (heading wrapped)."""
+        st = self.stations[path]
+        s = np.clip(np.asarray(stations, dtype=np.float64), _MIN_PATH_STATION, st[-1])
+        out = np.empty(s.shape + (3,))
+        out[..., 0] = np.interp(s, st, self.polylines[path, :, 0])
+        out[..., 1] = np.interp(s, st, self.polylines[path, :, 1])
+        out[..., 2] = wrap_angle(np.interp(s, st, self.headings[path]))
+        return out
 
 
 def build_proposal_paths(road_map: RoadMap, route_roadblock_ids: Sequence[str], pose: np.ndarray, config: ProposalConfig) -> ProposalPaths:
@@ -120,10 +136,15 @@ def build_proposal_paths(road_map: RoadMap, route_roadblock_ids: Sequence[str], 
     """
     idm_cfg = IDMPlannerConfig(target_velocity=config.fallback_target_velocity, max_route_distance=config.max_route_distance)
     route = build_route_path(road_map, tuple(route_roadblock_ids), np.asarray(pose, dtype=np.float64), idm_cfg)
+    lanes = [road_map.lane(i).centerline for i in route.lane_ids]
+    points = np.concatenate(lanes)  # [P, 2]
+    # each lane's own point headings (as the map's discrete baseline paths give them), unwrapped over the path
+    headings = np.unwrap(np.concatenate([polyline_headings(c) for c in lanes]))
     offsets = np.asarray(config.lateral_offsets, dtype=np.float64)
-    polys = np.stack([route.polyline if o == 0.0 else offset_polyline(route.polyline, float(o)) for o in offsets])
+    normal = np.stack([-np.sin(headings), np.cos(headings)], -1)  # [P, 2]
+    polys = points[None] + offsets[:, None, None] * normal[None]  # [L, P, 2]
     stations = np.stack([arc_length(p) for p in polys])
-    return ProposalPaths(route, offsets, polys, stations)
+    return ProposalPaths(route, offsets, polys, np.broadcast_to(headings, stations.shape).copy(), stations)
 
 
 @dataclass(frozen=True)
@@ -135,7 +156,7 @@ class Proposals:
     :param speeds: [B, T+1] IDM speeds.
     :param lateral_index: [B] path of each proposal.
     :param target_speed: [B] IDM target speed.
-    :param lead_kind: [B] what the first step's leader was ("agent", "red_light", "route_end").
+    :param lead_kind: [B] what the first searched leader was ("agent", "red_light", "route_end").
     """
 
     poses: np.ndarray
@@ -151,6 +172,45 @@ class Proposals:
         return self.poses[index, :end]
 
 
+@dataclass(frozen=True)
+class RedLights:
+    """Red route lane connectors, obstacles of the leader search (tuplan_garage's red-light polygons).
+
+    :param ids: [R] names (``red_light_<connector id>``).
+    :param polygons: [R] the connectors' polygons.
+    """
+
+    ids: Tuple[str, ...]
+    polygons: np.ndarray
+
+    @staticmethod
+    def of_route(
+        road_map: RoadMap, route_lane_ids: Sequence[str], traffic_lights: Dict[str, TrafficLightStatus], ignored: Sequence[str] = ()
+    ) -> "RedLights":
+        """:param road_map: the map. :param route_lane_ids: lanes of the route's roadblocks.
+        :param traffic_lights: connector id -> status. :param ignored: names to leave out (ego was inside them).
+        :return: the red connectors of the route."""
+        skip = set(ignored)
+        ids = [lid for lid in route_lane_ids if traffic_lights.get(lid) == TrafficLightStatus.RED and RED_LIGHT_PREFIX + lid not in skip]
+        polys = np.empty(len(ids), dtype=object)
+        polys[:] = [road_map.lane(lid).polygon for lid in ids]
+        return RedLights(tuple(RED_LIGHT_PREFIX + lid for lid in ids), polys)
+
+    def containing(self, ego_state: np.ndarray, vehicle: VehicleParameters = PACIFICA) -> Tuple[str, ...]:
+        """:param ego_state: [>= 3] ego rear-axle pose. :param vehicle: ego geometry.
+        :return: the names of the connectors ego's footprint lies within (ignored from then on)."""
+        if not self.ids:
+            return ()
+        center = rear_axle_to_center(np.asarray(ego_state[: EgoIndex.HEADING + 1], dtype=np.float64), vehicle)
+        ego = shapely.polygons(box_corners(center, vehicle.length, vehicle.width))
+        return tuple(i for i, inside in zip(self.ids, shapely.within(ego, self.polygons)) if inside)
+
+    @staticmethod
+    def none() -> "RedLights":
+        """:return: no red lights."""
+        return RedLights((), np.empty(0, dtype=object))
+
+
 def red_light_stations(paths: ProposalPaths, traffic_lights: Dict[str, TrafficLightStatus], min_station: float) -> np.ndarray:
     """Centreline stations of red route connectors' stop points ahead of a station.
 
@@ -163,118 +223,180 @@ def red_light_stations(paths: ProposalPaths, traffic_lights: Dict[str, TrafficLi
     return np.asarray(out, dtype=np.float64)
 
 
+def _corridor(paths: ProposalPaths, path: int, start: float, length: float, half_width: float) -> object:
+    """The path's points from ``start`` for ``length`` metres, widened by ``half_width`` (square caps)."""
+    st = paths.stations[path]
+    end = float(np.clip(start + length, 0.0, st[-1]))
+    start = float(np.clip(start, 0.0, st[-1]))
+    inside = (st >= start) & (st <= end)
+    if inside.sum() > 1:
+        line = shapely.linestrings(paths.polylines[path][inside])
+    else:  # fewer than two points in the stretch: cut the line itself
+        line = substring(shapely.linestrings(paths.polylines[path]), start, end)
+    return shapely.buffer(line, half_width, cap_style="square")
+
+
 def generate_proposals(
     paths: ProposalPaths,
     ego_state: np.ndarray,
     observation: PDMObservation,
-    red_lights: np.ndarray,
+    red_lights: RedLights,
     num_steps: int,
     dt: float,
     config: ProposalConfig,
     vehicle: VehicleParameters = PACIFICA,
+    batch_steps: Optional[int] = None,
 ) -> Proposals:
-    """Unroll every IDM policy along every path, batched.
+    """Unroll every IDM policy along every path (tuplan_garage's ``PDMGenerator``, all steps at once).
 
     :param paths: proposal paths.
     :param ego_state: [EgoIndex.SIZE] present ego state.
     :param observation: forecast occupancy (steps past its horizon hold its last step).
-    :param red_lights: [R] centreline stations of red stop points.
+    :param red_lights: red route connectors.
     :param num_steps: steps to unroll.
     :param dt: [s] step.
     :param config: proposal config.
     :param vehicle: ego geometry.
+    :param batch_steps: the steps tuplan_garage unrolls for all proposals together (its proposal
+        horizon; the rest it unrolls for the chosen one alone); default all.
     :return: the proposals.
     """
+    batch_steps = num_steps if batch_steps is None else batch_steps
     num_paths, num_fracs = len(paths.offsets), len(config.speed_limit_fractions)
     b = num_paths * num_fracs
     lat = np.repeat(np.arange(num_paths), num_fracs)  # [B] path-major
     route = paths.route
     s_centre, _, _ = project_points(route.polyline, ego_state[:2])
-    s0 = paths.to_path_station(s_centre)  # [L]
     lane_idx = max(int(np.searchsorted(route.lane_start, float(s_centre), side="right")) - 1, 0)
     limit = float(route.lane_target_speed[lane_idx])
     target = np.tile(np.asarray(config.speed_limit_fractions, dtype=np.float64), num_paths) * limit  # [B]
-    front = vehicle.front_length
-    half_width = vehicle.half_width
-    speed0 = max(float(ego_state[EgoIndex.VX]), 0.0)
-
-    # objects on each path at the steps where leaders are searched (the first, then every n-th)
-    update_steps = [t for t in range(1, num_steps + 1) if t == 1 or t % config.leading_agent_update_steps == 0]
-    steps = np.minimum(np.asarray(update_steps, dtype=np.int64), observation.num_steps)
-    m = observation.num_objects
-    if m:
-        poses = observation.poses[:, steps]  # [M, S, 3]
-        # project onto the stretch ego can reach (projection cost grows with the polyline's length)
-        reach = float(s_centre) + front + max(float(target.max()), float(speed0)) * num_steps * dt
-        window, s_first = route.window(float(s_centre) - _WINDOW_BEHIND, reach + _WINDOW_AHEAD)
-        sc, dc, hc = project_points(window, poses[..., :2])  # [M, S]
-        sc = sc + s_first
-        rel = poses[..., 2] - hc
-        ext_s = 0.5 * observation.sizes[:, 0, None] * np.abs(np.cos(rel)) + 0.5 * observation.sizes[:, 1, None] * np.abs(np.sin(rel))
-        ext_d = 0.5 * observation.sizes[:, 0, None] * np.abs(np.sin(rel)) + 0.5 * observation.sizes[:, 1, None] * np.abs(np.cos(rel))
-        overlap = np.abs(dc[None] - paths.offsets[:, None, None]) <= ext_d[None] + half_width  # [L, M, S]
-        overlap &= observation.active[:, steps][None]
-        obj_centre = paths.to_path_station(sc)  # [L, M, S]
-        obj_rear = paths.to_path_station(sc - ext_s)
-        vel = observation.velocities[:, steps]  # [M, S, 2]
-        obj_speed = vel[..., 0] * np.cos(hc) + vel[..., 1] * np.sin(hc)  # [M, S] along the path
-        obj_speed = np.where(observation.is_static[:, None], 0.0, obj_speed)
-    stops = paths.to_path_station(red_lights) if len(red_lights) else np.zeros((num_paths, 0))  # [L, R]
-    ends = paths.stations[:, -1]  # [L]
-    fixed = np.concatenate([stops[lat], ends[lat, None]], axis=1)  # [B, R+1] red stop points, path end
-    if m:
-        # per proposal: rear station of each object where it is in the corridor, else inf
-        lat_rear = np.where(overlap[lat], obj_rear[lat], np.inf)  # [B, M, S]
-        lat_centre = obj_centre[lat]  # [B, M, S]
+    s0 = np.array([float(project_points(paths.polylines[li], ego_state[:2])[0]) for li in range(num_paths)])  # [L]
+    corridors = [_corridor(paths, li, s0[li], float(target.max()) * num_steps * dt, vehicle.half_width) for li in range(num_paths)]
+    path_end = paths.stations[:, -1]  # [L]
 
     station = s0[lat].copy()  # [B]
-    speed = np.full(b, speed0)
-    stations, speeds = np.empty((b, num_steps + 1)), np.empty((b, num_steps + 1))
-    stations[:, 0], speeds[:, 0] = station, speed
-    lead_rear, lead_speed = ends[lat].copy(), np.zeros(b)
+    speed = np.full(b, float(ego_state[EgoIndex.VX]))
+    pose = np.stack([paths.poses_at(int(li), s0[li]) for li in lat])  # [B, 3]
+    stations, speeds, poses = np.empty((b, num_steps + 1)), np.empty((b, num_steps + 1)), np.empty((b, num_steps + 1, 3))
+    stations[:, 0], speeds[:, 0], poses[:, 0] = station, speed, pose
+    # tuplan_garage's leader before the first search: all zeros (station 0, speed 0, no rear length)
+    lead_station, lead_speed, lead_rear = np.zeros(b), np.zeros(b), np.zeros(b)
     kinds = ["route_end"] * b
-    rows = np.arange(b)
-    u = -1  # index into update_steps
+    searched = False
     for t in range(1, num_steps + 1):
-        if t == 1 or t % config.leading_agent_update_steps == 0:
-            u += 1
-            ahead = np.where(fixed > (station + front)[:, None], fixed, np.inf)
-            j = np.argmin(ahead, axis=1)
-            lead_rear, lead_speed = ahead[rows, j], np.zeros(b)
-            if t == 1:
-                kinds = ["red_light" if jj < stops.shape[1] else "route_end" for jj in j]
-            if m:
-                rear = np.where(lat_centre[:, :, u] > station[:, None], lat_rear[:, :, u], np.inf)  # [B, M]
-                k = np.argmin(rear, axis=1)
-                nearest = rear[rows, k]
-                closer = nearest < lead_rear
-                lead_rear = np.where(closer, nearest, lead_rear)
-                lead_speed = np.where(closer, obj_speed[k, u], 0.0)
-                if t == 1:
-                    kinds = ["agent" if c else kd for c, kd in zip(closer, kinds)]
+        if t % config.leading_agent_update_steps == 0:
+            near_station, near_speed, found = _search_leaders(
+                paths, lat, station, pose, observation, red_lights, corridors, min(t, observation.num_steps), vehicle
+            )
+            lead_station, lead_speed, lead_rear = _fill_leaders(lat, near_station, near_speed, found, path_end, vehicle, t <= batch_steps)
+            if not searched:
+                kinds = ["route_end" if f == "" else ("red_light" if f.startswith(RED_LIGHT_PREFIX) else "agent") for f in found]
+                searched = True
         acc = idm_acceleration(
             speed,
-            np.maximum(lead_rear - (station + front), 0.0),
+            lead_station - station - lead_rear,
             lead_speed,
             target,
             config.min_gap_to_lead_agent,
             config.headway_time,
             config.accel_max,
             config.decel_max,
+            exponent=PDM_ACCELERATION_EXPONENT,
         )
-        new_station, new_speed = idm_step(station, speed, acc, dt)
-        # never let the bumper pass the leader's rear (forward Euler overshoots a stopped leader)
-        limit_station = np.maximum(lead_rear - front, station)
-        over = new_station > limit_station
-        if over.any():
-            new_speed = np.where(over, np.minimum(new_speed, (limit_station - station) / dt), new_speed)
-            new_station = np.where(over, limit_station, new_station)
-        station, speed = new_station, new_speed
-        stations[:, t], speeds[:, t] = station, speed
+        station, speed = station + dt * speed, speed + dt * acc
+        for li in range(num_paths):
+            sel = lat == li
+            pose[sel] = paths.poses_at(li, station[sel])
+        stations[:, t], speeds[:, t], poses[:, t] = station, speed, pose
+    return Proposals(poses, stations, speeds, lat, target, tuple(kinds))
 
-    out = np.empty((b, num_steps + 1, 3))
-    for li in range(num_paths):
-        sel = lat == li
-        out[sel] = interpolate_polyline(paths.polylines[li], stations[sel])
-    out[..., 2] = wrap_angle(out[..., 2])
-    return Proposals(out, stations, speeds, lat, target, tuple(kinds))
+
+def _search_leaders(
+    paths: ProposalPaths,
+    lat: np.ndarray,
+    station: np.ndarray,
+    pose: np.ndarray,
+    observation: PDMObservation,
+    red_lights: RedLights,
+    corridors: Sequence[object],
+    step: int,
+    vehicle: VehicleParameters,
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each proposal's nearest object ahead at one search step.
+
+    :param paths: proposal paths. :param lat: [B] path of each proposal.
+    :param station: [B] proposal stations (previous step). :param pose: [B, 3] their rear-axle poses.
+    :param observation: occupancy. :param red_lights: red connectors. :param corridors: [L] path corridors.
+    :param step: observation step. :param vehicle: ego geometry.
+    :return: ([B] leader station, [B] leader speed along ego's heading, [B] leader name, "" where none).
+    """
+    b = len(lat)
+    lead_station, lead_speed, found = np.zeros(b), np.zeros(b), np.full(b, "", dtype=object)
+    active = observation.active[:, step]
+    obj_polys = observation.polygons(step)[active]  # [M']
+    obj_poses = observation.poses[active, step]
+    obj_speed = np.where(observation.is_static[active], 0.0, observation.speeds[active, step])
+    names = np.concatenate([np.asarray(observation.ids[active], dtype=object), np.asarray(red_lights.ids, dtype=object)])
+    polys = np.concatenate([obj_polys, red_lights.polygons])  # [K]
+    if not len(polys):
+        return lead_station, lead_speed, found
+    heading = np.concatenate([obj_poses[:, 2], np.zeros(len(red_lights.ids))])
+    speed = np.concatenate([obj_speed, np.zeros(len(red_lights.ids))])  # red lights stand
+    centroid = shapely.get_coordinates(shapely.centroid(polys))  # [K, 2]
+    ego_center = rear_axle_to_center(pose, vehicle)
+    ego_polys = shapely.polygons(box_corners(ego_center, vehicle.length, vehicle.width))  # [B]
+    for li in np.unique(lat):
+        rows = np.nonzero(lat == li)[0]
+        cand = np.nonzero(shapely.intersects(polys, corridors[li]))[0]
+        if not len(cand):
+            continue
+        progress = project_points(paths.polylines[li], centroid[cand])[0]  # [C]
+        ahead = progress[None] > station[rows, None]  # [R, C]
+        dist = np.where(ahead, shapely.distance(ego_polys[rows, None], polys[cand][None]), np.inf)  # [R, C]
+        best = np.argmin(dist, axis=1)
+        has = np.isfinite(dist[np.arange(len(rows)), best])
+        k = cand[best]
+        lead_station[rows] = np.where(has, station[rows] + dist[np.arange(len(rows)), best], 0.0)
+        lead_speed[rows] = np.where(has, speed[k] * np.cos(heading[k] - pose[rows, 2]), 0.0)
+        found[rows] = np.where(has, names[k], "")
+    return lead_station, lead_speed, found
+
+
+def _fill_leaders(
+    lat: np.ndarray,
+    near_station: np.ndarray,
+    near_speed: np.ndarray,
+    found: np.ndarray,
+    path_end: np.ndarray,
+    vehicle: VehicleParameters,
+    shared: bool,
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The IDM leader state of each proposal, as tuplan_garage's generator writes it.
+
+    tuplan_garage fills one (station, speed, rear length) record per path and search, proposal
+    after proposal, and sets only some of its fields: an object sets the station and (unless a
+    red light) the speed, the free road the path's end and half a vehicle length. Fields it does
+    not set keep the previous proposal's values. Over the proposal horizon all proposals of a path
+    share the record (``shared``); the chosen one's extension starts each search from zeros.
+
+    :param lat: [B] path of each proposal. :param near_station: [B] station of the nearest object ahead.
+    :param near_speed: [B] its speed along ego. :param found: [B] its name ("" where none).
+    :param path_end: [L] path lengths. :param vehicle: ego geometry. :param shared: the record is shared.
+    :return: ([B] leader station, [B] leader speed, [B] leader rear length).
+    """
+    out = np.zeros((len(lat), 3))
+    record = np.zeros(3)
+    previous = -1
+    for i, li in enumerate(lat):
+        if not shared or li != previous:
+            record = np.zeros(3)
+            previous = int(li)
+        name = str(found[i])
+        if name:
+            record[0] = near_station[i]
+            if not name.startswith(RED_LIGHT_PREFIX):
+                record[1] = near_speed[i]
+        else:
+            record[0], record[2] = path_end[li], 0.5 * vehicle.length
+        out[i] = record
+    return out[:, 0], out[:, 1], out[:, 2]

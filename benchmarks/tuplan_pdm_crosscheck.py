@@ -166,8 +166,8 @@ def step_facts(iteration: int, gap: float, tap: ScoreTap, step: Any, t_choice: i
     ours = np.asarray(step.simulated)  # [P, S + 1, ...]; x, y lead both state layouts
     if tap.states is None or tap.states.shape[:2] != ours.shape[:2]:
         return facts
-    # The two order their proposals differently (tuplan: centreline first; ours: by offset), so
-    # each of tuplan's is paired with our proposal whose simulated path is nearest.
+    # Each of tuplan's proposals is paired with our proposal whose simulated path is nearest (the
+    # same index where the proposal sets agree: both put the centreline first).
     dist = np.abs(tap.states[:, None, :, :2] - ours[None, :, :, :2]).max(axis=(2, 3))  # [P_t, P_o]
     pair = dist.argmin(axis=1)  # [P_t]
     facts["our_index_of_tuplan_choice"] = int(pair[t_choice])

@@ -78,7 +78,7 @@ def test_leader_gap_is_the_distance_between_the_boxes():
     ego = ego_state(10.0, 8.0)
     ahead = unroll(road, ego, static_box(40.0, 0.0, 20))
     beside = unroll(road, ego, static_box(40.0, 0.8, 20))
-    centre = ahead.lateral_index == 1
+    centre = ahead.lateral_index == 0
     np.testing.assert_allclose(ahead.speeds[centre], beside.speeds[centre], atol=1e-9)
     assert ahead.lead_kind[int(np.nonzero(centre)[0][0])] == "agent"
     free = unroll(road, ego, static_box(1000.0, 50.0, 20))
@@ -93,6 +93,7 @@ def test_offset_paths_shift_each_point_along_its_own_heading():
     road = RoadMap("kink", [lane], [Roadblock("rbk", ("k",))])
     paths = build_proposal_paths(road, ("rbk",), np.array([1.0, 0.0, 0.0]), ProposalConfig())
     heading = np.arctan2(20.0, 50.0)  # the point at the kink's start looks to the next point
+    assert paths.offsets[0] == 0.0  # the centreline first: equal scores pick its proposals, as tuplan_garage's
     np.testing.assert_allclose(paths.polylines[2, 1], pts[1] + np.array([-np.sin(heading), np.cos(heading)]))
     np.testing.assert_allclose(paths.headings[2, 1], heading)
 
@@ -104,7 +105,7 @@ def test_a_red_connector_is_a_standing_leader_unless_ego_is_inside_it():
     ego = ego_state(60.0, 8.0)
     free = unroll(road, ego, static_box(1000.0, 50.0, 40), steps=40)
     stopped = unroll(road, ego, static_box(1000.0, 50.0, 40), red, steps=40)
-    centre = stopped.lateral_index == 1
+    centre = stopped.lateral_index == 0
     assert stopped.lead_kind[int(np.nonzero(centre)[0][0])] == "red_light"
     front = stopped.stations[centre] + PACIFICA.front_length
     assert (front[:, -1] < 100.0 + 0.5).all() and (free.stations[centre, -1] + PACIFICA.front_length > 100.5).any()

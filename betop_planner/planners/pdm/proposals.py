@@ -8,7 +8,7 @@ rule, so that the same inputs give the same proposals (``benchmarks/tuplan_pdm_c
   :func:`~betop_planner.maps.route_path.build_route_path`, which searches the route graph), as the
   lanes' points one after another (a junction point appears twice) with each point's heading the
   direction to its lane's next point; poses along it are linear in x, y and the unwrapped heading;
-- paths: the centreline's points shifted by each lateral offset (-1, 0, +1 m) along their own
+- paths: the centreline's points shifted by each lateral offset (0, -1, +1 m: the centreline first) along their own
   heading's normal (the headings are kept);
 - longitudinal policies: IDM (acceleration exponent 10) with target speed = fraction x speed limit
   of ego's lane (fractions 0.2 .. 1.0; 15 m/s where the lane has none), min gap 1 m, headway 1.5 s,
@@ -67,7 +67,8 @@ class ProposalConfig:
     :param max_route_distance: [m] a route lane farther than this from ego is not ego's lane.
     """
 
-    lateral_offsets: Tuple[float, ...] = (-1.0, 0.0, 1.0)
+    # the centreline first, as tuplan_garage orders its paths: equal scores go to the first proposal
+    lateral_offsets: Tuple[float, ...] = (0.0, -1.0, 1.0)
     speed_limit_fractions: Tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
     fallback_target_velocity: float = 15.0
     min_gap_to_lead_agent: float = 1.0

@@ -141,10 +141,9 @@ def test_tuplan_velocity_fit_is_the_minimiser_of_its_regulariser():
 
 
 def test_held_observation_repeats_the_even_steps():
-    obs = PDMObservation.from_forecast(
-        AgentForecast(np.array(["c"], dtype=object), [0], np.array([[4.5, 2.0]]), np.stack([np.arange(7.0), np.zeros(7), np.zeros(7)], -1)[None], np.ones((1, 7), bool), DT),
-        ego_state(-50.0, 0.0),
-    )
+    poses = np.stack([np.arange(7.0), np.zeros(7), np.zeros(7)], -1)[None]  # a car moving 1 m per step
+    fc = AgentForecast(np.array(["c"], dtype=object), [0], np.array([[4.5, 2.0]]), poses, np.ones((1, 7), bool), DT)
+    obs = PDMObservation.from_forecast(fc, ego_state(-50.0, 0.0))
     held = obs.held(2)
     np.testing.assert_array_equal(held.poses[0, :, 0], [0.0, 0.0, 2.0, 2.0, 4.0, 4.0, 6.0])
     assert obs.held(1) is obs
@@ -172,3 +171,25 @@ def test_tuplan_comfort_windows_smooth_the_accelerations_over_the_horizon():
     assert savgol_filter(states[0, :, EgoIndex.AX], t, 2).min() > -4.05
     assert not batched_comfort(states, DT, windows=COMFORT_WINDOWS_NUPLAN)[0]
     assert batched_comfort(states, DT, windows=COMFORT_WINDOWS_TUPLAN)[0]
+
+
+def test_route_ends_before_a_connector_overlapping_an_earlier_one():
+    # two merge connectors overlapping 25 m^2 (as the synthetic zipper merge's do): tuplan_garage
+    # takes them for a loop and ends the route before the second; apart, the route stays whole
+    from betop_planner.planners.pdm.pdm_closed import cut_route_loops
+
+    def road(second_x: float) -> RoadMap:
+        lanes = [
+            _lane("l0", "r0", 0.0, 50.0, 0.0, 15.0),
+            _lane("c1", "c1", 50.0, 60.0, 0.0, 15.0),
+            _lane("c2", "c2", second_x, second_x + 10.0, 0.0, 15.0),
+        ]
+        blocks = [
+            Roadblock("r0", ("l0",)),
+            Roadblock("c1", ("c1",), is_connector=True, polygon=box(50.0, -2.5, 60.0, 2.5)),
+            Roadblock("c2", ("c2",), is_connector=True, polygon=box(second_x, -2.5, second_x + 10.0, 2.5)),
+        ]
+        return RoadMap("merge", lanes, blocks)
+
+    assert cut_route_loops(road(55.0), ("r0", "c1", "c2")) == ("r0", "c1")
+    assert cut_route_loops(road(60.0), ("r0", "c1", "c2", "c1")) == ("r0", "c1", "c2")

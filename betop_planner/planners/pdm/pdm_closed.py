@@ -34,9 +34,10 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import ClassVar, Dict, List, Optional, Set, Tuple, Type
+from typing import ClassVar, Dict, List, Optional, Sequence, Set, Tuple, Type
 
 import numpy as np
+import shapely
 
 from betop_planner.common.checked_fields import CheckedConfig, choice, flag, integer, positive
 from betop_planner.common.geometry import project_points, wrap_angle
@@ -65,6 +66,7 @@ from betop_planner.trajectory import Trajectory
 
 STAGES = ("forecast", "proposals", "simulation", "scoring")
 ROUTE_SEARCH_DEPTH = 30  # roadblocks: tuplan_garage's centreline search ends this far along the route
+LOOP_OVERLAP_AREA = 1.0  # [m^2] route connectors overlapping more than this close a loop (tuplan_garage)
 #: PDM-Closed's scorer: tuplan_garage's rules where they differ from nuPlan's metrics (the lanes as
 #: the drivable area, found within its 50 m map radius; its comfort windows). The planner is the
 #: baseline a swapped-in planner is compared against, so it keeps tuplan_garage's choices; our
@@ -115,6 +117,37 @@ class PDMClosedConfig(CheckedConfig):
         super().__post_init__()  # each field's rule
         if self.trajectory_steps < self.proposal_steps:  # the one rule across fields
             raise PlannerConfigError("PDM-Closed trajectory_steps must be >= proposal_steps")
+
+
+def _roadblock_polygon(road_map: RoadMap, roadblock_id: str) -> object:
+    """:return: a roadblock's outline (its lanes' union where the map gives none)."""
+    block = road_map.roadblock(roadblock_id)
+    if block.polygon is not None:
+        return block.polygon
+    return shapely.union_all([road_map.lane(lane_id).polygon for lane_id in block.lane_ids])
+
+
+def cut_route_loops(road_map: RoadMap, route: Sequence[str]) -> tuple:
+    """The route up to the first roadblock connector that overlaps an earlier one on it.
+
+    tuplan_garage's route correction (``remove_route_loops``) takes such an overlap for a loop
+    through an intersection and ends the route there; PDM-Closed's centreline, on-route lanes and
+    red lights then come from what is left. Its other corrections (an ego starting off the route,
+    consecutive roadblocks that are not linked) leave a route of linked roadblocks from ego's unchanged.
+
+    :param road_map: the map. :param route: roadblock ids in driving order.
+    :return: the route, repeated ids dropped, cut before the first overlapping connector.
+    """
+    blocks = tuple(dict.fromkeys(route))
+    seen: List[object] = []
+    for i, block_id in enumerate(blocks):
+        if not road_map.roadblock(block_id).is_connector:
+            continue
+        polygon = _roadblock_polygon(road_map, block_id)
+        if seen and i > 0 and any(shapely.area(shapely.intersection(polygon, other)) > LOOP_OVERLAP_AREA for other in seen):
+            return blocks[:i]
+        seen.append(polygon)
+    return blocks
 
 
 @dataclass(frozen=True)
@@ -196,6 +229,7 @@ class PDMClosedPlanner(GuardedPlanner):
         self.last_step = None
         road_map = initialization.map
         route = road_map.validate_route(initialization.route_roadblock_ids, f"PDM-Closed, scenario '{initialization.scenario_id}'")
+        route = cut_route_loops(road_map, route)
         self._map, self._route = road_map, route
         self._route_lanes = tuple(lid for rb in route for lid in road_map.roadblock(rb).lane_ids)
         self._scorer = PDMScorer(road_map, route, self._config.scorer, self._vehicle)

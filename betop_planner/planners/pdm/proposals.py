@@ -275,24 +275,25 @@ def generate_proposals(
     corridors = [_corridor(paths, li, s0[li], float(target.max()) * num_steps * dt, vehicle.half_width) for li in range(num_paths)]
     path_end = paths.stations[:, -1]  # [L]
 
+    search_steps = [t for t in range(1, num_steps + 1) if t % config.leading_agent_update_steps == 0]
+    candidates = _LeaderCandidates.build(paths, observation, red_lights, corridors, np.minimum(search_steps, observation.num_steps))
+
     station = s0[lat].copy()  # [B]
     speed = np.full(b, float(ego_state[EgoIndex.VX]))
-    pose = np.stack([paths.poses_at(int(li), s0[li]) for li in lat])  # [B, 3]
-    stations, speeds, poses = np.empty((b, num_steps + 1)), np.empty((b, num_steps + 1)), np.empty((b, num_steps + 1, 3))
-    stations[:, 0], speeds[:, 0], poses[:, 0] = station, speed, pose
+    stations, speeds = np.empty((b, num_steps + 1)), np.empty((b, num_steps + 1))
+    stations[:, 0], speeds[:, 0] = station, speed
     # tuplan_garage's leader before the first search: all zeros (station 0, speed 0, no rear length)
     lead_station, lead_speed, lead_rear = np.zeros(b), np.zeros(b), np.zeros(b)
     kinds = ["route_end"] * b
-    searched = False
+    u = 0  # index into search_steps
     for t in range(1, num_steps + 1):
-        if t % config.leading_agent_update_steps == 0:
-            near_station, near_speed, found = _search_leaders(
-                paths, lat, station, pose, observation, red_lights, corridors, min(t, observation.num_steps), vehicle
-            )
+        if u < len(search_steps) and t == search_steps[u]:
+            pose = _poses(paths, lat, station)  # the proposals' poses at the previous step
+            near_station, near_speed, found = candidates.nearest(u, lat, station, pose, vehicle)
             lead_station, lead_speed, lead_rear = _fill_leaders(lat, near_station, near_speed, found, path_end, vehicle, t <= batch_steps)
-            if not searched:
+            if u == 0:
                 kinds = ["route_end" if f == "" else ("red_light" if f.startswith(RED_LIGHT_PREFIX) else "agent") for f in found]
-                searched = True
+            u += 1
         acc = idm_acceleration(
             speed,
             lead_station - station - lead_rear,
@@ -305,62 +306,114 @@ def generate_proposals(
             exponent=PDM_ACCELERATION_EXPONENT,
         )
         station, speed = station + dt * speed, speed + dt * acc
-        for li in range(num_paths):
-            sel = lat == li
-            pose[sel] = paths.poses_at(li, station[sel])
-        stations[:, t], speeds[:, t], poses[:, t] = station, speed, pose
+        stations[:, t], speeds[:, t] = station, speed
+    poses = _poses(paths, lat, stations)
     return Proposals(poses, stations, speeds, lat, target, tuple(kinds))
 
 
-def _search_leaders(
-    paths: ProposalPaths,
-    lat: np.ndarray,
-    station: np.ndarray,
-    pose: np.ndarray,
-    observation: PDMObservation,
-    red_lights: RedLights,
-    corridors: Sequence[object],
-    step: int,
-    vehicle: VehicleParameters,
-) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each proposal's nearest object ahead at one search step.
-
-    :param paths: proposal paths. :param lat: [B] path of each proposal.
-    :param station: [B] proposal stations (previous step). :param pose: [B, 3] their rear-axle poses.
-    :param observation: occupancy. :param red_lights: red connectors. :param corridors: [L] path corridors.
-    :param step: observation step. :param vehicle: ego geometry.
-    :return: ([B] leader station, [B] leader speed along ego's heading, [B] leader name, "" where none).
-    """
-    b = len(lat)
-    lead_station, lead_speed, found = np.zeros(b), np.zeros(b), np.full(b, "", dtype=object)
-    active = observation.active[:, step]
-    obj_polys = observation.polygons(step)[active]  # [M']
-    obj_poses = observation.poses[active, step]
-    obj_speed = np.where(observation.is_static[active], 0.0, observation.speeds[active, step])
-    names = np.concatenate([np.asarray(observation.ids[active], dtype=object), np.asarray(red_lights.ids, dtype=object)])
-    polys = np.concatenate([obj_polys, red_lights.polygons])  # [K]
-    if not len(polys):
-        return lead_station, lead_speed, found
-    heading = np.concatenate([obj_poses[:, 2], np.zeros(len(red_lights.ids))])
-    speed = np.concatenate([obj_speed, np.zeros(len(red_lights.ids))])  # red lights stand
-    centroid = shapely.get_coordinates(shapely.centroid(polys))  # [K, 2]
-    ego_center = rear_axle_to_center(pose, vehicle)
-    ego_polys = shapely.polygons(box_corners(ego_center, vehicle.length, vehicle.width))  # [B]
+def _poses(paths: ProposalPaths, lat: np.ndarray, stations: np.ndarray) -> np.ndarray:
+    """:param paths: proposal paths. :param lat: [B] path of each proposal. :param stations: [B, ...] stations.
+    :return: [B, ..., 3] the poses at those stations on each proposal's path."""
+    out = np.empty(np.shape(stations) + (3,))
     for li in np.unique(lat):
-        rows = np.nonzero(lat == li)[0]
-        cand = np.nonzero(shapely.intersects(polys, corridors[li]))[0]
-        if not len(cand):
-            continue
-        progress = project_points(paths.polylines[li], centroid[cand])[0]  # [C]
-        ahead = progress[None] > station[rows, None]  # [R, C]
-        dist = np.where(ahead, shapely.distance(ego_polys[rows, None], polys[cand][None]), np.inf)  # [R, C]
-        best = np.argmin(dist, axis=1)
-        has = np.isfinite(dist[np.arange(len(rows)), best])
-        k = cand[best]
-        lead_station[rows] = np.where(has, station[rows] + dist[np.arange(len(rows)), best], 0.0)
-        lead_speed[rows] = np.where(has, speed[k] * np.cos(heading[k] - pose[rows, 2]), 0.0)
-        found[rows] = np.where(has, names[k], "")
-    return lead_station, lead_speed, found
+        sel = lat == li
+        out[sel] = paths.poses_at(int(li), stations[sel])
+    return out
+
+
+@dataclass(frozen=True)
+class _LeaderCandidates:
+    """What the leader search needs of the objects at every search step, computed at once.
+
+    :param polygons: [S, K] object polygons (the forecast boxes, then the red connectors).
+    :param names: [K] their names. :param speed: [S, K] their speeds (0 for static objects and red lights).
+    :param heading: [S, K] their headings. :param valid: [S, K] they take part (exist, not ignored).
+    :param in_corridor: [S, L, K] they intersect the path's corridor.
+    :param progress: [S, L, K] their centroids' stations on each path.
+    """
+
+    polygons: np.ndarray
+    names: np.ndarray
+    speed: np.ndarray
+    heading: np.ndarray
+    valid: np.ndarray
+    in_corridor: np.ndarray
+    progress: np.ndarray
+
+    @staticmethod
+    def build(
+        paths: ProposalPaths, observation: PDMObservation, red_lights: RedLights, corridors: Sequence[object], steps: np.ndarray
+    ) -> "_LeaderCandidates":
+        """:param paths: proposal paths. :param observation: occupancy. :param red_lights: red connectors.
+        :param corridors: [L] path corridors. :param steps: [S] observation step of each search.
+        :return: the candidates."""
+        num_steps, num_red = len(steps), len(red_lights.ids)
+        poses = observation.poses[:, steps].transpose(1, 0, 2)  # [S, M, 3]
+        if observation.num_objects:
+            corners = box_corners(poses, observation.sizes[None, :, 0], observation.sizes[None, :, 1])  # [S, M, 4, 2]
+            boxes = shapely.polygons(corners)
+        else:
+            boxes = np.empty((num_steps, 0), dtype=object)
+        polygons = np.concatenate([boxes, np.broadcast_to(red_lights.polygons, (num_steps, num_red))], axis=1)  # [S, K]
+        names = np.concatenate([np.asarray(observation.ids, dtype=object), np.asarray(red_lights.ids, dtype=object)])
+        obj_speed = np.where(observation.is_static[None], 0.0, observation.speeds[:, steps].T)  # [S, M]
+        speed = np.concatenate([obj_speed, np.zeros((num_steps, num_red))], axis=1)  # red lights stand
+        heading = np.concatenate([poses[..., 2], np.zeros((num_steps, num_red))], axis=1)
+        valid = np.concatenate([observation.active[:, steps].T, np.ones((num_steps, num_red), dtype=bool)], axis=1)
+        if polygons.size:
+            # a box's centroid is its centre; a red connector's is its polygon's
+            centroid = np.concatenate(
+                [poses[..., :2], np.broadcast_to(shapely.get_coordinates(shapely.centroid(red_lights.polygons)), (num_steps, num_red, 2))], axis=1
+            )
+            in_corridor = np.stack([shapely.intersects(polygons, c) for c in corridors], axis=1) & valid[:, None]  # [S, L, K]
+            # only the objects in a corridor are ever asked for (the projection onto a whole path is costly)
+            progress = np.full(in_corridor.shape, np.nan)
+            for li in range(len(corridors)):
+                where = np.nonzero(in_corridor[:, li])
+                if len(where[0]):
+                    progress[where[0], li, where[1]] = project_points(paths.polylines[li], centroid[where])[0]
+        else:
+            in_corridor = np.zeros((num_steps, len(corridors), 0), dtype=bool)
+            progress = np.zeros((num_steps, len(corridors), 0))
+        return _LeaderCandidates(polygons, names, speed, heading, valid, in_corridor, progress)
+
+    def nearest(
+        self, search: int, lat: np.ndarray, station: np.ndarray, pose: np.ndarray, vehicle: VehicleParameters
+    ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each proposal's nearest object ahead at one search.
+
+        Among the objects in the path's corridor whose centroid projects ahead of the proposal's
+        station, the one nearest to ego's box at the proposal's pose.
+
+        :param search: index of the search. :param lat: [B] path of each proposal.
+        :param station: [B] proposal stations (previous step). :param pose: [B, 3] their rear-axle poses.
+        :param vehicle: ego geometry.
+        :return: ([B] its station (ego's station + the boxes' distance), [B] its speed along ego's
+            heading, [B] its name, "" where none).
+        """
+        b = len(lat)
+        lead_station, lead_speed, found = np.zeros(b), np.zeros(b), np.full(b, "", dtype=object)
+        if not self.in_corridor[search].any():  # nothing in any corridor: the free road for all
+            return lead_station, lead_speed, found
+        ego_polys = shapely.polygons(box_corners(rear_axle_to_center(pose, vehicle), vehicle.length, vehicle.width))  # [B]
+        for li in np.unique(lat):
+            rows = np.nonzero(lat == li)[0]
+            cand = np.nonzero(self.in_corridor[search, li])[0]
+            if not len(cand):
+                continue
+            ahead = self.progress[search, li, cand][None] > station[rows, None]  # [R, C]
+            dist = np.full(ahead.shape, np.inf)
+            if ahead.any():
+                r, c = np.nonzero(ahead)
+                dist[r, c] = shapely.distance(ego_polys[rows[r]], self.polygons[search, cand[c]])
+            best = np.argmin(dist, axis=1)
+            near = dist[np.arange(len(rows)), best]
+            has = np.isfinite(near)
+            k = cand[best]
+            lead_station[rows] = np.where(has, station[rows] + near, 0.0)
+            lead_speed[rows] = np.where(has, self.speed[search, k] * np.cos(self.heading[search, k] - pose[rows, 2]), 0.0)
+            found[rows] = np.where(has, self.names[k], "")
+        return lead_station, lead_speed, found
 
 
 def _fill_leaders(

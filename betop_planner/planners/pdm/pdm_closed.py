@@ -2,24 +2,31 @@
 
 Each step:
 
-1. forecast the other agents with the motion model (default: PDM's constant velocity) over the
-   trajectory horizon (8 s) and turn it into occupancy (:class:`PDMObservation`);
-2. (re)build the centreline when ego has left it, and unroll the 15 IDM proposals
+1. forecast the other agents with the motion model (default: PDM's constant velocity, agents
+   within 50 m of ego's box centre) over the trajectory horizon (8 s) and turn it into occupancy
+   (:class:`PDMObservation`); red route connectors are obstacles of the leader search only;
+2. (re)build the centreline when ego has left it (the route cut before a connector overlapping an
+   earlier one, searched at most ``ROUTE_SEARCH_DEPTH`` roadblocks ahead, as tuplan_garage's route
+   correction and centreline search do), and unroll the 15 IDM proposals
    (:mod:`~betop_planner.planners.pdm.proposals`) over the full 8 s at once;
 3. simulate the first 4 s (40 steps) of every proposal with the batched LQR tracker + kinematic
-   bicycle (:func:`~betop_planner.control.controller.rollout_lqr_bicycle`);
-4. score them (:class:`~betop_planner.metrics.pdm_scorer.PDMScorer`);
+   bicycle (:func:`~betop_planner.control.controller.rollout_lqr_bicycle`; by default with
+   tuplan_garage's velocity fit, ``tracker_velocity_fit``);
+4. score them (:class:`~betop_planner.metrics.pdm_scorer.PDMScorer` with ``TUPLAN_SCORER``: the
+   lanes as drivable area and tuplan_garage's comfort windows) against the occupancy held every
+   ``observation_sample_steps`` steps (tuplan_garage's forecast resolution);
 5. emergency brake (tuplan_garage's ``PDMEmergencyBrake``, mode "collision"): when the best
    proposal has an at-fault collision within 2 s and ego is at most 5 m/s, brake; otherwise
    output the best proposal's 8 s unroll (tuplan_garage extends the winner with the same IDM
    policy; unrolling all proposals to 8 s up front gives the same states).
 
-Where it differs from tuplan_garage, and why: the centreline is rebuilt when ego is more than
-``reanchor_distance`` from it (tuplan_garage builds it once per scenario); the emergency brake
-outputs a straight trajectory decelerating at ``emergency_decel`` (tuplan_garage outputs poses at
-a P-controlled crawl speed, which the tracker turns into a hard brake); the leader search and
-TTC/collision checks use box arithmetic instead of shapely queries (see the proposal and scorer
-modules).
+``benchmarks/tuplan_pdm_crosscheck.py`` compares it with tuplan_garage's planner step by step
+(docs/crosscheck.md). Where it differs, and why: the centreline is rebuilt when ego is more than
+``reanchor_distance`` from it (tuplan_garage builds it once per scenario: ``reanchor_distance``
+very large gives that); the emergency brake outputs a straight trajectory decelerating at
+``emergency_decel`` (tuplan_garage outputs poses at a P-controlled crawl speed, which the tracker
+turns into a hard brake); the collision and TTC checks use box arithmetic instead of shapely
+queries (the same answers on boxes).
 
 Failure handling: for an empty route, unknown roadblocks or a route without lanes (an empty map),
 :meth:`PDMClosedPlanner.initialize` fails with a :class:`~betop_planner.maps.map_model.MapError`;

@@ -6,7 +6,7 @@ tuplan_garage's ``PDMClosedPlanner``. At every step both planners plan from the 
 
 - the proposals' simulated states (when both sets have the same count), their scores and the
   sub-scores (NC, DAC, DDC, EP, TTC, C), and the chosen proposal, at the first step whose
-  trajectories differ (each of tuplan's proposals paired with our nearest: the orders differ);
+  trajectories differ (each of tuplan's proposals paired with our nearest);
 - the output trajectory (rear-axle x, y, heading at every 0.1 s both cover).
 
 It prints, per scenario, the steps where the chosen trajectories agree within ``--tol`` metres, and

@@ -6,7 +6,7 @@ tuplan_garage's ``PDMClosedPlanner``. At every step both planners plan from the 
 
 - the proposals' simulated states (when both sets have the same count), their scores and the
   sub-scores (NC, DAC, DDC, EP, TTC, C), and the chosen proposal, at the first step whose
-  trajectories differ (each of tuplan's proposals paired with our nearest: the orders differ);
+  trajectories differ (each of tuplan's proposals paired with our nearest);
 - the output trajectory (rear-axle x, y, heading at every 0.1 s both cover).
 
 It prints, per scenario, the steps where the chosen trajectories agree within ``--tol`` metres, and
@@ -166,8 +166,8 @@ def step_facts(iteration: int, gap: float, tap: ScoreTap, step: Any, t_choice: i
     ours = np.asarray(step.simulated)  # [P, S + 1, ...]; x, y lead both state layouts
     if tap.states is None or tap.states.shape[:2] != ours.shape[:2]:
         return facts
-    # The two order their proposals differently (tuplan: centreline first; ours: by offset), so
-    # each of tuplan's is paired with our proposal whose simulated path is nearest.
+    # Each of tuplan's proposals is paired with our proposal whose simulated path is nearest (the
+    # same index where the proposal sets agree: both put the centreline first).
     dist = np.abs(tap.states[:, None, :, :2] - ours[None, :, :, :2]).max(axis=(2, 3))  # [P_t, P_o]
     pair = dist.argmin(axis=1)  # [P_t]
     facts["our_index_of_tuplan_choice"] = int(pair[t_choice])

@@ -64,6 +64,14 @@ AGENT_TYPES = (int(AgentType.VEHICLE), int(AgentType.PEDESTRIAN), int(AgentType.
 # relative margin of the squared-distance prefilter of box pairs: far above float64 rounding, so
 # the pairs it drops are ones the exact bounding-circle test drops too
 NEAR_MARGIN = 1e-6
+# What counts as drivable for DAC: nuPlan's drivable surface (its metric; roadblocks, connectors and
+# generic drivable areas) or only the lane / lane-connector polygons (tuplan_garage's PDM scorer)
+DRIVABLE_SURFACE = "surface"
+DRIVABLE_LANES = "lanes"
+# Savitzky-Golay windows of the comfort signals: nuPlan's metric (accelerations 8, jerks 15) or
+# tuplan_garage's scorer (accelerations and jerks over the whole horizon; the jerks' input accelerations 8)
+COMFORT_WINDOWS_NUPLAN = "nuplan"
+COMFORT_WINDOWS_TUPLAN = "tuplan_garage"
 
 
 class ScorerInputError(ValueError):
@@ -91,6 +99,8 @@ class PDMScorerConfig:
     :param object_collision_score: multiplier of an at-fault collision with a static object.
     :param lane_search_radius: [m] lanes within this distance of ego take part in area tests.
     :param comfort: nuPlan's comfort bounds.
+    :param drivable_area: ``DRIVABLE_SURFACE`` (nuPlan's metric) or ``DRIVABLE_LANES`` (tuplan_garage).
+    :param comfort_windows: ``COMFORT_WINDOWS_NUPLAN`` or ``COMFORT_WINDOWS_TUPLAN`` (see the constants).
     """
 
     progress_weight: float = 5.0
@@ -107,8 +117,14 @@ class PDMScorerConfig:
     object_collision_score: float = 0.5
     lane_search_radius: float = 80.0
     comfort: ComfortConfig = ComfortConfig()
+    drivable_area: str = DRIVABLE_SURFACE
+    comfort_windows: str = COMFORT_WINDOWS_NUPLAN
 
     def __post_init__(self) -> None:
+        if self.drivable_area not in (DRIVABLE_SURFACE, DRIVABLE_LANES):
+            raise ValueError(f"drivable_area must be {DRIVABLE_SURFACE!r} or {DRIVABLE_LANES!r}, got {self.drivable_area!r}")
+        if self.comfort_windows not in (COMFORT_WINDOWS_NUPLAN, COMFORT_WINDOWS_TUPLAN):
+            raise ValueError(f"comfort_windows must be {COMFORT_WINDOWS_NUPLAN!r} or {COMFORT_WINDOWS_TUPLAN!r}, got {self.comfort_windows!r}")
         for name in ("progress_weight", "ttc_weight", "comfort_weight", "driving_direction_weight", "progress_distance_threshold"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
@@ -230,6 +246,7 @@ def ego_areas(
     corners: np.ndarray,
     centers: np.ndarray,
     rear_axles: np.ndarray,
+    lanes_only: bool = False,
 ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Where ego's footprint lies, per sample (tuplan_garage's ``EgoAreaIndex``).
 
@@ -239,6 +256,8 @@ def ego_areas(
     :param corners: [..., 4, 2] footprint corners.
     :param centers: [..., 2] footprint centres.
     :param rear_axles: [..., 2] rear-axle points.
+    :param lanes_only: a corner is drivable only inside one of the lanes (tuplan_garage's rule),
+        not anywhere on the drivable surface.
     :return: [...] bool each: (in multiple lanes, non-drivable, oncoming traffic, rear axle in an intersection).
     """
     shape = centers.shape[:-1]
@@ -251,7 +270,7 @@ def ego_areas(
         lane = road_map.lane(lid)
         shapely.prepare(lane.polygon)  # caches an index inside the geometry; the polygon is unchanged
         corners_in[i] = _in_polygon(lane.polygon, corners)
-        if corners_in[i].any():
+        if corners_in[i].any() and not lanes_only:
             # asked only of lanes that hold a corner: the first answer per lane costs a polygon test
             interior[i] = road_map.lane_in_drivable_interior(lid)
         # the centre counts in on-route lanes only and the rear axle in connectors only: the
@@ -262,13 +281,17 @@ def ego_areas(
             rear_in_connector |= _in_polygon(lane.polygon, rear_axles)
     any_corner = corners_in.any(-1)  # [L, ...]
     multiple = (any_corner.sum(0) > 1) & ~(corners_in.all(-1).any(0))
-    # a corner inside a lane that lies in the drivable area's interior is on the drivable area:
-    # only the other corners need the (large) drivable polygon's test; the answers are the same
-    # (cast: reductions over one axis of [L, ..., k] arrays are arrays; the stubs say scalar-or-array)
-    drivable = cast(np.ndarray, corners_in[interior].any(0)) if interior.any() else np.zeros(shape + (4,), dtype=bool)  # [..., 4]
-    rest = ~drivable
-    if rest.any():
-        drivable[rest] = road_map.is_in_drivable_area(corners[rest])
+    none = np.zeros(shape + (4,), dtype=bool)
+    if lanes_only:  # tuplan_garage's rule: a corner is drivable inside any of the lanes near ego
+        drivable = cast(np.ndarray, corners_in.any(0)) if len(lane_ids) else none
+    else:
+        # a corner inside a lane that lies in the drivable area's interior is on the drivable area:
+        # only the other corners need the (large) drivable polygon's test; the answers are the same
+        # (cast: reductions over one axis of [L, ..., k] arrays are arrays; the stubs say scalar-or-array)
+        drivable = cast(np.ndarray, corners_in[interior].any(0)) if interior.any() else none  # [..., 4]
+        rest = ~drivable
+        if rest.any():
+            drivable[rest] = road_map.is_in_drivable_area(corners[rest])
     non_drivable = ~cast(np.ndarray, drivable.all(-1))
     oncoming = ~center_in_route if len(lane_ids) else np.ones(shape, dtype=bool)
     return multiple, non_drivable, oncoming, rear_in_connector
@@ -284,7 +307,7 @@ def _savgol_operator(length: int, window: int, order: int, deriv: int, delta: fl
     return savgol_filter(eye, polyorder=order, window_length=window, deriv=deriv, delta=delta, axis=-1)
 
 
-def batched_comfort(states: np.ndarray, dt: float, config: ComfortConfig = ComfortConfig()) -> np.ndarray:
+def batched_comfort(states: np.ndarray, dt: float, config: ComfortConfig = ComfortConfig(), windows: str = COMFORT_WINDOWS_NUPLAN) -> np.ndarray:
     """nuPlan's six comfort bounds over batched state sequences (PDM's ``ego_is_comfortable``).
 
     Accelerations are the rear-axle ones of the states, as PDM reads them (nuPlan's metric adds
@@ -293,6 +316,7 @@ def batched_comfort(states: np.ndarray, dt: float, config: ComfortConfig = Comfo
     :param states: [B, T, EgoIndex.SIZE] states at step dt.
     :param dt: [s] step.
     :param config: bounds.
+    :param windows: ``COMFORT_WINDOWS_NUPLAN`` or ``COMFORT_WINDOWS_TUPLAN``.
     :return: [B] True where every signal stays within its bounds.
     """
     t = states.shape[1]
@@ -308,11 +332,15 @@ def batched_comfort(states: np.ndarray, dt: float, config: ComfortConfig = Comfo
     ax, ay = states[..., EgoIndex.AX], states[..., EgoIndex.AY]
     lon, lat, mag = smooth(ax), smooth(ay), smooth(np.hypot(ax, ay))
     heading = unwrap_heading(states[..., EgoIndex.HEADING], axis=-1)
+    lon_checked, lat_checked, jerk_window = lon, lat, JERK_WINDOW
+    if windows == COMFORT_WINDOWS_TUPLAN:
+        lon_checked, lat_checked = derivative(ax, t, ACCEL_ORDER, 0), derivative(ay, t, ACCEL_ORDER, 0)
+        jerk_window = t
     checks = (
-        (lon > config.min_lon_accel) & (lon < config.max_lon_accel),
-        np.abs(lat) < config.max_abs_lat_accel,
-        np.abs(derivative(mag, JERK_WINDOW, JERK_ORDER, 1)) < config.max_abs_mag_jerk,
-        np.abs(derivative(lon, JERK_WINDOW, JERK_ORDER, 1)) < config.max_abs_lon_jerk,
+        (lon_checked > config.min_lon_accel) & (lon_checked < config.max_lon_accel),
+        np.abs(lat_checked) < config.max_abs_lat_accel,
+        np.abs(derivative(mag, jerk_window, JERK_ORDER, 1)) < config.max_abs_mag_jerk,
+        np.abs(derivative(lon, jerk_window, JERK_ORDER, 1)) < config.max_abs_lon_jerk,
         np.abs(derivative(heading, YAW_WINDOW, YAW_RATE_ORDER, 1)) < config.max_abs_yaw_rate,
         np.abs(derivative(heading, YAW_WINDOW, YAW_ACCEL_ORDER, 2)) < config.max_abs_yaw_accel,
     )
@@ -439,7 +467,9 @@ class PDMScorer:
         lanes = self._map.lanes_in_radius(center[0, 0, :2], min(reach, cfg.lane_search_radius))
         lane_ids = [ln.id for ln in lanes]
         on_route = np.array([lid in self._route_lanes for lid in lane_ids], dtype=bool)
-        multiple, non_drivable, oncoming, in_junction = ego_areas(self._map, lane_ids, on_route, corners, center[..., :2], states[..., :2])
+        multiple, non_drivable, oncoming, in_junction = ego_areas(
+            self._map, lane_ids, on_route, corners, center[..., :2], states[..., :2], cfg.drivable_area == DRIVABLE_LANES
+        )
         lane_or_offroad = multiple | non_drivable  # [B, T]
 
         # occupancy over the horizon (+ TTC look-ahead), holding the last forecast step
@@ -520,7 +550,7 @@ class PDMScorer:
         # 4. progress along the centreline, comfort
         s_ends, _, _ = project_points(centerline, center[:, [0, -1], :2])  # [B, 2]
         progress_raw = np.maximum(s_ends[:, 1] - s_ends[:, 0], 0.0)
-        comfort = batched_comfort(states, dt, cfg.comfort).astype(np.float64)
+        comfort = batched_comfort(states, dt, cfg.comfort, cfg.comfort_windows).astype(np.float64)
 
         return self._aggregate(no_collision, drivable, direction, progress_raw, ttc, comfort, collision_time, ttc_time, non_drivable)
 

@@ -43,11 +43,13 @@ def test_pdmscore_agrees_with_tuplan_scorer_on_collision_and_ttc(tmp_path) -> No
     assert all(r["ours"]["no_collision"] == r["tuplan"]["no_collision"] == 0.0 and r["tuplan"]["ttc"] == 0.0 for r in collided)
 
 
-def test_intersection_fillets_are_off_tuplans_drivable_area(tmp_path) -> None:
-    """The one known difference: a corner on a generic drivable area (an intersection's fillet) but
-    in no lane is drivable for us (nuPlan's layer) and not for tuplan (lanes + car parks only)."""
+def test_pdm_closed_with_tuplans_rules_stays_on_tuplans_drivable_area(tmp_path) -> None:
+    """0.12.0's PDM-Closed cut the left turn's corner onto the intersection fillet, drivable for
+    nuPlan's metric and not for tuplan's scorer (lanes only), so DAC differed there. 0.13.0's
+    PDM-Closed scores its proposals by tuplan's rule and stays inside the lanes: every sub-score
+    agrees and the script exits 0 (the scorer's own rule difference: tests/test_pdm_tuplan_rules.py)."""
     proc, data = _run(tmp_path, "unprotected_left_turn")
-    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     for rec in data["records"]:
-        assert rec["reference_ours"]["drivable_area"] == 1.0 and rec["reference_tuplan"]["drivable_area"] == 0.0
-        assert {k for k, v in rec["max_abs_diff"].items() if v > 1e-6} == {"drivable_area", "progress", "score"}
+        assert rec["reference_ours"]["drivable_area"] == rec["reference_tuplan"]["drivable_area"] == 1.0
+        assert all(v <= 1e-6 for v in rec["max_abs_diff"].values())

@@ -3,4 +3,4 @@
 The core package never imports ``nuplan``; :mod:`betop_planner.nuplan` is the adapter layer.
 """
 
-__version__ = "0.13.0"
+__version__ = "0.14.0"

@@ -10,7 +10,7 @@ import torch
 from model_fixtures import pad_batch, random_batch
 
 from betop_planner.model import BeTopNet, InputError, ModelConfig, ModelConfigError
-from betop_planner.model.decoder import TopoAttention, feedback_steps, relative_attributes
+from betop_planner.model.decoder import TopoAttention, TopoDecoder, feedback_steps, relative_attributes
 from betop_planner.model.encoder import PointNetEncoder, masked_max, pack_valid_tokens
 
 torch.set_num_threads(1)
@@ -450,3 +450,22 @@ def test_route_attention_starts_as_the_model_without_it() -> None:
         rerouted = routed(dict(batch, map_on_route=batch["map_on_route"].roll(3, dims=1)))
         assert (rerouted["plan"] - moved["plan"]).abs().max() > 1e-4  # another route, other plans
         assert torch.isfinite(routed(off_route)["plan"]).all()  # no route: the null token alone
+
+
+@pytest.mark.parametrize("first_layer", [True, False])
+def test_topo_decoder_in_place_sums_are_the_written_formula_bit_for_bit(first_layer: bool) -> None:
+    # Q_R^l = LN(Q_R + out((src + tgt) + Q_R)), summed into reused buffers: the same floats as
+    # the formula written out of place, and gradients still flow through both sums
+    torch.manual_seed(3)
+    cfg = ModelConfig(d_model=32, num_heads=4, ffn_dim=64, dropout=0.0)
+    layer = TopoDecoder(cfg)
+    queries = torch.randn(2, 3, cfg.num_modes, cfg.d_model, requires_grad=True)
+    relation = torch.randn(*((2, 3, 5, cfg.d_model) if first_layer else (2, 3, cfg.num_modes, 5, cfg.d_model)), requires_grad=True)
+    tokens = torch.randn(2, 5, cfg.d_model)
+    got = layer(queries, relation, tokens)
+    rel = relation.unsqueeze(2) if first_layer else relation
+    hidden = layer.src(queries).unsqueeze(3) + layer.tgt(tokens)[:, None, None] + rel
+    want = layer.norm(rel + layer.out(hidden))
+    assert torch.equal(got, want)
+    got.square().sum().backward()
+    assert relation.grad is not None and queries.grad is not None and relation.grad.abs().sum() > 0

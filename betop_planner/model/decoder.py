@@ -123,8 +123,14 @@ class TopoDecoder(nn.Module):
         if relation.dim() == 4:
             relation = relation.unsqueeze(2)  # Q_R^0 [B, Aq, 1, A, D], the same for every mode
         src = self.src(queries)  # [B, Aq, M, D]
-        hidden = src.unsqueeze(3) + tgt[:, None, None] + relation  # [B, i, m, j, D]
-        return self.norm(relation + self.out(hidden))
+        # the sums written into the buffers the first add and the output layer allocate: on the
+        # [B, Aq, M, A, D] pair tensors a fresh buffer per add costs more than the add (the same
+        # sums: (src + tgt) + relation, and out + relation == relation + out)
+        hidden = src.unsqueeze(3) + tgt[:, None, None]  # [B, i, m, j, D]
+        hidden += relation
+        out = self.out(hidden)
+        out += relation
+        return self.norm(out)
 
 
 class TopoHead(nn.Module):

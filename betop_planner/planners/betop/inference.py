@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from betop_planner.common.allocator import retain_freed_memory
 from betop_planner.common.checked_fields import Rule
 from betop_planner.common.geometry import to_local_poses
 from betop_planner.common.state import DT, NUM_FUTURE_STEPS
@@ -178,6 +179,9 @@ class BeTopInference:
                 raise BeTopPlannerError(f"num_threads must be a positive integer, got {num_threads!r}")
             torch.set_num_threads(int(num_threads))
         self.device = torch.device(device)
+        # the forward's large temporaries then reuse the heap instead of faulting in fresh pages
+        # at every call (common/allocator.py); the outputs are the same
+        self.memory_retained = retain_freed_memory() if self.device.type == "cpu" else False
         self.model = model.to(self.device).eval()
         self.spec = spec
         self.vehicle = vehicle

@@ -8,7 +8,7 @@ the next scenario, so that the machine's drift over a run (its speed moved by 10
 hour on 2026-12-22) falls on all planners alike. The first pass warms up and is not reported
 (unless it is the only one). Besides the pooled p50, the ratio BeTop / PDM-Closed is given per
 (pass, scenario) pair, as its median and quartiles, and per scenario: the scenarios differ far
-more than the passes (0.61-1.65 over the eleven types on 2026-12-25), so the default runs one
+more than the passes (0.65-1.9 over the eleven types on 2026-12-25), so the default runs one
 scenario of every type (0.13.0's three types put the median wherever their middle one fell);
 ``betop_no_rollout_terms`` is the same model with the
 scorer's terms on the tracked rollout off (``cost.drivable_weight=0 cost.pdm_weight=0``, 0.6.x's
@@ -41,13 +41,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from pathlib import Path
 from typing import Dict, List, Tuple
 
 import numpy as np
 import torch
-from timing import planner_step_times_ms
+from timing import median_ms, planner_step_times_ms
 
 from betop_planner.common.allocator import retain_freed_memory  # noqa: E402
 from betop_planner.features.spec import FeatureSpec  # noqa: E402
@@ -169,9 +168,8 @@ def forward_kernel_ms(threads: int, runs: int) -> Tuple[float, float, float]:
     :return: (median forward ms, median kernel ms, median per-round forward / kernels).
     """
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # bench_model's random batches live with the tests
-    from bench_model import PRODUCT_KERNELS
+    from bench_model import product_kernel_ms
     from model_fixtures import random_batch
-    from torch.profiler import ProfilerActivity, profile
 
     retain_freed_memory()
     before = torch.get_num_threads()
@@ -181,18 +179,9 @@ def forward_kernel_ms(threads: int, runs: int) -> Tuple[float, float, float]:
         batch = random_batch(1, FORWARD_AGENTS, FORWARD_POLYLINES, seed=1, valid_agents=FORWARD_AGENTS, valid_polylines=FORWARD_POLYLINES)
         forwards, kernels = [], []
         with torch.inference_mode():
-            for _ in range(3):
-                model(batch, all_layers=False)
             for _ in range(runs):
-                walls = []
-                for _ in range(3):
-                    start = time.perf_counter()
-                    model(batch, all_layers=False)
-                    walls.append(time.perf_counter() - start)
-                forwards.append(1e3 * float(np.median(walls)))
-                with profile(activities=[ProfilerActivity.CPU]) as prof:
-                    model(batch, all_layers=False)
-                kernels.append(sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in PRODUCT_KERNELS) / 1e3)
+                forwards.append(median_ms(lambda: model(batch, all_layers=False), 3, warmup=3 if not forwards else 0)[0])
+                kernels.append(product_kernel_ms(model, batch, 1, warmup=0, all_layers=False))
         ratios = np.asarray(forwards) / np.asarray(kernels)
         return float(np.median(forwards)), float(np.median(kernels)), float(np.median(ratios))
     finally:

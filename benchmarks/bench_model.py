@@ -152,7 +152,7 @@ PRODUCT_KERNELS = (
 )
 
 
-def product_kernel_ms(model: BeTopNet, batch: Dict[str, torch.Tensor], runs: int, **forward_kwargs: object) -> float:
+def product_kernel_ms(model: BeTopNet, batch: Dict[str, torch.Tensor], runs: int, warmup: int = 3, **forward_kwargs: object) -> float:
     """Time the forward spends inside its matrix-product and attention kernels, at their real
     shapes (torch.profiler self time, mean per forward): what the forward costs on this machine
     even with every other op and all Python overhead removed.
@@ -160,13 +160,14 @@ def product_kernel_ms(model: BeTopNet, batch: Dict[str, torch.Tensor], runs: int
     :param model: eval-mode network.
     :param batch: one batch.
     :param runs: profiled forwards.
+    :param warmup: unprofiled forwards first.
     :param forward_kwargs: passed to the forward.
     :return: ms per forward.
     """
     from torch.profiler import ProfilerActivity, profile
 
     with torch.inference_mode():
-        for _ in range(3):
+        for _ in range(warmup):
             model(batch, **forward_kwargs)
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             for _ in range(runs):

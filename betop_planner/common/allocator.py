@@ -5,7 +5,7 @@ pair tensors, [33, 6, 33, 128] floats: 3.3 MB each). glibc serves blocks above i
 (128 kB at start, raised only as such blocks are freed) with fresh ``mmap`` calls and returns the
 free top of its heap to the kernel past its trim threshold, so each forward wrote into pages the
 kernel had to fault in and zero again: 1,500-7,800 minor page faults per forward at one thread, and
-a quarter to a third of its time (``docs/speed.md``, 0.14.0). With both thresholds fixed above those
+a fifth to a quarter of its time (``docs/speed.md``, 0.14.0). With both thresholds fixed above those
 sizes the blocks stay in the heap and are reused; the arithmetic is the same, only where the
 memory comes from changes. The cost is memory the process keeps after a peak: at most
 :data:`TRIM_THRESHOLD_BYTES` of free heap top, beside what it holds anyway.

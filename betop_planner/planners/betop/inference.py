@@ -181,7 +181,8 @@ class BeTopInference:
         self.device = torch.device(device)
         # the forward's large temporaries then reuse the heap instead of faulting in fresh pages
         # at every call (common/allocator.py); the outputs are the same
-        self.memory_retained = retain_freed_memory() if self.device.type == "cpu" else False
+        if self.device.type == "cpu":
+            retain_freed_memory()
         self.model = model.to(self.device).eval()
         self.spec = spec
         self.vehicle = vehicle
